@@ -1,0 +1,116 @@
+"""The CLI end to end on small galleries, and the clear error each bad input gets."""
+
+import csv
+import json
+
+import pytest
+from PIL import Image
+
+from vpr.cli import main
+from factories import textured_image
+
+
+def run(capsys, *argv):
+    """Run `vpr ARGV` in-process; returns (exit code, stdout, stderr)."""
+    try:
+        main(["--quiet", *argv])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def manifest(tmp_path):
+    rows = []
+    for i in range(6):
+        path = tmp_path / "imgs" / f"g{i}.jpg"
+        path.parent.mkdir(exist_ok=True)
+        Image.fromarray(textured_image(100 + i)).save(path)
+        rows.append([f"imgs/g{i}.jpg", f"{45.07 + i * 0.001:.6f}", "7.68", "2019-05"])
+    path = tmp_path / "gallery.csv"
+    with path.open("w", newline="") as handle:
+        csv.writer(handle).writerows([["path", "lat", "lng", "date"], *rows])
+    return path
+
+
+@pytest.fixture
+def built(tmp_path, manifest, capsys):
+    store = tmp_path / "store"
+    code, out, err = run(capsys, "--store", str(store), "gallery", "build", "turin", str(manifest))
+    assert code == 0, err
+    return store
+
+
+def test_build_info_search_json_and_table(built, tmp_path, capsys):
+    report = None
+    code, out, _ = run(capsys, "--store", str(built), "gallery", "info", "turin")
+    assert code == 0
+    [info] = json.loads(out)
+    assert info["count"] == 6 and info["version"] == "v000001" and info["model_id"].startswith("lite0-gem-320")
+    query = tmp_path / "imgs" / "g2.jpg"
+    code, out, _ = run(capsys, "--store", str(built), "search", str(query), "-k", "3", "--format", "json")
+    [result] = json.loads(out)
+    top = result["predictions"][0]
+    assert top["lat"] == pytest.approx(45.072) and top["rank"] == 1 and top["gallery_version"] == "v000001"
+    code, out, _ = run(capsys, "--store", str(built), "search", str(query), "--center", "45.075,7.68",
+                       "--radius-m", "150")
+    assert code == 0 and "turin" in out
+    lats = [float(line.split()[2]) for line in out.splitlines()[2:]]
+    assert lats and all(abs(lat - 45.075) <= 0.0014 for lat in lats), report
+
+
+def test_update_remove_rollback(built, tmp_path, capsys):
+    extra = tmp_path / "extra.csv"
+    Image.fromarray(textured_image(999)).save(tmp_path / "imgs" / "new.jpg")
+    extra.write_text("path,lat,lng\nimgs/new.jpg,45.1,7.7\n")
+    code, out, _ = run(capsys, "--store", str(built), "gallery", "update", "turin", str(extra))
+    assert json.loads(out)["embedded"] == 1 and json.loads(out)["count"] == 7
+    key = str((tmp_path / "imgs" / "new.jpg").resolve())
+    code, out, _ = run(capsys, "--store", str(built), "gallery", "remove", "turin", key)
+    assert json.loads(out)["count"] == 6
+    code, out, _ = run(capsys, "--store", str(built), "gallery", "rollback", "turin", "v000002")
+    assert code == 0 and "v000002" in out
+
+
+def test_error_unreadable_image(built, tmp_path, capsys):
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\xff\xd8 not really")
+    code, _, err = run(capsys, "--store", str(built), "search", str(bad))
+    assert code == 2 and "bad.jpg: not a readable image" in err
+
+
+def test_error_missing_csv_column(tmp_path, capsys):
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,latitude\na.jpg,45\n")
+    code, _, err = run(capsys, "--store", str(tmp_path / "s"), "gallery", "build", "turin", str(manifest))
+    assert code == 2 and "m.csv:1: field 'lng': missing column(s) lng" in err
+
+
+def test_error_coordinates_out_of_range(tmp_path, manifest, capsys):
+    manifest.write_text(manifest.read_text().replace("7.68", "187.68", 1))
+    code, _, err = run(capsys, "--store", str(tmp_path / "s"), "gallery", "build", "turin", str(manifest))
+    assert code == 2 and "gallery.csv:2: field 'lng': 187.68 is out of range [-180, 180]" in err
+    code, _, err = run(capsys, "--store", str(tmp_path / "s"), "search", str(manifest), "--center", "95,7",
+                       "--radius-m", "10")
+    assert code == 2 and "field 'lat'" in err
+
+
+def test_error_model_mismatch(built, tmp_path, capsys):
+    code, _, err = run(capsys, "--store", str(built), "--model", "lite0-cmap", "search", str(tmp_path / "imgs" / "g0.jpg"))
+    assert code == 2 and "field 'model_id'" in err and "was built with lite0-gem" in err
+
+
+def test_error_corrupt_index(built, tmp_path, capsys):
+    index = built / "turin" / "versions" / "v000001" / "index.faiss"
+    index.write_bytes(b"garbage")
+    code, _, err = run(capsys, "--store", str(built), "search", str(tmp_path / "imgs" / "g0.jpg"))
+    assert code == 2 and "index.faiss: checksum does not match" in err
+
+
+def test_error_unknown_model_and_city(built, tmp_path, capsys):
+    code, _, err = run(capsys, "--store", str(built), "--model", "nope", "search", str(tmp_path / "imgs" / "g0.jpg"))
+    assert code == 2 and "nope" in err and "lite0-gem" in err
+    code, _, err = run(capsys, "--store", str(built), "search", "--city", "rome", str(tmp_path / "imgs" / "g0.jpg"))
+    assert code == 2 and "unknown city 'rome'" in err

@@ -1,0 +1,139 @@
+"""The synthetic city: determinism, camera conventions, query placement, files written."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from vpr.geo import haversine_m, lat_lng_to_offset
+from vpr.synthetic import (DEMO_CITIES, PANO_SPACING_M, PITCH_M, QueryDefaults, STREET_M, SyntheticCity,
+                           write_city)
+
+
+@pytest.fixture(scope="module")
+def turin():
+    return SyntheticCity.demo("turin")
+
+
+def pano_pixel(pano, azimuth_rel_deg, elev_deg):
+    """The pixel of an equirectangular image nearest a direction relative to its heading."""
+    h, w = pano.shape[:2]
+    x = int(round((azimuth_rel_deg + 180.0) / 360.0 * w - 0.5)) % w
+    y = int(np.clip(round((90.0 - elev_deg) / 180.0 * h - 0.5), 0, h - 1))
+    return pano[y, x].astype(int)
+
+
+def test_same_seed_same_bytes_other_city_differs(turin):
+    again = SyntheticCity.demo("turin")
+    a = turin.render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120)
+    assert np.array_equal(a, again.render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120))
+    assert np.array_equal(turin.render_panorama(0, 20, 5.0, True, 128, 256),
+                          again.render_panorama(0, 20, 5.0, True, 128, 256))
+    other = SyntheticCity.demo("milan").render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120)
+    assert np.abs(a.astype(int) - other).mean() > 10
+    assert a.dtype == np.uint8 and a.shape == (120, 160, 3)
+
+
+def test_facade_hits_follow_compass(turin):
+    # 3 m south of an east-west street's centre line, mid-block: facades 10 m north and 4 m south.
+    hits = turin.facade_hits(PITCH_M / 2, -3.0, [0.0, 180.0, 90.0, 270.0])
+    assert hits["distance"][:2] == pytest.approx([STREET_M / 2 + 3, STREET_M / 2 - 3])
+    assert np.all(hits["distance"][2:] > 100)  # down the street
+
+
+def test_north_facade_is_at_azimuth_zero():
+    # Two seeds share the ground but not the buildings: where the two panoramas agree is ground.
+    east, north, h, w = PITCH_M / 2, -3.0, 720, 1440
+    a, b = (SyntheticCity("turin", *DEMO_CITIES["turin"], seed=s).render_panorama(east, north, 0.0, False, h, w)
+            for s in (0, 1))
+    boundary = {0.0: -math.degrees(math.atan(2.5 / 10.0)), 180.0: -math.degrees(math.atan(2.5 / 4.0))}
+    for azimuth, edge in boundary.items():
+        for elev in np.arange(edge - 8, edge - 1, 0.5):  # below the facade's foot: ground in both
+            assert np.array_equal(pano_pixel(a, azimuth, elev), pano_pixel(b, azimuth, elev))
+        differs = [np.abs(pano_pixel(a, azimuth, e) - pano_pixel(b, azimuth, e)).max() > 4
+                   for e in np.arange(edge + 1, edge + 8, 0.5)]
+        assert np.mean(differs) > 0.5
+
+
+def test_heading_rotates_columns(turin):
+    h, w = 180, 360
+    a = turin.render_panorama(13.5, 0.0, 0.0, False, h, w)
+    b = turin.render_panorama(13.5, 0.0, 90.0, False, h, w)
+    assert np.mean(np.abs(np.roll(a, -w // 4, axis=1).astype(int) - b) > 8) < 0.01
+
+
+def test_perspective_agrees_with_panorama(turin):
+    east, north, heading, fov, w, h = 13.5 * 3, 2.0, 37.0, 60.0, 321, 241
+    photo = turin.render_perspective(east, north, heading, fov, w, h)
+    ph, pw = 1024, 2048
+    pano = turin.render_panorama(east, north, heading - 0.5 / pw * 360.0, False, ph, pw)  # column pw/2 faces 37°
+    tf = math.tan(math.radians(fov) / 2)
+    assert np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2, pw // 2]).max() <= 12 or \
+        np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2 - 1, pw // 2]).max() <= 12
+    close = []
+    for v in range(5, h, 15):
+        for u in range(5, w, 15):
+            a = ((u + 0.5) / w * 2 - 1) * tf
+            b = (1 - (v + 0.5) / h * 2) * tf * h / w
+            azimuth = math.degrees(math.atan(a))
+            elev = math.degrees(math.atan2(b, math.hypot(1, a)))
+            close.append(np.abs(photo[v, u].astype(int) - pano_pixel(pano, azimuth, elev)).max() <= 14)
+    assert np.mean(close) > 0.85
+
+
+def test_pano_positions_on_streets_and_spaced(turin):
+    pts = turin.pano_positions(60)
+    assert np.array_equal(pts, turin.pano_positions(60)) and pts.shape == (60, 2)
+    on_line = np.minimum(np.abs(pts[:, 0] / PITCH_M - np.round(pts[:, 0] / PITCH_M)),
+                         np.abs(pts[:, 1] / PITCH_M - np.round(pts[:, 1] / PITCH_M)))
+    assert np.allclose(on_line, 0)
+    dist = np.hypot(*(pts[:, None] - pts[None]).transpose(2, 0, 1))
+    np.fill_diagonal(dist, np.inf)
+    assert np.allclose(dist.min(1), PANO_SPACING_M)
+
+
+def test_queries_near_panoramas_on_streets(turin):
+    panos = turin.pano_positions(30)
+    defaults = QueryDefaults()
+    queries = turin.sample_queries(panos, 45, defaults)
+    for q in queries:
+        nearest = np.hypot(panos[:, 0] - q["east"], panos[:, 1] - q["north"]).min()
+        assert defaults.min_offset_m <= nearest <= defaults.max_offset_m
+        assert not turin.inside_building(q["east"], q["north"])
+        assert defaults.min_fov_deg <= q["fov_deg"] <= defaults.max_fov_deg
+        assert 0 <= q["heading"] < 360
+    assert sum(q["night"] for q in queries) == 15
+    assert queries == turin.sample_queries(panos, 45, defaults)
+
+
+def test_pois(turin):
+    pois = turin.pois()
+    assert {"metro"} < {p["kind"] for p in pois}
+    assert len({p["name"] for p in pois}) == len(pois)
+    east, north = lat_lng_to_offset(turin.lat, turin.lng, [p["lat"] for p in pois], [p["lng"] for p in pois])
+    assert np.all(np.abs(east) < 300) and np.all(np.abs(north) < 300)
+    assert not np.any(turin.inside_building(east, north))
+
+
+def test_write_city_tiny(tmp_path):
+    seen = []
+    paths = write_city("rome", tmp_path, n_panoramas=4, n_queries=3, seed=2, pano_height=64,
+                       query_defaults=QueryDefaults(width=96, height=72), progress=lambda d, t: seen.append((d, t)))
+    assert seen[-1] == (7, 7)
+    with open(paths["panoramas_csv"]) as f:
+        panos = list(csv.DictReader(f))
+    assert list(panos[0]) == ["pano_id", "path", "lat", "lng", "date", "city", "heading"] and len(panos) == 4
+    assert Image.open(tmp_path / panos[0]["path"]).size == (128, 64)
+    assert panos[0]["city"] == "rome" and len(panos[0]["date"]) == 7 and len(panos[0]["lat"].split(".")[1]) == 7
+    with open(paths["queries_csv"]) as f:
+        queries = list(csv.DictReader(f))
+    assert list(queries[0]) == ["path", "lat", "lng", "city", "heading", "fov_deg", "night", "offset_m"]
+    assert len(queries) == 3 and Image.open(tmp_path / queries[0]["path"]).size == (96, 72)
+    pano_ll = np.array([[float(p["lat"]), float(p["lng"])] for p in panos])
+    for q in queries:
+        d = haversine_m(float(q["lat"]), float(q["lng"]), pano_ll[:, 0], pano_ll[:, 1]).min()
+        assert 3.0 <= d <= 15.0 and float(q["offset_m"]) == pytest.approx(d, abs=0.01)
+    with open(paths["pois_csv"]) as f:
+        assert next(csv.reader(f)) == ["name", "lat", "lng", "kind"]

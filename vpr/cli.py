@@ -1,0 +1,224 @@
+"""`vpr`: the command line, a thin layer over vpr.api.VPR. Errors print one clear line and exit 2."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from vpr.api import VPR, dump_json
+from vpr.errors import VPRError
+from vpr.gallery.index import INDEX_TYPES
+
+
+def _center(value: str | None) -> tuple[float, float] | None:
+    if not value:
+        return None
+    try:
+        lat, lng = (float(part) for part in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not LAT,LNG (e.g. 45.07,7.68)", param_hint="--center") from None
+    return lat, lng
+
+
+@click.group()
+@click.option("--store", envvar="VPR_STORE", default="var/gallery", show_default=True,
+              help="Gallery store folder (env VPR_STORE).")
+@click.option("--model", envvar="VPR_MODEL", default=None, help="Model name (default lite0-gem; env VPR_MODEL).")
+@click.option("--checkpoint", envvar="VPR_CHECKPOINT", default=None, help="Checkpoint file for the model.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@click.pass_context
+def cli(ctx, store, model, checkpoint, quiet):
+    """Visual place recognition: build city galleries, search photos, evaluate, run the demo."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet)
+
+
+@cli.command()
+@click.argument("metadata", type=click.Path())
+@click.option("--out", required=True, type=click.Path(), help="Folder for crops/, bands/ and crops.csv.")
+@click.option("--city", default=None, help="City when the metadata has no city column.")
+@click.pass_obj
+def crop(api: VPR, metadata, out, city):
+    """Cut panoramas (CSV/JSON metadata) into 7 gnomonic crops each."""
+    records = api.crop(metadata, out, city)
+    click.echo(f"{len(records)} crops written to {Path(out) / 'crops.csv'}")
+
+
+@cli.group()
+def ingest():
+    """Fetch panoramas into a local folder (panoramas/ + panoramas.csv)."""
+
+
+@ingest.command("http")
+@click.option("--ids-file", required=True, type=click.Path(exists=True), help="One pano id per line.")
+@click.option("--metadata-url", required=True, help="URL template with {pano_id}, returning JSON.")
+@click.option("--image-url", required=True, help="URL template with {pano_id}, returning the panorama.")
+@click.option("--out", required=True, type=click.Path())
+@click.option("--city", default=None)
+@click.option("--workers", default=4, show_default=True)
+@click.option("--rate", default=20.0, show_default=True, help="Max requests per second, all workers together.")
+@click.pass_obj
+def ingest_http(api: VPR, ids_file, metadata_url, image_url, out, city, workers, rate):
+    """Fetch from a Street-View-like HTTP source; resumes where a killed run stopped."""
+    from vpr.ingest.http_source import fetch_http_panoramas
+    ids = [line.strip() for line in Path(ids_file).read_text().splitlines() if line.strip()]
+    summary = fetch_http_panoramas(ids, metadata_url, image_url, out, city=city, workers=workers,
+                                   max_requests_per_s=rate, progress=api.progress)
+    click.echo(dump_json(dataclasses.asdict(summary)))
+    if summary.failed:
+        sys.exit(1)
+
+
+@cli.group()
+def gallery():
+    """Build, update, inspect and roll back per-city galleries."""
+
+
+def _build_options(command):
+    for option in reversed([
+        click.argument("city"),
+        click.argument("source", type=click.Path()),
+        click.option("--panoramas", "as_panoramas", is_flag=True, help="SOURCE is panorama metadata: crop first."),
+        click.option("--pois", type=click.Path(), default=None, help="name,lat,lng,kind CSV of points of interest."),
+        click.option("--index", "index_type", type=click.Choice(INDEX_TYPES), default="flat", show_default=True),
+    ]):
+        command = option(command)
+    return command
+
+
+def _build(api: VPR, city, source, as_panoramas, pois, index_type, add):
+    kwargs = {"panoramas": source} if as_panoramas else {"images": source}
+    report = api.build(city, pois=pois, index_type=index_type, add=add, **kwargs)
+    click.echo(dump_json(dataclasses.asdict(report)))
+
+
+@gallery.command("build")
+@_build_options
+@click.pass_obj
+def gallery_build(api, city, source, as_panoramas, pois, index_type):
+    """Publish a version of CITY holding exactly SOURCE's items (unchanged ones are not re-embedded)."""
+    _build(api, city, source, as_panoramas, pois, index_type, add=False)
+
+
+@gallery.command("update")
+@_build_options
+@click.pass_obj
+def gallery_update(api, city, source, as_panoramas, pois, index_type):
+    """Publish a version of CITY with SOURCE's items added to the current ones."""
+    _build(api, city, source, as_panoramas, pois, index_type, add=True)
+
+
+@gallery.command("remove")
+@click.argument("city")
+@click.argument("items", nargs=-1, required=True)
+@click.pass_obj
+def gallery_remove(api: VPR, city, items):
+    """Publish a version of CITY without ITEMS (item keys or pano ids)."""
+    click.echo(dump_json(dataclasses.asdict(api.remove(city, items))))
+
+
+@gallery.command("info")
+@click.argument("city", required=False)
+@click.pass_obj
+def gallery_info(api: VPR, city):
+    """Manifest of the published version of CITY (or of every city)."""
+    click.echo(dump_json(api.info(city)))
+
+
+@gallery.command("rollback")
+@click.argument("city")
+@click.argument("version")
+@click.pass_obj
+def gallery_rollback(api: VPR, city, version):
+    """Publish an earlier, still kept VERSION of CITY again."""
+    api.rollback(city, version)
+    click.echo(f"{city} now serves {version}")
+
+
+@gallery.command("gc")
+@click.argument("city")
+@click.option("--keep", default=None, type=int, help="Versions to keep (default 3).")
+@click.pass_obj
+def gallery_gc(api: VPR, city, keep):
+    """Delete old versions of CITY, keeping the newest ones and the published one."""
+    click.echo(dump_json({"deleted": api.gc(city, keep)}))
+
+
+@cli.command()
+@click.argument("images", nargs=-1, required=True, type=click.Path())
+@click.option("-k", "--top-k", "k", default=5, show_default=True)
+@click.option("--center", default=None, help="LAT,LNG of the search circle.")
+@click.option("--radius-m", type=float, default=None, help="Radius of the search circle in metres.")
+@click.option("--city", "cities", multiple=True, help="Only these cities (repeatable).")
+@click.option("--precision", default=5, show_default=True, type=click.IntRange(0, 5))
+@click.option("--format", "output", type=click.Choice(["table", "json"]), default="table", show_default=True)
+@click.pass_obj
+def search(api: VPR, images, k, center, radius_m, cities, precision, output):
+    """Where were IMAGES taken? Top-k gallery matches for each."""
+    results = api.search(list(images), k=k, center=_center(center), radius_m=radius_m, cities=cities,
+                         precision=precision)
+    if output == "json":
+        click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, results)]))
+        return
+    for image, predictions in zip(images, results):
+        click.echo(f"{image}")
+        click.echo(f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7} {'conf':>4}  {'pano':<14} crop  metro")
+        for p in predictions:
+            click.echo(f"  {p.rank:>2} {p.city:<8} {p.lat:>11.6f} {p.lng:>11.6f} {p.distance:>7.4f} {p.confidence:>4}"
+                       f"  {p.pano_id or Path(p.image_path).name:<14} {'' if p.crop_index is None else p.crop_index:>4}"
+                       f"  {p.metro}")
+
+
+@cli.command("eval")
+@click.option("--database", type=click.Path(), default=None, help="Database images; built as gallery --city.")
+@click.option("--queries", required=True, type=click.Path(), help="Query images with ground truth.")
+@click.option("--city", default=None, help="Gallery to search (default 'eval' when --database is given).")
+@click.option("--radius-m", default=25.0, show_default=True, help="A prediction this close to the truth is right.")
+@click.option("--out", type=click.Path(), default=None, help="Write the JSON report here.")
+@click.pass_obj
+def evaluate(api: VPR, database, queries, city, radius_m, out):
+    """Recall@1/5/10/20 of QUERIES against a gallery (built from --database if given)."""
+    report = api.evaluate(queries, database=database, city=city, radius_m=radius_m)
+    if out:
+        Path(out).write_text(dump_json(report))
+    recall = "  ".join(f"{k} {v:.3f}" for k, v in report["recall"].items())
+    click.echo(f"{report['count']} queries, positives within {radius_m:g} m: {recall}")
+    click.echo(f"model {report['model_id']}, gallery {', '.join(report['gallery_versions'])}")
+
+
+@cli.command()
+@click.option("--data", default="var/demo-data", show_default=True, type=click.Path(),
+              help="Where the synthetic panoramas and queries are generated.")
+@click.option("--panoramas", default=100, show_default=True, help="Panoramas per city.")
+@click.option("--queries", default=60, show_default=True, help="Query photos per city.")
+@click.option("--serve/--no-serve", default=True, help="After the check, answer searches typed at the prompt.")
+@click.pass_obj
+def demo(api: VPR, data, panoramas, queries, serve):
+    """Build the synthetic demo gallery if missing, print its check, then serve searches."""
+    from vpr.demo import build_demo, check_demo, serve_prompt
+    build_demo(api, Path(data), panoramas=panoramas, queries=queries)
+    check = check_demo(api, Path(data))
+    click.echo(check["summary"])
+    if serve:
+        serve_prompt(api, Path(data))
+
+
+def main(argv=None):
+    try:
+        cli.main(args=argv, prog_name="vpr", standalone_mode=False)
+    except VPRError as error:
+        click.echo(f"error: {error.describe()}", err=True)
+        sys.exit(2)
+    except click.exceptions.Abort:
+        sys.exit(130)
+    except click.ClickException as error:
+        error.show()
+        sys.exit(error.exit_code)
+
+
+if __name__ == "__main__":
+    main()

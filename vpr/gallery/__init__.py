@@ -1,0 +1,1 @@
+"""Per-city galleries: versioned on disk, searched with faiss, filtered by geo-cells."""

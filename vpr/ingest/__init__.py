@@ -1,0 +1,1 @@
+"""Ingest sources: turn panoramas from somewhere into the local panorama-folder format."""
