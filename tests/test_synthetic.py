@@ -83,6 +83,25 @@ def test_perspective_agrees_with_panorama(turin):
     assert np.mean(close) > 0.85
 
 
+def test_band_is_the_middle_of_the_panorama(turin):
+    full = turin.render_panorama(0.0, 27.0, 12.0, False, 224, 448)
+    band = turin.render_band(0.0, 27.0, 12.0, False, 224, 448, band_rows=64)
+    assert band.shape == (64, 448, 3) and np.array_equal(band, full[80:144])
+    cheap = turin.render_panorama(0.0, 27.0, 12.0, False, 224, 448, band_rows=64)
+    assert cheap.shape == full.shape and np.array_equal(cheap[80:144], band)
+
+
+def test_piazzas_are_open_and_not_buildings(turin):
+    blk = int(np.flatnonzero(turin._piazza)[0])
+    i, j = turin._blk_ij[blk]
+    middle = (i + 0.5) * PITCH_M, (j + 0.5) * PITCH_M
+    assert not turin.inside_building(*middle)
+    street = middle[0], j * PITCH_M  # on the street south of the piazza, looking north across it
+    assert turin.facade_hits(*street, [0.0])["distance"][0] > PITCH_M
+    i, j = turin._blk_ij[np.flatnonzero(~turin._piazza)[0]]
+    assert turin.inside_building((i + 0.5) * PITCH_M, (j + 0.5) * PITCH_M)
+
+
 def test_pano_positions_on_streets_and_spaced(turin):
     pts = turin.pano_positions(60)
     assert np.array_equal(pts, turin.pano_positions(60)) and pts.shape == (60, 2)

@@ -48,13 +48,14 @@ class _Bar:
 
 class VPR:
     def __init__(self, store: str | Path = "var/gallery", model: str | None = None,
-                 checkpoint: str | Path | None = None, batch_size: int = 16, progress: bool = True):
+                 checkpoint: str | Path | None = None, batch_size: int = 16, progress: bool = True,
+                 embedder: ImageEmbedder | None = None):
         self.store = GalleryStore(store)
         self.model_name = model
         self.checkpoint = checkpoint
         self.batch_size = batch_size
         self.progress = progress
-        self._embedder: ImageEmbedder | None = None
+        self._embedder = embedder  # anything with model_id, descriptor_dim, embed_pixels, embed_files
 
     @property
     def embedder(self) -> ImageEmbedder:

@@ -1,10 +1,14 @@
 """A deterministic procedural city: geo-tagged street panoramas and query photos for demos, tests, benchmarks.
 
-The world is a grid of square blocks in a local metric frame (x east, y north, z up) around a real lat/lng.
-Every block face is split into buildings whose look is drawn from an RNG keyed by (city, seed, block, face,
-segment), so the world never depends on what was rendered before. Panoramas and perspective photos share one
-column ray caster: each image column is a horizontal ray, and with pitch 0 a pixel's height on the facade it
-hits is `camera height + T(row) * D(column)` for both cameras, which keeps the two physically consistent.
+The world is a grid of square blocks (some left open as piazzas) in a local metric frame (x east, y north,
+z up) around a real lat/lng, with street centre lines at multiples of PITCH_M. Every block face is split into
+buildings whose look is drawn from an RNG keyed by (city, seed, block, face, segment), so the world never
+depends on what was rendered before. Panoramas and perspective photos share one column ray caster: with pitch
+0, each image column is a horizontal ray and a pixel's height on the facade it hits is
+`camera height + T(row) * D(column)` for both cameras, which keeps the two physically consistent.
+
+Conventions (shared with vpr.panorama): heading h looks along (sin h, cos h) in (east, north); panorama column x
+looks at azimuth `heading + (x + 0.5) / W * 360 - 180`, row y at elevation `90 - (y + 0.5) / H * 180`.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ ROAD_HALF_M = 4.0                     # carriageway half width; sidewalk from th
 CAMERA_HEIGHT_M = 2.5
 PANO_SPACING_M = PITCH_M / 4
 GRID_BLOCKS = 12                      # blocks per side, centred on the origin
+PIAZZA_FRACTION = 0.1                 # blocks left open
 MAX_RANGE_M = 240.0                   # fog hides what is farther
 LAMP_U_M, LAMP_LAT_M, POLE_H_M = (10.0, 30.0), 4.6, 6.0
 Z_RES, Z_MAX_M = 16, 56               # vertical profile samples per metre, tallest building
@@ -71,7 +76,8 @@ def _material_table() -> np.ndarray:
                 sign = M_EDGE if u == U_EDGE else M_SIGN
                 m = {Z_WALL: wallish, Z_CORNICE: M_CORNICE, Z_GF: gwall, Z_SIGN: sign,
                      Z_STRING: M_EDGE if u == U_EDGE else M_STRING,
-                     Z_GLASS: {U_WIN: M_GLASS, U_MULL: M_SURROUND, U_SURR: M_SURROUND, U_SHUT: M_SHUTTER}.get(u, wallish),
+                     Z_GLASS: {U_WIN: M_GLASS, U_MULL: M_SURROUND, U_SURR: M_SURROUND,
+                               U_SHUT: M_SHUTTER}.get(u, wallish),
                      Z_SILL: M_SURROUND if opening else wallish,
                      Z_BALC: M_BALCONY if opening or u == U_SHUT else wallish,
                      Z_PLINTH: gwall if u == U_EDGE else (M_DOOR if g == G_DOOR else M_PLINTH),
@@ -105,6 +111,8 @@ def _to_u8(rgb) -> np.ndarray:
 
 @dataclass(frozen=True)
 class QueryDefaults:
+    """How query photos are drawn: distance to the nearest panorama, field of view, night share, size."""
+
     min_offset_m: float = 3.0
     max_offset_m: float = 15.0
     min_fov_deg: float = 60.0
@@ -130,6 +138,8 @@ class SyntheticCity:
         self._blk_ij = np.stack([bi.ravel(), bj.ravel()], 1)
         self._x0 = self._blk_ij[:, 0] * PITCH_M + STREET_M / 2
         self._y0 = self._blk_ij[:, 1] * PITCH_M + STREET_M / 2
+        # Some blocks are open piazzas: views across them are landmarks that no street corner shares.
+        self._piazza = np.random.default_rng([*self._key, 1]).random(len(self._blk_ij)) < PIAZZA_FRACTION
         self._build_buildings()
         self._build_lamps()
 
@@ -171,32 +181,31 @@ class SyntheticCity:
         b["balcony"], b["bal_every"] = u() < 0.35, 1 + (u() < 0.5)
         # Wall pattern: its height bit lives in the profile, its width bit in the column classes.
         b["pattern"] = np.searchsorted([0.1, 0.3, 0.45, 0.65, 0.8], u(), side="right")
-        b["pattern_p"] = np.choose(b["pattern"], [u(1, 1), u(0.3, 0.6), u(0.8, 1.6), u(0.4, 1.2), u(0.4, 1.0),
+        b["pattern_p"] = np.choose(b["pattern"], [np.ones(nb + 1), u(0.3, 0.6), u(0.8, 1.6), u(0.4, 1.2), u(0.4, 1.0),
                                                   u(0.6, 1.5)])
         b["rustic"], b["shop_w"], b["door_at"] = u() < 0.4, u(3.0, 6.0), u(0.25, 0.75)
         b["sign"], b["awning"] = u() < 0.75, u() < 0.45
         b["lit_frac"], b["shop_lit"], b["sign_lit"] = u(0.12, 0.57), u() < 0.6, u() < 0.5
         self._b = b
+        pick = lambda p, a, b: np.where((u() < p)[:, None], a, b)  # noqa: E731
         wall = _hsv(u(), u(0.08, 0.63), u(0.5, 0.95))
-        alt = np.where((u() < 0.5)[:, None], wall * u(0.55, 0.8)[:, None], _hsv(u(), u(0.1, 0.6), u(0.4, 0.9)))
+        light, dark = _hsv(u(), u(0, 0.08), u(0.82, 0.95)), _hsv(u(), u(0.4, 0.8), u(0.12, 0.45))
         glass = _hsv(u(0.5, 0.7), u(0.15, 0.5), u(0.12, 0.35))
-        light = _hsv(u(), u(0, 0.08), u(0.82, 0.95))
+        gf_wall = pick(0.5, wall * 0.72, _hsv(u(), 0.25, u(0.35, 0.75)))
         vivid = [_hsv(u(), u(0.55, 0.95), u(0.55, 0.95)) for _ in range(3)]
-        shutter = _hsv(np.array([0.33, 0.08, 0.0, 0.58, 0.12])[(u() * 5).astype(int)], u(0.35, 0.7), u(0.25, 0.6))
-        gf_wall = np.where((u() < 0.5)[:, None], wall * 0.72, _hsv(u(), 0.25, u(0.35, 0.75)))
-        dark = _hsv(u(), u(0.4, 0.8), u(0.12, 0.45))
+        shutter_hue = np.array([0.33, 0.08, 0.0, 0.58, 0.12])[(u() * 5).astype(int)]  # green, brown, red, blue, ochre
+        colours = {
+            M_WALL: wall, M_GLASS: glass, M_GLASS_DARK: glass * 0.55, M_CORNICE: np.minimum(wall * 1.15, 1),
+            M_WALL_ALT: np.where((b["pattern"] == P_GROOVE)[:, None], wall * 0.68,
+                                 pick(0.5, wall * u(0.55, 0.8)[:, None], _hsv(u(), u(0.1, 0.6), u(0.4, 0.9)))),
+            M_SURROUND: pick(0.35, wall * 0.8, light), M_SHUTTER: _hsv(shutter_hue, u(0.35, 0.7), u(0.25, 0.6)),
+            M_PILASTER: pick(0.5, light, wall * 0.8), M_STRING: light * 0.95, M_BALCONY: pick(0.4, 0.15, light),
+            M_EDGE: wall * 0.55, M_GF_WALL: gf_wall, M_GF_MORTAR: gf_wall * 0.62, M_PLINTH: gf_wall * 0.6,
+            M_SHOP_GLASS: _hsv(u(), u(0.1, 0.5), u(0.2, 0.5)), M_FRAME: pick(0.5, dark, 0.12), M_DOOR: dark,
+            M_SIGN: vivid[0], M_INK: pick(0.5, 0.97, 0.08), M_AWN_A: vivid[1], M_AWN_B: pick(0.5, 0.93, vivid[2]),
+            M_LIT: np.stack([np.ones(nb + 1), u(0.78, 0.9), u(0.42, 0.62)], 1)}
         pal = np.zeros((nb + 1, _NMAT, 3))
-        for mat, rgb in {M_WALL: wall, M_WALL_ALT: np.where((b["pattern"] == P_GROOVE)[:, None], wall * 0.68, alt),
-                         M_GLASS: glass, M_GLASS_DARK: glass * 0.55, M_SHUTTER: shutter,
-                         M_SURROUND: np.where((u() < 0.35)[:, None], wall * 0.8, light),
-                         M_PILASTER: np.where((u() < 0.5)[:, None], light, wall * 0.8), M_STRING: light * 0.95,
-                         M_BALCONY: np.where((u() < 0.4)[:, None], 0.15, light), M_CORNICE: np.minimum(wall * 1.15, 1),
-                         M_EDGE: wall * 0.55, M_GF_WALL: gf_wall, M_GF_MORTAR: gf_wall * 0.62, M_PLINTH: gf_wall * 0.6,
-                         M_SHOP_GLASS: _hsv(u(), u(0.1, 0.5), u(0.2, 0.5)), M_FRAME: np.where((u() < 0.5)[:, None],
-                                                                                            dark, 0.12),
-                         M_DOOR: dark, M_SIGN: vivid[0], M_INK: np.where((u() < 0.5)[:, None], 0.97, 0.08),
-                         M_AWN_A: vivid[1], M_AWN_B: np.where((u() < 0.5)[:, None], 0.93, vivid[2]),
-                         M_LIT: np.stack([np.ones(nb + 1), u(0.78, 0.9), u(0.42, 0.62)], 1)}.items():
+        for mat, rgb in colours.items():
             pal[:, mat] = rgb
         self._pal = pal.astype(np.float32)
         self._build_profiles()
@@ -221,7 +230,8 @@ class SyntheticCity:
                  (up & (b["string"] > 0) & (fv < 0.05), Z_STRING),
                  (up & (b["balcony"] > 0) & (fl - np.floor(fl / b["bal_every"]) * b["bal_every"] == 0) &
                   (fv < 1.05 / b["fh"]), Z_BALC),
-                 (z < gf, Z_GF), ((z < gf - 1.1) & (z >= 0.35), Z_SHOP), ((z < gf - 1.1) & (z >= gf - 1.22), Z_SHOP_BAR),
+                 (z < gf, Z_GF), ((z < gf - 1.1) & (z >= 0.35), Z_SHOP),
+                 ((z < gf - 1.1) & (z >= gf - 1.22), Z_SHOP_BAR),
                  (z < 0.35, Z_PLINTH), ((b["awning"] > 0) & (z >= gf - 1.75) & (z < gf - 1.1), Z_AWNING),
                  ((b["sign"] > 0) & (z >= gf - 0.95) & (z < gf - 0.3), Z_SIGN)]
         for k, zone_id in enumerate((Z_TXT_B, Z_TXT_M, Z_TXT_T)):
@@ -254,14 +264,19 @@ class SyntheticCity:
         return np.minimum(ax, ay), np.maximum(ax, ay)
 
     def inside_building(self, east, north) -> np.ndarray:
-        return self._street_offsets(np.asarray(east, float), np.asarray(north, float))[0] > STREET_M / 2
+        """Whether points lie inside a built block (streets and piazzas are outside)."""
+        east, north = np.asarray(east, float), np.asarray(north, float)
+        i, j = (np.floor(v / PITCH_M).astype(int) + GRID_BLOCKS // 2 for v in (east, north))
+        in_grid = (i >= 0) & (i < GRID_BLOCKS) & (j >= 0) & (j < GRID_BLOCKS)
+        built = in_grid & ~self._piazza[np.clip(i * GRID_BLOCKS + j, 0, len(self._piazza) - 1)]
+        return (self._street_offsets(east, north)[0] > STREET_M / 2) & built
 
     # ---------------------------------------------------------------- ray casting
     def _cast(self, cx: float, cy: float, sx: np.ndarray, sy: np.ndarray):
         """Nearest block face along unit horizontal rays: distance (inf: none), building id, face."""
         near = np.hypot(np.maximum.reduce([self._x0 - cx, cx - self._x0 - BLOCK_M, 0 * self._x0]),
                         np.maximum.reduce([self._y0 - cy, cy - self._y0 - BLOCK_M, 0 * self._y0])) < MAX_RANGE_M
-        blocks = np.flatnonzero(near)
+        blocks = np.flatnonzero(near & ~self._piazza)
         if not len(blocks):
             none = np.zeros(len(sx), int)
             return np.full(len(sx), np.inf), none + len(self._pal) - 1, none, np.zeros(len(sx))
@@ -309,23 +324,16 @@ class SyntheticCity:
         return np.where(tp < d, tp, np.inf), b2[k, cols] < 0.08 ** 2
 
     # ---------------------------------------------------------------- shading
-    def _render(self, cx, cy, hx, hy, tan_rows, night, cam_h=CAMERA_HEIGHT_M, seed_extra=()):
-        """Core renderer: columns are horizontal rays (hx, hy; |h| = L), a pixel's ray rises tan_rows[r] / L."""
-        hx, hy = np.asarray(hx, float), np.asarray(hy, float)
-        L = np.hypot(hx, hy)
-        sx, sy = hx / L, hy / L
-        d, bid, face, u = self._cast(cx, cy, sx, sy)
-        tp, shaft = self._cast_lamps(cx, cy, sx, sy, np.where(np.isfinite(d), d, MAX_RANGE_M))
+    def _column_materials(self, bid, u):
+        """(columns, codes) material ids: where each column crosses the window grid, shop fronts, lettering."""
         b = self._b
-        ncol = len(hx)
-        # Column classes: where this column crosses the window grid and the shop fronts.
         ul, wb, ws = u - b["start"][bid], b["width"][bid], b["ws"][bid]
         nwin = np.maximum(np.floor((wb - 1.0) / ws), 1)
         t = (ul - (wb - nwin * ws) / 2) / ws
         ix = np.floor(t)
-        c = np.abs(t - ix - 0.5) * ws
+        c = np.abs(t - ix - 0.5) * ws  # metres from the nearest window's centre line
         inside, hw, sur = (t >= 0) & (t < nwin), b["ww"][bid] / 2, b["sur"][bid]
-        ucls = np.full(ncol, U_WALL)
+        ucls = np.full(len(bid), U_WALL)
         ucls[inside & b["pilasters"][bid] & (c > ws / 2 - 0.2)] = U_PIL
         ucls[inside & b["shutters"][bid] & (c < np.minimum(2 * hw + sur, ws / 2 - 0.1))] = U_SHUT
         ucls[inside & (c < hw + sur)] = U_SURR
@@ -333,32 +341,37 @@ class SyntheticCity:
         ucls[inside & b["mullion"][bid] & (c < 0.035)] = U_MULL
         ucls[(ul < 0.18) | (ul > wb - 0.18)] = U_EDGE
         su = wb / np.maximum(np.round(wb / b["shop_w"][bid]), 1)
-        fs = ul / su - np.floor(ul / su)
-        gcls = np.where(np.abs(fs - 0.5) < 0.34, np.where(np.floor(ul / 0.45) % 2 == 0, G_GLASS_A, G_GLASS_B), G_PIER)
-        gcls[(np.abs(fs - 0.5) >= 0.34) & (np.abs(fs - 0.5) < 0.38)] = G_FRAME
-        gcls[np.abs(fs - b["door_at"][bid]) * su < 0.55] = G_DOOR
+        fs = np.abs(ul / su - np.floor(ul / su) - 0.5)  # from the middle of this shop unit, in units
+        gcls = np.where(fs < 0.34, np.where(np.floor(ul / 0.45) % 2 == 0, G_GLASS_A, G_GLASS_B), G_PIER)
+        gcls[(fs >= 0.34) & (fs < 0.38)] = G_FRAME
+        gcls[np.abs(ul / su - np.floor(ul / su) - b["door_at"][bid]) * su < 0.55] = G_DOOR
         # Sign lettering: 0.1 m stroke columns, three per letter then a gap, over the middle of each shop unit.
         slot = np.floor(ul / 0.1).astype(np.int64)
         glyph = (bid * 7919 + slot * 104729) % 9973 % (len(_GLYPHS) - 1) + 1
         glyph[(slot % 4 == 0) & (glyph > 3)] = 1  # most letters start with a full stroke
-        glyph[(slot % 4 == 3) | (np.abs(fs - 0.5) > 0.3)] = 0
-        mats = _MAT[ucls, gcls, glyph]  # (ncol, NCODE)
+        glyph[(slot % 4 == 3) | (fs > 0.3)] = 0
+        mats = _MAT[ucls, gcls, glyph]
         # Wall pattern: the profile's bit says where in height, this column's bit where along the facade.
         kind = b["pattern"][bid]
-        t_u = ul / b["pattern_p"][bid]
-        t_u -= np.floor(t_u)
-        pu = np.where(kind == P_GRID, t_u < 0.12, t_u < 0.5) & np.isin(kind, (P_VSTRIPES, P_CHECKER, P_GRID))
+        tu = ul / b["pattern_p"][bid]
+        tu -= np.floor(tu)
+        pu = np.where(kind == P_GRID, tu < 0.12, tu < 0.5) & np.isin(kind, (P_VSTRIPES, P_CHECKER, P_GRID))
         alt1 = np.isin(kind, (P_GROOVE, P_BANDS, P_GRID)) | ((kind == P_CHECKER) & ~pu)
         bit = ((np.arange(_NCODE) // _NZ) % 2 == 1)[None, :]
         mats = np.where((mats == M_WALL) & np.where(bit, alt1[:, None], pu[:, None]), M_WALL_ALT, mats)
-        # Colour tables: each column's materials, each row's sky and ground, each column's lamp post.
+        return mats, ix
+
+    def _colour_table(self, night, bid, face, u, d, tp, tan_rows, mats, cam_h):
+        """One uint8 colour table for the whole image: per column x code, per row sky, per row x ground
+        material x lamp light, per column lamp post; fog and lighting are baked in, so a pixel is one lookup."""
+        b = self._b
         fog_rgb, zen_rgb, fog_m = ((np.array([.10, .11, .17]), np.array([.02, .03, .08]), 140.0) if night else
                                    (np.array([.78, .85, .93]), np.array([.32, .52, .85]), 250.0))
-        fog = (1 - np.exp(-np.where(np.isfinite(d), d, 1e9) / fog_m))[:, None, None].astype(np.float32)
+        fog = lambda dist: (1 - np.exp(-np.where(np.isfinite(dist), dist, 1e9) / fog_m))  # noqa: E731
         rgb = self._pal[bid]
         if night:
             lamp_u = np.exp(-((u - np.floor(u / 20.0) * 20.0 - 10.0) ** 2) / 18.0).astype(np.float32)
-            rgb = rgb * (0.05 + 0.3 * lamp_u)[:, None, None]
+            rgb = rgb * (0.08 + 0.3 * lamp_u)[:, None, None]
             lit = self._pal[-1, M_LIT]
             rgb[:, M_LIT] = lit
             rgb[:, M_SHOP_GLASS] = np.where(b["shop_lit"][bid, None], lit * 0.75, rgb[:, M_SHOP_GLASS])
@@ -366,39 +379,65 @@ class SyntheticCity:
                 rgb[:, m] = np.where(b["sign_lit"][bid, None], self._pal[bid, m], rgb[:, m])
         else:
             rgb = rgb * self._face_shade[face][:, None, None]
-        col_rgb = _to_u8(rgb * (1 - fog) + fog_rgb * fog)
-        col_tab = np.take(col_rgb.reshape(-1, 3), (np.arange(ncol)[:, None] * _NMAT + mats).ravel(), axis=0)
-        elev = np.arctan(tan_rows)
-        f_sky = np.exp(-np.maximum(elev, 0) / 0.35)[:, None]
-        sky_tab = zen_rgb * (1 - f_sky) + fog_rgb * f_sky
-        r_row = cam_h / np.maximum(-tan_rows, 1e-9)
+        f = fog(d)[:, None, None]
+        col_rgb = _to_u8(rgb * (1 - f) + fog_rgb * f).reshape(-1, 3)
+        col_tab = np.take(col_rgb, (np.arange(len(bid))[:, None] * _NMAT + mats).ravel(), axis=0)
+        f = np.exp(-np.maximum(np.arctan(tan_rows), 0) / 0.35)[:, None]
+        sky_tab = zen_rgb * (1 - f) + fog_rgb * f
         nlev = _NIGHT_LEVELS if night else 1
-        lv = np.arange(nlev) / (_NIGHT_LEVELS - 1)
-        g = _GROUND_RGB[:, None, :] * (0.07 if night else 1.0) + lv[None, :, None] * (
-            np.array([1.0, 0.75, 0.45]) * 0.55 * _GROUND_RGB[:, None, :] if night else 0)
-        g_fog = (1 - np.exp(-r_row / fog_m))[:, None, None, None]
-        ground_tab = g[None] * (1 - g_fog) + fog_rgb * g_fog
-        p_fog = (1 - np.exp(-np.where(np.isfinite(tp), tp, 1e9) / fog_m))[:, None, None]
+        ground = _GROUND_RGB[:, None, :] * (0.07 if night else 1.0) + (np.arange(nlev) / (_NIGHT_LEVELS - 1))[
+            None, :, None] * np.array([1.0, 0.75, 0.45]) * 0.55 * _GROUND_RGB[:, None, :]
+        f = fog(cam_h / np.maximum(-tan_rows, 1e-9))[:, None, None, None]
+        ground_tab = ground[None] * (1 - f) + fog_rgb * f
         pole = np.array([[.03, .03, .035], [1.0, .92, .7]]) if night else np.array([[.2, .23, .22], [.33, .33, .31]])
-        pole_tab = pole[None] * (1 - p_fog) + fog_rgb * p_fog
-        tables = [col_tab.reshape(-1, 3), _to_u8(sky_tab), _to_u8(ground_tab.reshape(-1, 3)),
-                  _to_u8(pole_tab.reshape(-1, 3))]
-        offsets = [int(o) for o in np.cumsum([0] + [len(x) for x in tables])]
-        table = np.concatenate(tables)
-        # Per pixel: facade height -> zone code, then the ground pattern and lamp posts where they show.
-        dq = (np.where(np.isfinite(d), d, 1e6) / L * Z_RES).astype(np.float32)
+        f = fog(tp)[:, None, None]
+        pole_tab = pole[None] * (1 - f) + fog_rgb * f
+        tables = [col_tab, _to_u8(sky_tab), _to_u8(ground_tab.reshape(-1, 3)), _to_u8(pole_tab.reshape(-1, 3))]
+        return np.concatenate(tables), [int(o) for o in np.cumsum([0] + [len(x) for x in tables])]
+
+    @staticmethod
+    def _ground_material(lat, along, night):
+        """Road, kerb, sidewalk, lane dashes, zebra crossings (and lamp pools at night), from street offsets
+        given in units of the street pitch; returns material * levels + light level."""
+        nlev = _NIGHT_LEVELS if night else 1
+        per_m = np.float32(1 / PITCH_M)
+        road = np.float32(ROAD_HALF_M) * per_m
+        gm = (lat >= road).view(np.uint8) * np.uint8(nlev * G_SIDEWALK)
+        gm[(lat >= road - np.float32(0.2) * per_m) & (lat < road)] = nlev * G_KERB
+        dash = (lat < np.float32(0.08) * per_m) & (along > np.float32(STREET_M / 2 + 3) * per_m)
+        zebra = ((along > np.float32(STREET_M / 2 + 0.5) * per_m) & (along < np.float32(STREET_M / 2 + 3.5) * per_m)
+                 & (lat < road - np.float32(0.3) * per_m))
+        for cand, coord, period in ((dash, along, 6.0), (zebra, lat, 0.9)):  # 3 m dashes; 45 cm zebra stripes
+            sel = np.flatnonzero(cand)
+            v = coord.ravel()[sel] * np.float32(PITCH_M / period)
+            gm.ravel()[sel[v - np.floor(v) < 0.5]] = nlev * G_MARK
+        if night:
+            pool = np.exp(((lat - np.float32(LAMP_LAT_M) * per_m) ** 2 +
+                           (along - np.float32(STREET_M / 2 + LAMP_U_M[0]) * per_m) ** 2) *
+                          np.float32(-PITCH_M ** 2 / 18.0))
+            gm += np.minimum(pool * nlev, nlev - 1).astype(np.uint8)
+        return gm
+
+    def _render(self, cx, cy, hx, hy, tan_rows, night, cam_h=CAMERA_HEIGHT_M, seed_extra=()):
+        """Columns are horizontal rays (hx, hy) of length L; the ray of row r rises tan_rows[r] per L run."""
+        hx, hy = np.asarray(hx, float), np.asarray(hy, float)
+        L = np.hypot(hx, hy)
+        d, bid, face, u = self._cast(cx, cy, hx / L, hy / L)
+        tp, shaft = self._cast_lamps(cx, cy, hx / L, hy / L, np.where(np.isfinite(d), d, MAX_RANGE_M))
+        mats, ix = self._column_materials(bid, u)
+        table, offsets = self._colour_table(night, bid, face, u, d, tp, tan_rows, mats, cam_h)
+        ncol, nlev = len(hx), _NIGHT_LEVELS if night else 1
+        dq = (np.where(np.isfinite(d), d, 1e6) / L * Z_RES).astype(np.float32)  # profile samples per unit tan
         q0 = np.float32(cam_h * Z_RES + 1)
         pbase = (bid * _QN).astype(np.int32)
         cbase = (np.arange(ncol) * _NCODE).astype(np.int32)
         colkey = ((bid.astype(np.uint64) * 7919 + (ix + 1000).astype(np.uint64) * 104729) % 2**32).astype(np.uint32)
-        lit_thr = (b["lit_frac"][bid] * 256).astype(np.uint32)
+        lit_thr = (self._b["lit_frac"][bid] * 256).astype(np.uint32)
         pole_cols = np.flatnonzero(np.isfinite(tp))
         tpl = (tp[pole_cols] / L[pole_cols]).astype(np.float32)
         pole_idx = (offsets[3] + pole_cols * 2).astype(np.int32)
-        # The ground pattern is evaluated in units of the street pitch: one multiply fewer per pixel.
         gx, gy = (hx / PITCH_M).astype(np.float32), (hy / PITCH_M).astype(np.float32)
         c0x, c0y = np.float32(cx / PITCH_M), np.float32(cy / PITCH_M)
-        road, kerb = np.float32(ROAD_HALF_M / PITCH_M), np.float32((ROAD_HALF_M - 0.2) / PITCH_M)
         out = np.empty((len(tan_rows), ncol, 3), np.uint8)
         for r0 in range(0, len(tan_rows), _ROWS_PER_CHUNK):
             tr = tan_rows[r0:r0 + _ROWS_PER_CHUNK].astype(np.float32)[:, None]
@@ -409,50 +448,29 @@ class SyntheticCity:
             qi = q.astype(np.int32)
             qi += pbase
             code = self._prof[qi]
-            if night:
+            if night:  # a deterministic hash per (building, window column, floor) decides which windows are lit
                 flo = self._floor_prof[qi]
                 h = colkey + flo.astype(np.uint32) * np.uint32(2654435761)
                 h ^= h >> 15
                 h *= np.uint32(2246822519)
-                lit = (flo >= 0) & ((h >> 24) < lit_thr)
-                code += lit.view(np.uint8) * np.uint8(2 * _NZ)
+                code += ((flo >= 0) & ((h >> 24) < lit_thr)).view(np.uint8) * np.uint8(2 * _NZ)
             idx = code + cbase
             if tr[0, 0] > 0:
                 np.copyto(idx, offsets[1] + rows, where=code == Z_SKY)
             if tr[-1, 0] < 0:
-                ground = code == Z_GROUND
                 rr = np.float32(cam_h) / np.maximum(-tr, np.float32(1e-6))
-                tx, ty = rr * gx + c0x, rr * gy + c0y
+                tx, ty = rr * gx + c0x, rr * gy + c0y  # ground point, in street pitches
                 tx -= np.rint(tx)
                 ty -= np.rint(ty)
                 np.abs(tx, out=tx)
                 np.abs(ty, out=ty)
-                lat, along = np.minimum(tx, ty), np.maximum(tx, ty)
-                gm = (lat >= road).view(np.uint8) * np.uint8(nlev * G_SIDEWALK)
-                gm[(lat >= kerb) & (lat < road)] = nlev * G_KERB
-                near = lat < np.float32(0.08 / PITCH_M)
-                near &= along > np.float32((STREET_M / 2 + 3) / PITCH_M)
-                near &= (along * np.float32(PITCH_M / 6)) % 1 < 0.5
-                gm[near] = nlev * G_MARK
-                zebra = (along > np.float32((STREET_M / 2 + 0.5) / PITCH_M))
-                zebra &= along < np.float32((STREET_M / 2 + 3.5) / PITCH_M)
-                zebra &= lat < np.float32((ROAD_HALF_M - 0.3) / PITCH_M)
-                sel = np.flatnonzero(zebra)
-                stripe = (lat.ravel()[sel] * np.float32(PITCH_M / 0.9)) % 1 < 0.5
-                gm.ravel()[sel[stripe]] = nlev * G_MARK
-                if night:
-                    pool = np.exp(((lat - np.float32(LAMP_LAT_M / PITCH_M)) ** 2 +
-                                   (along - np.float32((STREET_M / 2 + LAMP_U_M[0]) / PITCH_M)) ** 2) *
-                                  np.float32(-PITCH_M ** 2 / 18.0))
-                    gm += np.minimum(pool * nlev, nlev - 1).astype(np.uint8)
-                np.copyto(idx, offsets[2] + rows * (4 * nlev) + gm, where=ground)
+                gm = self._ground_material(np.minimum(tx, ty), np.maximum(tx, ty), night)
+                np.copyto(idx, offsets[2] + rows * (4 * nlev) + gm, where=code == Z_GROUND)
             if len(pole_cols):
                 zp = tr * tpl + np.float32(cam_h)
-                body = (zp >= 0) & (zp < POLE_H_M - 0.5) & shaft[pole_cols]
-                head = (zp >= POLE_H_M - 0.5) & (zp < POLE_H_M)
                 sub = idx[:, pole_cols]
-                np.copyto(sub, pole_idx, where=body)
-                np.copyto(sub, pole_idx + 1, where=head)
+                np.copyto(sub, pole_idx, where=(zp >= 0) & (zp < POLE_H_M - 0.5) & shaft[pole_cols])
+                np.copyto(sub, pole_idx + 1, where=(zp >= POLE_H_M - 0.5) & (zp < POLE_H_M))
                 idx[:, pole_cols] = sub
             np.take(table, idx, axis=0, out=out[r0:r0 + len(tr)])
         if night:
@@ -525,8 +543,8 @@ class SyntheticCity:
         out = [("Metro " + names[i], *stops[i], "metro") for i in range(7)]
         kinds = [("Piazza", "square"), ("Museo", "museum"), ("Chiesa di", "church"), ("Mercato", "market"),
                  ("Teatro", "theatre")]
-        for n, (prefix, kind) in enumerate(kinds):
-            i, j = ij[rng.integers(len(ij))]
+        spots = ij[rng.choice(len(ij), len(kinds), replace=False)]
+        for n, ((prefix, kind), (i, j)) in enumerate(zip(kinds, spots)):
             out.append((f"{prefix} {names[7 + n]}", i * PITCH_M + PITCH_M / 2, j * PITCH_M, kind))
         result = []
         for name, east, north, kind in out:
@@ -536,6 +554,8 @@ class SyntheticCity:
 
     def sample_queries(self, panos: np.ndarray, n: int, defaults: QueryDefaults = QueryDefaults()) -> list[dict]:
         """Street points min..max offset from the nearest panorama, with random heading, fov and night."""
+        if n and not len(panos):
+            raise InputError("queries need at least one panorama", field="n_panoramas")
         rng = np.random.default_rng([*self._key, 5])
         lo, hi = defaults.min_offset_m + 0.05, defaults.max_offset_m - 0.05  # margin for lat/lng rounding
         out, tries = [], 0

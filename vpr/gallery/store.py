@@ -206,7 +206,7 @@ class GalleryStore:
         previous = self.open(city) if self.current_version(city) else None
         items = {item["key"]: item for item in previous.items} if previous and add_to_current else {}
         for record in records:
-            items[record.item_key] = _item(record, city)
+            items[record.item_key] = item_from_record(record, city)
         if not items:
             raise InputError("a gallery needs at least one item", field="records")
         keys = list(items)
@@ -225,7 +225,7 @@ class GalleryStore:
             descriptors[i] = reusable[key] if key in reusable else fresh_by_key[key]
         if pois is None and previous is not None:
             pois = previous.pois
-        version = self._publish(city, [items[k] for k in keys], descriptors, embedder.model_id, index_type, pois,
+        version = self.publish(city, [items[k] for k in keys], descriptors, embedder.model_id, index_type, pois,
                                 previous.version if previous else None)
         removed = len({item["key"] for item in previous.items} - set(keys)) if previous else 0
         return BuildReport(city, version, len(keys), len(missing), len(keys) - len(missing), removed,
@@ -242,7 +242,7 @@ class GalleryStore:
         if not keep:
             raise InputError("removing every item would leave an empty gallery", field="items")
         descriptors = previous.descriptors()[keep]
-        version = self._publish(city, [previous.items[i] for i in keep], descriptors, previous.model_id,
+        version = self.publish(city, [previous.items[i] for i in keep], descriptors, previous.model_id,
                                 previous.manifest.get("index_type", "flat"), previous.pois, previous.version)
         return BuildReport(city, version, len(keep), 0, len(keep), len(previous.items) - len(keep),
                            time.monotonic() - started)
@@ -265,8 +265,15 @@ class GalleryStore:
             shutil.rmtree(folder / version)
         return doomed
 
-    def _publish(self, city: str, items: list[dict], descriptors: np.ndarray, model_id: str, index_type: str,
-                 pois: PoiTable | None, parent: str | None) -> str:
+    def publish(self, city: str, items: list[dict], descriptors: np.ndarray, model_id: str, index_type: str,
+                 pois: PoiTable | None = None, parent: str | None = None) -> str:
+        """Write `items` (dicts with the item fields) and their descriptors as a new version, publish it.
+
+        `build` and `remove` end here; it is public for callers that computed descriptors
+        elsewhere (tests, tools). Returns the new version's name.
+        """
+        if len(items) != len(descriptors) or not items:
+            raise InputError(f"{len(items)} items for {len(descriptors)} descriptors", field="descriptors")
         folder = self.city_dir(city) / "versions"
         folder.mkdir(parents=True, exist_ok=True)
         existing = self.versions(city)
@@ -307,7 +314,7 @@ class GalleryStore:
         os.replace(temporary, pointer)
 
 
-def _item(record: ImageRecord, city: str) -> dict:
+def item_from_record(record: ImageRecord, city: str) -> dict:
     return {"key": record.item_key, "path": record.path, "lat": record.lat, "lng": record.lng, "city": city,
             "date": record.date, "heading": record.heading, "pano_id": record.pano_id,
             "crop_index": record.crop_index, "pano_path": record.pano_path}

@@ -1,0 +1,1 @@
+"""The network tiers: thin gRPC/HTTP shells over the vpr library."""

@@ -1,0 +1,1 @@
+"""Generated gRPC stubs of package vpr.v1 (protos/generate.py)."""

@@ -1,0 +1,44 @@
+"""Library objects ⇄ vpr.v1 protobuf messages: the one place the wire format is spelled out."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vpr.errors import InputError
+from vpr.gallery.store import GalleryVersion
+from vpr.v1 import common_pb2
+
+
+def descriptors_to_proto(descriptors: np.ndarray, model_id: str) -> common_pb2.DescriptorBatch:
+    matrix = np.ascontiguousarray(np.atleast_2d(descriptors), dtype="<f4")
+    return common_pb2.DescriptorBatch(data=matrix.tobytes(), count=matrix.shape[0], dim=matrix.shape[1],
+                                      model_id=model_id)
+
+
+def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
+    """(count, dim) float32; refuses a batch whose byte length does not match its shape."""
+    if not batch.model_id:
+        raise InputError("descriptor batch carries no model id", field="model_id")
+    expected = batch.count * batch.dim * 4
+    if batch.dim == 0 or len(batch.data) != expected:
+        raise InputError(f"{len(batch.data)} bytes for {batch.count}×{batch.dim} float32 (needs {expected})",
+                         field="descriptors")
+    return np.frombuffer(batch.data, dtype="<f4").reshape(batch.count, batch.dim).astype(np.float32)
+
+
+def hit_to_proto(distance: float, gallery: GalleryVersion, position: int) -> common_pb2.Hit:
+    item = gallery.items[position]
+    poi = gallery.pois.nearest(item["lat"], item["lng"])
+    return common_pb2.Hit(distance=distance, gallery_version=gallery.version, item=common_pb2.GalleryItem(
+        key=item["key"], city=gallery.city, pano_id=item["pano_id"] or "",
+        crop_index=-1 if item["crop_index"] is None else int(item["crop_index"]),
+        heading=math.nan if item["heading"] is None else float(item["heading"]),
+        lat=item["lat"], lng=item["lng"], date=item["date"] or "", image_path=item["path"],
+        pano_path=item["pano_path"] or "", poi_name=poi.name if poi else "",
+        poi_distance_m=poi.distance_m if poi else 0.0, poi_kind=poi.kind if poi else ""))
+
+
+def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
+    return common_pb2.BoundingBox(**{k: float(bbox[k]) for k in ("min_lat", "min_lng", "max_lat", "max_lng")})
