@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: install
-	$(VENV)/bin/vpr demo
+	$(VENV)/bin/python -m services.launch
 
 test: install
 	$(VENV)/bin/pytest -q

@@ -63,8 +63,9 @@ def configure_logging(level: str = "INFO") -> None:
 
 
 def outgoing_metadata() -> tuple[tuple[str, str], ...]:
-    """Metadata for a downstream call: passes the current request id on."""
-    return ((REQUEST_ID_HEADER, REQUEST_ID.get()),)
+    """Metadata for a downstream call: passes the current request id on (a fresh one outside any request)."""
+    request_id = REQUEST_ID.get()
+    return ((REQUEST_ID_HEADER, uuid.uuid4().hex if request_id == "-" else request_id),)
 
 
 class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
@@ -105,7 +106,10 @@ class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
 
 
 def create_grpc_server(settings: ServiceSettings, tier: str, register: Callable[[grpc.aio.Server], list[str]]):
-    """A grpc.aio server with limits, interceptors, health (NOT_SERVING until told) and reflection.
+    """A grpc.aio server with limits, interceptors, health and reflection (not started).
+
+    grpc's HealthServicer reports "" as SERVING from the outset: a tier calls
+    `set_serving(health, names, False)` before `start()` and True once it is ready.
 
     `register(server)` adds the tier's servicers and returns their full service names.
     Returns (server, port, health servicer).

@@ -49,13 +49,14 @@ class _Bar:
 class VPR:
     def __init__(self, store: str | Path = "var/gallery", model: str | None = None,
                  checkpoint: str | Path | None = None, batch_size: int = 16, progress: bool = True,
-                 embedder: ImageEmbedder | None = None):
+                 embedder: ImageEmbedder | None = None, router: str | None = None):
         self.store = GalleryStore(store)
         self.model_name = model
         self.checkpoint = checkpoint
         self.batch_size = batch_size
         self.progress = progress
         self._embedder = embedder  # anything with model_id, descriptor_dim, embed_pixels, embed_files
+        self.router = router  # a router address: searches go through the cluster instead of this process
 
     @property
     def embedder(self) -> ImageEmbedder:
@@ -92,8 +93,13 @@ class VPR:
             records = list(images)
         poi_table = read_pois(pois) if pois else None
         with _Bar(self.progress, len(records), f"embedding {city}") as bar:
-            return self.store.build(city, records, self.embedder, index_type=index_type, pois=poi_table,
-                                    add_to_current=add, progress=bar)
+            report = self.store.build(city, records, self.embedder, index_type=index_type, pois=poi_table,
+                                      add_to_current=add, progress=bar)
+        if self.router:
+            # Publishing through a cluster returns once every replica of the city serves the new version.
+            from services.remote import wait_for_version
+            wait_for_version(self.router, city, report.version)
+        return report
 
     def remove(self, city: str, items: Sequence[str]) -> BuildReport:
         return self.store.remove(city, list(items))
@@ -119,9 +125,15 @@ class VPR:
         """Top-k predictions per image, merged over the cities by descriptor distance."""
         options = SearchOptions(k=k, center=center, radius_m=radius_m, cities=tuple(cities), precision=precision)
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
-        searcher = LocalSearcher(self.store, self.embedder)
         descriptors = self._embed_with_bar(pixels, "embedding queries")
-        return searcher.search_descriptors(descriptors, options)
+        return self.searcher().search_descriptors(descriptors, options)
+
+    def searcher(self):
+        """Local faiss search over the store, or the cluster's router when one is configured."""
+        if self.router:
+            from services.remote import ClusterSearcher  # the network path, only when asked for
+            return ClusterSearcher(self.router, self.embedder)
+        return LocalSearcher(self.store, self.embedder)
 
     def _embed_with_bar(self, pixels: list[np.ndarray], description: str) -> np.ndarray:
         with _Bar(self.progress and len(pixels) > 8, len(pixels), description) as bar:
@@ -136,9 +148,8 @@ class VPR:
         records = read_images(queries, split="queries") if isinstance(queries, (str, Path)) else queries
         with _Bar(self.progress, len(records), "embedding queries") as bar:
             descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
-        searcher = LocalSearcher(self.store, self.embedder)
         options = SearchOptions(k=k, cities=(city,) if city else (), precision=precision)
-        results = searcher.search_descriptors(descriptors, options)
+        results = self.searcher().search_descriptors(descriptors, options)
         truth = np.array([[r.lat, r.lng] for r in records])
         ranks = first_positive_ranks(truth, [[(p.lat, p.lng) for p in preds] for preds in results], radius_m)
         report: RecallReport = recall_report(ranks, radius_m)

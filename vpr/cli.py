@@ -29,12 +29,22 @@ def _center(value: str | None) -> tuple[float, float] | None:
               help="Gallery store folder (env VPR_STORE).")
 @click.option("--model", envvar="VPR_MODEL", default=None, help="Model name (default lite0-gem; env VPR_MODEL).")
 @click.option("--checkpoint", envvar="VPR_CHECKPOINT", default=None, help="Checkpoint file for the model.")
+@click.option("--embedder", envvar="VPR_EMBEDDER_ADDR", default=None,
+              help="Embed through these embedder replicas (host:port[,host:port]) instead of in process.")
+@click.option("--router", envvar="VPR_ROUTER_ADDR", default=None,
+              help="Search through this router (host:port); builds wait until its shards serve the new version.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.pass_context
-def cli(ctx, store, model, checkpoint, quiet):
+def cli(ctx, store, model, checkpoint, embedder, router, quiet):
     """Visual place recognition: build city galleries, search photos, evaluate, run the demo."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet)
+    if router and not embedder:
+        raise click.UsageError("--router needs --embedder: the cluster embeds the queries too")
+    remote = None
+    if embedder:
+        from services.remote import RemoteEmbedder
+        remote = ctx.with_resource(RemoteEmbedder(embedder))
+    ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet, embedder=remote, router=router)
 
 
 @cli.command()

@@ -61,7 +61,9 @@ def decode_image(data: bytes | str | Path, *, source: str | None = None,
             pixels = _to_rgb(image)
     except InputError:
         raise
-    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as error:
+    except UnidentifiedImageError:
+        raise InputError("not a readable image (unknown or corrupt format)", source=source) from None
+    except (OSError, ValueError, Image.DecompressionBombError) as error:
         raise InputError(f"not a readable image ({error})", source=source) from None
     return DecodedImage(pixels=pixels, source=source, exif_gps=exif_gps)
 

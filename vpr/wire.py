@@ -8,6 +8,8 @@ import numpy as np
 
 from vpr.errors import InputError
 from vpr.gallery.store import GalleryVersion
+from vpr.poi import NearestPoi
+from vpr.search import Prediction, confidences
 from vpr.v1 import common_pb2
 
 
@@ -42,3 +44,21 @@ def hit_to_proto(distance: float, gallery: GalleryVersion, position: int) -> com
 
 def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
     return common_pb2.BoundingBox(**{k: float(bbox[k]) for k in ("min_lat", "min_lng", "max_lat", "max_lng")})
+
+
+def predictions_from_hits(hits) -> list[Prediction]:
+    """Router/shard hits (ascending) → the library's Predictions, with the same confidence formula."""
+    scores = confidences([hit.distance for hit in hits])
+    predictions = []
+    for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
+        item = hit.item
+        has_poi = bool(item.poi_name)
+        predictions.append(Prediction(
+            rank=rank, city=item.city, item_key=item.key, pano_id=item.pano_id,
+            crop_index=None if item.crop_index < 0 else item.crop_index,
+            heading=None if math.isnan(item.heading) else item.heading, lat=item.lat, lng=item.lng, date=item.date,
+            distance=round(float(hit.distance), 6), confidence=confidence,
+            metro=NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m).label if has_poi else "",
+            poi_name=item.poi_name, poi_distance_m=round(item.poi_distance_m, 1) if has_poi else None,
+            image_path=item.image_path, pano_path=item.pano_path, gallery_version=hit.gallery_version))
+    return predictions

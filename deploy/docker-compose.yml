@@ -1,0 +1,75 @@
+# The cluster on one Docker host: `docker compose -f deploy/docker-compose.yml up`.
+# Build the demo gallery into the `gallery` volume first (the gallery-build service does it).
+x-vpr: &vpr
+  image: vpr:0.1.0
+  build: {context: .., dockerfile: deploy/Dockerfile}
+  volumes: ["gallery:/data/gallery"]
+  restart: unless-stopped
+
+services:
+  redis:
+    image: redis:7
+    command: ["redis-server", "--save", "", "--appendonly", "no"]
+
+  embedder:
+    <<: *vpr
+    command: ["python", "-m", "services.embedder"]
+    deploy: {replicas: 2}
+    environment:
+      VPR_EMBEDDER_HOST: 0.0.0.0
+      VPR_EMBEDDER_PORT: "50051"
+      VPR_EMBEDDER_METRICS_PORT: "9100"
+      VPR_EMBEDDER_BACKEND: onnxruntime
+      VPR_EMBEDDER_ONNX_CACHE_DIR: /data/gallery/.onnx-cache
+
+  gallery-build:
+    <<: *vpr
+    restart: "no"
+    command: ["vpr", "--store", "/data/gallery", "--embedder", "embedder:50051",
+              "demo", "--no-serve", "--data", "/data/gallery/.demo-data"]
+    depends_on: [embedder]
+
+  shard-turin: &shard
+    <<: *vpr
+    command: ["python", "-m", "services.shard"]
+    environment: &shard-env
+      VPR_SHARD_HOST: 0.0.0.0
+      VPR_SHARD_PORT: "50052"
+      VPR_SHARD_METRICS_PORT: "9100"
+      VPR_SHARD_STORE_ROOT: /data/gallery
+      VPR_SHARD_CITY: turin
+      VPR_SHARD_REGISTRY_REDIS_URL: redis://redis:6379/0
+      VPR_SHARD_ADVERTISE_ADDRESS: shard-turin:50052
+    depends_on: [redis]
+  shard-milan:
+    <<: *shard
+    environment:
+      <<: *shard-env
+      VPR_SHARD_CITY: milan
+      VPR_SHARD_ADVERTISE_ADDRESS: shard-milan:50052
+  shard-rome:
+    <<: *shard
+    environment:
+      <<: *shard-env
+      VPR_SHARD_CITY: rome
+      VPR_SHARD_ADVERTISE_ADDRESS: shard-rome:50052
+
+  router:
+    <<: *vpr
+    command: ["python", "-m", "services.router"]
+    environment:
+      VPR_ROUTER_HOST: 0.0.0.0
+      VPR_ROUTER_PORT: "50053"
+      VPR_ROUTER_METRICS_PORT: "9100"
+      VPR_ROUTER_REGISTRY_REDIS_URL: redis://redis:6379/0
+      VPR_ROUTER_CACHE_REDIS_URL: redis://redis:6379/1
+    ports: ["50053:50053"]
+    depends_on: [redis]
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    ports: ["9090:9090"]
+
+volumes:
+  gallery: {}

@@ -1,0 +1,12 @@
+# Fill these in (or create them with `kubectl create secret generic vpr-secrets --from-literal=...`);
+# nothing here is a usable default. The gateway (issue 4) reads them.
+apiVersion: v1
+kind: Secret
+metadata:
+  name: vpr-secrets
+  labels: {app.kubernetes.io/part-of: vpr}
+type: Opaque
+stringData:
+  database-url: "postgresql+psycopg://vpr:REPLACE_ME@postgres:5432/vpr"
+  first-admin-email: "admin@example.org"
+  first-admin-password: "REPLACE_ME"

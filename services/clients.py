@@ -1,0 +1,313 @@
+"""Client wrappers for the gRPC tiers: one class per dependency, one method per rpc, a deadline on every call.
+
+    embedder = EmbedderClient(settings.embedder_addr)                         # gateway (grpc.aio)
+    descriptors, model_id, exif_gps = await embedder.embed(images, names, expected_model_id=gallery_model_id)
+
+    with BlockingEmbedderClient("127.0.0.1:50051,127.0.0.1:50052") as embedder:   # CLI, gallery builds
+        result = embedder.embed([jpeg_bytes], names=["q.jpg"])
+
+Replicas: several comma-separated `host:port` addresses become one channel with gRPC's own
+round_robin policy and client-side health checking, so calls spread over the replicas that report
+SERVING (a replica still loading its model gets nothing). A single address is handed to gRPC's DNS
+resolver unchanged: a name with several A records (a headless Kubernetes Service) is balanced the same
+way, and re-resolved as replicas come and go.
+
+Errors are grpc.aio.AioRpcError (grpc.RpcError for the blocking client) with the server's status code;
+RESOURCE_EXHAUSTED carrying a `retry-after-ms` trailer (the embedder's queue is full) is retried after
+that delay, a bounded number of times and never past the call's deadline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import json
+import socket
+import time
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import grpc
+import numpy as np
+
+from services.runtime import outgoing_metadata
+from vpr.errors import ModelMismatchError
+from vpr.v1 import embedder_pb2, embedder_pb2_grpc, router_pb2, router_pb2_grpc, shard_pb2, shard_pb2_grpc
+from vpr.wire import descriptors_from_proto
+
+RETRY_AFTER_KEY = "retry-after-ms"  # trailing metadata of a RESOURCE_EXHAUSTED that may be retried
+DEFAULT_TIMEOUT_S = 30.0
+DEFAULT_MAX_RETRIES = 3
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # matches ServiceSettings.max_message_bytes
+EMBEDDER_SERVICE = "vpr.v1.Embedder"
+
+
+# -- channels -----------------------------------------------------------------------------------------
+def _split_host_port(address: str) -> tuple[str, str]:
+    address = address.strip()
+    if address.startswith("["):  # [::1]:50051
+        host, _, port = address[1:].partition("]:")
+    else:
+        host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"embedder address {address!r} is not host:port")
+    return host, port
+
+
+def _resolve(host: str, port: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    try:
+        return ipaddress.ip_address(host)
+    except ValueError:
+        infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+        addresses = [ipaddress.ip_address(info[4][0]) for info in infos]
+        return next((a for a in addresses if a.version == 4), addresses[0])
+
+
+def channel_target(addresses: str | Sequence[str]) -> str:
+    """gRPC target for one address (as given) or several ("ipv4:10.0.0.1:50051,10.0.0.2:50051").
+
+    Several host names are resolved once, here: for replicas whose addresses change, give one DNS name.
+    """
+    parts = [a.strip() for a in (addresses.split(",") if isinstance(addresses, str) else addresses) if a.strip()]
+    if not parts:
+        raise ValueError("no embedder address given (expected host:port[,host:port...])")
+    if len(parts) == 1:
+        _split_host_port(parts[0])
+        return parts[0]
+    resolved = [(_resolve(host, port), port) for host, port in map(_split_host_port, parts)]
+    versions = {ip.version for ip, _ in resolved}
+    if versions == {4}:
+        return "ipv4:" + ",".join(f"{ip}:{port}" for ip, port in resolved)
+    if versions == {6}:
+        return "ipv6:" + ",".join(f"[{ip}]:{port}" for ip, port in resolved)
+    raise ValueError(f"cannot balance over a mix of IPv4 and IPv6 addresses: {', '.join(parts)}")
+
+
+def balanced_channel_options(service_name: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple]:
+    """round_robin over the target's addresses, skipping replicas not SERVING `service_name`."""
+    service_config = {"loadBalancingConfig": [{"round_robin": {}}],
+                      # route only to replicas whose grpc.health.v1 status for the service is SERVING
+                      "healthCheckConfig": {"serviceName": service_name}}
+    return [("grpc.service_config", json.dumps(service_config)),
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.max_receive_message_length", max_message_bytes)]
+
+
+def retry_after_s(error: grpc.RpcError) -> float | None:
+    """The server's retry-after delay when it pushed back for load; None for anything not to retry."""
+    if error.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
+        return None  # (a too-large message is also RESOURCE_EXHAUSTED, but has no trailer: not retried)
+    for key, value in error.trailing_metadata() or ():
+        if key == RETRY_AFTER_KEY:
+            try:
+                return max(0.0, int(value) / 1000.0)
+            except ValueError:
+                return None
+    return None
+
+
+# -- embedder -----------------------------------------------------------------------------------------
+class Embedding(NamedTuple):
+    descriptors: np.ndarray                        # (N, D) float32, L2-normalised, in request order
+    model_id: str
+    exif_gps: list[tuple[float, float] | None]     # (lat, lng) from each file's EXIF, when present
+
+
+def embed_request(images: Sequence[bytes | np.ndarray], names: Sequence[str] | None,
+                  expected_model_id: str | None) -> embedder_pb2.EmbedRequest:
+    if names is not None and len(names) != len(images):
+        raise ValueError(f"{len(names)} names for {len(images)} images")
+    inputs = []
+    for index, image in enumerate(images):
+        name = names[index] if names is not None else ""
+        if isinstance(image, (bytes, bytearray, memoryview)):
+            inputs.append(embedder_pb2.ImageInput(encoded=bytes(image), name=name))
+        elif isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+            pixels = np.ascontiguousarray(image)
+            inputs.append(embedder_pb2.ImageInput(name=name, pixels=embedder_pb2.PixelTensor(
+                data=pixels.tobytes(), height=pixels.shape[0], width=pixels.shape[1])))
+        else:
+            got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+            raise ValueError(f"images[{index}]: expected encoded bytes or an H×W×3 uint8 array, got {got}")
+    return embedder_pb2.EmbedRequest(images=inputs, expected_model_id=expected_model_id or "")
+
+
+def embedding_from_response(response: embedder_pb2.EmbedResponse, expected_model_id: str | None) -> Embedding:
+    batch = response.descriptors
+    if expected_model_id and batch.model_id != expected_model_id:
+        raise ModelMismatchError(f"embedder answered with model {batch.model_id}, expected {expected_model_id}",
+                                 field="model_id")
+    gps = [(e.lat, e.lng) if e.present else None for e in response.exif_gps]
+    return Embedding(descriptors_from_proto(batch), batch.model_id, gps)
+
+
+class BlockingEmbedderClient:
+    """Blocking client (gallery builds, CLI). Thread-safe: one channel, many threads may call it."""
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.target = channel_target(addresses)
+        self.timeout_s, self.max_retries = timeout_s, max_retries
+        options = balanced_channel_options(EMBEDDER_SERVICE, max_message_bytes)
+        self.channel = grpc.insecure_channel(self.target, options=options)
+        self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
+
+    def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
+              expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
+        request = embed_request(images, names, expected_model_id)
+        response = self._call(self.stub.Embed, request, timeout_s)
+        return embedding_from_response(response, expected_model_id)
+
+    def info(self, *, timeout_s: float | None = None) -> embedder_pb2.EmbedderInfo:
+        return self._call(self.stub.Info, embedder_pb2.EmbedderInfoRequest(), timeout_s)
+
+    def _call(self, method, request, timeout_s: float | None):
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        metadata = outgoing_metadata()
+        for attempt in range(self.max_retries + 1):
+            try:
+                return method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
+            except grpc.RpcError as error:
+                delay = retry_after_s(error)
+                if delay is None or attempt == self.max_retries or time.monotonic() + delay >= deadline:
+                    raise
+                time.sleep(delay)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> BlockingEmbedderClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class EmbedderClient:
+    """grpc.aio client (the gateway). Create it inside the event loop that will use it."""
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.target = channel_target(addresses)
+        self.timeout_s, self.max_retries = timeout_s, max_retries
+        options = balanced_channel_options(EMBEDDER_SERVICE, max_message_bytes)
+        self.channel = grpc.aio.insecure_channel(self.target, options=options)
+        self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
+
+    async def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
+                    expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
+        request = embed_request(images, names, expected_model_id)
+        response = await self._call(self.stub.Embed, request, timeout_s)
+        return embedding_from_response(response, expected_model_id)
+
+    async def info(self, *, timeout_s: float | None = None) -> embedder_pb2.EmbedderInfo:
+        return await self._call(self.stub.Info, embedder_pb2.EmbedderInfoRequest(), timeout_s)
+
+    async def _call(self, method, request, timeout_s: float | None):
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        metadata = outgoing_metadata()
+        for attempt in range(self.max_retries + 1):
+            try:
+                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
+            except grpc.aio.AioRpcError as error:
+                delay = retry_after_s(error)
+                if delay is None or attempt == self.max_retries or time.monotonic() + delay >= deadline:
+                    raise
+                await asyncio.sleep(delay)
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+    async def __aenter__(self) -> EmbedderClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+# -- shard and router -----------------------------------------------------------------------------------
+SHARD_SERVICE = "vpr.v1.Shard"
+ROUTER_SERVICE = "vpr.v1.Router"
+
+
+def reconnect_options(max_reconnect_backoff_s: float) -> list[tuple[str, int]]:
+    """A short redial backoff: gRPC's default grows to 120 s, far too long for a router waiting on a restarted shard."""
+    backoff_ms = max(1, int(max_reconnect_backoff_s * 1000))
+    return [("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
+            ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
+            ("grpc.max_reconnect_backoff_ms", backoff_ms)]
+
+
+class _AsyncClient:
+    """grpc.aio channel over one address or several replicas (see the module docstring). Create it in its loop."""
+
+    service_name = ""
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
+        self.address = addresses if isinstance(addresses, str) else ",".join(addresses)
+        self.target = channel_target(addresses)
+        self.timeout_s = timeout_s
+        options = balanced_channel_options(self.service_name, max_message_bytes)
+        if max_reconnect_backoff_s is not None:
+            options += reconnect_options(max_reconnect_backoff_s)
+        self.channel = grpc.aio.insecure_channel(self.target, options=options)
+
+    def _timeout(self, timeout_s: float | None) -> float:
+        return self.timeout_s if timeout_s is None else timeout_s
+
+    async def close(self, grace_s: float | None = None) -> None:
+        """Close the channel; with `grace_s`, calls in flight get that long to finish first."""
+        await self.channel.close(grace_s)
+
+    async def __aenter__(self):
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+class ShardClient(_AsyncClient):
+    """vpr.v1.Shard (grpc.aio). The router keeps one per replica, so that it picks, fails over and hedges itself."""
+
+    service_name = SHARD_SERVICE
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = 2.0,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
+        super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes,
+                         max_reconnect_backoff_s=max_reconnect_backoff_s)
+        self.stub = shard_pb2_grpc.ShardStub(self.channel)
+
+    async def search(self, request: shard_pb2.ShardSearchRequest, *,
+                     timeout_s: float | None = None) -> shard_pb2.ShardSearchResponse:
+        return await self.stub.Search(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
+
+    async def info(self, *, timeout_s: float | None = None) -> shard_pb2.ShardInfo:
+        return await self.stub.Info(shard_pb2.ShardInfoRequest(), timeout=self._timeout(timeout_s),
+                                    metadata=outgoing_metadata())
+
+    async def reload(self, version: str = "", *, timeout_s: float | None = None) -> shard_pb2.ShardInfo:
+        """Load `version` (the published one when empty) and swap it in; a large index takes a while to load."""
+        return await self.stub.Reload(shard_pb2.ReloadRequest(version=version), timeout=self._timeout(timeout_s),
+                                      metadata=outgoing_metadata())
+
+
+class RouterClient(_AsyncClient):
+    """vpr.v1.Router (grpc.aio), for the gateway: router replicas are interchangeable, so a comma list balances."""
+
+    service_name = ROUTER_SERVICE
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = 3.0,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
+        super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes,
+                         max_reconnect_backoff_s=max_reconnect_backoff_s)
+        self.stub = router_pb2_grpc.RouterStub(self.channel)
+
+    async def search(self, request: router_pb2.RouterSearchRequest, *,
+                     timeout_s: float | None = None) -> router_pb2.RouterSearchResponse:
+        """The router spends at most this deadline on the shards (less a margin), then answers with coverage."""
+        return await self.stub.Search(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
+
+    async def list_shards(self, *, timeout_s: float | None = None) -> router_pb2.ListShardsResponse:
+        return await self.stub.ListShards(router_pb2.ListShardsRequest(), timeout=self._timeout(timeout_s),
+                                          metadata=outgoing_metadata())

@@ -1,0 +1,7 @@
+"""Embedder tier: images in, descriptors out, over gRPC (vpr.v1.Embedder).
+
+    python -m services.embedder            # configured by VPR_EMBEDDER_* environment variables
+
+config.EmbedderSettings, server.create_server, servicer.EmbedderServicer, batcher.MicroBatcher,
+backends.TorchBackend / OnnxBackend. Clients use services.clients.EmbedderClient.
+"""

@@ -1,0 +1,126 @@
+"""The Embedder rpcs: map requests onto the batcher and domain errors onto gRPC status codes.
+
+Nothing here decodes on the event loop: `prepare_input` runs in the batcher's decode threads and goes
+through vpr.images.decode_image (the product's one decoder, with its pixel and format limits) and
+ImageEmbedder.prepare (the product's one resize policy).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import partial
+
+import grpc
+import numpy as np
+
+from services.embedder.backends import InferenceBackend
+from services.clients import RETRY_AFTER_KEY
+from services.embedder.batcher import MicroBatcher, QueueFullError
+from vpr.errors import InputError
+from vpr.images import decode_image
+from vpr.v1 import embedder_pb2, embedder_pb2_grpc
+from vpr.wire import descriptors_to_proto
+
+log = logging.getLogger(__name__)
+
+MAX_NAMED_ERRORS = 5
+
+
+@dataclass(frozen=True)
+class PreparedImage:
+    pixels: np.ndarray                       # at the model's input size
+    exif_gps: tuple[float, float] | None
+
+
+def image_label(image: embedder_pb2.ImageInput, index: int) -> str:
+    return f"images[{index}] ({image.name!r})" if image.name else f"images[{index}]"
+
+
+def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, prepare) -> PreparedImage:
+    """Decode (or unpack) one ImageInput and resize it; InputError names the image."""
+    label = image_label(image, index)
+    source = image.WhichOneof("source")
+    if source == "encoded":
+        decoded = decode_image(image.encoded, source=label, max_pixels=max_pixels)
+        return PreparedImage(prepare(decoded.pixels), decoded.exif_gps)
+    if source == "pixels":
+        tensor = image.pixels
+        height, width = tensor.height, tensor.width
+        if height == 0 or width == 0:
+            raise InputError(f"pixels: height and width must be positive, got {height}×{width}", source=label)
+        if height * width > max_pixels:
+            raise InputError(f"pixels: {width}×{height} = {width * height} pixels exceeds the limit of "
+                             f"{max_pixels}", source=label)
+        expected = height * width * 3
+        if len(tensor.data) != expected:
+            raise InputError(f"pixels: {len(tensor.data)} bytes for {height}×{width}×3 uint8 "
+                             f"(needs {expected})", source=label)
+        pixels = np.frombuffer(tensor.data, dtype=np.uint8).reshape(height, width, 3)
+        return PreparedImage(np.ascontiguousarray(prepare(pixels)), None)
+    raise InputError("image has neither 'encoded' bytes nor 'pixels'", source=label)
+
+
+class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
+    """Serves once `attach` has given it a probed backend; until then every rpc is UNAVAILABLE."""
+
+    def __init__(self, *, max_images_per_request: int, max_pixels: int):
+        self.max_images_per_request = max_images_per_request
+        self.max_pixels = max_pixels
+        self.input_long_side = 0
+        self.backend: InferenceBackend | None = None
+        self.batcher: MicroBatcher | None = None
+        self._prepare = None
+        self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
+        self.images_served = 0
+
+    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, prepare, input_long_side: int) -> None:
+        self.backend, self.batcher, self._prepare = backend, batcher, prepare
+        self.input_long_side = input_long_side
+
+    async def _require_ready(self, context) -> None:
+        if self.backend is None:
+            await context.abort(grpc.StatusCode.UNAVAILABLE, "embedder is loading its model; not serving yet")
+
+    async def Embed(self, request: embedder_pb2.EmbedRequest, context) -> embedder_pb2.EmbedResponse:
+        await self._require_ready(context)
+        model_id = self.backend.model_id
+        if request.expected_model_id and request.expected_model_id != model_id:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"expected_model_id: request expects model {request.expected_model_id}, "
+                                f"this replica serves {model_id}")
+        count = len(request.images)
+        if count == 0:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "images: at least one image is required")
+        if count > self.max_images_per_request:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"images: {count} images exceed the limit of {self.max_images_per_request} "
+                                f"per request; split the request")
+        try:
+            with self.batcher.admit(count):
+                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels, prepare=self._prepare)
+                        for index, image in enumerate(request.images)]
+                prepared = await self.batcher.decode(jobs)
+                errors = [result for result in prepared if isinstance(result, BaseException)]
+                if errors:
+                    unexpected = [e for e in errors if not isinstance(e, InputError)]
+                    if unexpected:
+                        raise unexpected[0]
+                    shown = "; ".join(str(e) for e in errors[:MAX_NAMED_ERRORS])
+                    more = f" (and {len(errors) - MAX_NAMED_ERRORS} more)" if len(errors) > MAX_NAMED_ERRORS else ""
+                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, shown + more)
+                descriptors = await self.batcher.embed([item.pixels for item in prepared])
+        except QueueFullError as error:
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
+                                trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
+        self.requests_served += 1
+        self.images_served += count
+        exif = [embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])
+                if item.exif_gps else embedder_pb2.ExifGps(present=False) for item in prepared]
+        return embedder_pb2.EmbedResponse(descriptors=descriptors_to_proto(descriptors, model_id), exif_gps=exif)
+
+    async def Info(self, request: embedder_pb2.EmbedderInfoRequest, context) -> embedder_pb2.EmbedderInfo:
+        await self._require_ready(context)
+        return embedder_pb2.EmbedderInfo(model_id=self.backend.model_id, descriptor_dim=self.backend.descriptor_dim,
+                                         input_long_side=self.input_long_side, backend=self.backend.name,
+                                         max_batch=self.batcher.max_batch)

@@ -1,0 +1,168 @@
+"""One command for the whole cluster on one machine: `python -m services.launch` (what `make demo` runs).
+
+It starts embedder ×N, builds the demo gallery through them if it is missing (a later start
+reuses it), starts one shard per city and the router, waits until every tier reports SERVING,
+prints where to connect, and stops everything cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
+used for the router's cache when it answers; otherwise the router caches in process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def redis_reachable(url: str) -> bool:
+    import redis
+    try:
+        return bool(redis.Redis.from_url(url, socket_timeout=0.5, socket_connect_timeout=0.5).ping())
+    except (redis.RedisError, OSError):
+        return False
+
+
+def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: float) -> None:
+    """Poll grpc.health.v1 until SERVING; fail fast if the process died."""
+    deadline = time.monotonic() + timeout_s
+    with grpc.insecure_channel(address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        while time.monotonic() < deadline:
+            if process.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {process.returncode}; see its log")
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1.0).status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                pass
+            time.sleep(0.2)
+    raise TimeoutError(f"{name} at {address} not SERVING after {timeout_s:.0f}s")
+
+
+@dataclass
+class Cluster:
+    logs: Path
+    processes: list[tuple[str, subprocess.Popen]] = field(default_factory=list)
+
+    def start(self, name: str, module: str, env: dict[str, str]) -> subprocess.Popen:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = open(self.logs / f"{name}.log", "ab")
+        process = subprocess.Popen([sys.executable, "-m", module], env={**os.environ, **env}, cwd=ROOT,
+                                   stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.processes.append((name, process))
+        return process
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        for _, process in self.processes:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for name, process in self.processes:
+            try:
+                process.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"{name} did not stop in time: killing it", file=sys.stderr)
+                process.kill()
+                process.wait()
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def launch(args) -> None:
+    # Ctrl-C and SIGTERM both stop everything cleanly, even when started from a script that ignores SIGINT.
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    store, data, logs = Path(args.store), Path(args.data), Path(args.state) / "logs"
+    cluster = Cluster(logs)
+    try:
+        started = time.monotonic()
+        embedders = []
+        for index in range(args.embedders):
+            port = free_port()
+            env = {"VPR_EMBEDDER_PORT": str(port), "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
+                   "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders))}
+            embedders.append((f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env)))
+        for name, address, process in embedders:
+            wait_serving(address, process, name, args.timeout_s)
+        embedder_addresses = ",".join(address for _, address, _ in embedders)
+        print(f"embedders ready at {embedder_addresses} ({time.monotonic() - started:.0f}s)", flush=True)
+
+        from services.remote import RemoteEmbedder
+        from vpr.api import VPR
+        from vpr.demo import build_demo
+        with RemoteEmbedder(embedder_addresses) as remote:
+            api = VPR(store, embedder=remote, progress=True)
+            built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)
+        print(f"gallery: {'built ' + ', '.join(built) if built else 'reused'} in {store}", flush=True)
+
+        cities = api.store.cities()
+        shards = []
+        for city in cities:
+            port = free_port()
+            env = {"VPR_SHARD_PORT": str(port), "VPR_SHARD_STORE_ROOT": str(store), "VPR_SHARD_CITY": city}
+            shards.append((city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)))
+        for city, address, process in shards:
+            wait_serving(address, process, f"shard {city}", args.timeout_s)
+        shards_file = Path(args.state) / "shards.json"
+        shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, a, _ in shards]}, indent=2))
+        router_port = free_port()
+        env = {"VPR_ROUTER_PORT": str(router_port), "VPR_ROUTER_SHARDS_FILE": str(shards_file)}
+        cache = "in-process cache"
+        if redis_reachable(args.redis_url):
+            env["VPR_ROUTER_CACHE_REDIS_URL"] = args.redis_url
+            cache = f"Redis cache at {args.redis_url}"
+        router = cluster.start("router", "services.router", env)
+        router_address = f"127.0.0.1:{router_port}"
+        wait_serving(router_address, router, "router", args.timeout_s)
+        print(f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
+              f"shards {', '.join(cities)}, router at {router_address} ({cache}); logs in {logs}")
+        example = next(iter(sorted((data / cities[0] / "queries").glob("*.jpg"))), "photo.jpg")
+        print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
+        print("Ctrl-C stops everything.", flush=True)
+        if args.exit_when_ready:
+            return
+        while all(process.poll() is None for _, process in cluster.processes):
+            time.sleep(0.5)
+        dead = [name for name, process in cluster.processes if process.poll() is not None]
+        print(f"{', '.join(dead)} stopped unexpectedly; see {logs}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("\nstopping the cluster", file=sys.stderr)
+    finally:
+        cluster.stop()
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="var/gallery", help="gallery store (reused when present)")
+    parser.add_argument("--data", default="var/demo-data", help="synthetic demo data")
+    parser.add_argument("--state", default="var/cluster", help="logs, ONNX cache, shard registry file")
+    parser.add_argument("--embedders", type=int, default=2)
+    parser.add_argument("--panoramas", type=int, default=100, help="panoramas per demo city")
+    parser.add_argument("--queries", type=int, default=60, help="query photos per demo city")
+    parser.add_argument("--redis-url", default="redis://127.0.0.1:6379/1")
+    parser.add_argument("--timeout-s", type=float, default=300.0, help="longest wait for a tier to be SERVING")
+    parser.add_argument("--exit-when-ready", action="store_true", help="stop the cluster once it is up (for tests)")
+    launch(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,114 @@
+"""The cluster seen from the CLI and the Python API: embed through embedder replicas, search through a router.
+
+`RemoteEmbedder` has the interface the gallery store builds with (model_id, descriptor_dim,
+embed_files, embed_pixels), so `vpr --embedder ADDRS gallery build ...` is the same build,
+with the forward passes spread over the replicas: it keeps several requests in flight, so
+adding replicas speeds it up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from services.clients import BlockingEmbedderClient, RouterClient
+from vpr.errors import InputError, NotFoundError
+from vpr.search import Prediction, SearchOptions
+from vpr.v1 import common_pb2, router_pb2
+from vpr.wire import descriptors_to_proto, predictions_from_hits
+
+CHUNK_IMAGES = 8  # images per Embed call: small enough to interleave over replicas
+
+
+class RemoteEmbedder:
+    def __init__(self, addresses: str, in_flight: int = 4, timeout_s: float = 120.0):
+        self.client = BlockingEmbedderClient(addresses, timeout_s=timeout_s)
+        info = self.client.info()
+        self.model_id, self.descriptor_dim = info.model_id, info.descriptor_dim
+        self.in_flight = in_flight
+        self.images_embedded = 0
+
+    def _embed_chunks(self, chunks: list[list[bytes | np.ndarray]], names: list[list[str]], progress) -> np.ndarray:
+        def one(index: int) -> np.ndarray:
+            result = self.client.embed(chunks[index], names[index], expected_model_id=self.model_id)
+            if progress:
+                progress(len(chunks[index]))
+            return result.descriptors
+        with ThreadPoolExecutor(self.in_flight) as pool:
+            parts = list(pool.map(one, range(len(chunks))))
+        self.images_embedded += sum(len(c) for c in chunks)
+        return np.concatenate(parts) if parts else np.zeros((0, self.descriptor_dim), np.float32)
+
+    def embed_files(self, paths, progress=None) -> np.ndarray:
+        paths = [str(p) for p in paths]
+        chunks, names = [], []
+        for start in range(0, len(paths), CHUNK_IMAGES):
+            batch = paths[start:start + CHUNK_IMAGES]
+            try:
+                chunks.append([Path(p).read_bytes() for p in batch])
+            except OSError as error:
+                raise InputError(f"cannot read image: {error.strerror}", source=error.filename) from None
+            names.append(batch)
+        return self._embed_chunks(chunks, names, progress)
+
+    def embed_pixels(self, images, progress=None) -> np.ndarray:
+        images = list(images)
+        chunks = [images[i:i + CHUNK_IMAGES] for i in range(0, len(images), CHUNK_IMAGES)]
+        return self._embed_chunks(chunks, [[f"image {i + j}" for j in range(len(c))] for i, c in
+                                           zip(range(0, len(images), CHUNK_IMAGES), chunks)], progress)
+
+    def close(self) -> None:
+        self.client.close()
+
+    def __enter__(self) -> RemoteEmbedder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions) -> router_pb2.RouterSearchRequest:
+    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=options.k,
+                                             cities=list(options.cities), precision=options.precision)
+    if options.geo_filter:
+        (lat, lng), radius_m = options.geo_filter
+        request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
+    return request
+
+
+class ClusterSearcher:
+    """Same interface as vpr.search.LocalSearcher, answered by a router."""
+
+    def __init__(self, router_address: str, embedder: RemoteEmbedder, timeout_s: float = 5.0):
+        self.router_address, self.embedder, self.timeout_s = router_address, embedder, timeout_s
+        self.last_coverage: router_pb2.Coverage | None = None
+
+    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions) -> list[list[Prediction]]:
+        async def call():
+            async with RouterClient(self.router_address, timeout_s=self.timeout_s) as router:
+                return await router.search(search_request(descriptors, self.embedder.model_id, options))
+        response = asyncio.run(call())
+        self.last_coverage = response.coverage
+        return [predictions_from_hits(list(result.hits)) for result in response.results]
+
+
+def wait_for_version(router_address: str, city: str, version: str, timeout_s: float = 60.0) -> list[str]:
+    """Block until every registered replica of `city` reports `version`; returns their addresses."""
+    async def replicas() -> list[router_pb2.ShardStatus]:
+        async with RouterClient(router_address, timeout_s=5.0) as router:
+            return [s for s in (await router.list_shards()).shards if s.city == city]
+    deadline = time.monotonic() + timeout_s
+    while True:
+        shards = asyncio.run(replicas())
+        if not shards:
+            raise NotFoundError(f"the router knows no shard of city {city!r}", field="city")
+        if all(s.gallery_version == version for s in shards):
+            return [s.address for s in shards]
+        if time.monotonic() > deadline:
+            behind = ", ".join(f"{s.address}={s.gallery_version or '?'}" for s in shards if s.gallery_version != version)
+            raise TimeoutError(f"{city} replicas still not on {version} after {timeout_s:.0f}s: {behind}")
+        time.sleep(0.5)

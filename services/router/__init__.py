@@ -1,0 +1,1 @@
+"""Router service: geographic fan-out over shards, exact top-k merge, coverage (python -m services.router)."""

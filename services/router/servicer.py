@@ -1,0 +1,178 @@
+"""The Router rpcs: select shards by geography and city, fan out, merge top-k exactly, report coverage."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import grpc
+from prometheus_client import Counter, Histogram
+
+from services.router.cache import CACHE_HITS, CACHE_MISSES, QueryCache, cache_key
+from services.router.config import RouterSettings
+from services.router.fanout import ask_city
+from services.router.hedging import LatencyTracker
+from services.router.registry import ShardRegistry
+from services.router.selection import touches
+from services.router.voting import group_crops, vote
+from vpr.errors import InputError, ModelMismatchError, VPRError
+from vpr.gallery.merge import merge_top_k
+from vpr.search import SearchOptions
+from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
+from vpr.wire import descriptors_from_proto
+
+log = logging.getLogger(__name__)
+
+FANOUT_WIDTH = Histogram("vpr_router_fanout_width", "shards (cities) asked per search",
+                         buckets=(0, 1, 2, 3, 4, 6, 8, 12, 16, 32, 64))
+PARTIAL_RESULTS = Counter("vpr_router_partial_results_total", "searches answered without every selected city")
+HEDGES = Counter("vpr_router_hedges_total", "shard requests re-sent to a second replica", ["city"])
+FAILOVERS = Counter("vpr_router_failovers_total", "shard requests retried on the next replica", ["city"])
+SHARD_FAILURES = Counter("vpr_router_shard_failures_total", "cities missing from an answer", ["city"])
+
+# Time kept back from the deadline for merging and answering.
+ANSWER_MARGIN_S = 0.005
+
+
+class RouterServicer(router_pb2_grpc.RouterServicer):
+    def __init__(self, settings: RouterSettings, registry: ShardRegistry, cache: QueryCache,
+                 tracker: LatencyTracker):
+        self.settings = settings
+        self.registry = registry
+        self.cache = cache
+        self.tracker = tracker
+
+    def _check(self, request: router_pb2.RouterSearchRequest) -> SearchOptions:
+        """Library validation of the request (field names and allowed values in the messages)."""
+        descriptors_from_proto(request.queries)
+        circle = request.circle if request.HasField("circle") else None
+        options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
+                                radius_m=circle.radius_m if circle else None, precision=request.precision)
+        if request.vote_groups and request.queries.count % request.vote_groups:
+            raise InputError(f"{request.queries.count} queries cannot form {request.vote_groups} equal groups "
+                             "of crops", field="vote_groups")
+        known = self.registry.cities()
+        unknown = [city for city in request.cities if city not in known]
+        if unknown:
+            raise InputError(f"unknown city {unknown[0]!r}; cities: {', '.join(known) or 'none'}", field="cities")
+        models = self.registry.model_ids()
+        if len(models) == 1:
+            (cluster_model,) = models
+            if request.queries.model_id != cluster_model:
+                raise ModelMismatchError(f"descriptors come from model {request.queries.model_id}, this cluster "
+                                         f"serves {cluster_model}", field="model_id")
+        return options
+
+    def _mixed_models(self) -> str | None:
+        models = self.registry.model_ids()
+        if len(models) <= 1:
+            return None
+        listed = "; ".join(f"{model} ({', '.join(sorted(names))})" for model, names in sorted(models.items()))
+        return f"shards report different model ids, refusing to merge them: {listed}"
+
+    def _select(self, request: router_pb2.RouterSearchRequest) -> list[str]:
+        cities = sorted(set(request.cities)) or self.registry.cities()
+        if not request.HasField("circle"):
+            return cities
+        selected = []
+        for city in cities:
+            boxes = [e.info.bbox for e in self.registry.endpoints_of(city) if e.info is not None]
+            # A city no replica has described yet is asked anyway: coverage then says why it is missing.
+            if not boxes or any(touches(request.circle, box) for box in boxes):
+                selected.append(city)
+        return selected
+
+    async def Search(self, request: router_pb2.RouterSearchRequest, context) -> router_pb2.RouterSearchResponse:
+        if not self.registry.cities():
+            await context.abort(grpc.StatusCode.UNAVAILABLE, "no shards registered yet")
+        try:
+            self._check(request)
+        except VPRError as error:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, error.describe())
+        mixed = self._mixed_models()
+        if mixed:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, mixed)
+        selected = self._select(request)
+        FANOUT_WIDTH.observe(len(selected))
+        plan = {city: self.registry.replicas(city) for city in selected}
+        expected_versions = {city: replicas[0].gallery_version for city, replicas in plan.items()}
+
+        if self.cache.enabled and not request.bypass_cache and selected and all(expected_versions.values()):
+            stored = await self.cache.get(cache_key(request, expected_versions))
+            if stored is not None:
+                CACHE_HITS.inc()
+                response = router_pb2.RouterSearchResponse.FromString(stored)
+                response.cached = True
+                response.coverage.hedged = 0
+                return response
+            CACHE_MISSES.inc()
+
+        loop = asyncio.get_running_loop()
+        budget_s = self.settings.request_deadline_s
+        remaining = context.time_remaining()
+        if remaining is not None:
+            budget_s = min(budget_s, remaining - ANSWER_MARGIN_S)
+        deadline = loop.time() + max(0.0, budget_s)
+        shard_request = shard_pb2.ShardSearchRequest(queries=request.queries, k=request.k,
+                                                     precision=request.precision)
+        if request.HasField("circle"):
+            shard_request.circle.CopyFrom(request.circle)
+        outcomes = await asyncio.gather(*(
+            ask_city(city, plan[city], shard_request, deadline=deadline,
+                     shard_deadline_s=self.settings.shard_deadline_s, tracker=self.tracker, registry=self.registry)
+            for city in selected))
+
+        refused = next((o.refused for o in outcomes if o.refused is not None), None)
+        if refused is not None:
+            await context.abort(refused.code(), refused.details())
+        answered = [o for o in outcomes if o.response is not None]
+        models = {o.response.model_id for o in answered} | {request.queries.model_id}
+        if len(models) > 1:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, "shards answered with different model ids, "
+                                f"refusing to merge them: {', '.join(sorted(models))}")
+        for outcome in answered:
+            if outcome.endpoint.answered_other_version(outcome.response.gallery_version):
+                self.registry.refresh_soon(outcome.endpoint)
+
+        if len(answered) == 1 and not request.vote_groups:
+            results = answered[0].response.results  # one city's top-k is the merged top-k: no copying hit by hit
+        else:
+            per_query = [merge_top_k([list(o.response.results[q].hits) for o in answered], request.k,
+                                     distance=lambda hit: hit.distance) for q in range(request.queries.count)]
+            if request.vote_groups:
+                per_query = [vote(group, request.k) for group in group_crops(per_query, request.vote_groups)]
+            results = [common_pb2.HitList(hits=hits) for hits in per_query]
+
+        coverage = router_pb2.Coverage(asked=selected, answered=[o.city for o in answered],
+                                       hedged=sum(o.hedged for o in outcomes))
+        for outcome in outcomes:
+            if outcome.hedged:
+                HEDGES.labels(outcome.city).inc(outcome.hedged)
+            if outcome.failovers:
+                FAILOVERS.labels(outcome.city).inc(outcome.failovers)
+            if outcome.response is None:
+                SHARD_FAILURES.labels(outcome.city).inc()
+                coverage.failed.append(router_pb2.ShardFailure(city=outcome.city, address=outcome.failed_address,
+                                                               reason=outcome.reason))
+        versions = {o.city: o.response.gallery_version for o in answered}
+        response = router_pb2.RouterSearchResponse(
+            results=results, coverage=coverage,
+            gallery_versions=versions, model_id=request.queries.model_id)
+        if coverage.failed:
+            PARTIAL_RESULTS.inc()
+            log.info("partial answer: %s", "; ".join(f"{f.city}@{f.address} {f.reason}" for f in coverage.failed))
+        elif selected and self.cache.enabled:
+            # Keyed by the versions that actually answered, so an entry's key always matches its content.
+            await self.cache.set(cache_key(request, versions), response.SerializeToString())
+        return response
+
+    async def ListShards(self, request, context) -> router_pb2.ListShardsResponse:
+        shards = []
+        for endpoint in self.registry.endpoints():
+            status = router_pb2.ShardStatus(city=endpoint.city, address=endpoint.address, healthy=endpoint.healthy)
+            if endpoint.info is not None:
+                status.gallery_version = endpoint.info.gallery_version
+                status.model_id = endpoint.info.model_id
+                status.bbox.CopyFrom(endpoint.info.bbox)
+            shards.append(status)
+        return router_pb2.ListShardsResponse(shards=shards)

@@ -1,0 +1,1 @@
+"""Shard service: one city's gallery index over gRPC (python -m services.shard)."""

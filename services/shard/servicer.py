@@ -1,0 +1,226 @@
+"""The Shard rpcs over one city's published gallery version.
+
+The servicer holds a reference to an immutable GalleryVersion. A reload opens the new version
+completely (items, checksums, faiss index) and only then replaces the reference; a search in
+flight keeps the object it started with, so nothing is ever mutated under a reader.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import grpc
+from prometheus_client import Gauge, Histogram, Info
+
+from services.shard.config import ShardSettings
+from vpr.errors import CorruptFileError, NotFoundError, VPRError
+from vpr.gallery.store import GalleryStore, GalleryVersion
+from vpr.search import SearchOptions
+from vpr.v1 import common_pb2, shard_pb2, shard_pb2_grpc
+from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto
+
+log = logging.getLogger(__name__)
+
+INDEX_ITEMS = Gauge("vpr_shard_index_items", "items in the served gallery version", ["city"])
+INDEX_LOADED = Gauge("vpr_shard_index_loaded", "1 while the index is in memory", ["city"])
+INDEX_MEMORY = Gauge("vpr_shard_index_memory_bytes", "memory of the loaded index", ["city"])
+GALLERY = Info("vpr_shard_gallery", "the gallery version and model id served", ["city"])
+SEARCH_LATENCY = Histogram("vpr_shard_search_seconds", "faiss search + hit conversion per batch", ["city"],
+                           buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5))
+
+STATUS_BY_ERROR = (
+    (NotFoundError, grpc.StatusCode.NOT_FOUND),
+    (CorruptFileError, grpc.StatusCode.DATA_LOSS),
+    (VPRError, grpc.StatusCode.INVALID_ARGUMENT),  # InputError, ModelMismatchError
+)
+
+
+def status_for(error: VPRError) -> grpc.StatusCode:
+    return next(code for kind, code in STATUS_BY_ERROR if isinstance(error, kind))
+
+
+def validated_manifest(folder: Path) -> dict:
+    """The library's own manifest checks, without reading items or the index.
+
+    GalleryVersion validates its manifest before anything else; this runs just that step.
+    A public `GalleryStore.manifest(city, version)` would make the probe unnecessary.
+    """
+    probe = GalleryVersion.__new__(GalleryVersion)
+    probe.folder = folder
+    return probe._read_manifest()
+
+
+def _search_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions) -> list:
+    """The CPU part of a search (faiss, then metadata): runs in the search thread pool."""
+    geo = options.geo_filter
+    found = gallery.search(queries, options.k, model_id, center=geo[0] if geo else None,
+                           radius_m=geo[1] if geo else None, precision=options.precision)
+    return [common_pb2.HitList(hits=[hit_to_proto(distance, gallery, position) for distance, position in row])
+            for row in found]
+
+
+class ShardServicer(shard_pb2_grpc.ShardServicer):
+    def __init__(self, settings: ShardSettings, *, clock: Callable[[], float] = time.monotonic,
+                 before_search: Callable[[shard_pb2.ShardSearchRequest], Awaitable[None]] | None = None):
+        """`clock` drives idle unloading (tests inject one); `before_search` is a test hook (delays, faults)."""
+        self.settings = settings
+        self.city = settings.city
+        self.store = GalleryStore(settings.store_root)
+        self.clock = clock
+        self.before_search = before_search
+        self.gallery: GalleryVersion | None = None  # the loaded version; replaced whole, never mutated
+        self.manifest: dict | None = None  # the version served (or to be loaded on the first search)
+        self.memory_bytes = 0
+        self.last_used = clock()
+        self.in_flight = 0
+        self.seen_current: str | None = None  # last CURRENT pointer acted on by the watcher
+        self._load_lock = asyncio.Lock()
+        self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
+
+    # ---- lifecycle (driven by ShardServer) ----
+
+    @property
+    def ready(self) -> bool:
+        """Serving-ready: index loaded, or (lazy) the published version's manifest validated."""
+        return self.gallery is not None or (self.manifest is not None and not self.settings.eager_load)
+
+    async def prepare(self) -> None:
+        """At start and whenever not ready: find the published version; load it when eager."""
+        current = self.store.current_version(self.city)
+        if current is None:
+            raise NotFoundError(f"no gallery published for city {self.city!r} under {self.store.root}", field="city")
+        self.seen_current = current
+        if self.settings.eager_load:
+            await self._load(current)
+        else:
+            self._point_at(await asyncio.to_thread(self._manifest_of, current))
+
+    def _manifest_of(self, version: str) -> dict:
+        folder = self.store.city_dir(self.city) / "versions" / version
+        if not folder.is_dir():
+            raise NotFoundError(f"city {self.city!r} has no version {version!r}; versions: "
+                                f"{', '.join(self.store.versions(self.city))}", field="version")
+        return validated_manifest(folder)
+
+    def _point_at(self, manifest: dict) -> None:
+        self.manifest = manifest
+        INDEX_ITEMS.labels(self.city).set(manifest["count"])
+        GALLERY.labels(self.city).info({"version": manifest["version"], "model_id": manifest["model_id"]})
+
+    async def _load(self, version: str | None) -> GalleryVersion:
+        """Open `version` completely off the event loop, then swap the reference in one step."""
+        async with self._load_lock:
+            if self.gallery is not None and version is not None and self.gallery.version == version:
+                return self.gallery
+            started = time.perf_counter()
+            opened = await asyncio.to_thread(self.store.open, self.city, version)
+            memory = await asyncio.to_thread(lambda: opened.memory_bytes)
+            previous = self.gallery.version if self.gallery else None
+            self.gallery, self.memory_bytes = opened, max(0, memory)
+            self._point_at(opened.manifest)
+            INDEX_LOADED.labels(self.city).set(1)
+            INDEX_MEMORY.labels(self.city).set(self.memory_bytes)
+            self.last_used = self.clock()
+            log.info("%s: serving %s (%d items, model %s; was %s) after %.2fs", self.city, opened.version,
+                     len(opened.items), opened.model_id, previous or "nothing", time.perf_counter() - started)
+            return opened
+
+    async def ensure_loaded(self) -> GalleryVersion:
+        gallery = self.gallery
+        if gallery is not None:
+            return gallery
+        if self.manifest is None:
+            await self.prepare()
+            if self.gallery is not None:
+                return self.gallery
+        return await self._load(self.manifest["version"])
+
+    def check_idle(self) -> bool:
+        """Drop the index after `idle_unload_s` without searches; True when it was dropped."""
+        idle_s = self.settings.idle_unload_s
+        if (idle_s <= 0 or self.gallery is None or self.in_flight or self._load_lock.locked()
+                or self.clock() - self.last_used < idle_s):
+            return False
+        log.info("%s: unloading %s after %.0fs idle", self.city, self.gallery.version, self.clock() - self.last_used)
+        self.gallery, self.memory_bytes = None, 0  # in-flight readers (none now) would keep their own reference
+        INDEX_LOADED.labels(self.city).set(0)
+        INDEX_MEMORY.labels(self.city).set(0)
+        return True
+
+    async def check_current(self) -> bool:
+        """React to a moved CURRENT pointer: swap (loaded) or repoint (lazy). True when it moved."""
+        current = self.store.current_version(self.city)
+        if current is None or current == self.seen_current:
+            return False
+        self.seen_current = current
+        try:
+            if self.gallery is not None:
+                await self._load(current)
+            else:
+                self._point_at(await asyncio.to_thread(self._manifest_of, current))
+        except VPRError as error:
+            log.error("%s: cannot switch to %s, still serving %s: %s", self.city, current,
+                      self.manifest["version"] if self.manifest else "nothing", error)
+        return True
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    # ---- rpcs ----
+
+    async def Search(self, request: shard_pb2.ShardSearchRequest, context) -> shard_pb2.ShardSearchResponse:
+        try:
+            queries = descriptors_from_proto(request.queries)
+            circle = request.circle if request.HasField("circle") else None
+            options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
+                                    radius_m=circle.radius_m if circle else None, precision=request.precision)
+            if self.before_search is not None:
+                await self.before_search(request)
+            self.in_flight += 1
+            try:
+                gallery = await self.ensure_loaded()
+                started = time.perf_counter()
+                results = await asyncio.get_running_loop().run_in_executor(
+                    self._executor, functools.partial(_search_batch, gallery, queries, request.queries.model_id,
+                                                      options))
+                SEARCH_LATENCY.labels(self.city).observe(time.perf_counter() - started)
+            finally:
+                self.in_flight -= 1
+                self.last_used = self.clock()
+        except VPRError as error:
+            await context.abort(status_for(error), error.describe())
+        return shard_pb2.ShardSearchResponse(results=results, city=self.city, gallery_version=gallery.version,
+                                             model_id=gallery.model_id)
+
+    async def Info(self, request, context) -> shard_pb2.ShardInfo:
+        manifest = self.manifest
+        if manifest is None:
+            try:
+                await self.prepare()
+            except VPRError as error:
+                await context.abort(status_for(error), error.describe())
+            manifest = self.manifest
+        gallery = self.gallery
+        return shard_pb2.ShardInfo(
+            city=self.city, gallery_version=manifest["version"], model_id=manifest["model_id"],
+            count=manifest["count"], bbox=bbox_to_proto(manifest["bbox"]),
+            memory_bytes=self.memory_bytes if gallery is not None else 0, loaded=gallery is not None,
+            descriptor_dim=manifest["descriptor_dim"], index_type=manifest.get("index_type", "flat"))
+
+    async def Reload(self, request: shard_pb2.ReloadRequest, context) -> shard_pb2.ShardInfo:
+        """Loads even a lazy shard: an operator asking for a version wants it ready."""
+        try:
+            if request.version:
+                self._manifest_of(request.version)  # NOT_FOUND naming the versions before any work
+            else:
+                self.seen_current = self.store.current_version(self.city)
+            await self._load(request.version or None)
+        except VPRError as error:
+            await context.abort(status_for(error), error.describe())
+        return await self.Info(shard_pb2.ShardInfoRequest(), context)

@@ -1,0 +1,232 @@
+"""Helpers for the shard/router tests: synthetic galleries, an event loop thread, private processes.
+
+Galleries are published from chosen descriptors with the store's public `GalleryStore.publish`,
+so no CNN is loaded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from vpr.datasets import ImageRecord
+from vpr.gallery.store import GalleryStore, item_from_record
+from vpr.geo import offset_to_lat_lng
+from vpr.v1 import common_pb2, router_pb2
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL_ID = "test-model-d16"
+DIM = 16
+CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19), "rome": (41.90, 12.50)}
+
+
+def unit_rows(rng: np.random.Generator, count: int, dim: int = DIM) -> np.ndarray:
+    rows = rng.standard_normal((count, dim)).astype(np.float32)
+    return rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+def publish(store: GalleryStore, city: str, descriptors: np.ndarray, lat, lng, *, model_id: str = MODEL_ID,
+            tag: str = "a") -> str:
+    """Publish a version of `city` holding exactly these items; `tag` makes the item keys distinct per version."""
+    items = [item_from_record(ImageRecord(path=f"/synthetic/{city}/{tag}/{i:05d}.jpg", lat=float(item_lat),
+                                          lng=float(item_lng), city=city, date="2024-01", pano_id=f"{tag}{i}",
+                                          crop_index=0, heading=0.0), city)
+             for i, (item_lat, item_lng) in enumerate(zip(lat, lng))]
+    return store.publish(city, items, np.asarray(descriptors, np.float32), model_id, "flat",
+                         parent=store.current_version(city))
+
+
+def random_city(rng: np.random.Generator, city: str, count: int, spread_m: float = 2000.0):
+    """`count` unit descriptors at random places within ±spread_m of the city's centre."""
+    east, north = rng.uniform(-spread_m, spread_m, (2, count))
+    lat, lng = offset_to_lat_lng(*CENTRES[city], east, north)
+    return unit_rows(rng, count), np.asarray(lat), np.asarray(lng)
+
+
+def router_request(queries: np.ndarray, k: int = 5, *, model_id: str = MODEL_ID, circle=None, cities=(),
+                   **fields) -> router_pb2.RouterSearchRequest:
+    from vpr.wire import descriptors_to_proto
+    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(queries, model_id), k=k,
+                                             cities=list(cities), precision=5, **fields)
+    if circle is not None:
+        request.circle.CopyFrom(common_pb2.GeoCircle(lat=circle[0], lng=circle[1], radius_m=circle[2]))
+    return request
+
+
+class LoopThread:
+    """An asyncio loop in a thread hosting servers and async clients; sync tests (and hypothesis) drive it."""
+
+    def __init__(self):
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="test-loop", daemon=True)
+        self.thread.start()
+
+    def run(self, coroutine, timeout: float = 30.0):
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout)
+
+    def start_shard(self, settings, **seams):
+        """create_server + start inside the loop (grpc.aio servers belong to the loop that made them)."""
+        from services.shard.server import create_server
+
+        async def start():
+            shard, port = create_server(settings, **seams)
+            await shard.start()
+            return shard, f"127.0.0.1:{port}"
+        return self.run(start())
+
+    def close(self) -> None:
+        async def cancel_rest():
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+        self.run(cancel_rest())
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+        self.loop.close()
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def wait_until(condition, timeout_s: float = 10.0, interval_s: float = 0.02, what: str = "condition"):
+    """Poll `condition` (for states reached by other processes, not for timing); returns its value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s}s waiting for {what}")
+        time.sleep(interval_s)
+
+
+def health_status(address: str, service: str = "") -> int | None:
+    try:
+        with grpc.insecure_channel(address) as channel:
+            return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service),
+                                                            timeout=0.5).status
+    except grpc.RpcError:
+        return None
+
+
+class ShardProcess:
+    """`python -m services.shard` on a fixed port: killable with SIGKILL and restartable on the same port."""
+
+    def __init__(self, store_root: Path, city: str, port: int | None = None, **settings):
+        self.port = port or free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.env = {**os.environ, "VPR_SHARD_STORE_ROOT": str(store_root), "VPR_SHARD_CITY": city,
+                    "VPR_SHARD_PORT": str(self.port), "VPR_SHARD_LOG_LEVEL": "WARNING", "VPR_SHARD_GRACE_S": "0.5",
+                    **{f"VPR_SHARD_{key.upper()}": str(value) for key, value in settings.items()}}
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> ShardProcess:
+        self.process = subprocess.Popen([sys.executable, "-m", "services.shard"], cwd=ROOT, env=self.env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        wait_until(lambda: self.process.poll() is not None or health_status(self.address) == 1, 30,
+                   what=f"shard on {self.address}")
+        if self.process.poll() is not None:
+            raise RuntimeError(f"shard exited: {self.process.stderr.read().decode()[-2000:]}")
+        return self
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.wait(10)
+
+    def terminate(self) -> int:
+        self.process.terminate()
+        return self.process.wait(10)
+
+    def stop(self) -> None:
+        if self.process and self.process.poll() is None:
+            self.kill()
+        if self.process and self.process.stderr:
+            self.process.stderr.close()
+
+
+class PrivateRedis:
+    """A throwaway redis-server on an ephemeral port: the fault tests stop and restart it, never the shared one."""
+
+    def __init__(self, folder: Path):
+        self.binary = shutil.which("redis-server")
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.folder = folder
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> PrivateRedis:
+        self.process = subprocess.Popen(
+            [self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
+             "--dir", str(self.folder)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wait_until(self.ping, 10, what=f"private redis on {self.port}")
+        return self
+
+    def ping(self) -> bool:
+        try:
+            with socket.create_connection(("127.0.0.1", self.port), timeout=0.2) as connection:
+                connection.sendall(b"PING\r\n")
+                return connection.recv(16).startswith(b"+PONG")
+        except OSError:
+            return False
+
+    def stop(self) -> None:
+        if self.process and self.process.poll() is None:
+            self.process.terminate()
+            self.process.wait(10)
+
+
+class QueryStream:
+    """Sends router searches back to back inside the loop thread, recording every answer or error."""
+
+    def __init__(self, loop: LoopThread, client, requests: list, timeout_s: float = 5.0):
+        self.loop, self.client, self.requests, self.timeout_s = loop, client, requests, timeout_s
+        self.answers: list[tuple[float, object]] = []  # (time the request was sent, response)
+        self.errors: list[BaseException] = []
+        self._stop = False
+        self._future = None
+
+    async def _run(self) -> None:
+        turn = 0
+        while not self._stop:
+            request = self.requests[turn % len(self.requests)]
+            turn += 1
+            sent = time.monotonic()
+            try:
+                self.answers.append((sent, await self.client.search(request, timeout_s=self.timeout_s)))
+            except Exception as error:  # noqa: BLE001 - the tests assert there are none
+                self.errors.append(error)
+            await asyncio.sleep(0.002)
+
+    def __enter__(self) -> QueryStream:
+        self._future = asyncio.run_coroutine_threadsafe(self._run(), self.loop.loop)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop = True
+        self._future.result(10)
+
+    def wait_for(self, predicate, timeout_s: float = 15.0, what: str = "answers"):
+        """Wait until `predicate(response)` holds for an answer sent after this call; returns that answer."""
+        since = time.monotonic()
+        found = wait_until(lambda: next((r for sent, r in list(self.answers) if sent >= since and predicate(r)),
+                                        None) or self.errors, timeout_s, what=what)
+        assert not self.errors, self.errors[:3]
+        return found
+
+    def since(self, moment: float) -> list:
+        return [response for sent, response in list(self.answers) if sent >= moment]

@@ -1,0 +1,135 @@
+"""deploy/ is checked against the Kubernetes schemas and against the code it runs.
+
+Docker does not run on these machines, so the manifests are validated rather than applied:
+schemas (kubernetes-validate ships them), and the images, ports, env vars and commands that
+the compose file and the manifests name must be the ones the services actually read.
+"""
+
+import importlib.util
+import re
+from pathlib import Path
+
+import kubernetes_validate
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+K8S = sorted((ROOT / "deploy" / "k8s").glob("*.yaml"))
+COMPOSE = yaml.safe_load((ROOT / "deploy" / "docker-compose.yml").read_text())
+KUBERNETES_VERSION = "1.33"
+
+
+def settings_for(tier: str):
+    if tier == "EMBEDDER":
+        from services.embedder.config import EmbedderSettings as settings
+    elif tier == "SHARD":
+        from services.shard.config import ShardSettings as settings
+    elif tier == "ROUTER":
+        from services.router.config import RouterSettings as settings
+    else:
+        raise AssertionError(f"no service reads VPR_{tier}_*")
+    return settings
+
+
+def k8s_documents():
+    return [(path.name, doc) for path in K8S for doc in yaml.safe_load_all(path.read_text()) if doc]
+
+
+def containers():
+    for name, doc in k8s_documents():
+        spec = doc.get("spec", {})
+        template = spec.get("template") or spec.get("jobTemplate", {}).get("spec", {}).get("template")
+        for container in (template or {}).get("spec", {}).get("containers", []):
+            yield name, container
+
+
+def compose_services():
+    for name, service in COMPOSE["services"].items():
+        if service.get("image", "").startswith("vpr:"):
+            yield name, service
+
+
+@pytest.mark.parametrize("name, doc", k8s_documents(), ids=lambda v: v if isinstance(v, str) else v["kind"])
+def test_manifest_is_valid_against_the_kubernetes_schema(name, doc):
+    kubernetes_validate.validate(doc, KUBERNETES_VERSION, strict=True)
+
+
+def env_names(source):
+    if isinstance(source, dict):
+        return list(source)
+    return [entry["name"] for entry in source]
+
+
+def all_env():
+    for name, container in containers():
+        yield f"k8s {name}", env_names(container.get("env", []))
+    for name, service in compose_services():
+        yield f"compose {name}", env_names(service.get("environment", {}))
+
+
+def test_every_env_var_is_a_setting_the_service_reads():
+    checked = 0
+    for where, names in all_env():
+        for variable in names:
+            match = re.match(r"^VPR_([A-Z]+)_(\w+)$", variable)
+            if not match:
+                continue
+            settings = settings_for(match.group(1))
+            assert match.group(2).lower() in settings.model_fields, f"{where}: {variable} is not read by {settings.__name__}"
+            checked += 1
+    assert checked > 20
+
+
+def test_one_image_and_real_commands_everywhere():
+    images = {c["image"] for _, c in containers() if c["image"].startswith("vpr")}
+    images |= {s["image"] for _, s in compose_services()}
+    assert images == {"vpr:0.1.0"}
+    commands = [c.get("command", []) for _, c in containers()] + [s.get("command", []) for _, s in compose_services()]
+    modules = {cmd[2] for cmd in commands if cmd[:2] == ["python", "-m"]}
+    assert modules == {"services.embedder", "services.shard", "services.router"}
+    for module in modules:
+        assert importlib.util.find_spec(f"{module}.__main__") is not None, module
+
+
+def test_ports_agree_between_compose_manifests_and_probes():
+    for name, container in containers():
+        env = {e["name"]: e.get("value") for e in container.get("env", [])}
+        port_vars = [v for k, v in env.items() if re.match(r"^VPR_[A-Z]+_PORT$", k)]
+        if not port_vars:
+            continue
+        grpc_port = int(port_vars[0])
+        declared = {p["name"]: p["containerPort"] for p in container["ports"]}
+        assert declared["grpc"] == grpc_port, name
+        for probe in ("readinessProbe", "livenessProbe"):
+            assert container[probe]["grpc"]["port"] == grpc_port, f"{name} {probe}"
+        metrics = [v for k, v in env.items() if k.endswith("_METRICS_PORT")]
+        assert metrics and declared["metrics"] == int(metrics[0]), name
+    for name, service in compose_services():
+        env = service.get("environment", {})
+        for key, value in env.items():
+            if key.endswith("_ADVERTISE_ADDRESS"):
+                assert value.split(":")[1] == next(v for k, v in env.items() if re.match(r"^VPR_[A-Z]+_PORT$", k))
+
+
+def test_prometheus_scrapes_every_compose_tier():
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus" / "prometheus.yml").read_text())
+    targets = {t.split(":")[0] for job in config["scrape_configs"] for sc in job.get("static_configs", [])
+               for t in sc["targets"]}
+    tiers = {name for name, service in compose_services() if "services." in " ".join(service.get("command", []))}
+    assert tiers <= targets
+
+
+def test_grafana_dashboard_queries_metrics_the_code_exports():
+    import json
+
+    import services.embedder.server  # noqa: F401  importing a tier registers its metrics
+    import services.router.server  # noqa: F401
+    import services.shard.server  # noqa: F401
+    from prometheus_client import REGISTRY
+
+    suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count"), "gauge": ("",), "info": ("_info",)}
+    exported = {family.name + suffix for family in REGISTRY.collect() for suffix in suffixes.get(family.type, ("",))}
+    dashboard = json.loads((ROOT / "deploy" / "grafana" / "vpr-dashboard.json").read_text())
+    queried = {name for panel in dashboard["panels"] for target in panel["targets"]
+               for name in re.findall(r"\b(vpr_[a-z_]+)", target["expr"])}
+    assert queried and not (queried - exported), f"unknown metrics: {sorted(queried - exported)}"

@@ -1,0 +1,355 @@
+"""The embedder service over real gRPC on ephemeral ports: parity with the library, ONNX export cache,
+backpressure, refusals, health and drain, client-side balancing over replicas, settings errors.
+
+Servers run in one asyncio loop thread (cluster_support.LoopThread); the blocking client calls them
+from the test thread, the async client from inside the loop. The model runs at input_long_side=128 on
+one thread to keep CPU time low. Tests that need the queue to stay full gate the backend on a
+threading.Event instead of sleeping.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import subprocess
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import pytest
+from PIL import Image
+from prometheus_client import REGISTRY
+
+from cluster_support import ROOT, LoopThread, health_status, wait_until
+from factories import textured_image
+from services.clients import BlockingEmbedderClient, EmbedderClient, channel_target, embed_request
+from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
+from services.embedder.batcher import MicroBatcher, QueueFullError
+from services.embedder.config import SettingsError, load_settings
+from services.embedder.server import SERVICE_NAME, create_server
+from vpr.embedding import ImageEmbedder
+from vpr.images import decode_image
+from vpr.v1 import embedder_pb2, embedder_pb2_grpc
+
+SERVING, NOT_SERVING = 1, 2
+LONG_SIDE = 128
+
+
+def jpeg(pixels: np.ndarray, exif=None) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, "JPEG", quality=92, **({"exif": exif} if exif is not None else {}))
+    return buffer.getvalue()
+
+
+def gps_exif():
+    exif = Image.Exif()
+    exif[0x8825] = {1: "N", 2: (45.0, 4.0, 12.0), 3: "E", 4: (7.0, 41.0, 24.0)}
+    return exif
+
+
+def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+
+
+@pytest.fixture(scope="module")
+def loop():
+    thread = LoopThread()
+    yield thread
+    thread.close()
+
+
+@pytest.fixture
+def settings_for(tmp_path):
+    def make(**overrides):
+        fields = {"backend": "torch", "input_long_side": LONG_SIDE, "threads": 1, "decode_workers": 1,
+                  "grace_s": 0, "onnx_cache_dir": tmp_path / "onnx-cache", **overrides}
+        return load_settings(**fields)
+    return make
+
+
+@pytest.fixture
+def start_embedder(loop, settings_for):
+    """start(**settings) -> started EmbedderServer; load=False leaves it listening but NOT_SERVING."""
+    started = []
+
+    def start(load: bool = True, **overrides):
+        settings = settings_for(**overrides)
+
+        async def make():
+            embedder = create_server(settings)
+            await (embedder.start() if load else embedder.listen())
+            return embedder
+        embedder = loop.run(make(), timeout=120)
+        started.append(embedder)
+        return embedder
+
+    yield start
+    for embedder in started:
+        loop.run(embedder.stop(0))
+
+
+@pytest.fixture
+def gate(monkeypatch):
+    """An open gate in front of every torch forward pass; close it to hold batches in flight."""
+    event = threading.Event()
+    event.set()
+    original = TorchBackend.run
+
+    def gated(self, batch):
+        assert event.wait(30), "gate never reopened"
+        return original(self, batch)
+    monkeypatch.setattr(TorchBackend, "run", gated)
+    yield event
+    event.set()
+
+
+def rejected_images() -> float:
+    return REGISTRY.get_sample_value("vpr_embedder_images_rejected_total", {"backend": "torch"}) or 0
+
+
+def client_request(images) -> embedder_pb2.EmbedRequest:
+    return embed_request(images, None, None)
+
+
+def sample_images():
+    """Two shapes (4:3 landscape, portrait), one with EXIF GPS."""
+    return [textured_image(1, 96, 128), textured_image(2, 96, 128), textured_image(3, 160, 120)]
+
+
+def test_embed_matches_the_library_embedder(start_embedder, model):
+    embedder = start_embedder()
+    images = sample_images()
+    encoded = [jpeg(images[0], gps_exif()), jpeg(images[1]), jpeg(images[2])]
+    before = REGISTRY.get_sample_value("vpr_embedder_images_embedded_total", {"backend": "torch"}) or 0
+    with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=30) as client:
+        info = client.info()
+        result = client.embed(encoded, names=["a.jpg", "b.jpg", "c.jpg"])
+        decoded = [decode_image(data).pixels for data in encoded]
+        from_pixels = client.embed(decoded, expected_model_id=result.model_id)  # pre-decoded tensors
+
+    reference = ImageEmbedder(model)  # conftest's model: the same lite0-gem at 128 px, in process
+    expected = reference.embed_pixels(decoded)
+    assert result.model_id == reference.model_id == info.model_id
+    assert (info.backend, info.input_long_side, info.descriptor_dim) == ("torch", LONG_SIDE, 1280)
+    assert result.descriptors.shape == (3, 1280)
+    assert cosines(result.descriptors, expected).min() >= 0.999
+    assert cosines(from_pixels.descriptors, expected).min() >= 0.999
+    assert result.exif_gps[0] == pytest.approx((45.07, 7.69), abs=1e-4)
+    assert result.exif_gps[1:] == [None, None]
+    after = REGISTRY.get_sample_value("vpr_embedder_images_embedded_total", {"backend": "torch"})
+    assert after - before == 6
+
+
+def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedder, model, tmp_path):
+    first = start_embedder(backend="onnxruntime")
+    backend = first.servicer.backend
+    assert isinstance(backend, OnnxBackend) and backend.exported
+    export = backend.path
+    mtime = export.stat().st_mtime_ns
+    assert [p.name for p in export.parent.iterdir()] == [export.name]  # no partial file left behind
+
+    images = sample_images()
+
+    async def embed_async(port):  # the async client, inside the loop
+        async with EmbedderClient(f"127.0.0.1:{port}", timeout_s=30) as client:
+            return await client.embed([jpeg(image) for image in images])
+    result = loop.run(embed_async(first.port))
+    expected = ImageEmbedder(model).embed_pixels([decode_image(jpeg(image)).pixels for image in images])
+    assert result.model_id == model.model_id
+    assert cosines(result.descriptors, expected).min() >= 0.999
+    loop.run(first.stop(0))
+
+    second = start_embedder(backend="onnxruntime")  # a restart: same cache dir, same model id
+    assert not second.servicer.backend.exported
+    assert second.servicer.backend.path == export and export.stat().st_mtime_ns == mtime
+
+
+def test_a_backend_that_disagrees_with_torch_is_never_served(loop, start_embedder, monkeypatch):
+    monkeypatch.setattr(TorchBackend, "run", lambda self, batch: np.random.default_rng(0).standard_normal(
+        (len(batch), self.descriptor_dim)).astype(np.float32))
+    embedder = start_embedder(load=False)
+    address = f"127.0.0.1:{embedder.port}"
+    with pytest.raises(BackendProbeError, match="disagrees with eager torch"):
+        loop.run(embedder.load(), timeout=60)
+    assert health_status(address, SERVICE_NAME) == NOT_SERVING
+
+
+def test_full_queue_answers_resource_exhausted_with_retry_after(start_embedder, gate):
+    embedder = start_embedder(max_queue=2, max_images_per_request=2, max_batch=2)
+    address = f"127.0.0.1:{embedder.port}"
+    images = [jpeg(textured_image(seed)) for seed in range(2)]
+    batcher = embedder.servicer.batcher
+    with BlockingEmbedderClient(address, timeout_s=30, max_retries=0) as client, ThreadPoolExecutor(2) as pool:
+        gate.clear()
+        held = pool.submit(client.embed, images)            # admitted; its batch waits at the gate
+        wait_until(lambda: batcher.depth == 2, what="first request admitted")
+        stub = client.stub
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Embed(client_request(images[:1]), timeout=5)
+        assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "queue full" in refused.value.details()
+        trailers = dict(refused.value.trailing_metadata())
+        assert int(trailers["retry-after-ms"]) >= 1
+
+        # A retrying client waits out the push-back and gets through once the queue drains.
+        with BlockingEmbedderClient(address, timeout_s=30, max_retries=50) as patient:
+            rejected = rejected_images()
+            retried = pool.submit(patient.embed, images[:1])
+            wait_until(lambda: rejected_images() > rejected, what="a rejected attempt")
+            gate.set()
+            assert retried.result(30).descriptors.shape == (1, 1280)
+        assert held.result(30).descriptors.shape == (2, 1280)
+    assert batcher.depth == 0
+    assert health_status(address, SERVICE_NAME) == SERVING
+
+
+def test_bad_requests_get_clear_statuses(start_embedder):
+    embedder = start_embedder(max_images_per_request=2, max_queue=4, max_pixels=200 * 200,
+                              max_message_bytes=64 * 1024)
+    good = jpeg(textured_image(5))
+    with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=10) as client:
+        def status(*args, **kwargs):
+            with pytest.raises(grpc.RpcError) as error:
+                client.embed(*args, **kwargs)
+            return error.value.code(), error.value.details()
+
+        code, details = status([good, b"definitely not a jpeg"], names=["ok.jpg", "holiday.jpg"])
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "images[1] ('holiday.jpg')" in details
+        assert "ok.jpg" not in details
+
+        code, details = status([jpeg(textured_image(6, 300, 300))], names=["huge.jpg"])
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "huge.jpg" in details and "40000" in details
+
+        short = np.zeros((4, 4, 3), np.uint8)
+        request = client_request([short])
+        request.images[0].pixels.data = b"\0" * 10
+        with pytest.raises(grpc.RpcError) as error:
+            client.stub.Embed(request, timeout=5)
+        assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "10 bytes" in error.value.details()
+
+        code, details = status([good], expected_model_id="someone-elses-model")
+        model_id = client.info().model_id
+        assert code == grpc.StatusCode.FAILED_PRECONDITION
+        assert "someone-elses-model" in details and model_id in details
+
+        code, details = status([good] * 3)
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "limit of 2" in details
+
+        code, details = status([os.urandom(100 * 1024)])  # > max_message_bytes: gRPC's own limit, not retried
+        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details
+
+        assert client.embed([good]).descriptors.shape == (1, 1280)  # and the replica still serves
+
+
+def test_health_goes_serving_after_the_probe_and_stop_drains(loop, start_embedder, gate):
+    embedder = start_embedder(load=False)
+    address = f"127.0.0.1:{embedder.port}"
+    assert health_status(address, SERVICE_NAME) == NOT_SERVING
+    with grpc.insecure_channel(address) as channel, pytest.raises(grpc.RpcError) as loading:
+        embedder_pb2_grpc.EmbedderStub(channel).Info(embedder_pb2.EmbedderInfoRequest(), timeout=5)
+    assert loading.value.code() == grpc.StatusCode.UNAVAILABLE and "loading" in loading.value.details()
+
+    loop.run(embedder.load(), timeout=60)
+    assert health_status(address, SERVICE_NAME) == SERVING == health_status(address)
+    with BlockingEmbedderClient(address, timeout_s=5) as client:
+        gate.clear()
+        with ThreadPoolExecutor(1) as pool:
+            in_flight = pool.submit(client.embed, [jpeg(textured_image(9))])
+            wait_until(lambda: embedder.servicer.batcher.depth == 1, what="request in flight")
+            stopping = asyncio.run_coroutine_threadsafe(embedder.stop(10), loop.loop)
+            wait_until(lambda: health_status(address, SERVICE_NAME) != SERVING, what="NOT_SERVING")
+            gate.set()
+            assert in_flight.result(30).descriptors.shape == (1, 1280)  # drained, not dropped
+            stopping.result(30)
+    assert health_status(address) is None  # the port is closed
+
+
+def test_client_balances_over_serving_replicas_only(start_embedder):
+    replicas = [start_embedder(), start_embedder()]
+    loading = start_embedder(load=False)  # listening but NOT_SERVING: client-side health checks skip it
+    addresses = ",".join(f"127.0.0.1:{e.port}" for e in [*replicas, loading])
+    assert channel_target(addresses).startswith("ipv4:127.0.0.1:")
+    image = jpeg(textured_image(11))
+    with BlockingEmbedderClient(addresses, timeout_s=10) as client:
+        for _ in range(16):
+            client.embed([image])
+    served = [e.servicer.requests_served for e in replicas]
+    assert sum(served) == 16 and min(served) >= 4, served
+    assert loading.servicer.requests_served == 0
+
+
+def test_micro_batcher_groups_one_shape_per_batch(loop):
+    seen = []
+
+    def run(batch):
+        seen.append(batch.shape)
+        return np.full((len(batch), 2), batch[:, 0, 0, 0][:, None], np.float32)
+
+    async def scenario():
+        batcher = MicroBatcher(run, backend="fake", max_batch=3, max_wait_ms=10_000, max_queue=12,
+                               decode_workers=1)
+        wide = [np.full((2, 4, 3), i, np.uint8) for i in range(6)]
+        tall = [np.full((4, 2, 3), 10 + i, np.uint8) for i in range(3)]
+        with batcher.admit(9):
+            results = await asyncio.gather(batcher.embed(wide[:4]), batcher.embed(tall), batcher.embed(wide[4:]))
+        with pytest.raises(QueueFullError) as full, batcher.admit(13):
+            pass
+        batcher.close()
+        return results, full.value
+
+    (first, second, third), full = loop.run(scenario())
+    assert first[:, 0].tolist() == [0, 1, 2, 3] and third[:, 0].tolist() == [4, 5]
+    assert second[:, 0].tolist() == [10, 11, 12]
+    assert sorted(seen) == sorted([(3, 2, 4, 3), (3, 2, 4, 3), (3, 4, 2, 3)])  # full batches, never mixed
+    assert full.retry_after_ms >= 1 and "12 images" in str(full)
+
+
+def test_settings_errors_name_the_environment_variable(monkeypatch):
+    monkeypatch.setenv("VPR_EMBEDDER_BACKEND", "tensorrt")
+    monkeypatch.setenv("VPR_EMBEDDER_MAX_BATCH", "0")
+    with pytest.raises(SettingsError) as error:
+        load_settings()
+    message = str(error.value)
+    assert "VPR_EMBEDDER_BACKEND" in message and "onnxruntime" in message and "'tensorrt'" in message
+    assert "VPR_EMBEDDER_MAX_BATCH" in message
+    monkeypatch.delenv("VPR_EMBEDDER_BACKEND")
+    monkeypatch.delenv("VPR_EMBEDDER_MAX_BATCH")
+    with pytest.raises(SettingsError, match="VPR_EMBEDDER_MODEL_NAME: unknown model 'lite9'"):
+        load_settings(model_name="lite9")
+    with pytest.raises(SettingsError, match="max_images_per_request .* exceeds max_queue"):
+        load_settings(max_queue=4, max_images_per_request=8)
+
+
+def test_main_exits_with_the_settings_error():
+    env = {**os.environ, "VPR_EMBEDDER_THREADS": "lots"}
+    result = subprocess.run([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "VPR_EMBEDDER_THREADS" in result.stderr and "'lots'" in result.stderr
+
+
+def test_main_serves_until_sigterm_then_drains(tmp_path):
+    from cluster_support import free_port
+    port = free_port()
+    env = {**os.environ, "VPR_EMBEDDER_PORT": str(port), "VPR_EMBEDDER_BACKEND": "torch",
+           "VPR_EMBEDDER_INPUT_LONG_SIDE": str(LONG_SIDE), "VPR_EMBEDDER_THREADS": "1",
+           "VPR_EMBEDDER_GRACE_S": "1", "VPR_EMBEDDER_ONNX_CACHE_DIR": str(tmp_path)}
+    process = subprocess.Popen([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        address = f"127.0.0.1:{port}"
+        wait_until(lambda: process.poll() is not None or health_status(address, SERVICE_NAME) == SERVING, 60,
+                   what="embedder subprocess SERVING")
+        with BlockingEmbedderClient(address, timeout_s=10) as client:
+            assert client.embed([jpeg(textured_image(12))]).descriptors.shape == (1, 1280)
+        process.terminate()
+        assert process.wait(20) == 0
+        logs = process.stderr.read()
+        assert '"msg": "draining for 1.0s"' in logs and '"level": "ERROR"' not in logs
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.stderr.close()
