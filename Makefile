@@ -19,6 +19,7 @@ demo: install
 	$(VENV)/bin/python -m services.launch
 
 test: install
+	bash scripts/ensure-services.sh
 	$(VENV)/bin/pytest -q
 
 bench: install
