@@ -33,22 +33,35 @@ def read_until(process, marker: str, timeout_s: float) -> str:
 
 
 def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
+    first = run_launcher(tmp_path, "--exit-when-ready")
+    assert "gallery: built turin, milan, rome" in read_until(first, "cluster up", 240)
+    assert first.wait(timeout=30) == 0
+    # A later start reuses the gallery instead of rebuilding it.
     process = run_launcher(tmp_path)
     try:
-        output = read_until(process, "Ctrl-C stops everything", 240)
-        assert "gallery: built turin, milan, rome" in output
+        output = read_until(process, "Ctrl-C stops everything", 120)
+        assert "gallery: reused" in output
         command = next(line for line in output.splitlines() if "search it:" in line).split("search it:")[1].split()
         searched = subprocess.run([sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"], cwd=ROOT,
                                   capture_output=True, text=True, timeout=60)
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000001"' in searched.stdout
+        # A build through the cluster embeds on the embedder replicas and returns once the
+        # router sees every turin replica serving the new version.
+        embedder, router = command[command.index("--embedder") + 1], command[command.index("--router") + 1]
+        extra = tmp_path / "extra.csv"
+        extra.write_text(f"path,lat,lng\n{command[-1]},45.0703,7.6869\n")
+        built = subprocess.run([sys.executable, "-m", "vpr.cli", "--quiet", "--store", str(tmp_path / "store"),
+                                "--embedder", embedder, "--router", router, "gallery", "update", "turin", str(extra)],
+                               cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert built.returncode == 0, built.stderr
+        assert '"version": "v000002"' in built.stdout and '"embedded": 1' in built.stdout
+        searched = subprocess.run([sys.executable, "-m", "vpr.cli", *command[1:-2], "search", "--city", "turin",
+                                   command[-1], "--format", "json"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert searched.returncode == 0, searched.stderr
+        assert '"gallery_version": "v000002"' in searched.stdout and "v000001" not in searched.stdout
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=30) == 0
     finally:
         if process.poll() is None:
             process.kill()
-    # A later start reuses the gallery instead of rebuilding it.
-    again = run_launcher(tmp_path, "--exit-when-ready")
-    output = read_until(again, "cluster up", 120)
-    assert "gallery: reused" in output
-    assert again.wait(timeout=30) == 0
