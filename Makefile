@@ -20,7 +20,8 @@ demo: install
 
 test: install
 	bash scripts/ensure-services.sh
-	$(VENV)/bin/pytest -q
+	# The services are up, so a database test that cannot reach its server fails instead of skipping.
+	VPR_TEST_REQUIRE_DATABASES=1 $(VENV)/bin/pytest -q
 
 bench: install
 	$(VENV)/bin/python bench/bench_gardens_point.py

@@ -66,6 +66,23 @@ services:
     ports: ["50053:50053"]
     depends_on: [redis]
 
+  gateway:
+    <<: *vpr
+    command: ["python", "-m", "services.gateway"]
+    environment:
+      VPR_GATEWAY_HOST: 0.0.0.0
+      VPR_GATEWAY_PORT: "8080"
+      VPR_GATEWAY_EMBEDDER_ADDR: embedder:50051
+      VPR_GATEWAY_ROUTER_ADDR: router:50053
+      VPR_GATEWAY_STORE_ROOT: /data/gallery
+      VPR_GATEWAY_STORAGE_DIR: /data/gallery/.gateway
+      VPR_GATEWAY_DATABASE_URL: sqlite:////data/gallery/.gateway/gateway.db
+      VPR_GATEWAY_REDIS_URL: redis://redis:6379/2
+      VPR_GATEWAY_ADMIN_USERNAME: admin
+      VPR_GATEWAY_ADMIN_PASSWORD: ${VPR_ADMIN_PASSWORD:?set VPR_ADMIN_PASSWORD for the first admin}
+    ports: ["8080:8080"]
+    depends_on: [router, embedder]
+
   prometheus:
     image: prom/prometheus:v2.53.0
     volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]

@@ -1,8 +1,9 @@
 """One command for the whole cluster on one machine: `python -m services.launch` (what `make demo` runs).
 
 It starts embedder ×N, builds the demo gallery through them if it is missing (a later start
-reuses it), starts one shard per city and the router, waits until every tier reports SERVING,
-prints where to connect, and stops everything cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
+reuses it), starts one shard per city, the router and the HTTP gateway, waits until every tier
+is ready, prints where to connect (with a fresh demo login and API key), and stops everything
+cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
 used for the router's cache when it answers; otherwise the router caches in process.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -37,6 +39,31 @@ def redis_reachable(url: str) -> bool:
         return bool(redis.Redis.from_url(url, socket_timeout=0.5, socket_connect_timeout=0.5).ping())
     except (redis.RedisError, OSError):
         return False
+
+
+def wait_http_ready(url: str, process: subprocess.Popen, name: str, timeout_s: float) -> None:
+    import httpx
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"{name} exited with code {process.returncode}; see its log")
+        try:
+            if httpx.get(url, timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise TimeoutError(f"{name} at {url} not ready after {timeout_s:.0f}s")
+
+
+def demo_api_key(base_url: str, username: str, password: str) -> tuple[int, str]:
+    """Log the demo admin in and make an API key for the curl examples: (user id, key)."""
+    import httpx
+    with httpx.Client(base_url=base_url, timeout=10.0) as client:
+        client.post("/api/v1/auth/login", json={"username": username, "password": password}).raise_for_status()
+        user_id = client.get("/api/v1/me").raise_for_status().json()["id"]
+        key = client.post("/api/v1/me/keys", json={"name": "demo"}).raise_for_status().json()["key"]
+    return user_id, key
 
 
 def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: float) -> None:
@@ -133,10 +160,30 @@ def launch(args) -> None:
         router = cluster.start("router", "services.router", env)
         router_address = f"127.0.0.1:{router_port}"
         wait_serving(router_address, router, "router", args.timeout_s)
+
+        # The demo's accounts are fresh on every start; the password is printed here, never logged.
+        gateway_state = Path(args.state) / "gateway"
+        gateway_state.mkdir(parents=True, exist_ok=True)
+        (gateway_state / "gateway.db").unlink(missing_ok=True)
+        password = secrets.token_urlsafe(12)
+        gateway_port = args.gateway_port or free_port()
+        env = {"VPR_GATEWAY_PORT": str(gateway_port), "VPR_GATEWAY_EMBEDDER_ADDR": embedder_addresses,
+               "VPR_GATEWAY_ROUTER_ADDR": router_address, "VPR_GATEWAY_STORE_ROOT": str(store),
+               "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
+               "VPR_GATEWAY_STORAGE_DIR": str(gateway_state), "VPR_GATEWAY_ADMIN_USERNAME": "admin",
+               "VPR_GATEWAY_ADMIN_PASSWORD": password}
+        gateway = cluster.start("gateway", "services.gateway", env)
+        gateway_url = f"http://127.0.0.1:{gateway_port}"
+        wait_http_ready(f"{gateway_url}/readyz", gateway, "gateway", args.timeout_s)
+        user_id, key = demo_api_key(gateway_url, "admin", password)
+
         print(f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
-              f"shards {', '.join(cities)}, router at {router_address} ({cache}); logs in {logs}")
+              f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
+              f"logs in {logs}")
         example = next(iter(sorted((data / cities[0] / "queries").glob("*.jpg"))), "photo.jpg")
+        print(f"web login: admin / {password}   API key (user id {user_id}): {key}   docs: {gateway_url}/docs")
         print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
+        print(f"or:  curl -H 'X-API-Key: {key}' -F files=@{example} -F num_preds_per_query=5 {gateway_url}/api/v1/search")
         print("Ctrl-C stops everything.", flush=True)
         if args.exit_when_ready:
             return
@@ -159,6 +206,7 @@ def main(argv=None) -> None:
     parser.add_argument("--panoramas", type=int, default=100, help="panoramas per demo city")
     parser.add_argument("--queries", type=int, default=60, help="query photos per demo city")
     parser.add_argument("--redis-url", default="redis://127.0.0.1:6379/1")
+    parser.add_argument("--gateway-port", type=int, default=0, help="HTTP port of the gateway (0: a free one)")
     parser.add_argument("--timeout-s", type=float, default=300.0, help="longest wait for a tier to be SERVING")
     parser.add_argument("--exit-when-ready", action="store_true", help="stop the cluster once it is up (for tests)")
     launch(parser.parse_args(argv))

@@ -5,6 +5,8 @@ from pathlib import Path
 import pytest
 
 from factories import textured_image
+# The gateway's session fixtures (one cluster, one app per database); imported here so every module sees them.
+from gateway_fixtures import gateway_cluster, gateway_databases, gw  # noqa: F401
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -51,3 +53,12 @@ def image_records(tmp_path):
                                        date="2020-01", pano_id=f"p{seed}", crop_index=0))
         return records
     return make
+
+
+@pytest.fixture(scope="module")
+def loop():
+    """An asyncio loop in a thread, for starting grpc.aio servers and clients from sync tests."""
+    from cluster_support import LoopThread
+    thread = LoopThread()
+    yield thread
+    thread.close()

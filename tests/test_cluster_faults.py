@@ -11,7 +11,7 @@ import pytest
 import redis
 from prometheus_client import REGISTRY
 
-from cluster_support import (LoopThread, PrivateRedis, QueryStream, ShardProcess, publish, random_city,
+from cluster_support import (PrivateRedis, QueryStream, ShardProcess, publish, random_city,
                              router_request, unit_rows, wait_until)
 from services.clients import RouterClient
 from services.router.config import RouterSettings
@@ -21,13 +21,6 @@ from vpr.gallery.store import GalleryStore
 
 FAST_REFRESH = {"info_refresh_s": 0.1, "registry_refresh_s": 0.1, "reconnect_backoff_max_s": 0.2,
                 "shard_deadline_s": 1.0, "request_deadline_s": 2.0, "grace_s": 0}
-
-
-@pytest.fixture
-def loop():
-    thread = LoopThread()
-    yield thread
-    thread.close()
 
 
 @pytest.fixture

@@ -26,6 +26,8 @@ def settings_for(tier: str):
         from services.shard.config import ShardSettings as settings
     elif tier == "ROUTER":
         from services.router.config import RouterSettings as settings
+    elif tier == "GATEWAY":
+        from services.gateway.config import GatewaySettings as settings
     else:
         raise AssertionError(f"no service reads VPR_{tier}_*")
     return settings
@@ -86,7 +88,7 @@ def test_one_image_and_real_commands_everywhere():
     assert images == {"vpr:0.1.0"}
     commands = [c.get("command", []) for _, c in containers()] + [s.get("command", []) for _, s in compose_services()]
     modules = {cmd[2] for cmd in commands if cmd[:2] == ["python", "-m"]}
-    assert modules == {"services.embedder", "services.shard", "services.router"}
+    assert modules == {"services.embedder", "services.shard", "services.router", "services.gateway"}
     for module in modules:
         assert importlib.util.find_spec(f"{module}.__main__") is not None, module
 
@@ -95,7 +97,7 @@ def test_ports_agree_between_compose_manifests_and_probes():
     for name, container in containers():
         env = {e["name"]: e.get("value") for e in container.get("env", [])}
         port_vars = [v for k, v in env.items() if re.match(r"^VPR_[A-Z]+_PORT$", k)]
-        if not port_vars:
+        if not port_vars or "VPR_GATEWAY_PORT" in env:
             continue
         grpc_port = int(port_vars[0])
         declared = {p["name"]: p["containerPort"] for p in container["ports"]}
@@ -109,6 +111,19 @@ def test_ports_agree_between_compose_manifests_and_probes():
         for key, value in env.items():
             if key.endswith("_ADVERTISE_ADDRESS"):
                 assert value.split(":")[1] == next(v for k, v in env.items() if re.match(r"^VPR_[A-Z]+_PORT$", k))
+
+
+def test_gateway_manifest_serves_https_and_probes_its_port():
+    docs = {doc["kind"]: doc for name, doc in k8s_documents() if name == "gateway.yaml"}
+    [container] = docs["Deployment"]["spec"]["template"]["spec"]["containers"]
+    env = {e["name"]: e.get("value") for e in container["env"]}
+    port = int(env["VPR_GATEWAY_PORT"])
+    assert container["ports"][0]["containerPort"] == port
+    assert container["readinessProbe"]["httpGet"] == {"path": "/readyz", "port": port}
+    assert docs["Ingress"]["spec"]["tls"] and docs["Service"]["spec"]["ports"][0]["targetPort"] == port
+    secret_keys = {e["valueFrom"]["secretKeyRef"]["key"] for e in container["env"] if "valueFrom" in e}
+    secrets = next(doc for name, doc in k8s_documents() if doc["kind"] == "Secret")
+    assert secret_keys <= set(secrets["stringData"])
 
 
 def test_prometheus_scrapes_every_compose_tier():

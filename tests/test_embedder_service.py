@@ -23,7 +23,7 @@ import pytest
 from PIL import Image
 from prometheus_client import REGISTRY
 
-from cluster_support import ROOT, LoopThread, health_status, wait_until
+from cluster_support import ROOT, health_status, wait_until
 from factories import textured_image
 from services.clients import BlockingEmbedderClient, EmbedderClient, channel_target, embed_request
 from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
@@ -52,13 +52,6 @@ def gps_exif():
 
 def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-
-
-@pytest.fixture(scope="module")
-def loop():
-    thread = LoopThread()
-    yield thread
-    thread.close()
 
 
 @pytest.fixture

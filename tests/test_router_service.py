@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import REGISTRY
 
-from cluster_support import CENTRES, DIM, MODEL_ID, LoopThread, publish, random_city, router_request, unit_rows
+from cluster_support import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
 from services.clients import RouterClient
 from services.router.cache import MemoryCache
 from services.router.config import RouterSettings
@@ -28,13 +28,6 @@ from vpr.geo import haversine_m
 from vpr.v1 import common_pb2
 
 CITIES = ("milan", "rome", "turin")
-
-
-@pytest.fixture(scope="module")
-def loop():
-    thread = LoopThread()
-    yield thread
-    thread.close()
 
 
 @pytest.fixture(scope="module")
@@ -300,7 +293,9 @@ def test_shards_registered_in_redis_are_discovered(loop, cluster, make_router):
     shard, shard_address = loop.start_shard(settings)
     try:
         _, client = make_router(None, registry_redis_url=url, registry_prefix=prefix)
-        shards = loop.run(client.list_shards()).shards
+        # The shard announces itself and the router reads the registry in the background: wait for both.
+        shards = wait_until(lambda: [s for s in loop.run(client.list_shards()).shards if s.healthy],
+                            what="the registered shard to be discovered")
         assert [(s.city, s.address, s.healthy) for s in shards] == [("milan", shard_address, True)]
         assert shards[0].bbox.min_lat < CENTRES["milan"][0] < shards[0].bbox.max_lat
         response = loop.run(client.search(router_request(unit_rows(np.random.default_rng(13), 1), 2)))

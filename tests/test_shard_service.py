@@ -12,7 +12,7 @@ import pytest
 import redis
 from prometheus_client import REGISTRY
 
-from cluster_support import MODEL_ID, LoopThread, health_status, publish, random_city, wait_until
+from cluster_support import MODEL_ID, health_status, publish, random_city, wait_until
 from services.clients import ShardClient
 from services.shard.config import ShardSettings
 from services.shard.server import create_server
@@ -29,13 +29,6 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.now
-
-
-@pytest.fixture(scope="module")
-def loop():
-    thread = LoopThread()
-    yield thread
-    thread.close()
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 # Fill these in (or create them with `kubectl create secret generic vpr-secrets --from-literal=...`);
-# nothing here is a usable default. The gateway (issue 4) reads them.
+# nothing here is a usable default. The gateway reads them.
 apiVersion: v1
 kind: Secret
 metadata:
@@ -8,5 +8,5 @@ metadata:
 type: Opaque
 stringData:
   database-url: "postgresql+psycopg://vpr:REPLACE_ME@postgres:5432/vpr"
-  first-admin-email: "admin@example.org"
+  first-admin-username: "admin"
   first-admin-password: "REPLACE_ME"

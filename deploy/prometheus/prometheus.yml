@@ -4,7 +4,7 @@ global:
 scrape_configs:
   - job_name: vpr-compose
     static_configs:
-      - targets: ["embedder:9100", "shard-turin:9100", "shard-milan:9100", "shard-rome:9100", "router:9100"]
+      - targets: ["embedder:9100", "shard-turin:9100", "shard-milan:9100", "shard-rome:9100", "router:9100", "gateway:8080"]
   - job_name: vpr-kubernetes-pods
     kubernetes_sd_configs: [{role: pod}]
     relabel_configs:

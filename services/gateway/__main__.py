@@ -1,0 +1,87 @@
+"""python -m services.gateway [serve | migrate | create-admin --username NAME [--password-stdin]]
+
+serve (default)  settings from VPR_GATEWAY_* variables, JSON logs, HTTP on host:port until SIGTERM.
+migrate          upgrade the database to the newest schema and exit.
+create-admin     create an admin. Without --password-stdin a password is generated and printed to this
+                 terminal (stdout) once; it never goes to a log.
+
+Exit status: 0 on success, 2 for invalid settings or arguments, 1 when create-admin fails (e.g. the
+user exists).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import secrets
+import sys
+
+from services.gateway.config import SettingsError, load_settings
+from services.runtime import configure_logging
+
+log = logging.getLogger("services.gateway")
+
+
+def serve(settings) -> None:
+    import uvicorn
+
+    from services.gateway.app import create_app
+    # uvicorn's own access log prints the raw query string (apiKey included): ours redacts it instead.
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, access_log=False, log_config=None,
+                timeout_graceful_shutdown=10)
+
+
+def create_admin(settings, username: str, password_from_stdin: bool) -> int:
+    from services.gateway.auth import Authenticator, Passwords
+    from services.gateway.app import utc_now
+    from services.gateway.db import Database, migrate
+    from services.gateway.errors import ApiError
+
+    password = sys.stdin.readline().rstrip("\n") if password_from_stdin else secrets.token_urlsafe(18)
+    database = Database.connect(settings.database_url)
+    try:
+        migrate(database.engine)
+        authenticator = Authenticator(database, settings, utc_now, Passwords(settings))
+        with database.session() as db:
+            user = authenticator.create_user(db, username, password, "admin")
+            user_id = user.id
+    except ApiError as error:
+        print(f"create-admin: {error.field + ': ' if error.field else ''}{error.message}", file=sys.stderr)
+        return 1
+    finally:
+        database.dispose()
+    print(f"created admin {username!r} (id {user_id})")
+    if not password_from_stdin:
+        print(f"password: {password}")  # to the terminal only; shown once
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.gateway", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command")
+    commands.add_parser("serve", help="serve HTTP (default)")
+    commands.add_parser("migrate", help="upgrade the database schema to head")
+    admin = commands.add_parser("create-admin", help="create an admin user")
+    admin.add_argument("--username", required=True)
+    admin.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
+    args = parser.parse_args(argv)
+    try:
+        settings = load_settings()
+    except SettingsError as error:
+        print(error, file=sys.stderr)
+        return 2
+    configure_logging(settings.log_level)
+    if args.command == "create-admin":
+        return create_admin(settings, args.username, args.password_stdin)
+    if args.command == "migrate":
+        from services.gateway.db import Database, migrate
+        database = Database.connect(settings.database_url)
+        migrate(database.engine)
+        database.dispose()
+        return 0
+    serve(settings)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""Gateway settings: environment variables prefixed VPR_GATEWAY_ (e.g. VPR_GATEWAY_DATABASE_URL).
+
+Built once in __main__ (or by a test) and passed to `create_app`; never read at import. `load_settings`
+turns pydantic's errors into one line per bad variable, named as the operator typed it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from vpr.images import DEFAULT_MAX_PIXELS
+from vpr.search import MAX_K
+
+ENV_PREFIX = "VPR_GATEWAY_"
+MIB = 1024 * 1024
+
+
+class GatewaySettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
+
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
+
+    # Downstream tiers (comma lists balance over replicas, see services/clients.py).
+    embedder_addr: str = Field("127.0.0.1:50051", description="embedder host:port[,host:port...]")
+    router_addr: str = Field("127.0.0.1:50053", description="router host:port[,host:port...]")
+    embedder_timeout_s: float = Field(30.0, gt=0)
+    router_timeout_s: float = Field(5.0, gt=0)
+    ready_timeout_s: float = Field(1.0, gt=0, description="deadline of each /readyz probe")
+    # The shared gallery store, read for item images, POIs and counts (the router gives versions and boxes).
+    store_root: Path = Field(Path("var/gallery"), description="the gallery store's root (GalleryStore)")
+
+    # Persistence. SQLite by default; MySQL/MariaDB or PostgreSQL by URL.
+    database_url: str = Field("sqlite:///var/gateway/gateway.db",
+                              description="SQLAlchemy URL, e.g. mysql+pymysql://u:p@h/db, postgresql+psycopg://u@h/db")
+    migrate_on_start: bool = Field(True, description="run the Alembic migrations to head at start")
+    storage_dir: Path = Field(Path("var/gateway"), description="saved predictions go under <storage_dir>/predictions/")
+    prediction_retention_days: float = Field(30.0, gt=0, description="saved predictions older than this are deleted")
+    retention_interval_s: float = Field(3600.0, gt=0, description="how often the retention sweep runs")
+
+    # Users and authentication.
+    session_idle_s: float = Field(300.0, gt=0, description="a web session ends after this long without activity")
+    session_cookie: str = Field("vpr_session", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    cookie_secure: bool = Field(False, description="set the cookie's Secure flag (behind HTTPS)")
+    # argon2id cost: the library's defaults (RFC 9106 low-memory profile); tests lower them to save CPU.
+    argon2_time_cost: int = Field(3, ge=1)
+    argon2_memory_kib: int = Field(65536, ge=8)
+    argon2_parallelism: int = Field(4, ge=1)
+    min_password_length: int = Field(10, ge=1)
+    # The first admin, created on start when no admin exists yet. No default password exists anywhere.
+    admin_username: str | None = None
+    admin_password: SecretStr | None = None
+
+    # Limits.
+    max_files_per_request: int = Field(32, ge=1, le=1000)
+    max_file_bytes: int = Field(20 * MIB, ge=1)
+    max_request_bytes: int = Field(100 * MIB, ge=1)
+    max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="largest decoded upload (width × height)")
+    max_k: int = Field(MAX_K, ge=1, le=MAX_K)
+    default_k: int = Field(10, ge=1, le=MAX_K)
+    max_saved_predictions: int = Field(20, ge=0, le=MAX_K)
+
+    # Rate limits: fixed windows, in Redis when reachable (shared by replicas), else in process.
+    redis_url: str | None = Field("redis://127.0.0.1:6379/0", description="None: in-process limits only")
+    redis_prefix: str = Field("vpr:gateway:", description="key prefix of the rate-limit counters")
+    redis_timeout_s: float = Field(0.2, gt=0)
+    redis_retry_s: float = Field(5.0, ge=0, description="after a Redis error, count in process this long")
+    login_rate_limit: int = Field(10, ge=1, description="login attempts per username per window")
+    login_rate_window_s: float = Field(60.0, gt=0)
+    key_rate_limit: int = Field(600, ge=1, description="requests per API key (or web session user) per window")
+    key_rate_window_s: float = Field(60.0, gt=0)
+
+    # Async jobs: a running job whose worker has not written progress this long is reported as lost.
+    job_stale_s: float = Field(300.0, gt=0)
+    history_limit: int = Field(50, ge=1, le=1000, description="searches shown per page of history")
+
+    @field_validator("admin_username")
+    @classmethod
+    def _admin_name(cls, value: str | None) -> str | None:
+        from services.gateway.auth import check_username
+        return None if value is None else check_username(value)
+
+    @field_validator("database_url")
+    @classmethod
+    def _known_database(cls, value: str) -> str:
+        from sqlalchemy.engine import make_url
+        try:
+            backend = make_url(value).get_backend_name()
+        except Exception as error:  # noqa: BLE001 - sqlalchemy raises several types for a bad URL
+            raise ValueError(f"not a database URL ({error})") from None
+        if backend not in ("sqlite", "mysql", "mariadb", "postgresql"):
+            raise ValueError(f"database {backend!r} is not supported; allowed: sqlite, mysql/mariadb, postgresql")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> GatewaySettings:
+        if (self.admin_username is None) != (self.admin_password is None):
+            raise ValueError("admin_username and admin_password come together (both or neither)")
+        if self.admin_password is not None and len(self.admin_password.get_secret_value()) < self.min_password_length:
+            raise ValueError(f"admin_password is shorter than min_password_length ({self.min_password_length})")
+        if self.max_file_bytes > self.max_request_bytes:
+            raise ValueError(f"max_file_bytes ({self.max_file_bytes}) exceeds max_request_bytes "
+                             f"({self.max_request_bytes}): such a file could never be uploaded")
+        if self.default_k > self.max_k:
+            raise ValueError(f"default_k ({self.default_k}) exceeds max_k ({self.max_k})")
+        return self
+
+    @property
+    def predictions_dir(self) -> Path:
+        return self.storage_dir / "predictions"
+
+
+class SettingsError(ValueError):
+    """Invalid configuration; the message names every bad environment variable."""
+
+
+def load_settings(**values) -> GatewaySettings:
+    """Settings from the environment (keyword values win), or SettingsError naming the variables."""
+    try:
+        return GatewaySettings(**values)
+    except ValidationError as error:
+        lines = []
+        for problem in error.errors():
+            field = str(problem["loc"][0]) if problem["loc"] else ""
+            where = f"{ENV_PREFIX}{field.upper()}" if field else f"{ENV_PREFIX}* settings"
+            shown = "" if not field or "password" in field else f" (got {problem.get('input')!r})"
+            lines.append(f"{where}: {problem['msg'].removeprefix('Value error, ')}{shown}")
+        raise SettingsError("invalid gateway settings:\n  " + "\n  ".join(lines)) from None

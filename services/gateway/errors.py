@@ -1,0 +1,116 @@
+"""One JSON error envelope for every failure: {"error": {"code", "message", "field"}}.
+
+Domain errors (vpr.errors), gRPC statuses from the tiers behind us, FastAPI's validation errors and
+Starlette's HTTP errors (404, 405, 413) all end here, so a client parses one shape. A message names
+the field and says what is allowed.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import grpc
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from services.runtime import REQUEST_ID
+from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
+
+log = logging.getLogger(__name__)
+
+CODES = {400: "invalid_argument", 401: "unauthenticated", 403: "forbidden", 404: "not_found",
+         405: "method_not_allowed", 409: "conflict", 413: "too_large", 415: "unsupported_media_type",
+         422: "invalid_argument", 429: "rate_limited", 500: "internal", 502: "bad_gateway",
+         503: "unavailable", 504: "deadline_exceeded"}
+
+# How a downstream tier's gRPC status reaches an HTTP client.
+GRPC_TO_HTTP = {grpc.StatusCode.INVALID_ARGUMENT: 400, grpc.StatusCode.NOT_FOUND: 404,
+                grpc.StatusCode.FAILED_PRECONDITION: 409, grpc.StatusCode.RESOURCE_EXHAUSTED: 503,
+                grpc.StatusCode.UNAVAILABLE: 503, grpc.StatusCode.DEADLINE_EXCEEDED: 504}
+
+
+class ApiError(Exception):
+    def __init__(self, status: int, message: str, *, field: str | None = None, code: str | None = None,
+                 headers: dict[str, str] | None = None):
+        super().__init__(message)
+        self.status, self.message, self.field = status, message, field
+        self.code = code or CODES.get(status, "error")
+        self.headers = headers or {}
+
+
+def error_body(status: int, message: str, field: str | None = None, code: str | None = None) -> dict:
+    return {"error": {"code": code or CODES.get(status, "error"), "message": message, "field": field}}
+
+
+def error_response(status: int, message: str, field: str | None = None, code: str | None = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(error_body(status, message, field, code), status_code=status, headers=headers)
+
+
+def from_vpr_error(error: VPRError) -> ApiError:
+    status = 404 if isinstance(error, NotFoundError) else 409 if isinstance(error, ModelMismatchError) else 400
+    message = error.message if not error.source else f"{error.source}: {error.message}"
+    return ApiError(status, message, field=error.field)
+
+
+def from_grpc_error(error: grpc.aio.AioRpcError, tier: str) -> ApiError:
+    status = GRPC_TO_HTTP.get(error.code(), 502)
+    details = error.details() or error.code().name
+    headers = {"Retry-After": "1"} if error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED else None
+    if status >= 500:
+        log.warning("%s answered %s: %s", tier, error.code().name, details)
+        return ApiError(status, f"the {tier} tier answered {error.code().name}: {details}", headers=headers)
+    # A refusal names its field as "field: message" or "field 'x': message" (vpr.errors.describe).
+    field = None
+    head = details.split(":", 1)[0]
+    if "field '" in head:
+        field = head.split("field '", 1)[1].rstrip("'")
+    elif head.isidentifier():
+        field = head
+    return ApiError(status, details, field=field, headers=headers)
+
+
+def _validation_field(loc: tuple) -> str | None:
+    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header", "cookie", "form")]
+    return ".".join(parts) or None
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, error: ApiError):
+        return error_response(error.status, error.message, error.field, error.code, error.headers)
+
+    @app.exception_handler(VPRError)
+    async def _vpr_error(request: Request, error: VPRError):
+        api = from_vpr_error(error)
+        return error_response(api.status, api.message, api.field)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, error: RequestValidationError):
+        problems = error.errors()
+        first = problems[0] if problems else {"loc": (), "msg": "invalid request"}
+        field = _validation_field(tuple(first.get("loc", ())))
+        message = first.get("msg", "invalid request")
+        if "input" in first and first.get("type") != "missing" and not isinstance(first["input"], (dict, list)):
+            message = f"{message} (got {first['input']!r})"
+        if len(problems) > 1:
+            message += f" (and {len(problems) - 1} more problem{'s' if len(problems) > 2 else ''})"
+        return error_response(422, message, field)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, error: StarletteHTTPException):
+        message = error.detail if isinstance(error.detail, str) else str(error.detail)
+        if error.status_code == 413:
+            limit = request.app.state.gateway.settings.max_request_bytes
+            message = f"the request body is larger than the limit of {limit} bytes"
+        return error_response(error.status_code, message, headers=getattr(error, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, error: Exception):
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(500, f"internal error; quote request id {REQUEST_ID.get()} when reporting it")
+
+
+__all__ = ["ApiError", "InputError", "error_response", "from_grpc_error", "from_vpr_error", "install_error_handlers"]

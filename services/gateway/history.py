@@ -1,0 +1,37 @@
+"""Search history: one row per search (sync, thesis or job), whatever its outcome. Blocking: call from a thread."""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+
+from services.gateway.models import SearchRecord
+from services.gateway.searching import top_predictions
+
+
+def record_search(gateway, principal, endpoint: str, params, uploads, latency_ms: float, *, entries=None,
+                  folder: str | None = None, error: str | None = None) -> int:
+    parameters = {**params.to_record(), "files": [u.name for u in uploads]}
+    with gateway.database.session() as db:
+        row = SearchRecord(user_id=principal.user_id, created_at=gateway.clock(), endpoint=endpoint,
+                           parameters=parameters, num_queries=len(uploads), latency_ms=round(latency_ms, 2),
+                           status="error" if error else "ok", error=error[:500] if error else None,
+                           top_prediction=top_predictions(entries) if entries is not None else None,
+                           saved_folder=folder)
+        db.add(row)
+        db.flush()
+        return row.id
+
+
+def search_rows(db, user_id: int | None, limit: int) -> list[dict]:
+    query = sa.select(SearchRecord).order_by(SearchRecord.created_at.desc(), SearchRecord.id.desc()).limit(limit)
+    if user_id is not None:
+        query = query.where(SearchRecord.user_id == user_id)
+    return [search_dict(row) for row in db.scalars(query)]
+
+
+def search_dict(row: SearchRecord) -> dict:
+    return {"id": row.id, "user_id": row.user_id, "created_at": row.created_at.isoformat() + "Z",
+            "endpoint": row.endpoint, "parameters": row.parameters, "num_queries": row.num_queries,
+            "latency_ms": row.latency_ms, "status": row.status, "error": row.error,
+            "top_prediction": row.top_prediction,
+            "saved_url": f"predictions/{row.saved_folder}/" if row.saved_folder else None}

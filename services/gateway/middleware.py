@@ -1,0 +1,119 @@
+"""One ASGI middleware for what every request shares (ENGINEERING.md example 5: in one place, not in handlers):
+
+- X-Request-ID: accepted when well-formed, created otherwise, returned, and set in services.runtime's
+  REQUEST_ID context variable, which the gRPC clients send to the embedders and the router.
+- A body over the limit gets 413 in the one JSON envelope: at once when its Content-Length says so,
+  else when the streamed bytes pass the limit. (FastAPI's own `max_body_size` answers in plain text
+  from outside our handlers, so it is not used.)
+- A form that declares a multipart boundary is multipart, whatever its type says: the thesis's curl
+  command sets `Content-Type: application/x-www-form-urlencoded` next to `--form`, and curl then sends
+  a multipart body with that type plus `; boundary=...`.
+- Metrics (requests by route and status, latency, upload bytes) and a JSON access log line whose query
+  string has apiKey/APIKey values redacted; cookies and other headers are never logged.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+import uuid
+
+from starlette.exceptions import HTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from services.gateway.errors import error_body
+from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
+from services.runtime import REQUEST_ID
+
+access_log = logging.getLogger("services.gateway.access")
+
+REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+SECRET_QUERY = re.compile(r"(?i)((?:^|[?&])[^=&?]*api_?key=)[^&?#]*")
+
+
+def redact_query(query: str) -> str:
+    return SECRET_QUERY.sub(r"\1[REDACTED]", query)
+
+
+def _header(scope: Scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", ()):
+        if key == name:
+            return value.decode("latin-1")
+    return None
+
+
+def _repair_multipart(scope: Scope) -> None:
+    content_type = _header(scope, b"content-type")
+    if not content_type or content_type.lower().startswith("multipart/"):
+        return
+    match = re.search(r"(?i);\s*boundary=(\"?)([^\";]+)\1", content_type)
+    if match and content_type.lower().startswith("application/x-www-form-urlencoded"):
+        fixed = f"multipart/form-data; boundary={match.group(2)}".encode("latin-1")
+        scope["headers"] = [(k, fixed if k == b"content-type" else v) for k, v in scope["headers"]]
+
+
+class GatewayMiddleware:
+    def __init__(self, app: ASGIApp, max_request_bytes: int):
+        self.app = app
+        self.max_request_bytes = max_request_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        incoming = _header(scope, b"x-request-id")
+        request_id = incoming if incoming and REQUEST_ID_PATTERN.match(incoming) else uuid.uuid4().hex
+        token = REQUEST_ID.set(request_id)
+        started = time.perf_counter()
+        status = 500
+        received = 0
+
+        async def counting_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_request_bytes:  # raised inside the route: the 413 handler answers
+                    raise HTTPException(413)
+            return message
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = [*message["headers"], (b"x-request-id", request_id.encode())]
+            await send(message)
+
+        try:
+            _repair_multipart(scope)
+            length = _header(scope, b"content-length")
+            if length and length.isdigit() and int(length) > self.max_request_bytes:
+                await self._too_large(send_with_id)
+            else:
+                await self.app(scope, counting_receive, send_with_id)
+        finally:
+            elapsed = time.perf_counter() - started
+            route = scope.get("route")
+            label = getattr(route, "path", None) or "unmatched"
+            REQUESTS.labels(label, scope["method"], str(status)).inc()
+            LATENCY.labels(label, scope["method"]).observe(elapsed)
+            if received:
+                UPLOAD_BYTES.labels(label).inc(received)
+            client = scope.get("client")
+            access_log.info(json.dumps({
+                "method": scope["method"], "path": scope["path"],
+                "query": redact_query(scope.get("query_string", b"").decode("utf-8", "replace")),
+                "status": status, "ms": round(elapsed * 1000, 1), "bytes_in": received,
+                "client": client[0] if client else None, "user_id": scope.get("state", {}).get("user_id")}))
+            REQUEST_ID.reset(token)
+
+    async def _too_large(self, send: Send) -> None:
+        body = json.dumps(error_body(413, f"the request body is larger than the limit of {self.max_request_bytes} "
+                                          "bytes")).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,168 @@
+"""Search endpoints: POST /api/v1/search (sync or `async=true` job), its job polling, the thesis-compatible
+POST /api/v1/searchengine/search/uploadAndProcessSet, and saved predictions served back to their owner.
+
+Both search endpoints read the (lenient) query string and the form, form values winning, so every
+parameter may come in either; they differ only in the response shape.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import FileResponse, JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from services.gateway.auth import Principal, current_principal
+from services.gateway.errors import ApiError
+from services.gateway.history import record_search
+from services.gateway.metrics import SEARCHES
+from services.gateway.querystring import lenient_query
+from services.gateway.searching import (SearchParams, Upload, parse_search_params, read_uploads, shape_results,
+                                        thesis_entry)
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(dependencies=[Depends(current_principal)], tags=["search"])
+CallerDep = Annotated[Principal, Depends(current_principal)]
+
+V1_FILE_FIELDS = ("files", "files[]", "file", "file[]")
+PARAMETERS = {
+    "num_preds_per_query": ("integer", "top-k per query (synonym num_predictions; this one wins)"),
+    "num_predictions": ("integer", "synonym of num_preds_per_query"),
+    "num_preds_to_save": ("integer", "how many predictions per query to save under predictions/<uid>_<time>/"),
+    "precision": ("integer", "0 (fastest) to 5 (most accurate)"),
+    "center_lat": ("number", "search circle centre; empty counts as absent"),
+    "center_lng": ("number", "search circle centre; empty counts as absent"),
+    "radius": ("number", "search circle radius in metres; applies only with both coordinates"),
+    "cities": ("string", "restrict to these cities (repeat, or comma-separated)"),
+    "rerank": ("string", "on/off (off until re-ranking lands)"),
+}
+
+
+def multipart_body(file_field: str, extra: dict[str, tuple[str, str]]) -> dict:
+    """OpenAPI requestBody for a handler that parses the form itself (to accept the thesis's spellings)."""
+    properties = {file_field: {"type": "array", "items": {"type": "string", "format": "binary"}}}
+    properties.update({name: {"type": kind, "description": text} for name, (kind, text) in extra.items()})
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": [file_field], "properties": properties}}}}}
+
+
+async def values_and_files(request: Request, file_fields: tuple[str, ...]) -> tuple[dict, list]:
+    gateway = request.app.state.gateway
+    content_type = request.headers.get("content-type", "").lower()
+    if not content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded")):
+        raise ApiError(415, "send the images as multipart/form-data "
+                            f"(fields {', '.join(file_fields)})", field="files")
+    form = await gateway.read_form(request)
+    values = {name: list(found) for name, found in lenient_query(request).items()}
+    files = []
+    for name, value in form.multi_items():
+        if isinstance(value, str):
+            values.setdefault(name, []).append(value)  # appended after the query string's: the form wins
+        elif name in file_fields:
+            files.append((name, value))
+        else:
+            raise ApiError(400, f"unexpected file field {name!r}; allowed: {', '.join(file_fields)}", field=name)
+    return values, files
+
+
+def _server_timing(latency: dict[str, float]) -> str:
+    return ", ".join(f"{name.removesuffix('_ms')};dur={value:.1f}" for name, value in latency.items())
+
+
+async def run_search(request: Request, principal: Principal, uploads: list[Upload], params: SearchParams,
+                     endpoint: str) -> tuple[list[dict], dict, int]:
+    """Search, save, log history. Returns (entries, latency per tier, history id)."""
+    gateway = request.app.state.gateway
+    started = time.perf_counter()
+    try:
+        outcome = await gateway.engine.search(uploads, params)
+        saved, saved_queries, folder, save_ms = await save_predictions(gateway, principal, outcome, params)
+        if save_ms:
+            outcome.latency_ms["save_ms"] = save_ms
+        entries = shape_results(outcome, saved, saved_queries)
+    except ApiError as error:
+        SEARCHES.labels(endpoint, "error").inc()
+        await run_in_threadpool(record_search, gateway, principal, endpoint, params, uploads,
+                                (time.perf_counter() - started) * 1000, error=error.message)
+        raise
+    latency = {**outcome.latency_ms, "total_ms": (time.perf_counter() - started) * 1000}
+    latency = {name: round(value, 2) for name, value in latency.items()}
+    search_id = await run_in_threadpool(record_search, gateway, principal, endpoint, params, uploads,
+                                        latency["total_ms"], entries=entries, folder=folder)
+    SEARCHES.labels(endpoint, "ok").inc()
+    return entries, latency, search_id
+
+
+async def save_predictions(gateway, principal: Principal, outcome, params: SearchParams, folder: str | None = None,
+                           offset: int = 0):
+    """Query images and top-N gallery images into one folder; ({(query, rank): url}, {query: url}, folder, ms)."""
+    if params.save <= 0:
+        return {}, {}, None, 0.0
+    started = time.perf_counter()
+
+    def save():
+        name = folder or gateway.storage.new_folder(principal.user_id)
+        saved, queries = {}, {}
+        for index, (upload, hits) in enumerate(zip(outcome.queries, outcome.results)):
+            queries[index] = gateway.storage.save_query(name, index + offset, upload.name, upload.data)
+            for rank, hit in enumerate(hits[:params.save], start=1):
+                url = gateway.storage.save_prediction(name, index + offset, rank, hit.item.image_path)
+                if url:
+                    saved[(index, rank)] = url
+        return saved, queries, name
+    saved, queries, name = await run_in_threadpool(save)
+    return saved, queries, name, (time.perf_counter() - started) * 1000
+
+
+@router.post("/api/v1/search", summary="Search 1..N images (multipart `files`); `async=true` runs it as a job",
+             openapi_extra=multipart_body("files", {**PARAMETERS, "async": ("boolean", "run as a job, poll it")}))
+async def search(request: Request, principal: CallerDep):
+    gateway = request.app.state.gateway
+    values, files = await values_and_files(request, V1_FILE_FIELDS)
+    params = parse_search_params(values, gateway.settings)
+    asynchronous = (values.get("async", [""])[-1] or "").strip().lower()
+    if asynchronous not in ("", "0", "1", "true", "false", "on", "off", "yes", "no"):
+        raise ApiError(400, f"{asynchronous!r} is not allowed; allowed: true, false", field="async")
+    uploads = await read_uploads(files, gateway.settings)
+    if asynchronous in ("1", "true", "on", "yes"):
+        job = await gateway.jobs.start(principal, uploads, params)
+        return JSONResponse(job, status_code=202, headers={"Location": job["poll"]})
+    entries, latency, search_id = await run_search(request, principal, uploads, params, "v1")
+    return JSONResponse({"search_id": search_id, "results": entries, "latency_ms": latency,
+                         "parameters": params.to_record()}, headers={"Server-Timing": _server_timing(latency)})
+
+
+@router.get("/api/v1/search/jobs/{job_id}", summary="An async search's per-image progress and results")
+async def job_status(job_id: str, request: Request, principal: CallerDep):
+    return await run_in_threadpool(request.app.state.gateway.jobs.status, job_id, principal)
+
+
+@router.post("/api/v1/searchengine/search/uploadAndProcessSet",
+             summary="The thesis's endpoint (appendix B): file[]/files[], uid, apiKey; a JSON list back",
+             openapi_extra=multipart_body("file[]", {
+                 **PARAMETERS, "uid": ("integer", "the API key owner's user id (403 otherwise)"),
+                 "tot_q": ("integer", "informational; ignored"), "apiKey": ("string", "API key (or APIKey)")}))
+async def upload_and_process_set(request: Request, principal: CallerDep):
+    gateway = request.app.state.gateway
+    values, files = await values_and_files(request, ("file[]", "files[]", "file", "files"))
+    uid = (values.get("uid", [""])[-1] or "").strip()
+    if uid:
+        if not uid.isdigit():
+            raise ApiError(400, f"{uid!r} is not a user id (a positive integer)", field="uid")
+        if int(uid) != principal.user_id:
+            raise ApiError(403, f"uid {uid} is not the owner of this API key", field="uid")
+    params = parse_search_params(values, gateway.settings)
+    uploads = await read_uploads(files, gateway.settings)
+    entries, latency, _ = await run_search(request, principal, uploads, params, "thesis")
+    return JSONResponse([thesis_entry(entry) for entry in entries], headers={"Server-Timing": _server_timing(latency)})
+
+
+@router.get("/predictions/{folder}/{name}", summary="A saved query or prediction image (owner or admin)",
+            tags=["saved predictions"])
+async def saved_prediction(folder: str, name: str, request: Request, principal: CallerDep):
+    path = request.app.state.gateway.storage.resolve(folder, name, principal.user_id, principal.is_admin)
+    return FileResponse(path, headers={"Cache-Control": "private, max-age=3600"})

@@ -1,0 +1,297 @@
+"""The search path behind both HTTP endpoints: validate, embed (embedders), route (router), shape, save, log.
+
+    params = parse_search_params(values, settings)           # 4xx naming the field on bad input
+    uploads = await read_uploads(files, settings)            # size limits + the library's decoder
+    outcome = await engine.search(uploads, params)           # gRPC: embedder, then router
+    results = engine.finish(outcome, principal, ...)         # saved predictions + history row
+
+Confidence is the library's (vpr.search.confidences): a softmax over the returned candidates' negative
+descriptor distances, 100·exp(−dᵢ/T)/Σⱼexp(−dⱼ/T) with T = 0.1, rounded to an integer 0–100.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from services.gateway.errors import ApiError, from_grpc_error
+from services.gateway.metrics import TIER_LATENCY
+from vpr.errors import InputError
+from vpr.gallery.store import check_city
+from vpr.images import decode_image
+from vpr.poi import NearestPoi
+from vpr.search import confidences
+from vpr.v1 import common_pb2, router_pb2
+from vpr.wire import descriptors_to_proto
+
+log = logging.getLogger(__name__)
+
+EMBED_CHUNK = 8  # images per Embed call; chunks run at once and spread over the embedder replicas
+MODEL_ID_TTL_S = 30.0
+TRUE, FALSE = ("1", "true", "on", "yes"), ("0", "false", "off", "no", "")
+
+
+@dataclass(frozen=True)
+class SearchParams:
+    k: int
+    save: int
+    precision: int
+    center: tuple[float, float] | None
+    radius_m: float | None
+    cities: tuple[str, ...]
+    rerank: bool = False
+
+    @property
+    def circle(self) -> tuple[float, float, float] | None:
+        """The geo filter applies only when both coordinates and the radius are given."""
+        if self.center is None or self.radius_m is None:
+            return None
+        return self.center[0], self.center[1], self.radius_m
+
+    def to_record(self) -> dict:
+        return {"k": self.k, "save": self.save, "precision": self.precision,
+                "center": list(self.center) if self.center else None, "radius_m": self.radius_m,
+                "cities": list(self.cities), "rerank": self.rerank}
+
+
+def _blank(value: str | None) -> bool:
+    return value is None or value.strip() == ""
+
+
+def _integer(name: str, value: str | None, low: int, high: int, default: int) -> int:
+    if _blank(value):
+        return default
+    try:
+        number = int(value.strip())
+    except ValueError:
+        raise ApiError(400, f"{value!r} is not an integer; allowed: {low} to {high}", field=name) from None
+    if not low <= number <= high:
+        raise ApiError(400, f"{number} is not allowed; allowed: {low} to {high}", field=name)
+    return number
+
+
+def _number(name: str, value: str | None, low: float, high: float, *, open_low: bool = False) -> float | None:
+    if _blank(value):
+        return None
+    try:
+        number = float(value.strip())
+    except ValueError:
+        raise ApiError(400, f"{value!r} is not a number", field=name) from None
+    if not math.isfinite(number) or number > high or number < low or (open_low and number == low):
+        bound = f"more than {low:g}" if open_low else f"{low:g}"
+        raise ApiError(400, f"{number:g} is not allowed; allowed: {bound} to {high:g}", field=name)
+    return number
+
+
+def parse_search_params(values: Mapping[str, Sequence[str]], settings) -> SearchParams:
+    """Parameters from merged query/form values (name -> values). Unknown names are ignored."""
+    def one(name: str) -> str | None:
+        found = values.get(name)
+        return found[-1] if found else None
+
+    k_field = "num_preds_per_query" if not _blank(one("num_preds_per_query")) else "num_predictions"
+    k = _integer(k_field, one(k_field), 1, settings.max_k, settings.default_k)
+    # More to save than predictions asked for saves them all.
+    save = min(k, _integer("num_preds_to_save", one("num_preds_to_save"), 0, settings.max_saved_predictions, 0))
+    precision = _integer("precision", one("precision"), 0, 5, 5)
+    lat = _number("center_lat", one("center_lat"), -90, 90)
+    lng = _number("center_lng", one("center_lng"), -180, 180)
+    radius = _number("radius", one("radius"), 0, 20_037_509, open_low=True)  # up to half the Earth's circumference
+    cities: list[str] = []
+    for entry in values.get("cities", []) + values.get("cities[]", []):
+        for city in entry.split(","):
+            if city.strip():
+                try:
+                    cities.append(check_city(city.strip()))
+                except InputError as error:
+                    raise ApiError(400, error.message, field="cities") from None
+    rerank_value = (one("rerank") or "").strip().lower()
+    if rerank_value not in TRUE + FALSE:
+        raise ApiError(400, f"{rerank_value!r} is not allowed; allowed: on, off", field="rerank")
+    if rerank_value in TRUE:
+        raise ApiError(400, "re-ranking is not available on this cluster yet; allowed: off", field="rerank")
+    center = (lat, lng) if lat is not None and lng is not None else None
+    return SearchParams(k=k, save=save, precision=precision, center=center, radius_m=radius,
+                        cities=tuple(dict.fromkeys(cities)))
+
+
+@dataclass(frozen=True)
+class Upload:
+    name: str
+    data: bytes
+    field: str  # "files[2]": where the client put it, for error messages
+
+
+async def read_uploads(files: list[tuple[str, object]], settings) -> list[Upload]:
+    """(form field, UploadFile) pairs -> checked uploads. Sizes first, then the library's decoder
+    (pixel limit, allowed formats), so a bad file is refused before it costs the cluster anything."""
+    if not files:
+        raise ApiError(400, "no image uploaded; send 1 to "
+                            f"{settings.max_files_per_request} files as multipart form fields", field="files")
+    if len(files) > settings.max_files_per_request:
+        raise ApiError(400, f"{len(files)} files exceed the limit of {settings.max_files_per_request} per request",
+                       field="files")
+    uploads = []
+    for index, (name, upload) in enumerate(files):
+        label = f"{name}[{index}]" if not name.endswith("]") else f"{name[:-2]}[{index}]"
+        data = await upload.read(settings.max_file_bytes + 1)
+        if len(data) > settings.max_file_bytes:
+            raise ApiError(413, f"{upload.filename or label} is larger than {settings.max_file_bytes} bytes",
+                           field=label)
+        uploads.append(Upload(upload.filename or f"query{index}.jpg", data, label))
+
+    def check(upload: Upload) -> None:
+        try:
+            decode_image(upload.data, source=upload.name, max_pixels=settings.max_pixels)
+        except InputError as error:
+            raise ApiError(400, f"{upload.name}: {error.message}", field=upload.field) from None
+    for upload in uploads:
+        await run_in_threadpool(check, upload)
+    return uploads
+
+
+@dataclass
+class SearchOutcome:
+    queries: list[Upload]
+    model_id: str
+    exif_gps: list[tuple[float, float] | None]
+    results: list[list[common_pb2.Hit]]
+    coverage: dict
+    gallery_versions: dict[str, str]
+    latency_ms: dict[str, float] = field(default_factory=dict)
+
+
+def coverage_dict(coverage: router_pb2.Coverage) -> dict:
+    return {"asked": list(coverage.asked), "answered": list(coverage.answered),
+            "failed": [{"city": f.city, "address": f.address, "reason": f.reason} for f in coverage.failed],
+            "hedged": coverage.hedged}
+
+
+class SearchEngine:
+    """Embedder and router clients (grpc.aio, created in the serving loop) and what the gateway knows of them."""
+
+    def __init__(self, embedder, router, settings):
+        self.embedder, self.router, self.settings = embedder, router, settings
+        self._model_id: tuple[float, str | None] = (-math.inf, None)
+
+    async def cluster_model_id(self) -> str | None:
+        """The model the shards serve (from ListShards, cached): the embedders must match it or refuse."""
+        fetched_at, model_id = self._model_id
+        if time.monotonic() - fetched_at < MODEL_ID_TTL_S and model_id:
+            return model_id
+        try:
+            shards = (await self.router.list_shards(timeout_s=self.settings.ready_timeout_s)).shards
+        except grpc.aio.AioRpcError:
+            return model_id
+        models = {s.model_id for s in shards if s.model_id}
+        model_id = models.pop() if len(models) == 1 else None  # several: the router refuses, and says why
+        self._model_id = (time.monotonic(), model_id)
+        return model_id
+
+    async def embed(self, images: list[bytes], names: list[str], expected_model_id: str | None = None):
+        """Descriptors, model id and EXIF positions, chunked over the embedder replicas."""
+        chunks = [range(start, min(start + EMBED_CHUNK, len(images))) for start in range(0, len(images), EMBED_CHUNK)]
+        try:
+            parts = await asyncio.gather(*(self.embedder.embed([images[i] for i in chunk], [names[i] for i in chunk],
+                                                               expected_model_id=expected_model_id,
+                                                               timeout_s=self.settings.embedder_timeout_s)
+                                           for chunk in chunks))
+        except grpc.aio.AioRpcError as error:
+            raise from_grpc_error(error, "embedder") from None
+        return (np.concatenate([p.descriptors for p in parts]), parts[0].model_id,
+                [gps for p in parts for gps in p.exif_gps])
+
+    async def search(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
+        latency: dict[str, float] = {}
+        started = time.perf_counter()
+        expected = await self.cluster_model_id()
+        descriptors, model_id, exif = await self.embed([u.data for u in uploads], [u.name for u in uploads], expected)
+        latency["embed_ms"] = (time.perf_counter() - started) * 1000
+        TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
+        request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=params.k,
+                                                 cities=list(params.cities), precision=params.precision)
+        if params.circle:
+            lat, lng, radius_m = params.circle
+            request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
+        routed = time.perf_counter()
+        try:
+            response = await self.router.search(request, timeout_s=self.settings.router_timeout_s)
+        except grpc.aio.AioRpcError as error:
+            raise from_grpc_error(error, "router") from None
+        latency["route_ms"] = (time.perf_counter() - routed) * 1000
+        TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
+        return SearchOutcome(queries=uploads, model_id=model_id, exif_gps=exif,
+                             results=[list(hits.hits) for hits in response.results],
+                             coverage=coverage_dict(response.coverage),
+                             gallery_versions=dict(response.gallery_versions), latency_ms=latency)
+
+
+# -- shaping -----------------------------------------------------------------------------------------------
+def item_image_url(city: str, key: str) -> str:
+    from urllib.parse import quote
+    return f"/api/v1/gallery/{city}/items/image?key={quote(key, safe='')}"
+
+
+def prediction_dict(rank: int, hit: common_pb2.Hit, confidence: int, saved_url: str | None) -> dict:
+    item = hit.item
+    poi = None
+    metro = ""
+    if item.poi_name:
+        nearest = NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m)
+        metro = nearest.label  # the library's "Porta Nuova a 1.25 Km"
+        poi = {"name": item.poi_name, "kind": item.poi_kind, "distance_m": round(item.poi_distance_m, 1)}
+    return {"rank": rank, "city": item.city, "confidence": confidence,
+            "cropped_index": None if item.crop_index < 0 else item.crop_index, "date": item.date,
+            "knn_d": round(float(hit.distance), 6), "lat": item.lat, "lng": item.lng, "metro": metro, "poi": poi,
+            "pano_id": item.pano_id, "pano_path": Path(item.pano_path).name if item.pano_path else "",
+            "url": saved_url or item_image_url(item.city, item.key), "saved": saved_url is not None,
+            "item_key": item.key, "heading": None if math.isnan(item.heading) else item.heading,
+            "gallery_version": hit.gallery_version}
+
+
+def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
+    """One entry per query: {"query", "predictions", "coverage", "gallery_versions"}."""
+    entries = []
+    for index, hits in enumerate(outcome.results):
+        scores = confidences([h.distance for h in hits])
+        query = {"id": index, "name": outcome.queries[index].name, "url": saved_queries.get(index)}
+        gps = outcome.exif_gps[index] if index < len(outcome.exif_gps) else None
+        if gps:
+            query["exif_gps"] = {"lat": gps[0], "lng": gps[1]}
+        predictions = [prediction_dict(rank, hit, score, saved.get((index, rank)))
+                       for rank, (hit, score) in enumerate(zip(hits, scores), start=1)]
+        entries.append({"query": query, "predictions": predictions, "coverage": outcome.coverage,
+                        "gallery_versions": outcome.gallery_versions})
+    return entries
+
+
+def thesis_entry(entry: dict) -> dict:
+    """The thesis's shape (appendix B): strings where it shows strings, relative URLs."""
+    predictions = []
+    for p in entry["predictions"]:
+        predictions.append({
+            "pano_path": p["pano_path"], "cropped_index": p["cropped_index"],
+            "url": p["url"].lstrip("/"), "lat": f"{p['lat']:08.5f}", "lng": f"{p['lng']:08.5f}",
+            "pano_id": str(p["pano_id"]), "year": p["date"], "date": p["date"], "knn_d": f"{p['knn_d']:.3f}",
+            "confidence": p["confidence"], "metro": p["metro"], "city": p["city"]})
+    query = {"url": entry["query"]["url"] or "", "id": entry["query"]["id"]}
+    return {"predictions": predictions, "query": query}
+
+
+def top_predictions(entries: list[dict]) -> list[dict | None]:
+    """Per query, the top-1 as the history keeps it."""
+    tops = []
+    for entry in entries:
+        p = entry["predictions"][0] if entry["predictions"] else None
+        tops.append(None if p is None else {k: p[k] for k in ("city", "lat", "lng", "pano_id", "cropped_index",
+                                                              "confidence", "knn_d", "item_key")})
+    return tops

@@ -1,0 +1,272 @@
+"""Fixtures for the gateway tests (imported by conftest.py): one real cluster per session, one gateway per database.
+
+- `gateway_cluster`: a real embedder (torch, 64 px input, one thread), one shard per city and a router,
+  all gRPC on ephemeral ports in one loop thread; the tiny galleries are embedded through that embedder,
+  so a gallery image searched as a query finds itself.
+- `gateway_database_url`: parametrised over SQLite, MariaDB and PostgreSQL. Each run gets a database of
+  its own (a fresh MariaDB database, a fresh PostgreSQL schema in `test`), dropped at the end, so
+  parallel runs never meet. A server that does not answer is skipped, unless VPR_TEST_REQUIRE_DATABASES=1
+  (CI) makes that a failure.
+- `gw`: the app on that database through FastAPI's TestClient, with a FakeClock and user factories.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import pytest
+
+ADMIN_URLS = {
+    "mariadb": os.environ.get("VPR_TEST_MYSQL_URL", "mysql+pymysql://root@127.0.0.1:3306/test"),
+    "postgresql": os.environ.get("VPR_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"),
+}
+CITY_CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19)}
+ITEMS_PER_CITY = 8
+PASSWORD = "correct horse battery"
+
+
+class FakeClock:
+    """The app's clock: naive UTC that moves only when a test says so."""
+
+    def __init__(self, start: datetime = datetime(2024, 3, 1, 12, 0, 0)):
+        self.now = start
+
+    def __call__(self) -> datetime:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += timedelta(seconds=seconds)
+
+
+def jpeg_bytes(pixels) -> bytes:
+    from PIL import Image
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, "JPEG", quality=92)
+    return buffer.getvalue()
+
+
+# -- databases ----------------------------------------------------------------------------------------------
+class FreshDatabase:
+    """Creates and drops private databases (schemas) on one server kind."""
+
+    def __init__(self, kind: str, tmp_path_factory):
+        self.kind = kind
+        self.tmp = tmp_path_factory
+        self.created: list[str] = []
+        self.admin = None
+        if kind != "sqlite":
+            import sqlalchemy as sa
+            self.admin = sa.create_engine(ADMIN_URLS[kind], isolation_level="AUTOCOMMIT")
+            try:
+                with self.admin.connect() as connection:
+                    connection.execute(sa.text("SELECT 1"))
+            except Exception as error:  # noqa: BLE001 - any driver error means "not reachable"
+                self.admin.dispose()
+                message = f"{kind} at {ADMIN_URLS[kind]} is not reachable: {str(error).splitlines()[0]}"
+                if os.environ.get("VPR_TEST_REQUIRE_DATABASES") == "1":
+                    pytest.fail(message)
+                pytest.skip(message)
+
+    def new(self) -> str:
+        import sqlalchemy as sa
+        from sqlalchemy.engine import make_url
+        name = f"vpr_gw_{uuid.uuid4().hex[:10]}"
+        if self.kind == "sqlite":
+            return f"sqlite:///{self.tmp.mktemp('sqlite') / 'gateway.db'}"
+        with self.admin.connect() as connection:
+            if self.kind == "mariadb":
+                connection.execute(sa.text(f"CREATE DATABASE {name} CHARACTER SET utf8mb4"))
+            else:
+                connection.execute(sa.text(f"CREATE SCHEMA {name}"))
+        self.created.append(name)
+        url = make_url(ADMIN_URLS[self.kind])
+        if self.kind == "mariadb":
+            url = url.set(database=name)
+        else:  # one schema of the `test` database, first on the search path
+            url = url.update_query_dict({"options": f"-csearch_path={name}"})
+        return url.render_as_string(hide_password=False)
+
+    def drop_all(self) -> None:
+        if self.admin is None:
+            return
+        import sqlalchemy as sa
+        with self.admin.connect() as connection:
+            for name in self.created:
+                statement = f"DROP DATABASE IF EXISTS {name}" if self.kind == "mariadb" else \
+                    f"DROP SCHEMA IF EXISTS {name} CASCADE"
+                connection.execute(sa.text(statement))
+        self.admin.dispose()
+
+
+@pytest.fixture(scope="session", params=["sqlite", "mariadb", "postgresql"])
+def gateway_databases(request, tmp_path_factory):
+    databases = FreshDatabase(request.param, tmp_path_factory)
+    yield databases
+    databases.drop_all()
+
+
+# -- the cluster ---------------------------------------------------------------------------------------------
+@dataclass
+class Cluster:
+    loop: object
+    embedder_addr: str
+    router_addr: str
+    store_root: Path
+    model_id: str
+    descriptor_dim: int
+    items: dict  # city -> list of (item dict, image path)
+
+
+@pytest.fixture(scope="session")
+def gateway_cluster(tmp_path_factory):
+    from cluster_support import LoopThread
+    from factories import textured_image
+    from services.clients import BlockingEmbedderClient
+    from services.embedder.config import load_settings as embedder_settings
+    from services.embedder.server import create_server as create_embedder
+    from services.router.config import RouterSettings
+    from services.router.server import create_server as create_router
+    from services.shard.config import ShardSettings
+    from vpr.datasets import ImageRecord
+    from vpr.gallery.store import GalleryStore, item_from_record
+    from vpr.geo import offset_to_lat_lng
+    from vpr.poi import PoiTable
+
+    import numpy as np
+
+    loop = LoopThread()
+    root = tmp_path_factory.mktemp("gateway-cluster")
+    settings = embedder_settings(backend="torch", input_long_side=64, threads=1, decode_workers=1, grace_s=0,
+                                 onnx_cache_dir=root / "onnx")
+
+    async def start_embedder():
+        server = create_embedder(settings)
+        await server.start()
+        return server
+    embedder = loop.run(start_embedder(), timeout=180)
+    embedder_addr = f"127.0.0.1:{embedder.port}"
+
+    store = GalleryStore(root / "gallery")
+    items = {}
+    with BlockingEmbedderClient(embedder_addr, timeout_s=60) as client:
+        for city_index, (city, (lat0, lng0)) in enumerate(CITY_CENTRES.items()):
+            folder = root / "images" / city
+            folder.mkdir(parents=True)
+            records = []
+            for i in range(ITEMS_PER_CITY):
+                path = folder / f"{city}_{i:02d}.jpg"
+                path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
+                lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
+                records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city=city,
+                                           date="2016-09", pano_id=f"{city[0]}{i}", crop_index=i % 7,
+                                           heading=45.0 * (i % 8), pano_path=str(folder / f"pano{i}.jpg")))
+            embedding = client.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
+            pois = PoiTable([f"{city.title()} Centrale", f"{city.title()} Porta"], ["metro", "metro"],
+                            np.array([lat0, lat0 + 0.002]), np.array([lng0, lng0 + 0.002]))
+            city_items = [item_from_record(r, city) for r in records]
+            store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
+            items[city] = [(item, Path(item["path"])) for item in city_items]
+        model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
+
+    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0))
+              for city in CITY_CENTRES]
+    shards_file = root / "shards.json"
+    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]}
+                                                  for c, (_, a) in zip(CITY_CENTRES, shards)]}))
+
+    async def start_router():
+        router, port = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        await router.start()
+        return router, port
+    router, router_port = loop.run(start_router())
+    yield Cluster(loop, embedder_addr, f"127.0.0.1:{router_port}", store.root, model_id, dim, items)
+    loop.run(router.stop(0))
+    for shard, _ in shards:
+        loop.run(shard.stop(0))
+    loop.run(embedder.stop(0))
+    loop.close()
+
+
+# -- the gateway ---------------------------------------------------------------------------------------------
+@dataclass
+class GatewayUser:
+    id: int
+    username: str
+    password: str
+    key: str
+    key_id: int
+    role: str
+
+    @property
+    def headers(self) -> dict:
+        return {"X-API-Key": self.key}
+
+
+class GatewayHarness:
+    """The app behind a TestClient, its clock, and quick ways to make users and sessions."""
+
+    def __init__(self, app, client, clock: FakeClock, cluster: Cluster, settings, database_url: str):
+        self.app, self.client, self.clock, self.cluster = app, client, clock, cluster
+        self.settings, self.database_url = settings, database_url
+        self.gateway = app.state.gateway
+
+    def user(self, role: str = "user", password: str = PASSWORD) -> GatewayUser:
+        auth = self.gateway.auth
+        username = f"{role}-{uuid.uuid4().hex[:8]}"
+        with self.gateway.database.session() as db:
+            user = auth.create_user(db, username, password, role)
+            row, key = auth.create_key(db, user.id, "test")
+            return GatewayUser(user.id, username, password, key, row.id, role)
+
+    def login(self, user: GatewayUser) -> dict:
+        """Log in; returns the Cookie header to send (the client's own jar is kept empty on purpose)."""
+        response = self.client.post("/api/v1/auth/login", json={"username": user.username, "password": user.password})
+        assert response.status_code == 200, response.text
+        token = response.cookies[self.settings.session_cookie]
+        self.client.cookies.clear()
+        return {"Cookie": f"{self.settings.session_cookie}={token}"}
+
+    def query_image(self, city: str = "turin", index: int = 3) -> tuple[bytes, dict]:
+        item, path = self.cluster.items[city][index]
+        return path.read_bytes(), item
+
+    def search(self, user: GatewayUser, images: list[bytes], **params):
+        files = [("files", (f"q{i}.jpg", data, "image/jpeg")) for i, data in enumerate(images)]
+        return self.client.post("/api/v1/search", headers=user.headers,
+                                data={k: str(v) for k, v in params.items()}, files=files)
+
+
+def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overrides):
+    from services.gateway.config import load_settings
+    fields = dict(database_url=database_url, storage_dir=storage, store_root=cluster.store_root,
+                  embedder_addr=cluster.embedder_addr, router_addr=cluster.router_addr,
+                  redis_prefix=f"vpr:gateway:test:{uuid.uuid4().hex[:8]}:",
+                  argon2_time_cost=1, argon2_memory_kib=64, argon2_parallelism=1,  # cheap hashes: CPU is shared
+                  login_rate_limit=5, login_rate_window_s=60, key_rate_limit=100_000,
+                  max_files_per_request=4, max_file_bytes=1_000_000, max_request_bytes=2_000_000,
+                  max_pixels=1_000_000, prediction_retention_days=7, retention_interval_s=3600)
+    fields.update(overrides)
+    return load_settings(**fields)
+
+
+@pytest.fixture(scope="session")
+def gw(gateway_databases, gateway_cluster, tmp_path_factory):
+    from fastapi.testclient import TestClient
+
+    from services.gateway.app import create_app
+    from services.gateway.db import downgrade
+
+    url = gateway_databases.new()
+    clock = FakeClock()
+    settings = gateway_settings(gateway_cluster, url, tmp_path_factory.mktemp("gateway-storage"))
+    app = create_app(settings, clock=clock)
+    with TestClient(app) as client:
+        yield GatewayHarness(app, client, clock, gateway_cluster, settings, url)
+    downgrade(app.state.gateway.database.engine)  # the migrations also run down, then the database goes
+    app.state.gateway.database.dispose()
