@@ -5,8 +5,8 @@ COPY pyproject.toml README.md ./
 COPY vpr ./vpr
 COPY services ./services
 COPY protos ./protos
-# torch is pinned to the CPU build the project is tested with.
-RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -e . \
+# torch==2.13.0 is pinned; point pip at a CPU-only torch index (PIP_EXTRA_INDEX_URL) to keep the image small.
+RUN pip install --no-cache-dir -e . \
  && useradd --uid 10001 vpr
 USER vpr
 ENV PYTHONUNBUFFERED=1

@@ -1,6 +1,8 @@
 """The README's run command: the whole cluster from one command, on a tiny demo gallery."""
 
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -60,6 +62,17 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
                                    command[-1], "--format", "json"], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000002"' in searched.stdout and "v000001" not in searched.stdout
+        # The gateway answers the same search over HTTP, with the demo key the launcher printed.
+        gateway = re.search(r"gateway at (http://\S+);", output).group(1)
+        key = re.search(r"API key \(user id \d+\): (\S+)", output).group(1)
+        remote = subprocess.run([sys.executable, "-m", "vpr.cli", "search", "--gateway", gateway, "--api-key", key,
+                                 "--city", "turin", command[-1], "--format", "json"], cwd=ROOT, capture_output=True,
+                                text=True, timeout=60)
+        assert remote.returncode == 0, remote.stderr
+        over_http = json.loads(remote.stdout)[0]["predictions"]
+        over_grpc = json.loads(searched.stdout)[0]["predictions"]
+        assert [(p["item_key"], p["gallery_version"]) for p in over_http] == \
+            [(p["item_key"], p["gallery_version"]) for p in over_grpc]
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=30) == 0
     finally:

@@ -166,21 +166,43 @@ def gallery_gc(api: VPR, city, keep):
 @click.option("--city", "cities", multiple=True, help="Only these cities (repeatable).")
 @click.option("--precision", default=5, show_default=True, type=click.IntRange(0, 5))
 @click.option("--format", "output", type=click.Choice(["table", "json"]), default="table", show_default=True)
+@click.option("--gateway", envvar="VPR_GATEWAY_URL", default=None,
+              help="Search through a remote gateway (http://host:port) with the Python SDK.")
+@click.option("--api-key", envvar="VPR_API_KEY", default=None, help="API key for --gateway (env VPR_API_KEY).")
 @click.pass_obj
-def search(api: VPR, images, k, center, radius_m, cities, precision, output):
+def search(api: VPR, images, k, center, radius_m, cities, precision, output, gateway, api_key):
     """Where were IMAGES taken? Top-k gallery matches for each."""
-    results = api.search(list(images), k=k, center=_center(center), radius_m=radius_m, cities=cities,
-                         precision=precision)
+    if gateway:
+        rows = _gateway_rows(gateway, api_key, list(images), k=k, center=_center(center), radius_m=radius_m,
+                             cities=cities, precision=precision)
+    else:
+        results = api.search(list(images), k=k, center=_center(center), radius_m=radius_m, cities=cities,
+                             precision=precision)
+        rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":
-        click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, results)]))
+        click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, rows)]))
         return
-    for image, predictions in zip(images, results):
+    for image, predictions in zip(images, rows):
         click.echo(f"{image}")
         click.echo(f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7} {'conf':>4}  {'pano':<14} crop  metro")
         for p in predictions:
-            click.echo(f"  {p.rank:>2} {p.city:<8} {p.lat:>11.6f} {p.lng:>11.6f} {p.distance:>7.4f} {p.confidence:>4}"
-                       f"  {p.pano_id or Path(p.image_path).name:<14} {'' if p.crop_index is None else p.crop_index:>4}"
-                       f"  {p.metro}")
+            crop = "" if p["crop_index"] is None else p["crop_index"]
+            click.echo(f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}"
+                       f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}")
+
+
+def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -> list[list[dict]]:
+    """The same rows as a local search, answered by a gateway through vpr.sdk."""
+    from vpr.sdk import Client, GatewayError
+    if not api_key:
+        raise click.UsageError("--gateway needs --api-key (or VPR_API_KEY)")
+    try:
+        with Client(url, api_key) as client:
+            results = client.search(images, **options)
+    except GatewayError as error:
+        raise click.ClickException(str(error)) from None
+    return [[{**dataclasses.asdict(p), "distance": p.knn_d, "crop_index": p.cropped_index,
+              "label": p.pano_id or p.item_key} for p in result.predictions] for result in results]
 
 
 @cli.command("eval")
