@@ -13,15 +13,22 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
-install: $(STAMP)
+WEB_ASSETS := services/gateway/static/vendor/VERSIONS
+
+# Leaflet and axe-core, pinned, from the npm registry; served by the gateway, never from a CDN.
+$(WEB_ASSETS): scripts/install-web-assets.sh
+	bash scripts/install-web-assets.sh
+
+install: $(STAMP) $(WEB_ASSETS)
 
 demo: install
 	$(VENV)/bin/python -m services.launch
 
 test: install
+	bash scripts/install-browser.sh
 	bash scripts/ensure-services.sh
-	# The services are up, so a database test that cannot reach its server fails instead of skipping.
-	VPR_TEST_REQUIRE_DATABASES=1 $(VENV)/bin/pytest -q
+	# Everything is installed and up, so a database or browser test that cannot run fails instead of skipping.
+	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 $(VENV)/bin/pytest -q
 
 bench: install
 	$(VENV)/bin/python bench/bench_gardens_point.py

@@ -171,6 +171,7 @@ def launch(args) -> None:
                "VPR_GATEWAY_ROUTER_ADDR": router_address, "VPR_GATEWAY_STORE_ROOT": str(store),
                "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
                "VPR_GATEWAY_STORAGE_DIR": str(gateway_state), "VPR_GATEWAY_ADMIN_USERNAME": "admin",
+               "VPR_GATEWAY_DEMO_DATA_DIR": str(data),
                "VPR_GATEWAY_ADMIN_PASSWORD": password}
         gateway = cluster.start("gateway", "services.gateway", env)
         gateway_url = f"http://127.0.0.1:{gateway_port}"
@@ -181,7 +182,8 @@ def launch(args) -> None:
               f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
               f"logs in {logs}")
         example = next(iter(sorted((data / cities[0] / "queries").glob("*.jpg"))), "photo.jpg")
-        print(f"web login: admin / {password}   API key (user id {user_id}): {key}   docs: {gateway_url}/docs")
+        print(f"web page: {gateway_url}/   login: admin / {password}   API key (user id {user_id}): {key}   "
+              f"docs: {gateway_url}/docs")
         print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
         print(f"or:  curl -H 'X-API-Key: {key}' -F files=@{example} -F num_preds_per_query=5 {gateway_url}/api/v1/search")
         print("Ctrl-C stops everything.", flush=True)

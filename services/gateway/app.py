@@ -149,6 +149,8 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
     app.include_router(routes_gallery.router)
     app.include_router(routes_admin.me_router)
     app.include_router(routes_admin.admin_router)
+    from services.gateway.web import install_web
+    install_web(app, gateway)  # the web pages (public shells, web.WEB_PAGES), /static and the demo lookup
     return app
 
 

@@ -78,6 +78,11 @@ class GatewaySettings(BaseSettings):
     job_stale_s: float = Field(300.0, gt=0)
     history_limit: int = Field(50, ge=1, le=1000, description="searches shown per page of history")
 
+    # The web interface (services/gateway/web.py). No tile URL: the map is drawn offline from the gallery's points.
+    map_tile_url: str = Field("", description="e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png; empty: offline map")
+    map_tile_attribution: str = Field("", description="shown under the map when map_tile_url is set")
+    demo_data_dir: Path | None = Field(None, description="the demo data (<city>/queries.csv): true positions")
+
     @field_validator("admin_username")
     @classmethod
     def _admin_name(cls, value: str | None) -> str | None:
