@@ -183,49 +183,7 @@ class BlockingEmbedderClient:
         self.close()
 
 
-class EmbedderClient:
-    """grpc.aio client (the gateway). Create it inside the event loop that will use it."""
-
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
-        self.target = channel_target(addresses)
-        self.timeout_s, self.max_retries = timeout_s, max_retries
-        options = balanced_channel_options(EMBEDDER_SERVICE, max_message_bytes)
-        self.channel = grpc.aio.insecure_channel(self.target, options=options)
-        self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
-
-    async def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
-                    expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
-        request = embed_request(images, names, expected_model_id)
-        response = await self._call(self.stub.Embed, request, timeout_s)
-        return embedding_from_response(response, expected_model_id)
-
-    async def info(self, *, timeout_s: float | None = None) -> embedder_pb2.EmbedderInfo:
-        return await self._call(self.stub.Info, embedder_pb2.EmbedderInfoRequest(), timeout_s)
-
-    async def _call(self, method, request, timeout_s: float | None):
-        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
-        metadata = outgoing_metadata()
-        for attempt in range(self.max_retries + 1):
-            try:
-                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
-            except grpc.aio.AioRpcError as error:
-                delay = retry_after_s(error)
-                if delay is None or attempt == self.max_retries or time.monotonic() + delay >= deadline:
-                    raise
-                await asyncio.sleep(delay)
-
-    async def close(self) -> None:
-        await self.channel.close()
-
-    async def __aenter__(self) -> EmbedderClient:
-        return self
-
-    async def __aexit__(self, *exc) -> None:
-        await self.close()
-
-
-# -- shard and router -----------------------------------------------------------------------------------
+# -- grpc.aio clients: embedder, shard, router --------------------------------------------------------------
 SHARD_SERVICE = "vpr.v1.Shard"
 ROUTER_SERVICE = "vpr.v1.Router"
 
@@ -265,6 +223,39 @@ class _AsyncClient:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+
+class EmbedderClient(_AsyncClient):
+    """grpc.aio client (the gateway). Create it inside the event loop that will use it."""
+
+    service_name = EMBEDDER_SERVICE
+
+    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
+        self.max_retries = max_retries
+        self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
+
+    async def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
+                    expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
+        request = embed_request(images, names, expected_model_id)
+        response = await self._call(self.stub.Embed, request, timeout_s)
+        return embedding_from_response(response, expected_model_id)
+
+    async def info(self, *, timeout_s: float | None = None) -> embedder_pb2.EmbedderInfo:
+        return await self._call(self.stub.Info, embedder_pb2.EmbedderInfoRequest(), timeout_s)
+
+    async def _call(self, method, request, timeout_s: float | None):
+        deadline = time.monotonic() + self._timeout(timeout_s)
+        metadata = outgoing_metadata()
+        for attempt in range(self.max_retries + 1):
+            try:
+                return await method(request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata)
+            except grpc.aio.AioRpcError as error:
+                delay = retry_after_s(error)
+                if delay is None or attempt == self.max_retries or time.monotonic() + delay >= deadline:
+                    raise
+                await asyncio.sleep(delay)
 
 
 class ShardClient(_AsyncClient):
