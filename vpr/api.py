@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 from collections.abc import Sequence
@@ -57,6 +58,8 @@ class VPR:
         self.progress = progress
         self._embedder = embedder  # anything with model_id, descriptor_dim, embed_pixels, embed_files
         self.router = router  # a router address: searches go through the cluster instead of this process
+        self.rerank_settings = None  # vpr.rerank.RerankSettings; None = DEFAULT_SETTINGS (the frozen ones)
+        self._reranker = None
 
     @property
     def embedder(self) -> ImageEmbedder:
@@ -121,12 +124,49 @@ class VPR:
 
     # ---- search ----------------------------------------------------------------------------
     def search(self, images: Sequence[ImageInput], k: int = 10, center: tuple[float, float] | None = None,
-               radius_m: float | None = None, cities: Sequence[str] = (), precision: int = 5) -> list[list[Prediction]]:
-        """Top-k predictions per image, merged over the cities by descriptor distance."""
+               radius_m: float | None = None, cities: Sequence[str] = (), precision: int = 5,
+               rerank: bool = False, rerank_k: int = 20) -> list[list[Prediction]]:
+        """Top-k predictions per image, merged over the cities by descriptor distance. With `rerank`,
+        the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank)."""
         options = SearchOptions(k=k, center=center, radius_m=radius_m, cities=tuple(cities), precision=precision)
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
-        descriptors = self._embed_with_bar(pixels, "embedding queries")
-        return self.searcher().search_descriptors(descriptors, options)
+        if not rerank:
+            descriptors = self._embed_with_bar(pixels, "embedding queries")
+            return self.searcher().search_descriptors(descriptors, options)
+        options = dataclasses.replace(options, k=max(k, rerank_k))
+        descriptors, local = self._embed_for_rerank(pixels)
+        results = self.searcher().search_descriptors(descriptors, options)
+        reranker = self.reranker()
+        return [reranker.rerank_predictions(q, preds[:rerank_k], rerank_k)[:k] + preds[rerank_k:k]
+                for q, preds in zip(local, results)]
+
+    def reranker(self, settings=None):
+        """The GalleryReranker of this store (gallery local features cached under each city's folder).
+        Local features come from the local copy of the model, also when embedding is remote."""
+        from vpr.rerank import DEFAULT_SETTINGS, GalleryReranker
+        settings = settings or self.rerank_settings or DEFAULT_SETTINGS
+        if self._reranker is None or self._reranker.settings != settings:
+            model = getattr(self.embedder, "model", None)
+            if model is None:
+                from vpr.models import DEFAULT_MODEL, load_model
+                model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
+            self._reranker = GalleryReranker(self.store.root, model, settings)
+        return self._reranker
+
+    def prepare_rerank(self, city: str) -> dict:
+        """Extract and cache the local features of every item of `city` (what a re-ranked search would
+        otherwise do lazily at its first query). Returns the disk use."""
+        gallery = self.store.open(city)
+        with _Bar(self.progress, len(gallery.items), f"local features {city}") as bar:
+            return self.reranker().prepare(gallery, progress=bar)
+
+    def _embed_for_rerank(self, pixels: list[np.ndarray]) -> tuple[np.ndarray, list]:
+        reranker = self.reranker()
+        if getattr(self.embedder, "model", None) is reranker.extractor.model:
+            descriptors, local = reranker.query_features(pixels)  # one forward pass when shares_global_pass
+            self.embedder.images_embedded += len(pixels)
+            return descriptors, local
+        return self._embed_with_bar(pixels, "embedding queries"), reranker.extractor.extract(pixels, query=True)
 
     def searcher(self):
         """Local faiss search over the store, or the cluster's router when one is configured."""
@@ -140,23 +180,115 @@ class VPR:
             return self.embedder.embed_pixels(pixels, progress=bar)
 
     def evaluate(self, queries: str | Path | list[ImageRecord], *, database: str | Path | None = None,
-                 city: str | None = None, radius_m: float = 25.0, k: int = 20, precision: int = 5) -> dict:
-        """Recall@k of the queries' ground truth. With `database`, it is built first as gallery `city`."""
+                 city: str | None = None, radius_m: float = 25.0, k: int = 20, precision: int = 5,
+                 positives: str | Path | dict | None = None, rerank: bool = False, rerank_k: int = 20,
+                 out_dir: str | Path | None = None, name: str | None = None) -> dict:
+        """Recall@k of the queries' ground truth, through the same search path as `search`.
+
+        With `database`, it is built first as gallery `city`. Positives are the gallery items within
+        `radius_m` of the query, or, with `positives` (a `query_path,positive_path` CSV or a dict), exactly
+        the listed images. With `rerank`, the top `rerank_k` are re-ranked. With `out_dir`, report.json,
+        report.md, recall.png and the failure report (failures.png / .html) are written there."""
+        import time
+
+        from vpr.evaluation import (first_positive_ranks_by_path, git_commit, precision_recall, read_positives,
+                                    recall_curve, write_eval_outputs)
         if database is not None:
             city = city or "eval"
             self.build(city, database)
         records = read_images(queries, split="queries") if isinstance(queries, (str, Path)) else queries
-        with _Bar(self.progress, len(records), "embedding queries") as bar:
-            descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
-        options = SearchOptions(k=k, cities=(city,) if city else (), precision=precision)
+        if positives is not None and not isinstance(positives, dict):
+            positives = read_positives(positives)
+        timing = {"embed_s": 0.0, "search_s": 0.0, "rerank_s": 0.0}
+        started = time.perf_counter()
+        if rerank:
+            reranker = self.reranker()
+            local = []
+            descriptors = np.zeros((len(records), self.embedder.descriptor_dim), np.float32)
+            with _Bar(self.progress, len(records), "embedding queries (+ local features)") as bar:
+                for i, r in enumerate(records):
+                    d, (q,) = self._embed_for_rerank([decode_image(r.path).pixels])
+                    descriptors[i] = d[0]
+                    local.append(q)
+                    bar(1)
+        else:
+            with _Bar(self.progress, len(records), "embedding queries") as bar:
+                descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
+        timing["embed_s"] = time.perf_counter() - started
+        depth = max(k, rerank_k) if rerank else k
+        options = SearchOptions(k=depth, cities=(city,) if city else (), precision=precision)
+        started = time.perf_counter()
         results = self.searcher().search_descriptors(descriptors, options)
-        truth = np.array([[r.lat, r.lng] for r in records])
-        ranks = first_positive_ranks(truth, [[(p.lat, p.lng) for p in preds] for preds in results], radius_m)
+        timing["search_s"] = time.perf_counter() - started
+        if rerank:
+            started = time.perf_counter()
+            reranked = [reranker.rerank_predictions(q, preds[:rerank_k], rerank_k, with_scores=True)
+                        for q, preds in zip(local, results)]
+            fused_top = [scores[0] if len(scores) else -np.inf for _, scores in reranked]
+            results = [new + preds[rerank_k:] for (new, _), preds in zip(reranked, results)]
+            timing["rerank_s"] = time.perf_counter() - started
+        results = [preds[:k] for preds in results]
+        query_paths = [str(Path(r.path).resolve()) for r in records]
+        if positives is not None:
+            ranks = first_positive_ranks_by_path(query_paths, [[str(Path(p.image_path).resolve()) for p in preds]
+                                                               for preds in results], positives)
+        else:
+            truth = np.array([[r.lat, r.lng] for r in records]).reshape(-1, 2)
+            ranks = first_positive_ranks(truth, [[(p.lat, p.lng) for p in preds] for preds in results], radius_m)
         report: RecallReport = recall_report(ranks, radius_m)
         versions = sorted({p.gallery_version for preds in results for p in preds})
-        return {**report.to_dict(), "model_id": self.embedder.model_id, "gallery_versions": versions,
-                "queries": [r.path for r in records],
-                "top1": [(preds[0].lat, preds[0].lng) if preds else None for preds in results]}
+        # top-1 score for the PR curve: minus the global distance, or the fused re-rank score
+        top_scores = (np.array(fused_top, np.float64) if rerank else
+                      np.array([-preds[0].distance if preds else -np.inf for preds in results], np.float64))
+        _, _, ap = precision_recall(top_scores, np.array([r == 1 for r in ranks]))
+        n = max(len(records), 1)
+        out = {**report.to_dict(), "name": name or "vpr eval", "model_id": self.embedder.model_id,
+               "gallery_versions": versions, "git_commit": git_commit(), "ap": ap,
+               "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
+               "settings": {"k": k, "precision": precision, "radius_m": radius_m, "city": city,
+                            "rerank": rerank, "rerank_k": rerank_k if rerank else None,
+                            "rerank_settings": self.reranker().settings.to_dict() if rerank else None,
+                            "local_settings_id": self.reranker().extractor.settings_id if rerank else None},
+               "timing_ms_per_query": {key.replace("_s", ""): 1000 * v / n for key, v in timing.items()},
+               "recall_curve": recall_curve(ranks, max(k, 1)),
+               "queries": [r.path for r in records],
+               "top1": [(preds[0].lat, preds[0].lng) if preds else None for preds in results],
+               "per_query": [{"query": r.path, "first_positive_rank": rank,
+                              "top1": preds[0].image_path if preds else None,
+                              "top1_lat_lng": [preds[0].lat, preds[0].lng] if preds else None,
+                              "ranked": [p.image_path for p in preds]}
+                             for r, rank, preds in zip(records, ranks, results)]}
+        if out_dir is not None:
+            out["files"] = write_eval_outputs(out, out_dir, self._failures(records, ranks, results, positives,
+                                                                         city, radius_m))
+        return out
+
+    def _failures(self, records, ranks, results, positives, city, radius_m) -> list[dict]:
+        """Rows for the failure report: each query whose top-1 is wrong, its top-1, and its true match
+        (the first listed positive, or the gallery item nearest to the query's position)."""
+        from vpr.geo import haversine_m
+        items = [item for name in ([city] if city else self.store.cities()) for item in self.store.open(name).items]
+        lat = np.array([item["lat"] for item in items])
+        lng = np.array([item["lng"] for item in items])
+        rows = []
+        for r, rank, preds in zip(records, ranks, results):
+            if rank == 1:
+                continue
+            if positives is not None:
+                listed = sorted(positives.get(str(Path(r.path).resolve()), ()))
+                truth, caption = (listed[0] if listed else None), "listed positive"
+            else:
+                d = haversine_m(r.lat, r.lng, lat, lng)
+                j = int(np.argmin(d)) if len(items) else -1
+                truth = items[j]["path"] if j >= 0 else None
+                caption = f"true: {Path(truth).name} ({d[j]:.0f} m)" if j >= 0 else "no gallery item"
+            top = preds[0] if preds else None
+            off = haversine_m(r.lat, r.lng, top.lat, top.lng) if top else float("nan")
+            rows.append({"query": r.path, "top1": top.image_path if top else None, "truth": truth,
+                         "query_caption": f"{Path(r.path).name} (rank {rank or '>' + str(len(preds))})",
+                         "top1_caption": f"top-1: {Path(top.image_path).name} ({float(off):.0f} m)" if top else "-",
+                         "truth_caption": caption})
+        return rows
 
     def chance_rate(self, records: list[ImageRecord], radius_m: float = 25.0, seed: int = 0,
                     cities: Sequence[str] = ()) -> float:

@@ -210,16 +210,32 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
 @click.option("--queries", required=True, type=click.Path(), help="Query images with ground truth.")
 @click.option("--city", default=None, help="Gallery to search (default 'eval' when --database is given).")
 @click.option("--radius-m", default=25.0, show_default=True, help="A prediction this close to the truth is right.")
-@click.option("--out", type=click.Path(), default=None, help="Write the JSON report here.")
+@click.option("--positives", type=click.Path(exists=True), default=None,
+              help="Explicit ground truth instead of the radius: CSV query_path,positive_path (one row per positive).")
+@click.option("--rerank/--no-rerank", default=False, show_default=True,
+              help="Re-rank the top candidates by spatial verification of local features.")
+@click.option("--rerank-k", default=20, show_default=True, type=click.IntRange(1, 100),
+              help="Global candidates re-ranked per query.")
+@click.option("-k", "--top-k", "k", default=20, show_default=True, type=click.IntRange(1, 100),
+              help="Predictions per query (recall is reported up to this N).")
+@click.option("--out", type=click.Path(), default=None,
+              help="Folder for report.json, report.md, recall.png, failures.png/.html (a path ending in .json: "
+                   "only the JSON report, there).")
 @click.pass_obj
-def evaluate(api: VPR, database, queries, city, radius_m, out):
+def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rerank_k, k, out):
     """Recall@1/5/10/20 of QUERIES against a gallery (built from --database if given)."""
-    report = api.evaluate(queries, database=database, city=city, radius_m=radius_m)
-    if out:
+    as_json_file = bool(out) and out.endswith(".json")
+    report = api.evaluate(queries, database=database, city=city, radius_m=radius_m, positives=positives, k=k,
+                          rerank=rerank, rerank_k=rerank_k, out_dir=None if (not out or as_json_file) else out)
+    if as_json_file:
         Path(out).write_text(dump_json(report))
-    recall = "  ".join(f"{k} {v:.3f}" for k, v in report["recall"].items())
-    click.echo(f"{report['count']} queries, positives within {radius_m:g} m: {recall}")
+    recall = "  ".join(f"{key} {v:.3f}" for key, v in report["recall"].items())
+    click.echo(f"{report['count']} queries, positives {report['positives']}: {recall}  AP {report['ap']:.3f}")
+    timing = ", ".join(f"{key} {v:.1f}" for key, v in report["timing_ms_per_query"].items())
+    click.echo(f"re-ranking {'top ' + str(rerank_k) if rerank else 'off'}; ms per query: {timing}")
     click.echo(f"model {report['model_id']}, gallery {', '.join(report['gallery_versions'])}")
+    if report.get("files"):
+        click.echo(f"reports in {out}: " + ", ".join(Path(f).name for f in report["files"].values()))
 
 
 @cli.command()
