@@ -39,6 +39,7 @@ services:
       VPR_SHARD_STORE_ROOT: /data/gallery
       VPR_SHARD_CITY: turin
       VPR_SHARD_REGISTRY_REDIS_URL: redis://redis:6379/0
+      VPR_SHARD_RERANK_PREPARE: "1"  # gallery local features cached in the background after each load
       VPR_SHARD_ADVERTISE_ADDRESS: shard-turin:50052
     depends_on: [redis]
   shard-milan:

@@ -33,7 +33,8 @@ import numpy as np
 from services.runtime import outgoing_metadata
 from vpr.errors import ModelMismatchError
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc, router_pb2, router_pb2_grpc, shard_pb2, shard_pb2_grpc
-from vpr.wire import descriptors_from_proto
+from vpr.search import QueryLocalFeatures
+from vpr.wire import descriptors_from_proto, local_features_from_proto
 
 RETRY_AFTER_KEY = "retry-after-ms"  # trailing metadata of a RESOURCE_EXHAUSTED that may be retried
 DEFAULT_TIMEOUT_S = 30.0
@@ -111,10 +112,11 @@ class Embedding(NamedTuple):
     descriptors: np.ndarray                        # (N, D) float32, L2-normalised, in request order
     model_id: str
     exif_gps: list[tuple[float, float] | None]     # (lat, lng) from each file's EXIF, when present
+    local: QueryLocalFeatures | None = None        # when asked for (local_features=True), for re-ranking
 
 
 def embed_request(images: Sequence[bytes | np.ndarray], names: Sequence[str] | None,
-                  expected_model_id: str | None) -> embedder_pb2.EmbedRequest:
+                  expected_model_id: str | None, local_features: bool = False) -> embedder_pb2.EmbedRequest:
     if names is not None and len(names) != len(images):
         raise ValueError(f"{len(names)} names for {len(images)} images")
     inputs = []
@@ -129,7 +131,8 @@ def embed_request(images: Sequence[bytes | np.ndarray], names: Sequence[str] | N
         else:
             got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
             raise ValueError(f"images[{index}]: expected encoded bytes or an H×W×3 uint8 array, got {got}")
-    return embedder_pb2.EmbedRequest(images=inputs, expected_model_id=expected_model_id or "")
+    return embedder_pb2.EmbedRequest(images=inputs, expected_model_id=expected_model_id or "",
+                                     local_features=local_features)
 
 
 def embedding_from_response(response: embedder_pb2.EmbedResponse, expected_model_id: str | None) -> Embedding:
@@ -138,7 +141,8 @@ def embedding_from_response(response: embedder_pb2.EmbedResponse, expected_model
         raise ModelMismatchError(f"embedder answered with model {batch.model_id}, expected {expected_model_id}",
                                  field="model_id")
     gps = [(e.lat, e.lng) if e.present else None for e in response.exif_gps]
-    return Embedding(descriptors_from_proto(batch), batch.model_id, gps)
+    local = local_features_from_proto(response.local_features) if response.HasField("local_features") else None
+    return Embedding(descriptors_from_proto(batch), batch.model_id, gps, local)
 
 
 class BlockingEmbedderClient:
@@ -153,8 +157,9 @@ class BlockingEmbedderClient:
         self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
     def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
-              expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
-        request = embed_request(images, names, expected_model_id)
+              expected_model_id: str | None = None, *, timeout_s: float | None = None,
+              local_features: bool = False) -> Embedding:
+        request = embed_request(images, names, expected_model_id, local_features)
         response = self._call(self.stub.Embed, request, timeout_s)
         return embedding_from_response(response, expected_model_id)
 
@@ -237,8 +242,9 @@ class EmbedderClient(_AsyncClient):
         self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
     async def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
-                    expected_model_id: str | None = None, *, timeout_s: float | None = None) -> Embedding:
-        request = embed_request(images, names, expected_model_id)
+                    expected_model_id: str | None = None, *, timeout_s: float | None = None,
+                    local_features: bool = False) -> Embedding:
+        request = embed_request(images, names, expected_model_id, local_features)
         response = await self._call(self.stub.Embed, request, timeout_s)
         return embedding_from_response(response, expected_model_id)
 

@@ -141,12 +141,24 @@ def launch(args) -> None:
             built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)
         print(f"gallery: {'built ' + ', '.join(built) if built else 'reused'} in {store}", flush=True)
 
-        cities = api.store.cities()
-        shards = []
-        for city in cities:
+        # With Redis, shards also register there and the router reads the registrations, so a city built
+        # into the store later (e.g. by `vpr eval --database`) gets a shard while the cluster runs.
+        registry = args.redis_url if redis_reachable(args.redis_url) else None
+        registry_prefix = f"vpr:demo:{secrets.token_hex(4)}:shard:"  # this launch's own: no stale entries
+
+        def start_shard(city: str) -> tuple[str, str, subprocess.Popen]:
             port = free_port()
-            env = {"VPR_SHARD_PORT": str(port), "VPR_SHARD_STORE_ROOT": str(store), "VPR_SHARD_CITY": city}
-            shards.append((city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)))
+            env = {"VPR_SHARD_PORT": str(port), "VPR_SHARD_STORE_ROOT": str(store), "VPR_SHARD_CITY": city,
+                   "VPR_SHARD_RERANK_PREPARE": "1"}  # the demo's re-rank box works from the first search
+            if registry:
+                env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
+            for setting in ("MODEL_NAME", "CHECKPOINT", "INPUT_LONG_SIDE"):  # re-ranking needs the embedders' model
+                if f"VPR_EMBEDDER_{setting}" in os.environ:
+                    env[f"VPR_SHARD_{setting}"] = os.environ[f"VPR_EMBEDDER_{setting}"]
+            return city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
+
+        cities = api.store.cities()
+        shards = [start_shard(city) for city in cities]
         for city, address, process in shards:
             wait_serving(address, process, f"shard {city}", args.timeout_s)
         shards_file = Path(args.state) / "shards.json"
@@ -154,9 +166,10 @@ def launch(args) -> None:
         router_port = free_port()
         env = {"VPR_ROUTER_PORT": str(router_port), "VPR_ROUTER_SHARDS_FILE": str(shards_file)}
         cache = "in-process cache"
-        if redis_reachable(args.redis_url):
-            env["VPR_ROUTER_CACHE_REDIS_URL"] = args.redis_url
-            cache = f"Redis cache at {args.redis_url}"
+        if registry:
+            env.update({"VPR_ROUTER_CACHE_REDIS_URL": registry, "VPR_ROUTER_REGISTRY_REDIS_URL": registry,
+                        "VPR_ROUTER_REGISTRY_PREFIX": registry_prefix})
+            cache = f"Redis cache and shard registry at {registry}"
         router = cluster.start("router", "services.router", env)
         router_address = f"127.0.0.1:{router_port}"
         wait_serving(router_address, router, "router", args.timeout_s)
@@ -189,8 +202,13 @@ def launch(args) -> None:
         print("Ctrl-C stops everything.", flush=True)
         if args.exit_when_ready:
             return
+        served = set(cities)
         while all(process.poll() is None for _, process in cluster.processes):
             time.sleep(0.5)
+            for city in sorted(set(api.store.cities()) - served) if registry else ():
+                served.add(city)
+                _, address, _ = start_shard(city)
+                print(f"new city {city} in the store: shard at {address}", flush=True)
         dead = [name for name, process in cluster.processes if process.poll() is not None]
         print(f"{', '.join(dead)} stopped unexpectedly; see {logs}", file=sys.stderr)
     except KeyboardInterrupt:

@@ -17,9 +17,9 @@ import numpy as np
 
 from services.clients import BlockingEmbedderClient, RouterClient
 from vpr.errors import InputError, NotFoundError
-from vpr.search import Prediction, SearchOptions
+from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features
 from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import descriptors_to_proto, predictions_from_hits
+from vpr.wire import descriptors_to_proto, predictions_from_hits, rerank_to_proto
 
 CHUNK_IMAGES = 8  # images per Embed call: small enough to interleave over replicas
 
@@ -55,6 +55,20 @@ class RemoteEmbedder:
             names.append(batch)
         return self._embed_chunks(chunks, names, progress)
 
+    def embed_with_local_features(self, images) -> tuple[np.ndarray, QueryLocalFeatures]:
+        """Descriptors and the replicas' local features for re-ranking (queries: one chunk at a time)."""
+        images = list(images)
+        descriptors, features, settings_id = [], [], ""
+        for start in range(0, len(images), CHUNK_IMAGES):
+            chunk = images[start:start + CHUNK_IMAGES]
+            result = self.client.embed(chunk, [f"image {start + j}" for j in range(len(chunk))],
+                                       expected_model_id=self.model_id, local_features=True)
+            descriptors.append(result.descriptors)
+            features.extend(result.local.features)
+            settings_id = result.local.settings_id
+        self.images_embedded += len(images)
+        return np.concatenate(descriptors), QueryLocalFeatures(features, settings_id)
+
     def embed_pixels(self, images, progress=None) -> np.ndarray:
         images = list(images)
         chunks = [images[i:i + CHUNK_IMAGES] for i in range(0, len(images), CHUNK_IMAGES)]
@@ -71,9 +85,12 @@ class RemoteEmbedder:
         self.close()
 
 
-def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions) -> router_pb2.RouterSearchRequest:
+def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions,
+                   local: QueryLocalFeatures | None = None) -> router_pb2.RouterSearchRequest:
     request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=options.k,
                                              cities=list(options.cities), precision=options.precision)
+    if needs_local_features(options, local, len(descriptors)):
+        request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
     if options.geo_filter:
         (lat, lng), radius_m = options.geo_filter
         request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
@@ -87,10 +104,11 @@ class ClusterSearcher:
         self.router_address, self.embedder, self.timeout_s = router_address, embedder, timeout_s
         self.last_coverage: router_pb2.Coverage | None = None
 
-    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions) -> list[list[Prediction]]:
+    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions,
+                           local: QueryLocalFeatures | None = None) -> list[list[Prediction]]:
         async def call():
             async with RouterClient(self.router_address, timeout_s=self.timeout_s) as router:
-                return await router.search(search_request(descriptors, self.embedder.model_id, options))
+                return await router.search(search_request(descriptors, self.embedder.model_id, options, local))
         response = asyncio.run(call())
         self.last_coverage = response.coverage
         return [predictions_from_hits(list(result.hits)) for result in response.results]
@@ -104,8 +122,12 @@ def wait_for_version(router_address: str, city: str, version: str, timeout_s: fl
     deadline = time.monotonic() + timeout_s
     while True:
         shards = asyncio.run(replicas())
-        if not shards:
-            raise NotFoundError(f"the router knows no shard of city {city!r}", field="city")
+        if not shards:  # a new city: its shard may still be starting or registering
+            if time.monotonic() > deadline:
+                raise NotFoundError(f"the router knows no shard of city {city!r} after {timeout_s:.0f}s: start one "
+                                    f"(python -m services.shard with VPR_SHARD_CITY={city})", field="city")
+            time.sleep(0.5)
+            continue
         if all(s.gallery_version == version for s in shards):
             return [s.address for s in shards]
         if time.monotonic() > deadline:

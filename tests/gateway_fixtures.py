@@ -174,8 +174,12 @@ def gateway_cluster(tmp_path_factory):
             items[city] = [(item, Path(item["path"])) for item in city_items]
         model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
 
-    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0))
+    # input_long_side as the embedder has it: a re-ranking shard loads the same model (same model id).
+    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0,
+                                             input_long_side=64, rerank_prepare=True))
               for city in CITY_CENTRES]
+    for shard, _ in shards:
+        shard.servicer.wait_local_features(timeout_s=120)
     shards_file = root / "shards.json"
     shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]}
                                                   for c, (_, a) in zip(CITY_CENTRES, shards)]}))

@@ -73,6 +73,18 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         over_grpc = json.loads(searched.stdout)[0]["predictions"]
         assert [(p["item_key"], p["gallery_version"]) for p in over_http] == \
             [(p["item_key"], p["gallery_version"]) for p in over_grpc]
+        # `vpr eval` through the cluster: the database is built as a new city through the embedders, the
+        # launcher starts its shard (Redis registration), and the queries go through the gateway, re-ranked.
+        queries = tmp_path / "data" / "turin" / "queries.csv"
+        evaluated = subprocess.run([sys.executable, "-m", "vpr.cli", "--quiet", "--store", str(tmp_path / "store"),
+                                    "--embedder", embedder, "--router", router, "eval", "--gateway", gateway,
+                                    "--api-key", key, "--database", str(queries), "--queries", str(queries),
+                                    "--city", "evaluation", "--rerank", "-k", "1", "--out", str(tmp_path / "eval")],
+                                   cwd=ROOT, capture_output=True, text=True, timeout=180)
+        assert evaluated.returncode == 0, evaluated.stderr
+        assert "1 queries, positives within 25 m: R@1 1.000" in evaluated.stdout
+        report = json.loads((tmp_path / "eval" / "report.json").read_text())
+        assert report["settings"]["through"] == "gateway" and report["gallery_versions"] == ["v000001"]
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=30) == 0
     finally:

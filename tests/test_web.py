@@ -1,5 +1,7 @@
 """The web interface end to end: Debian's Chromium driven by Playwright against a real gateway (uvicorn, in a
-thread, on a free port) in front of the real test cluster (tests/gateway_fixtures.py), on SQLite.
+thread, on a free port) in front of a real gRPC cluster (embedder, a shard per city, router) serving the demo
+gallery, built by `vpr.demo.build_demo` as `make demo` builds it, only tiny. The images dropped in the browser
+are the demo's own query photos, so the results page knows and shows their true positions. SQLite.
 
 Skipped, with the reason, only when /usr/bin/chromium, playwright or the vendored assets
 (scripts/install-web-assets.sh) are missing. Screenshots go to artifacts/screenshots/.
@@ -9,6 +11,8 @@ from __future__ import annotations
 
 import base64
 import csv
+import io
+import json
 import os
 import socket
 import threading
@@ -18,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway_fixtures import CITY_CENTRES, PASSWORD, FakeClock, gateway_settings
+from gateway_fixtures import PASSWORD, Cluster, FakeClock, gateway_settings
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
@@ -29,6 +33,7 @@ SCREENSHOTS = ROOT / "artifacts" / "screenshots"
 DESKTOP = {"width": 1280, "height": 900}
 PHONE = {"width": 390, "height": 844}
 ADMIN = ("admin", "admin password 123")
+DEMO_PANORAMAS, DEMO_QUERIES = 3, 2  # per demo city (7 crops per panorama): tiny, for 2 shared CPU cores
 
 
 def _requirements() -> str | None:
@@ -58,8 +63,8 @@ def _free_port() -> int:
 
 
 class WebGateway:
-    def __init__(self, url: str, clock: FakeClock, app, cluster):
-        self.url, self.clock, self.app, self.cluster = url, clock, app, cluster
+    def __init__(self, url: str, clock: FakeClock, app, cluster: Cluster, demo_data: Path):
+        self.url, self.clock, self.app, self.cluster, self.demo_data = url, clock, app, cluster, demo_data
         self.gateway = app.state.gateway
 
     def user(self, role: str = "user") -> tuple[str, str]:
@@ -68,25 +73,63 @@ class WebGateway:
             self.gateway.auth.create_user(db, username, PASSWORD, role)
         return username, PASSWORD
 
+    def queries(self, city: str):
+        """The demo's query photos of `city` with their true positions (ImageRecords, absolute paths)."""
+        from vpr.datasets import read_manifest
+        return read_manifest(self.demo_data / city / "queries.csv", city)
+
+    def pois(self, city: str) -> list[dict]:
+        with open(self.demo_data / city / "pois.csv", newline="") as handle:
+            return list(csv.DictReader(handle))
+
 
 @pytest.fixture(scope="module")
-def web(gateway_cluster, tmp_path_factory):
+def demo_cluster(gateway_cluster, tmp_path_factory):
+    """The demo gallery behind shards and a router of its own, built as services/launch.py (`make demo`) builds
+    it: vpr.demo.build_demo through the cluster's embedder. The session's embedder (the gateway tests' one) does
+    the build and the gateway's queries alike, so both share one model and no second model is loaded."""
+    from services.remote import RemoteEmbedder
+    from services.router.config import RouterSettings
+    from services.router.server import create_server as create_router
+    from services.shard.config import ShardSettings
+    from vpr.api import VPR
+    from vpr.demo import build_demo, demo_cities
+
+    root, loop = tmp_path_factory.mktemp("demo"), gateway_cluster.loop
+    with RemoteEmbedder(gateway_cluster.embedder_addr) as remote:
+        api = VPR(root / "store", embedder=remote, progress=False)
+        assert build_demo(api, root / "data", panoramas=DEMO_PANORAMAS, queries=DEMO_QUERIES) == list(demo_cities())
+        model_id, dim = remote.model_id, remote.descriptor_dim
+    cities = api.store.cities()
+    shards = {city: loop.start_shard(ShardSettings(store_root=api.store.root, city=city, watch_interval_s=0,
+                                                   grace_s=0)) for city in cities}
+    shards_file = root / "shards.json"
+    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in shards.items()]}))
+
+    async def start_router():
+        router, port = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        await router.start()
+        return router, port
+    router, router_port = loop.run(start_router())
+    items = {city: [(item, Path(item["path"])) for item in api.store.open(city).items] for city in cities}
+    yield Cluster(loop, gateway_cluster.embedder_addr, f"127.0.0.1:{router_port}", api.store.root, model_id, dim,
+                  items), root / "data"
+    loop.run(router.stop(0))
+    for shard, _ in shards.values():
+        loop.run(shard.stop(0))
+
+
+@pytest.fixture(scope="module")
+def web(demo_cluster, tmp_path_factory):
     import uvicorn
 
     from services.gateway.app import create_app
 
-    # Demo data: the gallery's own turin images stand in for demo queries, so their true positions are known.
-    demo = tmp_path_factory.mktemp("demo-data")
-    (demo / "turin").mkdir()
-    with open(demo / "turin" / "queries.csv", "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["path", "lat", "lng", "city"])
-        for item, path in gateway_cluster.items["turin"]:
-            writer.writerow([f"queries/{path.name}", item["lat"], item["lng"], "turin"])
+    cluster, demo_data = demo_cluster
     clock = FakeClock()
     url = f"sqlite:///{tmp_path_factory.mktemp('web-sqlite') / 'gateway.db'}"
-    settings = gateway_settings(gateway_cluster, url, tmp_path_factory.mktemp("web-storage"),
-                                admin_username=ADMIN[0], admin_password=ADMIN[1], demo_data_dir=demo,
+    settings = gateway_settings(cluster, url, tmp_path_factory.mktemp("web-storage"),
+                                admin_username=ADMIN[0], admin_password=ADMIN[1], demo_data_dir=demo_data,
                                 login_rate_limit=1000, map_tile_url="", redis_url=None)
     app = create_app(settings, clock=clock)
     port = _free_port()
@@ -98,7 +141,7 @@ def web(gateway_cluster, tmp_path_factory):
     while not server.started:
         assert thread.is_alive() and time.monotonic() < deadline, "the gateway did not start"
         time.sleep(0.05)
-    yield WebGateway(f"http://127.0.0.1:{port}", clock, app, gateway_cluster)
+    yield WebGateway(f"http://127.0.0.1:{port}", clock, app, cluster, demo_data)
     server.should_exit = True
     thread.join(30)
 
@@ -191,32 +234,34 @@ def test_pages_are_public_shells_and_login_is_accessible(context, web):
     assert page.get_by_label("Password").get_attribute("aria-invalid") == "true"
 
 
-def test_search_two_images_with_a_radius_shows_tables_and_markers(context, web):
+def test_search_two_demo_queries_with_a_radius_shows_tables_markers_and_true_positions(context, web):
+    from vpr.geo import haversine_m
     username, password = web.user()
     page = context.new_page()
     login(page, username, password)
     check_accessibility(page, "home")
     page.get_by_role("link", name="Search", exact=True).click()
     page.wait_for_url("**/search")
-    turin = web.cluster.items["turin"][3][1]
-    other = web.cluster.items["turin"][5][1]
-    drop_file(page, "#dropzone", turin)
-    page.locator("#files").set_input_files(str(other))
+    queries = web.queries("turin")[:2]  # the demo's own query photos: the demo knows where they were taken
+    dropped, chosen = (Path(q.path) for q in queries)
+    drop_file(page, "#dropzone", dropped)
+    page.locator("#files").set_input_files(str(chosen))
     thumbs = page.locator("#selected li")
     assert thumbs.count() == 2
     # remove and add again: the remove button works
-    page.get_by_role("button", name=f"Remove {other.name}").click()
+    page.get_by_role("button", name=f"Remove {chosen.name}").click()
     assert thumbs.count() == 1
-    page.locator("#files").set_input_files(str(other))
+    page.locator("#files").set_input_files(str(chosen))
     assert thumbs.count() == 2
     page.get_by_label("Number of predictions").fill("5")
-    # the area: find a POI of the gallery, click the map, set the radius with the keyboard
+    # the area: find a POI of the demo gallery, click the map, set the radius with the keyboard
     page.locator("#places option").first.wait_for(state="attached")
+    poi = web.pois("turin")[0]
     place = page.get_by_label("Find a city or place")
-    place.fill("Turin Centrale")
+    place.fill(f"{poi['name']} (turin)")  # the full label: the demo cities share POI names
     place.press("Enter")
-    lat0, lng0 = CITY_CENTRES["turin"]
-    assert abs(float(page.get_by_label("Centre latitude").input_value()) - lat0) < 1e-4
+    assert abs(float(page.get_by_label("Centre latitude").input_value()) - float(poi["lat"])) < 1e-4
+    page.locator("#search-map").scroll_into_view_if_needed()  # the mouse only reaches what is in the viewport
     map_box = page.locator("#search-map").bounding_box()
     page.mouse.click(map_box["x"] + map_box["width"] / 2, map_box["y"] + map_box["height"] / 2)
     page.locator("#search-map .leaflet-interactive").first.wait_for()  # the circle
@@ -237,18 +282,26 @@ def test_search_two_images_with_a_radius_shows_tables_and_markers(context, web):
     for i in range(2):
         rows = tables.nth(i).locator("tbody tr")
         assert rows.count() == 5
-        assert set(rows.locator("td:nth-child(3)").all_inner_texts()) == {"turin"}
-    # the top-1 of a gallery image is itself: its distance to the true position (a demo query here) is 0
-    first = tables.nth(0).locator("tbody tr").first
-    assert first.locator("td:nth-child(5)").inner_text() == "0 m"
+        assert set(rows.locator("td:nth-child(3)").all_inner_texts()) == {"turin"}  # the circle keeps milan, rome out
+    # each query's true position, from the demo's queries.csv, is shown and the distances are measured from it
+    assert page.locator("#results figure.query-image figcaption").all_inner_texts() == [
+        f"True position: {q.lat:.5f}, {q.lng:.5f} (turin)" for q in queries]
+    assert "Distance to true position" in tables.nth(0).locator("thead").inner_text()
     markers = page.locator("#results .result-map .num-marker:not(.truth)")
     assert markers.count() == 10
     assert page.locator("#results .result-map .num-marker.truth").count() == 2
     assert page.locator("#results .result-map path.leaflet-interactive, #results .result-map canvas").count() >= 2
     with page.expect_download() as download:
         page.get_by_role("button", name="Download CSV").click()
-    lines = Path(download.value.path()).read_text().splitlines()
-    assert lines[0].startswith("query,query_name,rank,city") and len(lines) == 11
+    rows = list(csv.DictReader(io.StringIO(Path(download.value.path()).read_text())))
+    assert len(rows) == 10 and list(rows[0])[:4] == ["query", "query_name", "rank", "city"]
+    truth = {Path(q.path).name: q for q in queries}
+    panoramas = {item["pano_id"] for item, _ in web.cluster.items["turin"]}
+    for row in rows:  # predictions of the demo gallery, measured from the query's own true position
+        assert row["pano_id"] in panoramas, row
+        q = truth[row["query_name"]]
+        assert abs(int(row["distance_m"]) - haversine_m(q.lat, q.lng, float(row["lat"]), float(row["lng"]))) <= 1
+    assert tables.nth(0).locator("tbody tr td:nth-child(5)").first.inner_text() == f"{rows[0]['distance_m']} m"
     with page.expect_download() as download:
         page.get_by_role("button", name="Download JSON").click()
     assert '"predictions"' in Path(download.value.path()).read_text()
@@ -258,7 +311,41 @@ def test_search_two_images_with_a_radius_shows_tables_and_markers(context, web):
     page.get_by_role("link", name="Link to these results").click()
     page.locator("#results table.predictions").nth(1).wait_for()
     page.goto("/")
-    page.locator("#recent tbody tr").filter(has_text=turin.name).first.wait_for()
+    page.locator("#recent tbody tr").filter(has_text=dropped.name).first.wait_for()
+
+
+def test_dragging_the_radius_handle_sets_the_radius(context, web):
+    username, password = web.user()
+    page = context.new_page()
+    login(page, username, password)
+    page.goto("/search")
+    page.locator("#places option").first.wait_for(state="attached")
+    place = page.get_by_label("Find a city or place")
+    place.fill("milan")
+    # centres the area on the city at zoom 14 or more, with the default 500 m; from the all-cities view that is a
+    # jump of more zoom levels than Leaflet animates, so the markers are in place at once
+    place.press("Enter")
+    slider = page.get_by_label("Radius")
+    assert slider.input_value() == "500"
+    page.locator("#search-map").scroll_into_view_if_needed()  # the mouse only reaches what is in the viewport
+
+    def point(locator, anchor_x: float, anchor_y: float) -> tuple[float, float]:
+        box = locator.bounding_box()
+        return box["x"] + box["width"] * anchor_x, box["y"] + box["height"] * anchor_y
+    centre = point(page.locator('#search-map .leaflet-marker-icon[title^="Search centre"]'), 0.5, 1.0)  # pin tip
+    handle = point(page.locator("#search-map .radius-handle"), 0.5, 0.5)
+    assert handle[0] - centre[0] > 20  # the handle sits on the circle's east edge
+    # drag the handle with the mouse to twice its distance from the centre: the radius doubles (to 50 m steps)
+    page.mouse.move(*handle)
+    page.mouse.down()
+    page.mouse.move(2 * handle[0] - centre[0], handle[1], steps=8)
+    page.mouse.up()
+    radius = int(slider.input_value())
+    assert 900 <= radius <= 1100 and radius % 50 == 0, radius
+    assert page.locator("#radius-out").inner_text() == f"{radius / 1000:.2f} km"
+    # after the drag the handle is redrawn on the new edge, about twice as far out
+    moved = point(page.locator("#search-map .radius-handle"), 0.5, 0.5)
+    assert (moved[0] - centre[0]) / (handle[0] - centre[0]) == pytest.approx(radius / 500, rel=0.1)
 
 
 def test_an_admin_creates_a_user_who_then_logs_in(context, web):

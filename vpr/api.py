@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import random
 from collections.abc import Sequence
@@ -45,6 +44,9 @@ class _Bar:
 
     def __exit__(self, *_):
         self.bar.close()
+
+
+GATEWAY_BATCH = 4  # query images per gateway request in `evaluate`
 
 
 class VPR:
@@ -128,23 +130,20 @@ class VPR:
                rerank: bool = False, rerank_k: int = 20) -> list[list[Prediction]]:
         """Top-k predictions per image, merged over the cities by descriptor distance. With `rerank`,
         the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank)."""
-        options = SearchOptions(k=k, center=center, radius_m=radius_m, cities=tuple(cities), precision=precision)
+        options = SearchOptions(k=k, center=center, radius_m=radius_m, cities=tuple(cities), precision=precision,
+                                rerank_k=rerank_k if rerank else 0)
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
-        if not rerank:
-            descriptors = self._embed_with_bar(pixels, "embedding queries")
-            return self.searcher().search_descriptors(descriptors, options)
-        options = dataclasses.replace(options, k=max(k, rerank_k))
-        descriptors, local = self._embed_for_rerank(pixels)
-        results = self.searcher().search_descriptors(descriptors, options)
-        reranker = self.reranker()
-        return [reranker.rerank_predictions(q, preds[:rerank_k], rerank_k)[:k] + preds[rerank_k:k]
-                for q, preds in zip(local, results)]
+        if rerank:
+            descriptors, local = self._embed_for_rerank(pixels)
+        else:
+            descriptors, local = self._embed_with_bar(pixels, "embedding queries"), None
+        return self.searcher().search_descriptors(descriptors, options, local)
 
     def reranker(self, settings=None):
         """The GalleryReranker of this store (gallery local features cached under each city's folder).
         Local features come from the local copy of the model, also when embedding is remote."""
-        from vpr.rerank import DEFAULT_SETTINGS, GalleryReranker
-        settings = settings or self.rerank_settings or DEFAULT_SETTINGS
+        from vpr.rerank import GalleryReranker
+        settings = settings or self._rerank_settings()
         if self._reranker is None or self._reranker.settings != settings:
             model = getattr(self.embedder, "model", None)
             if model is None:
@@ -153,6 +152,10 @@ class VPR:
             self._reranker = GalleryReranker(self.store.root, model, settings)
         return self._reranker
 
+    def _rerank_settings(self):
+        from vpr.rerank import DEFAULT_SETTINGS
+        return self.rerank_settings or DEFAULT_SETTINGS
+
     def prepare_rerank(self, city: str) -> dict:
         """Extract and cache the local features of every item of `city` (what a re-ranked search would
         otherwise do lazily at its first query). Returns the disk use."""
@@ -160,20 +163,27 @@ class VPR:
         with _Bar(self.progress, len(gallery.items), f"local features {city}") as bar:
             return self.reranker().prepare(gallery, progress=bar)
 
-    def _embed_for_rerank(self, pixels: list[np.ndarray]) -> tuple[np.ndarray, list]:
+    def _embed_for_rerank(self, pixels: list[np.ndarray]):
+        """Descriptors and QueryLocalFeatures: from the embedder replicas when embedding is remote, else
+        from the local model (one forward pass when the local features lie on the global pass)."""
+        if hasattr(self.embedder, "embed_with_local_features"):
+            return self.embedder.embed_with_local_features(pixels)
+        from vpr.search import QueryLocalFeatures
         reranker = self.reranker()
         if getattr(self.embedder, "model", None) is reranker.extractor.model:
-            descriptors, local = reranker.query_features(pixels)  # one forward pass when shares_global_pass
+            descriptors, local = reranker.query_features(pixels)
             self.embedder.images_embedded += len(pixels)
-            return descriptors, local
-        return self._embed_with_bar(pixels, "embedding queries"), reranker.extractor.extract(pixels, query=True)
+        else:
+            descriptors = self._embed_with_bar(pixels, "embedding queries")
+            local = reranker.extractor.extract(pixels, query=True)
+        return descriptors, QueryLocalFeatures(local, reranker.extractor.settings_id)
 
     def searcher(self):
         """Local faiss search over the store, or the cluster's router when one is configured."""
         if self.router:
             from services.remote import ClusterSearcher  # the network path, only when asked for
             return ClusterSearcher(self.router, self.embedder)
-        return LocalSearcher(self.store, self.embedder)
+        return LocalSearcher(self.store, self.embedder, self.reranker)
 
     def _embed_with_bar(self, pixels: list[np.ndarray], description: str) -> np.ndarray:
         with _Bar(self.progress and len(pixels) > 8, len(pixels), description) as bar:
@@ -182,51 +192,31 @@ class VPR:
     def evaluate(self, queries: str | Path | list[ImageRecord], *, database: str | Path | None = None,
                  city: str | None = None, radius_m: float = 25.0, k: int = 20, precision: int = 5,
                  positives: str | Path | dict | None = None, rerank: bool = False, rerank_k: int = 20,
-                 out_dir: str | Path | None = None, name: str | None = None) -> dict:
+                 out_dir: str | Path | None = None, name: str | None = None, gateway=None) -> dict:
         """Recall@k of the queries' ground truth, through the same search path as `search`.
 
         With `database`, it is built first as gallery `city`. Positives are the gallery items within
         `radius_m` of the query, or, with `positives` (a `query_path,positive_path` CSV or a dict), exactly
         the listed images. With `rerank`, the top `rerank_k` are re-ranked. With `out_dir`, report.json,
-        report.md, recall.png and the failure report (failures.png / .html) are written there."""
-        import time
+        report.md, recall.png and the failure report (failures.png / .html) are written there.
 
+        With `gateway` (a vpr.sdk.Client), the queries go through the cluster's HTTP gateway with
+        cities=[city] (its shards re-rank, K = the gateway's rerank_candidates); a `database` is then
+        built through the cluster (this VPR's embedder replicas and router) into the shared store."""
         from vpr.evaluation import (first_positive_ranks_by_path, git_commit, precision_recall, read_positives,
                                     recall_curve, write_eval_outputs)
+        if gateway is not None and database is not None and not self.router:
+            raise InputError("building the database for a gateway evaluation goes through the cluster: give the "
+                             "embedder and router addresses, and the cluster's gallery store", field="database")
         if database is not None:
             city = city or "eval"
             self.build(city, database)
+        if gateway is not None and not city:
+            raise InputError("an evaluation through the gateway needs the city (gallery) to search", field="city")
         records = read_images(queries, split="queries") if isinstance(queries, (str, Path)) else queries
         if positives is not None and not isinstance(positives, dict):
             positives = read_positives(positives)
-        timing = {"embed_s": 0.0, "search_s": 0.0, "rerank_s": 0.0}
-        started = time.perf_counter()
-        if rerank:
-            reranker = self.reranker()
-            local = []
-            descriptors = np.zeros((len(records), self.embedder.descriptor_dim), np.float32)
-            with _Bar(self.progress, len(records), "embedding queries (+ local features)") as bar:
-                for i, r in enumerate(records):
-                    d, (q,) = self._embed_for_rerank([decode_image(r.path).pixels])
-                    descriptors[i] = d[0]
-                    local.append(q)
-                    bar(1)
-        else:
-            with _Bar(self.progress, len(records), "embedding queries") as bar:
-                descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
-        timing["embed_s"] = time.perf_counter() - started
-        depth = max(k, rerank_k) if rerank else k
-        options = SearchOptions(k=depth, cities=(city,) if city else (), precision=precision)
-        started = time.perf_counter()
-        results = self.searcher().search_descriptors(descriptors, options)
-        timing["search_s"] = time.perf_counter() - started
-        if rerank:
-            started = time.perf_counter()
-            reranked = [reranker.rerank_predictions(q, preds[:rerank_k], rerank_k, with_scores=True)
-                        for q, preds in zip(local, results)]
-            fused_top = [scores[0] if len(scores) else -np.inf for _, scores in reranked]
-            results = [new + preds[rerank_k:] for (new, _), preds in zip(reranked, results)]
-            timing["rerank_s"] = time.perf_counter() - started
+        results, timing, settings_id = self._eval_search(records, city, k, precision, rerank, rerank_k, gateway)
         results = [preds[:k] for preds in results]
         query_paths = [str(Path(r.path).resolve()) for r in records]
         if positives is not None:
@@ -237,18 +227,20 @@ class VPR:
             ranks = first_positive_ranks(truth, [[(p.lat, p.lng) for p in preds] for preds in results], radius_m)
         report: RecallReport = recall_report(ranks, radius_m)
         versions = sorted({p.gallery_version for preds in results for p in preds})
-        # top-1 score for the PR curve: minus the global distance, or the fused re-rank score
-        top_scores = (np.array(fused_top, np.float64) if rerank else
-                      np.array([-preds[0].distance if preds else -np.inf for preds in results], np.float64))
+        # top-1 score for the PR curve: the fused re-rank score, or minus the global distance
+        top_scores = np.array([-np.inf if not preds else preds[0].rerank_score if rerank else -preds[0].distance
+                               for preds in results], np.float64)
         _, _, ap = precision_recall(top_scores, np.array([r == 1 for r in ranks]))
         n = max(len(records), 1)
-        out = {**report.to_dict(), "name": name or "vpr eval", "model_id": self.embedder.model_id,
+        model_id = self.store.open(city).model_id if gateway else self.embedder.model_id
+        out = {**report.to_dict(), "name": name or "vpr eval", "model_id": model_id,
                "gallery_versions": versions, "git_commit": git_commit(), "ap": ap,
                "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
                "settings": {"k": k, "precision": precision, "radius_m": radius_m, "city": city,
                             "rerank": rerank, "rerank_k": rerank_k if rerank else None,
-                            "rerank_settings": self.reranker().settings.to_dict() if rerank else None,
-                            "local_settings_id": self.reranker().extractor.settings_id if rerank else None},
+                            "rerank_settings": self._rerank_settings().to_dict() if rerank else None,
+                            "local_settings_id": settings_id, "through": "gateway" if gateway else
+                            "cluster" if self.router else "local"},
                "timing_ms_per_query": {key.replace("_s", ""): 1000 * v / n for key, v in timing.items()},
                "recall_curve": recall_curve(ranks, max(k, 1)),
                "queries": [r.path for r in records],
@@ -262,6 +254,56 @@ class VPR:
             out["files"] = write_eval_outputs(out, out_dir, self._failures(records, ranks, results, positives,
                                                                          city, radius_m))
         return out
+
+    def _eval_search(self, records, city, k, precision, rerank, rerank_k, gateway):
+        """Each query's predictions through the serving path, the time it took, and the local settings id."""
+        import time
+
+        from vpr.search import QueryLocalFeatures
+        started = time.perf_counter()
+        if gateway is not None:
+            results = self._gateway_results(gateway, records, city, k, precision, rerank)
+            return results, {"search_s": time.perf_counter() - started}, None  # embed + search + re-rank: one request
+        local = None
+        if rerank:
+            descriptors = np.zeros((len(records), self.embedder.descriptor_dim), np.float32)
+            features, settings_id = [], ""
+            with _Bar(self.progress, len(records), "embedding queries (+ local features)") as bar:
+                for i, r in enumerate(records):
+                    d, one = self._embed_for_rerank([decode_image(r.path).pixels])
+                    descriptors[i], settings_id = d[0], one.settings_id
+                    features.extend(one.features)
+                    bar(1)
+            local = QueryLocalFeatures(features, settings_id)
+        else:
+            with _Bar(self.progress, len(records), "embedding queries") as bar:
+                descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
+        timing = {"embed_s": time.perf_counter() - started}
+        options = SearchOptions(k=k, cities=(city,) if city else (), precision=precision,
+                                rerank_k=rerank_k if rerank else 0)
+        started = time.perf_counter()
+        results = self.searcher().search_descriptors(descriptors, options, local)
+        timing["search_s"] = time.perf_counter() - started  # re-ranking included: it runs in the search
+        return results, timing, local.settings_id if local else None
+
+    def _gateway_results(self, client, records, city, k, precision, rerank) -> list[list[Prediction]]:
+        """Predictions of each query through the gateway (vpr.sdk.Client), a few images per request; item
+        keys map back to image paths through the (shared) gallery store."""
+        paths = {item["key"]: item["path"] for item in self.store.open(city).items}
+        results = []
+        with _Bar(self.progress, len(records), "searching through the gateway") as bar:
+            for start in range(0, len(records), GATEWAY_BATCH):
+                batch = [r.path for r in records[start:start + GATEWAY_BATCH]]
+                for answer in client.search(batch, k=k, cities=[city], precision=precision, rerank=rerank):
+                    results.append([Prediction(
+                        rank=p.rank, city=p.city, item_key=p.item_key, pano_id=p.pano_id, crop_index=p.cropped_index,
+                        heading=p.heading, lat=p.lat, lng=p.lng, date=p.date, distance=p.knn_d,
+                        confidence=p.confidence, metro=p.metro, poi_name=p.poi_name or "",
+                        poi_distance_m=p.poi_distance_m, image_path=paths.get(p.item_key, p.url),
+                        pano_path=p.pano_path, gallery_version=p.gallery_version, rerank_score=p.rerank_score,
+                        inliers=p.inliers) for p in answer.predictions])
+                bar(len(batch))
+        return results
 
     def _failures(self, records, ranks, results, positives, city, radius_m) -> list[dict]:
         """Rows for the failure report: each query whose top-1 is wrong, its top-1, and its true match

@@ -169,15 +169,17 @@ def gallery_gc(api: VPR, city, keep):
 @click.option("--gateway", envvar="VPR_GATEWAY_URL", default=None,
               help="Search through a remote gateway (http://host:port) with the Python SDK.")
 @click.option("--api-key", envvar="VPR_API_KEY", default=None, help="API key for --gateway (env VPR_API_KEY).")
+@click.option("--rerank/--no-rerank", default=False, show_default=True,
+              help="Re-rank the top 20 candidates by spatial verification of local features.")
 @click.pass_obj
-def search(api: VPR, images, k, center, radius_m, cities, precision, output, gateway, api_key):
+def search(api: VPR, images, k, center, radius_m, cities, precision, output, gateway, api_key, rerank):
     """Where were IMAGES taken? Top-k gallery matches for each."""
     if gateway:
         rows = _gateway_rows(gateway, api_key, list(images), k=k, center=_center(center), radius_m=radius_m,
-                             cities=cities, precision=precision)
+                             cities=cities, precision=precision, rerank=rerank)
     else:
         results = api.search(list(images), k=k, center=_center(center), radius_m=radius_m, cities=cities,
-                             precision=precision)
+                             precision=precision, rerank=rerank)
         rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":
         click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, rows)]))
@@ -191,13 +193,18 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
                        f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}")
 
 
-def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -> list[list[dict]]:
-    """The same rows as a local search, answered by a gateway through vpr.sdk."""
-    from vpr.sdk import Client, GatewayError
+def _gateway_client(url: str, api_key: str | None):
+    from vpr.sdk import Client
     if not api_key:
         raise click.UsageError("--gateway needs --api-key (or VPR_API_KEY)")
+    return Client(url, api_key)
+
+
+def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -> list[list[dict]]:
+    """The same rows as a local search, answered by a gateway through vpr.sdk."""
+    from vpr.sdk import GatewayError
     try:
-        with Client(url, api_key) as client:
+        with _gateway_client(url, api_key) as client:
             results = client.search(images, **options)
     except GatewayError as error:
         raise click.ClickException(str(error)) from None
@@ -221,12 +228,25 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
 @click.option("--out", type=click.Path(), default=None,
               help="Folder for report.json, report.md, recall.png, failures.png/.html (a path ending in .json: "
                    "only the JSON report, there).")
+@click.option("--gateway", envvar="VPR_GATEWAY_URL", default=None,
+              help="Query through a running cluster's gateway (http://host:port) with cities=[--city]; with "
+                   "--database, build it through the cluster first (--embedder, --router and its --store).")
+@click.option("--api-key", envvar="VPR_API_KEY", default=None, help="API key for --gateway (env VPR_API_KEY).")
 @click.pass_obj
-def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rerank_k, k, out):
+def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rerank_k, k, out, gateway, api_key):
     """Recall@1/5/10/20 of QUERIES against a gallery (built from --database if given)."""
+    from vpr.sdk import GatewayError
     as_json_file = bool(out) and out.endswith(".json")
-    report = api.evaluate(queries, database=database, city=city, radius_m=radius_m, positives=positives, k=k,
-                          rerank=rerank, rerank_k=rerank_k, out_dir=None if (not out or as_json_file) else out)
+    client = _gateway_client(gateway, api_key) if gateway else None
+    try:
+        report = api.evaluate(queries, database=database, city=city, radius_m=radius_m, positives=positives, k=k,
+                              rerank=rerank, rerank_k=rerank_k, out_dir=None if (not out or as_json_file) else out,
+                              gateway=client)
+    except GatewayError as error:
+        raise click.ClickException(str(error)) from None
+    finally:
+        if client is not None:
+            client.close()
     if as_json_file:
         Path(out).write_text(dump_json(report))
     recall = "  ".join(f"{key} {v:.3f}" for key, v in report["recall"].items())

@@ -47,6 +47,8 @@ class RemotePrediction:
     gallery_version: str
     poi_name: str | None = None
     poi_distance_m: float | None = None
+    rerank_score: float | None = None  # with rerank=True: predictions are in descending fused score
+    inliers: int | None = None
 
     @classmethod
     def from_json(cls, data: dict) -> RemotePrediction:
@@ -56,7 +58,8 @@ class RemotePrediction:
                    cropped_index=data["cropped_index"], date=data["date"], metro=data["metro"],
                    pano_path=data["pano_path"], url=data["url"], item_key=data["item_key"], heading=data["heading"],
                    gallery_version=data["gallery_version"], poi_name=poi.get("name"),
-                   poi_distance_m=poi.get("distance_m"))
+                   poi_distance_m=poi.get("distance_m"), rerank_score=data.get("rerank_score"),
+                   inliers=data.get("inliers"))
 
 
 @dataclass(frozen=True)
@@ -133,11 +136,13 @@ class Client:
 
     def search(self, paths_or_bytes: Sequence[ImageInput] | ImageInput, *, k: int = 10,
                center: tuple[float, float] | None = None, radius_m: float | None = None,
-               cities: Sequence[str] = (), precision: int = 5, save: int = 0) -> list[QueryResult]:
-        """One QueryResult per image, in order. `center` and `radius_m` filter only together."""
+               cities: Sequence[str] = (), precision: int = 5, save: int = 0,
+               rerank: bool = False) -> list[QueryResult]:
+        """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
+        re-ranks the top candidates by spatial verification (the cluster's shards do it)."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
         data: dict[str, str | list[str]] = {"num_preds_per_query": str(k), "precision": str(precision),
-                                            "num_preds_to_save": str(save)}
+                                            "num_preds_to_save": str(save), "rerank": "on" if rerank else "off"}
         if center is not None:
             data["center_lat"], data["center_lng"] = str(center[0]), str(center[1])
         if radius_m is not None:

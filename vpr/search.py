@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,10 +30,13 @@ class SearchOptions:
     radius_m: float | None = None
     cities: tuple[str, ...] = ()
     precision: int = 5
+    rerank_k: int = 0  # > 0: re-rank the top max(k, rerank_k) per city by spatial verification (vpr.rerank)
 
     def __post_init__(self):
         if not 1 <= self.k <= MAX_K:
             raise InputError(f"{self.k} is not allowed; k is 1 to {MAX_K}", field="k")
+        if not 0 <= self.rerank_k <= MAX_K:
+            raise InputError(f"{self.rerank_k} is not allowed; rerank_k is 0 (off) to {MAX_K}", field="rerank_k")
         if not 0 <= self.precision <= 5:
             raise InputError(f"{self.precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)",
                              field="precision")
@@ -46,6 +50,26 @@ class SearchOptions:
         if self.center is None or self.radius_m is None:
             return None
         return self.center, self.radius_m
+
+    @property
+    def candidates(self) -> int:
+        """Hits fetched per city: with re-ranking, every returned prediction has been verified."""
+        return max(self.k, self.rerank_k)
+
+
+class QueryLocalFeatures(NamedTuple):
+    """The queries' local features for re-ranking, one per query, and the settings that made them."""
+    features: list  # vpr.rerank.LocalFeatures
+    settings_id: str
+
+
+class Hit(NamedTuple):
+    """One city's search result before it becomes a Prediction (or a vpr.v1 Hit on the wire)."""
+    distance: float
+    gallery: GalleryVersion
+    position: int
+    score: float | None = None   # re-ranked: verified inliers + fusion weight × global cosine similarity
+    inliers: int | None = None
 
 
 @dataclass(frozen=True)
@@ -67,29 +91,58 @@ class Prediction:
     image_path: str
     pano_path: str
     gallery_version: str
+    rerank_score: float | None = None  # set when re-ranked: predictions are then in descending score
+    inliers: int | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def confidences(distances: list[float]) -> list[int]:
+def confidences(distances: list[float], scores: list[float] | None = None) -> list[int]:
     """0–100 per candidate: a softmax over the returned candidates' negative distances.
 
     100·exp(−dᵢ/T) / Σⱼ exp(−dⱼ/T), T = CONFIDENCE_TEMPERATURE. A clear winner gets most of the
     mass; near-ties share it. It compares candidates of one query, not queries with each other.
+    Re-ranked candidates (`scores` given) use their fused scores instead: 100·exp(sᵢ/Tₛ)/Σⱼexp(sⱼ/Tₛ),
+    Tₛ = vpr.rerank.RERANK_CONFIDENCE_TEMPERATURE (in inliers).
     """
     if not distances:
         return []
-    values = -np.asarray(distances, np.float64) / CONFIDENCE_TEMPERATURE
+    if scores is not None:
+        from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE
+        values = np.asarray(scores, np.float64) / RERANK_CONFIDENCE_TEMPERATURE
+    else:
+        values = -np.asarray(distances, np.float64) / CONFIDENCE_TEMPERATURE
     weights = np.exp(values - values.max())
     return [int(round(x)) for x in 100 * weights / weights.sum()]
 
 
-def predictions_for(hits: list[tuple[float, GalleryVersion, int]]) -> list[Prediction]:
-    """Turn merged (distance, gallery, position) hits into predictions with metadata and nearest POI."""
-    scores = confidences([distance for distance, _, _ in hits])
+def rerank_hits(reranker, query, hits: list[Hit], k: int) -> list[Hit]:
+    """One city's hits (ascending distance) -> the first `k` re-ranked by spatial verification, best
+    first, with score and inliers. `reranker` is a vpr.rerank.GalleryReranker (the gallery's cached
+    local features); `query` the query's LocalFeatures. The shard and the local searcher both call this."""
+    from vpr.rerank import rerank
+    top = hits[:k]
+    if not top:
+        return []
+    items = [hit.gallery.items[hit.position] for hit in top]
+    features = reranker.cache(top[0].gallery.city).get_many([item["key"] for item in items],
+                                                            [item["path"] for item in items])
+    result = rerank(query, features, [hit.distance for hit in top], reranker.settings)
+    return [top[i]._replace(score=float(result.scores[i]), inliers=int(result.inliers[i])) for i in result.order]
+
+
+def merge_hits(per_city: list[list[Hit]], k: int, reranked: bool) -> list[Hit]:
+    """Exact top-k over the cities: by distance, or by descending score when re-ranked."""
+    return merge_top_k(per_city, k, (lambda hit: -hit.score) if reranked else (lambda hit: hit.distance))
+
+
+def predictions_for(hits: list[Hit]) -> list[Prediction]:
+    """Turn merged hits into predictions with metadata and nearest POI."""
+    reranked = bool(hits) and hits[0].score is not None
+    scores = confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
     predictions = []
-    for rank, ((distance, gallery, position), confidence) in enumerate(zip(hits, scores), start=1):
+    for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
         item = gallery.items[position]
         poi = gallery.pois.nearest(item["lat"], item["lng"])
         predictions.append(Prediction(
@@ -98,16 +151,19 @@ def predictions_for(hits: list[tuple[float, GalleryVersion, int]]) -> list[Predi
             date=item["date"], distance=round(distance, 6), confidence=confidence,
             metro=poi.label if poi else "", poi_name=poi.name if poi else "",
             poi_distance_m=round(poi.distance_m, 1) if poi else None, image_path=item["path"],
-            pano_path=item["pano_path"], gallery_version=gallery.version))
+            pano_path=item["pano_path"], gallery_version=gallery.version,
+            rerank_score=None if score is None else round(score, 4), inliers=inliers))
     return predictions
 
 
 class LocalSearcher:
-    """Searches every (or the named) city gallery of a store in this process."""
+    """Searches every (or the named) city gallery of a store in this process. `reranker` (a callable
+    returning the vpr.rerank.GalleryReranker, so the model loads only when re-ranking is asked for)."""
 
-    def __init__(self, store: GalleryStore, embedder):
+    def __init__(self, store: GalleryStore, embedder, reranker=None):
         self.store = store
         self.embedder = embedder
+        self.reranker = reranker
         self._galleries: dict[str, GalleryVersion] = {}
 
     def gallery(self, city: str) -> GalleryVersion:
@@ -127,17 +183,52 @@ class LocalSearcher:
             raise NotFoundError(f"the gallery store {self.store.root} holds no city yet", field="cities")
         return list(wanted) or available
 
-    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions) -> list[list[Prediction]]:
-        per_city = []
-        for city in self.cities(options.cities):
-            gallery = self.gallery(city)
-            geo = options.geo_filter
-            found = gallery.search(descriptors, options.k, self.embedder.model_id,
-                                   center=geo[0] if geo else None, radius_m=geo[1] if geo else None,
-                                   precision=options.precision)
-            per_city.append([[(d, gallery, p) for d, p in row] for row in found])
-        return [predictions_for(merge_top_k([city[q] for city in per_city], options.k))
+    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions,
+                           local: QueryLocalFeatures | None = None) -> list[list[Prediction]]:
+        reranker = checked_reranker(options, local, len(descriptors), self.reranker)
+        per_city = [search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
+                    for city in self.cities(options.cities)]
+        return [predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None))
                 for q in range(len(descriptors))]
 
     def search_images(self, images: list[np.ndarray], options: SearchOptions) -> list[list[Prediction]]:
         return self.search_descriptors(self.embedder.embed_pixels(images), options)
+
+
+
+def search_city(gallery: GalleryVersion, descriptors: np.ndarray, model_id: str, options: SearchOptions,
+                reranker=None, local: QueryLocalFeatures | None = None) -> list[list[Hit]]:
+    """One city's top-k per query: faiss over `options.candidates`, then (with a reranker) spatial
+    verification of those, best first. The shard's Search and LocalSearcher both run exactly this."""
+    geo = options.geo_filter
+    found = gallery.search(descriptors, options.candidates, model_id, center=geo[0] if geo else None,
+                           radius_m=geo[1] if geo else None, precision=options.precision)
+    rows = [[Hit(d, gallery, p) for d, p in row] for row in found]
+    if reranker is None:
+        return [row[:options.k] for row in rows]
+    return [rerank_hits(reranker, q, row, options.candidates)[:options.k] for q, row in zip(local.features, rows)]
+
+
+def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, queries: int, reranker_factory):
+    """The GalleryReranker `reranker_factory()` gives when `options` ask for re-ranking (else None),
+    once the queries' local features are checked: one per query, made with the reranker's settings."""
+    if not needs_local_features(options, local, queries):
+        return None
+    if reranker_factory is None:
+        raise InputError("re-ranking is not configured here", field="rerank")
+    reranker = reranker_factory()
+    if local.settings_id != reranker.extractor.settings_id:
+        raise InputError(f"query local features were extracted with {local.settings_id}; this gallery is "
+                         f"verified with {reranker.extractor.settings_id}", field="local_features")
+    return reranker
+
+
+def needs_local_features(options: SearchOptions, local: QueryLocalFeatures | None, queries: int) -> bool:
+    """True when `options` ask for re-ranking; then `local` must hold one feature set per query."""
+    if not options.rerank_k:
+        return False
+    if local is None or len(local.features) != queries:
+        have = 0 if local is None else len(local.features)
+        raise InputError(f"re-ranking needs the local features of each of the {queries} queries, got {have}",
+                         field="local_features")
+    return True

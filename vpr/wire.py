@@ -7,9 +7,8 @@ import math
 import numpy as np
 
 from vpr.errors import InputError
-from vpr.gallery.store import GalleryVersion
 from vpr.poi import NearestPoi
-from vpr.search import Prediction, confidences
+from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences
 from vpr.v1 import common_pb2
 
 
@@ -30,10 +29,11 @@ def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
     return np.frombuffer(batch.data, dtype="<f4").reshape(batch.count, batch.dim).astype(np.float32)
 
 
-def hit_to_proto(distance: float, gallery: GalleryVersion, position: int) -> common_pb2.Hit:
-    item = gallery.items[position]
+def hit_to_proto(hit: Hit) -> common_pb2.Hit:
+    gallery, item = hit.gallery, hit.gallery.items[hit.position]
     poi = gallery.pois.nearest(item["lat"], item["lng"])
-    return common_pb2.Hit(distance=distance, gallery_version=gallery.version, item=common_pb2.GalleryItem(
+    rerank = {} if hit.score is None else {"reranked": True, "score": hit.score, "inliers": hit.inliers}
+    return common_pb2.Hit(distance=hit.distance, gallery_version=gallery.version, **rerank, item=common_pb2.GalleryItem(
         key=item["key"], city=gallery.city, pano_id=item["pano_id"] or "",
         crop_index=-1 if item["crop_index"] is None else int(item["crop_index"]),
         heading=math.nan if item["heading"] is None else float(item["heading"]),
@@ -46,9 +46,15 @@ def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
     return common_pb2.BoundingBox(**{k: float(bbox[k]) for k in ("min_lat", "min_lng", "max_lat", "max_lng")})
 
 
+def hit_confidences(hits) -> list[int]:
+    """The library's confidence formula over wire hits: by score when re-ranked, else by distance."""
+    reranked = bool(hits) and hits[0].reranked
+    return confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
+
+
 def predictions_from_hits(hits) -> list[Prediction]:
-    """Router/shard hits (ascending) → the library's Predictions, with the same confidence formula."""
-    scores = confidences([hit.distance for hit in hits])
+    """Router/shard hits (in rank order) → the library's Predictions, with the same confidence formula."""
+    scores = hit_confidences(hits)
     predictions = []
     for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
         item = hit.item
@@ -60,5 +66,25 @@ def predictions_from_hits(hits) -> list[Prediction]:
             distance=round(float(hit.distance), 6), confidence=confidence,
             metro=NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m).label if has_poi else "",
             poi_name=item.poi_name, poi_distance_m=round(item.poi_distance_m, 1) if has_poi else None,
-            image_path=item.image_path, pano_path=item.pano_path, gallery_version=hit.gallery_version))
+            image_path=item.image_path, pano_path=item.pano_path, gallery_version=hit.gallery_version,
+            rerank_score=round(float(hit.score), 4) if hit.reranked else None,
+            inliers=int(hit.inliers) if hit.reranked else None))
     return predictions
+
+
+def local_features_to_proto(local: QueryLocalFeatures) -> common_pb2.LocalFeatureBatch:
+    return common_pb2.LocalFeatureBatch(features=[f.to_bytes() for f in local.features],
+                                        settings_id=local.settings_id)
+
+
+def local_features_from_proto(batch: common_pb2.LocalFeatureBatch) -> QueryLocalFeatures:
+    """Refuses a batch without settings id; CorruptFileError names the unreadable entry."""
+    from vpr.rerank import LocalFeatures
+    if not batch.settings_id:
+        raise InputError("local feature batch carries no settings id", field="local_features")
+    return QueryLocalFeatures([LocalFeatures.from_bytes(data, f"local_features[{i}]")
+                               for i, data in enumerate(batch.features)], batch.settings_id)
+
+
+def rerank_to_proto(local: QueryLocalFeatures, k: int) -> common_pb2.RerankRequest:
+    return common_pb2.RerankRequest(queries=local_features_to_proto(local), k=k)

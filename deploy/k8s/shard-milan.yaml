@@ -25,6 +25,7 @@ spec:
             - {name: VPR_SHARD_METRICS_PORT, value: "9100"}
             - {name: VPR_SHARD_STORE_ROOT, value: /data/gallery}
             - {name: VPR_SHARD_CITY, value: milan}
+            - {name: VPR_SHARD_RERANK_PREPARE, value: "1"}
             - {name: VPR_SHARD_EAGER_LOAD, value: "true"}
             - {name: VPR_SHARD_REGISTRY_REDIS_URL, value: "redis://redis:6379/0"}
             - name: POD_IP

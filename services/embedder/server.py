@@ -70,7 +70,9 @@ class EmbedderServer(NamedTuple):
         batcher = MicroBatcher(backend.run, backend=backend.name, max_batch=settings.max_batch,
                                max_wait_ms=settings.max_wait_ms, max_queue=settings.max_queue,
                                decode_workers=settings.decode_workers, seconds_per_image=report.seconds_per_image)
-        self.servicer.attach(backend, batcher, reference.prepare, reference.model.input_long_side)
+        from vpr.rerank import LocalFeatureExtractor
+        self.servicer.attach(backend, batcher, reference.prepare, reference.model.input_long_side,
+                             extractor=LocalFeatureExtractor(reference.model), threads=settings.threads)
         await set_serving(self.health, [SERVICE_NAME], True)
         return report
 
@@ -82,6 +84,7 @@ class EmbedderServer(NamedTuple):
     def close(self) -> None:
         if self.servicer.batcher is not None:
             self.servicer.batcher.close()
+        self.servicer.close()
 
 
 def create_server(settings: EmbedderSettings) -> EmbedderServer:

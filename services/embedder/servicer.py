@@ -7,7 +7,9 @@ ImageEmbedder.prepare (the product's one resize policy).
 
 from __future__ import annotations
 
+import asyncio
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 
@@ -19,8 +21,9 @@ from services.clients import RETRY_AFTER_KEY
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
 from vpr.images import decode_image
+from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
-from vpr.wire import descriptors_to_proto
+from vpr.wire import descriptors_to_proto, local_features_to_proto
 
 log = logging.getLogger(__name__)
 
@@ -31,19 +34,21 @@ MAX_NAMED_ERRORS = 5
 class PreparedImage:
     pixels: np.ndarray                       # at the model's input size
     exif_gps: tuple[float, float] | None
+    original: np.ndarray | None = None       # as decoded, kept only when local features are asked for
 
 
 def image_label(image: embedder_pb2.ImageInput, index: int) -> str:
     return f"images[{index}] ({image.name!r})" if image.name else f"images[{index}]"
 
 
-def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, prepare) -> PreparedImage:
+def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, prepare,
+                  keep_original: bool = False) -> PreparedImage:
     """Decode (or unpack) one ImageInput and resize it; InputError names the image."""
     label = image_label(image, index)
     source = image.WhichOneof("source")
     if source == "encoded":
         decoded = decode_image(image.encoded, source=label, max_pixels=max_pixels)
-        return PreparedImage(prepare(decoded.pixels), decoded.exif_gps)
+        return PreparedImage(prepare(decoded.pixels), decoded.exif_gps, decoded.pixels if keep_original else None)
     if source == "pixels":
         tensor = image.pixels
         height, width = tensor.height, tensor.width
@@ -57,7 +62,7 @@ def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int
             raise InputError(f"pixels: {len(tensor.data)} bytes for {height}×{width}×3 uint8 "
                              f"(needs {expected})", source=label)
         pixels = np.frombuffer(tensor.data, dtype=np.uint8).reshape(height, width, 3)
-        return PreparedImage(np.ascontiguousarray(prepare(pixels)), None)
+        return PreparedImage(np.ascontiguousarray(prepare(pixels)), None, pixels if keep_original else None)
     raise InputError("image has neither 'encoded' bytes nor 'pixels'", source=label)
 
 
@@ -71,12 +76,24 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.backend: InferenceBackend | None = None
         self.batcher: MicroBatcher | None = None
         self._prepare = None
+        self.extractor = None  # vpr.rerank.LocalFeatureExtractor on the replica's torch model
+        # Local features run beside the batched forward pass, one at a time, on the same thread budget.
+        self._local_pool = ThreadPoolExecutor(1, thread_name_prefix="local-features")
+        self.threads = 1
         self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
         self.images_served = 0
 
-    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, prepare, input_long_side: int) -> None:
+    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, prepare, input_long_side: int,
+               extractor=None, threads: int = 1) -> None:
         self.backend, self.batcher, self._prepare = backend, batcher, prepare
         self.input_long_side = input_long_side
+        self.extractor, self.threads = extractor, threads
+
+    def _local_features(self, images: list[np.ndarray]) -> QueryLocalFeatures:
+        import torch
+        if torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
+            torch.set_num_threads(self.threads)
+        return QueryLocalFeatures(self.extractor.extract(images, query=True), self.extractor.settings_id)
 
     async def _require_ready(self, context) -> None:
         if self.backend is None:
@@ -96,9 +113,14 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                 f"images: {count} images exceed the limit of {self.max_images_per_request} "
                                 f"per request; split the request")
+        if request.local_features and self.extractor is None:
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"local_features: this replica ({self.backend.name}) cannot extract local features")
+        local = None
         try:
             with self.batcher.admit(count):
-                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels, prepare=self._prepare)
+                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels, prepare=self._prepare,
+                                keep_original=request.local_features)
                         for index, image in enumerate(request.images)]
                 prepared = await self.batcher.decode(jobs)
                 errors = [result for result in prepared if isinstance(result, BaseException)]
@@ -109,7 +131,13 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                     shown = "; ".join(str(e) for e in errors[:MAX_NAMED_ERRORS])
                     more = f" (and {len(errors) - MAX_NAMED_ERRORS} more)" if len(errors) > MAX_NAMED_ERRORS else ""
                     await context.abort(grpc.StatusCode.INVALID_ARGUMENT, shown + more)
-                descriptors = await self.batcher.embed([item.pixels for item in prepared])
+                if request.local_features:
+                    extraction = asyncio.get_running_loop().run_in_executor(
+                        self._local_pool, self._local_features, [item.original for item in prepared])
+                    descriptors, local = await asyncio.gather(self.batcher.embed([item.pixels for item in prepared]),
+                                                              extraction)
+                else:
+                    descriptors = await self.batcher.embed([item.pixels for item in prepared])
         except QueueFullError as error:
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
                                 trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
@@ -117,7 +145,13 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.images_served += count
         exif = [embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])
                 if item.exif_gps else embedder_pb2.ExifGps(present=False) for item in prepared]
-        return embedder_pb2.EmbedResponse(descriptors=descriptors_to_proto(descriptors, model_id), exif_gps=exif)
+        response = embedder_pb2.EmbedResponse(descriptors=descriptors_to_proto(descriptors, model_id), exif_gps=exif)
+        if local is not None:
+            response.local_features.CopyFrom(local_features_to_proto(local))
+        return response
+
+    def close(self) -> None:
+        self._local_pool.shutdown(wait=False, cancel_futures=True)
 
     async def Info(self, request: embedder_pb2.EmbedderInfoRequest, context) -> embedder_pb2.EmbedderInfo:
         await self._require_ready(context)

@@ -63,6 +63,8 @@ class GatewaySettings(BaseSettings):
     max_k: int = Field(MAX_K, ge=1, le=MAX_K)
     default_k: int = Field(10, ge=1, le=MAX_K)
     max_saved_predictions: int = Field(20, ge=0, le=MAX_K)
+    # Re-ranking (rerank=on) verifies the top max(k, this) global candidates per city (issue figures: K = 20).
+    rerank_candidates: int = Field(20, ge=1, le=MAX_K)
 
     # Rate limits: fixed windows, in Redis when reachable (shared by replicas), else in process.
     redis_url: str | None = Field("redis://127.0.0.1:6379/0", description="None: in-process limits only")

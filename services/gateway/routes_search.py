@@ -38,7 +38,7 @@ PARAMETERS = {
     "center_lng": ("number", "search circle centre; empty counts as absent"),
     "radius": ("number", "search circle radius in metres; applies only with both coordinates"),
     "cities": ("string", "restrict to these cities (repeat, or comma-separated)"),
-    "rerank": ("string", "on/off (off until re-ranking lands)"),
+    "rerank": ("string", "on/off: re-rank the top candidates by spatial verification of local features"),
 }
 
 

@@ -6,7 +6,8 @@
     results = engine.finish(outcome, principal, ...)         # saved predictions + history row
 
 Confidence is the library's (vpr.search.confidences): a softmax over the returned candidates' negative
-descriptor distances, 100·exp(−dᵢ/T)/Σⱼexp(−dⱼ/T) with T = 0.1, rounded to an integer 0–100.
+descriptor distances, 100·exp(−dᵢ/T)/Σⱼexp(−dⱼ/T) with T = 0.1, rounded to an integer 0–100; with
+re-ranking, a softmax over the fused verification scores instead.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.search import confidences
+from vpr.search import QueryLocalFeatures
 from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import descriptors_to_proto
+from vpr.wire import descriptors_to_proto, hit_confidences, rerank_to_proto
 
 log = logging.getLogger(__name__)
 
@@ -117,11 +118,9 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings) -> Search
     rerank_value = (one("rerank") or "").strip().lower()
     if rerank_value not in TRUE + FALSE:
         raise ApiError(400, f"{rerank_value!r} is not allowed; allowed: on, off", field="rerank")
-    if rerank_value in TRUE:
-        raise ApiError(400, "re-ranking is not available on this cluster yet; allowed: off", field="rerank")
     center = (lat, lng) if lat is not None and lng is not None else None
     return SearchParams(k=k, save=save, precision=precision, center=center, radius_m=radius,
-                        cities=tuple(dict.fromkeys(cities)))
+                        cities=tuple(dict.fromkeys(cities)), rerank=rerank_value in TRUE)
 
 
 @dataclass(frozen=True)
@@ -197,24 +196,29 @@ class SearchEngine:
         self._model_id = (time.monotonic(), model_id)
         return model_id
 
-    async def embed(self, images: list[bytes], names: list[str], expected_model_id: str | None = None):
-        """Descriptors, model id and EXIF positions, chunked over the embedder replicas."""
+    async def embed(self, images: list[bytes], names: list[str], expected_model_id: str | None = None,
+                    local_features: bool = False):
+        """Descriptors, model id, EXIF positions and (when asked) local features, chunked over the replicas."""
         chunks = [range(start, min(start + EMBED_CHUNK, len(images))) for start in range(0, len(images), EMBED_CHUNK)]
         try:
             parts = await asyncio.gather(*(self.embedder.embed([images[i] for i in chunk], [names[i] for i in chunk],
                                                                expected_model_id=expected_model_id,
-                                                               timeout_s=self.settings.embedder_timeout_s)
+                                                               timeout_s=self.settings.embedder_timeout_s,
+                                                               local_features=local_features)
                                            for chunk in chunks))
         except grpc.aio.AioRpcError as error:
             raise from_grpc_error(error, "embedder") from None
+        local = (QueryLocalFeatures([f for p in parts for f in p.local.features], parts[0].local.settings_id)
+                 if local_features else None)
         return (np.concatenate([p.descriptors for p in parts]), parts[0].model_id,
-                [gps for p in parts for gps in p.exif_gps])
+                [gps for p in parts for gps in p.exif_gps], local)
 
     async def search(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
         latency: dict[str, float] = {}
         started = time.perf_counter()
         expected = await self.cluster_model_id()
-        descriptors, model_id, exif = await self.embed([u.data for u in uploads], [u.name for u in uploads], expected)
+        descriptors, model_id, exif, local = await self.embed([u.data for u in uploads], [u.name for u in uploads],
+                                                              expected, local_features=params.rerank)
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
         request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=params.k,
@@ -222,6 +226,8 @@ class SearchEngine:
         if params.circle:
             lat, lng, radius_m = params.circle
             request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
+        if params.rerank:
+            request.rerank.CopyFrom(rerank_to_proto(local, self.settings.rerank_candidates))
         routed = time.perf_counter()
         try:
             response = await self.router.search(request, timeout_s=self.settings.router_timeout_s)
@@ -255,14 +261,16 @@ def prediction_dict(rank: int, hit: common_pb2.Hit, confidence: int, saved_url: 
             "pano_id": item.pano_id, "pano_path": Path(item.pano_path).name if item.pano_path else "",
             "url": saved_url or item_image_url(item.city, item.key), "saved": saved_url is not None,
             "item_key": item.key, "heading": None if math.isnan(item.heading) else item.heading,
-            "gallery_version": hit.gallery_version}
+            "gallery_version": hit.gallery_version,
+            "rerank_score": round(float(hit.score), 4) if hit.reranked else None,
+            "inliers": int(hit.inliers) if hit.reranked else None}
 
 
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
     """One entry per query: {"query", "predictions", "coverage", "gallery_versions"}."""
     entries = []
     for index, hits in enumerate(outcome.results):
-        scores = confidences([h.distance for h in hits])
+        scores = hit_confidences(hits)
         query = {"id": index, "name": outcome.queries[index].name, "url": saved_queries.get(index)}
         gps = outcome.exif_gps[index] if index < len(outcome.exif_gps) else None
         if gps:

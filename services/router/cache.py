@@ -30,7 +30,7 @@ CACHE_ERRORS = Counter("vpr_router_cache_errors_total", "cache operations that f
 
 
 def cache_key(request: router_pb2.RouterSearchRequest, versions: dict[str, str]) -> str:
-    """sha256 of descriptors + model id + k + circle + cities + precision + voting + city versions."""
+    """sha256 of descriptors + model id + k + circle + cities + precision + voting + re-ranking + city versions."""
     digest = hashlib.sha256()
     queries = request.queries
     digest.update(struct.pack("<II", queries.count, queries.dim))
@@ -41,6 +41,10 @@ def cache_key(request: router_pb2.RouterSearchRequest, versions: dict[str, str])
     digest.update(struct.pack("<III", request.k, request.precision, request.vote_groups))
     if request.HasField("circle"):
         digest.update(struct.pack("<?ddd", True, request.circle.lat, request.circle.lng, request.circle.radius_m))
+    if request.HasField("rerank"):
+        digest.update(b"\x00rerank" + struct.pack("<I", request.rerank.k) + request.rerank.queries.settings_id.encode())
+        for features in request.rerank.queries.features:
+            digest.update(struct.pack("<I", len(features)) + features)
     return digest.hexdigest()
 
 

@@ -46,8 +46,13 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         """Library validation of the request (field names and allowed values in the messages)."""
         descriptors_from_proto(request.queries)
         circle = request.circle if request.HasField("circle") else None
+        rerank = request.rerank if request.HasField("rerank") else None
         options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
-                                radius_m=circle.radius_m if circle else None, precision=request.precision)
+                                radius_m=circle.radius_m if circle else None, precision=request.precision,
+                                rerank_k=max(1, rerank.k) if rerank else 0)
+        if rerank and len(rerank.queries.features) != request.queries.count:
+            raise InputError(f"rerank.queries: {len(rerank.queries.features)} local feature sets for "
+                             f"{request.queries.count} queries", field="local_features")
         if request.vote_groups and request.queries.count % request.vote_groups:
             raise InputError(f"{request.queries.count} queries cannot form {request.vote_groups} equal groups "
                              "of crops", field="vote_groups")
@@ -117,6 +122,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                                                      precision=request.precision)
         if request.HasField("circle"):
             shard_request.circle.CopyFrom(request.circle)
+        if request.HasField("rerank"):
+            shard_request.rerank.CopyFrom(request.rerank)
         outcomes = await asyncio.gather(*(
             ask_city(city, plan[city], shard_request, deadline=deadline,
                      shard_deadline_s=self.settings.shard_deadline_s, tracker=self.tracker, registry=self.registry)
@@ -137,8 +144,10 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if len(answered) == 1 and not request.vote_groups:
             results = answered[0].response.results  # one city's top-k is the merged top-k: no copying hit by hit
         else:
-            per_query = [merge_top_k([list(o.response.results[q].hits) for o in answered], request.k,
-                                     distance=lambda hit: hit.distance) for q in range(request.queries.count)]
+            # Re-ranked shard lists come best score first, so they merge by descending score.
+            key = (lambda hit: -hit.score) if request.HasField("rerank") else (lambda hit: hit.distance)
+            per_query = [merge_top_k([list(o.response.results[q].hits) for o in answered], request.k, distance=key)
+                         for q in range(request.queries.count)]
             if request.vote_groups:
                 per_query = [vote(group, request.k) for group in group_crops(per_query, request.vote_groups)]
             results = [common_pb2.HitList(hits=hits) for hits in per_query]

@@ -10,6 +10,7 @@ from pydantic_settings import SettingsConfigDict
 from services.runtime import ServiceSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
+from vpr.models import DEFAULT_MODEL
 
 
 class ShardSettings(ServiceSettings):
@@ -21,6 +22,14 @@ class ShardSettings(ServiceSettings):
     idle_unload_s: float = Field(0.0, ge=0, description="drop the index after this long without a search; 0 never")
     watch_interval_s: float = Field(5.0, ge=0, description="poll the store's CURRENT pointer this often; 0 disables")
     search_threads: int = Field(2, ge=1, le=64, description="threads running faiss searches")
+    # Re-ranking verifies candidates against their cached local features (<store>/<city>/local-features/);
+    # the model only extracts the ones not cached yet, so it loads on the first re-ranked search.
+    rerank_prepare: bool = Field(False, description="after each load, extract the version's missing local "
+                                 "features in the background, so that the first re-ranked searches find them cached")
+    # Set them as the embedders' VPR_EMBEDDER_MODEL_NAME / _CHECKPOINT / _INPUT_LONG_SIDE: the model ids must agree.
+    model_name: str = Field(DEFAULT_MODEL, description="the gallery's model (a vpr.models.MODEL_CONFIGS name)")
+    checkpoint: Path | None = Field(None, description="its weights file, when not the built-in default")
+    input_long_side: int | None = Field(None, ge=32, le=4096, description="its input size override, if any")
     # Registration in Redis so routers find this shard without a static file (services/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")
     registry_prefix: str = "vpr:shard:"

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -19,11 +20,11 @@ import grpc
 from prometheus_client import Gauge, Histogram, Info
 
 from services.shard.config import ShardSettings
-from vpr.errors import CorruptFileError, NotFoundError, VPRError
+from vpr.errors import CorruptFileError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.store import GalleryStore, GalleryVersion
-from vpr.search import SearchOptions
+from vpr.search import SearchOptions, checked_reranker, search_city
 from vpr.v1 import common_pb2, shard_pb2, shard_pb2_grpc
-from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto
+from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto, local_features_from_proto
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +57,11 @@ def validated_manifest(folder: Path) -> dict:
     return probe._read_manifest()
 
 
-def _search_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions) -> list:
-    """The CPU part of a search (faiss, then metadata): runs in the search thread pool."""
-    geo = options.geo_filter
-    found = gallery.search(queries, options.k, model_id, center=geo[0] if geo else None,
-                           radius_m=geo[1] if geo else None, precision=options.precision)
-    return [common_pb2.HitList(hits=[hit_to_proto(distance, gallery, position) for distance, position in row])
-            for row in found]
+def _search_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions,
+                  reranker=None, local=None) -> list:
+    """The CPU part of a search (faiss, re-ranking, then metadata): runs in the search thread pool."""
+    return [common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
+            for row in search_city(gallery, queries, model_id, options, reranker, local)]
 
 
 class ShardServicer(shard_pb2_grpc.ShardServicer):
@@ -81,6 +80,9 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self.in_flight = 0
         self.seen_current: str | None = None  # last CURRENT pointer acted on by the watcher
         self._load_lock = asyncio.Lock()
+        self._reranker = None  # vpr.rerank.GalleryReranker, made on the first re-ranked search (or preparation)
+        self._reranker_lock = threading.Lock()
+        self._prepare_pool = ThreadPoolExecutor(1, thread_name_prefix=f"local-features-{self.city}")
         self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
 
     # ---- lifecycle (driven by ShardServer) ----
@@ -129,6 +131,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             self.last_used = self.clock()
             log.info("%s: serving %s (%d items, model %s; was %s) after %.2fs", self.city, opened.version,
                      len(opened.items), opened.model_id, previous or "nothing", time.perf_counter() - started)
+            if self.settings.rerank_prepare:
+                self._prepare_pool.submit(self._prepare_local_features, opened)
             return opened
 
     async def ensure_loaded(self) -> GalleryVersion:
@@ -171,6 +175,44 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._prepare_pool.shutdown(wait=False, cancel_futures=True)
+
+    def wait_local_features(self, timeout_s: float | None = None) -> None:
+        """Block until the preparations queued so far have finished (one FIFO thread runs them)."""
+        self._prepare_pool.submit(lambda: None).result(timeout_s)
+
+    def _prepare_local_features(self, gallery: GalleryVersion) -> None:
+        """Background: cache the local features of every item of `gallery` that lacks them (one thread)."""
+        import torch
+        torch.set_num_threads(1)  # searches keep the other cores
+        try:
+            started = time.perf_counter()
+            report = self.reranker(gallery).prepare(gallery)
+            log.info("%s: local features of %s ready: %d extracted, %d cached (%.1f KB each) in %.1fs", self.city,
+                     gallery.version, report["extracted"], report["files"], report["bytes_per_image"] / 1024,
+                     time.perf_counter() - started)
+        except Exception:  # noqa: BLE001 - searches still extract what they need
+            log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
+
+    def reranker(self, gallery: GalleryVersion):
+        """Re-ranking happens here rather than in the router: a gallery item's local features are ~18 KB
+        (vpr/rerank.py), so verifying in the router would pull K × 18 KB per query from every shard,
+        while this way only the query's ~25 KB travel, once per shard, and the features stay beside
+        the index that found the candidates. Loads the model on first use (in the search thread)."""
+        with self._reranker_lock:  # a search and the preparation thread may both be first
+            if self._reranker is None:
+                from vpr.models import load_model
+                from vpr.rerank import GalleryReranker
+                settings = self.settings
+                overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
+                model = load_model(settings.model_name, settings.checkpoint, **overrides)
+                self._reranker = GalleryReranker(self.store.root, model)
+                log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
+        if self._reranker.extractor.model.model_id != gallery.model_id:
+            raise ModelMismatchError(f"re-ranking model {self._reranker.extractor.model.model_id} is not the "
+                                     f"gallery's {gallery.model_id}: set VPR_SHARD_MODEL_NAME / _CHECKPOINT / "
+                                     "_INPUT_LONG_SIDE as the embedders have them", field="rerank")
+        return self._reranker
 
     # ---- rpcs ----
 
@@ -178,8 +220,11 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         try:
             queries = descriptors_from_proto(request.queries)
             circle = request.circle if request.HasField("circle") else None
+            rerank = request.rerank if request.HasField("rerank") else None
             options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
-                                    radius_m=circle.radius_m if circle else None, precision=request.precision)
+                                    radius_m=circle.radius_m if circle else None, precision=request.precision,
+                                    rerank_k=max(1, rerank.k) if rerank else 0)
+            local = local_features_from_proto(rerank.queries) if rerank else None
             if self.before_search is not None:
                 await self.before_search(request)
             self.in_flight += 1
@@ -187,8 +232,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 gallery = await self.ensure_loaded()
                 started = time.perf_counter()
                 results = await asyncio.get_running_loop().run_in_executor(
-                    self._executor, functools.partial(_search_batch, gallery, queries, request.queries.model_id,
-                                                      options))
+                    self._executor, functools.partial(self._search, gallery, queries, request.queries.model_id,
+                                                      options, local))
                 SEARCH_LATENCY.labels(self.city).observe(time.perf_counter() - started)
             finally:
                 self.in_flight -= 1
@@ -197,6 +242,11 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             await context.abort(status_for(error), error.describe())
         return shard_pb2.ShardSearchResponse(results=results, city=self.city, gallery_version=gallery.version,
                                              model_id=gallery.model_id)
+
+    def _search(self, gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, local) -> list:
+        gallery.check_model(model_id)  # before the re-ranking model loads: the descriptors' error comes first
+        reranker = checked_reranker(options, local, len(queries), lambda: self.reranker(gallery))
+        return _search_batch(gallery, queries, model_id, options, reranker, local)
 
     async def Info(self, request, context) -> shard_pb2.ShardInfo:
         manifest = self.manifest

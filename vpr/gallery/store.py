@@ -142,12 +142,15 @@ class GalleryVersion:
     def bounding_box(self) -> dict:
         return self.manifest["bbox"]
 
-    def search(self, queries: np.ndarray, k: int, model_id: str, *, center: tuple[float, float] | None = None,
-               radius_m: float | None = None, precision: int = 5) -> list[list[tuple[float, int]]]:
-        """Per query, [(distance, position), ...] ascending. Refuses descriptors of another model."""
+    def check_model(self, model_id: str) -> None:
         if model_id != self.model_id:
             raise ModelMismatchError(f"descriptors come from model {model_id}, the {self.city} gallery "
                                      f"{self.version} was built with {self.model_id}", field="model_id")
+
+    def search(self, queries: np.ndarray, k: int, model_id: str, *, center: tuple[float, float] | None = None,
+               radius_m: float | None = None, precision: int = 5) -> list[list[tuple[float, int]]]:
+        """Per query, [(distance, position), ...] ascending. Refuses descriptors of another model."""
+        self.check_model(model_id)
         queries = np.atleast_2d(np.asarray(queries, np.float32))
         if queries.shape[1] != self.index.d:
             raise InputError(f"descriptor dim {queries.shape[1]}, the gallery holds {self.index.d}",

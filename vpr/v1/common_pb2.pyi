@@ -71,17 +71,39 @@ class GalleryItem(_message.Message):
     def __init__(self, key: _Optional[str] = ..., city: _Optional[str] = ..., pano_id: _Optional[str] = ..., crop_index: _Optional[int] = ..., heading: _Optional[float] = ..., lat: _Optional[float] = ..., lng: _Optional[float] = ..., date: _Optional[str] = ..., image_path: _Optional[str] = ..., pano_path: _Optional[str] = ..., poi_name: _Optional[str] = ..., poi_distance_m: _Optional[float] = ..., poi_kind: _Optional[str] = ...) -> None: ...
 
 class Hit(_message.Message):
-    __slots__ = ("distance", "item", "gallery_version")
+    __slots__ = ("distance", "item", "gallery_version", "reranked", "score", "inliers")
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     ITEM_FIELD_NUMBER: _ClassVar[int]
     GALLERY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    RERANKED_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_FIELD_NUMBER: _ClassVar[int]
     distance: float
     item: GalleryItem
     gallery_version: str
-    def __init__(self, distance: _Optional[float] = ..., item: _Optional[_Union[GalleryItem, _Mapping]] = ..., gallery_version: _Optional[str] = ...) -> None: ...
+    reranked: bool
+    score: float
+    inliers: int
+    def __init__(self, distance: _Optional[float] = ..., item: _Optional[_Union[GalleryItem, _Mapping]] = ..., gallery_version: _Optional[str] = ..., reranked: _Optional[bool] = ..., score: _Optional[float] = ..., inliers: _Optional[int] = ...) -> None: ...
 
 class HitList(_message.Message):
     __slots__ = ("hits",)
     HITS_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ...) -> None: ...
+
+class LocalFeatureBatch(_message.Message):
+    __slots__ = ("features", "settings_id")
+    FEATURES_FIELD_NUMBER: _ClassVar[int]
+    SETTINGS_ID_FIELD_NUMBER: _ClassVar[int]
+    features: _containers.RepeatedScalarFieldContainer[bytes]
+    settings_id: str
+    def __init__(self, features: _Optional[_Iterable[bytes]] = ..., settings_id: _Optional[str] = ...) -> None: ...
+
+class RerankRequest(_message.Message):
+    __slots__ = ("queries", "k")
+    QUERIES_FIELD_NUMBER: _ClassVar[int]
+    K_FIELD_NUMBER: _ClassVar[int]
+    queries: LocalFeatureBatch
+    k: int
+    def __init__(self, queries: _Optional[_Union[LocalFeatureBatch, _Mapping]] = ..., k: _Optional[int] = ...) -> None: ...

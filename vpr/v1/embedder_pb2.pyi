@@ -28,12 +28,14 @@ class ImageInput(_message.Message):
     def __init__(self, encoded: _Optional[bytes] = ..., pixels: _Optional[_Union[PixelTensor, _Mapping]] = ..., name: _Optional[str] = ...) -> None: ...
 
 class EmbedRequest(_message.Message):
-    __slots__ = ("images", "expected_model_id")
+    __slots__ = ("images", "expected_model_id", "local_features")
     IMAGES_FIELD_NUMBER: _ClassVar[int]
     EXPECTED_MODEL_ID_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_FIELD_NUMBER: _ClassVar[int]
     images: _containers.RepeatedCompositeFieldContainer[ImageInput]
     expected_model_id: str
-    def __init__(self, images: _Optional[_Iterable[_Union[ImageInput, _Mapping]]] = ..., expected_model_id: _Optional[str] = ...) -> None: ...
+    local_features: bool
+    def __init__(self, images: _Optional[_Iterable[_Union[ImageInput, _Mapping]]] = ..., expected_model_id: _Optional[str] = ..., local_features: _Optional[bool] = ...) -> None: ...
 
 class ExifGps(_message.Message):
     __slots__ = ("present", "lat", "lng")
@@ -46,12 +48,14 @@ class ExifGps(_message.Message):
     def __init__(self, present: _Optional[bool] = ..., lat: _Optional[float] = ..., lng: _Optional[float] = ...) -> None: ...
 
 class EmbedResponse(_message.Message):
-    __slots__ = ("descriptors", "exif_gps")
+    __slots__ = ("descriptors", "exif_gps", "local_features")
     DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
     EXIF_GPS_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_FIELD_NUMBER: _ClassVar[int]
     descriptors: _common_pb2.DescriptorBatch
     exif_gps: _containers.RepeatedCompositeFieldContainer[ExifGps]
-    def __init__(self, descriptors: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., exif_gps: _Optional[_Iterable[_Union[ExifGps, _Mapping]]] = ...) -> None: ...
+    local_features: _common_pb2.LocalFeatureBatch
+    def __init__(self, descriptors: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., exif_gps: _Optional[_Iterable[_Union[ExifGps, _Mapping]]] = ..., local_features: _Optional[_Union[_common_pb2.LocalFeatureBatch, _Mapping]] = ...) -> None: ...
 
 class EmbedderInfoRequest(_message.Message):
     __slots__ = ()

@@ -1,0 +1,138 @@
+"""Re-ranking served by the cluster: the embedder extracts the query's local features, each shard verifies
+its own top candidates against the gallery's cached local features, the router merges by fused score,
+the gateway exposes it as rerank=on. Runs on the real session cluster of tests/gateway_fixtures.py.
+
+The reference is the library's local path (vpr.search.LocalSearcher with the same model): the cluster
+must give the same predictions, inliers and scores.
+"""
+
+from __future__ import annotations
+
+import io
+
+import grpc
+import numpy as np
+import pytest
+from PIL import Image
+
+
+@pytest.fixture(scope="module")
+def apis(gateway_cluster):
+    from services.remote import RemoteEmbedder
+    from vpr.api import VPR
+    from vpr.embedding import ImageEmbedder
+    from vpr.models import load_model
+
+    remote = RemoteEmbedder(gateway_cluster.embedder_addr)
+    cluster = VPR(gateway_cluster.store_root, embedder=remote, router=gateway_cluster.router_addr, progress=False)
+    local = VPR(gateway_cluster.store_root, embedder=ImageEmbedder(load_model(input_long_side=64)), progress=False)
+    yield cluster, local
+    remote.close()
+
+
+def _query(gateway_cluster, city: str = "turin", index: int = 5) -> np.ndarray:
+    """A gallery image, cropped and shifted a little: the same place seen slightly differently."""
+    _, path = gateway_cluster.items[city][index]
+    pixels = np.asarray(Image.open(path).convert("RGB"))
+    return np.ascontiguousarray(pixels[6:, 9:])
+
+
+def test_cluster_rerank_equals_the_local_path(gateway_cluster, apis):
+    cluster, local = apis
+    queries = [_query(gateway_cluster, "turin", 5), _query(gateway_cluster, "milan", 2)]
+    served = cluster.search(queries, k=4, rerank=True, rerank_k=6)
+    reference = local.search(queries, k=4, rerank=True, rerank_k=6)
+    for got, want in zip(served, reference):
+        assert [p.item_key for p in got] == [p.item_key for p in want]
+        assert [p.inliers for p in got] == [p.inliers for p in want]
+        np.testing.assert_allclose([p.rerank_score for p in got], [p.rerank_score for p in want], atol=1e-3)
+        assert [p.confidence for p in got] == [p.confidence for p in want]
+    # Both cities were searched and merged by score: each query's own place is its top-1, clearly verified.
+    for predictions, (city, index) in zip(served, [("turin", 5), ("milan", 2)]):
+        assert predictions[0].item_key == gateway_cluster.items[city][index][0]["key"]
+        scores = [p.rerank_score for p in predictions]
+        assert scores == sorted(scores, reverse=True)
+        assert predictions[0].inliers > predictions[1].inliers
+        assert predictions[0].confidence > 50
+
+
+def test_rerank_changes_the_order_only_through_verification(gateway_cluster, apis):
+    """Without re-ranking the same search is ordered by distance and carries no scores."""
+    cluster, _ = apis
+    [plain] = cluster.search([_query(gateway_cluster)], k=4)
+    assert all(p.rerank_score is None and p.inliers is None for p in plain)
+    distances = [p.distance for p in plain]
+    assert distances == sorted(distances)
+
+
+def test_gallery_local_features_are_cached_beside_the_city(gateway_cluster, apis):
+    cluster, _ = apis
+    cluster.search([_query(gateway_cluster)], k=3, rerank=True, rerank_k=5, cities=["turin"])
+    cached = list((gateway_cluster.store_root / "turin" / "local-features").rglob("*.npz"))
+    assert len(cached) >= 5
+
+
+def test_shard_refuses_local_features_of_other_settings(gateway_cluster, apis):
+    from services.clients import RouterClient
+    from services.remote import search_request
+    from vpr.search import QueryLocalFeatures, SearchOptions
+
+    cluster, _ = apis
+    descriptors, local = cluster.embedder.embed_with_local_features([_query(gateway_cluster)])
+    wrong = QueryLocalFeatures(local.features, "b10-320-all-int8-000000000000")
+    request = search_request(descriptors, cluster.embedder.model_id, SearchOptions(k=3, rerank_k=5), wrong)
+
+    async def call():
+        async with RouterClient(gateway_cluster.router_addr, timeout_s=10) as router:
+            return await router.search(request)
+    with pytest.raises(grpc.RpcError) as raised:
+        gateway_cluster.loop.run(call())
+    assert raised.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "local_features" in raised.value.details() and "000000000000" in raised.value.details()
+
+    request.rerank.queries.features.append(request.rerank.queries.features[0])  # two feature sets, one query
+    with pytest.raises(grpc.RpcError) as raised:
+        gateway_cluster.loop.run(call())
+    assert raised.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "2 local feature sets for 1 queries" in raised.value.details()
+
+
+def test_gateway_rerank_on(gw):
+    user = gw.user()
+    image, item = gw.query_image("turin", 3)
+    pixels = np.asarray(Image.open(io.BytesIO(image)).convert("RGB"))[5:, 7:]
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(pixels)).save(buffer, "JPEG", quality=92)
+    response = gw.search(user, [buffer.getvalue()], num_predictions=3, rerank="on")
+    assert response.status_code == 200, response.text
+    [entry] = response.json()["results"]
+    predictions = entry["predictions"]
+    assert predictions[0]["item_key"] == item["key"]
+    assert all(p["inliers"] is not None and p["rerank_score"] is not None for p in predictions)
+    assert [p["rerank_score"] for p in predictions] == sorted((p["rerank_score"] for p in predictions), reverse=True)
+    [entry_off] = gw.search(user, [buffer.getvalue()], num_predictions=3, rerank="off").json()["results"]
+    assert all(p["inliers"] is None for p in entry_off["predictions"])
+
+
+def test_eval_through_the_gateway_matches_the_cluster_path(gateway_cluster, apis, gw, tmp_path):
+    """`vpr eval --gateway`: the same ranks as the gRPC path, from the gateway's re-ranked answers."""
+    from vpr.datasets import ImageRecord
+    from vpr.sdk import Client
+
+    cluster, _ = apis
+    records = []
+    for index in (1, 4, 6):
+        item, _ = gateway_cluster.items["turin"][index]
+        path = tmp_path / f"q{index}.jpg"
+        Image.fromarray(_query(gateway_cluster, "turin", index)).save(path, quality=92)
+        records.append(ImageRecord(path=str(path), lat=item["lat"], lng=item["lng"], city="turin"))
+    user = gw.user()
+    with Client("http://testserver", user.key, http_client=gw.client) as client:
+        through_gateway = cluster.evaluate(records, city="turin", k=5, rerank=True, gateway=client,
+                                           out_dir=tmp_path / "report")
+    direct = cluster.evaluate(records, city="turin", k=5, rerank=True)
+    assert through_gateway["settings"]["through"] == "gateway" and direct["settings"]["through"] == "cluster"
+    assert [q["first_positive_rank"] for q in through_gateway["per_query"]] == [1, 1, 1]
+    assert [q["ranked"] for q in through_gateway["per_query"]] == [q["ranked"] for q in direct["per_query"]]
+    assert through_gateway["model_id"] == gateway_cluster.model_id
+    assert (tmp_path / "report" / "report.json").is_file() and (tmp_path / "report" / "recall.png").is_file()
