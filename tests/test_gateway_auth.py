@@ -138,6 +138,19 @@ def test_api_keys_are_shown_once_listed_without_secret_and_record_last_use(gw):
     assert call(gw, "GET", "/api/v1/me", {"X-API-Key": created["key"]}).status_code == 401
 
 
+def test_an_admin_creates_a_key_for_a_user_shown_once(gw):
+    admin, user = gw.user("admin"), gw.user()
+    created = gw.client.post(f"/api/v1/admin/users/{user.id}/keys", headers=admin.headers, json={"name": "ops"})
+    assert created.status_code == 201
+    key = created.json()["key"]
+    assert call(gw, "GET", "/api/v1/me", {"X-API-Key": key}).json()["username"] == user.username
+    listed = call(gw, "GET", f"/api/v1/admin/users/{user.id}/keys", admin.headers).json()["keys"]
+    assert "ops" in [k["name"] for k in listed] and all("key" not in k for k in listed)
+    assert gw.client.post(f"/api/v1/admin/users/{user.id}/keys", headers=user.headers).status_code == 403
+    missing = gw.client.post("/api/v1/admin/users/999999/keys", headers=admin.headers)
+    assert missing.status_code == 404 and missing.json()["error"]["field"] == "user_id"
+
+
 def test_admins_manage_users_and_users_change_their_password(gw):
     admin = gw.user("admin")
     created = gw.client.post("/api/v1/admin/users", headers=admin.headers,

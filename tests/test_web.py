@@ -349,6 +349,7 @@ def test_dragging_the_radius_handle_sets_the_radius(context, web):
 
 
 def test_an_admin_creates_a_user_who_then_logs_in(context, web):
+    import httpx
     page = context.new_page()
     login(page, *ADMIN)
     page.get_by_role("link", name="Admin").click()
@@ -365,6 +366,12 @@ def test_an_admin_creates_a_user_who_then_logs_in(context, web):
     page.locator(f'#users tr[data-user="{name}"]').wait_for()
     page.get_by_role("button", name=f"Details of {name}").click()
     page.locator("#detail-title").filter(has_text=name).wait_for()
+    # a key for that user, shown once, that works for them
+    page.get_by_label("Key name").fill("ops")
+    page.get_by_role("button", name="Create key for this user").click()
+    key = page.get_by_label("API key", exact=True).input_value()
+    assert httpx.get(web.url + "/api/v1/me", headers={"X-API-Key": key}).json()["username"] == name
+    page.locator("#user-keys tbody tr").filter(has_text="ops").wait_for()
     check_accessibility(page, "admin")
     screenshot(page, "admin")
     page.get_by_role("button", name="Log out").click()

@@ -1,5 +1,5 @@
 """Users and keys. `/api/v1/me/...`: a user's own password, keys and searches. `/api/v1/admin/...`: admins list,
-create, disable, enable and delete users, reset passwords, revoke keys, count sessions and read history.
+create, disable, enable and delete users, reset passwords, create and revoke keys, count sessions and read history.
 
 Handlers are plain `def`: FastAPI runs them in its thread pool, where blocking database calls belong.
 """
@@ -89,12 +89,16 @@ def my_keys(request: Request, principal: CallerDep):
         return {"keys": [key_dict(row, gateway.clock) for row in rows]}
 
 
+def _create_key(gateway, user_id: int, body: NewKey | None) -> dict:
+    with gateway.database.session() as db:
+        _user(db, user_id)
+        row, key = gateway.auth.create_key(db, user_id, body.name if body else "key")
+        return {**key_dict(row, gateway.clock), "key": key}
+
+
 @me_router.post("/keys", status_code=201, summary="Create an API key: shown once, in this answer only")
 def create_my_key(request: Request, principal: CallerDep, body: NewKey | None = None):
-    gateway = _gateway(request)
-    with gateway.database.session() as db:
-        row, key = gateway.auth.create_key(db, principal.user_id, body.name if body else "key")
-        return {**key_dict(row, gateway.clock), "key": key}
+    return _create_key(_gateway(request), principal.user_id, body)
 
 
 @me_router.delete("/keys/{key_id}", summary="Revoke one of my API keys")
@@ -196,6 +200,12 @@ def user_keys(user_id: int, request: Request, principal: AdminDep):
         _user(db, user_id)
         rows = db.scalars(sa.select(ApiKey).where(ApiKey.user_id == user_id).order_by(ApiKey.id))
         return {"keys": [key_dict(row, gateway.clock) for row in rows]}
+
+
+@admin_router.post("/users/{user_id}/keys", status_code=201,
+                   summary="Create an API key for a user: shown once, in this answer only")
+def create_user_key(user_id: int, request: Request, principal: AdminDep, body: NewKey | None = None):
+    return _create_key(_gateway(request), user_id, body)
 
 
 @admin_router.delete("/keys/{key_id}", summary="Revoke any API key")

@@ -36,6 +36,7 @@
     const title = document.getElementById("detail-title");
     title.textContent = "User " + u.username;
     document.getElementById("reset-done").hidden = true;
+    document.getElementById("user-new-key").hidden = true;  // another user's new key is never left on show
     await Promise.all([loadKeys(), loadSearches()]);
     title.focus();
   }
@@ -51,6 +52,19 @@
     if (!data.searches.length) body.append(el("tr", {}, [el("td", {colspan: 6, text: "No searches yet."})]));
     data.searches.forEach(function (s) { body.append(VPR.searchRow(s)); });
   }
+
+  const keyForm = document.getElementById("user-key-form");
+  keyForm.addEventListener("submit", async function (event) {
+    event.preventDefault();
+    VPR.clearErrors(keyForm);
+    try {
+      const created = await VPR.api("/api/v1/admin/users/" + current.id + "/keys",
+                                    {method: "POST", json: {name: keyForm.name.value || "key"}});
+      VPRKeys.showOnce(document.getElementById("user-new-key"), created);
+      await loadKeys();
+      await loadUsers();
+    } catch (error) { VPR.showError(keyForm, error); }
+  });
 
   const reset = document.getElementById("reset-form");
   reset.addEventListener("submit", async function (event) {
