@@ -307,9 +307,13 @@ def test_search_two_demo_queries_with_a_radius_shows_tables_markers_and_true_pos
     assert '"predictions"' in Path(download.value.path()).read_text()
     check_accessibility(page, "results")
     screenshot(page, "results")
+    area = page.locator("#results p.search-area").all_inner_texts()
+    assert len(area) == 2 and area[0].startswith("Search area: within 1.50 km of ")
     # the results again, by link; and the search appears on the home page
     page.get_by_role("link", name="Link to these results").click()
     page.locator("#results table.predictions").nth(1).wait_for()
+    # with the search circle again (drawn on each map and stated under it), from the search's saved parameters
+    assert page.locator("#results p.search-area").all_inner_texts() == area
     page.goto("/")
     page.locator("#recent tbody tr").filter(has_text=dropped.name).first.wait_for()
 

@@ -18,7 +18,7 @@ from starlette.concurrency import run_in_threadpool
 from services.gateway.errors import ApiError
 from services.gateway.history import record_search
 from services.gateway.metrics import SEARCHES
-from services.gateway.models import SearchJob
+from services.gateway.models import SearchJob, SearchRecord
 
 log = logging.getLogger(__name__)
 
@@ -95,10 +95,13 @@ class JobRunner:
             stale = self.gateway.clock() - job.updated_at > timedelta(seconds=self.gateway.settings.job_stale_s)
             if status in ("queued", "running") and stale:
                 status = "lost"
+            record = db.get(SearchRecord, job.search_id) if job.search_id else None
             return {"job_id": job.id, "status": status, "total": job.total, "done": job.done,
                     "progress": round(job.done / job.total, 4) if job.total else 1.0, "results": job.results,
                     "error": job.error if status != "lost" else "the gateway running this job stopped answering",
-                    "search_id": job.search_id}
+                    "search_id": job.search_id,
+                    # the finished search's parameters (circle, k, ...): a results link redraws the circle
+                    "parameters": record.parameters if record is not None else None}
 
     async def close(self) -> None:
         for task in list(self._tasks):

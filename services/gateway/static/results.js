@@ -97,7 +97,11 @@
       const section = el("section", {class: "card query-result", "aria-labelledby": headingId}, [
         el("h3", {id: headingId, text: "Query " + (qi + 1) + ": " + name}),
         failed.length ? el("p", {class: "error", text: "Not answered: " + failed.join(", ")}) : "",
-        el("div", {class: "result-grid"}, [figure, mapNode]), table]);
+        el("div", {class: "result-grid"}, [figure, mapNode]),
+        // the circle in words too: the map is a canvas, and not everyone sees it
+        circle ? el("p", {class: "search-area", text: "Search area: within " + (circle.radius >= 1000 ?
+          (circle.radius / 1000).toFixed(2) + " km" : Math.round(circle.radius) + " m") + " of " +
+          circle.lat.toFixed(5) + ", " + circle.lng.toFixed(5)}) : "", table]);
       container.append(section);
       const view = VPRMap.create(mapNode, {noFit: true});
       const bounds = [];
