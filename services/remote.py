@@ -17,11 +17,13 @@ import numpy as np
 
 from services.clients import BlockingEmbedderClient, RouterClient
 from vpr.errors import InputError, NotFoundError
-from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features
+from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, until_complete
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import descriptors_to_proto, predictions_from_hits, rerank_to_proto
 
 CHUNK_IMAGES = 8  # images per Embed call: small enough to interleave over replicas
+# Queries per router request: one request's shard work must fit the router's per-shard deadline (1 s).
+ROUTER_BATCH = 16
 
 
 class RemoteEmbedder:
@@ -98,20 +100,36 @@ def search_request(descriptors: np.ndarray, model_id: str, options: SearchOption
 
 
 class ClusterSearcher:
-    """Same interface as vpr.search.LocalSearcher, answered by a router."""
+    """Same interface as vpr.search.LocalSearcher, answered by a router, `ROUTER_BATCH` queries per request.
 
-    def __init__(self, router_address: str, embedder: RemoteEmbedder, timeout_s: float = 5.0):
+    `retry_delays_s` (evaluations) asks again for a batch some city did not answer; `incomplete_queries`
+    counts the queries still without every city's answer after that. `last_coverage`: the last batch's."""
+
+    def __init__(self, router_address: str, embedder: RemoteEmbedder, timeout_s: float = 5.0,
+                 retry_delays_s: tuple[float, ...] = ()):
         self.router_address, self.embedder, self.timeout_s = router_address, embedder, timeout_s
+        self.retry_delays_s = retry_delays_s
         self.last_coverage: router_pb2.Coverage | None = None
+        self.incomplete_queries = 0
 
     def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions,
                            local: QueryLocalFeatures | None = None) -> list[list[Prediction]]:
-        async def call():
-            async with RouterClient(self.router_address, timeout_s=self.timeout_s) as router:
-                return await router.search(search_request(descriptors, self.embedder.model_id, options, local))
-        response = asyncio.run(call())
-        self.last_coverage = response.coverage
-        return [predictions_from_hits(list(result.hits)) for result in response.results]
+        needs_local_features(options, local, len(descriptors))
+        results = []
+        for start in range(0, len(descriptors), ROUTER_BATCH):
+            end = min(start + ROUTER_BATCH, len(descriptors))
+            part = QueryLocalFeatures(local.features[start:end], local.settings_id) if local else None
+            request = search_request(descriptors[start:end], self.embedder.model_id, options, part)
+            response, complete = until_complete(lambda: asyncio.run(self._search(request)),
+                                                lambda answer: not answer.coverage.failed, self.retry_delays_s)
+            self.last_coverage = response.coverage
+            self.incomplete_queries += 0 if complete else end - start
+            results.extend(predictions_from_hits(list(result.hits)) for result in response.results)
+        return results
+
+    async def _search(self, request: router_pb2.RouterSearchRequest) -> router_pb2.RouterSearchResponse:
+        async with RouterClient(self.router_address, timeout_s=self.timeout_s) as router:
+            return await router.search(request)
 
 
 def wait_for_version(router_address: str, city: str, version: str, timeout_s: float = 60.0) -> list[str]:

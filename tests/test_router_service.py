@@ -326,3 +326,36 @@ def test_a_late_shard_is_reported_within_the_request_deadline(loop, cluster, mak
         assert _metric("vpr_router_partial_results_total") == partial_before + 1
     finally:
         loop.run(late.stop(0))
+
+
+def test_cluster_searcher_batches_and_retries_what_a_late_shard_missed(loop, cluster, make_router):
+    """Evaluations ask again for a batch some city missed (vpr.search.until_complete), 16 queries a request."""
+    from types import SimpleNamespace
+
+    from services.remote import ROUTER_BATCH, ClusterSearcher
+    from vpr.search import SearchOptions
+
+    calls = []
+
+    async def late_twice(request):
+        calls.append(request.queries.count)
+        if len(calls) <= 2:
+            await asyncio.sleep(0.6)
+
+    late, late_address = loop.start_shard(ShardSettings(store_root=cluster["root"], city="milan", watch_interval_s=0,
+                                                        grace_s=0), before_search=late_twice)
+    try:
+        router, _ = make_router({"milan": [late_address]}, cache_memory_entries=0, request_deadline_s=0.5,
+                                shard_deadline_s=0.4)
+        address = f"127.0.0.1:{router.port}"
+        queries = unit_rows(np.random.default_rng(15), ROUTER_BATCH + 4)
+        embedder = SimpleNamespace(model_id=MODEL_ID)  # descriptors are given: only their model id is needed
+        impatient = ClusterSearcher(address, embedder)
+        assert [len(p) for p in impatient.search_descriptors(queries[:4], SearchOptions(k=3))] == [0, 0, 0, 0]
+        assert impatient.incomplete_queries == 4  # the late city's answer is missing: counted, not hidden
+        patient = ClusterSearcher(address, embedder, retry_delays_s=(0.1, 0.1, 0.1))
+        results = patient.search_descriptors(queries, SearchOptions(k=3))
+        assert patient.incomplete_queries == 0 and all(len(p) == 3 for p in results)
+        assert calls[-2:] == [ROUTER_BATCH, 4]  # the second call was retried, then both batches answered
+    finally:
+        loop.run(late.stop(0))

@@ -178,11 +178,14 @@ class VPR:
             local = reranker.extractor.extract(pixels, query=True)
         return descriptors, QueryLocalFeatures(local, reranker.extractor.settings_id)
 
-    def searcher(self):
-        """Local faiss search over the store, or the cluster's router when one is configured."""
+    def searcher(self, retry_incomplete: bool = False):
+        """Local faiss search over the store, or the cluster's router when one is configured (which, with
+        `retry_incomplete`, asks again for queries some city did not answer in time)."""
         if self.router:
             from services.remote import ClusterSearcher  # the network path, only when asked for
-            return ClusterSearcher(self.router, self.embedder)
+            from vpr.search import EVAL_RETRY_DELAYS_S
+            return ClusterSearcher(self.router, self.embedder,
+                                   retry_delays_s=EVAL_RETRY_DELAYS_S if retry_incomplete else ())
         return LocalSearcher(self.store, self.embedder, self.reranker)
 
     def _embed_with_bar(self, pixels: list[np.ndarray], description: str) -> np.ndarray:
@@ -216,7 +219,8 @@ class VPR:
         records = read_images(queries, split="queries") if isinstance(queries, (str, Path)) else queries
         if positives is not None and not isinstance(positives, dict):
             positives = read_positives(positives)
-        results, timing, settings_id = self._eval_search(records, city, k, precision, rerank, rerank_k, gateway)
+        results, timing, settings_id, incomplete = self._eval_search(records, city, k, precision, rerank, rerank_k,
+                                                                     gateway)
         results = [preds[:k] for preds in results]
         query_paths = [str(Path(r.path).resolve()) for r in records]
         if positives is not None:
@@ -235,6 +239,7 @@ class VPR:
         model_id = self.store.open(city).model_id if gateway else self.embedder.model_id
         out = {**report.to_dict(), "name": name or "vpr eval", "model_id": model_id,
                "gallery_versions": versions, "git_commit": git_commit(), "ap": ap,
+               "incomplete_queries": incomplete,  # some city did not answer them, even after retries
                "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
                "settings": {"k": k, "precision": precision, "radius_m": radius_m, "city": city,
                             "rerank": rerank, "rerank_k": rerank_k if rerank else None,
@@ -256,14 +261,15 @@ class VPR:
         return out
 
     def _eval_search(self, records, city, k, precision, rerank, rerank_k, gateway):
-        """Each query's predictions through the serving path, the time it took, and the local settings id."""
+        """Each query's predictions through the serving path, the time it took, the local settings id, and
+        how many queries lack some city's answer even after retries (the cluster paths)."""
         import time
 
         from vpr.search import QueryLocalFeatures
         started = time.perf_counter()
         if gateway is not None:
-            results = self._gateway_results(gateway, records, city, k, precision, rerank)
-            return results, {"search_s": time.perf_counter() - started}, None  # embed + search + re-rank: one request
+            results, incomplete = self._gateway_results(gateway, records, city, k, precision, rerank)
+            return results, {"search_s": time.perf_counter() - started}, None, incomplete  # one request does all
         local = None
         if rerank:
             descriptors = np.zeros((len(records), self.embedder.descriptor_dim), np.float32)
@@ -282,19 +288,26 @@ class VPR:
         options = SearchOptions(k=k, cities=(city,) if city else (), precision=precision,
                                 rerank_k=rerank_k if rerank else 0)
         started = time.perf_counter()
-        results = self.searcher().search_descriptors(descriptors, options, local)
+        searcher = self.searcher(retry_incomplete=True)
+        results = searcher.search_descriptors(descriptors, options, local)
         timing["search_s"] = time.perf_counter() - started  # re-ranking included: it runs in the search
-        return results, timing, local.settings_id if local else None
+        return results, timing, local.settings_id if local else None, getattr(searcher, "incomplete_queries", 0)
 
-    def _gateway_results(self, client, records, city, k, precision, rerank) -> list[list[Prediction]]:
-        """Predictions of each query through the gateway (vpr.sdk.Client), a few images per request; item
-        keys map back to image paths through the (shared) gallery store."""
+    def _gateway_results(self, client, records, city, k, precision, rerank) -> tuple[list[list[Prediction]], int]:
+        """Predictions of each query through the gateway (vpr.sdk.Client), a few images per request, and
+        the count of queries still incomplete after retries; item keys map back to image paths through
+        the (shared) gallery store."""
+        from vpr.search import until_complete
         paths = {item["key"]: item["path"] for item in self.store.open(city).items}
-        results = []
+        results, incomplete = [], 0
         with _Bar(self.progress, len(records), "searching through the gateway") as bar:
             for start in range(0, len(records), GATEWAY_BATCH):
                 batch = [r.path for r in records[start:start + GATEWAY_BATCH]]
-                for answer in client.search(batch, k=k, cities=[city], precision=precision, rerank=rerank):
+                answers, complete = until_complete(
+                    lambda: client.search(batch, k=k, cities=[city], precision=precision, rerank=rerank),
+                    lambda found: all(answer.coverage.complete for answer in found))
+                incomplete += 0 if complete else len(batch)
+                for answer in answers:
                     results.append([Prediction(
                         rank=p.rank, city=p.city, item_key=p.item_key, pano_id=p.pano_id, crop_index=p.cropped_index,
                         heading=p.heading, lat=p.lat, lng=p.lng, date=p.date, distance=p.knn_d,
@@ -303,7 +316,7 @@ class VPR:
                         pano_path=p.pano_path, gallery_version=p.gallery_version, rerank_score=p.rerank_score,
                         inliers=p.inliers) for p in answer.predictions])
                 bar(len(batch))
-        return results
+        return results, incomplete
 
     def _failures(self, records, ranks, results, positives, city, radius_m) -> list[dict]:
         """Rows for the failure report: each query whose top-1 is wrong, its top-1, and its true match

@@ -254,6 +254,9 @@ def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rer
     timing = ", ".join(f"{key} {v:.1f}" for key, v in report["timing_ms_per_query"].items())
     click.echo(f"re-ranking {'top ' + str(rerank_k) if rerank else 'off'}; ms per query: {timing}")
     click.echo(f"model {report['model_id']}, gallery {', '.join(report['gallery_versions'])}")
+    if report["incomplete_queries"]:
+        click.echo(f"warning: {report['incomplete_queries']} queries lack some city's answer (shards missed their "
+                   "deadline even after retries); they count as misses", err=True)
     if report.get("files"):
         click.echo(f"reports in {out}: " + ", ".join(Path(f).name for f in report["files"].values()))
 

@@ -7,6 +7,7 @@ router services: they call `predictions_for` and `merge_top_k` rather than re-im
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
@@ -232,3 +233,20 @@ def needs_local_features(options: SearchOptions, local: QueryLocalFeatures | Non
         raise InputError(f"re-ranking needs the local features of each of the {queries} queries, got {have}",
                          field="local_features")
     return True
+
+
+EVAL_RETRY_DELAYS_S = (0.5, 1.0, 2.0, 4.0)
+
+
+def until_complete(attempt, is_complete, delays_s=EVAL_RETRY_DELAYS_S):
+    """`attempt()`, repeated after each delay while `is_complete(result)` is false; (result, complete).
+
+    For evaluations over a cluster: a shard that missed its deadline (busy, say, extracting a new city's
+    local features) answers on a retry, instead of its queries silently counting as misses."""
+    result = attempt()
+    for delay in delays_s:
+        if is_complete(result):
+            return result, True
+        time.sleep(delay)
+        result = attempt()
+    return result, is_complete(result)
