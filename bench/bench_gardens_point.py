@@ -2,16 +2,20 @@
 
     .venv/bin/python bench/bench_gardens_point.py [--data ../shared/data/gardens_point] [--out var/bench]
                                                   [--rerank-k 20] [--latency-queries 40] [--ablation]
+                                                  [--ablation-only] [--pairs 1]
 
 For each pair (database → queries) it builds the database as a gallery (in a persistent store under
-var/, so re-runs reuse the descriptors and the cached gallery local features), evaluates the queries
-with and without re-ranking (vpr.rerank, frozen DEFAULT_SETTINGS), and prints one table: R@1/5/10/20 at
-25 m (±2 frames), R@1 under the VPR tutorial's exact-frame protocol (only the same frame counts, other
-frames within ±8 ignored), per-query latency of a single-image search (global search; re-ranking added),
-and the disk the gallery's local features take per image. --ablation adds one row per lever (each
-alone) and the chosen combination. The data is read from shared/, never copied into the project.
+var/, so re-runs reuse the descriptors and the cached gallery local features) and evaluates the queries
+three ways: the global 320 descriptor, the multi-scale global descriptor (vpr.multiscale,
+DEFAULT_LONG_SIDES), and that plus re-ranking of the top 20 (vpr.rerank, frozen DEFAULT_SETTINGS, local
+features captured in the 512 pass). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
+tutorial's exact-frame protocol (only the same frame counts, other frames within ±8 ignored), per-query
+latency of a single-image search and what each adds over the global 320 search (interleaved), and the
+disk the gallery's local features take per image. --ablation adds one row per lever (each alone on its
+baseline) and the chosen combination. The data is read from shared/, never copied into the project.
 
-Settings were chosen on day_left → night_right only and then frozen (see vpr/rerank.py).
+Settings were chosen on day_left → night_right only and then frozen (see vpr/rerank.py,
+vpr/multiscale.py, and bench/tune_rerank_gp.py for the sweep).
 """
 
 from __future__ import annotations
@@ -55,53 +59,66 @@ def exact_frame_r1(report: dict, db_csv: Path, q_csv: Path) -> float:
     return sum(1 for r in ranks if r == 1) / max(len(ranks), 1)
 
 
-def latency(api: VPR, q_csv: Path, city: str, count: int, rerank_k: int, with_rerank: bool = True) -> dict:
-    """One single-image search (decode excluded), as a user's request runs: global only and re-ranked,
-    interleaved query by query so both see the same machine load (the 2 cores are shared). Medians of
-    wall-clock ms and of this process's CPU ms (less sensitive to other processes' load)."""
+def latency(runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int, rerank_k: int) -> list[dict]:
+    """One single-image search (decode excluded) per run (api, city, rerank), as a user's request runs,
+    interleaved query by query so all runs see the same machine load (the 2 cores are shared). Per run:
+    medians of wall-clock ms and of this process's CPU ms (less sensitive to other processes' load), and
+    the median of the per-query differences to runs[0] (the global-only base)."""
     with open(q_csv, newline="") as handle:
         paths = [str(q_csv.parent / row["path"]) for row in csv.DictReader(handle)]
     step = max(1, len(paths) // count)
     pixels = [decode_image(p).pixels for p in paths[::step][:count]]
-    modes = (False, True) if with_rerank else (False,)
-    for rerank in modes:  # warm up
+    for api, city, rerank in runs:  # warm up
         api.search([pixels[0]], k=20, cities=[city], rerank=rerank, rerank_k=rerank_k)
-    wall: dict[bool, list[float]] = {False: [], True: []}
-    cpu: dict[bool, list[float]] = {False: [], True: []}
+    wall = [[] for _ in runs]
+    cpu = [[] for _ in runs]
     for image in pixels:
-        for rerank in modes:
+        for i, (api, city, rerank) in enumerate(runs):
             w, c = time.perf_counter(), time.process_time()
             api.search([image], k=20, cities=[city], rerank=rerank, rerank_k=rerank_k)
-            wall[rerank].append(1000 * (time.perf_counter() - w))
-            cpu[rerank].append(1000 * (time.process_time() - c))
+            wall[i].append(1000 * (time.perf_counter() - w))
+            cpu[i].append(1000 * (time.process_time() - c))
     med = statistics.median
-    if not with_rerank:
-        return {"global_ms": med(wall[False]), "global_cpu_ms": med(cpu[False])}
-    return {"global_ms": med(wall[False]), "rerank_ms": med(wall[True]),
-            "added_ms": med([b - a for a, b in zip(wall[False], wall[True])]),
-            "global_cpu_ms": med(cpu[False]), "added_cpu_ms": med([b - a for a, b in zip(cpu[False], cpu[True])])}
+    return [{"ms": med(wall[i]), "cpu_ms": med(cpu[i]),
+             "added_ms": med([b - a for a, b in zip(wall[0], wall[i])]) if i else None,
+             "added_cpu_ms": med([b - a for a, b in zip(cpu[0], cpu[i])]) if i else None}
+            for i in range(len(runs))]
 
 
-def run_pair(api: VPR, data: Path, database: str, queries: str, rerank: bool, rerank_k: int,
-             latency_queries: int, city_suffix: str = "") -> dict:
-    city = database.replace("_", "-") + city_suffix
+def city_for(database: str, embedder, base_model_id: str) -> str:
+    """One gallery per (database, descriptor): the base model's under the database's name, others under
+    a suffix from their model id (e.g. day-right-ms320-512), so descriptors never mix."""
+    city = database.replace("_", "-")
+    if embedder.model_id == base_model_id:
+        return city
+    tail = embedder.model_id[len(base_model_id):] if embedder.model_id.startswith(base_model_id) else \
+        embedder.model_id.split("-")[-1][:8]
+    return (city + "-" + "".join(c if c.isalnum() else "-" for c in tail.replace("+", "-")).strip("-"))[:64]
+
+
+def run_pair(api: VPR, data: Path, database: str, queries: str, city: str, rerank: bool, rerank_k: int) -> dict:
+    """Build the database as gallery `city` (reused when unchanged) and evaluate the queries."""
     db_csv, q_csv = data / f"{database}.csv", data / f"{queries}.csv"
     api.build(city, db_csv)
-    row: dict = {"pair": f"{database} → {queries}"}
+    row: dict = {"pair": f"{database} → {queries}", "city": city}
     disk = api.prepare_rerank(city) if rerank else None
     report = api.evaluate(q_csv, city=city, radius_m=25.0, k=20, rerank=rerank, rerank_k=rerank_k)
     row.update(report["recall"])
     row["exact_R@1"] = exact_frame_r1(report, db_csv, q_csv)
     row["ap"] = report["ap"]
-    timing = latency(api, q_csv, city, latency_queries, rerank_k, rerank) if latency_queries else {}
-    row["ms_query"] = timing.get("rerank_ms" if rerank else "global_ms")
-    row["added_ms"] = timing.get("added_ms") if rerank else None
-    row["cpu_ms_query"] = timing.get("global_cpu_ms")
-    row["added_cpu_ms"] = timing.get("added_cpu_ms") if rerank else None
     row["local_kb_per_image"] = disk["bytes_per_image"] / 1024 if disk else 0.0
     row["model_id"] = report["model_id"]
     row["first_positive_rank"] = report["first_positive_rank"]
     return row
+
+
+def add_latency(rows: list[dict], runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int,
+                rerank_k: int) -> None:
+    """Interleaved latency of runs (runs[0] = the global-only base) into rows (one per run)."""
+    if not count:
+        return
+    for row, t in zip(rows, latency(runs, q_csv, count, rerank_k)):
+        row["ms_query"], row["added_ms"], row["added_cpu_ms"] = t["ms"], t["added_ms"], t["added_cpu_ms"]
 
 
 def print_table(title: str, rows: list[dict]) -> None:
@@ -125,89 +142,122 @@ def main() -> None:
     parser.add_argument("--model", default=None)
     parser.add_argument("--rerank-k", type=int, default=20)
     parser.add_argument("--latency-queries", type=int, default=40, help="Single-image searches timed per row.")
+    parser.add_argument("--ablation-latency-queries", type=int, default=20, help="The same, for ablation rows.")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores).")
     parser.add_argument("--ablation", action="store_true", help="Also measure each lever alone.")
+    parser.add_argument("--ablation-only", action="store_true", help="Only the ablation table.")
     parser.add_argument("--pairs", default="all", help="Comma-separated pair indices 0-2 (default all).")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     pairs = PAIRS if args.pairs == "all" else [PAIRS[int(i)] for i in args.pairs.split(",")]
-    api = VPR(args.store, model=args.model, progress=False)
+    from vpr.embedding import ImageEmbedder
+    from vpr.models import DEFAULT_MODEL, load_model
+    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
     from vpr.rerank import DEFAULT_SETTINGS
+    model = load_model(args.model or DEFAULT_MODEL)
+    single, multi = ImageEmbedder(model), MultiScaleEmbedder(model, DEFAULT_LONG_SIDES)
+    scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     rows = []
-    for database, queries in pairs:
-        base = run_pair(api, args.data, database, queries, False, args.rerank_k, args.latency_queries)
+    for database, queries in ([] if args.ablation_only else pairs):
+        base_api = VPR(args.store, progress=False, embedder=single)
+        ms_api = VPR(args.store, progress=False, embedder=multi)
+        base_city, ms_city = city_for(database, single, model.model_id), city_for(database, multi, model.model_id)
+        base = run_pair(base_api, args.data, database, queries, base_city, False, args.rerank_k)
         base["method"] = "global (Lite0 GeM 320)"
-        reranked = run_pair(api, args.data, database, queries, True, args.rerank_k, args.latency_queries)
-        reranked["method"] = f"+ re-rank top {args.rerank_k} (chosen)"
-        rows += [base, reranked]
-    print_table(f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
-                f"ms/q = one single-image search (median wall ms, {args.threads} torch threads), +ms = re-ranking added "
-                f"(median of interleaved per-query differences), +cpu = the same in process CPU ms; settings chosen "
-                f"on {TUNED_ON} only",
-                rows)
-    print(f"model {rows[0]['model_id']}; re-rank settings {json.dumps(DEFAULT_SETTINGS.to_dict())}")
-    ablation = run_ablation(args, pairs) if args.ablation else []
+        # what the cluster serves today (its embedders compute the single-scale descriptor)
+        served = run_pair(base_api, args.data, database, queries, base_city, True, args.rerank_k)
+        served["method"] = f"global 320 + re-rank top {args.rerank_k} (served)"
+        ms = run_pair(ms_api, args.data, database, queries, ms_city, False, args.rerank_k)
+        ms["method"] = f"global multi-scale {scales}"
+        chosen = run_pair(ms_api, args.data, database, queries, ms_city, True, args.rerank_k)
+        chosen["method"] = f"ms {scales} + re-rank top {args.rerank_k}"  # local features 512 + 320
+        add_latency([base, served, ms, chosen], [(base_api, base_city, False), (base_api, base_city, True),
+                                                 (ms_api, ms_city, False), (ms_api, ms_city, True)],
+                    args.data / f"{queries}.csv", args.latency_queries, args.rerank_k)
+        rows += [base, served, ms, chosen]
+    if rows:
+        print_table(f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
+                    f"ms/q = one single-image search (median wall ms, {args.threads} torch threads), +ms = added "
+                    f"vs the global 320 search (median of interleaved per-query differences), +cpu = the same in "
+                    f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
+                    f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
+                    rows)
+        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings "
+              f"{json.dumps(DEFAULT_SETTINGS.to_dict())}")
+    ablation = run_ablation(args, pairs, model) if (args.ablation or args.ablation_only) else []
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out / f"gardens_point-{stamp}.json"
     out.write_text(json.dumps({"rows": rows, "ablation": ablation, "tuned_on": TUNED_ON,
+                               "multi_scale": list(DEFAULT_LONG_SIDES),
                                "rerank_settings": DEFAULT_SETTINGS.to_dict()}, indent=2, ensure_ascii=False))
-    from vpr.evaluation import plot_recall, recall_curve
-    plot = args.out / f"gardens_point-{stamp}-recall.png"
-    plot_recall({f"{r['pair']}, {'re-ranked' if 're-rank' in r['method'] else 'global'}":
-                 recall_curve(r["first_positive_rank"], 20) for r in rows}, plot, "Gardens Point, 25 m")
-    print(f"written {out} and {plot}")
+    written = [str(out)]
+    if rows:
+        from vpr.evaluation import plot_recall, recall_curve
+        plot = args.out / f"gardens_point-{stamp}-recall.png"
+        plot_recall({f"{r['pair']}, {r['method']}": recall_curve(r["first_positive_rank"], 20) for r in rows},
+                    plot, "Gardens Point, 25 m")
+        written.append(str(plot))
+    print(f"written {' and '.join(written)}")
 
 
-def run_ablation(args, pairs) -> list[dict]:
-    """Each lever alone, then the chosen combination; same table columns."""
+def run_ablation(args, pairs, model) -> list[dict]:
+    """Each lever alone on top of its baseline (global levers on the global 320 search, re-ranking levers
+    on the previous re-ranking settings), then the chosen combination. +ms: added per query vs the global
+    320 search, interleaved in the same loop (second passes included); +KB/img: gallery local features."""
     from vpr.embedding import ImageEmbedder
     from vpr.models import DEFAULT_MODEL, load_model
-    from vpr.multiscale import MultiScaleEmbedder, QueryNormalizingEmbedder
-    from vpr.rerank import DEFAULT_SETTINGS, normalize_illumination
-    name = args.model or DEFAULT_MODEL
-    model = load_model(name)
-    gem4 = load_model(name)
+    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, QueryNormalizingEmbedder
+    from vpr.rerank import DEFAULT_SETTINGS, PREVIOUS_SETTINGS, normalize_illumination
+    gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
-    levers = [
-        ("global, base", ImageEmbedder(model), None, None),
-        ("global, multi-scale 320+640", MultiScaleEmbedder(model, (320, 640)), None, None),
-        ("global, input 480 px", ImageEmbedder(load_model(name, input_long_side=480)), None, None),
-        ("global, GeM p=4", ImageEmbedder(gem4), None, None),
-        ("global, query CLAHE", ImageEmbedder(model), None, "clahe"),
-        ("re-rank, homography", ImageEmbedder(model), dataclasses.replace(DEFAULT_SETTINGS, geometry="homography"), None),
-        ("re-rank, affine", ImageEmbedder(model), dataclasses.replace(DEFAULT_SETTINGS, geometry="affine"), None),
-        ("re-rank, local 640 px (2nd pass)", ImageEmbedder(model), dataclasses.replace(DEFAULT_SETTINGS, long_side=640,
-                                                                                    threshold=0.8), None),
-        ("re-rank, 128 keypoints", ImageEmbedder(model), dataclasses.replace(DEFAULT_SETTINGS, max_keypoints=128), None),
-        ("chosen: re-rank F, 320, all cells", ImageEmbedder(model), DEFAULT_SETTINGS, None),
+    single = ImageEmbedder(model)
+    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES)
+    scales = "+".join(map(str, DEFAULT_LONG_SIDES))
+    P, R = PREVIOUS_SETTINGS, dataclasses.replace
+    levers = [  # label, embedder (gallery and queries), re-rank settings or None, query-only normalisation
+        ("global 320, base", single, None, None),
+        (f"global multi-scale {scales}", multi, None, None),
+        ("global multi-scale 320+640", MultiScaleEmbedder(model, (320, 640)), None, None),
+        ("global GeM p=4", ImageEmbedder(gem4), None, None),
+        ("global, query CLAHE", single, None, "clahe"),
+        ("re-rank previous (320 F 0.4)", single, P, None),
+        ("  + centred descriptors", single, R(P, transform="center"), None),
+        ("  + local 512 px, 0.7 (2nd pass)", single, R(P, long_side=512, threshold=0.7), None),
+        ("  + homography 0.6", single, R(P, geometry="homography", threshold=0.6), None),
+        ("  + block 8", single, R(P, block=8), None),
+        ("  + 256 keypoints", single, R(P, max_keypoints=256), None),
+        (f"  + global multi-scale {scales}", multi, P, None),
+        ("  + centred, 512 px 0.7, ms (one scale)", multi, R(DEFAULT_SETTINGS, extra_scales=()), None),
+        ("chosen re-rank, global 320 (2nd pass)", single, DEFAULT_SETTINGS, None),
+        (f"chosen: ms {scales} + re-rank 512+320", multi, DEFAULT_SETTINGS, None),
     ]
     rows = []
-    base_ms: dict[str, float] = {}
-    for label, embedder, settings, illumination in levers:
-        for database, queries in pairs:
+    for database, queries in pairs:
+        q_csv = args.data / f"{queries}.csv"
+        base_api = VPR(args.store, progress=False, embedder=single)
+        base_city = city_for(database, single, model.model_id)
+        for label, embedder, settings, illumination in levers:
             api = VPR(args.store, progress=False, embedder=embedder)
-            suffix = "" if embedder.model_id == model.model_id else "-" + label.split(",")[1].strip().split()[0].lower()
-            suffix = "".join(c if c.isalnum() or c == "-" else "" for c in suffix.replace(" ", "-"))[:20]
-            city = database.replace("_", "-") + suffix
+            city = city_for(database, embedder, model.model_id)
             api.build(city, args.data / f"{database}.csv")
             if illumination:
                 api = VPR(args.store, progress=False,
                           embedder=QueryNormalizingEmbedder(embedder, lambda p: normalize_illumination(p, illumination)))
             api.rerank_settings = settings
-            row = run_pair(api, args.data, database, queries, settings is not None, args.rerank_k,
-                           args.latency_queries, suffix)
+            row = run_pair(api, args.data, database, queries, city, settings is not None, args.rerank_k)
             row["method"] = label
-            pair = row["pair"]
-            if label == "global, base":
-                base_ms[pair] = row["ms_query"]
-            if settings is None and row["ms_query"] is not None and pair in base_ms:
-                row["added_ms"] = row["ms_query"] - base_ms[pair]  # global levers: vs the base run
+            base_row: dict = {}
+            add_latency([base_row, row], [(base_api, base_city, False), (api, city, settings is not None)],
+                        q_csv, args.ablation_latency_queries, args.rerank_k)
+            if label == "global 320, base":
+                row["added_ms"] = row["added_cpu_ms"] = None
             row["global_kb_per_image"] = embedder.descriptor_dim * 4 / 1024
             rows.append(row)
             print_table("", [row])
-    print_table("Ablation (each lever alone; +ms vs global base; +KB/img = local features on disk)", rows)
+    print_table("Ablation (each lever alone; +ms / +cpu vs the global 320 search, interleaved; +KB/img = gallery "
+                "local features on disk; the global descriptor is 5 KB/img in every row)", rows)
     return rows
 
 

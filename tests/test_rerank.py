@@ -64,15 +64,29 @@ def test_warped_copy_is_reranked_to_the_top(lite0):
 
 
 def test_one_pass_matches_two_passes(lite0):
-    """Capturing the block during the global pass gives the same descriptors and local features."""
+    """Capturing the block during the global pass gives the same descriptors and local features: with the
+    single-scale model at 320 px, and with the multi-scale 320+512 model (the defaults' 512 px features
+    come from its 512 pass)."""
     from vpr.embedding import ImageEmbedder
-    extractor = LocalFeatureExtractor(lite0, SETTINGS)
-    assert extractor.shares_global_pass
+    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
     images = [scene(11), scene(12, 240, 320)]
+    at_320 = RerankSettings(long_side=320)
+    for embedder, settings in ((ImageEmbedder(lite0), at_320), (MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES), SETTINGS)):
+        extractor = LocalFeatureExtractor(embedder.model, settings)
+        assert extractor.shares_global_pass
+        descriptors, local = extractor.embed_with_local_features(images)
+        np.testing.assert_allclose(descriptors, embedder.embed_pixels(images), atol=1e-5)
+        for a, b in zip(local, extractor.extract(images)):
+            assert len(a.levels) == len(b.levels) == len(settings.extra_scales)
+            for x, y in zip((a, *a.levels), (b, *b.levels)):
+                assert x.grid == y.grid and np.abs(x.descriptors.astype(int) - y.descriptors.astype(int)).max() <= 1
+    # the defaults with the single-scale model: a second pass, same global descriptors
+    extractor = LocalFeatureExtractor(lite0, SETTINGS)
+    assert not extractor.shares_global_pass
     descriptors, local = extractor.embed_with_local_features(images)
     np.testing.assert_allclose(descriptors, ImageEmbedder(lite0).embed_pixels(images), atol=1e-5)
-    for a, b in zip(local, extractor.extract(images)):
-        assert a.grid == b.grid and np.abs(a.descriptors.astype(int) - b.descriptors.astype(int)).max() <= 1
+    assert local[0].grid == (18, 32)  # 320×180 at 512 px: 512×288, stride 16
+    assert [level.grid for level in local[0].levels] == [(11, 20)]  # and at 320 px (the extra scale)
 
 
 def test_batched_ransac_counts_inliers_of_a_known_homography():
@@ -120,7 +134,8 @@ def test_cache_round_trip_and_keys(lite0, tmp_path):
     np.testing.assert_array_equal(first.xy, again.xy)
     assert first.grid == again.grid and first.stride == again.stride == 16
     files, size = fresh.disk_bytes()
-    assert files == 1 and 0 < size < 40_000  # int8, 220 cells x 112 channels, compressed
+    assert files == 1 and 0 < size < 120_000  # int8, 576 + 240 cells (512 and 320 px) x 112 channels, compressed
+    assert [level.grid for level in again.levels] == [level.grid for level in first.levels] == [(11, 20)]
     # other settings -> another folder, never mixed
     other = LocalFeatureExtractor(lite0, RerankSettings(max_keypoints=100))
     assert other.settings_id != extractor.settings_id
@@ -131,6 +146,23 @@ def test_cache_round_trip_and_keys(lite0, tmp_path):
         LocalFeatureCache(tmp_path, extractor).load("item-a")
     with pytest.raises(CorruptFileError):
         LocalFeatures.from_bytes(b"junk")
+
+
+def test_levels_round_trip_and_add_inliers():
+    import dataclasses
+    rng = torch.Generator().manual_seed(0)
+    main, extra = torch.randn(112, 6, 10, generator=rng), torch.randn(112, 4, 6, generator=rng)
+    f = dataclasses.replace(features_from_map(main, 16), levels=(features_from_map(extra, 16),))
+    g = LocalFeatures.from_bytes(f.to_bytes())
+    assert len(g.levels) == 1 and g.levels[0].grid == (4, 6)
+    np.testing.assert_array_equal(g.levels[0].descriptors, f.levels[0].descriptors)
+    assert LocalFeatures.from_bytes(features_from_map(main, 16).to_bytes()).levels == ()  # one-scale files
+    two = RerankSettings(extra_scales=(320,))
+    one = RerankSettings(extra_scales=())
+    both, _ = verify(f, [g], two)
+    first, _ = verify(f, [g], one)
+    assert both[0] > first[0]  # an identical copy: the extra scale's inliers are added
+    assert RerankSettings(long_side=320).extra_scales == ()  # the main scale is not repeated
 
 
 def test_settings_are_validated():

@@ -16,12 +16,63 @@ import torch
 from vpr.images import decode_image, resize_long_side
 
 
-class MultiScaleEmbedder:
-    """Global descriptor = L2-normalised mean of the model's descriptors at several long sides."""
+# The scales chosen on Gardens Point day_left → night_right only (global R@20 0.990 vs 0.985 at 320 alone,
+# R@1 0.565 vs 0.505; 320+448: 0.975, 320+640: 0.985), frozen for every other benchmark. The re-ranker's
+# default local features (vpr.rerank.DEFAULT_SETTINGS, 512 px) come from the 512 pass.
+DEFAULT_LONG_SIDES = (320, 512)
 
-    def __init__(self, model, long_sides: Sequence[int] = (320, 640)):
-        self.model = model.eval()
+
+class MultiScaleModel:
+    """A VPRModel seen as a multi-scale one: the same weights, plus the long sides whose descriptors are
+    averaged (`long_sides`). Everything else (backbone, preprocess, input_long_side, model_id, forward)
+    is the wrapped model's, so local features extracted through it are the single-scale model's and
+    share its caches. vpr.rerank.LocalFeatureExtractor reads `long_sides` to compute the query's
+    multi-scale global descriptor and its local features in the same passes."""
+
+    def __init__(self, model, long_sides: Sequence[int]):
+        self.base = model
         self.long_sides = tuple(long_sides)
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def __call__(self, *args, **kwargs):
+        return self.base(*args, **kwargs)
+
+    def eval(self) -> "MultiScaleModel":
+        self.base.eval()
+        return self
+
+    @torch.inference_mode()
+    def embed_image(self, image: np.ndarray, block: int | None = None, capture: Sequence[int] = ()):
+        """One image -> (L2-normalised mean descriptor (D,), {long side: block output (C, h, w)} for the
+        sides in `capture`, taken by a hook on `block` during those sides' passes)."""
+        total, maps = 0, {}
+        for side in self.long_sides:
+            x = torch.from_numpy(np.array(resize_long_side(image, side), copy=True))[None].permute(0, 3, 1, 2)
+            hook = None
+            if block is not None and side in capture:
+                hook = self.base.backbone._blocks[block].register_forward_hook(
+                    lambda _m, _i, output, side=side: maps.__setitem__(side, output[0]))
+            try:
+                total = total + self.base(self.base.preprocess(x.contiguous()))[0]
+            finally:
+                if hook is not None:
+                    hook.remove()
+        return torch.nn.functional.normalize(total.float(), dim=0), maps
+
+
+class MultiScaleEmbedder:
+    """Global descriptor = L2-normalised mean of the model's descriptors at several long sides.
+
+    `model` is a MultiScaleModel view of the given VPRModel, so a re-ranker built on this embedder's
+    model (vpr.api.VPR.reranker) embeds queries at the same scales, capturing local features from the
+    pass at its own long side when that is one of them (no extra pass)."""
+
+    def __init__(self, model, long_sides: Sequence[int] = DEFAULT_LONG_SIDES):
+        base = model.base if isinstance(model, MultiScaleModel) else model
+        self.model = MultiScaleModel(base.eval(), long_sides)
+        self.long_sides = self.model.long_sides
         self.images_embedded = 0
 
     @property
@@ -36,11 +87,7 @@ class MultiScaleEmbedder:
     def embed_pixels(self, images: Sequence[np.ndarray], progress: Callable[[int], None] | None = None) -> np.ndarray:
         out = np.zeros((len(images), self.descriptor_dim), np.float32)
         for i, image in enumerate(images):
-            total = 0
-            for side in self.long_sides:
-                x = torch.from_numpy(np.ascontiguousarray(resize_long_side(image, side)))[None].permute(0, 3, 1, 2)
-                total = total + self.model(self.model.preprocess(x.contiguous()))[0]
-            out[i] = torch.nn.functional.normalize(total, dim=0).numpy()
+            out[i] = self.model.embed_image(image)[0].numpy()
             self.images_embedded += 1
             if progress:
                 progress(1)

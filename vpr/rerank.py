@@ -8,8 +8,10 @@
 
 How it works (all of it batched in torch over the K candidates, no per-candidate Python loop):
 1. Local features = an intermediate Lite0 block's activations (block 10: 112 channels, stride 16),
-   one per feature-map cell, L2-normalised; optionally only the `max_keypoints` strongest cells (by the
-   activation norm). Stored as int8 (unit vectors × 127) plus the cell coordinates: a few tens of KB.
+   one per feature-map cell, centred (minus the image's mean cell) and L2-normalised; optionally only
+   the `max_keypoints` strongest cells (by the activation norm). Two scales by default: 512 px (the
+   main one) and 320 px (`extra_scales`, kept as the LocalFeatures' `levels`), each verified on its own
+   and their inliers added. Stored as int8 (unit vectors × 127) plus the cell coordinates.
 2. Matches = mutual nearest neighbours between the query's cells and each candidate's cells (cosine).
 3. Geometry = RANSAC over all K candidates at once: `hypotheses` minimal samples per candidate drawn from
    its matches (weighted by match similarity), a model per sample from a batched linear solve (homography:
@@ -17,9 +19,13 @@ How it works (all of it batched in torch over the K candidates, no per-candidate
    the best model refined by weighted least squares on its inliers (LO-RANSAC), inliers counted again.
 4. Score = inliers + fusion_weight × global cosine similarity; candidates are re-sorted by it.
 
-When the extractor's resolution equals the global model's input size and its block lies on the global
-model's path, the query's local features are a by-product of the global forward pass
-(`embed_with_local_features`), so a re-ranked search costs no second forward pass.
+When the extractor's resolutions are among the global descriptor's input sizes (the model's input size,
+or a vpr.multiscale.MultiScaleModel's long sides: the defaults take local features at 512 and 320 px from
+the two passes of the multi-scale 320+512 descriptor) and its block lies on the global model's path, the
+query's local features are a by-product of the global forward passes (`embed_with_local_features`), so a
+re-ranked search costs no extra forward pass. With the single-scale 320 model and these defaults the
+query's 320 features come from the global pass and its 512 features take a second, partial pass (to
+block 10 at 512 px).
 """
 
 from __future__ import annotations
@@ -53,15 +59,17 @@ class RerankSettings:
     """Everything that changes local features (first block) or scores (second block)."""
     # extraction (part of the cache key)
     block: int = 10                    # Lite0 MBConv block whose output is used (10: 112 ch, stride 16)
-    long_side: int = 320               # input long side for local features (320 = the global pass's size)
+    long_side: int = 512               # input long side for local features (512: the second pass of the
+                                       # multi-scale 320+512 global descriptor, vpr.multiscale; with a
+                                       # single-scale 320 model it takes a second, partial pass)
     max_keypoints: int | None = None   # keep the N cells with the largest activation norm (None: all)
     storage: str = "int8"              # "int8" (unit vectors × 127) or "float16"
-    transform: str | None = None       # before L2: None | "center" (minus the image's mean cell) | "sqrt"
+    transform: str | None = "center"   # before L2: None | "center" (minus the image's mean cell) | "sqrt"
                                        # (signed square root) | "center_sqrt"
     illumination: str | None = None    # query-side only: None | "clahe" | "gamma" (not in the cache key)
     # verification and scoring
     geometry: str = "fundamental"
-    threshold: float = 0.4             # inlier threshold in feature-map cells (Sampson for F)
+    threshold: float = 0.7             # inlier threshold in feature-map cells (Sampson for F)
     hypotheses: int = 512              # RANSAC samples per candidate
     refine_steps: int = 2              # least-squares refits on the inliers of the best sample
     min_matches: int = 8               # fewer mutual matches than this: 0 inliers
@@ -70,6 +78,11 @@ class RerankSettings:
     preemptive: int = 32               # samples pre-scored on this many matches; the best this many kept (0: off)
     fusion_weight: float = 1.0         # score = inliers + fusion_weight * global cosine similarity
     seed: int = 0                      # RANSAC sampling seed (deterministic results)
+    # further scales (part of the cache key): local features also at these long sides, verified on their
+    # own (same block, transform, geometry; threshold `extra_threshold` cells) and their inliers added.
+    # (320,): the 320 pass of the global descriptor; two scales are steadier than one.
+    extra_scales: tuple[int, ...] = (320,)
+    extra_threshold: float = 0.4
 
     def __post_init__(self):
         if self.geometry not in GEOMETRIES:
@@ -87,16 +100,36 @@ class RerankSettings:
             raise InputError(f"max_keypoints must be None or >= 8, got {self.max_keypoints}", field="max_keypoints")
         if self.hypotheses < 1 or self.threshold <= 0:
             raise InputError("hypotheses must be >= 1 and threshold > 0", field="hypotheses")
+        extra = tuple(dict.fromkeys(int(x) for x in self.extra_scales if int(x) != self.long_side))
+        object.__setattr__(self, "extra_scales", extra)  # the main scale and repeats dropped
+        if any(x < 32 for x in extra) or self.extra_threshold <= 0:
+            raise InputError(f"extra_scales must be long sides >= 32 and extra_threshold > 0, got {extra}, "
+                             f"{self.extra_threshold}", field="extra_scales")
+
+    def levels(self) -> list[RerankSettings]:
+        """One single-scale settings per scale: these, then one per extra scale."""
+        return [dataclasses.replace(self, extra_scales=())] + [
+            dataclasses.replace(self, long_side=side, threshold=self.extra_threshold, extra_scales=())
+            for side in self.extra_scales]
 
     def extraction_dict(self) -> dict:
-        return {"block": self.block, "long_side": self.long_side, "max_keypoints": self.max_keypoints,
-                "storage": self.storage, "transform": self.transform}
+        out = {"block": self.block, "long_side": self.long_side, "max_keypoints": self.max_keypoints,
+               "storage": self.storage, "transform": self.transform}
+        if self.extra_scales:
+            out["extra_scales"] = list(self.extra_scales)
+        return out
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
+# Frozen defaults, chosen on Gardens Point day_left → night_right ONLY (bench/tune_rerank_gp.py sweeps,
+# with the multi-scale 320+512 global descriptor of vpr.multiscale.DEFAULT_LONG_SIDES); the same
+# settings are then used for every other pair and benchmark. Nothing is trained.
 DEFAULT_SETTINGS = RerankSettings()
+# The settings before that choice (local features from the 320 global pass, no centring, 0.4 cells):
+# the ablation's re-ranking baseline.
+PREVIOUS_SETTINGS = RerankSettings(long_side=320, transform=None, threshold=0.4, extra_scales=())
 
 
 # ---- local features -----------------------------------------------------------------------------
@@ -107,6 +140,7 @@ class LocalFeatures:
     xy: np.ndarray            # uint16 cell indices (x, y); centres are +0.5
     grid: tuple[int, int]     # feature map (h, w)
     stride: int               # input pixels per cell at the extraction size
+    levels: tuple = ()        # LocalFeatures at the settings' extra_scales, in their order
 
     @property
     def count(self) -> int:
@@ -114,7 +148,7 @@ class LocalFeatures:
 
     @property
     def nbytes(self) -> int:
-        return int(self.descriptors.nbytes + self.xy.nbytes)
+        return int(self.descriptors.nbytes + self.xy.nbytes + sum(level.nbytes for level in self.levels))
 
     def float_descriptors(self) -> torch.Tensor:
         d = torch.from_numpy(np.ascontiguousarray(self.descriptors)).float()
@@ -125,16 +159,23 @@ class LocalFeatures:
 
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
-        np.savez_compressed(buffer, descriptors=self.descriptors, xy=self.xy,
-                            meta=np.array([self.grid[0], self.grid[1], self.stride], np.int32))
+        arrays = {"descriptors": self.descriptors, "xy": self.xy,
+                  "meta": np.array([self.grid[0], self.grid[1], self.stride], np.int32)}
+        for i, level in enumerate(self.levels, start=1):
+            arrays.update({f"descriptors{i}": level.descriptors, f"xy{i}": level.xy,
+                           f"meta{i}": np.array([level.grid[0], level.grid[1], level.stride], np.int32)})
+        np.savez_compressed(buffer, **arrays)
         return buffer.getvalue()
 
     @classmethod
     def from_bytes(cls, data: bytes, source: str = "<bytes>") -> LocalFeatures:
         try:
             with np.load(io.BytesIO(data)) as z:
-                meta = z["meta"]
-                return cls(z["descriptors"], z["xy"], (int(meta[0]), int(meta[1])), int(meta[2]))
+                def one(suffix=""):
+                    meta = z[f"meta{suffix}"]
+                    return cls(z[f"descriptors{suffix}"], z[f"xy{suffix}"], (int(meta[0]), int(meta[1])), int(meta[2]))
+                count = sum(1 for name in z.files if name.startswith("meta")) - 1
+                return dataclasses.replace(one(), levels=tuple(one(str(i)) for i in range(1, count + 1)))
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as error:
             raise CorruptFileError(f"cannot read local features ({error})", source=source) from None
 
@@ -200,6 +241,7 @@ class LocalFeatureExtractor:
             s = b._block_args.stride
             self.stride *= s[0] if isinstance(s, (list, tuple)) else s
         self.channels = backbone._blocks[settings.block]._block_args.output_filters
+        self.levels = [LocalFeatureExtractor(model, level) for level in settings.levels()[1:]]
         payload = json.dumps({"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()},
                              sort_keys=True)
         self.settings_id = (f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
@@ -207,9 +249,15 @@ class LocalFeatureExtractor:
         self.images_extracted = 0
 
     @property
+    def global_sides(self) -> tuple[int, ...]:
+        """The long sides of the global descriptor: (input_long_side,), or a MultiScaleModel's long_sides."""
+        return tuple(getattr(self.model, "long_sides", None) or (self.model.input_long_side,))
+
+    @property
     def shares_global_pass(self) -> bool:
-        """True when the query's local features can be captured during the global forward pass."""
-        return self.settings.long_side == self.model.input_long_side
+        """True when the query's local features can be captured during the global forward pass (one of
+        the global descriptor's passes runs at each of the local features' resolutions)."""
+        return all(side in self.global_sides for side in (self.settings.long_side, *self.settings.extra_scales))
 
     def prepare(self, pixels: np.ndarray, query: bool = False) -> np.ndarray:
         from vpr.images import resize_long_side
@@ -232,7 +280,15 @@ class LocalFeatureExtractor:
         return features_from_map(fmap, self.stride, s.max_keypoints, s.storage, s.transform)
 
     def extract(self, images: Sequence[np.ndarray], query: bool = False) -> list[LocalFeatures]:
-        """H×W×3 uint8 images (any sizes) -> LocalFeatures, one forward pass per image shape group."""
+        """H×W×3 uint8 images (any sizes) -> LocalFeatures (with their extra scales' levels), one forward
+        pass per image shape group and scale."""
+        out = self._extract_one_scale(images, query)
+        if self.levels:
+            per_level = [level._extract_one_scale(images, query) for level in self.levels]
+            out = [dataclasses.replace(f, levels=tuple(lv[i] for lv in per_level)) for i, f in enumerate(out)]
+        return out
+
+    def _extract_one_scale(self, images: Sequence[np.ndarray], query: bool = False) -> list[LocalFeatures]:
         prepared = [self.prepare(image, query) for image in images]
         out: list[LocalFeatures | None] = [None] * len(prepared)
         groups: dict[tuple, list[int]] = {}
@@ -253,31 +309,43 @@ class LocalFeatureExtractor:
 
     @torch.inference_mode()
     def embed_with_local_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
-        """Global descriptors and query local features from ONE forward pass per image (the block's
-        output is captured by a hook on the global model). Needs shares_global_pass and no illumination
-        normalisation (that would change the global descriptor); otherwise two passes are made."""
+        """Global descriptors and query local features, the block's output captured by a hook during the
+        global pass at each local scale (shares_global_pass): no extra forward pass. With a multi-scale
+        model (vpr.multiscale.MultiScaleModel) the global descriptor is its multi-scale one. Scales the
+        global passes do not cover, and all of them with query illumination normalisation (which must
+        not change the global descriptor), take their own partial pass."""
         from vpr.images import resize_long_side
-        if not self.shares_global_pass or self.settings.illumination is not None:
-            descriptors = []
-            for image in images:
-                batch = resize_long_side(image, self.model.input_long_side)[None]
-                x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2))
-                descriptors.append(self.model(x).float().numpy()[0])
-            return np.stack(descriptors), self.extract(images, query=True)
-        captured: list[torch.Tensor] = []
-        hook = self.model.backbone._blocks[self.settings.block].register_forward_hook(
-            lambda _m, _i, output: captured.append(output))
-        try:
-            descriptors, local = [], []
-            for image in images:
-                batch = resize_long_side(image, self.model.input_long_side)[None]
-                x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2))
-                captured.clear()
-                descriptors.append(self.model(x).float().numpy()[0])
-                local.append(self.from_map(captured[-1][0]))
-                self.images_extracted += 1
-        finally:
-            hook.remove()
+        normalising = self.settings.illumination is not None
+        sides = [self.settings.long_side, *self.settings.extra_scales]
+        captured_sides = [] if normalising else [x for x in sides if x in self.global_sides]
+        extractors = [self, *self.levels]
+        descriptors, local = [], []
+        for image in images:
+            maps: dict[int, torch.Tensor] = {}
+            if hasattr(self.model, "embed_image"):          # multi-scale: the model resizes per scale
+                d, maps = self.model.embed_image(image, self.settings.block, captured_sides)
+                descriptors.append(d.numpy())
+            else:
+                captured: list[torch.Tensor] = []
+                hook = (self.model.backbone._blocks[self.settings.block].register_forward_hook(
+                    lambda _m, _i, output: captured.append(output)) if captured_sides else None)
+                try:
+                    batch = resize_long_side(image, self.model.input_long_side)[None]
+                    x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2))
+                    descriptors.append(self.model(x).float().numpy()[0])
+                finally:
+                    if hook is not None:
+                        hook.remove()
+                if captured_sides:
+                    maps[self.model.input_long_side] = captured[-1][0]
+            parts = []
+            for side, extractor in zip(sides, extractors):
+                if side in maps:
+                    parts.append(extractor.from_map(maps[side]))
+                    extractor.images_extracted += 1
+                else:
+                    parts.append(extractor._extract_one_scale([image], query=True)[0])
+            local.append(dataclasses.replace(parts[0], levels=tuple(parts[1:])))
         return np.stack(descriptors), local
 
 
@@ -428,8 +496,10 @@ def mutual_matches(query: torch.Tensor, candidates: torch.Tensor, valid: torch.T
                    min_similarity: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """query (n, C), candidates (K, m, C) unit rows, valid (K, m) -> for each query cell and candidate:
     index of its nearest candidate cell (K, n), similarity (K, n), and mutual-NN mask (K, n)."""
-    S = torch.matmul(candidates, query.T)                          # K, m, n
-    S = S.masked_fill(~valid[..., None], -2.0)
+    K, m, C = candidates.shape
+    S = (candidates.reshape(K * m, C) @ query.T.contiguous()).reshape(K, m, -1)  # K, m, n (one 2-D GEMM)
+    if not bool(valid.all()):                                      # padding rows (unequal counts) lose
+        S = S.masked_fill(~valid[..., None], -2.0)
     best_q, to_q = S.max(1)                                        # per query cell: best candidate cell
     to_c = S.argmax(2)                                             # per candidate cell: best query cell
     mutual = to_c.gather(1, to_q) == torch.arange(query.shape[0])[None]
@@ -440,8 +510,20 @@ def mutual_matches(query: torch.Tensor, candidates: torch.Tensor, valid: torch.T
 
 def verify(query: LocalFeatures, candidates: Sequence[LocalFeatures],
            settings: RerankSettings = DEFAULT_SETTINGS, details: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Inlier counts (K,) and mutual-match counts (K,) of each candidate against the query. A `details`
-    dict receives per-candidate diagnostics (median inlier displacement in cells)."""
+    """Inlier counts (K,) and mutual-match counts (K,) of each candidate against the query, summed over
+    the settings' scales (the features' levels, when the query and all candidates have them). A `details`
+    dict receives per-candidate diagnostics of the first scale (median inlier displacement in cells)."""
+    levels = settings.levels()
+    inliers, matches = _verify_one_scale(query, candidates, levels[0], details)
+    for i, level in enumerate(levels[1:]):
+        if len(query.levels) > i and all(len(c.levels) > i for c in candidates):
+            more, _ = _verify_one_scale(query.levels[i], [c.levels[i] for c in candidates], level)
+            inliers = inliers + more
+    return inliers, matches
+
+
+def _verify_one_scale(query: LocalFeatures, candidates: Sequence[LocalFeatures], settings: RerankSettings,
+                      details: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     K = len(candidates)
     if K == 0:
         return np.zeros(0), np.zeros(0)
@@ -594,11 +676,11 @@ class GalleryReranker:
     city (and every rebuild) shares them and only new items are extracted.
 
     In a cluster this belongs in the shard that holds the city (services/shard/servicer.py, Search):
-    measured on Gardens Point at the frozen settings, a gallery image's local features take 18.4 KB on
-    disk (int8, compressed; 220 cells × 112 channels) and the query's 24.6 KB raw. Verifying in the shard
-    sends the query's features once per shard (~25 KB per query); verifying in the router would pull
-    rerank_k × 18-25 KB (~0.4-0.5 MB per query at K = 20) from the shards: 20× the traffic, and the
-    shard already holds the items in memory. So the shard re-ranks its own top K and the router merges
+    measured on Gardens Point at the frozen settings, a gallery image's local features take about 65 KB
+    on disk (int8, compressed; 576 cells at 512 px + 220 at 320 px, 112 channels) and the query's about
+    90 KB raw. Verifying in the shard sends the query's features once per shard (~90 KB per query);
+    verifying in the router would pull rerank_k × 65-90 KB (~1.3-1.8 MB per query at K = 20) from the
+    shards: 20× the traffic, and the shard already holds the items in memory. So the shard re-ranks its own top K and the router merges
     by the fused score."""
 
     def __init__(self, store_root: str | Path, model, settings: RerankSettings = DEFAULT_SETTINGS):
