@@ -194,7 +194,8 @@ def launch(args) -> None:
         print(f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
               f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
               f"logs in {logs}")
-        example = next(iter(sorted((data / cities[0] / "queries").glob("*.jpg"))), "photo.jpg")
+        # a demo query photo (cities built later, e.g. by `vpr eval`, have none under the demo data)
+        example = next((p for city in cities for p in sorted((data / city / "queries").glob("*.jpg"))), "photo.jpg")
         print(f"web page: {gateway_url}/   login: admin / {password}   API key (user id {user_id}): {key}   "
               f"docs: {gateway_url}/docs")
         print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
