@@ -6,9 +6,10 @@
 
 For each pair (database → queries) it builds the database as a gallery (in a persistent store under
 var/, so re-runs reuse the descriptors and the cached gallery local features) and evaluates the queries
-three ways: the global 320 descriptor, the multi-scale global descriptor (vpr.multiscale,
-DEFAULT_LONG_SIDES), and that plus re-ranking of the top 20 (vpr.rerank, frozen DEFAULT_SETTINGS, local
-features captured in the 512 pass). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
+four ways: the global 320 descriptor; that plus re-ranking of the top 20 as the cluster serves it
+(vpr.rerank.DEFAULT_SETTINGS: local features at 512 px, a second partial pass); the multi-scale global
+descriptor (vpr.multiscale.DEFAULT_LONG_SIDES); and that plus re-ranking (MULTI_SCALE_SETTINGS, local
+features at 512 and 320 px captured in its passes). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
 tutorial's exact-frame protocol (only the same frame counts, other frames within ±8 ignored), per-query
 latency of a single-image search and what each adds over the global 320 search (interleaved), and the
 disk the gallery's local features take per image. --ablation adds one row per lever (each alone on its
@@ -153,7 +154,7 @@ def main() -> None:
     from vpr.embedding import ImageEmbedder
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
-    from vpr.rerank import DEFAULT_SETTINGS
+    from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS
     model = load_model(args.model or DEFAULT_MODEL)
     single, multi = ImageEmbedder(model), MultiScaleEmbedder(model, DEFAULT_LONG_SIDES)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
@@ -161,6 +162,7 @@ def main() -> None:
     for database, queries in ([] if args.ablation_only else pairs):
         base_api = VPR(args.store, progress=False, embedder=single)
         ms_api = VPR(args.store, progress=False, embedder=multi)
+        ms_api.rerank_settings = MULTI_SCALE_SETTINGS  # chosen for the multi-scale descriptor
         base_city, ms_city = city_for(database, single, model.model_id), city_for(database, multi, model.model_id)
         base = run_pair(base_api, args.data, database, queries, base_city, False, args.rerank_k)
         base["method"] = "global (Lite0 GeM 320)"
@@ -182,15 +184,17 @@ def main() -> None:
                     f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
                     f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
                     rows)
-        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings "
-              f"{json.dumps(DEFAULT_SETTINGS.to_dict())}")
+        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings served "
+              f"{json.dumps(DEFAULT_SETTINGS.to_dict())}; with multi-scale {json.dumps(MULTI_SCALE_SETTINGS.to_dict())}")
     ablation = run_ablation(args, pairs, model) if (args.ablation or args.ablation_only) else []
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out / f"gardens_point-{stamp}.json"
     out.write_text(json.dumps({"rows": rows, "ablation": ablation, "tuned_on": TUNED_ON,
                                "multi_scale": list(DEFAULT_LONG_SIDES),
-                               "rerank_settings": DEFAULT_SETTINGS.to_dict()}, indent=2, ensure_ascii=False))
+                               "rerank_settings": DEFAULT_SETTINGS.to_dict(),
+                               "multi_scale_rerank_settings": MULTI_SCALE_SETTINGS.to_dict()},
+                              indent=2, ensure_ascii=False))
     written = [str(out)]
     if rows:
         from vpr.evaluation import plot_recall, recall_curve
@@ -208,7 +212,7 @@ def run_ablation(args, pairs, model) -> list[dict]:
     from vpr.embedding import ImageEmbedder
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, QueryNormalizingEmbedder
-    from vpr.rerank import DEFAULT_SETTINGS, PREVIOUS_SETTINGS, normalize_illumination
+    from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, normalize_illumination
     gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
@@ -229,9 +233,10 @@ def run_ablation(args, pairs, model) -> list[dict]:
         ("  + block 8", single, R(P, block=8), None),
         ("  + 256 keypoints", single, R(P, max_keypoints=256), None),
         (f"  + global multi-scale {scales}", multi, P, None),
-        ("  + centred, 512 px 0.7, ms (one scale)", multi, R(DEFAULT_SETTINGS, extra_scales=()), None),
+        ("  + centred, 512 px 0.7, ms (one scale)", multi, R(MULTI_SCALE_SETTINGS, extra_scales=()), None),
+        ("  + centred, 512+320 px (global 320)", single, MULTI_SCALE_SETTINGS, None),
         ("chosen re-rank, global 320 (2nd pass)", single, DEFAULT_SETTINGS, None),
-        (f"chosen: ms {scales} + re-rank 512+320", multi, DEFAULT_SETTINGS, None),
+        (f"chosen: ms {scales} + re-rank 512+320", multi, MULTI_SCALE_SETTINGS, None),
     ]
     rows = []
     for database, queries in pairs:

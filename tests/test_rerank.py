@@ -45,7 +45,7 @@ def lite0():
     return load_model()  # 320 px: local features come from the global pass
 
 
-SETTINGS = RerankSettings()  # the frozen defaults
+SETTINGS = RerankSettings()  # the frozen multi-scale settings (MULTI_SCALE_SETTINGS): both scales exercised
 
 
 def test_warped_copy_is_reranked_to_the_top(lite0):

@@ -8,10 +8,11 @@
 
 How it works (all of it batched in torch over the K candidates, no per-candidate Python loop):
 1. Local features = an intermediate Lite0 block's activations (block 10: 112 channels, stride 16),
-   one per feature-map cell, centred (minus the image's mean cell) and L2-normalised; optionally only
-   the `max_keypoints` strongest cells (by the activation norm). Two scales by default: 512 px (the
-   main one) and 320 px (`extra_scales`, kept as the LocalFeatures' `levels`), each verified on its own
-   and their inliers added. Stored as int8 (unit vectors × 127) plus the cell coordinates.
+   one per feature-map cell, L2-normalised (MULTI_SCALE_SETTINGS also centre them: minus the image's
+   mean cell); optionally only the `max_keypoints` strongest cells (by the activation norm). Served at
+   512 px (DEFAULT_SETTINGS); MULTI_SCALE_SETTINGS add 320 px (`extra_scales`, kept as the
+   LocalFeatures' `levels`), each scale verified on its own and their inliers added. Stored as int8
+   (unit vectors × 127) plus the cell coordinates.
 2. Matches = mutual nearest neighbours between the query's cells and each candidate's cells (cosine).
 3. Geometry = RANSAC over all K candidates at once: `hypotheses` minimal samples per candidate drawn from
    its matches (weighted by match similarity), a model per sample from a batched linear solve (homography:
@@ -20,12 +21,11 @@ How it works (all of it batched in torch over the K candidates, no per-candidate
 4. Score = inliers + fusion_weight × global cosine similarity; candidates are re-sorted by it.
 
 When the extractor's resolutions are among the global descriptor's input sizes (the model's input size,
-or a vpr.multiscale.MultiScaleModel's long sides: the defaults take local features at 512 and 320 px from
-the two passes of the multi-scale 320+512 descriptor) and its block lies on the global model's path, the
-query's local features are a by-product of the global forward passes (`embed_with_local_features`), so a
-re-ranked search costs no extra forward pass. With the single-scale 320 model and these defaults the
-query's 320 features come from the global pass and its 512 features take a second, partial pass (to
-block 10 at 512 px).
+or a vpr.multiscale.MultiScaleModel's long sides: MULTI_SCALE_SETTINGS take local features at 512 and
+320 px from the two passes of the multi-scale 320+512 descriptor) and its block lies on the global model's
+path, the query's local features are a by-product of the global forward passes (`embed_with_local_features`),
+so a re-ranked search costs no extra forward pass. With the single-scale 320 model, DEFAULT_SETTINGS'
+512 px features take a second, partial pass (to block 10 at 512 px).
 """
 
 from __future__ import annotations
@@ -123,10 +123,15 @@ class RerankSettings:
         return dataclasses.asdict(self)
 
 
-# Frozen defaults, chosen on Gardens Point day_left → night_right ONLY (bench/tune_rerank_gp.py sweeps,
-# with the multi-scale 320+512 global descriptor of vpr.multiscale.DEFAULT_LONG_SIDES); the same
-# settings are then used for every other pair and benchmark. Nothing is trained.
-DEFAULT_SETTINGS = RerankSettings()
+# Frozen, chosen on Gardens Point day_left → night_right ONLY; the same settings are then used for every
+# other pair and benchmark, and nothing is trained.
+# - MULTI_SCALE_SETTINGS (the class defaults): chosen with bench/tune_rerank_gp.py sweeps for the
+#   multi-scale 320+512 global descriptor (vpr.multiscale.DEFAULT_LONG_SIDES): R@1 0.930 on that pair.
+# - DEFAULT_SETTINGS, what the product serves with its single-scale 320 descriptor: the bench's ablation on
+#   that same pair gave these (local features at 512 px, 0.7 cells) the same R@1 as MULTI_SCALE_SETTINGS
+#   (0.900 both) at about 50 ms less per query, since centring and the 320 level added nothing there.
+MULTI_SCALE_SETTINGS = RerankSettings()
+DEFAULT_SETTINGS = RerankSettings(transform=None, extra_scales=())
 # The settings before that choice (local features from the 320 global pass, no centring, 0.4 cells):
 # the ablation's re-ranking baseline.
 PREVIOUS_SETTINGS = RerankSettings(long_side=320, transform=None, threshold=0.4, extra_scales=())
@@ -676,12 +681,12 @@ class GalleryReranker:
     city (and every rebuild) shares them and only new items are extracted.
 
     In a cluster this belongs in the shard that holds the city (services/shard/servicer.py, Search):
-    measured on Gardens Point at the frozen settings, a gallery image's local features take about 65 KB
-    on disk (int8, compressed; 576 cells at 512 px + 220 at 320 px, 112 channels) and the query's about
-    90 KB raw. Verifying in the shard sends the query's features once per shard (~90 KB per query);
-    verifying in the router would pull rerank_k × 65-90 KB (~1.3-1.8 MB per query at K = 20) from the
-    shards: 20× the traffic, and the shard already holds the items in memory. So the shard re-ranks its own top K and the router merges
-    by the fused score."""
+    measured on Gardens Point at the frozen settings, a gallery image's local features take about 47 KB
+    on disk (int8, compressed; 576 cells at 512 px, 112 channels; 65 KB with MULTI_SCALE_SETTINGS' 320 px
+    level), the query's about as much. Verifying in the shard sends the query's features once per shard;
+    verifying in the router would pull rerank_k × 47 KB (~1 MB per query at K = 20) from the shards: 20×
+    the traffic, and the shard already holds the items in memory. So the shard re-ranks its own top K and
+    the router merges by the fused score."""
 
     def __init__(self, store_root: str | Path, model, settings: RerankSettings = DEFAULT_SETTINGS):
         self.root = Path(store_root)

@@ -195,10 +195,10 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
 
     def reranker(self, gallery: GalleryVersion):
-        """Re-ranking happens here rather than in the router: a gallery item's local features are ~65 KB
-        (vpr/rerank.py), so verifying in the router would pull K × 65 KB (1.3 MB at K = 20) per query
-        from every shard, while this way only the query's ~90 KB travel, once per shard, and the
-        features stay beside the index that found the candidates. Loads the model on first use (in the search thread)."""
+        """Re-ranking happens here rather than in the router: a gallery item's local features are ~47 KB
+        (vpr/rerank.py), so verifying in the router would pull K × 47 KB (~1 MB at K = 20) per query
+        from every shard, while this way only the query's features (about as large as one item's)
+        travel, once per shard, and the features stay beside the index that found the candidates. Loads the model on first use (in the search thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
                 from vpr.models import load_model
