@@ -35,6 +35,7 @@ import hashlib
 import io
 import json
 import os
+import threading
 import zipfile
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -368,27 +369,32 @@ class LocalFeatureCache:
         self.memory_bytes = memory_bytes  # decoded features kept in memory (LRU), as a shard would
         self._memory: OrderedDict[str, LocalFeatures] = OrderedDict()
         self._memory_used = 0
+        # a shard's search threads and its preparation thread share one cache: the LRU moves under a lock
+        self._lock = threading.Lock()
 
     def _remember(self, key: str, features: LocalFeatures) -> None:
         if self.memory_bytes <= 0:
             return
-        if key in self._memory:
-            self._memory.move_to_end(key)
-            return
-        self._memory[key] = features
-        self._memory_used += features.nbytes
-        while self._memory_used > self.memory_bytes and self._memory:
-            _, old = self._memory.popitem(last=False)
-            self._memory_used -= old.nbytes
+        with self._lock:
+            if key in self._memory:
+                self._memory.move_to_end(key)
+                return
+            self._memory[key] = features
+            self._memory_used += features.nbytes
+            while self._memory_used > self.memory_bytes and self._memory:
+                _, old = self._memory.popitem(last=False)
+                self._memory_used -= old.nbytes
 
     def path(self, key: str) -> Path:
         digest = hashlib.sha1(key.encode()).hexdigest()
         return self.folder / digest[:2] / f"{digest}.npz"
 
     def load(self, key: str) -> LocalFeatures | None:
-        if key in self._memory:
-            self._memory.move_to_end(key)
-            return self._memory[key]
+        with self._lock:
+            cached = self._memory.get(key)
+            if cached is not None:
+                self._memory.move_to_end(key)
+                return cached
         path = self.path(key)
         try:
             data = path.read_bytes()
@@ -676,7 +682,8 @@ RERANK_CONFIDENCE_TEMPERATURE = 4.0  # in score units (≈ inliers): 4 more inli
 
 
 class GalleryReranker:
-    """Re-ranks a local store's predictions. Gallery local features are cached beside each city's
+    """A store's gallery local features and the settings that verify them (vpr.search.rerank_hits uses
+    it, in the shard and in LocalSearcher). Gallery local features are cached beside each city's
     versions, <store>/<city>/local-features/<settings id>/, keyed by item key, so every version of the
     city (and every rebuild) shares them and only new items are extracted.
 
@@ -693,7 +700,6 @@ class GalleryReranker:
         self.settings = settings
         self.extractor = LocalFeatureExtractor(model, settings)
         self._caches: dict[str, LocalFeatureCache] = {}
-        self.timing = {"verify_s": 0.0, "load_s": 0.0, "queries": 0}
 
     def cache(self, city: str) -> LocalFeatureCache:
         if city not in self._caches:
@@ -717,26 +723,3 @@ class GalleryReranker:
     def query_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
         """Global descriptors and local features of query images (one pass when they share it)."""
         return self.extractor.embed_with_local_features(images)
-
-    def rerank_predictions(self, query: LocalFeatures, predictions: list, k: int, with_scores: bool = False):
-        """Predictions (global order) -> the top k after re-ranking; rank and confidence recomputed,
-        distance stays the global descriptor distance. with_scores: also return their fused scores."""
-        import time
-        if not predictions:
-            return ([], np.zeros(0)) if with_scores else []
-        started = time.perf_counter()
-        gallery = []
-        for p in predictions:
-            gallery.extend(self.cache(p.city).get_many([p.item_key], [p.image_path]))
-        loaded = time.perf_counter()
-        result = rerank(query, gallery, [p.distance for p in predictions], self.settings)
-        self.timing["load_s"] += loaded - started
-        self.timing["verify_s"] += time.perf_counter() - loaded
-        self.timing["queries"] += 1
-        order = result.order[:k]
-        scores = result.scores[order]
-        weights = np.exp((scores - scores.max()) / RERANK_CONFIDENCE_TEMPERATURE)
-        confidence = [int(round(x)) for x in 100 * weights / weights.sum()]
-        reranked = [dataclasses.replace(predictions[i], rank=rank, confidence=c)
-                    for rank, (i, c) in enumerate(zip(order, confidence), start=1)]
-        return (reranked, scores) if with_scores else reranked
