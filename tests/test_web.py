@@ -101,8 +101,13 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
         assert build_demo(api, root / "data", panoramas=DEMO_PANORAMAS, queries=DEMO_QUERIES) == list(demo_cities())
         model_id, dim = remote.model_id, remote.descriptor_dim
     cities = api.store.cities()
+    # input_long_side as the embedder's: re-ranking shards load the gallery's own model, and extract the
+    # gallery's local features before the tests start (as `make demo` has its shards do)
     shards = {city: loop.start_shard(ShardSettings(store_root=api.store.root, city=city, watch_interval_s=0,
-                                                   grace_s=0)) for city in cities}
+                                                   grace_s=0, input_long_side=64, rerank_prepare=True))
+              for city in cities}
+    for shard, _ in shards.values():
+        shard.servicer.wait_local_features(timeout_s=120)
     shards_file = root / "shards.json"
     shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in shards.items()]}))
 
@@ -316,6 +321,27 @@ def test_search_two_demo_queries_with_a_radius_shows_tables_markers_and_true_pos
     assert page.locator("#results p.search-area").all_inner_texts() == area
     page.goto("/")
     page.locator("#recent tbody tr").filter(has_text=dropped.name).first.wait_for()
+
+
+def test_a_re_ranked_search_shows_verified_inliers(context, web):
+    username, password = web.user()
+    page = context.new_page()
+    login(page, username, password)
+    page.goto("/search")
+    query = Path(web.queries("milan")[0].path)
+    page.locator("#files").set_input_files(str(query))
+    page.get_by_label("Number of predictions").fill("3")
+    page.get_by_label("Re-rank").check()
+    page.get_by_role("button", name="Search", exact=True).click()
+    table = page.locator("#results table.predictions").first
+    table.wait_for()
+    assert table.locator("thead th").last.inner_text() == "Verified inliers"
+    inliers = [int(text) for text in table.locator("tbody tr td:last-child").all_inner_texts()]
+    assert len(inliers) == 3 and inliers[0] > 0
+    page.get_by_label("Re-rank").uncheck()  # and off again: no such column
+    page.get_by_role("button", name="Search", exact=True).click()
+    page.wait_for_function("() => { const head = document.querySelector('#results table.predictions thead');"
+                           " return head !== null && !head.innerText.includes('inliers'); }")
 
 
 def test_dragging_the_radius_handle_sets_the_radius(context, web):

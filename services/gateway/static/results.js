@@ -70,6 +70,8 @@
         el("figcaption", {text: truth ? "True position: " + truth.lat.toFixed(5) + ", " + truth.lng.toFixed(5) + " (" + truth.city + ")"
                                        : "Not a demo query: true position unknown"})])
         : el("p", {class: "hint", text: "The query image was not saved (number to save was 0)."});
+      // re-ranked searches also show how many local matches each candidate's geometry verified
+      const reranked = entry.predictions.some(function (p) { return p.inliers !== null && p.inliers !== undefined; });
       const rows = entry.predictions.map(function (p, pi) {
         const d = distances[qi][pi];
         return el("tr", {}, [
@@ -82,13 +84,14 @@
           el("td", {text: d === null ? "—" : metres(d)}),
           el("td", {text: p.confidence + "%"}),
           el("td", {text: p.date || "—"}),
-          el("td", {text: stop(p) || "—"})]);
+          el("td", {text: stop(p) || "—"}),
+          reranked ? el("td", {text: p.inliers}) : ""]);
       });
       if (!rows.length) rows.push(el("tr", {}, [el("td", {colspan: 8, text: "No prediction inside the area."})]));
       const table = el("div", {class: "table-wrap", tabindex: 0, role: "region", "aria-label": "Predictions table for " + name}, [el("table", {class: "predictions"}, [
         el("caption", {text: "Predictions for " + name}),
         el("thead", {}, [el("tr", {}, ["#", "Image", "City", "Lat, lng", "Distance" + (origin ? " to " + origin : ""),
-                                       "Confidence", "Date", "Nearest stop"].map(function (h) {
+                                       "Confidence", "Date", "Nearest stop"].concat(reranked ? ["Verified inliers"] : []).map(function (h) {
           return el("th", {scope: "col", text: h}); }))]),
         el("tbody", {}, rows)])]);
       const mapNode = el("div", {class: "map result-map", id: "result-map-" + qi, role: "region",
