@@ -21,14 +21,6 @@
     VPRKeys.fill(tbody, data.keys, function (id) { return "/api/v1/me/keys/" + id; }, reload);
   }
   reload().catch(function () {});
-  const form = document.getElementById("key-form");
-  form.addEventListener("submit", async function (event) {
-    event.preventDefault();
-    VPR.clearErrors(form);
-    try {
-      const created = await VPR.api("/api/v1/me/keys", {method: "POST", json: {name: form.name.value || "key"}});
-      VPRKeys.showOnce(document.getElementById("new-key"), created);
-      await reload();
-    } catch (error) { VPR.showError(form, error); }
-  });
+  VPRKeys.createOnSubmit(document.getElementById("key-form"), function () { return "/api/v1/me/keys"; },
+                         document.getElementById("new-key"), reload);
 })();

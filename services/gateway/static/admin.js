@@ -53,18 +53,9 @@
     data.searches.forEach(function (s) { body.append(VPR.searchRow(s)); });
   }
 
-  const keyForm = document.getElementById("user-key-form");
-  keyForm.addEventListener("submit", async function (event) {
-    event.preventDefault();
-    VPR.clearErrors(keyForm);
-    try {
-      const created = await VPR.api("/api/v1/admin/users/" + current.id + "/keys",
-                                    {method: "POST", json: {name: keyForm.name.value || "key"}});
-      VPRKeys.showOnce(document.getElementById("user-new-key"), created);
-      await loadKeys();
-      await loadUsers();
-    } catch (error) { VPR.showError(keyForm, error); }
-  });
+  VPRKeys.createOnSubmit(document.getElementById("user-key-form"),
+                         function () { return "/api/v1/admin/users/" + current.id + "/keys"; },
+                         document.getElementById("user-new-key"), async function () { await loadKeys(); await loadUsers(); });
 
   const reset = document.getElementById("reset-form");
   reset.addEventListener("submit", async function (event) {

@@ -29,5 +29,18 @@
     box.hidden = false;
     document.getElementById("new-key-value").focus();
   }
-  window.VPRKeys = {fill: fill, showOnce: showOnce};
+  // A "create key" form: POST {name} to path() (read at submit: the admin page's user changes), show the
+  // new key once in box, then reload the tables.
+  function createOnSubmit(form, path, box, reload) {
+    form.addEventListener("submit", async function (event) {
+      event.preventDefault();
+      VPR.clearErrors(form);
+      try {
+        const created = await VPR.api(path(), {method: "POST", json: {name: form.name.value || "key"}});
+        showOnce(box, created);
+        await reload();
+      } catch (error) { VPR.showError(form, error); }
+    });
+  }
+  window.VPRKeys = {fill: fill, showOnce: showOnce, createOnSubmit: createOnSubmit};
 })();
