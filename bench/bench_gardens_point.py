@@ -12,7 +12,9 @@ descriptor (vpr.multiscale.DEFAULT_LONG_SIDES); and that plus re-ranking (MULTI_
 features at 512 and 320 px captured in its passes). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
 tutorial's exact-frame protocol (only the same frame counts, other frames within ±8 ignored), per-query
 latency of a single-image search and what each adds over the global 320 search (interleaved), and the
-disk the gallery's local features take per image. --ablation adds one row per lever (each alone on its
+disk the gallery's local features take per image. Every row's forward passes (queries and galleries) run
+in ONNX Runtime, the engine the embedders serve (vpr.forward; --engine torch for eager torch); the
+gallery's local features are extracted once and cached. --ablation adds one row per lever (each alone on its
 baseline) and the chosen combination. The data is read from shared/, never copied into the project.
 
 Settings were chosen on day_left → night_right only and then frozen (see vpr/rerank.py,
@@ -145,18 +147,23 @@ def main() -> None:
     parser.add_argument("--latency-queries", type=int, default=40, help="Single-image searches timed per row.")
     parser.add_argument("--ablation-latency-queries", type=int, default=20, help="The same, for ablation rows.")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores).")
+    parser.add_argument("--engine", default="onnxruntime", choices=("onnxruntime", "torch"),
+                        help="Forward passes of queries and galleries (the embedders serve onnxruntime).")
     parser.add_argument("--ablation", action="store_true", help="Also measure each lever alone.")
     parser.add_argument("--ablation-only", action="store_true", help="Only the ablation table.")
     parser.add_argument("--pairs", default="all", help="Comma-separated pair indices 0-2 (default all).")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     pairs = PAIRS if args.pairs == "all" else [PAIRS[int(i)] for i in args.pairs.split(",")]
-    from vpr.embedding import ImageEmbedder
+    from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
     from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS
     model = load_model(args.model or DEFAULT_MODEL)
-    single, multi = ImageEmbedder(model), MultiScaleEmbedder(model, DEFAULT_LONG_SIDES)
+    forward = build_forward(args.engine, model, threads=args.threads, cache_dir=args.store / ".onnx-cache")
+    args.forward = forward
+    single = MultiScaleEmbedder(model, (model.input_long_side,), forward)   # the model's own descriptor
+    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES, forward)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     rows = []
     for database, queries in ([] if args.ablation_only else pairs):
@@ -179,7 +186,7 @@ def main() -> None:
         rows += [base, served, ms, chosen]
     if rows:
         print_table(f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
-                    f"ms/q = one single-image search (median wall ms, {args.threads} torch threads), +ms = added "
+                    f"ms/q = one single-image search (median wall ms, {args.engine}, {args.threads} threads), +ms = added "
                     f"vs the global 320 search (median of interleaved per-query differences), +cpu = the same in "
                     f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
                     f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
@@ -209,22 +216,23 @@ def run_ablation(args, pairs, model) -> list[dict]:
     """Each lever alone on top of its baseline (global levers on the global 320 search, re-ranking levers
     on the previous re-ranking settings), then the chosen combination. +ms: added per query vs the global
     320 search, interleaved in the same loop (second passes included); +KB/img: gallery local features."""
-    from vpr.embedding import ImageEmbedder
+    from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, QueryNormalizingEmbedder
     from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, normalize_illumination
     gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
-    single = ImageEmbedder(model)
-    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES)
+    single = MultiScaleEmbedder(model, (model.input_long_side,), args.forward)
+    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES, args.forward)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     P, R = PREVIOUS_SETTINGS, dataclasses.replace
     levers = [  # label, embedder (gallery and queries), re-rank settings or None, query-only normalisation
         ("global 320, base", single, None, None),
         (f"global multi-scale {scales}", multi, None, None),
-        ("global multi-scale 320+640", MultiScaleEmbedder(model, (320, 640)), None, None),
-        ("global GeM p=4", ImageEmbedder(gem4), None, None),
+        ("global multi-scale 320+640", MultiScaleEmbedder(model, (320, 640), args.forward), None, None),
+        ("global GeM p=4", MultiScaleEmbedder(gem4, (320,), build_forward(
+            args.engine, gem4, threads=args.threads, cache_dir=args.store / ".onnx-cache")), None, None),
         ("global, query CLAHE", single, None, "clahe"),
         ("re-rank previous (320 F 0.4)", single, P, None),
         ("  + centred descriptors", single, R(P, transform="center"), None),

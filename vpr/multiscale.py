@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 import torch
 
+from vpr.forward import TorchForward
 from vpr.images import decode_image, resize_long_side
 
 
@@ -24,14 +25,16 @@ DEFAULT_LONG_SIDES = (320, 512)
 
 class MultiScaleModel:
     """A VPRModel seen as a multi-scale one: the same weights, plus the long sides whose descriptors are
-    averaged (`long_sides`). Everything else (backbone, preprocess, input_long_side, model_id, forward)
-    is the wrapped model's, so local features extracted through it are the single-scale model's and
-    share its caches. vpr.rerank.LocalFeatureExtractor reads `long_sides` to compute the query's
-    multi-scale global descriptor and its local features in the same passes."""
+    averaged (`long_sides`) and the engine that runs each pass (`forward`: vpr.forward.TorchForward by
+    default, or OnnxForward). Everything else (backbone, preprocess, input_long_side, model_id) is the
+    wrapped model's, so local features extracted through it are the single-scale model's and share its
+    caches. vpr.rerank.LocalFeatureExtractor reads `long_sides` to compute the query's multi-scale global
+    descriptor and its local features in the same passes."""
 
-    def __init__(self, model, long_sides: Sequence[int]):
+    def __init__(self, model, long_sides: Sequence[int], forward=None):
         self.base = model
         self.long_sides = tuple(long_sides)
+        self.forward = forward or TorchForward(model)
 
     def __getattr__(self, name):
         return getattr(self.base, name)
@@ -43,23 +46,17 @@ class MultiScaleModel:
         self.base.eval()
         return self
 
-    @torch.inference_mode()
     def embed_image(self, image: np.ndarray, block: int | None = None, capture: Sequence[int] = ()):
         """One image -> (L2-normalised mean descriptor (D,), {long side: block output (C, h, w)} for the
-        sides in `capture`, taken by a hook on `block` during those sides' passes)."""
+        sides in `capture`, taken from those sides' passes)."""
         total, maps = 0, {}
         for side in self.long_sides:
-            x = torch.from_numpy(np.array(resize_long_side(image, side), copy=True))[None].permute(0, 3, 1, 2)
-            hook = None
-            if block is not None and side in capture:
-                hook = self.base.backbone._blocks[block].register_forward_hook(
-                    lambda _m, _i, output, side=side: maps.__setitem__(side, output[0]))
-            try:
-                total = total + self.base(self.base.preprocess(x.contiguous()))[0]
-            finally:
-                if hook is not None:
-                    hook.remove()
-        return torch.nn.functional.normalize(total.float(), dim=0), maps
+            wanted = block if block is not None and side in capture else None
+            descriptor, fmap = self.forward(resize_long_side(image, side)[None], wanted)
+            total = total + descriptor[0]
+            if wanted is not None:
+                maps[side] = fmap[0]
+        return torch.nn.functional.normalize(torch.from_numpy(np.asarray(total, np.float32)), dim=0), maps
 
 
 class MultiScaleEmbedder:
@@ -69,21 +66,24 @@ class MultiScaleEmbedder:
     model (vpr.api.VPR.reranker) embeds queries at the same scales, capturing local features from the
     pass at its own long side when that is one of them (no extra pass)."""
 
-    def __init__(self, model, long_sides: Sequence[int] = DEFAULT_LONG_SIDES):
+    def __init__(self, model, long_sides: Sequence[int] = DEFAULT_LONG_SIDES, forward=None):
         base = model.base if isinstance(model, MultiScaleModel) else model
-        self.model = MultiScaleModel(base.eval(), long_sides)
+        self.model = MultiScaleModel(base.eval(), long_sides, forward)
         self.long_sides = self.model.long_sides
         self.images_embedded = 0
 
     @property
     def model_id(self) -> str:
+        """The model's id, plus "-ms320+512" when the scales are not just the model's own input size (one
+        scale at input_long_side gives the model's own descriptors, whatever the engine)."""
+        if self.long_sides == (self.model.input_long_side,):
+            return self.model.model_id
         return f"{self.model.model_id}-ms{'+'.join(map(str, self.long_sides))}"
 
     @property
     def descriptor_dim(self) -> int:
         return self.model.descriptor_dim
 
-    @torch.inference_mode()
     def embed_pixels(self, images: Sequence[np.ndarray], progress: Callable[[int], None] | None = None) -> np.ndarray:
         out = np.zeros((len(images), self.descriptor_dim), np.float32)
         for i, image in enumerate(images):

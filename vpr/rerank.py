@@ -320,30 +320,17 @@ class LocalFeatureExtractor:
         model (vpr.multiscale.MultiScaleModel) the global descriptor is its multi-scale one. Scales the
         global passes do not cover, and all of them with query illumination normalisation (which must
         not change the global descriptor), take their own partial pass."""
-        from vpr.images import resize_long_side
+        from vpr.multiscale import MultiScaleModel
         normalising = self.settings.illumination is not None
         sides = [self.settings.long_side, *self.settings.extra_scales]
         captured_sides = [] if normalising else [x for x in sides if x in self.global_sides]
         extractors = [self, *self.levels]
+        model = self.model if isinstance(self.model, MultiScaleModel) else \
+            MultiScaleModel(self.model, (self.model.input_long_side,))   # one scale: the model's own pass
         descriptors, local = [], []
         for image in images:
-            maps: dict[int, torch.Tensor] = {}
-            if hasattr(self.model, "embed_image"):          # multi-scale: the model resizes per scale
-                d, maps = self.model.embed_image(image, self.settings.block, captured_sides)
-                descriptors.append(d.numpy())
-            else:
-                captured: list[torch.Tensor] = []
-                hook = (self.model.backbone._blocks[self.settings.block].register_forward_hook(
-                    lambda _m, _i, output: captured.append(output)) if captured_sides else None)
-                try:
-                    batch = resize_long_side(image, self.model.input_long_side)[None]
-                    x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2))
-                    descriptors.append(self.model(x).float().numpy()[0])
-                finally:
-                    if hook is not None:
-                        hook.remove()
-                if captured_sides:
-                    maps[self.model.input_long_side] = captured[-1][0]
+            d, maps = model.embed_image(image, self.settings.block, captured_sides)
+            descriptors.append(d.numpy())
             parts = []
             for side, extractor in zip(sides, extractors):
                 if side in maps:
@@ -507,13 +494,16 @@ def mutual_matches(query: torch.Tensor, candidates: torch.Tensor, valid: torch.T
                    min_similarity: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """query (n, C), candidates (K, m, C) unit rows, valid (K, m) -> for each query cell and candidate:
     index of its nearest candidate cell (K, n), similarity (K, n), and mutual-NN mask (K, n)."""
-    K, m, C = candidates.shape
-    S = (candidates.reshape(K * m, C) @ query.T.contiguous()).reshape(K, m, -1)  # K, m, n (one 2-D GEMM)
-    if not bool(valid.all()):                                      # padding rows (unequal counts) lose
-        S = S.masked_fill(~valid[..., None], -2.0)
-    best_q, to_q = S.max(1)                                        # per query cell: best candidate cell
-    to_c = S.argmax(2)                                             # per candidate cell: best query cell
-    mutual = to_c.gather(1, to_q) == torch.arange(query.shape[0])[None]
+    # Laid out (K, n, m) so that the per-query-cell argmax reduces along contiguous memory: on 2 cores,
+    # max() over the middle dimension of the (K, m, n) product took 4.4 ms and argmax over its last 5.6 ms
+    # (K = 20, 576 cells each), against 2.3 ms here; a mutual match needs only the candidate cell's best
+    # similarity (amax, 0.6 ms), not its argmax.
+    S = torch.matmul(query, candidates.transpose(1, 2))           # K, n, m (one batched GEMM)
+    if not bool(valid.all()):                                      # padding columns (unequal counts) lose
+        S = S.masked_fill(~valid[:, None, :], -2.0)
+    best_q, to_q = S.max(2)                                        # per query cell: best candidate cell
+    best_c = S.amax(1)                                             # per candidate cell: best similarity
+    mutual = best_c.gather(1, to_q) == best_q                      # ...and it is this query cell's
     if min_similarity > 0:
         mutual &= best_q > min_similarity
     return to_q, best_q, mutual

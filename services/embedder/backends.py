@@ -5,9 +5,9 @@ model's input size (ImageEmbedder.prepare), and returns (N, descriptor_dim) floa
 
   TorchBackend  eager PyTorch through vpr.embedding.ImageEmbedder (the library's forward pass).
   OnnxBackend   ONNX Runtime on a graph exported by vpr.models.export_onnx from the same torch
-                module, with the uint8 normalisation inside the graph. The export is cached on
-                disk under the model id, so a restart (or another replica on the same volume)
-                loads it instead of tracing again.
+                module, with the uint8 normalisation inside the graph (vpr.forward.OnnxForward:
+                cached on disk under the model id, so a restart, or another replica on the same
+                volume, loads it instead of tracing again).
 
 Whatever the backend, `probe_backend` compares it with eager torch on a few deterministic images of
 two shapes before the replica reports SERVING; a backend that disagrees is never served.
@@ -16,8 +16,6 @@ two shapes before the replica reports SERVING; a backend that disagrees is never
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +25,10 @@ import numpy as np
 import torch
 
 from vpr.embedding import ImageEmbedder
-from vpr.models import VPRModel, export_onnx
+from vpr.forward import OnnxForward
+from vpr.models import VPRModel
 
 log = logging.getLogger(__name__)
-
-ONNX_INPUT_CONVENTION = "uint8 RGB 0-255 (N,3,H,W)"  # what export_onnx(include_preprocess=True) records
 
 
 class InferenceBackend(Protocol):
@@ -60,65 +57,12 @@ class TorchBackend:
         return self.embedder.embed_prepared(list(batch))
 
 
-class OnnxBackend:
-    name = "onnxruntime"
-
-    def __init__(self, path: Path, threads: int, *, exported: bool = False):
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1  # one batch at a time; parallelism is inside each operator
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # Idle pool threads would spin on cores the decode threads and neighbours need: on the shared
-        # 2-core box at 2 threads, medians were 24-27 img/s spinning and 35-46 without (no change at 1).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        meta = self.session.get_modelmeta().custom_metadata_map
-        if meta.get("input") != ONNX_INPUT_CONVENTION or "model_id" not in meta:
-            raise ValueError(f"{path} is not a uint8-input export of vpr.models.export_onnx (metadata {meta})")
-        self.path = path
-        self.exported = exported  # True when this start traced the model (a cache miss)
-        self.model_id = meta["model_id"]
-        self.descriptor_dim = int(meta["descriptor_dim"])
-
-    @classmethod
-    def from_model(cls, model: VPRModel, cache_dir: Path, threads: int) -> OnnxBackend:
-        """Load the cached export of `model`, exporting it first when there is none (or it is unreadable)."""
-        path = Path(cache_dir) / f"{model.model_id}.uint8.onnx"
-        if path.is_file():
-            try:
-                backend = cls(path, threads)
-                if backend.model_id == model.model_id:
-                    log.info("using cached ONNX export %s", path)
-                    return backend
-                log.warning("cached ONNX export %s holds model %s; exporting again", path, backend.model_id)
-            except Exception as error:  # a truncated or foreign file: replace it rather than refuse to start
-                log.warning("cached ONNX export %s is unreadable (%s); exporting again", path, error)
-        started = time.perf_counter()
-        _export_atomically(model, path)
-        log.info("exported %s to ONNX in %.1fs: %s", model.model_id, time.perf_counter() - started, path)
-        return cls(path, threads, exported=True)
+class OnnxBackend(OnnxForward):
+    """vpr.forward.OnnxForward as a backend: the cached export (whose second output, the local block's
+    map, gives re-ranked queries their local features from the same pass), descriptors only here."""
 
     def run(self, batch: np.ndarray) -> np.ndarray:
-        images = np.ascontiguousarray(batch.transpose(0, 3, 1, 2))
-        (descriptors,) = self.session.run(["descriptors"], {"images": images})
-        return descriptors.astype(np.float32, copy=False)
-
-
-def _export_atomically(model: VPRModel, path: Path) -> None:
-    """Export next to `path`, then rename: a reader (or a replica sharing the volume) never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, scratch = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    os.close(handle)
-    try:
-        export_onnx(model, scratch, include_preprocess=True)
-        os.chmod(scratch, 0o644)  # mkstemp makes it private; replicas running as other users read it too
-        os.replace(scratch, path)
-    except BaseException:
-        Path(scratch).unlink(missing_ok=True)
-        raise
+        return self(batch)[0]
 
 
 def build_backend(name: str, model: VPRModel, *, threads: int, max_batch: int,
