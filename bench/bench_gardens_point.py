@@ -6,10 +6,11 @@
 
 For each pair (database → queries) it builds the database as a gallery (in a persistent store under
 var/, so re-runs reuse the descriptors and the cached gallery local features) and evaluates the queries
-four ways: the global 320 descriptor; that plus re-ranking of the top 20 as the cluster serves it
-(vpr.rerank.DEFAULT_SETTINGS: local features at 512 px, a second partial pass); the multi-scale global
-descriptor (vpr.multiscale.DEFAULT_LONG_SIDES); and that plus re-ranking (MULTI_SCALE_SETTINGS, local
-features at 512 and 320 px captured in its passes). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
+four ways: the single-scale global 320 descriptor (the issue's base); that plus re-ranking of the top 20
+(vpr.rerank.SINGLE_SCALE_SETTINGS: local features at 512 px, a second partial pass); the multi-scale global
+descriptor (vpr.multiscale.DEFAULT_LONG_SIDES, 320+512); and that plus re-ranking, which is what the
+cluster serves by default (MULTI_SCALE_SETTINGS, local features at 512 and 320 px out of the descriptor's
+own passes). One table: R@1/5/10/20 at 25 m (±2 frames), R@1 under the VPR
 tutorial's exact-frame protocol (only the same frame counts, other frames within ±8 ignored), per-query
 latency of a single-image search and what each adds over the global 320 search (interleaved), and the
 disk the gallery's local features take per image. Every row's forward passes (queries and galleries) run
@@ -158,7 +159,7 @@ def main() -> None:
     from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
-    from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS
+    from vpr.rerank import MULTI_SCALE_SETTINGS, SINGLE_SCALE_SETTINGS
     model = load_model(args.model or DEFAULT_MODEL)
     forward = build_forward(args.engine, model, threads=args.threads, cache_dir=args.store / ".onnx-cache")
     args.forward = forward
@@ -168,22 +169,20 @@ def main() -> None:
     rows = []
     for database, queries in ([] if args.ablation_only else pairs):
         base_api = VPR(args.store, progress=False, embedder=single)
-        ms_api = VPR(args.store, progress=False, embedder=multi)
-        ms_api.rerank_settings = MULTI_SCALE_SETTINGS  # chosen for the multi-scale descriptor
+        ms_api = VPR(args.store, progress=False, embedder=multi)  # re-ranks with settings_for(320+512)
         base_city, ms_city = city_for(database, single, model.model_id), city_for(database, multi, model.model_id)
         base = run_pair(base_api, args.data, database, queries, base_city, False, args.rerank_k)
         base["method"] = "global (Lite0 GeM 320)"
-        # what the cluster serves today (its embedders compute the single-scale descriptor)
-        served = run_pair(base_api, args.data, database, queries, base_city, True, args.rerank_k)
-        served["method"] = f"global 320 + re-rank top {args.rerank_k} (served)"
+        single_rr = run_pair(base_api, args.data, database, queries, base_city, True, args.rerank_k)
+        single_rr["method"] = f"global 320 + re-rank top {args.rerank_k}"
         ms = run_pair(ms_api, args.data, database, queries, ms_city, False, args.rerank_k)
         ms["method"] = f"global multi-scale {scales}"
-        chosen = run_pair(ms_api, args.data, database, queries, ms_city, True, args.rerank_k)
-        chosen["method"] = f"ms {scales} + re-rank top {args.rerank_k}"  # local features 512 + 320
-        add_latency([base, served, ms, chosen], [(base_api, base_city, False), (base_api, base_city, True),
-                                                 (ms_api, ms_city, False), (ms_api, ms_city, True)],
+        served = run_pair(ms_api, args.data, database, queries, ms_city, True, args.rerank_k)
+        served["method"] = f"ms {scales} + re-rank {args.rerank_k} (served)"  # local features 512 + 320
+        add_latency([base, single_rr, ms, served], [(base_api, base_city, False), (base_api, base_city, True),
+                                                    (ms_api, ms_city, False), (ms_api, ms_city, True)],
                     args.data / f"{queries}.csv", args.latency_queries, args.rerank_k)
-        rows += [base, served, ms, chosen]
+        rows += [base, single_rr, ms, served]
     if rows:
         print_table(f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
                     f"ms/q = one single-image search (median wall ms, {args.engine}, {args.threads} threads), +ms = added "
@@ -191,16 +190,16 @@ def main() -> None:
                     f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
                     f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
                     rows)
-        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings served "
-              f"{json.dumps(DEFAULT_SETTINGS.to_dict())}; with multi-scale {json.dumps(MULTI_SCALE_SETTINGS.to_dict())}")
+        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings served (multi-scale) "
+              f"{json.dumps(MULTI_SCALE_SETTINGS.to_dict())}; single-scale {json.dumps(SINGLE_SCALE_SETTINGS.to_dict())}")
     ablation = run_ablation(args, pairs, model) if (args.ablation or args.ablation_only) else []
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out / f"gardens_point-{stamp}.json"
     out.write_text(json.dumps({"rows": rows, "ablation": ablation, "tuned_on": TUNED_ON,
                                "multi_scale": list(DEFAULT_LONG_SIDES),
-                               "rerank_settings": DEFAULT_SETTINGS.to_dict(),
-                               "multi_scale_rerank_settings": MULTI_SCALE_SETTINGS.to_dict()},
+                               "engine": args.engine, "rerank_settings": MULTI_SCALE_SETTINGS.to_dict(),
+                               "single_scale_rerank_settings": SINGLE_SCALE_SETTINGS.to_dict()},
                               indent=2, ensure_ascii=False))
     written = [str(out)]
     if rows:
@@ -219,7 +218,7 @@ def run_ablation(args, pairs, model) -> list[dict]:
     from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, QueryNormalizingEmbedder
-    from vpr.rerank import DEFAULT_SETTINGS, MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, normalize_illumination
+    from vpr.rerank import MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, SINGLE_SCALE_SETTINGS, normalize_illumination
     gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
@@ -243,7 +242,7 @@ def run_ablation(args, pairs, model) -> list[dict]:
         (f"  + global multi-scale {scales}", multi, P, None),
         ("  + centred, 512 px 0.7, ms (one scale)", multi, R(MULTI_SCALE_SETTINGS, extra_scales=()), None),
         ("  + centred, 512+320 px (global 320)", single, MULTI_SCALE_SETTINGS, None),
-        ("chosen re-rank, global 320 (2nd pass)", single, DEFAULT_SETTINGS, None),
+        ("chosen re-rank, global 320 (2nd pass)", single, SINGLE_SCALE_SETTINGS, None),
         (f"chosen: ms {scales} + re-rank 512+320", multi, MULTI_SCALE_SETTINGS, None),
     ]
     rows = []

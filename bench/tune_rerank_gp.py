@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 from vpr.images import decode_image, resize_long_side
 from vpr.models import load_model
-from vpr.rerank import DEFAULT_SETTINGS, RerankSettings, features_from_map, normalize_illumination, verify
+from vpr.rerank import SINGLE_SCALE_SETTINGS, RerankSettings, features_from_map, normalize_illumination, verify
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gardens_point"
 OUT = Path("var/tune")
@@ -182,7 +182,7 @@ def fmt(label: str, row: dict) -> str:
 def sweep(args) -> None:
     torch.set_num_threads(args.threads)
     pairs = [PAIRS[int(i)] for i in args.pair.split(",")]
-    D = DEFAULT_SETTINGS
+    D = SINGLE_SCALE_SETTINGS
     configs = json.loads(args.configs) if args.configs else None
     for db, q in pairs:
         print(f"== {db} -> {q}", flush=True)

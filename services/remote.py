@@ -31,6 +31,7 @@ class RemoteEmbedder:
         self.client = BlockingEmbedderClient(addresses, timeout_s=timeout_s)
         info = self.client.info()
         self.model_id, self.descriptor_dim = info.model_id, info.descriptor_dim
+        self.long_sides = tuple(info.long_sides) or (info.input_long_side,)  # the replicas' scales
         self.in_flight = in_flight
         self.images_embedded = 0
 

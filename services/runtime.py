@@ -21,8 +21,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import Counter, Histogram, start_http_server
-from pydantic import Field
-from pydantic_settings import BaseSettings
+from typing import Annotated
+
+from pydantic import BeforeValidator, Field
+from pydantic_settings import BaseSettings, NoDecode
+
+from vpr.errors import InputError
+from vpr.multiscale import parse_long_sides
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +37,17 @@ REQUEST_ID_HEADER = "x-request-id"
 RPC_REQUESTS = Counter("vpr_rpc_requests_total", "gRPC requests handled", ["tier", "method", "code"])
 RPC_LATENCY = Histogram("vpr_rpc_latency_seconds", "gRPC handler latency", ["tier", "method"],
                         buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
+
+
+def _long_sides(value) -> tuple[int, ...]:
+    try:
+        return parse_long_sides(value)
+    except InputError as error:
+        raise ValueError(error.message) from None
+
+
+# "320,512" in the environment (not JSON): the long sides of a multi-scale descriptor (vpr.multiscale).
+LongSides = Annotated[tuple[int, ...], NoDecode, BeforeValidator(_long_sides)]
 
 
 class ServiceSettings(BaseSettings):

@@ -28,6 +28,7 @@ ADMIN_URLS = {
 }
 CITY_CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19)}
 ITEMS_PER_CITY = 8
+CLUSTER_LONG_SIDES = (64, 96)  # the test cluster's multi-scale descriptor (the product serves 320+512)
 PASSWORD = "correct horse battery"
 
 
@@ -142,8 +143,9 @@ def gateway_cluster(tmp_path_factory):
 
     loop = LoopThread()
     root = tmp_path_factory.mktemp("gateway-cluster")
-    settings = embedder_settings(backend="torch", input_long_side=64, threads=1, decode_workers=1, grace_s=0,
-                                 onnx_cache_dir=root / "onnx")
+    # Multi-scale, as served by default (320+512 there), at small sizes so that the suite stays quick.
+    settings = embedder_settings(backend="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
+                                 decode_workers=1, grace_s=0, onnx_cache_dir=root / "onnx")
 
     async def start_embedder():
         server = create_embedder(settings)
@@ -174,9 +176,11 @@ def gateway_cluster(tmp_path_factory):
             items[city] = [(item, Path(item["path"])) for item in city_items]
         model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
 
-    # input_long_side as the embedder has it: a re-ranking shard loads the same model (same model id).
+    # input_long_side and long sides as the embedder has them: a re-ranking shard loads the same model
+    # (same model id).
     shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0,
-                                             input_long_side=64, rerank_prepare=True))
+                                             input_long_side=64, long_sides=CLUSTER_LONG_SIDES,
+                                             rerank_prepare=True))
               for city in CITY_CENTRES]
     for shard, _ in shards:
         shard.servicer.wait_local_features(timeout_s=120)

@@ -57,8 +57,8 @@ def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.fixture
 def settings_for(tmp_path):
     def make(**overrides):
-        fields = {"backend": "torch", "input_long_side": LONG_SIDE, "threads": 1, "decode_workers": 1,
-                  "grace_s": 0, "onnx_cache_dir": tmp_path / "onnx-cache", **overrides}
+        fields = {"backend": "torch", "input_long_side": LONG_SIDE, "long_sides": (), "threads": 1,
+                  "decode_workers": 1, "grace_s": 0, "onnx_cache_dir": tmp_path / "onnx-cache", **overrides}
         return load_settings(**fields)
     return make
 
@@ -134,6 +134,27 @@ def test_embed_matches_the_library_embedder(start_embedder, model):
     assert result.exif_gps[1:] == [None, None]
     after = REGISTRY.get_sample_value("vpr_embedder_images_embedded_total", {"backend": "torch"})
     assert after - before == 6
+
+
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_local_features(start_embedder, model,
+                                                                                        backend):
+    """VPR_EMBEDDER_LONG_SIDES=128,192: the micro-batched path and the re-ranked-query path (descriptor and
+    local features from the same passes) both give vpr.multiscale's descriptor, under its model id."""
+    from vpr.multiscale import MultiScaleEmbedder
+    embedder = start_embedder(backend=backend, long_sides="128,192")
+    decoded = [decode_image(jpeg(image)).pixels for image in sample_images()]
+    with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=60) as client:
+        info = client.info()
+        plain = client.embed(decoded)
+        reranked = client.embed(decoded, local_features=True)
+    library = MultiScaleEmbedder(model, (128, 192))
+    assert plain.model_id == reranked.model_id == info.model_id == library.model_id == f"{model.model_id}-ms128+192"
+    assert list(info.long_sides) == [128, 192] and info.input_long_side == LONG_SIDE
+    expected = library.embed_pixels(decoded)
+    assert cosines(plain.descriptors, expected).min() >= 0.999
+    assert cosines(reranked.descriptors, expected).min() >= 0.999
+    assert len(reranked.local.features) == 3 and reranked.local.settings_id == embedder.servicer.extractor.settings_id
 
 
 def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedder, model, tmp_path):

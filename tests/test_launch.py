@@ -19,7 +19,8 @@ def run_launcher(tmp_path, *extra):
         [sys.executable, "-m", "services.launch", "--store", str(tmp_path / "store"), "--data", str(tmp_path / "data"),
          "--state", str(tmp_path / "state"), "--embedders", "2", "--panoramas", "2", "--queries", "1", *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "VPR_EMBEDDER_INPUT_LONG_SIDE": "128"})
+        # multi-scale as served (320+512 by default), at small sizes; the launcher hands both to the shards
+        env={**os.environ, "VPR_EMBEDDER_INPUT_LONG_SIDE": "128", "VPR_EMBEDDER_LONG_SIDES": "128,192"})
 
 
 def read_until(process, marker: str, timeout_s: float) -> str:

@@ -15,17 +15,20 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from gateway_fixtures import CLUSTER_LONG_SIDES
+
 
 @pytest.fixture(scope="module")
 def apis(gateway_cluster):
     from services.remote import RemoteEmbedder
     from vpr.api import VPR
-    from vpr.embedding import ImageEmbedder
     from vpr.models import load_model
+    from vpr.multiscale import MultiScaleEmbedder
 
     remote = RemoteEmbedder(gateway_cluster.embedder_addr)
     cluster = VPR(gateway_cluster.store_root, embedder=remote, router=gateway_cluster.router_addr, progress=False)
-    local = VPR(gateway_cluster.store_root, embedder=ImageEmbedder(load_model(input_long_side=64)), progress=False)
+    local = VPR(gateway_cluster.store_root, embedder=MultiScaleEmbedder(load_model(input_long_side=64), CLUSTER_LONG_SIDES),
+                progress=False)
     yield cluster, local
     remote.close()
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway_fixtures import PASSWORD, Cluster, FakeClock, gateway_settings
+from gateway_fixtures import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
@@ -104,7 +104,8 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     # input_long_side as the embedder's: re-ranking shards load the gallery's own model, and extract the
     # gallery's local features before the tests start (as `make demo` has its shards do)
     shards = {city: loop.start_shard(ShardSettings(store_root=api.store.root, city=city, watch_interval_s=0,
-                                                   grace_s=0, input_long_side=64, rerank_prepare=True))
+                                                   grace_s=0, input_long_side=64,
+                                                   long_sides=CLUSTER_LONG_SIDES, rerank_prepare=True))
               for city in cities}
     for shard, _ in shards.values():
         shard.servicer.wait_local_features(timeout_s=120)

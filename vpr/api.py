@@ -51,25 +51,33 @@ GATEWAY_BATCH = 4  # query images per gateway request in `evaluate`
 
 class VPR:
     def __init__(self, store: str | Path = "var/gallery", model: str | None = None,
-                 checkpoint: str | Path | None = None, batch_size: int = 16, progress: bool = True,
-                 embedder: ImageEmbedder | None = None, router: str | None = None):
+                 checkpoint: str | Path | None = None, progress: bool = True,
+                 embedder: ImageEmbedder | None = None, router: str | None = None,
+                 long_sides: Sequence[int] | str | None = None, engine: str = "torch"):
+        from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
         self.store = GalleryStore(store)
         self.model_name = model
         self.checkpoint = checkpoint
-        self.batch_size = batch_size
+        # The descriptor: the model averaged over these long sides (vpr.multiscale; default 320+512, the
+        # cluster's embedders' default too, so a store built here is served as it is); () = its input size.
+        self.long_sides = DEFAULT_LONG_SIDES if long_sides is None else parse_long_sides(long_sides)
+        self.engine = engine  # "torch" or "onnxruntime" (vpr.forward; exported once under <store>/.onnx-cache)
         self.progress = progress
         self._embedder = embedder  # anything with model_id, descriptor_dim, embed_pixels, embed_files
         self.router = router  # a router address: searches go through the cluster instead of this process
-        self.rerank_settings = None  # vpr.rerank.RerankSettings; None = DEFAULT_SETTINGS (the frozen ones)
+        self.rerank_settings = None  # vpr.rerank.RerankSettings; None: the frozen ones for the descriptor (settings_for)
         self._reranker = None
 
     @property
     def embedder(self) -> ImageEmbedder:
         """Loaded on first use: listing or rolling back galleries needs no model."""
         if self._embedder is None:
+            from vpr.forward import build_forward
             from vpr.models import DEFAULT_MODEL, load_model
-            self._embedder = ImageEmbedder(load_model(self.model_name or DEFAULT_MODEL, self.checkpoint),
-                                           self.batch_size)
+            from vpr.multiscale import MultiScaleEmbedder
+            model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
+            forward = build_forward(self.engine, model, cache_dir=self.store.root / ".onnx-cache")
+            self._embedder = MultiScaleEmbedder(model, self.long_sides or (model.input_long_side,), forward)
         return self._embedder
 
     # ---- galleries -------------------------------------------------------------------------
@@ -153,8 +161,10 @@ class VPR:
         return self._reranker
 
     def _rerank_settings(self):
-        from vpr.rerank import DEFAULT_SETTINGS
-        return self.rerank_settings or DEFAULT_SETTINGS
+        from vpr.rerank import global_sides, settings_for
+        # a RemoteEmbedder says which scales its replicas average; a local embedder's model knows
+        sides = getattr(self.embedder, "long_sides", None) or global_sides(self.embedder.model)
+        return self.rerank_settings or settings_for(sides)
 
     def prepare_rerank(self, city: str) -> dict:
         """Extract and cache the local features of every item of `city` (what a re-ranked search would

@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 
 from vpr.api import VPR, dump_json
-from vpr.errors import VPRError
+from vpr.errors import InputError, VPRError
 from vpr.gallery.index import INDEX_TYPES
 
 
@@ -29,13 +29,18 @@ def _center(value: str | None) -> tuple[float, float] | None:
               help="Gallery store folder (env VPR_STORE).")
 @click.option("--model", envvar="VPR_MODEL", default=None, help="Model name (default lite0-gem; env VPR_MODEL).")
 @click.option("--checkpoint", envvar="VPR_CHECKPOINT", default=None, help="Checkpoint file for the model.")
+@click.option("--long-sides", envvar="VPR_LONG_SIDES", default=None,
+              help="Scales of the multi-scale descriptor, e.g. 320,512 (the default, as the cluster's embedders); "
+                   "'' for the model's input size only (env VPR_LONG_SIDES).")
+@click.option("--engine", envvar="VPR_ENGINE", type=click.Choice(["torch", "onnxruntime"]), default="torch",
+              show_default=True, help="Forward passes in eager torch or ONNX Runtime (exported once into the store).")
 @click.option("--embedder", envvar="VPR_EMBEDDER_ADDR", default=None,
               help="Embed through these embedder replicas (host:port[,host:port]) instead of in process.")
 @click.option("--router", envvar="VPR_ROUTER_ADDR", default=None,
               help="Search through this router (host:port); builds wait until its shards serve the new version.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.pass_context
-def cli(ctx, store, model, checkpoint, embedder, router, quiet):
+def cli(ctx, store, model, checkpoint, long_sides, engine, embedder, router, quiet):
     """Visual place recognition: build city galleries, search photos, evaluate, run the demo."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if router and not embedder:
@@ -44,7 +49,11 @@ def cli(ctx, store, model, checkpoint, embedder, router, quiet):
     if embedder:
         from services.remote import RemoteEmbedder
         remote = ctx.with_resource(RemoteEmbedder(embedder))
-    ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet, embedder=remote, router=router)
+    try:
+        ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet, embedder=remote, router=router,
+                      long_sides=long_sides, engine=engine)
+    except InputError as error:
+        raise click.BadParameter(error.message, param_hint="--long-sides") from None
 
 
 @cli.command()

@@ -87,9 +87,12 @@ class OnnxForward:
         self.local_block = int(meta["local_block"]) if meta.get("local_block") else None
 
     @classmethod
-    def from_model(cls, model, cache_dir: str | Path, threads: int, local_block: int | None = LOCAL_BLOCK):
-        """Load the cached export of `model` (with `local_block`'s map as a second output), exporting it
-        first when there is none (or it is unreadable, or holds another model)."""
+    def from_model(cls, model, cache_dir: str | Path, threads: int, local_block: int | None | str = "auto"):
+        """Load the cached export of `model` (with `local_block`'s map as a second output; "auto": LOCAL_BLOCK
+        for a Lite0 backbone, the only one with local features, else none), exporting it first when there
+        is none (or it is unreadable, or holds another model)."""
+        if local_block == "auto":
+            local_block = LOCAL_BLOCK if hasattr(model.backbone, "_blocks") else None
         suffix = f".b{local_block}" if local_block is not None else ""
         path = Path(cache_dir) / f"{model.model_id}{suffix}.uint8.onnx"
         if path.is_file():
@@ -134,7 +137,7 @@ def _export_atomically(model, path: Path, local_block: int | None) -> None:
 
 
 def build_forward(engine: str, model, *, threads: int = 1, cache_dir: str | Path = "var/onnx-cache"):
-    """"torch" or "onnxruntime" (exported with LOCAL_BLOCK's map as a second output)."""
+    """"torch" or "onnxruntime" (a Lite0 exported with LOCAL_BLOCK's map as a second output)."""
     if engine == "torch":
         return TorchForward(model)
     if engine == "onnxruntime":

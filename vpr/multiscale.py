@@ -1,9 +1,15 @@
-"""Embedders for measuring global-descriptor levers without changing the model: several input scales
-averaged (multi-scale descriptors), and a query-only image normalisation (e.g. CLAHE at night).
+"""The product's global descriptor: the model's descriptors at several input scales, averaged
+(multi-scale; default 320+512 px long sides), on either forward engine (vpr.forward). Plus a query-only
+image normalisation (e.g. CLAHE at night), one of the bench's levers.
 
-Both look like an ImageEmbedder to the gallery store and the searchers (model_id, descriptor_dim,
-embed_pixels, embed_files). The multi-scale one changes the descriptors, so its model_id says so and a
-gallery built with it never mixes with single-scale descriptors.
+    embedder = MultiScaleEmbedder(model)                       # 320+512, eager torch
+    embedder = MultiScaleEmbedder(model, (320, 512), OnnxForward.from_model(model, cache, threads=2))
+
+Both embedders look like an ImageEmbedder to the gallery store and the searchers (model_id,
+descriptor_dim, embed_pixels, embed_files). Multi-scale changes the descriptors, so the model_id says so
+("-ms320+512") and a gallery built with it never mixes with single-scale descriptors. VPR's embedder and
+the embedder service compute the same thing (services/embedder/servicer.py runs each scale through its
+micro-batcher and sums as here).
 """
 
 from __future__ import annotations
@@ -13,14 +19,41 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 import torch
 
+from vpr.errors import InputError
 from vpr.forward import TorchForward
 from vpr.images import decode_image, resize_long_side
 
 
 # The scales chosen on Gardens Point day_left → night_right only (global R@20 0.990 vs 0.985 at 320 alone,
 # R@1 0.565 vs 0.505; 320+448: 0.975, 320+640: 0.985), frozen for every other benchmark. The re-ranker's
-# default local features (vpr.rerank.DEFAULT_SETTINGS, 512 px) come from the 512 pass.
+# local features (vpr.rerank.MULTI_SCALE_SETTINGS, 512 and 320 px) come from these two passes.
 DEFAULT_LONG_SIDES = (320, 512)
+BATCH = 8  # images per forward pass when embedding many (galleries)
+
+
+def parse_long_sides(value) -> tuple[int, ...]:
+    """"320,512" or a sequence of ints -> (320, 512); "" or None -> () (the model's own input size only)."""
+    if value is None or value == "" or value == ():
+        return ()
+    parts = value.split(",") if isinstance(value, str) else list(value)
+    try:
+        sides = tuple(int(str(part).strip()) for part in parts)
+    except ValueError:
+        raise InputError(f"long sides must be comma-separated pixel counts such as 320,512, got {value!r}",
+                         field="long_sides") from None
+    if any(not 32 <= side <= 4096 for side in sides) or len(set(sides)) != len(sides):
+        raise InputError(f"long sides must be distinct, each 32 to 4096 pixels, got {value!r}", field="long_sides")
+    return sides
+
+
+def descriptor_model_id(model, long_sides: Sequence[int]) -> str:
+    """The id of `model`'s descriptors averaged over `long_sides`: the model's id, plus "-ms320+512" unless
+    the scales are just its own input size (one scale at input_long_side is the model's own descriptor,
+    whatever the engine). Galleries, shards and embedders compare these ids, so scales never mix."""
+    sides = tuple(long_sides) or (model.input_long_side,)
+    if sides == (model.input_long_side,):
+        return model.model_id
+    return f"{model.model_id}-ms{'+'.join(map(str, sides))}"
 
 
 class MultiScaleModel:
@@ -74,28 +107,35 @@ class MultiScaleEmbedder:
 
     @property
     def model_id(self) -> str:
-        """The model's id, plus "-ms320+512" when the scales are not just the model's own input size (one
-        scale at input_long_side gives the model's own descriptors, whatever the engine)."""
-        if self.long_sides == (self.model.input_long_side,):
-            return self.model.model_id
-        return f"{self.model.model_id}-ms{'+'.join(map(str, self.long_sides))}"
+        return descriptor_model_id(self.model, self.long_sides)
 
     @property
     def descriptor_dim(self) -> int:
         return self.model.descriptor_dim
 
     def embed_pixels(self, images: Sequence[np.ndarray], progress: Callable[[int], None] | None = None) -> np.ndarray:
+        """Descriptors (N, D) for H×W×3 uint8 images of any sizes, in input order: images of one shape go
+        through each scale's pass together, BATCH at a time (nothing squashed or padded)."""
         out = np.zeros((len(images), self.descriptor_dim), np.float32)
-        for i, image in enumerate(images):
-            out[i] = self.model.embed_image(image)[0].numpy()
-            self.images_embedded += 1
-            if progress:
-                progress(1)
+        by_shape: dict[tuple, list[int]] = {}
+        for index, image in enumerate(images):
+            by_shape.setdefault(image.shape, []).append(index)
+        for indices in by_shape.values():
+            for start in range(0, len(indices), BATCH):
+                chunk = indices[start:start + BATCH]
+                total = sum(self.model.forward(np.stack([resize_long_side(images[i], side) for i in chunk]))[0]
+                            for side in self.long_sides)
+                out[chunk] = total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)
+                self.images_embedded += len(chunk)
+                if progress:
+                    progress(len(chunk))
         return out
 
     def embed_files(self, paths: Iterable[str], progress: Callable[[int], None] | None = None) -> np.ndarray:
+        """Decode (with the product's safety limits) and embed, a window of files at a time (bounded memory)."""
         paths = list(paths)
-        parts = [self.embed_pixels([decode_image(p).pixels], progress) for p in paths]
+        parts = [self.embed_pixels([decode_image(p).pixels for p in paths[start:start + 8 * BATCH]], progress)
+                 for start in range(0, len(paths), 8 * BATCH)]
         return np.concatenate(parts) if parts else np.zeros((0, self.descriptor_dim), np.float32)
 
 

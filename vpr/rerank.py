@@ -9,9 +9,10 @@
 How it works (all of it batched in torch over the K candidates, no per-candidate Python loop):
 1. Local features = an intermediate Lite0 block's activations (block 10: 112 channels, stride 16),
    one per feature-map cell, L2-normalised (MULTI_SCALE_SETTINGS also centre them: minus the image's
-   mean cell); optionally only the `max_keypoints` strongest cells (by the activation norm). Served at
-   512 px (DEFAULT_SETTINGS); MULTI_SCALE_SETTINGS add 320 px (`extra_scales`, kept as the
-   LocalFeatures' `levels`), each scale verified on its own and their inliers added. Stored as int8
+   mean cell); optionally only the `max_keypoints` strongest cells (by the activation norm). At 512 px;
+   MULTI_SCALE_SETTINGS, what the cluster serves with its multi-scale 320+512 descriptor, add 320 px
+   (`extra_scales`, kept as the LocalFeatures' `levels`), each scale verified on its own and their
+   inliers added. Stored as int8
    (unit vectors × 127) plus the cell coordinates.
 2. Matches = mutual nearest neighbours between the query's cells and each candidate's cells (cosine).
 3. Geometry = RANSAC over all K candidates at once: `hypotheses` minimal samples per candidate drawn from
@@ -24,8 +25,10 @@ When the extractor's resolutions are among the global descriptor's input sizes (
 or a vpr.multiscale.MultiScaleModel's long sides: MULTI_SCALE_SETTINGS take local features at 512 and
 320 px from the two passes of the multi-scale 320+512 descriptor) and its block lies on the global model's
 path, the query's local features are a by-product of the global forward passes (`embed_with_local_features`),
-so a re-ranked search costs no extra forward pass. With the single-scale 320 model, DEFAULT_SETTINGS'
-512 px features take a second, partial pass (to block 10 at 512 px).
+so a re-ranked search costs no extra forward pass (vpr.forward: in ONNX Runtime the export outputs the
+block's map beside the descriptor). With the single-scale 320 model, SINGLE_SCALE_SETTINGS' 512 px features
+take a second, partial pass (to block 10 at 512 px). `settings_for` picks the frozen settings by the
+global descriptor's scales.
 """
 
 from __future__ import annotations
@@ -126,16 +129,30 @@ class RerankSettings:
 
 # Frozen, chosen on Gardens Point day_left → night_right ONLY; the same settings are then used for every
 # other pair and benchmark, and nothing is trained.
-# - MULTI_SCALE_SETTINGS (the class defaults): chosen with bench/tune_rerank_gp.py sweeps for the
-#   multi-scale 320+512 global descriptor (vpr.multiscale.DEFAULT_LONG_SIDES): R@1 0.930 on that pair.
-# - DEFAULT_SETTINGS, what the product serves with its single-scale 320 descriptor: the bench's ablation on
-#   that same pair gave these (local features at 512 px, 0.7 cells) the same R@1 as MULTI_SCALE_SETTINGS
-#   (0.900 both) at about 50 ms less per query, since centring and the 320 level added nothing there.
+# - MULTI_SCALE_SETTINGS (the class defaults), what the cluster serves: chosen with bench/tune_rerank_gp.py
+#   sweeps for the multi-scale 320+512 global descriptor (vpr.multiscale.DEFAULT_LONG_SIDES): R@1 0.930
+#   on that pair.
+# - SINGLE_SCALE_SETTINGS, for a single-scale 320 descriptor: the bench's ablation on that same pair gave
+#   these (local features at 512 px, 0.7 cells) the same R@1 as MULTI_SCALE_SETTINGS (0.900 both) at about
+#   50 ms less per query, since centring and the 320 level added nothing there.
 MULTI_SCALE_SETTINGS = RerankSettings()
-DEFAULT_SETTINGS = RerankSettings(transform=None, extra_scales=())
+SINGLE_SCALE_SETTINGS = RerankSettings(transform=None, extra_scales=())
 # The settings before that choice (local features from the 320 global pass, no centring, 0.4 cells):
 # the ablation's re-ranking baseline.
 PREVIOUS_SETTINGS = RerankSettings(long_side=320, transform=None, threshold=0.4, extra_scales=())
+
+
+def settings_for(long_sides: Sequence[int]) -> RerankSettings:
+    """The frozen settings for a global descriptor at these long sides: MULTI_SCALE_SETTINGS when its passes
+    include both of their scales (the local features then cost no pass of their own), else
+    SINGLE_SCALE_SETTINGS."""
+    wanted = (MULTI_SCALE_SETTINGS.long_side, *MULTI_SCALE_SETTINGS.extra_scales)
+    return MULTI_SCALE_SETTINGS if all(side in tuple(long_sides) for side in wanted) else SINGLE_SCALE_SETTINGS
+
+
+def global_sides(model) -> tuple[int, ...]:
+    """The long sides of a model's global descriptor: a MultiScaleModel's long_sides, or its input size."""
+    return tuple(getattr(model, "long_sides", None) or (model.input_long_side,))
 
 
 # ---- local features -----------------------------------------------------------------------------
@@ -234,7 +251,8 @@ class LocalFeatureExtractor:
     resolution, the keypoint budget and the storage type; caches are keyed by it.
     """
 
-    def __init__(self, model, settings: RerankSettings = DEFAULT_SETTINGS):
+    def __init__(self, model, settings: RerankSettings | None = None):
+        settings = settings or settings_for(global_sides(model))
         backbone = model.backbone
         if not hasattr(backbone, "_blocks"):
             raise InputError("local features need a Lite0 backbone (its MBConv blocks)", field="model")
@@ -257,7 +275,7 @@ class LocalFeatureExtractor:
     @property
     def global_sides(self) -> tuple[int, ...]:
         """The long sides of the global descriptor: (input_long_side,), or a MultiScaleModel's long_sides."""
-        return tuple(getattr(self.model, "long_sides", None) or (self.model.input_long_side,))
+        return global_sides(self.model)
 
     @property
     def shares_global_pass(self) -> bool:
@@ -510,7 +528,7 @@ def mutual_matches(query: torch.Tensor, candidates: torch.Tensor, valid: torch.T
 
 
 def verify(query: LocalFeatures, candidates: Sequence[LocalFeatures],
-           settings: RerankSettings = DEFAULT_SETTINGS, details: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+           settings: RerankSettings = MULTI_SCALE_SETTINGS, details: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Inlier counts (K,) and mutual-match counts (K,) of each candidate against the query, summed over
     the settings' scales (the features' levels, when the query and all candidates have them). A `details`
     dict receives per-candidate diagnostics of the first scale (median inlier displacement in cells)."""
@@ -654,7 +672,7 @@ def global_similarity(distances: np.ndarray) -> np.ndarray:
 
 
 def rerank(query_features: LocalFeatures, candidate_features: Sequence[LocalFeatures],
-           global_distances: Sequence[float], settings: RerankSettings = DEFAULT_SETTINGS) -> RerankResult:
+           global_distances: Sequence[float], settings: RerankSettings = MULTI_SCALE_SETTINGS) -> RerankResult:
     """Re-order candidates (in global order) by inliers + fusion_weight × global similarity.
     Ties keep the global order (stable sort)."""
     distances = np.asarray(global_distances, np.float64)
@@ -685,10 +703,10 @@ class GalleryReranker:
     the traffic, and the shard already holds the items in memory. So the shard re-ranks its own top K and
     the router merges by the fused score."""
 
-    def __init__(self, store_root: str | Path, model, settings: RerankSettings = DEFAULT_SETTINGS):
+    def __init__(self, store_root: str | Path, model, settings: RerankSettings | None = None):
         self.root = Path(store_root)
-        self.settings = settings
-        self.extractor = LocalFeatureExtractor(model, settings)
+        self.extractor = LocalFeatureExtractor(model, settings)  # None: settings_for the model's scales
+        self.settings = self.extractor.settings
         self._caches: dict[str, LocalFeatureCache] = {}
 
     def cache(self, city: str) -> LocalFeatureCache:

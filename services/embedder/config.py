@@ -12,8 +12,9 @@ from typing import Literal
 from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.runtime import ServiceSettings
+from services.runtime import LongSides, ServiceSettings
 from vpr.images import DEFAULT_MAX_PIXELS
+from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.models import DEFAULT_MODEL, MODEL_CONFIGS
 
 ENV_PREFIX = "VPR_EMBEDDER_"
@@ -32,6 +33,11 @@ class EmbedderSettings(ServiceSettings):
     checkpoint: Path | None = Field(None, description="weights file (any layout vpr.models reads)")
     input_long_side: int | None = Field(None, ge=32, le=4096,
                                         description="override the model's input size (changes the model id)")
+    # Multi-scale descriptors (vpr.multiscale): the mean of the model's descriptors at these long sides;
+    # the model id then ends in "-ms320+512", so galleries of other scales refuse these queries.
+    # Default 320,512 (vpr.multiscale.DEFAULT_LONG_SIDES, the frozen choice); empty: the model's input size.
+    long_sides: LongSides = Field(DEFAULT_LONG_SIDES, description="comma-separated long sides whose descriptors are averaged, "
+                                  "e.g. 320,512")
     backend: Literal["onnxruntime", "torch"] = "onnxruntime"
     threads: int = Field(1, ge=1, le=256, description="intra-op threads of the inference backend; "
                          "raise it only where the replica has that many cores to itself")

@@ -45,6 +45,16 @@ def load_backend(settings: EmbedderSettings) -> tuple[InferenceBackend, ImageEmb
     return backend, reference, report
 
 
+def multi_scale_model(backend: InferenceBackend, model, long_sides: tuple[int, ...]):
+    """The replica's descriptor as a vpr.multiscale.MultiScaleModel: the model at each long side (its own
+    input size when none are set), each pass run by the backend's engine, so that a re-ranked query's
+    descriptor and local features come out of the same passes (vpr.rerank.embed_with_local_features)."""
+    from vpr.forward import OnnxForward, TorchForward
+    from vpr.multiscale import MultiScaleModel
+    forward = backend if isinstance(backend, OnnxForward) else TorchForward(model)
+    return MultiScaleModel(model, long_sides or (model.input_long_side,), forward)
+
+
 class EmbedderServer(NamedTuple):
     server: grpc.aio.Server
     port: int
@@ -70,9 +80,8 @@ class EmbedderServer(NamedTuple):
         batcher = MicroBatcher(backend.run, backend=backend.name, max_batch=settings.max_batch,
                                max_wait_ms=settings.max_wait_ms, max_queue=settings.max_queue,
                                decode_workers=settings.decode_workers, seconds_per_image=report.seconds_per_image)
-        from vpr.rerank import LocalFeatureExtractor
-        self.servicer.attach(backend, batcher, reference.prepare, reference.model.input_long_side,
-                             extractor=LocalFeatureExtractor(reference.model), threads=settings.threads)
+        self.servicer.attach(backend, batcher, multi_scale_model(backend, reference.model, settings.long_sides),
+                             threads=settings.threads)
         await set_serving(self.health, [SERVICE_NAME], True)
         return report
 

@@ -20,7 +20,7 @@ from services.embedder.backends import InferenceBackend
 from services.clients import RETRY_AFTER_KEY
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
-from vpr.images import decode_image
+from vpr.images import decode_image, resize_long_side
 from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 from vpr.wire import descriptors_to_proto, local_features_to_proto
@@ -32,7 +32,7 @@ MAX_NAMED_ERRORS = 5
 
 @dataclass(frozen=True)
 class PreparedImage:
-    pixels: np.ndarray                       # at the model's input size
+    scales: tuple[np.ndarray, ...]           # resized to each of the replica's long sides
     exif_gps: tuple[float, float] | None
     original: np.ndarray | None = None       # as decoded, kept only when local features are asked for
 
@@ -41,14 +41,16 @@ def image_label(image: embedder_pb2.ImageInput, index: int) -> str:
     return f"images[{index}] ({image.name!r})" if image.name else f"images[{index}]"
 
 
-def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, prepare,
+def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, long_sides: tuple[int, ...],
                   keep_original: bool = False) -> PreparedImage:
-    """Decode (or unpack) one ImageInput and resize it; InputError names the image."""
+    """Decode (or unpack) one ImageInput and resize it to each long side (the product's one resize
+    policy, vpr.images.resize_long_side); InputError names the image."""
     label = image_label(image, index)
     source = image.WhichOneof("source")
     if source == "encoded":
         decoded = decode_image(image.encoded, source=label, max_pixels=max_pixels)
-        return PreparedImage(prepare(decoded.pixels), decoded.exif_gps, decoded.pixels if keep_original else None)
+        return PreparedImage(tuple(resize_long_side(decoded.pixels, side) for side in long_sides), decoded.exif_gps,
+                             decoded.pixels if keep_original else None)
     if source == "pixels":
         tensor = image.pixels
         height, width = tensor.height, tensor.width
@@ -62,7 +64,8 @@ def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int
             raise InputError(f"pixels: {len(tensor.data)} bytes for {height}×{width}×3 uint8 "
                              f"(needs {expected})", source=label)
         pixels = np.frombuffer(tensor.data, dtype=np.uint8).reshape(height, width, 3)
-        return PreparedImage(np.ascontiguousarray(prepare(pixels)), None, pixels if keep_original else None)
+        return PreparedImage(tuple(np.ascontiguousarray(resize_long_side(pixels, side)) for side in long_sides),
+                             None, pixels if keep_original else None)
     raise InputError("image has neither 'encoded' bytes nor 'pixels'", source=label)
 
 
@@ -72,28 +75,42 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
     def __init__(self, *, max_images_per_request: int, max_pixels: int):
         self.max_images_per_request = max_images_per_request
         self.max_pixels = max_pixels
-        self.input_long_side = 0
         self.backend: InferenceBackend | None = None
         self.batcher: MicroBatcher | None = None
-        self._prepare = None
-        self.extractor = None  # vpr.rerank.LocalFeatureExtractor on the replica's torch model
-        # Local features run beside the batched forward pass, one at a time, on the same thread budget.
+        self.model = None      # vpr.multiscale.MultiScaleModel: the model, its long sides, the backend's engine
+        self.model_id = ""     # the descriptors' id: the model's, plus "-ms320+512" when multi-scale
+        self.extractor = None  # vpr.rerank.LocalFeatureExtractor on that model
+        # Re-ranked queries (local features asked for) run in this thread, one at a time, on the same thread
+        # budget: their descriptor and local features come out of the same forward passes.
         self._local_pool = ThreadPoolExecutor(1, thread_name_prefix="local-features")
         self.threads = 1
         self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
         self.images_served = 0
 
-    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, prepare, input_long_side: int,
-               extractor=None, threads: int = 1) -> None:
-        self.backend, self.batcher, self._prepare = backend, batcher, prepare
-        self.input_long_side = input_long_side
-        self.extractor, self.threads = extractor, threads
+    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, model, threads: int = 1) -> None:
+        """`model`: a vpr.multiscale.MultiScaleModel whose passes run on `backend`'s engine."""
+        from vpr.multiscale import descriptor_model_id
+        from vpr.rerank import LocalFeatureExtractor
+        self.backend, self.batcher, self.model, self.threads = backend, batcher, model, threads
+        self.model_id = descriptor_model_id(model.base, model.long_sides)
+        self.extractor = LocalFeatureExtractor(model)  # the frozen settings for these scales (settings_for)
 
-    def _local_features(self, images: list[np.ndarray]) -> QueryLocalFeatures:
+    def _with_local_features(self, images: list[np.ndarray]) -> tuple[np.ndarray, QueryLocalFeatures]:
         import torch
         if torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
             torch.set_num_threads(self.threads)
-        return QueryLocalFeatures(self.extractor.extract(images, query=True), self.extractor.settings_id)
+        descriptors, local = self.extractor.embed_with_local_features(images)
+        return descriptors, QueryLocalFeatures(local, self.extractor.settings_id)
+
+    async def _descriptors(self, prepared: list[PreparedImage]) -> np.ndarray:
+        """Each scale through the micro-batcher; a multi-scale descriptor is the L2-normalised sum of the
+        image's descriptors at its scales (as vpr.multiscale.MultiScaleModel.embed_image computes it)."""
+        count = len(self.model.long_sides)
+        rows = await self.batcher.embed([scale for item in prepared for scale in item.scales])
+        if count == 1:
+            return rows
+        total = rows.reshape(len(prepared), count, -1).sum(1)
+        return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
     async def _require_ready(self, context) -> None:
         if self.backend is None:
@@ -101,7 +118,7 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     async def Embed(self, request: embedder_pb2.EmbedRequest, context) -> embedder_pb2.EmbedResponse:
         await self._require_ready(context)
-        model_id = self.backend.model_id
+        model_id = self.model_id
         if request.expected_model_id and request.expected_model_id != model_id:
             await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
                                 f"expected_model_id: request expects model {request.expected_model_id}, "
@@ -119,7 +136,8 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         local = None
         try:
             with self.batcher.admit(count):
-                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels, prepare=self._prepare,
+                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels,
+                                long_sides=() if request.local_features else self.model.long_sides,
                                 keep_original=request.local_features)
                         for index, image in enumerate(request.images)]
                 prepared = await self.batcher.decode(jobs)
@@ -131,13 +149,11 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                     shown = "; ".join(str(e) for e in errors[:MAX_NAMED_ERRORS])
                     more = f" (and {len(errors) - MAX_NAMED_ERRORS} more)" if len(errors) > MAX_NAMED_ERRORS else ""
                     await context.abort(grpc.StatusCode.INVALID_ARGUMENT, shown + more)
-                if request.local_features:
-                    extraction = asyncio.get_running_loop().run_in_executor(
-                        self._local_pool, self._local_features, [item.original for item in prepared])
-                    descriptors, local = await asyncio.gather(self.batcher.embed([item.pixels for item in prepared]),
-                                                              extraction)
+                if request.local_features:  # resized per scale inside the passes, as the library does
+                    descriptors, local = await asyncio.get_running_loop().run_in_executor(
+                        self._local_pool, self._with_local_features, [item.original for item in prepared])
                 else:
-                    descriptors = await self.batcher.embed([item.pixels for item in prepared])
+                    descriptors = await self._descriptors(prepared)
         except QueueFullError as error:
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
                                 trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
@@ -155,6 +171,6 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     async def Info(self, request: embedder_pb2.EmbedderInfoRequest, context) -> embedder_pb2.EmbedderInfo:
         await self._require_ready(context)
-        return embedder_pb2.EmbedderInfo(model_id=self.backend.model_id, descriptor_dim=self.backend.descriptor_dim,
-                                         input_long_side=self.input_long_side, backend=self.backend.name,
-                                         max_batch=self.batcher.max_batch)
+        return embedder_pb2.EmbedderInfo(model_id=self.model_id, descriptor_dim=self.backend.descriptor_dim,
+                                         input_long_side=self.model.input_long_side, backend=self.backend.name,
+                                         max_batch=self.batcher.max_batch, long_sides=self.model.long_sides)

@@ -7,9 +7,10 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.runtime import ServiceSettings
+from services.runtime import LongSides, ServiceSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
+from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.models import DEFAULT_MODEL
 
 
@@ -30,6 +31,9 @@ class ShardSettings(ServiceSettings):
     model_name: str = Field(DEFAULT_MODEL, description="the gallery's model (a vpr.models.MODEL_CONFIGS name)")
     checkpoint: Path | None = Field(None, description="its weights file, when not the built-in default")
     input_long_side: int | None = Field(None, ge=32, le=4096, description="its input size override, if any")
+    long_sides: LongSides = Field(DEFAULT_LONG_SIDES, description="the gallery's multi-scale long sides (as "
+                                  "VPR_EMBEDDER_LONG_SIDES; empty: the model's input size): they pick the frozen "
+                                  "re-ranking settings")
     # Registration in Redis so routers find this shard without a static file (services/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")
     registry_prefix: str = "vpr:shard:"

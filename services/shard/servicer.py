@@ -198,20 +198,27 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         """Re-ranking happens here rather than in the router: a gallery item's local features are ~47 KB
         (vpr/rerank.py), so verifying in the router would pull K × 47 KB (~1 MB at K = 20) per query
         from every shard, while this way only the query's features (about as large as one item's)
-        travel, once per shard, and the features stay beside the index that found the candidates. Loads the model on first use (in the search thread)."""
+        travel, once per shard, and the features stay beside the index that found the candidates. Loads the
+        model on first use (in the search thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
                 from vpr.models import load_model
+                from vpr.multiscale import MultiScaleModel
                 from vpr.rerank import GalleryReranker
                 settings = self.settings
                 overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
                 model = load_model(settings.model_name, settings.checkpoint, **overrides)
+                # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
+                model = MultiScaleModel(model, settings.long_sides or (model.input_long_side,))
                 self._reranker = GalleryReranker(self.store.root, model)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
-        if self._reranker.extractor.model.model_id != gallery.model_id:
-            raise ModelMismatchError(f"re-ranking model {self._reranker.extractor.model.model_id} is not the "
+        from vpr.multiscale import descriptor_model_id
+        model = self._reranker.extractor.model
+        served = descriptor_model_id(model.base, model.long_sides)
+        if served != gallery.model_id:
+            raise ModelMismatchError(f"re-ranking model {served} is not the "
                                      f"gallery's {gallery.model_id}: set VPR_SHARD_MODEL_NAME / _CHECKPOINT / "
-                                     "_INPUT_LONG_SIDE as the embedders have them", field="rerank")
+                                     "_INPUT_LONG_SIDE / _LONG_SIDES as the embedders have them", field="rerank")
         return self._reranker
 
     # ---- rpcs ----

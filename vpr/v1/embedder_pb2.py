@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from vpr.v1 import common_pb2 as vpr_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15vpr/v1/embedder.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\":\n\x0bPixelTensor\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\"^\n\nImageInput\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12%\n\x06pixels\x18\x02 \x01(\x0b\x32\x13.vpr.v1.PixelTensorH\x00\x12\x0c\n\x04name\x18\x03 \x01(\tB\x08\n\x06source\"e\n\x0c\x45mbedRequest\x12\"\n\x06images\x18\x01 \x03(\x0b\x32\x12.vpr.v1.ImageInput\x12\x19\n\x11\x65xpected_model_id\x18\x02 \x01(\t\x12\x16\n\x0elocal_features\x18\x03 \x01(\x08\"4\n\x07\x45xifGps\x12\x0f\n\x07present\x18\x01 \x01(\x08\x12\x0b\n\x03lat\x18\x02 \x01(\x01\x12\x0b\n\x03lng\x18\x03 \x01(\x01\"\x93\x01\n\rEmbedResponse\x12,\n\x0b\x64\x65scriptors\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12!\n\x08\x65xif_gps\x18\x02 \x03(\x0b\x32\x0f.vpr.v1.ExifGps\x12\x31\n\x0elocal_features\x18\x03 \x01(\x0b\x32\x19.vpr.v1.LocalFeatureBatch\"\x15\n\x13\x45mbedderInfoRequest\"u\n\x0c\x45mbedderInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x02 \x01(\r\x12\x17\n\x0finput_long_side\x18\x03 \x01(\r\x12\x0f\n\x07\x62\x61\x63kend\x18\x04 \x01(\t\x12\x11\n\tmax_batch\x18\x05 \x01(\r2{\n\x08\x45mbedder\x12\x34\n\x05\x45mbed\x12\x14.vpr.v1.EmbedRequest\x1a\x15.vpr.v1.EmbedResponse\x12\x39\n\x04Info\x12\x1b.vpr.v1.EmbedderInfoRequest\x1a\x14.vpr.v1.EmbedderInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15vpr/v1/embedder.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\":\n\x0bPixelTensor\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\"^\n\nImageInput\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12%\n\x06pixels\x18\x02 \x01(\x0b\x32\x13.vpr.v1.PixelTensorH\x00\x12\x0c\n\x04name\x18\x03 \x01(\tB\x08\n\x06source\"e\n\x0c\x45mbedRequest\x12\"\n\x06images\x18\x01 \x03(\x0b\x32\x12.vpr.v1.ImageInput\x12\x19\n\x11\x65xpected_model_id\x18\x02 \x01(\t\x12\x16\n\x0elocal_features\x18\x03 \x01(\x08\"4\n\x07\x45xifGps\x12\x0f\n\x07present\x18\x01 \x01(\x08\x12\x0b\n\x03lat\x18\x02 \x01(\x01\x12\x0b\n\x03lng\x18\x03 \x01(\x01\"\x93\x01\n\rEmbedResponse\x12,\n\x0b\x64\x65scriptors\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12!\n\x08\x65xif_gps\x18\x02 \x03(\x0b\x32\x0f.vpr.v1.ExifGps\x12\x31\n\x0elocal_features\x18\x03 \x01(\x0b\x32\x19.vpr.v1.LocalFeatureBatch\"\x15\n\x13\x45mbedderInfoRequest\"\x89\x01\n\x0c\x45mbedderInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x02 \x01(\r\x12\x17\n\x0finput_long_side\x18\x03 \x01(\r\x12\x0f\n\x07\x62\x61\x63kend\x18\x04 \x01(\t\x12\x11\n\tmax_batch\x18\x05 \x01(\r\x12\x12\n\nlong_sides\x18\x06 \x03(\r2{\n\x08\x45mbedder\x12\x34\n\x05\x45mbed\x12\x14.vpr.v1.EmbedRequest\x1a\x15.vpr.v1.EmbedResponse\x12\x39\n\x04Info\x12\x1b.vpr.v1.EmbedderInfoRequest\x1a\x14.vpr.v1.EmbedderInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -44,8 +44,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EMBEDRESPONSE']._serialized_end=515
   _globals['_EMBEDDERINFOREQUEST']._serialized_start=517
   _globals['_EMBEDDERINFOREQUEST']._serialized_end=538
-  _globals['_EMBEDDERINFO']._serialized_start=540
-  _globals['_EMBEDDERINFO']._serialized_end=657
-  _globals['_EMBEDDER']._serialized_start=659
-  _globals['_EMBEDDER']._serialized_end=782
+  _globals['_EMBEDDERINFO']._serialized_start=541
+  _globals['_EMBEDDERINFO']._serialized_end=678
+  _globals['_EMBEDDER']._serialized_start=680
+  _globals['_EMBEDDER']._serialized_end=803
 # @@protoc_insertion_point(module_scope)

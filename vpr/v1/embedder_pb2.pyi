@@ -62,15 +62,17 @@ class EmbedderInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class EmbedderInfo(_message.Message):
-    __slots__ = ("model_id", "descriptor_dim", "input_long_side", "backend", "max_batch")
+    __slots__ = ("model_id", "descriptor_dim", "input_long_side", "backend", "max_batch", "long_sides")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
     INPUT_LONG_SIDE_FIELD_NUMBER: _ClassVar[int]
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
+    LONG_SIDES_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     descriptor_dim: int
     input_long_side: int
     backend: str
     max_batch: int
-    def __init__(self, model_id: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., input_long_side: _Optional[int] = ..., backend: _Optional[str] = ..., max_batch: _Optional[int] = ...) -> None: ...
+    long_sides: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, model_id: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., input_long_side: _Optional[int] = ..., backend: _Optional[str] = ..., max_batch: _Optional[int] = ..., long_sides: _Optional[_Iterable[int]] = ...) -> None: ...
