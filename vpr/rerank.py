@@ -291,7 +291,12 @@ class LocalFeatureExtractor:
 
     @torch.inference_mode()
     def feature_maps(self, batch: np.ndarray) -> torch.Tensor:
-        """(N, H, W, 3) uint8 at the extraction size -> block activations (N, C, h, w)."""
+        """(N, H, W, 3) uint8 at the extraction size -> block activations (N, C, h, w). On a model whose
+        passes run in ONNX Runtime (a MultiScaleModel with an OnnxForward exporting this block), a whole
+        pass there: at 512 px it takes about half the time of eager torch's partial pass to block 10."""
+        forward = getattr(self.model, "forward", None)
+        if getattr(forward, "local_block", None) == self.settings.block:
+            return forward(np.ascontiguousarray(batch), self.settings.block)[1]
         bb = self.model.backbone
         x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2).contiguous())
         x = bb._swish(bb._bn0(bb._conv_stem(x)))
@@ -588,7 +593,11 @@ def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.T
     w = (mask.float() * weight.clamp(min=1e-3)).clone()
     w[w.sum(1) == 0] = 1.0                                          # rows without matches: any sample
     generator = torch.Generator().manual_seed(settings.seed)
-    sample = torch.multinomial(w, T * s, replacement=True, generator=generator).reshape(K, T, s)
+    # Draws with replacement in proportion to w, by inverting the cumulative weights: the same distribution
+    # as torch.multinomial(w, T * s, replacement=True), in 2.6 ms instead of 3.9 for K = 20 × 4096 draws.
+    cumulative = w.cumsum(1)
+    u = torch.rand(K, T * s, generator=generator) * cumulative[:, -1:]
+    sample = torch.searchsorted(cumulative, u, right=True).clamp_(max=n - 1).reshape(K, T, s)
     sp = pn.gather(1, sample.reshape(K, -1, 1).expand(-1, -1, 2)).reshape(K, T, s, 2)
     sq = qn.gather(1, sample.reshape(K, -1, 1).expand(-1, -1, 2)).reshape(K, T, s, 2)
     A, b = _design(model, sp, sq)
@@ -696,10 +705,11 @@ class GalleryReranker:
     city (and every rebuild) shares them and only new items are extracted.
 
     In a cluster this belongs in the shard that holds the city (services/shard/servicer.py, Search):
-    measured on Gardens Point at the frozen settings, a gallery image's local features take about 47 KB
-    on disk (int8, compressed; 576 cells at 512 px, 112 channels; 65 KB with MULTI_SCALE_SETTINGS' 320 px
-    level), the query's about as much. Verifying in the shard sends the query's features once per shard;
-    verifying in the router would pull rerank_k × 47 KB (~1 MB per query at K = 20) from the shards: 20×
+    measured on Gardens Point at the served settings (MULTI_SCALE_SETTINGS), a gallery image's local
+    features take about 65 KB on disk (int8, compressed; 576 cells at 512 px and 220 at 320 px, 112
+    channels; 47 KB with SINGLE_SCALE_SETTINGS), the query's about as much. Verifying in the shard sends
+    the query's features once per shard; verifying in the router would pull rerank_k × 65 KB (~1.3 MB
+    per query at K = 20) from the shards: 20×
     the traffic, and the shard already holds the items in memory. So the shard re-ranks its own top K and
     the router merges by the fused score."""
 

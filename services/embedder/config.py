@@ -14,8 +14,8 @@ from pydantic_settings import SettingsConfigDict
 
 from services.runtime import LongSides, ServiceSettings
 from vpr.images import DEFAULT_MAX_PIXELS
-from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.models import DEFAULT_MODEL, MODEL_CONFIGS
+from vpr.multiscale import DEFAULT_LONG_SIDES
 
 ENV_PREFIX = "VPR_EMBEDDER_"
 BACKENDS = ("onnxruntime", "torch")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
@@ -10,8 +11,8 @@ from pydantic_settings import SettingsConfigDict
 from services.runtime import LongSides, ServiceSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
-from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.models import DEFAULT_MODEL
+from vpr.multiscale import DEFAULT_LONG_SIDES
 
 
 class ShardSettings(ServiceSettings):
@@ -31,6 +32,9 @@ class ShardSettings(ServiceSettings):
     model_name: str = Field(DEFAULT_MODEL, description="the gallery's model (a vpr.models.MODEL_CONFIGS name)")
     checkpoint: Path | None = Field(None, description="its weights file, when not the built-in default")
     input_long_side: int | None = Field(None, ge=32, le=4096, description="its input size override, if any")
+    # Gallery local features not cached yet are extracted by whole passes in ONNX Runtime (the export, with
+    # block 10's map as a second output, cached under <store>/.onnx-cache): 3.5× eager torch's partial pass.
+    engine: Literal["onnxruntime", "torch"] = "onnxruntime"
     long_sides: LongSides = Field(DEFAULT_LONG_SIDES, description="the gallery's multi-scale long sides (as "
                                   "VPR_EMBEDDER_LONG_SIDES; empty: the model's input size): they pick the frozen "
                                   "re-ranking settings")

@@ -195,21 +195,23 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
 
     def reranker(self, gallery: GalleryVersion):
-        """Re-ranking happens here rather than in the router: a gallery item's local features are ~47 KB
-        (vpr/rerank.py), so verifying in the router would pull K × 47 KB (~1 MB at K = 20) per query
+        """Re-ranking happens here rather than in the router: a gallery item's local features are ~65 KB
+        (vpr/rerank.py), so verifying in the router would pull K × 65 KB (~1.3 MB at K = 20) per query
         from every shard, while this way only the query's features (about as large as one item's)
         travel, once per shard, and the features stay beside the index that found the candidates. Loads the
         model on first use (in the search thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
+                from vpr.forward import build_forward
                 from vpr.models import load_model
                 from vpr.multiscale import MultiScaleModel
                 from vpr.rerank import GalleryReranker
                 settings = self.settings
                 overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
                 model = load_model(settings.model_name, settings.checkpoint, **overrides)
+                forward = build_forward(settings.engine, model, threads=1, cache_dir=self.store.root / ".onnx-cache")
                 # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
-                model = MultiScaleModel(model, settings.long_sides or (model.input_long_side,))
+                model = MultiScaleModel(model, settings.long_sides or (model.input_long_side,), forward)
                 self._reranker = GalleryReranker(self.store.root, model)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
         from vpr.multiscale import descriptor_model_id
