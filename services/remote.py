@@ -133,14 +133,41 @@ class ClusterSearcher:
             return await router.search(request)
 
 
-def wait_for_version(router_address: str, city: str, version: str, timeout_s: float = 60.0) -> list[str]:
-    """Block until every registered replica of `city` reports `version`; returns their addresses."""
+def _city_shards(router_address: str, city: str) -> list[router_pb2.ShardStatus]:
     async def replicas() -> list[router_pb2.ShardStatus]:
         async with RouterClient(router_address, timeout_s=5.0) as router:
             return [s for s in (await router.list_shards()).shards if s.city == city]
+    return asyncio.run(replicas())
+
+
+def wait_for_local_features(router_address: str, city: str, timeout_s: float = 3600.0, progress=None) -> bool:
+    """Block until every replica of `city` that prepares gallery local features (VPR_SHARD_RERANK_PREPARE)
+    has them all cached for the version it serves; `progress(n)` hears of the least-advanced replica's
+    new items. False at once when none prepares (re-ranked searches then extract what they miss, and can
+    miss the router's deadline while they do). Re-ranked evaluations wait here, so that their figures
+    are those of a warmed-up cluster."""
+    deadline, shown = time.monotonic() + timeout_s, 0
+    while True:
+        preparing = [s for s in _city_shards(router_address, city) if s.local_features_preparing]
+        if not preparing:
+            return False
+        ready = min(min(s.local_features_ready, s.count) for s in preparing)
+        if progress and ready > shown:
+            progress(ready - shown)
+            shown = ready
+        if all(s.local_features_ready >= s.count for s in preparing):
+            return True
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{city}: gallery local features still being extracted after {timeout_s:.0f}s "
+                               f"({ready} of {preparing[0].count} items)")
+        time.sleep(1.0)
+
+
+def wait_for_version(router_address: str, city: str, version: str, timeout_s: float = 60.0) -> list[str]:
+    """Block until every registered replica of `city` reports `version`; returns their addresses."""
     deadline = time.monotonic() + timeout_s
     while True:
-        shards = asyncio.run(replicas())
+        shards = _city_shards(router_address, city)
         if not shards:  # a new city: its shard may still be starting or registering
             if time.monotonic() > deadline:
                 raise NotFoundError(f"the router knows no shard of city {city!r} after {timeout_s:.0f}s: start one "

@@ -109,6 +109,11 @@ def test_error_corrupt_index(built, tmp_path, capsys):
     assert code == 2 and "index.faiss: checksum does not match" in err
 
 
+def test_bad_long_sides_name_the_option(built, tmp_path, capsys):
+    code, _, err = run(capsys, "--store", str(built), "--long-sides", "320,x", "search", str(tmp_path / "imgs" / "g0.jpg"))
+    assert code == 2 and "--long-sides" in err and "'320,x'" in err
+
+
 def test_error_unknown_model_and_city(built, tmp_path, capsys):
     code, _, err = run(capsys, "--store", str(built), "--model", "nope", "search", str(tmp_path / "imgs" / "g0.jpg"))
     assert code == 2 and "nope" in err and "lite0-gem" in err

@@ -335,6 +335,16 @@ def test_settings_errors_name_the_environment_variable(monkeypatch):
         load_settings(model_name="lite9")
     with pytest.raises(SettingsError, match="max_images_per_request .* exceeds max_queue"):
         load_settings(max_queue=4, max_images_per_request=8)
+    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "320,big")
+    with pytest.raises(SettingsError, match="VPR_EMBEDDER_LONG_SIDES: .*comma-separated pixel counts.*'320,big'"):
+        load_settings()
+    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "320,320")
+    with pytest.raises(SettingsError, match="VPR_EMBEDDER_LONG_SIDES: long sides must be distinct"):
+        load_settings()
+    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", " 512 , 320")
+    assert load_settings().long_sides == (512, 320)
+    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "")
+    assert load_settings().long_sides == ()  # the model's own input size
 
 
 def test_main_exits_with_the_settings_error():

@@ -75,6 +75,17 @@ def test_gallery_local_features_are_cached_beside_the_city(gateway_cluster, apis
     assert len(cached) >= 5
 
 
+def test_shards_report_their_prepared_local_features_and_evaluations_wait_for_them(gateway_cluster):
+    """Info (through the router's ListShards) says how many of the served items have local features cached;
+    `vpr eval --rerank` through a cluster waits until every preparing replica has all of them."""
+    from services.remote import _city_shards, wait_for_local_features
+    seen = []
+    assert wait_for_local_features(gateway_cluster.router_addr, "turin", timeout_s=60, progress=seen.append)
+    [status] = _city_shards(gateway_cluster.router_addr, "turin")
+    assert status.local_features_preparing and status.count == len(gateway_cluster.items["turin"])
+    assert status.local_features_ready == status.count and sum(seen) == status.count
+
+
 def test_shard_refuses_local_features_of_other_settings(gateway_cluster, apis):
     from services.clients import RouterClient
     from services.remote import search_request

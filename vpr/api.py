@@ -229,6 +229,8 @@ class VPR:
         records = read_images(queries, split="queries") if isinstance(queries, (str, Path)) else queries
         if positives is not None and not isinstance(positives, dict):
             positives = read_positives(positives)
+        if rerank and self.router and city:
+            self._wait_for_local_features(city)
         results, timing, settings_id, incomplete = self._eval_search(records, city, k, precision, rerank, rerank_k,
                                                                      gateway)
         results = [preds[:k] for preds in results]
@@ -269,6 +271,14 @@ class VPR:
             out["files"] = write_eval_outputs(out, out_dir, self._failures(records, ranks, results, positives,
                                                                          city, radius_m))
         return out
+
+    def _wait_for_local_features(self, city: str) -> None:
+        """Through a cluster, a re-ranked evaluation starts once the city's shards have extracted the
+        gallery's local features (until then a search may do it itself and miss the router's deadline)."""
+        from services.remote import wait_for_local_features
+        count = max(1, len(self.store.open(city).items))
+        with _Bar(self.progress, count, f"shards' local features {city}") as bar:
+            wait_for_local_features(self.router, city, progress=bar)
 
     def _eval_search(self, records, city, k, precision, rerank, rerank_k, gateway):
         """Each query's predictions through the serving path, the time it took, the local settings id, and

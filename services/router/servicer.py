@@ -183,5 +183,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 status.gallery_version = endpoint.info.gallery_version
                 status.model_id = endpoint.info.model_id
                 status.bbox.CopyFrom(endpoint.info.bbox)
+                status.count = endpoint.info.count
+                status.local_features_preparing = endpoint.info.local_features_preparing
+                status.local_features_ready = endpoint.info.local_features_ready
             shards.append(status)
         return router_pb2.ListShardsResponse(shards=shards)

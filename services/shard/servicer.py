@@ -81,6 +81,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self.seen_current: str | None = None  # last CURRENT pointer acted on by the watcher
         self._load_lock = asyncio.Lock()
         self._reranker = None  # vpr.rerank.GalleryReranker, made on the first re-ranked search (or preparation)
+        self._local_ready: dict[str, int] = {}  # version -> items whose local features the preparation has seen cached
         self._reranker_lock = threading.Lock()
         self._prepare_pool = ThreadPoolExecutor(1, thread_name_prefix=f"local-features-{self.city}")
         self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
@@ -187,7 +188,11 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         torch.set_num_threads(1)  # searches keep the other cores
         try:
             started = time.perf_counter()
-            report = self.reranker(gallery).prepare(gallery)
+            self._local_ready[gallery.version] = 0
+
+            def one_more(count: int) -> None:  # Info reports it: `vpr eval --rerank` waits for all of them
+                self._local_ready[gallery.version] += count
+            report = self.reranker(gallery).prepare(gallery, progress=one_more)
             log.info("%s: local features of %s ready: %d extracted, %d cached (%.1f KB each) in %.1fs", self.city,
                      gallery.version, report["extracted"], report["files"], report["bytes_per_image"] / 1024,
                      time.perf_counter() - started)
@@ -270,7 +275,9 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             city=self.city, gallery_version=manifest["version"], model_id=manifest["model_id"],
             count=manifest["count"], bbox=bbox_to_proto(manifest["bbox"]),
             memory_bytes=self.memory_bytes if gallery is not None else 0, loaded=gallery is not None,
-            descriptor_dim=manifest["descriptor_dim"], index_type=manifest.get("index_type", "flat"))
+            descriptor_dim=manifest["descriptor_dim"], index_type=manifest.get("index_type", "flat"),
+            local_features_preparing=self.settings.rerank_prepare,
+            local_features_ready=self._local_ready.get(manifest["version"], 0))
 
     async def Reload(self, request: shard_pb2.ReloadRequest, context) -> shard_pb2.ShardInfo:
         """Loads even a lazy shard: an operator asking for a version wants it ready."""

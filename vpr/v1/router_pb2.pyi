@@ -75,20 +75,26 @@ class ListShardsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ShardStatus(_message.Message):
-    __slots__ = ("city", "address", "healthy", "gallery_version", "model_id", "bbox")
+    __slots__ = ("city", "address", "healthy", "gallery_version", "model_id", "bbox", "count", "local_features_preparing", "local_features_ready")
     CITY_FIELD_NUMBER: _ClassVar[int]
     ADDRESS_FIELD_NUMBER: _ClassVar[int]
     HEALTHY_FIELD_NUMBER: _ClassVar[int]
     GALLERY_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     BBOX_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_PREPARING_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_READY_FIELD_NUMBER: _ClassVar[int]
     city: str
     address: str
     healthy: bool
     gallery_version: str
     model_id: str
     bbox: _common_pb2.BoundingBox
-    def __init__(self, city: _Optional[str] = ..., address: _Optional[str] = ..., healthy: _Optional[bool] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ...) -> None: ...
+    count: int
+    local_features_preparing: bool
+    local_features_ready: int
+    def __init__(self, city: _Optional[str] = ..., address: _Optional[str] = ..., healthy: _Optional[bool] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ..., count: _Optional[int] = ..., local_features_preparing: _Optional[bool] = ..., local_features_ready: _Optional[int] = ...) -> None: ...
 
 class ListShardsResponse(_message.Message):
     __slots__ = ("shards",)

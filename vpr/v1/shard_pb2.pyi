@@ -38,7 +38,7 @@ class ShardInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ShardInfo(_message.Message):
-    __slots__ = ("city", "gallery_version", "model_id", "count", "bbox", "memory_bytes", "loaded", "descriptor_dim", "index_type")
+    __slots__ = ("city", "gallery_version", "model_id", "count", "bbox", "memory_bytes", "loaded", "descriptor_dim", "index_type", "local_features_preparing", "local_features_ready")
     CITY_FIELD_NUMBER: _ClassVar[int]
     GALLERY_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
@@ -48,6 +48,8 @@ class ShardInfo(_message.Message):
     LOADED_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
     INDEX_TYPE_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_PREPARING_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_READY_FIELD_NUMBER: _ClassVar[int]
     city: str
     gallery_version: str
     model_id: str
@@ -57,7 +59,9 @@ class ShardInfo(_message.Message):
     loaded: bool
     descriptor_dim: int
     index_type: str
-    def __init__(self, city: _Optional[str] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., count: _Optional[int] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ..., memory_bytes: _Optional[int] = ..., loaded: _Optional[bool] = ..., descriptor_dim: _Optional[int] = ..., index_type: _Optional[str] = ...) -> None: ...
+    local_features_preparing: bool
+    local_features_ready: int
+    def __init__(self, city: _Optional[str] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., count: _Optional[int] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ..., memory_bytes: _Optional[int] = ..., loaded: _Optional[bool] = ..., descriptor_dim: _Optional[int] = ..., index_type: _Optional[str] = ..., local_features_preparing: _Optional[bool] = ..., local_features_ready: _Optional[int] = ...) -> None: ...
 
 class ReloadRequest(_message.Message):
     __slots__ = ("version",)
