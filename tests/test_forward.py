@@ -78,3 +78,18 @@ def test_mutual_matches_agree_with_brute_force():
             i = int(S[:, j].argmax())
             assert to_q[k, j] == i and np.isclose(sim[k, j], S[i, j])
             assert bool(mutual[k, j]) == (int(S[i].argmax()) == j)
+
+
+def test_settings_for_another_block_fall_back_to_their_own_pass(lite0, onnx):
+    """The export outputs block 10 only: local features of block 8 take a partial torch pass, not an error."""
+    from vpr.rerank import RerankSettings
+    images = [scene(5)]
+    settings = RerankSettings(block=8)
+    results = []
+    for forward in (TorchForward(lite0), onnx):
+        extractor = LocalFeatureExtractor(MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES, forward).model, settings)
+        assert extractor.shares_global_pass == (forward is not onnx)
+        results.append(extractor.embed_with_local_features(images))
+    (d_torch, (l_torch,)), (d_onnx, (l_onnx,)) = results
+    assert (d_torch * d_onnx).sum(1).min() > 0.9999 and l_torch.grid == l_onnx.grid
+    assert np.abs(l_torch.descriptors.astype(int) - l_onnx.descriptors.astype(int)).max() <= 1

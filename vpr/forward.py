@@ -47,6 +47,10 @@ class TorchForward:
         self.model = model.eval()
         self.model_id = model.model_id
 
+    def captures(self, block: int) -> bool:
+        """Whether a pass can also return this block's map (any block, by a hook)."""
+        return True
+
     @torch.inference_mode()
     def __call__(self, batch: np.ndarray, block: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
         captured: list[torch.Tensor] = []
@@ -109,6 +113,10 @@ class OnnxForward:
         _export_atomically(model, path, local_block)
         log.info("exported %s to ONNX in %.1fs: %s", model.model_id, time.perf_counter() - started, path)
         return cls(path, threads, exported=True)
+
+    def captures(self, block: int) -> bool:
+        """Whether a pass can also return this block's map (only the one exported as "local_map")."""
+        return block == self.local_block
 
     def __call__(self, batch: np.ndarray, block: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
         if block is not None and block != self.local_block:

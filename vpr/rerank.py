@@ -280,7 +280,11 @@ class LocalFeatureExtractor:
     @property
     def shares_global_pass(self) -> bool:
         """True when the query's local features can be captured during the global forward pass (one of
-        the global descriptor's passes runs at each of the local features' resolutions)."""
+        the global descriptor's passes runs at each of the local features' resolutions, and its engine can
+        return the block's map: eager torch always, an ONNX export only for the block it outputs)."""
+        forward = getattr(self.model, "forward", None)
+        if hasattr(forward, "captures") and not forward.captures(self.settings.block):
+            return False
         return all(side in self.global_sides for side in (self.settings.long_side, *self.settings.extra_scales))
 
     def prepare(self, pixels: np.ndarray, query: bool = False) -> np.ndarray:
@@ -346,10 +350,11 @@ class LocalFeatureExtractor:
         from vpr.multiscale import MultiScaleModel
         normalising = self.settings.illumination is not None
         sides = [self.settings.long_side, *self.settings.extra_scales]
-        captured_sides = [] if normalising else [x for x in sides if x in self.global_sides]
         extractors = [self, *self.levels]
         model = self.model if isinstance(self.model, MultiScaleModel) else \
             MultiScaleModel(self.model, (self.model.input_long_side,))   # one scale: the model's own pass
+        capturing = not normalising and model.forward.captures(self.settings.block)
+        captured_sides = [x for x in sides if x in self.global_sides] if capturing else []
         descriptors, local = [], []
         for image in images:
             d, maps = model.embed_image(image, self.settings.block, captured_sides)
