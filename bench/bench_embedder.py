@@ -117,6 +117,7 @@ def bench_service(args, settings, jpegs) -> dict:
     env = {"VPR_EMBEDDER_BACKEND": settings.backend, "VPR_EMBEDDER_THREADS": str(settings.threads),
            "VPR_EMBEDDER_MAX_BATCH": str(settings.max_batch), "VPR_EMBEDDER_MAX_WAIT_MS": str(settings.max_wait_ms),
            "VPR_EMBEDDER_INPUT_LONG_SIDE": str(args.long_side),
+           "VPR_EMBEDDER_LONG_SIDES": "",  # one scale, as the raw loop it is compared with (the default is 320+512)
            "VPR_EMBEDDER_ONNX_CACHE_DIR": str(settings.onnx_cache_dir)}
     process, address = start_service(env)
     raw, raw_single, service = [], [], []
