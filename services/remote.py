@@ -17,7 +17,8 @@ import numpy as np
 
 from services.clients import BlockingEmbedderClient, RouterClient
 from vpr.errors import InputError, NotFoundError
-from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, until_complete
+from vpr.search import (Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, rerank_allowance_s,
+                        until_complete)
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import descriptors_to_proto, predictions_from_hits, rerank_to_proto
 
@@ -129,7 +130,8 @@ class ClusterSearcher:
         return results
 
     async def _search(self, request: router_pb2.RouterSearchRequest) -> router_pb2.RouterSearchResponse:
-        async with RouterClient(self.router_address, timeout_s=self.timeout_s) as router:
+        timeout_s = self.timeout_s + rerank_allowance_s(request.queries.count, request.HasField("rerank"))
+        async with RouterClient(self.router_address, timeout_s=timeout_s) as router:
             return await router.search(request)
 
 

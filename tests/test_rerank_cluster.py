@@ -59,6 +59,27 @@ def test_cluster_rerank_equals_the_local_path(gateway_cluster, apis):
         assert predictions[0].confidence > 50
 
 
+def test_many_reranked_queries_go_to_the_shards_in_slices_and_come_back_in_order(gateway_cluster, apis):
+    """9 re-ranked queries reach each shard as slices of 4, 4 and 1 (services.router.fanout.query_slices),
+    asked concurrently; the answers are the local path's, query by query."""
+    from services.router.fanout import RERANK_QUERIES_PER_CALL, query_slices
+    from services.remote import search_request
+    from vpr.search import SearchOptions
+    cluster, local = apis
+    places = [("turin", i) for i in range(5)] + [("milan", i) for i in range(4)]
+    queries = [_query(gateway_cluster, city, index) for city, index in places]
+    descriptors, features = cluster.embedder.embed_with_local_features(queries)
+    request = search_request(descriptors, cluster.embedder.model_id, SearchOptions(k=3, rerank_k=6), features)
+    from vpr.v1 import shard_pb2
+    parts = query_slices(shard_pb2.ShardSearchRequest(queries=request.queries, k=3, rerank=request.rerank))
+    assert [p.queries.count for p in parts] == [4, 4, 1] == [len(p.rerank.queries.features) for p in parts]
+    assert RERANK_QUERIES_PER_CALL == 4 and b"".join(p.queries.data for p in parts) == request.queries.data
+    served = cluster.search(queries, k=3, rerank=True, rerank_k=6)
+    reference = local.search(queries, k=3, rerank=True, rerank_k=6)
+    assert [[p.item_key for p in got] for got in served] == [[p.item_key for p in want] for want in reference]
+    assert [got[0].item_key for got in served] == [gateway_cluster.items[c][i][0]["key"] for c, i in places]
+
+
 def test_rerank_changes_the_order_only_through_verification(gateway_cluster, apis):
     """Without re-ranking the same search is ordered by distance and carries no scores."""
     cluster, _ = apis

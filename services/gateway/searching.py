@@ -30,7 +30,7 @@ from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.search import QueryLocalFeatures
+from vpr.search import QueryLocalFeatures, rerank_allowance_s
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import descriptors_to_proto, hit_confidences, rerank_to_proto
 
@@ -230,7 +230,8 @@ class SearchEngine:
             request.rerank.CopyFrom(rerank_to_proto(local, self.settings.rerank_candidates))
         routed = time.perf_counter()
         try:
-            response = await self.router.search(request, timeout_s=self.settings.router_timeout_s)
+            timeout_s = self.settings.router_timeout_s + rerank_allowance_s(len(uploads), params.rerank)
+            response = await self.router.search(request, timeout_s=timeout_s)
         except grpc.aio.AioRpcError as error:
             raise from_grpc_error(error, "router") from None
         latency["route_ms"] = (time.perf_counter() - routed) * 1000

@@ -10,7 +10,7 @@ import grpc
 
 from services.router.hedging import LatencyTracker
 from services.router.registry import ShardEndpoint, ShardRegistry
-from vpr.v1 import shard_pb2
+from vpr.v1 import common_pb2, shard_pb2
 
 log = logging.getLogger(__name__)
 
@@ -105,3 +105,60 @@ async def ask_city(city: str, replicas: list[ShardEndpoint], request: shard_pb2.
     finally:
         for task in running:
             task.cancel()
+
+
+# A shard verifies a re-ranked request's queries one after another (about 60 ms each at the served
+# settings on 2 cores), and every call must fit the per-shard deadline (1 s): 24 re-ranked uploads in one
+# call missed it every time. So re-ranked requests reach the shards in slices of this many queries, asked
+# concurrently (each shard runs them on its search threads; the slices rotate over the city's replicas).
+RERANK_QUERIES_PER_CALL = 4
+
+
+def query_slices(request: shard_pb2.ShardSearchRequest) -> list[shard_pb2.ShardSearchRequest]:
+    """The request itself, or, re-ranked with more than RERANK_QUERIES_PER_CALL queries, one request per
+    slice of its queries (their descriptor rows and local features)."""
+    count = request.queries.count
+    if not request.HasField("rerank") or count <= RERANK_QUERIES_PER_CALL:
+        return [request]
+    row = request.queries.dim * 4
+    slices = []
+    for start in range(0, count, RERANK_QUERIES_PER_CALL):
+        end = min(start + RERANK_QUERIES_PER_CALL, count)
+        part = shard_pb2.ShardSearchRequest(
+            queries=common_pb2.DescriptorBatch(data=request.queries.data[start * row:end * row], count=end - start,
+                                               dim=request.queries.dim, model_id=request.queries.model_id),
+            k=request.k, precision=request.precision,
+            rerank=common_pb2.RerankRequest(k=request.rerank.k, queries=common_pb2.LocalFeatureBatch(
+                features=request.rerank.queries.features[start:end], settings_id=request.rerank.queries.settings_id)))
+        if request.HasField("circle"):
+            part.circle.CopyFrom(request.circle)
+        slices.append(part)
+    return slices
+
+
+async def ask_city_in_slices(city: str, replicas: list[ShardEndpoint], request: shard_pb2.ShardSearchRequest,
+                             **options) -> CityOutcome:
+    """ask_city for each of `query_slices(request)`, concurrently, as one CityOutcome: the slices' results
+    in query order, or the first failed slice's failure (coverage is per city, so the city then counts as
+    unanswered). Slices answered by different versions (a swap mid-request) report the first's version."""
+    parts = query_slices(request)
+    if len(parts) == 1:
+        return await ask_city(city, replicas, request, **options)
+    n = max(1, len(replicas))
+    outcomes = await asyncio.gather(*(ask_city(city, replicas[i % n:] + replicas[:i % n], part, **options)
+                                      for i, part in enumerate(parts)))
+    merged = CityOutcome(city, hedged=sum(o.hedged for o in outcomes), failovers=sum(o.failovers for o in outcomes),
+                         errors=[error for o in outcomes for error in o.errors])
+    refused = next((o.refused for o in outcomes if o.refused is not None), None)
+    failed = next((o for o in outcomes if o.response is None), None)
+    if refused is not None:
+        merged.refused = refused
+    elif failed is not None:
+        merged.failed_address, merged.reason = failed.failed_address, failed.reason
+    else:
+        first = outcomes[0].response
+        merged.endpoint = outcomes[0].endpoint
+        merged.response = shard_pb2.ShardSearchResponse(
+            results=[hits for o in outcomes for hits in o.response.results], city=first.city,
+            gallery_version=first.gallery_version, model_id=first.model_id)
+    return merged

@@ -10,14 +10,14 @@ from prometheus_client import Counter, Histogram
 
 from services.router.cache import CACHE_HITS, CACHE_MISSES, QueryCache, cache_key
 from services.router.config import RouterSettings
-from services.router.fanout import ask_city
+from services.router.fanout import ask_city_in_slices
 from services.router.hedging import LatencyTracker
 from services.router.registry import ShardRegistry
 from services.router.selection import touches
 from services.router.voting import group_crops, vote
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
-from vpr.search import SearchOptions
+from vpr.search import SearchOptions, rerank_allowance_s
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
 from vpr.wire import descriptors_from_proto
 
@@ -113,7 +113,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             CACHE_MISSES.inc()
 
         loop = asyncio.get_running_loop()
-        budget_s = self.settings.request_deadline_s
+        allowance_s = rerank_allowance_s(request.queries.count, request.HasField("rerank"))
+        budget_s = self.settings.request_deadline_s + allowance_s
         remaining = context.time_remaining()
         if remaining is not None:
             budget_s = min(budget_s, remaining - ANSWER_MARGIN_S)
@@ -125,8 +126,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if request.HasField("rerank"):
             shard_request.rerank.CopyFrom(request.rerank)
         outcomes = await asyncio.gather(*(
-            ask_city(city, plan[city], shard_request, deadline=deadline,
-                     shard_deadline_s=self.settings.shard_deadline_s, tracker=self.tracker, registry=self.registry)
+            ask_city_in_slices(city, plan[city], shard_request, deadline=deadline,
+                               shard_deadline_s=self.settings.shard_deadline_s + allowance_s, tracker=self.tracker,
+                               registry=self.registry)
             for city in selected))
 
         refused = next((o.refused for o in outcomes if o.refused is not None), None)
