@@ -23,7 +23,8 @@ from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import descriptors_to_proto, predictions_from_hits, rerank_to_proto
 
 CHUNK_IMAGES = 8  # images per Embed call: small enough to interleave over replicas
-# Queries per router request: one request's shard work must fit the router's per-shard deadline (1 s).
+# Queries per router request: one request's shard work must fit the router's per-shard deadline (1 s; the
+# router slices re-ranked requests further and lets their deadlines grow, vpr.search.rerank_allowance_s).
 ROUTER_BATCH = 16
 
 
