@@ -46,6 +46,13 @@ def parse_long_sides(value) -> tuple[int, ...]:
     return sides
 
 
+def combine_scales(per_scale: np.ndarray) -> np.ndarray:
+    """(N, S, D) descriptors of N images at S scales -> (N, D): their L2-normalised sum (= mean). The one
+    definition of the multi-scale descriptor: the embedders' batched path and the library both call it."""
+    total = np.asarray(per_scale, np.float32).sum(1)
+    return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
 def descriptor_model_id(model, long_sides: Sequence[int]) -> str:
     """The id of `model`'s descriptors averaged over `long_sides`: the model's id, plus "-ms320+512" unless
     the scales are just its own input size (one scale at input_long_side is the model's own descriptor,
@@ -82,14 +89,20 @@ class MultiScaleModel:
     def embed_image(self, image: np.ndarray, block: int | None = None, capture: Sequence[int] = ()):
         """One image -> (L2-normalised mean descriptor (D,), {long side: block output (C, h, w)} for the
         sides in `capture`, taken from those sides' passes)."""
-        total, maps = 0, {}
+        per_scale, maps = [], {}
         for side in self.long_sides:
             wanted = block if block is not None and side in capture else None
             descriptor, fmap = self.forward(resize_long_side(image, side)[None], wanted)
-            total = total + descriptor[0]
+            per_scale.append(descriptor[0])
             if wanted is not None:
                 maps[side] = fmap[0]
-        return torch.nn.functional.normalize(torch.from_numpy(np.asarray(total, np.float32)), dim=0), maps
+        return torch.from_numpy(combine_scales(np.stack(per_scale)[None])[0]), maps
+
+    @property
+    def descriptor_model_id(self) -> str:
+        """The id of this model's multi-scale descriptors (model_id stays the wrapped model's: local
+        features do not depend on the scales averaged)."""
+        return descriptor_model_id(self.base, self.long_sides)
 
 
 class MultiScaleEmbedder:
@@ -107,7 +120,7 @@ class MultiScaleEmbedder:
 
     @property
     def model_id(self) -> str:
-        return descriptor_model_id(self.model, self.long_sides)
+        return self.model.descriptor_model_id
 
     @property
     def descriptor_dim(self) -> int:
@@ -123,9 +136,9 @@ class MultiScaleEmbedder:
         for indices in by_shape.values():
             for start in range(0, len(indices), BATCH):
                 chunk = indices[start:start + BATCH]
-                total = sum(self.model.forward(np.stack([resize_long_side(images[i], side) for i in chunk]))[0]
-                            for side in self.long_sides)
-                out[chunk] = total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)
+                out[chunk] = combine_scales(np.stack([
+                    self.model.forward(np.stack([resize_long_side(images[i], side) for i in chunk]))[0]
+                    for side in self.long_sides], axis=1))
                 self.images_embedded += len(chunk)
                 if progress:
                     progress(len(chunk))

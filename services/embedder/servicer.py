@@ -21,6 +21,7 @@ from services.clients import RETRY_AFTER_KEY
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
+from vpr.multiscale import combine_scales
 from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 from vpr.wire import descriptors_to_proto, local_features_to_proto
@@ -89,10 +90,9 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     def attach(self, backend: InferenceBackend, batcher: MicroBatcher, model, threads: int = 1) -> None:
         """`model`: a vpr.multiscale.MultiScaleModel whose passes run on `backend`'s engine."""
-        from vpr.multiscale import descriptor_model_id
         from vpr.rerank import LocalFeatureExtractor
         self.backend, self.batcher, self.model, self.threads = backend, batcher, model, threads
-        self.model_id = descriptor_model_id(model.base, model.long_sides)
+        self.model_id = model.descriptor_model_id
         self.extractor = LocalFeatureExtractor(model)  # the frozen settings for these scales (settings_for)
 
     def _with_local_features(self, images: list[np.ndarray]) -> tuple[np.ndarray, QueryLocalFeatures]:
@@ -105,12 +105,8 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
     async def _descriptors(self, prepared: list[PreparedImage]) -> np.ndarray:
         """Each scale through the micro-batcher; a multi-scale descriptor is the L2-normalised sum of the
         image's descriptors at its scales (as vpr.multiscale.MultiScaleModel.embed_image computes it)."""
-        count = len(self.model.long_sides)
         rows = await self.batcher.embed([scale for item in prepared for scale in item.scales])
-        if count == 1:
-            return rows
-        total = rows.reshape(len(prepared), count, -1).sum(1)
-        return (total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        return combine_scales(rows.reshape(len(prepared), len(self.model.long_sides), -1))
 
     async def _require_ready(self, context) -> None:
         if self.backend is None:

@@ -219,9 +219,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 model = MultiScaleModel(model, settings.long_sides or (model.input_long_side,), forward)
                 self._reranker = GalleryReranker(self.store.root, model)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
-        from vpr.multiscale import descriptor_model_id
-        model = self._reranker.extractor.model
-        served = descriptor_model_id(model.base, model.long_sides)
+        served = self._reranker.extractor.model.descriptor_model_id
         if served != gallery.model_id:
             raise ModelMismatchError(f"re-ranking model {served} is not the "
                                      f"gallery's {gallery.model_id}: set VPR_SHARD_MODEL_NAME / _CHECKPOINT / "
