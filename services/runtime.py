@@ -15,14 +15,13 @@ import sys
 import time
 import uuid
 from collections.abc import Callable
+from typing import Annotated
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 from prometheus_client import Counter, Histogram, start_http_server
-from typing import Annotated
-
 from pydantic import BeforeValidator, Field
 from pydantic_settings import BaseSettings, NoDecode
 

@@ -260,6 +260,11 @@ class LocalFeatureExtractor:
             raise InputError(f"block {settings.block} is not in the model's {len(backbone._blocks)} blocks",
                              field="block")
         self.model, self.settings = model.eval(), settings
+        from vpr.multiscale import MultiScaleModel
+        # The global descriptor's model as a MultiScaleModel (a plain VPRModel: its own input size, in eager
+        # torch), whose `forward` is the engine that runs its passes.
+        self.global_model = model if isinstance(model, MultiScaleModel) else \
+            MultiScaleModel(model, (model.input_long_side,))
         self.stride = 2
         for b in list(backbone._blocks)[:settings.block + 1]:
             s = b._block_args.stride
@@ -282,8 +287,7 @@ class LocalFeatureExtractor:
         """True when the query's local features can be captured during the global forward pass (one of
         the global descriptor's passes runs at each of the local features' resolutions, and its engine can
         return the block's map: eager torch always, an ONNX export only for the block it outputs)."""
-        forward = getattr(self.model, "forward", None)
-        if hasattr(forward, "captures") and not forward.captures(self.settings.block):
+        if not self.global_model.forward.captures(self.settings.block):
             return False
         return all(side in self.global_sides for side in (self.settings.long_side, *self.settings.extra_scales))
 
@@ -297,8 +301,9 @@ class LocalFeatureExtractor:
     def feature_maps(self, batch: np.ndarray) -> torch.Tensor:
         """(N, H, W, 3) uint8 at the extraction size -> block activations (N, C, h, w). On a model whose
         passes run in ONNX Runtime (a MultiScaleModel with an OnnxForward exporting this block), a whole
-        pass there: at 512 px it takes about half the time of eager torch's partial pass to block 10."""
-        forward = getattr(self.model, "forward", None)
+        pass there: at 512 px, 1 thread, it took 45 ms per image against 162 ms for eager torch's partial
+        pass to block 10 (that one pays only where the engine is torch)."""
+        forward = self.global_model.forward
         if getattr(forward, "local_block", None) == self.settings.block:
             return forward(np.ascontiguousarray(batch), self.settings.block)[1]
         bb = self.model.backbone
@@ -347,12 +352,10 @@ class LocalFeatureExtractor:
         model (vpr.multiscale.MultiScaleModel) the global descriptor is its multi-scale one. Scales the
         global passes do not cover, and all of them with query illumination normalisation (which must
         not change the global descriptor), take their own partial pass."""
-        from vpr.multiscale import MultiScaleModel
         normalising = self.settings.illumination is not None
         sides = [self.settings.long_side, *self.settings.extra_scales]
         extractors = [self, *self.levels]
-        model = self.model if isinstance(self.model, MultiScaleModel) else \
-            MultiScaleModel(self.model, (self.model.input_long_side,))   # one scale: the model's own pass
+        model = self.global_model
         capturing = not normalising and model.forward.captures(self.settings.block)
         captured_sides = [x for x in sides if x in self.global_sides] if capturing else []
         descriptors, local = [], []
