@@ -93,3 +93,12 @@ def test_settings_for_another_block_fall_back_to_their_own_pass(lite0, onnx):
     (d_torch, (l_torch,)), (d_onnx, (l_onnx,)) = results
     assert (d_torch * d_onnx).sum(1).min() > 0.9999 and l_torch.grid == l_onnx.grid
     assert np.abs(l_torch.descriptors.astype(int) - l_onnx.descriptors.astype(int)).max() <= 1
+
+
+def test_concurrent_exports_of_one_model_both_succeed(lite0, tmp_path):
+    """torch.onnx.export refuses to run twice at once in a process (several shards in one process load their
+    models together): the exports queue, and the second caller reads the file the first wrote."""
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(2) as pool:
+        first, second = pool.map(lambda _: OnnxForward.from_model(lite0, tmp_path, threads=1), range(2))
+    assert sorted([first.exported, second.exported]) == [False, True] and first.path == second.path

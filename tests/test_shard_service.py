@@ -233,3 +233,12 @@ def test_registers_in_redis_with_a_ttl_and_deregisters_on_stop(loop, turin, star
     loop.run(shard.stop(0))
     assert not client.exists(key)
     client.close()
+
+
+def test_a_failed_preparation_stops_saying_preparing(loop, turin, start_shard):
+    """The gallery's descriptors are not the shard's model's (MODEL_ID is made up), so extracting its local
+    features fails: Info then reports no preparation, and `vpr eval --rerank` does not wait for one."""
+    shard, client = start_shard(rerank_prepare=True)
+    shard.servicer.wait_local_features(timeout_s=120)
+    info = loop.run(client.info())
+    assert info.count == 300 and not info.local_features_preparing and info.local_features_ready == 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -30,6 +31,7 @@ log = logging.getLogger(__name__)
 
 ONNX_INPUT_CONVENTION = "uint8 RGB 0-255 (N,3,H,W)"  # what export_onnx(include_preprocess=True) records
 LOCAL_BLOCK = 10  # the block the ONNX export also outputs: vpr.rerank.RerankSettings.block's default
+_EXPORT_LOCK = threading.Lock()
 
 
 def _nchw(batch: np.ndarray) -> np.ndarray:
@@ -99,20 +101,24 @@ class OnnxForward:
             local_block = LOCAL_BLOCK if hasattr(model.backbone, "_blocks") else None
         suffix = f".b{local_block}" if local_block is not None else ""
         path = Path(cache_dir) / f"{model.model_id}{suffix}.uint8.onnx"
-        if path.is_file():
-            try:
-                forward = cls(path, threads)
-                if forward.model_id == model.model_id and forward.local_block == local_block:
-                    log.info("using cached ONNX export %s", path)
-                    return forward
-                log.warning("cached ONNX export %s holds model %s (block %s); exporting again", path,
-                            forward.model_id, forward.local_block)
-            except Exception as error:  # a truncated or foreign file: replace it rather than refuse to start
-                log.warning("cached ONNX export %s is unreadable (%s); exporting again", path, error)
-        started = time.perf_counter()
-        _export_atomically(model, path, local_block)
-        log.info("exported %s to ONNX in %.1fs: %s", model.model_id, time.perf_counter() - started, path)
-        return cls(path, threads, exported=True)
+        # torch.onnx.export keeps process-wide state and refuses to run twice at once (shards of several
+        # cities in one process loaded their models together and one export failed): one at a time, and a
+        # caller that waited finds the file the other wrote.
+        with _EXPORT_LOCK:
+            if path.is_file():
+                try:
+                    forward = cls(path, threads)
+                    if forward.model_id == model.model_id and forward.local_block == local_block:
+                        log.info("using cached ONNX export %s", path)
+                        return forward
+                    log.warning("cached ONNX export %s holds model %s (block %s); exporting again", path,
+                                forward.model_id, forward.local_block)
+                except Exception as error:  # a truncated or foreign file: replace it rather than refuse to start
+                    log.warning("cached ONNX export %s is unreadable (%s); exporting again", path, error)
+            started = time.perf_counter()
+            _export_atomically(model, path, local_block)
+            log.info("exported %s to ONNX in %.1fs: %s", model.model_id, time.perf_counter() - started, path)
+            return cls(path, threads, exported=True)
 
     def captures(self, block: int) -> bool:
         """Whether a pass can also return this block's map (only the one exported as "local_map")."""

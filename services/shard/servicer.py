@@ -82,6 +82,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self._load_lock = asyncio.Lock()
         self._reranker = None  # vpr.rerank.GalleryReranker, made on the first re-ranked search (or preparation)
         self._local_ready: dict[str, int] = {}  # version -> items whose local features the preparation has seen cached
+        self._local_failed: set[str] = set()     # versions whose preparation raised
         self._reranker_lock = threading.Lock()
         self._prepare_pool = ThreadPoolExecutor(1, thread_name_prefix=f"local-features-{self.city}")
         self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
@@ -197,6 +198,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                      gallery.version, report["extracted"], report["files"], report["bytes_per_image"] / 1024,
                      time.perf_counter() - started)
         except Exception:  # noqa: BLE001 - searches still extract what they need
+            self._local_failed.add(gallery.version)  # Info stops saying "preparing": nobody waits for it
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
 
     def reranker(self, gallery: GalleryVersion):
@@ -274,7 +276,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             count=manifest["count"], bbox=bbox_to_proto(manifest["bbox"]),
             memory_bytes=self.memory_bytes if gallery is not None else 0, loaded=gallery is not None,
             descriptor_dim=manifest["descriptor_dim"], index_type=manifest.get("index_type", "flat"),
-            local_features_preparing=self.settings.rerank_prepare,
+            local_features_preparing=self.settings.rerank_prepare and manifest["version"] not in self._local_failed,
             local_features_ready=self._local_ready.get(manifest["version"], 0))
 
     async def Reload(self, request: shard_pb2.ReloadRequest, context) -> shard_pb2.ShardInfo:
