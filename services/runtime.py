@@ -7,7 +7,6 @@ metrics and request logging are interceptors here, never sprinkled through handl
 from __future__ import annotations
 
 import asyncio
-import contextvars
 import json
 import logging
 import signal
@@ -25,13 +24,11 @@ from prometheus_client import Counter, Histogram, start_http_server
 from pydantic import BeforeValidator, Field
 from pydantic_settings import BaseSettings, NoDecode
 
+from vpr.cluster.request_id import REQUEST_ID, REQUEST_ID_HEADER
 from vpr.errors import InputError
 from vpr.multiscale import parse_long_sides
 
 log = logging.getLogger(__name__)
-
-REQUEST_ID = contextvars.ContextVar("request_id", default="-")
-REQUEST_ID_HEADER = "x-request-id"
 
 RPC_REQUESTS = Counter("vpr_rpc_requests_total", "gRPC requests handled", ["tier", "method", "code"])
 RPC_LATENCY = Histogram("vpr_rpc_latency_seconds", "gRPC handler latency", ["tier", "method"],
@@ -75,12 +72,6 @@ def configure_logging(level: str = "INFO") -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
     logging.basicConfig(level=level, handlers=[handler], force=True)
-
-
-def outgoing_metadata() -> tuple[tuple[str, str], ...]:
-    """Metadata for a downstream call: passes the current request id on (a fresh one outside any request)."""
-    request_id = REQUEST_ID.get()
-    return ((REQUEST_ID_HEADER, uuid.uuid4().hex if request_id == "-" else request_id),)
 
 
 class ObservabilityInterceptor(grpc.aio.ServerInterceptor):

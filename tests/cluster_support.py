@@ -20,10 +20,12 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from vpr.cluster.requests import search_request
 from vpr.datasets import ImageRecord
 from vpr.gallery.store import GalleryStore, item_from_record
 from vpr.geo import offset_to_lat_lng
-from vpr.v1 import common_pb2, router_pb2
+from vpr.search import SearchOptions
+from vpr.v1 import router_pb2
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL_ID = "test-model-d16"
@@ -56,11 +58,12 @@ def random_city(rng: np.random.Generator, city: str, count: int, spread_m: float
 
 def router_request(queries: np.ndarray, k: int = 5, *, model_id: str = MODEL_ID, circle=None, cities=(),
                    **fields) -> router_pb2.RouterSearchRequest:
-    from vpr.wire import descriptors_to_proto
-    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(queries, model_id), k=k,
-                                             cities=list(cities), precision=5, **fields)
-    if circle is not None:
-        request.circle.CopyFrom(common_pb2.GeoCircle(lat=circle[0], lng=circle[1], radius_m=circle[2]))
+    """The product's own request (vpr.cluster.requests), plus raw fields such as vote_groups or bypass_cache."""
+    options = SearchOptions(k=k, center=circle[:2] if circle else None, radius_m=circle[2] if circle else None,
+                            cities=tuple(cities))
+    request = search_request(queries, model_id, options)
+    for name, value in fields.items():
+        setattr(request, name, value)
     return request
 
 

@@ -128,7 +128,7 @@ class Cluster:
 def gateway_cluster(tmp_path_factory):
     from cluster_support import LoopThread
     from factories import textured_image
-    from services.clients import BlockingEmbedderClient
+    from vpr.cluster.clients import BlockingEmbedderClient
     from services.embedder.config import load_settings as embedder_settings
     from services.embedder.server import create_server as create_embedder
     from services.router.config import RouterSettings

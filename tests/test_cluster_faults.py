@@ -13,7 +13,7 @@ from prometheus_client import REGISTRY
 
 from cluster_support import (PrivateRedis, QueryStream, ShardProcess, publish, random_city,
                              router_request, unit_rows, wait_until)
-from services.clients import RouterClient
+from vpr.cluster.clients import RouterClient
 from services.router.config import RouterSettings
 from services.router.server import create_server as create_router
 from services.shard.config import ShardSettings

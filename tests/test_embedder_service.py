@@ -25,7 +25,8 @@ from prometheus_client import REGISTRY
 
 from cluster_support import ROOT, health_status, wait_until
 from factories import textured_image
-from services.clients import BlockingEmbedderClient, EmbedderClient, channel_target, embed_request
+from vpr.cluster.channels import channel_target
+from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
 from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.embedder.config import SettingsError, load_settings

@@ -20,7 +20,7 @@ from gateway_fixtures import CLUSTER_LONG_SIDES
 
 @pytest.fixture(scope="module")
 def apis(gateway_cluster):
-    from services.remote import RemoteEmbedder
+    from vpr.cluster.remote import RemoteEmbedder
     from vpr.api import VPR
     from vpr.models import load_model
     from vpr.multiscale import MultiScaleEmbedder
@@ -63,7 +63,7 @@ def test_many_reranked_queries_go_to_the_shards_in_slices_and_come_back_in_order
     """9 re-ranked queries reach each shard as slices of 4, 4 and 1 (services.router.fanout.query_slices),
     asked concurrently; the answers are the local path's, query by query."""
     from services.router.fanout import RERANK_QUERIES_PER_CALL, query_slices
-    from services.remote import search_request
+    from vpr.cluster.requests import search_request
     from vpr.search import SearchOptions
     cluster, local = apis
     places = [("turin", i) for i in range(5)] + [("milan", i) for i in range(4)]
@@ -99,7 +99,7 @@ def test_gallery_local_features_are_cached_beside_the_city(gateway_cluster, apis
 def test_shards_report_their_prepared_local_features_and_evaluations_wait_for_them(gateway_cluster):
     """Info (through the router's ListShards) says how many of the served items have local features cached;
     `vpr eval --rerank` through a cluster waits until every preparing replica has all of them."""
-    from services.remote import _city_shards, wait_for_local_features
+    from vpr.cluster.remote import _city_shards, wait_for_local_features
     seen = []
     assert wait_for_local_features(gateway_cluster.router_addr, "turin", timeout_s=60, progress=seen.append)
     [status] = _city_shards(gateway_cluster.router_addr, "turin")
@@ -108,8 +108,8 @@ def test_shards_report_their_prepared_local_features_and_evaluations_wait_for_th
 
 
 def test_shard_refuses_local_features_of_other_settings(gateway_cluster, apis):
-    from services.clients import RouterClient
-    from services.remote import search_request
+    from vpr.cluster.clients import RouterClient
+    from vpr.cluster.requests import search_request
     from vpr.search import QueryLocalFeatures, SearchOptions
 
     cluster, _ = apis

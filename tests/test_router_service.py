@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from prometheus_client import REGISTRY
 
 from cluster_support import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
-from services.clients import RouterClient
+from vpr.cluster.clients import RouterClient
 from services.router.cache import MemoryCache
 from services.router.config import RouterSettings
 from services.router.selection import distance_to_bbox_m
@@ -332,7 +332,7 @@ def test_cluster_searcher_batches_and_retries_what_a_late_shard_missed(loop, clu
     """Evaluations ask again for a batch some city missed (vpr.search.until_complete), 16 queries a request."""
     from types import SimpleNamespace
 
-    from services.remote import ROUTER_BATCH, ClusterSearcher
+    from vpr.cluster.remote import ROUTER_BATCH, ClusterSearcher
     from vpr.search import SearchOptions
 
     calls = []

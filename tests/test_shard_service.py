@@ -13,7 +13,7 @@ import redis
 from prometheus_client import REGISTRY
 
 from cluster_support import MODEL_ID, health_status, publish, random_city, wait_until
-from services.clients import ShardClient
+from vpr.cluster.clients import ShardClient
 from services.shard.config import ShardSettings
 from services.shard.server import create_server
 from vpr.gallery.store import GalleryStore

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from vpr.cluster.remote import ClusterSearcher, wait_for_local_features, wait_for_version
 from vpr.cropping import crop_records
 from vpr.datasets import ImageRecord, read_images, read_panorama_metadata
 from vpr.embedding import ImageEmbedder
@@ -25,7 +26,7 @@ from vpr.gallery.store import BuildReport, GalleryStore, check_city
 from vpr.images import decode_image
 from vpr.panorama import PanoramaConfig
 from vpr.poi import read_pois
-from vpr.search import LocalSearcher, Prediction, SearchOptions
+from vpr.search import EVAL_RETRY_DELAYS_S, LocalSearcher, Prediction, SearchOptions
 
 ImageInput = str | Path | bytes | np.ndarray
 
@@ -110,7 +111,6 @@ class VPR:
                                       add_to_current=add, progress=bar)
         if self.router:
             # Publishing through a cluster returns once every replica of the city serves the new version.
-            from services.remote import wait_for_version
             wait_for_version(self.router, city, report.version)
         return report
 
@@ -192,8 +192,6 @@ class VPR:
         """Local faiss search over the store, or the cluster's router when one is configured (which, with
         `retry_incomplete`, asks again for queries some city did not answer in time)."""
         if self.router:
-            from services.remote import ClusterSearcher  # the network path, only when asked for
-            from vpr.search import EVAL_RETRY_DELAYS_S
             return ClusterSearcher(self.router, self.embedder,
                                    retry_delays_s=EVAL_RETRY_DELAYS_S if retry_incomplete else ())
         return LocalSearcher(self.store, self.embedder, self.reranker)
@@ -275,7 +273,6 @@ class VPR:
     def _wait_for_local_features(self, city: str) -> None:
         """Through a cluster, a re-ranked evaluation starts once the city's shards have extracted the
         gallery's local features (until then a search may do it itself and miss the router's deadline)."""
-        from services.remote import wait_for_local_features
         count = max(1, len(self.store.open(city).items))
         with _Bar(self.progress, count, f"shards' local features {city}") as bar:
             wait_for_local_features(self.router, city, progress=bar)

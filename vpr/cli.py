@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from vpr.api import VPR, dump_json
+from vpr.cluster.remote import RemoteEmbedder
 from vpr.errors import InputError, VPRError
 from vpr.gallery.index import INDEX_TYPES
 
@@ -47,7 +48,6 @@ def cli(ctx, store, model, checkpoint, long_sides, engine, embedder, router, qui
         raise click.UsageError("--router needs --embedder: the cluster embeds the queries too")
     remote = None
     if embedder:
-        from services.remote import RemoteEmbedder
         remote = ctx.with_resource(RemoteEmbedder(embedder))
     try:
         ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet, embedder=remote, router=router,

@@ -19,16 +19,6 @@ from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.geo import check_lat_lng
 
 MAX_K = 100
-# Deadline allowance per re-ranked query. A shard verifies its queries one after another: about 60 ms each on
-# Gardens Point frames and 170 ms on the demo's 512×512 crops (more cells), on 2 cores, and on one machine
-# the shards of all cities share those cores. So the router's deadlines, and its clients' timeouts, grow by
-# this much per re-ranked query: 24 re-ranked uploads in one request had every shard time out under the
-# fixed 1 s (and 7 over five cities on the 2-core demo box at 0.25 s per query).
-RERANK_SECONDS_PER_QUERY = 0.5
-
-
-def rerank_allowance_s(queries: int, reranked: bool) -> float:
-    return RERANK_SECONDS_PER_QUERY * queries if reranked else 0.0
 # Confidence temperature in squared-L2 units: a gap of 0.1 between two candidates' distances
 # makes the nearer one e (≈2.7) times as likely.
 CONFIDENCE_TEMPERATURE = 0.1

@@ -3,5 +3,5 @@
     python -m services.embedder            # configured by VPR_EMBEDDER_* environment variables
 
 config.EmbedderSettings, server.create_server, servicer.EmbedderServicer, batcher.MicroBatcher,
-backends.TorchBackend / OnnxBackend. Clients use services.clients.EmbedderClient.
+backends.TorchBackend / OnnxBackend. Clients use vpr.cluster.clients.EmbedderClient.
 """

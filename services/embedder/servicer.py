@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 
 from services.embedder.backends import InferenceBackend
-from services.clients import RETRY_AFTER_KEY
+from vpr.cluster.channels import RETRY_AFTER_KEY
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side

@@ -26,7 +26,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
-from services.clients import EmbedderClient, RouterClient
+from vpr.cluster.clients import EmbedderClient, RouterClient
 from services.gateway.auth import Authenticator, Passwords
 from services.gateway.catalog import GalleryCatalog
 from services.gateway.config import GatewaySettings

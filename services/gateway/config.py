@@ -25,7 +25,7 @@ class GatewaySettings(BaseSettings):
     port: int = Field(8080, ge=0, le=65535)
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
 
-    # Downstream tiers (comma lists balance over replicas, see services/clients.py).
+    # Downstream tiers (comma lists balance over replicas, see vpr/cluster/clients.py).
     embedder_addr: str = Field("127.0.0.1:50051", description="embedder host:port[,host:port...]")
     router_addr: str = Field("127.0.0.1:50053", description="router host:port[,host:port...]")
     embedder_timeout_s: float = Field(30.0, gt=0)

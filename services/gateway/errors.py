@@ -15,7 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.runtime import REQUEST_ID
+from vpr.cluster.request_id import REQUEST_ID
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
 log = logging.getLogger(__name__)

@@ -25,7 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.gateway.errors import error_body
 from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
-from services.runtime import REQUEST_ID
+from vpr.cluster.request_id import REQUEST_ID
 
 access_log = logging.getLogger("services.gateway.access")
 

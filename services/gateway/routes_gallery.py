@@ -88,8 +88,8 @@ async def embed(request: Request):
     _, files = await values_and_files(request, ("files", "files[]", "file", "file[]"))
     uploads = await read_uploads(files, gateway.settings)
     started = time.perf_counter()
-    descriptors, model_id, exif, _ = await gateway.engine.embed([u.data for u in uploads], [u.name for u in uploads])
-    return {"model_id": model_id, "descriptor_dim": int(descriptors.shape[1]), "count": len(uploads),
-            "descriptors": descriptors.tolist(), "names": [u.name for u in uploads],
-            "exif_gps": [{"lat": g[0], "lng": g[1]} if g else None for g in exif],
+    embedding = await gateway.engine.embed(uploads)
+    return {"model_id": embedding.model_id, "descriptor_dim": int(embedding.descriptors.shape[1]),
+            "count": len(uploads), "descriptors": embedding.descriptors.tolist(), "names": [u.name for u in uploads],
+            "exif_gps": [{"lat": g[0], "lng": g[1]} if g else None for g in embedding.exif_gps],
             "latency_ms": {"embed_ms": round((time.perf_counter() - started) * 1000, 2)}}

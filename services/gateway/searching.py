@@ -12,7 +12,6 @@ re-ranking, a softmax over the fused verification scores instead.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 import time
@@ -21,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
-import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.errors import ApiError, from_grpc_error
@@ -30,13 +28,15 @@ from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.search import QueryLocalFeatures, rerank_allowance_s
+from vpr.cluster.clients import Embedding
+from vpr.cluster.embedding import embed_in_chunks
+from vpr.cluster.requests import deadline_s, search_request
+from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import descriptors_to_proto, hit_confidences, rerank_to_proto
+from vpr.wire import hit_confidences
 
 log = logging.getLogger(__name__)
 
-EMBED_CHUNK = 8  # images per Embed call; chunks run at once and spread over the embedder replicas
 MODEL_ID_TTL_S = 30.0
 TRUE, FALSE = ("1", "true", "on", "yes"), ("0", "false", "off", "no", "")
 
@@ -57,6 +57,11 @@ class SearchParams:
         if self.center is None or self.radius_m is None:
             return None
         return self.center[0], self.center[1], self.radius_m
+
+    def options(self, rerank_candidates: int) -> SearchOptions:
+        """The library's options; a re-ranked search verifies the top max(k, rerank_candidates) per city."""
+        return SearchOptions(k=self.k, center=self.center, radius_m=self.radius_m, cities=self.cities,
+                             precision=self.precision, rerank_k=rerank_candidates if self.rerank else 0)
 
     def to_record(self) -> dict:
         return {"k": self.k, "save": self.save, "precision": self.precision,
@@ -196,47 +201,32 @@ class SearchEngine:
         self._model_id = (time.monotonic(), model_id)
         return model_id
 
-    async def embed(self, images: list[bytes], names: list[str], expected_model_id: str | None = None,
-                    local_features: bool = False):
+    async def embed(self, uploads: list[Upload], expected_model_id: str | None = None,
+                    local_features: bool = False) -> Embedding:
         """Descriptors, model id, EXIF positions and (when asked) local features, chunked over the replicas."""
-        chunks = [range(start, min(start + EMBED_CHUNK, len(images))) for start in range(0, len(images), EMBED_CHUNK)]
         try:
-            parts = await asyncio.gather(*(self.embedder.embed([images[i] for i in chunk], [names[i] for i in chunk],
-                                                               expected_model_id=expected_model_id,
-                                                               timeout_s=self.settings.embedder_timeout_s,
-                                                               local_features=local_features)
-                                           for chunk in chunks))
+            return await embed_in_chunks(self.embedder, [u.data for u in uploads], [u.name for u in uploads],
+                                         expected_model_id=expected_model_id, local_features=local_features,
+                                         timeout_s=self.settings.embedder_timeout_s)
         except grpc.aio.AioRpcError as error:
             raise from_grpc_error(error, "embedder") from None
-        local = (QueryLocalFeatures([f for p in parts for f in p.local.features], parts[0].local.settings_id)
-                 if local_features else None)
-        return (np.concatenate([p.descriptors for p in parts]), parts[0].model_id,
-                [gps for p in parts for gps in p.exif_gps], local)
 
     async def search(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
         latency: dict[str, float] = {}
         started = time.perf_counter()
-        expected = await self.cluster_model_id()
-        descriptors, model_id, exif, local = await self.embed([u.data for u in uploads], [u.name for u in uploads],
-                                                              expected, local_features=params.rerank)
+        embedding = await self.embed(uploads, await self.cluster_model_id(), local_features=params.rerank)
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
-        request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=params.k,
-                                                 cities=list(params.cities), precision=params.precision)
-        if params.circle:
-            lat, lng, radius_m = params.circle
-            request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
-        if params.rerank:
-            request.rerank.CopyFrom(rerank_to_proto(local, self.settings.rerank_candidates))
+        request = search_request(embedding.descriptors, embedding.model_id,
+                                 params.options(self.settings.rerank_candidates), embedding.local)
         routed = time.perf_counter()
         try:
-            timeout_s = self.settings.router_timeout_s + rerank_allowance_s(len(uploads), params.rerank)
-            response = await self.router.search(request, timeout_s=timeout_s)
+            response = await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
         except grpc.aio.AioRpcError as error:
             raise from_grpc_error(error, "router") from None
         latency["route_ms"] = (time.perf_counter() - routed) * 1000
         TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
-        return SearchOutcome(queries=uploads, model_id=model_id, exif_gps=exif,
+        return SearchOutcome(queries=uploads, model_id=embedding.model_id, exif_gps=embedding.exif_gps,
                              results=[list(hits.hits) for hits in response.results],
                              coverage=coverage_dict(response.coverage),
                              gallery_versions=dict(response.gallery_versions), latency_ms=latency)

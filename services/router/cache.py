@@ -19,7 +19,7 @@ from typing import Protocol
 
 from prometheus_client import Counter
 
-from services.discovery import RateLimitedLog, connect_redis
+from vpr.cluster.discovery import RateLimitedLog, connect_redis
 from vpr.v1 import router_pb2
 
 log = logging.getLogger(__name__)

@@ -13,7 +13,7 @@ from services.runtime import ServiceSettings
 class RouterSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="VPR_ROUTER_")
 
-    # Where shards come from: a static file, Redis registrations (services/discovery.py), or both.
+    # Where shards come from: a static file, Redis registrations (vpr/cluster/discovery.py), or both.
     shards_file: Path | None = Field(None, description='JSON: {"shards": [{"city": "turin", "addresses": ["h:p"]}]}')
     registry_redis_url: str | None = Field(None, description="read shard registrations from this Redis")
     registry_prefix: str = "vpr:shard:"

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import grpc
 
-from services.clients import ShardClient
-from services.discovery import RateLimitedLog, connect_redis, read_registrations
+from vpr.cluster.clients import ShardClient
+from vpr.cluster.discovery import RateLimitedLog, connect_redis, read_registrations
 from services.router.config import RouterSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city

@@ -17,7 +17,8 @@ from services.router.selection import touches
 from services.router.voting import group_crops, vote
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
-from vpr.search import SearchOptions, rerank_allowance_s
+from vpr.cluster.requests import deadline_s
+from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
 from vpr.wire import descriptors_from_proto
 
@@ -113,8 +114,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             CACHE_MISSES.inc()
 
         loop = asyncio.get_running_loop()
-        allowance_s = rerank_allowance_s(request.queries.count, request.HasField("rerank"))
-        budget_s = self.settings.request_deadline_s + allowance_s
+        budget_s = deadline_s(self.settings.request_deadline_s, request)
         remaining = context.time_remaining()
         if remaining is not None:
             budget_s = min(budget_s, remaining - ANSWER_MARGIN_S)
@@ -127,7 +127,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             shard_request.rerank.CopyFrom(request.rerank)
         outcomes = await asyncio.gather(*(
             ask_city_in_slices(city, plan[city], shard_request, deadline=deadline,
-                               shard_deadline_s=self.settings.shard_deadline_s + allowance_s, tracker=self.tracker,
+                               shard_deadline_s=deadline_s(self.settings.shard_deadline_s, request), tracker=self.tracker,
                                registry=self.registry)
             for city in selected))
 

@@ -38,7 +38,7 @@ class ShardSettings(ServiceSettings):
     long_sides: LongSides = Field(DEFAULT_LONG_SIDES, description="the gallery's multi-scale long sides (as "
                                   "VPR_EMBEDDER_LONG_SIDES; empty: the model's input size): they pick the frozen "
                                   "re-ranking settings")
-    # Registration in Redis so routers find this shard without a static file (services/discovery.py).
+    # Registration in Redis so routers find this shard without a static file (vpr/cluster/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")
     registry_prefix: str = "vpr:shard:"
     registry_ttl_s: float = Field(10.0, gt=0, description="a registration expires unless refreshed within this")

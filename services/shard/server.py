@@ -6,7 +6,7 @@ import asyncio
 import logging
 import time
 
-from services.discovery import ShardAnnouncer
+from vpr.cluster.discovery import ShardAnnouncer
 from services.runtime import create_grpc_server, set_serving
 from services.shard.config import ShardSettings
 from services.shard.servicer import ShardServicer

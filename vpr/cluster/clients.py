@@ -6,11 +6,7 @@
     with BlockingEmbedderClient("127.0.0.1:50051,127.0.0.1:50052") as embedder:   # CLI, gallery builds
         result = embedder.embed([jpeg_bytes], names=["q.jpg"])
 
-Replicas: several comma-separated `host:port` addresses become one channel with gRPC's own
-round_robin policy and client-side health checking, so calls spread over the replicas that report
-SERVING (a replica still loading its model gets nothing). A single address is handed to gRPC's DNS
-resolver unchanged: a name with several A records (a headless Kubernetes Service) is balanced the same
-way, and re-resolved as replicas come and go.
+Replicas: a comma list of addresses balances over them (vpr.cluster.channels).
 
 Errors are grpc.aio.AioRpcError (grpc.RpcError for the blocking client) with the server's status code;
 RESOURCE_EXHAUSTED carrying a `retry-after-ms` trailer (the embedder's queue is full) is retried after
@@ -20,9 +16,6 @@ that delay, a bounded number of times and never past the call's deadline.
 from __future__ import annotations
 
 import asyncio
-import ipaddress
-import json
-import socket
 import time
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -30,81 +23,17 @@ from typing import NamedTuple
 import grpc
 import numpy as np
 
-from services.runtime import outgoing_metadata
+from vpr.cluster.channels import (DEFAULT_MAX_MESSAGE_BYTES, balanced_channel_options, channel_target,
+                                  reconnect_options, retry_after_s)
+from vpr.cluster.request_id import outgoing_metadata
 from vpr.errors import ModelMismatchError
-from vpr.v1 import embedder_pb2, embedder_pb2_grpc, router_pb2, router_pb2_grpc, shard_pb2, shard_pb2_grpc
 from vpr.search import QueryLocalFeatures
+from vpr.v1 import embedder_pb2, embedder_pb2_grpc, router_pb2, router_pb2_grpc, shard_pb2, shard_pb2_grpc
 from vpr.wire import descriptors_from_proto, local_features_from_proto
 
-RETRY_AFTER_KEY = "retry-after-ms"  # trailing metadata of a RESOURCE_EXHAUSTED that may be retried
 DEFAULT_TIMEOUT_S = 30.0
 DEFAULT_MAX_RETRIES = 3
-DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # matches ServiceSettings.max_message_bytes
 EMBEDDER_SERVICE = "vpr.v1.Embedder"
-
-
-# -- channels -----------------------------------------------------------------------------------------
-def _split_host_port(address: str) -> tuple[str, str]:
-    address = address.strip()
-    if address.startswith("["):  # [::1]:50051
-        host, _, port = address[1:].partition("]:")
-    else:
-        host, _, port = address.rpartition(":")
-    if not host or not port.isdigit():
-        raise ValueError(f"embedder address {address!r} is not host:port")
-    return host, port
-
-
-def _resolve(host: str, port: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
-    try:
-        return ipaddress.ip_address(host)
-    except ValueError:
-        infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
-        addresses = [ipaddress.ip_address(info[4][0]) for info in infos]
-        return next((a for a in addresses if a.version == 4), addresses[0])
-
-
-def channel_target(addresses: str | Sequence[str]) -> str:
-    """gRPC target for one address (as given) or several ("ipv4:10.0.0.1:50051,10.0.0.2:50051").
-
-    Several host names are resolved once, here: for replicas whose addresses change, give one DNS name.
-    """
-    parts = [a.strip() for a in (addresses.split(",") if isinstance(addresses, str) else addresses) if a.strip()]
-    if not parts:
-        raise ValueError("no embedder address given (expected host:port[,host:port...])")
-    if len(parts) == 1:
-        _split_host_port(parts[0])
-        return parts[0]
-    resolved = [(_resolve(host, port), port) for host, port in map(_split_host_port, parts)]
-    versions = {ip.version for ip, _ in resolved}
-    if versions == {4}:
-        return "ipv4:" + ",".join(f"{ip}:{port}" for ip, port in resolved)
-    if versions == {6}:
-        return "ipv6:" + ",".join(f"[{ip}]:{port}" for ip, port in resolved)
-    raise ValueError(f"cannot balance over a mix of IPv4 and IPv6 addresses: {', '.join(parts)}")
-
-
-def balanced_channel_options(service_name: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple]:
-    """round_robin over the target's addresses, skipping replicas not SERVING `service_name`."""
-    service_config = {"loadBalancingConfig": [{"round_robin": {}}],
-                      # route only to replicas whose grpc.health.v1 status for the service is SERVING
-                      "healthCheckConfig": {"serviceName": service_name}}
-    return [("grpc.service_config", json.dumps(service_config)),
-            ("grpc.max_send_message_length", max_message_bytes),
-            ("grpc.max_receive_message_length", max_message_bytes)]
-
-
-def retry_after_s(error: grpc.RpcError) -> float | None:
-    """The server's retry-after delay when it pushed back for load; None for anything not to retry."""
-    if error.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
-        return None  # (a too-large message is also RESOURCE_EXHAUSTED, but has no trailer: not retried)
-    for key, value in error.trailing_metadata() or ():
-        if key == RETRY_AFTER_KEY:
-            try:
-                return max(0.0, int(value) / 1000.0)
-            except ValueError:
-                return None
-    return None
 
 
 # -- embedder -----------------------------------------------------------------------------------------
@@ -191,14 +120,6 @@ class BlockingEmbedderClient:
 # -- grpc.aio clients: embedder, shard, router --------------------------------------------------------------
 SHARD_SERVICE = "vpr.v1.Shard"
 ROUTER_SERVICE = "vpr.v1.Router"
-
-
-def reconnect_options(max_reconnect_backoff_s: float) -> list[tuple[str, int]]:
-    """A short redial backoff: gRPC's default grows to 120 s, far too long for a router waiting on a restarted shard."""
-    backoff_ms = max(1, int(max_reconnect_backoff_s * 1000))
-    return [("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
-            ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
-            ("grpc.max_reconnect_backoff_ms", backoff_ms)]
 
 
 class _AsyncClient:

@@ -2,104 +2,106 @@
 
 `RemoteEmbedder` has the interface the gallery store builds with (model_id, descriptor_dim,
 embed_files, embed_pixels), so `vpr --embedder ADDRS gallery build ...` is the same build,
-with the forward passes spread over the replicas: it keeps several requests in flight, so
-adding replicas speeds it up.
+with the forward passes spread over the replicas: it keeps several chunks in flight, so
+adding replicas speeds it up. `ClusterSearcher` has vpr.search.LocalSearcher's interface.
 """
 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Coroutine, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from services.clients import BlockingEmbedderClient, RouterClient
+from vpr.cluster.clients import EmbedderClient, Embedding, RouterClient
+from vpr.cluster.embedding import embed_in_chunks
+from vpr.cluster.requests import deadline_s, search_request
 from vpr.errors import InputError, NotFoundError
-from vpr.search import (Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, rerank_allowance_s,
-                        until_complete)
-from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import descriptors_to_proto, predictions_from_hits, rerank_to_proto
+from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, until_complete
+from vpr.v1 import router_pb2
+from vpr.wire import predictions_from_hits
 
-CHUNK_IMAGES = 8  # images per Embed call: small enough to interleave over replicas
-# Queries per router request: one request's shard work must fit the router's per-shard deadline (1 s; the
-# router slices re-ranked requests further and lets their deadlines grow, vpr.search.rerank_allowance_s).
+# Queries per router request: one request's shard work must fit the router's per-shard deadline (the
+# router slices re-ranked requests further and lets their deadlines grow, vpr.cluster.requests.deadline_s).
 ROUTER_BATCH = 16
+
+
+class _LoopThread:
+    """An event loop in a daemon thread: blocking callers run grpc.aio calls on it, so that one channel
+    (and its connections to every replica) serves all of a RemoteEmbedder's calls."""
+
+    def __init__(self):
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="vpr cluster client", daemon=True)
+        self.thread.start()
+
+    def run(self, coroutine: Coroutine):
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result()
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join()
+        self.loop.close()
 
 
 class RemoteEmbedder:
     def __init__(self, addresses: str, in_flight: int = 4, timeout_s: float = 120.0):
-        self.client = BlockingEmbedderClient(addresses, timeout_s=timeout_s)
-        info = self.client.info()
-        self.model_id, self.descriptor_dim = info.model_id, info.descriptor_dim
-        self.long_sides = tuple(info.long_sides) or (info.input_long_side,)  # the replicas' scales
+        self._loop = _LoopThread()
         self.in_flight = in_flight
         self.images_embedded = 0
 
-    def _embed_chunks(self, chunks: list[list[bytes | np.ndarray]], names: list[list[str]], progress) -> np.ndarray:
-        def one(index: int) -> np.ndarray:
-            result = self.client.embed(chunks[index], names[index], expected_model_id=self.model_id)
-            if progress:
-                progress(len(chunks[index]))
-            return result.descriptors
-        with ThreadPoolExecutor(self.in_flight) as pool:
-            parts = list(pool.map(one, range(len(chunks))))
-        self.images_embedded += sum(len(c) for c in chunks)
-        return np.concatenate(parts) if parts else np.zeros((0, self.descriptor_dim), np.float32)
+        async def connect() -> EmbedderClient:  # a grpc.aio channel belongs to the loop it is created in
+            return EmbedderClient(addresses, timeout_s=timeout_s)
+        try:
+            self.client = self._loop.run(connect())
+            info = self._loop.run(self.client.info())
+        except BaseException:
+            self._loop.close()
+            raise
+        self.model_id, self.descriptor_dim = info.model_id, info.descriptor_dim
+        self.long_sides = tuple(info.long_sides) or (info.input_long_side,)  # the replicas' scales
+
+    def _embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str], progress=None,
+               local_features: bool = False) -> Embedding:
+        if not images:
+            return Embedding(np.zeros((0, self.descriptor_dim), np.float32), self.model_id, [],
+                             QueryLocalFeatures([], "") if local_features else None)
+        result = self._loop.run(embed_in_chunks(self.client, images, names, expected_model_id=self.model_id,
+                                                local_features=local_features, in_flight=self.in_flight,
+                                                progress=progress))
+        self.images_embedded += len(images)
+        return result
 
     def embed_files(self, paths, progress=None) -> np.ndarray:
         paths = [str(p) for p in paths]
-        chunks, names = [], []
-        for start in range(0, len(paths), CHUNK_IMAGES):
-            batch = paths[start:start + CHUNK_IMAGES]
-            try:
-                chunks.append([Path(p).read_bytes() for p in batch])
-            except OSError as error:
-                raise InputError(f"cannot read image: {error.strerror}", source=error.filename) from None
-            names.append(batch)
-        return self._embed_chunks(chunks, names, progress)
+        try:
+            images = [Path(p).read_bytes() for p in paths]
+        except OSError as error:
+            raise InputError(f"cannot read image: {error.strerror}", source=error.filename) from None
+        return self._embed(images, paths, progress).descriptors
 
     def embed_with_local_features(self, images) -> tuple[np.ndarray, QueryLocalFeatures]:
-        """Descriptors and the replicas' local features for re-ranking (queries: one chunk at a time)."""
+        """Descriptors and the replicas' local features for re-ranking."""
         images = list(images)
-        descriptors, features, settings_id = [], [], ""
-        for start in range(0, len(images), CHUNK_IMAGES):
-            chunk = images[start:start + CHUNK_IMAGES]
-            result = self.client.embed(chunk, [f"image {start + j}" for j in range(len(chunk))],
-                                       expected_model_id=self.model_id, local_features=True)
-            descriptors.append(result.descriptors)
-            features.extend(result.local.features)
-            settings_id = result.local.settings_id
-        self.images_embedded += len(images)
-        return np.concatenate(descriptors), QueryLocalFeatures(features, settings_id)
+        result = self._embed(images, [f"image {i}" for i in range(len(images))], local_features=True)
+        return result.descriptors, result.local
 
     def embed_pixels(self, images, progress=None) -> np.ndarray:
         images = list(images)
-        chunks = [images[i:i + CHUNK_IMAGES] for i in range(0, len(images), CHUNK_IMAGES)]
-        return self._embed_chunks(chunks, [[f"image {i + j}" for j in range(len(c))] for i, c in
-                                           zip(range(0, len(images), CHUNK_IMAGES), chunks)], progress)
+        return self._embed(images, [f"image {i}" for i in range(len(images))], progress).descriptors
 
     def close(self) -> None:
-        self.client.close()
+        self._loop.run(self.client.close())
+        self._loop.close()
 
     def __enter__(self) -> RemoteEmbedder:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions,
-                   local: QueryLocalFeatures | None = None) -> router_pb2.RouterSearchRequest:
-    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=options.k,
-                                             cities=list(options.cities), precision=options.precision)
-    if needs_local_features(options, local, len(descriptors)):
-        request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
-    if options.geo_filter:
-        (lat, lng), radius_m = options.geo_filter
-        request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
-    return request
 
 
 class ClusterSearcher:
@@ -131,8 +133,7 @@ class ClusterSearcher:
         return results
 
     async def _search(self, request: router_pb2.RouterSearchRequest) -> router_pb2.RouterSearchResponse:
-        timeout_s = self.timeout_s + rerank_allowance_s(request.queries.count, request.HasField("rerank"))
-        async with RouterClient(self.router_address, timeout_s=timeout_s) as router:
+        async with RouterClient(self.router_address, timeout_s=deadline_s(self.timeout_s, request)) as router:
             return await router.search(request)
 
 

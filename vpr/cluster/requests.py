@@ -1,0 +1,41 @@
+"""What a search asks of the router: the one builder of RouterSearchRequest, and the deadline it is given.
+
+    request = search_request(descriptors, model_id, SearchOptions(k=5, rerank_k=20), local)
+    response = await router.search(request, timeout_s=deadline_s(5.0, request))
+
+The gateway, the CLI, the Python API, the launcher and the tests build requests here; the router gives its
+own and its shards' deadlines the same allowance, so a re-ranked request gets the same extra time in
+every tier it crosses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vpr.search import QueryLocalFeatures, SearchOptions, needs_local_features
+from vpr.v1 import common_pb2, router_pb2
+from vpr.wire import descriptors_to_proto, rerank_to_proto
+
+# A shard verifies its re-ranked queries one after another, and on one machine the shards of every city
+# share its cores; so each deadline on a re-ranked request's path grows by this much per query
+# (bench/bench_router.py and the gateway's batch tests show what a fixed deadline did to such batches).
+RERANK_SECONDS_PER_QUERY = 0.5
+
+
+def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions,
+                   local: QueryLocalFeatures | None = None) -> router_pb2.RouterSearchRequest:
+    """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
+    query's local features (`local`, one set per query, checked here)."""
+    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=options.k,
+                                             cities=list(options.cities), precision=options.precision)
+    if needs_local_features(options, local, len(descriptors)):
+        request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
+    if options.geo_filter:
+        (lat, lng), radius_m = options.geo_filter
+        request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
+    return request
+
+
+def deadline_s(base_s: float, request: router_pb2.RouterSearchRequest) -> float:
+    """`base_s` plus the re-rank allowance of `request` (none when it is not re-ranked)."""
+    return base_s + (RERANK_SECONDS_PER_QUERY * request.queries.count if request.HasField("rerank") else 0.0)
