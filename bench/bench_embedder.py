@@ -38,7 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 from vpr.cluster.clients import EmbedderClient  # noqa: E402
 from services.embedder.backends import build_backend  # noqa: E402
-from services.embedder.config import load_settings  # noqa: E402
+from services.embedder.config import EmbedderSettings  # noqa: E402
+from services.settings import load_settings  # noqa: E402
 from vpr.images import decode_image  # noqa: E402
 from vpr.models import load_model  # noqa: E402
 
@@ -112,12 +113,12 @@ def start_service(env: dict) -> tuple[subprocess.Popen, str]:
 
 def bench_service(args, settings, jpegs) -> dict:
     model = load_model(settings.model_name, input_long_side=args.long_side)
-    backend, reference = build_backend(settings.backend, model, threads=settings.threads,
+    backend, reference = build_backend(settings.engine, model, threads=settings.threads,
                                        max_batch=settings.max_batch, onnx_cache_dir=settings.onnx_cache_dir)
-    env = {"VPR_EMBEDDER_BACKEND": settings.backend, "VPR_EMBEDDER_THREADS": str(settings.threads),
+    env = {"VPR_ENGINE": settings.engine, "VPR_EMBEDDER_THREADS": str(settings.threads),
            "VPR_EMBEDDER_MAX_BATCH": str(settings.max_batch), "VPR_EMBEDDER_MAX_WAIT_MS": str(settings.max_wait_ms),
-           "VPR_EMBEDDER_INPUT_LONG_SIDE": str(args.long_side),
-           "VPR_EMBEDDER_LONG_SIDES": "",  # one scale, as the raw loop it is compared with (the default is 320+512)
+           "VPR_INPUT_LONG_SIDE": str(args.long_side),
+           "VPR_LONG_SIDES": "",  # one scale, as the raw loop it is compared with (the default is 320+512)
            "VPR_EMBEDDER_ONNX_CACHE_DIR": str(settings.onnx_cache_dir)}
     process, address = start_service(env)
     raw, raw_single, service = [], [], []
@@ -131,7 +132,7 @@ def bench_service(args, settings, jpegs) -> dict:
     finally:
         process.terminate()
         process.wait(30)
-    return {"backend": settings.backend, "threads": settings.threads, "max_batch": settings.max_batch,
+    return {"backend": settings.engine, "threads": settings.threads, "max_batch": settings.max_batch,
             "max_wait_ms": settings.max_wait_ms, "clients": args.clients, "images": len(jpegs),
             "raw_batched_img_s": raw, "raw_batch1_img_s": raw_single, "service_img_s": service,
             "ratio_best": max(service) / max(raw), "ratio_median": statistics.median(service) / statistics.median(raw),
@@ -167,11 +168,11 @@ def service_sweep(args) -> None:
     print(f"{'backend':>11} {'threads':>7} {'max_batch':>9} {'wait ms':>7} {'raw':>7} {'service':>8} {'ratio':>6}")
     for threads in (1, 2):
         for max_batch in (1, 4, 8):
-            settings = load_settings(**({"backend": args.backend} if args.backend else {}), threads=threads,
+            settings = load_settings(EmbedderSettings, **({"engine": args.backend} if args.backend else {}), threads=threads,
                                      max_batch=max_batch)
             row = bench_service(args, settings, jpegs)
             rows.append(row)
-            print(f"{settings.backend:>11} {threads:>7} {max_batch:>9} {settings.max_wait_ms:>7} "
+            print(f"{settings.engine:>11} {threads:>7} {max_batch:>9} {settings.max_wait_ms:>7} "
                   f"{max(row['raw_batched_img_s']):>7.1f} {max(row['service_img_s']):>8.1f} {row['ratio_best']:>6.2f}",
                   flush=True)
     out = ROOT / "var" / "bench" / f"embedder-service-sweep-{time.strftime('%Y%m%d-%H%M%S')}.json"
@@ -195,12 +196,12 @@ def main() -> None:
     if args.service_sweep:
         return service_sweep(args)
     overrides = {k: v for k, v in (("backend", args.backend), ("threads", args.threads)) if v is not None}
-    settings = load_settings(**overrides)
+    settings = load_settings(EmbedderSettings, **overrides)
     jpegs = street_like_jpegs(args.images)
     results: dict = {"machine": {"cpus": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)),
                                  "load_avg_at_start": os.getloadavg(), "python": platform.python_version()}}
 
-    print(f"(a) service vs raw loop — backend {settings.backend}, {settings.threads} threads, "
+    print(f"(a) service vs raw loop — backend {settings.engine}, {settings.threads} threads, "
           f"long side {args.long_side}, max_batch {settings.max_batch}, {args.clients} clients")
     service = bench_service(args, settings, jpegs)
     results["service_vs_raw"] = service

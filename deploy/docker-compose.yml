@@ -19,7 +19,7 @@ services:
       VPR_EMBEDDER_HOST: 0.0.0.0
       VPR_EMBEDDER_PORT: "50051"
       VPR_EMBEDDER_METRICS_PORT: "9100"
-      VPR_EMBEDDER_BACKEND: onnxruntime
+      VPR_ENGINE: onnxruntime
       VPR_EMBEDDER_ONNX_CACHE_DIR: /data/gallery/.onnx-cache
 
   gallery-build:

@@ -152,9 +152,6 @@ def launch(args) -> None:
                    "VPR_SHARD_RERANK_PREPARE": "1"}  # the demo's re-rank box works from the first search
             if registry:
                 env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
-            for setting in ("MODEL_NAME", "CHECKPOINT", "INPUT_LONG_SIDE", "LONG_SIDES"):  # the embedders' model
-                if f"VPR_EMBEDDER_{setting}" in os.environ:
-                    env[f"VPR_SHARD_{setting}"] = os.environ[f"VPR_EMBEDDER_{setting}"]
             return city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
 
         cities = api.store.cities()

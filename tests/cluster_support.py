@@ -83,7 +83,8 @@ class LoopThread:
         from services.shard.server import create_server
 
         async def start():
-            shard, port = create_server(settings, **seams)
+            shard = create_server(settings, **seams)
+            port = shard.port
             await shard.start()
             return shard, f"127.0.0.1:{port}"
         return self.run(start())
@@ -135,6 +136,7 @@ class ShardProcess:
         self.address = f"127.0.0.1:{self.port}"
         self.env = {**os.environ, "VPR_SHARD_STORE_ROOT": str(store_root), "VPR_SHARD_CITY": city,
                     "VPR_SHARD_PORT": str(self.port), "VPR_SHARD_LOG_LEVEL": "WARNING", "VPR_SHARD_GRACE_S": "0.5",
+                    "VPR_SHARD_VERIFY_MODEL": "0",  # synthetic descriptors: no vpr model made them
                     **{f"VPR_SHARD_{key.upper()}": str(value) for key, value in settings.items()}}
         self.process: subprocess.Popen | None = None
 

@@ -129,7 +129,8 @@ def gateway_cluster(tmp_path_factory):
     from cluster_support import LoopThread
     from factories import textured_image
     from vpr.cluster.clients import BlockingEmbedderClient
-    from services.embedder.config import load_settings as embedder_settings
+    from services.embedder.config import EmbedderSettings
+    from services.settings import load_settings
     from services.embedder.server import create_server as create_embedder
     from services.router.config import RouterSettings
     from services.router.server import create_server as create_router
@@ -144,7 +145,7 @@ def gateway_cluster(tmp_path_factory):
     loop = LoopThread()
     root = tmp_path_factory.mktemp("gateway-cluster")
     # Multi-scale, as served by default (320+512 there), at small sizes so that the suite stays quick.
-    settings = embedder_settings(backend="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
+    settings = load_settings(EmbedderSettings, engine="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
                                  decode_workers=1, grace_s=0, onnx_cache_dir=root / "onnx")
 
     async def start_embedder():
@@ -189,7 +190,8 @@ def gateway_cluster(tmp_path_factory):
                                                   for c, (_, a) in zip(CITY_CENTRES, shards)]}))
 
     async def start_router():
-        router, port = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        port = router.port
         await router.start()
         return router, port
     router, router_port = loop.run(start_router())
@@ -251,7 +253,8 @@ class GatewayHarness:
 
 
 def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overrides):
-    from services.gateway.config import load_settings
+    from services.gateway.config import GatewaySettings
+    from services.settings import load_settings
     fields = dict(database_url=database_url, storage_dir=storage, store_root=cluster.store_root,
                   embedder_addr=cluster.embedder_addr, router_addr=cluster.router_addr,
                   redis_prefix=f"vpr:gateway:test:{uuid.uuid4().hex[:8]}:",
@@ -260,7 +263,7 @@ def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overr
                   max_files_per_request=4, max_file_bytes=1_000_000, max_request_bytes=2_000_000,
                   max_pixels=1_000_000, prediction_retention_days=7, retention_interval_s=3600)
     fields.update(overrides)
-    return load_settings(**fields)
+    return load_settings(GatewaySettings, **fields)
 
 
 @pytest.fixture(scope="session")

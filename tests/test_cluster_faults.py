@@ -42,7 +42,8 @@ def start_router(loop, tmp_path):
         settings = RouterSettings(shards_file=path, **{**FAST_REFRESH, **fields})
 
         async def make():
-            router, port = create_router(settings)
+            router = create_router(settings)
+            port = router.port
             await router.start()
             return router, RouterClient(f"127.0.0.1:{port}", timeout_s=5)
 
@@ -61,7 +62,7 @@ def _full(response) -> bool:
 
 
 def test_a_killed_shard_shows_in_coverage_and_returns_after_restart(loop, store, start_router):
-    turin, turin_address = loop.start_shard(ShardSettings(store_root=store.root, city="turin", watch_interval_s=0,
+    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0,
                                                           grace_s=0))
     milan = ShardProcess(store.root, "milan", watch_interval_s=0).start()
     try:
@@ -88,7 +89,7 @@ def test_a_killed_shard_shows_in_coverage_and_returns_after_restart(loop, store,
 
 def test_redis_cache_outage_never_fails_a_query_and_hits_resume(loop, store, start_router, tmp_path):
     private = PrivateRedis(tmp_path).start()
-    turin, turin_address = loop.start_shard(ShardSettings(store_root=store.root, city="turin", watch_interval_s=0,
+    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0,
                                                           grace_s=0))
     try:
         _, client = start_router({"turin": [turin_address]}, cache_redis_url=private.url, cache_retry_s=0.1,
@@ -112,7 +113,7 @@ def test_redis_cache_outage_never_fails_a_query_and_hits_resume(loop, store, sta
 
 
 def test_publishing_while_querying_fails_nothing_and_never_serves_the_old_version(loop, store, start_router):
-    turin, turin_address = loop.start_shard(ShardSettings(store_root=store.root, city="turin", watch_interval_s=0.05,
+    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0.05,
                                                           grace_s=0))
     try:
         _, client = start_router({"turin": [turin_address]})  # in-process LRU cache

@@ -29,7 +29,9 @@ from vpr.cluster.channels import channel_target
 from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
 from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
 from services.embedder.batcher import MicroBatcher, QueueFullError
-from services.embedder.config import SettingsError, load_settings
+from services.embedder.config import EmbedderSettings
+from services.shard.config import ShardSettings
+from services.settings import SettingsError, load_settings
 from services.embedder.server import SERVICE_NAME, create_server
 from vpr.embedding import ImageEmbedder
 from vpr.images import decode_image
@@ -58,9 +60,9 @@ def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.fixture
 def settings_for(tmp_path):
     def make(**overrides):
-        fields = {"backend": "torch", "input_long_side": LONG_SIDE, "long_sides": (), "threads": 1,
+        fields = {"engine": "torch", "input_long_side": LONG_SIDE, "long_sides": (), "threads": 1,
                   "decode_workers": 1, "grace_s": 0, "onnx_cache_dir": tmp_path / "onnx-cache", **overrides}
-        return load_settings(**fields)
+        return load_settings(EmbedderSettings, **fields)
     return make
 
 
@@ -143,7 +145,7 @@ def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_loca
     """VPR_EMBEDDER_LONG_SIDES=128,192: the micro-batched path and the re-ranked-query path (descriptor and
     local features from the same passes) both give vpr.multiscale's descriptor, under its model id."""
     from vpr.multiscale import MultiScaleEmbedder
-    embedder = start_embedder(backend=backend, long_sides="128,192")
+    embedder = start_embedder(engine=backend, long_sides="128,192")
     decoded = [decode_image(jpeg(image)).pixels for image in sample_images()]
     with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=60) as client:
         info = client.info()
@@ -159,7 +161,7 @@ def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_loca
 
 
 def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedder, model, tmp_path):
-    first = start_embedder(backend="onnxruntime")
+    first = start_embedder(engine="onnxruntime")
     backend = first.servicer.backend
     assert isinstance(backend, OnnxBackend) and backend.exported
     export = backend.path
@@ -177,7 +179,7 @@ def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedde
     assert cosines(result.descriptors, expected).min() >= 0.999
     loop.run(first.stop(0))
 
-    second = start_embedder(backend="onnxruntime")  # a restart: same cache dir, same model id
+    second = start_embedder(engine="onnxruntime")  # a restart: same cache dir, same model id
     assert not second.servicer.backend.exported
     assert second.servicer.backend.path == export and export.stat().st_mtime_ns == mtime
 
@@ -188,7 +190,7 @@ def test_a_backend_that_disagrees_with_torch_is_never_served(loop, start_embedde
     embedder = start_embedder(load=False)
     address = f"127.0.0.1:{embedder.port}"
     with pytest.raises(BackendProbeError, match="disagrees with eager torch"):
-        loop.run(embedder.load(), timeout=60)
+        loop.run(embedder.prepare(), timeout=60)
     assert health_status(address, SERVICE_NAME) == NOT_SERVING
 
 
@@ -267,7 +269,7 @@ def test_health_goes_serving_after_the_probe_and_stop_drains(loop, start_embedde
         embedder_pb2_grpc.EmbedderStub(channel).Info(embedder_pb2.EmbedderInfoRequest(), timeout=5)
     assert loading.value.code() == grpc.StatusCode.UNAVAILABLE and "loading" in loading.value.details()
 
-    loop.run(embedder.load(), timeout=60)
+    loop.run(embedder.prepare(), timeout=60)
     assert health_status(address, SERVICE_NAME) == SERVING == health_status(address)
     with BlockingEmbedderClient(address, timeout_s=5) as client:
         gate.clear()
@@ -323,29 +325,51 @@ def test_micro_batcher_groups_one_shape_per_batch(loop):
 
 
 def test_settings_errors_name_the_environment_variable(monkeypatch):
-    monkeypatch.setenv("VPR_EMBEDDER_BACKEND", "tensorrt")
+    monkeypatch.setenv("VPR_ENGINE", "tensorrt")
     monkeypatch.setenv("VPR_EMBEDDER_MAX_BATCH", "0")
     with pytest.raises(SettingsError) as error:
-        load_settings()
+        load_settings(EmbedderSettings)
     message = str(error.value)
-    assert "VPR_EMBEDDER_BACKEND" in message and "onnxruntime" in message and "'tensorrt'" in message
+    assert "VPR_ENGINE" in message and "onnxruntime" in message and "'tensorrt'" in message
     assert "VPR_EMBEDDER_MAX_BATCH" in message
-    monkeypatch.delenv("VPR_EMBEDDER_BACKEND")
+    monkeypatch.delenv("VPR_ENGINE")
     monkeypatch.delenv("VPR_EMBEDDER_MAX_BATCH")
-    with pytest.raises(SettingsError, match="VPR_EMBEDDER_MODEL_NAME: unknown model 'lite9'"):
-        load_settings(model_name="lite9")
+    with pytest.raises(SettingsError, match="VPR_MODEL: unknown model 'lite9'"):
+        load_settings(EmbedderSettings, model_name="lite9")
     with pytest.raises(SettingsError, match="max_images_per_request .* exceeds max_queue"):
-        load_settings(max_queue=4, max_images_per_request=8)
-    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "320,big")
-    with pytest.raises(SettingsError, match="VPR_EMBEDDER_LONG_SIDES: .*comma-separated pixel counts.*'320,big'"):
-        load_settings()
-    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "320,320")
-    with pytest.raises(SettingsError, match="VPR_EMBEDDER_LONG_SIDES: long sides must be distinct"):
-        load_settings()
-    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", " 512 , 320")
-    assert load_settings().long_sides == (512, 320)
-    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "")
-    assert load_settings().long_sides == ()  # the model's own input size
+        load_settings(EmbedderSettings, max_queue=4, max_images_per_request=8)
+    monkeypatch.setenv("VPR_LONG_SIDES", "320,big")
+    with pytest.raises(SettingsError, match="VPR_LONG_SIDES: .*comma-separated pixel counts.*'320,big'"):
+        load_settings(EmbedderSettings)
+    monkeypatch.setenv("VPR_LONG_SIDES", "320,320")
+    with pytest.raises(SettingsError, match="VPR_LONG_SIDES: long sides must be distinct"):
+        load_settings(EmbedderSettings)
+    monkeypatch.setenv("VPR_LONG_SIDES", " 512 , 320")
+    assert load_settings(EmbedderSettings).long_sides == (512, 320)
+    monkeypatch.setenv("VPR_LONG_SIDES", "")
+    assert load_settings(EmbedderSettings).long_sides == ()  # the model's own input size
+
+
+def test_old_descriptor_variable_names_still_work_with_a_warning(monkeypatch):
+    """The embedder's and the shard's descriptor settings are one spec under one set of names now; the
+    per-tier names before it keep working, deprecated, and a bad value is reported under the name given."""
+    monkeypatch.setenv("VPR_EMBEDDER_BACKEND", "torch")
+    monkeypatch.setenv("VPR_EMBEDDER_LONG_SIDES", "320")
+    with pytest.warns(DeprecationWarning, match="VPR_EMBEDDER_BACKEND is deprecated: set VPR_ENGINE"):
+        settings = load_settings(EmbedderSettings)
+    assert settings.engine == "torch" and settings.long_sides == (320,)
+    with pytest.warns(DeprecationWarning):  # one spec: an old name of either tier now sets both
+        shard = load_settings(ShardSettings, store_root="/tmp", city="turin")
+    assert shard.engine == "torch" and shard.long_sides == (320,)
+    monkeypatch.setenv("VPR_SHARD_ENGINE", "torch")
+    monkeypatch.setenv("VPR_ENGINE", "onnxruntime")  # the new name wins over an old one
+    with pytest.warns(DeprecationWarning, match="VPR_SHARD_ENGINE"):
+        assert load_settings(ShardSettings, store_root="/tmp", city="turin").engine == "onnxruntime"
+    monkeypatch.delenv("VPR_ENGINE")
+    monkeypatch.delenv("VPR_SHARD_ENGINE")
+    monkeypatch.setenv("VPR_EMBEDDER_BACKEND", "tensorrt")
+    with pytest.raises(SettingsError, match="VPR_EMBEDDER_BACKEND: .*'tensorrt'"), pytest.warns(DeprecationWarning):
+        load_settings(EmbedderSettings)
 
 
 def test_main_exits_with_the_settings_error():
@@ -359,8 +383,8 @@ def test_main_exits_with_the_settings_error():
 def test_main_serves_until_sigterm_then_drains(tmp_path):
     from cluster_support import free_port
     port = free_port()
-    env = {**os.environ, "VPR_EMBEDDER_PORT": str(port), "VPR_EMBEDDER_BACKEND": "torch",
-           "VPR_EMBEDDER_INPUT_LONG_SIDE": str(LONG_SIDE), "VPR_EMBEDDER_THREADS": "1",
+    env = {**os.environ, "VPR_EMBEDDER_PORT": str(port), "VPR_ENGINE": "torch",
+           "VPR_INPUT_LONG_SIDE": str(LONG_SIDE), "VPR_EMBEDDER_THREADS": "1",
            "VPR_EMBEDDER_GRACE_S": "1", "VPR_EMBEDDER_ONNX_CACHE_DIR": str(tmp_path)}
     process = subprocess.Popen([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

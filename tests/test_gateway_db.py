@@ -14,7 +14,8 @@ from alembic.migration import MigrationContext
 
 from cluster_support import ROOT
 from gateway_fixtures import FakeClock, gateway_settings
-from services.gateway.config import SettingsError, load_settings
+from services.gateway.config import GatewaySettings
+from services.settings import SettingsError, load_settings
 from services.gateway.db import VERSION_TABLE, create_db_engine, current_revision, downgrade, head_revision, migrate
 from services.gateway.models import Base
 
@@ -74,7 +75,7 @@ def test_create_admin_cli_prints_a_generated_password_to_the_terminal(tmp_path):
     assert len(password) >= 20 and password not in created.stderr  # stdout only, never the (stderr) log
     from services.gateway.auth import Authenticator, Passwords
     from services.gateway.db import Database
-    settings = load_settings(database_url=url, argon2_memory_kib=64, argon2_time_cost=1, redis_url=None)
+    settings = load_settings(GatewaySettings, database_url=url, argon2_memory_kib=64, argon2_time_cost=1, redis_url=None)
     database = Database.connect(url)
     try:
         _, user = Authenticator(database, settings, FakeClock(), Passwords(settings)).login("boss", password)
@@ -98,6 +99,6 @@ def test_create_admin_cli_prints_a_generated_password_to_the_terminal(tmp_path):
 ])
 def test_settings_errors_name_the_variable(fields, variable):
     with pytest.raises(SettingsError) as error:
-        load_settings(**fields)
+        load_settings(GatewaySettings, **fields)
     assert variable in str(error.value)
     assert "tiny-pw" not in str(error.value)  # a password is never echoed

@@ -20,7 +20,7 @@ def run_launcher(tmp_path, *extra):
          "--state", str(tmp_path / "state"), "--embedders", "2", "--panoramas", "2", "--queries", "1", *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         # multi-scale as served (320+512 by default), at small sizes; the launcher hands both to the shards
-        env={**os.environ, "VPR_EMBEDDER_INPUT_LONG_SIDE": "128", "VPR_EMBEDDER_LONG_SIDES": "128,192"})
+        env={**os.environ, "VPR_INPUT_LONG_SIDE": "128", "VPR_LONG_SIDES": "128,192"})
 
 
 def read_until(process, marker: str, timeout_s: float) -> str:

@@ -46,7 +46,7 @@ def cluster(loop, tmp_path_factory):
         union["names"] += [(city, f"a{i}_0") for i in range(count)]
     shards = {}
     for city in CITIES:
-        shards[city] = loop.start_shard(ShardSettings(store_root=root, city=city, watch_interval_s=0, grace_s=0))
+        shards[city] = loop.start_shard(ShardSettings(verify_model=False, store_root=root, city=city, watch_interval_s=0, grace_s=0))
     yield {"root": root, "store": store, "shards": shards, "descriptors": np.concatenate(union["descriptors"]),
            "lat": np.concatenate(union["lat"]), "lng": np.concatenate(union["lng"]), "names": union["names"]}
     for shard, _ in shards.values():
@@ -66,7 +66,8 @@ def make_router(loop, tmp_path_factory):
         settings = RouterSettings(shards_file=shards_file, grace_s=0, **fields)
 
         async def start():
-            router, port = create_router(settings)
+            router = create_router(settings)
+            port = router.port
             await router.start()
             return router, RouterClient(f"127.0.0.1:{port}", timeout_s=5)
 
@@ -170,7 +171,7 @@ def test_model_id_mismatch_is_refused(loop, cluster, router, make_router):
     descriptors, lat, lng = random_city(np.random.default_rng(9), "turin", 10)
     other_root = cluster["root"].parent / "other-model-store"
     publish(GalleryStore(other_root), "naples", descriptors, lat, lng, model_id="other-model")
-    naples, naples_address = loop.start_shard(ShardSettings(store_root=other_root, city="naples", watch_interval_s=0,
+    naples, naples_address = loop.start_shard(ShardSettings(verify_model=False, store_root=other_root, city="naples", watch_interval_s=0,
                                                             grace_s=0))
     try:
         _, mixed = make_router({"turin": [cluster["shards"]["turin"][1]], "naples": [naples_address]})
@@ -247,7 +248,7 @@ def test_a_slow_replica_triggers_a_hedge_to_the_second(loop, cluster, make_route
         if slow["on"]:
             await asyncio.sleep(1.5)
 
-    settings = ShardSettings(store_root=cluster["root"], city="turin", watch_interval_s=0, grace_s=0)
+    settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="turin", watch_interval_s=0, grace_s=0)
     replica, replica_address = loop.start_shard(settings, before_search=maybe_slow)
     try:
         _, client = make_router({"turin": [cluster["shards"]["turin"][1], replica_address]},
@@ -272,7 +273,7 @@ def test_a_slow_replica_triggers_a_hedge_to_the_second(loop, cluster, make_route
 
 
 def test_failover_to_the_next_replica_when_one_is_gone(loop, cluster, make_router):
-    settings = ShardSettings(store_root=cluster["root"], city="rome", watch_interval_s=0, grace_s=0)
+    settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="rome", watch_interval_s=0, grace_s=0)
     replica, replica_address = loop.start_shard(settings)
     router, client = make_router({"rome": [replica_address, cluster["shards"]["rome"][1]]},
                                  cache_memory_entries=0, hedge_enabled=False)
@@ -288,7 +289,7 @@ def test_failover_to_the_next_replica_when_one_is_gone(loop, cluster, make_route
 def test_shards_registered_in_redis_are_discovered(loop, cluster, make_router):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
     url = "redis://127.0.0.1:6379/0"
-    settings = ShardSettings(store_root=cluster["root"], city="milan", watch_interval_s=0, grace_s=0,
+    settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0, grace_s=0,
                              registry_redis_url=url, registry_prefix=prefix, registry_ttl_s=5)
     shard, shard_address = loop.start_shard(settings)
     try:
@@ -308,7 +309,7 @@ def test_a_late_shard_is_reported_within_the_request_deadline(loop, cluster, mak
     async def stall(request):
         await asyncio.sleep(3)
 
-    late, late_address = loop.start_shard(ShardSettings(store_root=cluster["root"], city="milan", watch_interval_s=0,
+    late, late_address = loop.start_shard(ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0,
                                                         grace_s=0), before_search=stall)
     try:
         router, client = make_router({"milan": [late_address], "turin": [cluster["shards"]["turin"][1]]},
@@ -342,7 +343,7 @@ def test_cluster_searcher_batches_and_retries_what_a_late_shard_missed(loop, clu
         if len(calls) <= 2:
             await asyncio.sleep(0.6)
 
-    late, late_address = loop.start_shard(ShardSettings(store_root=cluster["root"], city="milan", watch_interval_s=0,
+    late, late_address = loop.start_shard(ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0,
                                                         grace_s=0), before_search=late_twice)
     try:
         router, _ = make_router({"milan": [late_address]}, cache_memory_entries=0, request_deadline_s=0.5,

@@ -16,6 +16,7 @@ from cluster_support import MODEL_ID, health_status, publish, random_city, wait_
 from vpr.cluster.clients import ShardClient
 from services.shard.config import ShardSettings
 from services.shard.server import create_server
+from vpr.errors import ModelMismatchError
 from vpr.gallery.store import GalleryStore
 from vpr.v1 import shard_pb2, shard_pb2_grpc
 from vpr.wire import descriptors_to_proto
@@ -50,11 +51,12 @@ def start_shard(loop, store):
 
     def start(*, clock=None, before_search=None, **overrides):
         fields = {"city": "turin", "watch_interval_s": 0, "grace_s": 0, **overrides}
-        settings = ShardSettings(store_root=store.root, **fields)
+        settings = ShardSettings(store_root=store.root, **{"verify_model": False, **fields})
         seams = {name: value for name, value in (("clock", clock), ("before_search", before_search)) if value}
 
         async def make():
-            shard, port = create_server(settings, **seams)
+            shard = create_server(settings, **seams)
+            port = shard.port
             await shard.start()
             return shard, ShardClient(f"127.0.0.1:{port}", timeout_s=5)
 
@@ -152,10 +154,11 @@ def test_reload_swaps_versions_without_failing_a_search_in_flight(loop, store, t
             entered.set()
             await release.wait()
 
-    settings = ShardSettings(store_root=store.root, city="turin", watch_interval_s=0, grace_s=0)
+    settings = ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0, grace_s=0)
 
     async def scenario():
-        shard, port = create_server(settings, before_search=hold)
+        shard = create_server(settings, before_search=hold)
+        port = shard.port
         await shard.start()
         client = ShardClient(f"127.0.0.1:{port}", timeout_s=5)
         try:
@@ -242,3 +245,20 @@ def test_a_failed_preparation_stops_saying_preparing(loop, turin, start_shard):
     shard.servicer.wait_local_features(timeout_s=120)
     info = loop.run(client.info())
     assert info.count == 300 and not info.local_features_preparing and info.local_features_ready == 0
+
+
+def test_a_shard_whose_descriptor_spec_makes_another_model_id_refuses_to_start(loop, store, turin):
+    """The gallery holds synthetic descriptors; a shard whose spec is Lite0 at 64 px names both ids and stops."""
+    settings = ShardSettings(store_root=store.root, city="turin", watch_interval_s=0, grace_s=0, input_long_side=64,
+                             long_sides="", engine="torch")
+
+    async def start():
+        shard = create_server(settings)
+        try:
+            await shard.start()
+        finally:
+            await shard.stop(0)
+    with pytest.raises(ModelMismatchError) as refused:
+        loop.run(start(), timeout=120)
+    message = str(refused.value)
+    assert MODEL_ID in message and "lite0-gem" in message and "VPR_MODEL" in message

@@ -113,7 +113,8 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in shards.items()]}))
 
     async def start_router():
-        router, port = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        port = router.port
         await router.start()
         return router, port
     router, router_port = loop.run(start_router())

@@ -22,7 +22,7 @@ spec:
             - {name: VPR_EMBEDDER_HOST, value: "0.0.0.0"}
             - {name: VPR_EMBEDDER_PORT, value: "50051"}
             - {name: VPR_EMBEDDER_METRICS_PORT, value: "9100"}
-            - {name: VPR_EMBEDDER_BACKEND, value: onnxruntime}
+            - {name: VPR_ENGINE, value: onnxruntime}
             - {name: VPR_EMBEDDER_THREADS, value: "2"}
             - {name: VPR_EMBEDDER_ONNX_CACHE_DIR, value: /data/gallery/.onnx-cache}
           volumeMounts: [{name: gallery, mountPath: /data/gallery}]

@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from services.runtime import RefusedToServe
 from vpr.embedding import ImageEmbedder
 from vpr.forward import OnnxForward
 from vpr.models import VPRModel
@@ -77,7 +78,7 @@ def build_backend(name: str, model: VPRModel, *, threads: int, max_batch: int,
     raise ValueError(f"unknown backend {name!r}; allowed: torch, onnxruntime")
 
 
-class BackendProbeError(RuntimeError):
+class BackendProbeError(RefusedToServe):
     """The backend's descriptors disagree with eager torch: serving them would poison galleries."""
 
 

@@ -17,6 +17,7 @@ import grpc
 import numpy as np
 
 from services.embedder.backends import InferenceBackend
+from services.runtime import abort
 from vpr.cluster.channels import RETRY_AFTER_KEY
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
@@ -110,25 +111,27 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     async def _require_ready(self, context) -> None:
         if self.backend is None:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "embedder is loading its model; not serving yet")
+            await abort(context, grpc.StatusCode.UNAVAILABLE, "embedder is loading its model; not serving yet")
 
     async def Embed(self, request: embedder_pb2.EmbedRequest, context) -> embedder_pb2.EmbedResponse:
         await self._require_ready(context)
         model_id = self.model_id
         if request.expected_model_id and request.expected_model_id != model_id:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                                f"expected_model_id: request expects model {request.expected_model_id}, "
-                                f"this replica serves {model_id}")
+            await abort(context, grpc.StatusCode.FAILED_PRECONDITION,
+                        f"expected_model_id: request expects model {request.expected_model_id}, "
+                        f"this replica serves {model_id}", field="expected_model_id")
         count = len(request.images)
         if count == 0:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, "images: at least one image is required")
+            await abort(context, grpc.StatusCode.INVALID_ARGUMENT, "images: at least one image is required",
+                        field="images")
         if count > self.max_images_per_request:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                                f"images: {count} images exceed the limit of {self.max_images_per_request} "
-                                f"per request; split the request")
+            await abort(context, grpc.StatusCode.INVALID_ARGUMENT,
+                        f"images: {count} images exceed the limit of {self.max_images_per_request} "
+                        f"per request; split the request", field="images")
         if request.local_features and self.extractor is None:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                                f"local_features: this replica ({self.backend.name}) cannot extract local features")
+            await abort(context, grpc.StatusCode.FAILED_PRECONDITION,
+                        f"local_features: this replica ({self.backend.name}) cannot extract local features",
+                        field="local_features")
         local = None
         try:
             with self.batcher.admit(count):
@@ -144,15 +147,15 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                         raise unexpected[0]
                     shown = "; ".join(str(e) for e in errors[:MAX_NAMED_ERRORS])
                     more = f" (and {len(errors) - MAX_NAMED_ERRORS} more)" if len(errors) > MAX_NAMED_ERRORS else ""
-                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, shown + more)
+                    await abort(context, grpc.StatusCode.INVALID_ARGUMENT, shown + more, field="images")
                 if request.local_features:  # resized per scale inside the passes, as the library does
                     descriptors, local = await asyncio.get_running_loop().run_in_executor(
                         self._local_pool, self._with_local_features, [item.original for item in prepared])
                 else:
                     descriptors = await self._descriptors(prepared)
         except QueueFullError as error:
-            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
-                                trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
+            await abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
+                        trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
         self.requests_served += 1
         self.images_served += count
         exif = [embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])

@@ -16,8 +16,9 @@ import logging
 import secrets
 import sys
 
-from services.gateway.config import SettingsError, load_settings
+from services.gateway.config import GatewaySettings
 from services.runtime import configure_logging
+from services.settings import SettingsError, load_settings
 
 log = logging.getLogger("services.gateway")
 
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     admin.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     args = parser.parse_args(argv)
     try:
-        settings = load_settings()
+        settings = load_settings(GatewaySettings)
     except SettingsError as error:
         print(error, file=sys.stderr)
         return 2

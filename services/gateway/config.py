@@ -1,14 +1,14 @@
 """Gateway settings: environment variables prefixed VPR_GATEWAY_ (e.g. VPR_GATEWAY_DATABASE_URL).
 
-Built once in __main__ (or by a test) and passed to `create_app`; never read at import. `load_settings`
-turns pydantic's errors into one line per bad variable, named as the operator typed it.
+Built once in __main__ (or by a test) with services.settings.load_settings and passed to `create_app`;
+never read at import.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from vpr.images import DEFAULT_MAX_PIXELS
@@ -119,21 +119,3 @@ class GatewaySettings(BaseSettings):
     @property
     def predictions_dir(self) -> Path:
         return self.storage_dir / "predictions"
-
-
-class SettingsError(ValueError):
-    """Invalid configuration; the message names every bad environment variable."""
-
-
-def load_settings(**values) -> GatewaySettings:
-    """Settings from the environment (keyword values win), or SettingsError naming the variables."""
-    try:
-        return GatewaySettings(**values)
-    except ValidationError as error:
-        lines = []
-        for problem in error.errors():
-            field = str(problem["loc"][0]) if problem["loc"] else ""
-            where = f"{ENV_PREFIX}{field.upper()}" if field else f"{ENV_PREFIX}* settings"
-            shown = "" if not field or "password" in field else f" (got {problem.get('input')!r})"
-            lines.append(f"{where}: {problem['msg'].removeprefix('Value error, ')}{shown}")
-        raise SettingsError("invalid gateway settings:\n  " + "\n  ".join(lines)) from None

@@ -15,6 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from vpr.cluster.channels import error_field
 from vpr.cluster.request_id import REQUEST_ID
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
@@ -62,14 +63,7 @@ def from_grpc_error(error: grpc.aio.AioRpcError, tier: str) -> ApiError:
     if status >= 500:
         log.warning("%s answered %s: %s", tier, error.code().name, details)
         return ApiError(status, f"the {tier} tier answered {error.code().name}: {details}", headers=headers)
-    # A refusal names its field as "field: message" or "field 'x': message" (vpr.errors.describe).
-    field = None
-    head = details.split(":", 1)[0]
-    if "field '" in head:
-        field = head.split("field '", 1)[1].rstrip("'")
-    elif head.isidentifier():
-        field = head
-    return ApiError(status, details, field=field, headers=headers)
+    return ApiError(status, details, field=error_field(error), headers=headers)
 
 
 def _validation_field(loc: tuple) -> str | None:

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.runtime import ServiceSettings
+from services.settings import ServiceSettings
 
 
 class RouterSettings(ServiceSettings):

@@ -17,6 +17,7 @@ from services.router.selection import touches
 from services.router.voting import group_crops, vote
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
+from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
 from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
@@ -90,14 +91,14 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
 
     async def Search(self, request: router_pb2.RouterSearchRequest, context) -> router_pb2.RouterSearchResponse:
         if not self.registry.cities():
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "no shards registered yet")
+            await abort(context, grpc.StatusCode.UNAVAILABLE, "no shards registered yet")
         try:
             self._check(request)
         except VPRError as error:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, error.describe())
+            await abort_for(context, error)
         mixed = self._mixed_models()
         if mixed:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, mixed)
+            await abort(context, grpc.StatusCode.FAILED_PRECONDITION, mixed)
         selected = self._select(request)
         FANOUT_WIDTH.observe(len(selected))
         plan = {city: self.registry.replicas(city) for city in selected}
@@ -133,11 +134,12 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
 
         refused = next((o.refused for o in outcomes if o.refused is not None), None)
         if refused is not None:
-            await context.abort(refused.code(), refused.details())
+            # a shard's refusal goes on as it came, its details (the field) included
+            await context.abort(refused.code(), refused.details(), tuple(refused.trailing_metadata() or ()))
         answered = [o for o in outcomes if o.response is not None]
         models = {o.response.model_id for o in answered} | {request.queries.model_id}
         if len(models) > 1:
-            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, "shards answered with different model ids, "
+            await abort(context, grpc.StatusCode.FAILED_PRECONDITION, "shards answered with different model ids, "
                                 f"refusing to merge them: {', '.join(sorted(models))}")
         for outcome in answered:
             if outcome.endpoint.answered_other_version(outcome.response.gallery_version):

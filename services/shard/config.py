@@ -1,21 +1,19 @@
-"""Shard settings: env prefix VPR_SHARD_ (e.g. VPR_SHARD_STORE_ROOT, VPR_SHARD_CITY)."""
+"""Shard settings: env prefix VPR_SHARD_ (e.g. VPR_SHARD_STORE_ROOT, VPR_SHARD_CITY), plus the descriptor spec
+under the names every tier shares (services.settings.DescriptorSettings)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.runtime import LongSides, ServiceSettings
+from services.settings import DescriptorSettings, ServiceSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
-from vpr.models import DEFAULT_MODEL
-from vpr.multiscale import DEFAULT_LONG_SIDES
 
 
-class ShardSettings(ServiceSettings):
+class ShardSettings(ServiceSettings, DescriptorSettings):
     model_config = SettingsConfigDict(env_prefix="VPR_SHARD_")
 
     store_root: Path = Field(description="the gallery store's root folder (GalleryStore)")
@@ -28,16 +26,12 @@ class ShardSettings(ServiceSettings):
     # the model only extracts the ones not cached yet, so it loads on the first re-ranked search.
     rerank_prepare: bool = Field(False, description="after each load, extract the version's missing local "
                                  "features in the background, so that the first re-ranked searches find them cached")
-    # Set them as the embedders' VPR_EMBEDDER_MODEL_NAME / _CHECKPOINT / _INPUT_LONG_SIDE: the model ids must agree.
-    model_name: str = Field(DEFAULT_MODEL, description="the gallery's model (a vpr.models.MODEL_CONFIGS name)")
-    checkpoint: Path | None = Field(None, description="its weights file, when not the built-in default")
-    input_long_side: int | None = Field(None, ge=32, le=4096, description="its input size override, if any")
-    # Gallery local features not cached yet are extracted by whole passes in ONNX Runtime (the export, with
-    # block 10's map as a second output, cached under <store>/.onnx-cache): 3.5× eager torch's partial pass.
-    engine: Literal["onnxruntime", "torch"] = "onnxruntime"
-    long_sides: LongSides = Field(DEFAULT_LONG_SIDES, description="the gallery's multi-scale long sides (as "
-                                  "VPR_EMBEDDER_LONG_SIDES; empty: the model's input size): they pick the frozen "
-                                  "re-ranking settings")
+    # The descriptor spec (VPR_MODEL, VPR_CHECKPOINT, VPR_INPUT_LONG_SIDE, VPR_LONG_SIDES, VPR_ENGINE, shared with
+    # the embedders) must produce the gallery's model id, or the shard refuses to serve it; its model also
+    # extracts the gallery local features not cached yet, and its scales pick the frozen re-ranking settings.
+    verify_model: bool = Field(True, description="refuse a gallery whose model id the descriptor spec does not "
+                               "produce; turn off only for descriptors no vpr model made (imported or synthetic), "
+                               "which cannot be re-ranked")
     # Registration in Redis so routers find this shard without a static file (vpr/cluster/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")
     registry_prefix: str = "vpr:shard:"

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import time
 
-from vpr.cluster.discovery import ShardAnnouncer
-from services.runtime import create_grpc_server, set_serving
+import grpc
+
+from services.runtime import GrpcService
 from services.shard.config import ShardSettings
 from services.shard.servicer import ShardServicer
-from vpr.errors import VPRError
+from vpr.cluster.discovery import ShardAnnouncer
+from vpr.errors import ModelMismatchError, VPRError
 from vpr.v1 import shard_pb2, shard_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -19,40 +20,43 @@ SERVICE_NAMES = [shard_pb2.DESCRIPTOR.services_by_name["Shard"].full_name]
 NOT_READY_RETRY_S = 1.0  # how often a shard without a published gallery looks again
 
 
-class ShardServer:
-    """A started shard: `await start()`, then `await stop(grace_s)` (or runtime.serve_until_signal + close)."""
+class ShardServer(GrpcService):
+    """A shard: `await start()`, then `await stop(grace_s)`. SERVING (and registered, so routers find it)
+    only once its gallery is ready; until a gallery is published it keeps looking."""
 
-    def __init__(self, settings: ShardSettings, server, port: int, health, servicer: ShardServicer):
-        self.settings = settings
-        self.server = server
-        self.port = port
-        self.health = health
-        self.servicer = servicer
-        self.address = settings.advertise_address or f"{settings.host}:{port}"
+    tier = "shard"
+    service_names = SERVICE_NAMES
+
+    def __init__(self, settings: ShardSettings, *, clock=time.monotonic, before_search=None):
+        self.servicer = ShardServicer(settings, clock=clock, before_search=before_search)
+        super().__init__(settings)
+        self.address = settings.advertise_address or f"{settings.host}:{self.port}"
         self.announcer = (ShardAnnouncer(settings.registry_redis_url, settings.registry_prefix, settings.city,
                                          self.address, settings.registry_ttl_s)
                           if settings.registry_redis_url else None)
-        self._tasks: list[asyncio.Task] = []
         self._serving = False
+        self._last_watch = time.monotonic()
 
-    async def start(self) -> None:
-        # grpc's HealthServicer starts "" as SERVING; say NOT_SERVING before the port answers anything.
-        await set_serving(self.health, SERVICE_NAMES, False)
-        await self.server.start()
+    def register(self, server: grpc.aio.Server) -> None:
+        shard_pb2_grpc.add_ShardServicer_to_server(self.servicer, server)
+
+    async def prepare(self) -> None:
+        """Ready now if the gallery is; a gallery of another model than the spec's ends the shard."""
         await self._become_ready()
-        self._tasks.append(asyncio.create_task(self._maintain(), name=f"shard {self.settings.city} maintenance"))
+        self.every(self._tick_s, self._maintain, "maintenance")
 
     async def _become_ready(self) -> bool:
-        """SERVING (and registered, so routers find it) only once the gallery is ready."""
         if not self.servicer.ready:
             try:
                 await self.servicer.prepare()
+            except ModelMismatchError:
+                raise
             except VPRError as error:
                 log.warning("%s: not ready yet: %s", self.settings.city, error)
                 return False
         if not self._serving:
             self._serving = True
-            await set_serving(self.health, SERVICE_NAMES, True)
+            await self.set_serving(True)
             if self.announcer:
                 self.announcer.start()
         return True
@@ -64,47 +68,24 @@ class ShardServer:
         return min(ticks) if ticks else 3600.0
 
     async def _maintain(self) -> None:
-        """Watch CURRENT (every watch_interval_s) and unload when idle; never lets an error end the loop."""
-        last_watch = time.monotonic()
-        while True:
-            await asyncio.sleep(self._tick_s())
-            try:
-                if not await self._become_ready():
-                    continue
-                if self.settings.watch_interval_s > 0 and time.monotonic() - last_watch >= self.settings.watch_interval_s * 0.99:
-                    last_watch = time.monotonic()
-                    await self.servicer.check_current()
-                self.servicer.check_idle()
-            except Exception:  # noqa: BLE001 - a bad poll must not stop the watcher
-                log.exception("%s: maintenance failed", self.settings.city)
+        """Become ready, watch CURRENT (every watch_interval_s) and unload when idle."""
+        if not await self._become_ready():
+            return
+        watch_s = self.settings.watch_interval_s
+        if watch_s > 0 and time.monotonic() - self._last_watch >= watch_s * 0.99:
+            self._last_watch = time.monotonic()
+            await self.servicer.check_current()
+        self.servicer.check_idle()
 
-    async def close(self) -> None:
-        """After the gRPC server stopped: background tasks, registration, search threads."""
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-        self._tasks.clear()
+    async def release(self) -> None:
         if self.announcer:
             await self.announcer.stop()
         self.servicer.close()
 
-    async def stop(self, grace_s: float | None = None) -> None:
-        """NOT_SERVING (routers' health-checked channels stop sending), finish in-flight rpcs within grace, close."""
-        await set_serving(self.health, SERVICE_NAMES, False)
-        await self.server.stop(self.settings.grace_s if grace_s is None else grace_s)
-        await self.close()
 
-
-def create_server(settings: ShardSettings, *, clock=time.monotonic, before_search=None) -> tuple[ShardServer, int]:
+def create_server(settings: ShardSettings, *, clock=time.monotonic, before_search=None) -> ShardServer:
     """A shard bound to settings.host:port (0 picks one), not started yet: `await shard.start()`.
 
     `clock` and `before_search` are test seams (idle unloading without sleeping; slow or faulty replicas).
     """
-    servicer = ShardServicer(settings, clock=clock, before_search=before_search)
-
-    def register(server) -> list[str]:
-        shard_pb2_grpc.add_ShardServicer_to_server(servicer, server)
-        return SERVICE_NAMES
-
-    server, port, health = create_grpc_server(settings, "shard", register)
-    return ShardServer(settings, server, port, health, servicer), port
+    return ShardServer(settings, clock=clock, before_search=before_search)

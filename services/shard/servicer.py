@@ -17,11 +17,15 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
+import torch
 from prometheus_client import Gauge, Histogram, Info
 
+from services.runtime import abort_for
 from services.shard.config import ShardSettings
 from vpr.errors import CorruptFileError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.store import GalleryStore, GalleryVersion
+from vpr.multiscale import descriptor_model_id
+from vpr.rerank import GalleryReranker
 from vpr.search import SearchOptions, checked_reranker, search_city
 from vpr.v1 import common_pb2, shard_pb2, shard_pb2_grpc
 from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto, local_features_from_proto
@@ -34,28 +38,6 @@ INDEX_MEMORY = Gauge("vpr_shard_index_memory_bytes", "memory of the loaded index
 GALLERY = Info("vpr_shard_gallery", "the gallery version and model id served", ["city"])
 SEARCH_LATENCY = Histogram("vpr_shard_search_seconds", "faiss search + hit conversion per batch", ["city"],
                            buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5))
-
-STATUS_BY_ERROR = (
-    (NotFoundError, grpc.StatusCode.NOT_FOUND),
-    (CorruptFileError, grpc.StatusCode.DATA_LOSS),
-    (VPRError, grpc.StatusCode.INVALID_ARGUMENT),  # InputError, ModelMismatchError
-)
-
-
-def status_for(error: VPRError) -> grpc.StatusCode:
-    return next(code for kind, code in STATUS_BY_ERROR if isinstance(error, kind))
-
-
-def validated_manifest(folder: Path) -> dict:
-    """The library's own manifest checks, without reading items or the index.
-
-    GalleryVersion validates its manifest before anything else; this runs just that step.
-    A public `GalleryStore.manifest(city, version)` would make the probe unnecessary.
-    """
-    probe = GalleryVersion.__new__(GalleryVersion)
-    probe.folder = folder
-    return probe._read_manifest()
-
 
 def _search_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions,
                   reranker=None, local=None) -> list:
@@ -84,6 +66,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self._local_ready: dict[str, int] = {}  # version -> items whose local features the preparation has seen cached
         self._local_failed: set[str] = set()     # versions whose preparation raised
         self._reranker_lock = threading.Lock()
+        self._model = None  # the descriptor spec's VPRModel, loaded by the first check or re-ranked search
+        self._model_lock = threading.Lock()
         self._prepare_pool = ThreadPoolExecutor(1, thread_name_prefix=f"local-features-{self.city}")
         self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
 
@@ -106,11 +90,27 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             self._point_at(await asyncio.to_thread(self._manifest_of, current))
 
     def _manifest_of(self, version: str) -> dict:
-        folder = self.store.city_dir(self.city) / "versions" / version
-        if not folder.is_dir():
-            raise NotFoundError(f"city {self.city!r} has no version {version!r}; versions: "
-                                f"{', '.join(self.store.versions(self.city))}", field="version")
-        return validated_manifest(folder)
+        manifest = self.store.manifest(self.city, version)
+        self.check_model(manifest)
+        return manifest
+
+    def spec_model(self):
+        """The VPRModel of the shard's descriptor spec, loaded once (blocking)."""
+        with self._model_lock:
+            if self._model is None:
+                self._model = self.settings.descriptor.load_model()
+            return self._model
+
+    def check_model(self, manifest: dict) -> None:
+        """ModelMismatchError unless the descriptor spec produces the gallery's model id (blocking)."""
+        if not self.settings.verify_model:
+            return
+        expected = descriptor_model_id(self.spec_model(), self.settings.long_sides)
+        if expected != manifest["model_id"]:
+            raise ModelMismatchError(
+                f"this shard's descriptor spec produces {expected}, but {self.city} {manifest['version']} holds "
+                f"{manifest['model_id']}: set VPR_MODEL / VPR_CHECKPOINT / VPR_INPUT_LONG_SIDE / VPR_LONG_SIDES "
+                "as the embedders have them", field="model_id")
 
     def _point_at(self, manifest: dict) -> None:
         self.manifest = manifest
@@ -124,6 +124,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 return self.gallery
             started = time.perf_counter()
             opened = await asyncio.to_thread(self.store.open, self.city, version)
+            await asyncio.to_thread(self.check_model, opened.manifest)
             memory = await asyncio.to_thread(lambda: opened.memory_bytes)
             previous = self.gallery.version if self.gallery else None
             self.gallery, self.memory_bytes = opened, max(0, memory)
@@ -185,7 +186,6 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
     def _prepare_local_features(self, gallery: GalleryVersion) -> None:
         """Background: cache the local features of every item of `gallery` that lacks them (one thread)."""
-        import torch
         torch.set_num_threads(1)  # searches keep the other cores
         try:
             started = time.perf_counter()
@@ -209,23 +209,16 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         model on first use (in the search thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
-                from vpr.forward import build_forward
-                from vpr.models import load_model
-                from vpr.multiscale import MultiScaleModel
-                from vpr.rerank import GalleryReranker
-                settings = self.settings
-                overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
-                model = load_model(settings.model_name, settings.checkpoint, **overrides)
-                forward = build_forward(settings.engine, model, threads=1, cache_dir=self.store.root / ".onnx-cache")
                 # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
-                model = MultiScaleModel(model, settings.long_sides or (model.input_long_side,), forward)
+                model = self.settings.descriptor.build(model=self.spec_model(),
+                                                       cache_dir=self.store.root / ".onnx-cache")
                 self._reranker = GalleryReranker(self.store.root, model)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
         served = self._reranker.extractor.model.descriptor_model_id
         if served != gallery.model_id:
             raise ModelMismatchError(f"re-ranking model {served} is not the "
-                                     f"gallery's {gallery.model_id}: set VPR_SHARD_MODEL_NAME / _CHECKPOINT / "
-                                     "_INPUT_LONG_SIDE / _LONG_SIDES as the embedders have them", field="rerank")
+                                     f"gallery's {gallery.model_id}: set VPR_MODEL / VPR_CHECKPOINT / "
+                                     "VPR_INPUT_LONG_SIDE / VPR_LONG_SIDES as the embedders have them", field="rerank")
         return self._reranker
 
     # ---- rpcs ----
@@ -253,7 +246,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 self.in_flight -= 1
                 self.last_used = self.clock()
         except VPRError as error:
-            await context.abort(status_for(error), error.describe())
+            await abort_for(context, error)
         return shard_pb2.ShardSearchResponse(results=results, city=self.city, gallery_version=gallery.version,
                                              model_id=gallery.model_id)
 
@@ -268,7 +261,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             try:
                 await self.prepare()
             except VPRError as error:
-                await context.abort(status_for(error), error.describe())
+                await abort_for(context, error)
             manifest = self.manifest
         gallery = self.gallery
         return shard_pb2.ShardInfo(
@@ -288,5 +281,5 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 self.seen_current = self.store.current_version(self.city)
             await self._load(request.version or None)
         except VPRError as error:
-            await context.abort(status_for(error), error.describe())
+            await abort_for(context, error)
         return await self.Info(shard_pb2.ShardInfoRequest(), context)

@@ -15,6 +15,8 @@ import socket
 from collections.abc import Sequence
 
 import grpc
+from google.rpc import error_details_pb2
+from grpc_status import rpc_status
 
 RETRY_AFTER_KEY = "retry-after-ms"  # trailing metadata of a RESOURCE_EXHAUSTED that may be retried
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # matches ServiceSettings.max_message_bytes
@@ -89,3 +91,15 @@ def reconnect_options(max_reconnect_backoff_s: float) -> list[tuple[str, int]]:
     return [("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
             ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
             ("grpc.max_reconnect_backoff_ms", backoff_ms)]
+
+
+def error_field(error: grpc.RpcError) -> str | None:
+    """The request field a refusal names, from its google.rpc.BadRequest details (services.runtime.abort)."""
+    status = rpc_status.from_call(error)
+    for detail in status.details if status is not None else ():
+        if detail.Is(error_details_pb2.BadRequest.DESCRIPTOR):
+            bad_request = error_details_pb2.BadRequest()
+            detail.Unpack(bad_request)
+            for violation in bad_request.field_violations:
+                return violation.field
+    return None

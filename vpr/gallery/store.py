@@ -70,12 +70,27 @@ class BuildReport:
     seconds: float
 
 
+def read_manifest(folder: Path) -> dict:
+    """A version's manifest, checked for the keys every reader needs (items and index are not read)."""
+    path = folder / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise NotFoundError("gallery version has no manifest", source=str(path)) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CorruptFileError(f"manifest is not valid JSON ({error})", source=str(path)) from None
+    for key in ("city", "version", "model_id", "descriptor_dim", "count", "files"):
+        if key not in manifest:
+            raise CorruptFileError("manifest lacks this key", source=str(path), field=key)
+    return manifest
+
+
 class GalleryVersion:
     """A published, immutable version of one city's gallery, loaded for search."""
 
     def __init__(self, folder: Path):
         self.folder = folder
-        self.manifest = self._read_manifest()
+        self.manifest = read_manifest(folder)
         self.city: str = self.manifest["city"]
         self.version: str = self.manifest["version"]
         self.model_id: str = self.manifest["model_id"]
@@ -86,19 +101,6 @@ class GalleryVersion:
         self.index = self._read_index()
         pois = folder / "pois.csv"
         self.pois = read_pois(pois) if pois.exists() else PoiTable([], [], np.zeros(0), np.zeros(0))
-
-    def _read_manifest(self) -> dict:
-        path = self.folder / "manifest.json"
-        try:
-            manifest = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise NotFoundError("gallery version has no manifest", source=str(path)) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise CorruptFileError(f"manifest is not valid JSON ({error})", source=str(path)) from None
-        for key in ("city", "version", "model_id", "descriptor_dim", "count", "files"):
-            if key not in manifest:
-                raise CorruptFileError("manifest lacks this key", source=str(path), field=key)
-        return manifest
 
     def _checked(self, name: str) -> Path:
         path = self.folder / name
@@ -186,7 +188,7 @@ class GalleryStore:
         pointer = self.city_dir(city) / "CURRENT"
         return pointer.read_text().strip() if pointer.exists() else None
 
-    def open(self, city: str, version: str | None = None) -> GalleryVersion:
+    def _version_folder(self, city: str, version: str | None) -> Path:
         version = version or self.current_version(city)
         if version is None:
             known = ", ".join(self.cities()) or "none"
@@ -195,7 +197,14 @@ class GalleryStore:
         if not folder.is_dir():
             raise NotFoundError(f"city {city!r} has no version {version!r}; versions: "
                                 f"{', '.join(self.versions(city))}", field="version")
-        return GalleryVersion(folder)
+        return folder
+
+    def open(self, city: str, version: str | None = None) -> GalleryVersion:
+        return GalleryVersion(self._version_folder(city, version))
+
+    def manifest(self, city: str, version: str | None = None) -> dict:
+        """The (current) version's checked manifest, without loading its items or index."""
+        return read_manifest(self._version_folder(city, version))
 
     def build(self, city: str, records: list[ImageRecord], embedder, *, index_type: str = "flat",
               pois: PoiTable | None = None, add_to_current: bool = False, progress=None) -> BuildReport:
