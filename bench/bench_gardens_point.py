@@ -18,7 +18,7 @@ in ONNX Runtime, the engine the embedders serve (vpr.forward; --engine torch for
 gallery's local features are extracted once and cached. --ablation adds one row per lever (each alone on its
 baseline) and the chosen combination. The data is read from shared/, never copied into the project.
 
-Settings were chosen on day_left → night_right only and then frozen (see vpr/rerank.py,
+Settings were chosen on day_left → night_right only and then frozen (see vpr/rerank/settings.py,
 vpr/multiscale.py, and bench/tune_rerank_gp.py for the sweep).
 """
 

@@ -1,0 +1,145 @@
+"""Local features from the global model's own backbone, and from its global forward passes."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vpr.errors import InputError
+from vpr.images import decode_image, resize_long_side
+from vpr.multiscale import MultiScaleModel
+from vpr.rerank.features import LocalFeatures, features_from_map, normalize_illumination
+from vpr.rerank.settings import LOCAL_CODE_VERSION, RerankSettings, global_sides, settings_for
+
+
+class LocalFeatureExtractor:
+    """Local features from a Lite0 VPRModel's intermediate block (the global model's own weights).
+
+    `model` is the global VPRModel (its backbone's first `block + 1` blocks are reused, not copied).
+    `settings_id` names everything that changes the stored features: the model id, the block, the
+    resolution, the keypoint budget and the storage type; caches are keyed by it.
+    """
+
+    def __init__(self, model, settings: RerankSettings | None = None):
+        settings = settings or settings_for(global_sides(model))
+        backbone = model.backbone
+        if not hasattr(backbone, "_blocks"):
+            raise InputError("local features need a Lite0 backbone (its MBConv blocks)", field="model")
+        if not 0 <= settings.block < len(backbone._blocks):
+            raise InputError(f"block {settings.block} is not in the model's {len(backbone._blocks)} blocks",
+                             field="block")
+        self.model, self.settings = model.eval(), settings
+        # The global descriptor's model as a MultiScaleModel (a plain VPRModel: its own input size, in eager
+        # torch), whose `forward` is the engine that runs its passes.
+        self.global_model = model if isinstance(model, MultiScaleModel) else \
+            MultiScaleModel(model, (model.input_long_side,))
+        self.stride = 2
+        for b in list(backbone._blocks)[:settings.block + 1]:
+            s = b._block_args.stride
+            self.stride *= s[0] if isinstance(s, (list, tuple)) else s
+        self.channels = backbone._blocks[settings.block]._block_args.output_filters
+        self.levels = [LocalFeatureExtractor(model, level) for level in settings.levels()[1:]]
+        payload = json.dumps({"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()},
+                             sort_keys=True)
+        self.settings_id = (f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
+                            f"{settings.storage}-{hashlib.sha256(payload.encode()).hexdigest()[:12]}")
+        self.images_extracted = 0
+
+    @property
+    def global_sides(self) -> tuple[int, ...]:
+        """The long sides of the global descriptor: (input_long_side,), or a MultiScaleModel's long_sides."""
+        return global_sides(self.model)
+
+    @property
+    def shares_global_pass(self) -> bool:
+        """True when the query's local features can be captured during the global forward pass (one of
+        the global descriptor's passes runs at each of the local features' resolutions, and its engine can
+        return the block's map: eager torch always, an ONNX export only for the block it outputs)."""
+        if not self.global_model.forward.captures(self.settings.block):
+            return False
+        return all(side in self.global_sides for side in (self.settings.long_side, *self.settings.extra_scales))
+
+    def prepare(self, pixels: np.ndarray, query: bool = False) -> np.ndarray:
+        if query:
+            pixels = normalize_illumination(pixels, self.settings.illumination)
+        return resize_long_side(pixels, self.settings.long_side)
+
+    @torch.inference_mode()
+    def feature_maps(self, batch: np.ndarray) -> torch.Tensor:
+        """(N, H, W, 3) uint8 at the extraction size -> block activations (N, C, h, w). On a model whose
+        passes run in ONNX Runtime (a MultiScaleModel with an OnnxForward exporting this block), a whole
+        pass there, which is faster than eager torch's partial pass to the block (that one pays only where
+        the engine is torch)."""
+        forward = self.global_model.forward
+        if getattr(forward, "local_block", None) == self.settings.block:
+            return forward(np.ascontiguousarray(batch), self.settings.block)[1]
+        bb = self.model.backbone
+        x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2).contiguous())
+        x = bb._swish(bb._bn0(bb._conv_stem(x)))
+        for block in list(bb._blocks)[:self.settings.block + 1]:
+            x = block(x)
+        return x
+
+    def from_map(self, fmap: torch.Tensor) -> LocalFeatures:
+        s = self.settings
+        return features_from_map(fmap, self.stride, s.max_keypoints, s.storage, s.transform)
+
+    def extract(self, images: Sequence[np.ndarray], query: bool = False) -> list[LocalFeatures]:
+        """H×W×3 uint8 images (any sizes) -> LocalFeatures (with their extra scales' levels), one forward
+        pass per image shape group and scale."""
+        out = self._extract_one_scale(images, query)
+        if self.levels:
+            per_level = [level._extract_one_scale(images, query) for level in self.levels]
+            out = [dataclasses.replace(f, levels=tuple(lv[i] for lv in per_level)) for i, f in enumerate(out)]
+        return out
+
+    def _extract_one_scale(self, images: Sequence[np.ndarray], query: bool = False) -> list[LocalFeatures]:
+        prepared = [self.prepare(image, query) for image in images]
+        out: list[LocalFeatures | None] = [None] * len(prepared)
+        groups: dict[tuple, list[int]] = {}
+        for i, image in enumerate(prepared):
+            groups.setdefault(image.shape, []).append(i)
+        for indices in groups.values():
+            for start in range(0, len(indices), 8):
+                chunk = indices[start:start + 8]
+                maps = self.feature_maps(np.stack([prepared[i] for i in chunk]))
+                for i, fmap in zip(chunk, maps):
+                    out[i] = self.from_map(fmap)
+                self.images_extracted += len(chunk)
+        return out  # type: ignore[return-value]
+
+    def extract_files(self, paths: Sequence[str | Path]) -> list[LocalFeatures]:
+        return [self.extract([decode_image(p).pixels])[0] for p in paths]
+
+    @torch.inference_mode()
+    def embed_with_local_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
+        """Global descriptors and query local features, the block's output captured by a hook during the
+        global pass at each local scale (shares_global_pass): no extra forward pass. With a multi-scale
+        model (vpr.multiscale.MultiScaleModel) the global descriptor is its multi-scale one. Scales the
+        global passes do not cover, and all of them with query illumination normalisation (which must
+        not change the global descriptor), take their own partial pass."""
+        normalising = self.settings.illumination is not None
+        sides = [self.settings.long_side, *self.settings.extra_scales]
+        extractors = [self, *self.levels]
+        model = self.global_model
+        capturing = not normalising and model.forward.captures(self.settings.block)
+        captured_sides = [x for x in sides if x in self.global_sides] if capturing else []
+        descriptors, local = [], []
+        for image in images:
+            d, maps = model.embed_image(image, self.settings.block, captured_sides)
+            descriptors.append(d.numpy())
+            parts = []
+            for side, extractor in zip(sides, extractors):
+                if side in maps:
+                    parts.append(extractor.from_map(maps[side]))
+                    extractor.images_extracted += 1
+                else:
+                    parts.append(extractor._extract_one_scale([image], query=True)[0])
+            local.append(dataclasses.replace(parts[0], levels=tuple(parts[1:])))
+        return np.stack(descriptors), local

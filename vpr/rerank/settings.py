@@ -1,0 +1,111 @@
+"""Re-ranking settings: what changes local features and scores, and the frozen settings served."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from vpr.errors import InputError
+
+GEOMETRIES = ("homography", "affine", "fundamental", "none")
+ILLUMINATIONS = (None, "clahe", "gamma")
+STORAGE_DTYPES = ("int8", "float16")
+TRANSFORMS = (None, "center", "sqrt", "center_sqrt")
+LOCAL_CODE_VERSION = 1  # hashed into settings ids: bump when extraction semantics change
+
+
+@dataclass(frozen=True)
+class RerankSettings:
+    """Everything that changes local features (first block) or scores (second block)."""
+    # extraction (part of the cache key)
+    block: int = 10                    # Lite0 MBConv block whose output is used (10: 112 ch, stride 16)
+    long_side: int = 512               # input long side for local features (512: the second pass of the
+                                       # multi-scale 320+512 global descriptor, vpr.multiscale; with a
+                                       # single-scale 320 model it takes a second, partial pass)
+    max_keypoints: int | None = None   # keep the N cells with the largest activation norm (None: all)
+    storage: str = "int8"              # "int8" (unit vectors × 127) or "float16"
+    transform: str | None = "center"   # before L2: None | "center" (minus the image's mean cell) | "sqrt"
+                                       # (signed square root) | "center_sqrt"
+    illumination: str | None = None    # query-side only: None | "clahe" | "gamma" (not in the cache key)
+    # verification and scoring
+    geometry: str = "fundamental"
+    threshold: float = 0.7             # inlier threshold in feature-map cells (Sampson for F)
+    hypotheses: int = 512              # RANSAC samples per candidate
+    refine_steps: int = 2              # least-squares refits on the inliers of the best sample
+    min_matches: int = 8               # fewer mutual matches than this: 0 inliers
+    min_similarity: float = 0.0        # mutual matches below this cosine are dropped
+    max_matches: int = 128             # at most this many (most similar) mutual matches per candidate
+    preemptive: int = 32               # samples pre-scored on this many matches; the best this many kept (0: off)
+    fusion_weight: float = 1.0         # score = inliers + fusion_weight * global cosine similarity
+    seed: int = 0                      # RANSAC sampling seed (deterministic results)
+    # further scales (part of the cache key): local features also at these long sides, verified on their
+    # own (same block, transform, geometry; threshold `extra_threshold` cells) and their inliers added.
+    # (320,): the 320 pass of the global descriptor; two scales are steadier than one.
+    extra_scales: tuple[int, ...] = (320,)
+    extra_threshold: float = 0.4
+
+    def __post_init__(self):
+        if self.geometry not in GEOMETRIES:
+            raise InputError(f"geometry must be one of {GEOMETRIES}, got {self.geometry!r}", field="geometry")
+        if self.illumination not in ILLUMINATIONS:
+            raise InputError(f"illumination must be one of {ILLUMINATIONS}, got {self.illumination!r}",
+                             field="illumination")
+        if self.transform not in TRANSFORMS:
+            raise InputError(f"transform must be one of {TRANSFORMS}, got {self.transform!r}", field="transform")
+        if self.storage not in STORAGE_DTYPES:
+            raise InputError(f"storage must be one of {STORAGE_DTYPES}, got {self.storage!r}", field="storage")
+        if self.long_side < 32:
+            raise InputError(f"long_side must be >= 32, got {self.long_side}", field="long_side")
+        if self.max_keypoints is not None and self.max_keypoints < 8:
+            raise InputError(f"max_keypoints must be None or >= 8, got {self.max_keypoints}", field="max_keypoints")
+        if self.hypotheses < 1 or self.threshold <= 0:
+            raise InputError("hypotheses must be >= 1 and threshold > 0", field="hypotheses")
+        extra = tuple(dict.fromkeys(int(x) for x in self.extra_scales if int(x) != self.long_side))
+        object.__setattr__(self, "extra_scales", extra)  # the main scale and repeats dropped
+        if any(x < 32 for x in extra) or self.extra_threshold <= 0:
+            raise InputError(f"extra_scales must be long sides >= 32 and extra_threshold > 0, got {extra}, "
+                             f"{self.extra_threshold}", field="extra_scales")
+
+    def levels(self) -> list[RerankSettings]:
+        """One single-scale settings per scale: these, then one per extra scale."""
+        return [dataclasses.replace(self, extra_scales=())] + [
+            dataclasses.replace(self, long_side=side, threshold=self.extra_threshold, extra_scales=())
+            for side in self.extra_scales]
+
+    def extraction_dict(self) -> dict:
+        out = {"block": self.block, "long_side": self.long_side, "max_keypoints": self.max_keypoints,
+               "storage": self.storage, "transform": self.transform}
+        if self.extra_scales:
+            out["extra_scales"] = list(self.extra_scales)
+        return out
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# Frozen, chosen on Gardens Point day_left → night_right ONLY; the same settings are then used for every
+# other pair and benchmark, and nothing is trained.
+# - MULTI_SCALE_SETTINGS (the class defaults), what the cluster serves: chosen with bench/tune_rerank_gp.py
+#   sweeps for the multi-scale 320+512 global descriptor (vpr.multiscale.DEFAULT_LONG_SIDES) on that pair.
+# - SINGLE_SCALE_SETTINGS, for a single-scale 320 descriptor: on that same pair the bench's ablation gave
+#   these (local features at 512 px, 0.7 cells) the same R@1 as MULTI_SCALE_SETTINGS in less time per
+#   query, since centring and the 320 level added nothing there.
+MULTI_SCALE_SETTINGS = RerankSettings()
+SINGLE_SCALE_SETTINGS = RerankSettings(transform=None, extra_scales=())
+# The settings before that choice (local features from the 320 global pass, no centring, 0.4 cells):
+# the ablation's re-ranking baseline.
+PREVIOUS_SETTINGS = RerankSettings(long_side=320, transform=None, threshold=0.4, extra_scales=())
+
+
+def settings_for(long_sides: Sequence[int]) -> RerankSettings:
+    """The frozen settings for a global descriptor at these long sides: MULTI_SCALE_SETTINGS when its passes
+    include both of their scales (the local features then cost no pass of their own), else
+    SINGLE_SCALE_SETTINGS."""
+    wanted = (MULTI_SCALE_SETTINGS.long_side, *MULTI_SCALE_SETTINGS.extra_scales)
+    return MULTI_SCALE_SETTINGS if all(side in tuple(long_sides) for side in wanted) else SINGLE_SCALE_SETTINGS
+
+
+def global_sides(model) -> tuple[int, ...]:
+    """The long sides of a model's global descriptor: a MultiScaleModel's long_sides, or its input size."""
+    return tuple(getattr(model, "long_sides", None) or (model.input_long_side,))
