@@ -36,10 +36,10 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vpr.cluster.clients import EmbedderClient  # noqa: E402
 from services.embedder.backends import build_backend  # noqa: E402
 from services.embedder.config import EmbedderSettings  # noqa: E402
 from services.settings import load_settings  # noqa: E402
+from vpr.cluster.clients import EmbedderClient  # noqa: E402
 from vpr.images import decode_image  # noqa: E402
 from vpr.models import load_model  # noqa: E402
 

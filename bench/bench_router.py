@@ -27,8 +27,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from cluster_support import (PrivateRedis, ShardProcess, free_port, health_status, publish, random_city,  # noqa: E402
-                             router_request, unit_rows, wait_until)
+from cluster_support import (  # noqa: E402
+    PrivateRedis,
+    ShardProcess,
+    free_port,
+    health_status,
+    publish,
+    random_city,
+    router_request,
+    unit_rows,
+    wait_until,
+)
+
 from vpr.cluster.clients import RouterClient, ShardClient  # noqa: E402
 from vpr.gallery.store import GalleryStore  # noqa: E402
 from vpr.v1 import shard_pb2  # noqa: E402

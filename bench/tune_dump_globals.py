@@ -9,6 +9,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tune_rerank_gp import OUT, forward  # noqa: E402
+
 from vpr.images import decode_image  # noqa: E402
 from vpr.models import load_model  # noqa: E402
 from vpr.rerank import normalize_illumination  # noqa: E402

@@ -133,8 +133,8 @@ def launch(args) -> None:
         embedder_addresses = ",".join(address for _, address, _ in embedders)
         print(f"embedders ready at {embedder_addresses} ({time.monotonic() - started:.0f}s)", flush=True)
 
-        from vpr.cluster.remote import RemoteEmbedder
         from vpr.api import VPR
+        from vpr.cluster.remote import RemoteEmbedder
         from vpr.demo import build_demo
         with RemoteEmbedder(embedder_addresses) as remote:
             api = VPR(store, embedder=remote, progress=True)

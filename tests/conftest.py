@@ -3,8 +3,8 @@
 from pathlib import Path
 
 import pytest
-
 from factories import textured_image
+
 # The gateway's session fixtures (one cluster, one app per database); imported here so every module sees them.
 from gateway_fixtures import gateway_cluster, gateway_databases, gw  # noqa: F401
 

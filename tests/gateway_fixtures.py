@@ -126,21 +126,21 @@ class Cluster:
 
 @pytest.fixture(scope="session")
 def gateway_cluster(tmp_path_factory):
+    import numpy as np
     from cluster_support import LoopThread
     from factories import textured_image
-    from vpr.cluster.clients import BlockingEmbedderClient
+
     from services.embedder.config import EmbedderSettings
-    from services.settings import load_settings
     from services.embedder.server import create_server as create_embedder
     from services.router.config import RouterSettings
     from services.router.server import create_server as create_router
+    from services.settings import load_settings
     from services.shard.config import ShardSettings
+    from vpr.cluster.clients import BlockingEmbedderClient
     from vpr.datasets import ImageRecord
     from vpr.gallery.store import GalleryStore, item_from_record
     from vpr.geo import offset_to_lat_lng
     from vpr.poi import PoiTable
-
-    import numpy as np
 
     loop = LoopThread()
     root = tmp_path_factory.mktemp("gateway-cluster")

@@ -4,10 +4,10 @@ import csv
 import json
 
 import pytest
+from factories import textured_image
 from PIL import Image
 
 from vpr.cli import main
-from factories import textured_image
 
 
 def run(capsys, *argv):

@@ -9,14 +9,22 @@ import uuid
 import numpy as np
 import pytest
 import redis
+from cluster_support import (
+    PrivateRedis,
+    QueryStream,
+    ShardProcess,
+    publish,
+    random_city,
+    router_request,
+    unit_rows,
+    wait_until,
+)
 from prometheus_client import REGISTRY
 
-from cluster_support import (PrivateRedis, QueryStream, ShardProcess, publish, random_city,
-                             router_request, unit_rows, wait_until)
-from vpr.cluster.clients import RouterClient
 from services.router.config import RouterSettings
 from services.router.server import create_server as create_router
 from services.shard.config import ShardSettings
+from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 
 FAST_REFRESH = {"info_refresh_s": 0.1, "registry_refresh_s": 0.1, "reconnect_backoff_max_s": 0.2,

@@ -137,10 +137,11 @@ def test_prometheus_scrapes_every_compose_tier():
 def test_grafana_dashboard_queries_metrics_the_code_exports():
     import json
 
+    from prometheus_client import REGISTRY
+
     import services.embedder.server  # noqa: F401  importing a tier registers its metrics
     import services.router.server  # noqa: F401
     import services.shard.server  # noqa: F401
-    from prometheus_client import REGISTRY
 
     suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count"), "gauge": ("",), "info": ("_info",)}
     exported = {family.name + suffix for family in REGISTRY.collect() for suffix in suffixes.get(family.type, ("",))}

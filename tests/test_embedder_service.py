@@ -20,19 +20,19 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 import numpy as np
 import pytest
+from cluster_support import ROOT, health_status, wait_until
+from factories import textured_image
 from PIL import Image
 from prometheus_client import REGISTRY
 
-from cluster_support import ROOT, health_status, wait_until
-from factories import textured_image
-from vpr.cluster.channels import channel_target
-from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
 from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.embedder.config import EmbedderSettings
-from services.shard.config import ShardSettings
-from services.settings import SettingsError, load_settings
 from services.embedder.server import SERVICE_NAME, create_server
+from services.settings import SettingsError, load_settings
+from services.shard.config import ShardSettings
+from vpr.cluster.channels import channel_target
+from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
 from vpr.embedding import ImageEmbedder
 from vpr.images import decode_image
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc

@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from gateway_fixtures import CITY_CENTRES, ITEMS_PER_CITY
 from PIL import Image
 
-from gateway_fixtures import CITY_CENTRES, ITEMS_PER_CITY
 from services.gateway.models import SearchRecord
 from vpr.geo import haversine_m
 from vpr.sdk import Client, GatewayError

@@ -201,6 +201,7 @@ def test_rate_limits_count_in_redis_and_fall_back_to_process_memory():
     import uuid
 
     from gateway_fixtures import FakeClock
+
     from services.gateway.errors import ApiError
     from services.gateway.ratelimit import RateLimiter
 

@@ -10,7 +10,6 @@ import subprocess
 import threading
 
 import pytest
-
 from cluster_support import free_port, wait_until
 from gateway_fixtures import FakeClock, gateway_settings
 

@@ -14,8 +14,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from vpr.errors import CorruptFileError, InputError, NotFoundError
-from vpr.models import (DEFAULT_MODEL, MODEL_CONFIGS, CMAP, GeM, NetVLAD, fit_netvlad, fit_projection, load_model,
-                        read_checkpoint, save_checkpoint)
+from vpr.models import (
+    CMAP,
+    DEFAULT_MODEL,
+    MODEL_CONFIGS,
+    GeM,
+    NetVLAD,
+    fit_netvlad,
+    fit_projection,
+    load_model,
+    read_checkpoint,
+    save_checkpoint,
+)
 from vpr.models.backbones import Lite0Backbone, ResNetBackbone
 
 H, W = 64, 96

@@ -10,8 +10,16 @@ import torch
 from PIL import Image
 
 from vpr.errors import CorruptFileError, InputError
-from vpr.rerank import (LocalFeatureCache, LocalFeatureExtractor, LocalFeatures, RerankSettings,
-                        features_from_map, ransac, rerank, verify)
+from vpr.rerank import (
+    LocalFeatureCache,
+    LocalFeatureExtractor,
+    LocalFeatures,
+    RerankSettings,
+    features_from_map,
+    ransac,
+    rerank,
+    verify,
+)
 
 
 def scene(seed: int, height: int = 180, width: int = 320) -> np.ndarray:

@@ -13,15 +13,14 @@ import io
 import grpc
 import numpy as np
 import pytest
-from PIL import Image
-
 from gateway_fixtures import CLUSTER_LONG_SIDES
+from PIL import Image
 
 
 @pytest.fixture(scope="module")
 def apis(gateway_cluster):
-    from vpr.cluster.remote import RemoteEmbedder
     from vpr.api import VPR
+    from vpr.cluster.remote import RemoteEmbedder
     from vpr.models import load_model
     from vpr.multiscale import MultiScaleEmbedder
 

@@ -11,18 +11,18 @@ import faiss
 import grpc
 import numpy as np
 import pytest
+from cluster_support import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import REGISTRY
 
-from cluster_support import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
-from vpr.cluster.clients import RouterClient
 from services.router.cache import MemoryCache
 from services.router.config import RouterSettings
 from services.router.selection import distance_to_bbox_m
 from services.router.server import create_server as create_router
 from services.router.voting import vote
 from services.shard.config import ShardSettings
+from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 from vpr.geo import haversine_m
 from vpr.v1 import common_pb2

@@ -8,8 +8,7 @@ import pytest
 from PIL import Image
 
 from vpr.geo import haversine_m, lat_lng_to_offset
-from vpr.synthetic import (DEMO_CITIES, PANO_SPACING_M, PITCH_M, QueryDefaults, STREET_M, SyntheticCity,
-                           write_city)
+from vpr.synthetic import DEMO_CITIES, PANO_SPACING_M, PITCH_M, STREET_M, QueryDefaults, SyntheticCity, write_city
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,6 @@ import uuid
 from pathlib import Path
 
 import pytest
-
 from gateway_fixtures import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -88,11 +87,11 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     """The demo gallery behind shards and a router of its own, built as services/launch.py (`make demo`) builds
     it: vpr.demo.build_demo through the cluster's embedder. The session's embedder (the gateway tests' one) does
     the build and the gateway's queries alike, so both share one model and no second model is loaded."""
-    from vpr.cluster.remote import RemoteEmbedder
     from services.router.config import RouterSettings
     from services.router.server import create_server as create_router
     from services.shard.config import ShardSettings
     from vpr.api import VPR
+    from vpr.cluster.remote import RemoteEmbedder
     from vpr.demo import build_demo, demo_cities
 
     root, loop = tmp_path_factory.mktemp("demo"), gateway_cluster.loop

@@ -214,8 +214,14 @@ class VPR:
         With `gateway` (a vpr.sdk.Client), the queries go through the cluster's HTTP gateway with
         cities=[city] (its shards re-rank, K = the gateway's rerank_candidates); a `database` is then
         built through the cluster (this VPR's embedder replicas and router) into the shared store."""
-        from vpr.evaluation import (first_positive_ranks_by_path, git_commit, precision_recall, read_positives,
-                                    recall_curve, write_eval_outputs)
+        from vpr.evaluation import (
+            first_positive_ranks_by_path,
+            git_commit,
+            precision_recall,
+            read_positives,
+            recall_curve,
+            write_eval_outputs,
+        )
         if gateway is not None and database is not None and not self.router:
             raise InputError("building the database for a gateway evaluation goes through the cluster: give the "
                              "embedder and router addresses, and the cluster's gallery store", field="database")

@@ -23,7 +23,6 @@ from vpr.errors import InputError
 from vpr.forward import TorchForward
 from vpr.images import decode_image, resize_long_side
 
-
 # The scales chosen on Gardens Point day_left → night_right only (global R@20 0.990 vs 0.985 at 320 alone,
 # R@1 0.565 vs 0.505; 320+448: 0.975, 320+640: 0.985), frozen for every other benchmark. The re-ranker's
 # local features (vpr.rerank.MULTI_SCALE_SETTINGS, 512 and 320 px) come from these two passes.
@@ -82,7 +81,7 @@ class MultiScaleModel:
     def __call__(self, *args, **kwargs):
         return self.base(*args, **kwargs)
 
-    def eval(self) -> "MultiScaleModel":
+    def eval(self) -> MultiScaleModel:
         self.base.eval()
         return self
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import csv
 import math
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np

@@ -15,14 +15,16 @@ from functools import partial
 
 import grpc
 import numpy as np
+import torch
 
 from services.embedder.backends import InferenceBackend
+from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.runtime import abort
 from vpr.cluster.channels import RETRY_AFTER_KEY
-from services.embedder.batcher import MicroBatcher, QueueFullError
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
 from vpr.multiscale import combine_scales
+from vpr.rerank import LocalFeatureExtractor
 from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 from vpr.wire import descriptors_to_proto, local_features_to_proto
@@ -91,13 +93,11 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     def attach(self, backend: InferenceBackend, batcher: MicroBatcher, model, threads: int = 1) -> None:
         """`model`: a vpr.multiscale.MultiScaleModel whose passes run on `backend`'s engine."""
-        from vpr.rerank import LocalFeatureExtractor
         self.backend, self.batcher, self.model, self.threads = backend, batcher, model, threads
         self.model_id = model.descriptor_model_id
         self.extractor = LocalFeatureExtractor(model)  # the frozen settings for these scales (settings_for)
 
     def _with_local_features(self, images: list[np.ndarray]) -> tuple[np.ndarray, QueryLocalFeatures]:
-        import torch
         if torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
             torch.set_num_threads(self.threads)
         descriptors, local = self.extractor.embed_with_local_features(images)

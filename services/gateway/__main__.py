@@ -33,8 +33,8 @@ def serve(settings) -> None:
 
 
 def create_admin(settings, username: str, password_from_stdin: bool) -> int:
-    from services.gateway.auth import Authenticator, Passwords
     from services.gateway.app import utc_now
+    from services.gateway.auth import Authenticator, Passwords
     from services.gateway.db import Database, migrate
     from services.gateway.errors import ApiError
 

@@ -16,7 +16,7 @@ import contextlib
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import grpc
 import sqlalchemy as sa
@@ -26,7 +26,6 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
-from vpr.cluster.clients import EmbedderClient, RouterClient
 from services.gateway.auth import Authenticator, Passwords
 from services.gateway.catalog import GalleryCatalog
 from services.gateway.config import GatewaySettings
@@ -39,6 +38,7 @@ from services.gateway.models import User
 from services.gateway.ratelimit import RateLimiter
 from services.gateway.searching import SearchEngine
 from services.gateway.storage import PredictionStore
+from vpr.cluster.clients import EmbedderClient, RouterClient
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ ADMIN_PREFIX = "/api/v1/admin"
 
 def utc_now() -> datetime:
     """Naive UTC (what every column stores)."""
-    return datetime.now(timezone.utc).replace(tzinfo=None)
+    return datetime.now(UTC).replace(tzinfo=None)
 
 
 @dataclass

@@ -11,7 +11,7 @@ import logging
 import math
 import threading
 import time
-from datetime import timezone
+from datetime import UTC
 
 import redis
 
@@ -36,7 +36,7 @@ class RateLimiter:
         return "redis" if self.redis is not None and time.monotonic() >= self._redis_down_until else "memory"
 
     def _now(self) -> float:
-        return self.clock().replace(tzinfo=timezone.utc).timestamp()
+        return self.clock().replace(tzinfo=UTC).timestamp()
 
     def hit(self, scope: str, identity: str, limit: int, window_s: float) -> None:
         """Count one event of `identity` in `scope`; ApiError 429 with Retry-After past `limit` per window."""

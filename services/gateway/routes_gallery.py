@@ -13,7 +13,7 @@ from starlette.concurrency import run_in_threadpool
 
 from services.gateway.auth import current_principal
 from services.gateway.errors import ApiError
-from services.gateway.routes_search import values_and_files, multipart_body
+from services.gateway.routes_search import multipart_body, values_and_files
 from services.gateway.searching import read_uploads
 
 router = APIRouter(dependencies=[Depends(current_principal)], tags=["gallery"])

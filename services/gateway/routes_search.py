@@ -20,8 +20,14 @@ from services.gateway.errors import ApiError
 from services.gateway.history import record_search
 from services.gateway.metrics import SEARCHES
 from services.gateway.querystring import lenient_query
-from services.gateway.searching import (SearchParams, Upload, parse_search_params, read_uploads, shape_results,
-                                        thesis_entry)
+from services.gateway.searching import (
+    SearchParams,
+    Upload,
+    parse_search_params,
+    read_uploads,
+    shape_results,
+    thesis_entry,
+)
 
 log = logging.getLogger(__name__)
 

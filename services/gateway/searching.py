@@ -24,13 +24,13 @@ from starlette.concurrency import run_in_threadpool
 
 from services.gateway.errors import ApiError, from_grpc_error
 from services.gateway.metrics import TIER_LATENCY
+from vpr.cluster.clients import Embedding
+from vpr.cluster.embedding import embed_in_chunks
+from vpr.cluster.requests import deadline_s, search_request
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.cluster.clients import Embedding
-from vpr.cluster.embedding import embed_in_chunks
-from vpr.cluster.requests import deadline_s, search_request
 from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import hit_confidences

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import grpc
 
+from services.router.config import RouterSettings
 from vpr.cluster.clients import ShardClient
 from vpr.cluster.discovery import RateLimitedLog, connect_redis, read_registrations
-from services.router.config import RouterSettings
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.v1 import shard_pb2

@@ -15,10 +15,10 @@ from services.router.hedging import LatencyTracker
 from services.router.registry import ShardRegistry
 from services.router.selection import touches
 from services.router.voting import group_crops, vote
-from vpr.errors import InputError, ModelMismatchError, VPRError
-from vpr.gallery.merge import merge_top_k
 from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
+from vpr.errors import InputError, ModelMismatchError, VPRError
+from vpr.gallery.merge import merge_top_k
 from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
 from vpr.wire import descriptors_from_proto

@@ -14,15 +14,13 @@ import threading
 import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
-import grpc
 import torch
 from prometheus_client import Gauge, Histogram, Info
 
 from services.runtime import abort_for
 from services.shard.config import ShardSettings
-from vpr.errors import CorruptFileError, ModelMismatchError, NotFoundError, VPRError
+from vpr.errors import ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.multiscale import descriptor_model_id
 from vpr.rerank import GalleryReranker

@@ -23,8 +23,13 @@ from typing import NamedTuple
 import grpc
 import numpy as np
 
-from vpr.cluster.channels import (DEFAULT_MAX_MESSAGE_BYTES, balanced_channel_options, channel_target,
-                                  reconnect_options, retry_after_s)
+from vpr.cluster.channels import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    balanced_channel_options,
+    channel_target,
+    reconnect_options,
+    retry_after_s,
+)
 from vpr.cluster.request_id import outgoing_metadata
 from vpr.errors import ModelMismatchError
 from vpr.search import QueryLocalFeatures

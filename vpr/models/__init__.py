@@ -9,8 +9,17 @@
 
 from vpr.models.checkpoints import FAMILIES, apply_checkpoint, detect_family, read_checkpoint, save_checkpoint
 from vpr.models.export import export_onnx
-from vpr.models.model import (DEFAULT_MODEL, MODEL_CONFIGS, ModelConfig, VPRModel, compute_model_id,
-                              fit_netvlad, fit_projection, load_model, normalize_images)
+from vpr.models.model import (
+                              DEFAULT_MODEL,
+                              MODEL_CONFIGS,
+                              ModelConfig,
+                              VPRModel,
+                              compute_model_id,
+                              fit_netvlad,
+                              fit_projection,
+                              load_model,
+                              normalize_images,
+)
 from vpr.models.pooling import CMAP, GeM, L2Norm, NetVLAD
 
 __all__ = [

@@ -41,9 +41,19 @@ from vpr.rerank.extractor import LocalFeatureExtractor
 from vpr.rerank.features import LocalFeatures, features_from_map, normalize_illumination
 from vpr.rerank.geometry import SAMPLE_SIZE, ransac
 from vpr.rerank.reranker import RERANK_CONFIDENCE_TEMPERATURE, GalleryReranker, RerankResult, global_similarity, rerank
-from vpr.rerank.settings import (GEOMETRIES, ILLUMINATIONS, LOCAL_CODE_VERSION, MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS,
-                                 SINGLE_SCALE_SETTINGS, STORAGE_DTYPES, TRANSFORMS, RerankSettings, global_sides,
-                                 settings_for)
+from vpr.rerank.settings import (
+                                 GEOMETRIES,
+                                 ILLUMINATIONS,
+                                 LOCAL_CODE_VERSION,
+                                 MULTI_SCALE_SETTINGS,
+                                 PREVIOUS_SETTINGS,
+                                 SINGLE_SCALE_SETTINGS,
+                                 STORAGE_DTYPES,
+                                 TRANSFORMS,
+                                 RerankSettings,
+                                 global_sides,
+                                 settings_for,
+)
 from vpr.rerank.verification import mutual_matches, verify
 
 __all__ = [
