@@ -22,7 +22,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
+import httpx
+import redis
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from vpr.api import VPR
+from vpr.cluster.remote import RemoteEmbedder
+from vpr.demo import build_demo
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +40,6 @@ def free_port() -> int:
 
 
 def redis_reachable(url: str) -> bool:
-    import redis
     try:
         return bool(redis.Redis.from_url(url, socket_timeout=0.5, socket_connect_timeout=0.5).ping())
     except (redis.RedisError, OSError):
@@ -42,7 +47,6 @@ def redis_reachable(url: str) -> bool:
 
 
 def wait_http_ready(url: str, process: subprocess.Popen, name: str, timeout_s: float) -> None:
-    import httpx
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
@@ -58,7 +62,6 @@ def wait_http_ready(url: str, process: subprocess.Popen, name: str, timeout_s: f
 
 def demo_api_key(base_url: str, username: str, password: str) -> tuple[int, str]:
     """Log the demo admin in and make an API key for the curl examples: (user id, key)."""
-    import httpx
     with httpx.Client(base_url=base_url, timeout=10.0) as client:
         client.post("/api/v1/auth/login", json={"username": username, "password": password}).raise_for_status()
         user_id = client.get("/api/v1/me").raise_for_status().json()["id"]
@@ -133,9 +136,6 @@ def launch(args) -> None:
         embedder_addresses = ",".join(address for _, address, _ in embedders)
         print(f"embedders ready at {embedder_addresses} ({time.monotonic() - started:.0f}s)", flush=True)
 
-        from vpr.cluster.remote import RemoteEmbedder
-        from vpr.api import VPR
-        from vpr.demo import build_demo
         with RemoteEmbedder(embedder_addresses) as remote:
             api = VPR(store, embedder=remote, progress=True)
             built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import random
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,12 +22,27 @@ from vpr.cropping import crop_records
 from vpr.datasets import ImageRecord, read_images, read_panorama_metadata
 from vpr.embedding import ImageEmbedder
 from vpr.errors import InputError
-from vpr.evaluation import RecallReport, first_positive_ranks, recall_report
+from vpr.evaluation import (
+    RecallReport,
+    first_positive_ranks,
+    first_positive_ranks_by_path,
+    git_commit,
+    precision_recall,
+    read_positives,
+    recall_curve,
+    recall_report,
+    write_eval_outputs,
+)
+from vpr.forward import build_forward
 from vpr.gallery.store import BuildReport, GalleryStore, check_city
+from vpr.geo import haversine_m
 from vpr.images import decode_image
+from vpr.models import DEFAULT_MODEL, load_model
+from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, parse_long_sides
 from vpr.panorama import PanoramaConfig
 from vpr.poi import read_pois
-from vpr.search import EVAL_RETRY_DELAYS_S, LocalSearcher, Prediction, SearchOptions
+from vpr.rerank import GalleryReranker, global_sides, settings_for
+from vpr.search import EVAL_RETRY_DELAYS_S, LocalSearcher, Prediction, QueryLocalFeatures, SearchOptions, until_complete
 
 ImageInput = str | Path | bytes | np.ndarray
 
@@ -55,7 +71,6 @@ class VPR:
                  checkpoint: str | Path | None = None, progress: bool = True,
                  embedder: ImageEmbedder | None = None, router: str | None = None,
                  long_sides: Sequence[int] | str | None = None, engine: str = "torch"):
-        from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
         self.store = GalleryStore(store)
         self.model_name = model
         self.checkpoint = checkpoint
@@ -73,9 +88,6 @@ class VPR:
     def embedder(self) -> ImageEmbedder:
         """Loaded on first use: listing or rolling back galleries needs no model."""
         if self._embedder is None:
-            from vpr.forward import build_forward
-            from vpr.models import DEFAULT_MODEL, load_model
-            from vpr.multiscale import MultiScaleEmbedder
             model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
             forward = build_forward(self.engine, model, cache_dir=self.store.root / ".onnx-cache")
             self._embedder = MultiScaleEmbedder(model, self.long_sides or (model.input_long_side,), forward)
@@ -150,18 +162,15 @@ class VPR:
     def reranker(self, settings=None):
         """The GalleryReranker of this store (gallery local features cached under each city's folder).
         Local features come from the local copy of the model, also when embedding is remote."""
-        from vpr.rerank import GalleryReranker
         settings = settings or self._rerank_settings()
         if self._reranker is None or self._reranker.settings != settings:
             model = getattr(self.embedder, "model", None)
             if model is None:
-                from vpr.models import DEFAULT_MODEL, load_model
                 model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
             self._reranker = GalleryReranker(self.store.root, model, settings)
         return self._reranker
 
     def _rerank_settings(self):
-        from vpr.rerank import global_sides, settings_for
         # a RemoteEmbedder says which scales its replicas average; a local embedder's model knows
         sides = getattr(self.embedder, "long_sides", None) or global_sides(self.embedder.model)
         return self.rerank_settings or settings_for(sides)
@@ -178,7 +187,6 @@ class VPR:
         from the local model (one forward pass when the local features lie on the global pass)."""
         if hasattr(self.embedder, "embed_with_local_features"):
             return self.embedder.embed_with_local_features(pixels)
-        from vpr.search import QueryLocalFeatures
         reranker = self.reranker()
         if getattr(self.embedder, "model", None) is reranker.extractor.model:
             descriptors, local = reranker.query_features(pixels)
@@ -214,8 +222,6 @@ class VPR:
         With `gateway` (a vpr.sdk.Client), the queries go through the cluster's HTTP gateway with
         cities=[city] (its shards re-rank, K = the gateway's rerank_candidates); a `database` is then
         built through the cluster (this VPR's embedder replicas and router) into the shared store."""
-        from vpr.evaluation import (first_positive_ranks_by_path, git_commit, precision_recall, read_positives,
-                                    recall_curve, write_eval_outputs)
         if gateway is not None and database is not None and not self.router:
             raise InputError("building the database for a gateway evaluation goes through the cluster: give the "
                              "embedder and router addresses, and the cluster's gallery store", field="database")
@@ -280,9 +286,6 @@ class VPR:
     def _eval_search(self, records, city, k, precision, rerank, rerank_k, gateway):
         """Each query's predictions through the serving path, the time it took, the local settings id, and
         how many queries lack some city's answer even after retries (the cluster paths)."""
-        import time
-
-        from vpr.search import QueryLocalFeatures
         started = time.perf_counter()
         if gateway is not None:
             results, incomplete = self._gateway_results(gateway, records, city, k, precision, rerank)
@@ -314,7 +317,6 @@ class VPR:
         """Predictions of each query through the gateway (vpr.sdk.Client), a few images per request, and
         the count of queries still incomplete after retries; item keys map back to image paths through
         the (shared) gallery store."""
-        from vpr.search import until_complete
         paths = {item["key"]: item["path"] for item in self.store.open(city).items}
         results, incomplete = [], 0
         with _Bar(self.progress, len(records), "searching through the gateway") as bar:
@@ -338,7 +340,6 @@ class VPR:
     def _failures(self, records, ranks, results, positives, city, radius_m) -> list[dict]:
         """Rows for the failure report: each query whose top-1 is wrong, its top-1, and its true match
         (the first listed positive, or the gallery item nearest to the query's position)."""
-        from vpr.geo import haversine_m
         items = [item for name in ([city] if city else self.store.cities()) for item in self.store.open(name).items]
         lat = np.array([item["lat"] for item in items])
         lng = np.array([item["lng"] for item in items])

@@ -11,8 +11,11 @@ import click
 
 from vpr.api import VPR, dump_json
 from vpr.cluster.remote import RemoteEmbedder
+from vpr.demo import build_demo, check_demo, serve_prompt
 from vpr.errors import InputError, VPRError
 from vpr.gallery.index import INDEX_TYPES
+from vpr.ingest.http_source import fetch_http_panoramas
+from vpr.sdk import Client, GatewayError
 
 
 def _center(value: str | None) -> tuple[float, float] | None:
@@ -83,7 +86,6 @@ def ingest():
 @click.pass_obj
 def ingest_http(api: VPR, ids_file, metadata_url, image_url, out, city, workers, rate):
     """Fetch from a Street-View-like HTTP source; resumes where a killed run stopped."""
-    from vpr.ingest.http_source import fetch_http_panoramas
     ids = [line.strip() for line in Path(ids_file).read_text().splitlines() if line.strip()]
     summary = fetch_http_panoramas(ids, metadata_url, image_url, out, city=city, workers=workers,
                                    max_requests_per_s=rate, progress=api.progress)
@@ -203,7 +205,6 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
 
 
 def _gateway_client(url: str, api_key: str | None):
-    from vpr.sdk import Client
     if not api_key:
         raise click.UsageError("--gateway needs --api-key (or VPR_API_KEY)")
     return Client(url, api_key)
@@ -211,7 +212,6 @@ def _gateway_client(url: str, api_key: str | None):
 
 def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -> list[list[dict]]:
     """The same rows as a local search, answered by a gateway through vpr.sdk."""
-    from vpr.sdk import GatewayError
     try:
         with _gateway_client(url, api_key) as client:
             results = client.search(images, **options)
@@ -244,7 +244,6 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
 @click.pass_obj
 def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rerank_k, k, out, gateway, api_key):
     """Recall@1/5/10/20 of QUERIES against a gallery (built from --database if given)."""
-    from vpr.sdk import GatewayError
     as_json_file = bool(out) and out.endswith(".json")
     client = _gateway_client(gateway, api_key) if gateway else None
     try:
@@ -279,7 +278,6 @@ def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rer
 @click.pass_obj
 def demo(api: VPR, data, panoramas, queries, serve):
     """Build the synthetic demo gallery if missing, print its check, then serve searches."""
-    from vpr.demo import build_demo, check_demo, serve_prompt
     build_demo(api, Path(data), panoramas=panoramas, queries=queries)
     check = check_demo(api, Path(data))
     click.echo(check["summary"])

@@ -8,19 +8,18 @@ from pathlib import Path
 from vpr.api import VPR
 from vpr.datasets import read_manifest
 from vpr.errors import VPRError
+from vpr.synthetic import DEMO_CITIES, write_city
 
 DEMO_RADIUS_M = 25.0
 
 
 def demo_cities() -> dict[str, tuple[float, float]]:
-    from vpr.synthetic import DEMO_CITIES
     return DEMO_CITIES
 
 
 def build_demo(api: VPR, data: Path, panoramas: int = 100, queries: int = 60,
                cities: dict[str, tuple[float, float]] | None = None) -> list[str]:
     """Generate what is missing and build the galleries that are missing or of another size."""
-    from vpr.synthetic import write_city
     cities = cities or demo_cities()
     built = []
     for seed, city in enumerate(cities):

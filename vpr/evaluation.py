@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import csv
+import html
+import json
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, ImageDraw
 
+from vpr.errors import InputError
 from vpr.geo import haversine_m
+from vpr.images import decode_image
 
 RECALL_AT = (1, 5, 10, 20)
 
@@ -46,9 +53,6 @@ def recall_report(ranks: list[int | None], radius_m: float, at: tuple[int, ...] 
 def read_positives(csv_path: str | Path) -> dict[str, set[str]]:
     """`query_path,positive_path` CSV (one row per positive; paths relative to the CSV, or absolute)
     -> {absolute query path: {absolute positive paths}}."""
-    import csv
-
-    from vpr.errors import InputError
     csv_path = Path(csv_path)
     base = csv_path.parent.resolve()
     out: dict[str, set[str]] = {}
@@ -115,7 +119,6 @@ def recall_curve(ranks: list[int | None], max_n: int) -> list[float]:
 # ---- report files -------------------------------------------------------------------------------
 def git_commit(path: str | Path | None = None) -> str:
     """HEAD of the repository holding this package (+ '-dirty' with local changes), or 'unknown'."""
-    import subprocess
     where = Path(path) if path else Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -146,9 +149,11 @@ def markdown_table(report: dict) -> str:
 
 def plot_recall(curves: dict[str, list[float]], path: str | Path, title: str = "recall@N") -> None:
     """Recall@N curves (label -> R@1..N) as a PNG, matplotlib's Agg backend (no display needed)."""
-    import matplotlib
+    # matplotlib (pyplot above all) is slow to import and only evaluations that write report files need it:
+    # imported here, so that importing vpr.evaluation (every CLI start, through vpr.api) does not pay for it.
+    import matplotlib  # noqa: PLC0415
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"); kept here for the same reason  # noqa: PLC0415
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for label, values in curves.items():
         ax.plot(range(1, len(values) + 1), values, marker="o", markersize=3, label=label)
@@ -166,9 +171,6 @@ def plot_recall(curves: dict[str, list[float]], path: str | Path, title: str = "
 def failure_grid(failures: list[dict], path: str | Path, thumb: int = 200, limit: int = 60) -> int:
     """PNG grid, one row per wrong query: query | its top-1 | its true match (paths in `failures` rows:
     query, top1, truth, caption). Unreadable images are drawn grey. Returns the rows drawn."""
-    from PIL import Image, ImageDraw
-
-    from vpr.images import decode_image
     rows = failures[:limit]
     th = thumb * 9 // 16
     label_h = 14
@@ -196,7 +198,6 @@ def failure_grid(failures: list[dict], path: str | Path, thumb: int = 200, limit
 
 def failure_html(failures: list[dict], path: str | Path) -> None:
     """The same failures as an HTML table linking the original images."""
-    import html
     cells = []
     for row in failures:
         tds = "".join(f'<td><img src="file://{html.escape(str(row.get(k) or ""))}" width="240"><br>'
@@ -210,7 +211,6 @@ def failure_html(failures: list[dict], path: str | Path) -> None:
 
 def write_eval_outputs(report: dict, out_dir: str | Path, failures: list[dict]) -> dict[str, str]:
     """report.json, report.md, recall.png, failures.png and failures.html in out_dir."""
-    import json
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "recall.png",

@@ -5,10 +5,10 @@ feature map, the re-ranker's local features) out. Two engines behind the same ca
     forward = OnnxForward.from_model(model, cache_dir, threads)  # ONNX Runtime on a cached export
     descriptors, maps = forward(batch, block=10)                # (N, D) float32, (N, C, h, w) tensor
 
-Why ONNX Runtime at all: on this project's 2-core CPU, Lite0 at 512×288 takes 16 ms in ONNX Runtime
-against 50 ms in eager torch (8 against 21 ms at 320×180), so a multi-scale 320+512 descriptor with its
-local features costs less than the single-scale one in eager torch. The export carries the block's
-output as a second graph output ("local_map"), so the query's local features come out of the same pass.
+Why ONNX Runtime at all: on this project's 2-core CPU, Lite0 runs much faster in ONNX Runtime than in
+eager torch, so a multi-scale 320+512 descriptor with its local features costs less than the single-scale
+one in eager torch. The export carries the block's output as a second graph output ("local_map"), so the
+query's local features come out of the same pass.
 The export is cached on disk under the model id and block (a restart, or another replica on the same
 volume, loads it instead of tracing again), written atomically.
 """
@@ -23,9 +23,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import torch
 
 from vpr.errors import InputError
+from vpr.models import export_onnx
 
 log = logging.getLogger(__name__)
 
@@ -72,15 +74,13 @@ class OnnxForward:
     name = "onnxruntime"
 
     def __init__(self, path: str | Path, threads: int, *, exported: bool = False):
-        import onnxruntime as ort
-
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1  # one batch at a time; parallelism is inside each operator
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # Idle pool threads would spin on cores the decode threads and neighbours need: on the shared
-        # 2-core box at 2 threads, medians were 24-27 img/s spinning and 35-46 without (no change at 1).
+        # 2-core box at 2 threads, throughput was clearly higher without spinning (no change at 1 thread).
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         meta = self.session.get_modelmeta().custom_metadata_map
@@ -136,8 +136,6 @@ class OnnxForward:
 
 def _export_atomically(model, path: Path, local_block: int | None) -> None:
     """Export next to `path`, then rename: a reader (or a replica sharing the volume) never sees half a file."""
-    from vpr.models import export_onnx
-
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, scratch = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
     os.close(handle)

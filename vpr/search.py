@@ -17,6 +17,7 @@ from vpr.errors import InputError, NotFoundError
 from vpr.gallery.merge import merge_top_k
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.geo import check_lat_lng
+from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE, rerank
 
 MAX_K = 100
 # Confidence temperature in squared-L2 units: a gap of 0.1 between two candidates' distances
@@ -110,7 +111,6 @@ def confidences(distances: list[float], scores: list[float] | None = None) -> li
     if not distances:
         return []
     if scores is not None:
-        from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE
         values = np.asarray(scores, np.float64) / RERANK_CONFIDENCE_TEMPERATURE
     else:
         values = -np.asarray(distances, np.float64) / CONFIDENCE_TEMPERATURE
@@ -122,7 +122,6 @@ def rerank_hits(reranker, query, hits: list[Hit], k: int) -> list[Hit]:
     """One city's hits (ascending distance) -> the first `k` re-ranked by spatial verification, best
     first, with score and inliers. `reranker` is a vpr.rerank.GalleryReranker (the gallery's cached
     local features); `query` the query's LocalFeatures. The shard and the local searcher both call this."""
-    from vpr.rerank import rerank
     top = hits[:k]
     if not top:
         return []

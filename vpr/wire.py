@@ -8,6 +8,7 @@ import numpy as np
 
 from vpr.errors import InputError
 from vpr.poi import NearestPoi
+from vpr.rerank import LocalFeatures
 from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences
 from vpr.v1 import common_pb2
 
@@ -79,7 +80,6 @@ def local_features_to_proto(local: QueryLocalFeatures) -> common_pb2.LocalFeatur
 
 def local_features_from_proto(batch: common_pb2.LocalFeatureBatch) -> QueryLocalFeatures:
     """Refuses a batch without settings id; CorruptFileError names the unreadable entry."""
-    from vpr.rerank import LocalFeatures
     if not batch.settings_id:
         raise InputError("local feature batch carries no settings id", field="local_features")
     return QueryLocalFeatures([LocalFeatures.from_bytes(data, f"local_features[{i}]")

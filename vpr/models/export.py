@@ -52,7 +52,9 @@ def export_onnx(model: VPRModel, path: str | Path, *, sample_size: tuple[int, in
     with include_preprocess=True; output "descriptors" (N, D). model_id, name, descriptor_dim,
     input_long_side, normalization and the input convention are stored as ONNX metadata. With
     `local_block`, a second output "local_map" is that backbone block's activations (N, C, h, w)."""
-    import onnx
+    # onnx is slow to import (its ml_dtypes extension) and only an export needs it: imported here, not on every
+    # import of vpr.models (every CLI start, through vpr.api).
+    import onnx  # noqa: PLC0415
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

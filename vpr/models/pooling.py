@@ -6,6 +6,7 @@ sizes, so the whole model traces to ONNX with dynamic batch/height/width.
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -95,8 +96,6 @@ class NetVLAD(nn.Module):
         average descriptor is 100x more assigned to its nearest centroid than to the second nearest.
         `features` (M, C) or (N, C, h, w) must look like what this layer sees at run time (already
         L2-normalised when the model normalises before pooling), or pass normalize=True."""
-        import faiss
-
         x = np.asarray(features, dtype=np.float32)
         if x.ndim == 4:
             x = x.transpose(0, 2, 3, 1).reshape(-1, x.shape[1])

@@ -6,6 +6,7 @@ the model's state dict, travels in checkpoints, exports to ONNX, and changes the
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import torch
 from torch import nn
@@ -28,8 +29,6 @@ def make_projection(d_in: int, d_out: int) -> nn.Linear:
 
 def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool) -> tuple[np.ndarray, np.ndarray]:
     """Return (A (dim x d_in), b (dim,)) with y = A x + b. eigen_power -0.5 whitens, 0 is plain PCA."""
-    import faiss
-
     x = np.ascontiguousarray(np.asarray(descriptors, dtype=np.float32))
     if x.ndim != 2:
         raise InputError(f"descriptors must be a 2-D array (n, d), got shape {x.shape}", field="descriptors")
