@@ -40,7 +40,7 @@ from services.embedder.backends import build_backend  # noqa: E402
 from services.embedder.config import EmbedderSettings  # noqa: E402
 from services.settings import load_settings  # noqa: E402
 from vpr.cluster.clients import EmbedderClient  # noqa: E402
-from vpr.images import decode_image  # noqa: E402
+from vpr.images import decode_image, resize_long_side  # noqa: E402
 from vpr.models import load_model  # noqa: E402
 
 
@@ -113,8 +113,11 @@ def start_service(env: dict) -> tuple[subprocess.Popen, str]:
 
 def bench_service(args, settings, jpegs) -> dict:
     model = load_model(settings.model_name, input_long_side=args.long_side)
-    backend, reference = build_backend(settings.engine, model, threads=settings.threads,
-                                       max_batch=settings.max_batch, onnx_cache_dir=settings.onnx_cache_dir)
+    backend, _ = build_backend(settings.engine, model, threads=settings.threads,
+                               onnx_cache_dir=settings.onnx_cache_dir)
+
+    def prepare(pixels):
+        return resize_long_side(pixels, model.input_long_side)
     env = {"VPR_ENGINE": settings.engine, "VPR_EMBEDDER_THREADS": str(settings.threads),
            "VPR_EMBEDDER_MAX_BATCH": str(settings.max_batch), "VPR_EMBEDDER_MAX_WAIT_MS": str(settings.max_wait_ms),
            "VPR_INPUT_LONG_SIDE": str(args.long_side),
@@ -123,11 +126,11 @@ def bench_service(args, settings, jpegs) -> dict:
     process, address = start_service(env)
     raw, raw_single, service = [], [], []
     try:
-        raw_images_per_s(backend, reference.prepare, jpegs[:settings.max_batch * 2], settings.max_batch)  # warm up
+        raw_images_per_s(backend, prepare, jpegs[:settings.max_batch * 2], settings.max_batch)  # warm up
         asyncio.run(service_images_per_s(address, jpegs[:16], args.clients))
         for _ in range(args.rounds):
-            raw.append(raw_images_per_s(backend, reference.prepare, jpegs, settings.max_batch))
-            raw_single.append(raw_images_per_s(backend, reference.prepare, jpegs[: len(jpegs) // 2], 1))
+            raw.append(raw_images_per_s(backend, prepare, jpegs, settings.max_batch))
+            raw_single.append(raw_images_per_s(backend, prepare, jpegs[: len(jpegs) // 2], 1))
             service.append(asyncio.run(service_images_per_s(address, jpegs, args.clients)))
     finally:
         process.terminate()
@@ -143,7 +146,7 @@ def bench_service(args, settings, jpegs) -> dict:
 def backend_rates(model, settings, threads: int, batches: tuple[int, ...], rounds: int, height: int, width: int):
     """{(backend, batch): [img/s per round]}, rounds interleaved over backends and batch sizes."""
     rng = np.random.default_rng(0)
-    backends = {name: build_backend(name, model, threads=threads, max_batch=max(batches),
+    backends = {name: build_backend(name, model, threads=threads,
                                     onnx_cache_dir=settings.onnx_cache_dir)[0] for name in ("torch", "onnxruntime")}
     inputs = {b: rng.integers(0, 256, (b, height, width, 3), dtype=np.uint8) for b in batches}
     rates = {(name, b): [] for name in backends for b in batches}

@@ -32,6 +32,7 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vpr.api import VPR
@@ -87,6 +88,26 @@ def latency(runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int, rerank_k
              "added_ms": med([b - a for a, b in zip(wall[0], wall[i])]) if i else None,
              "added_cpu_ms": med([b - a for a, b in zip(cpu[0], cpu[i])]) if i else None}
             for i in range(len(runs))]
+
+
+class QueryNormalizingEmbedder:
+    """An embedder whose every image goes through `normalize` first (the queries of the CLAHE lever; the
+    gallery keeps the wrapped embedder's descriptors, so the model id stays the same)."""
+
+    def __init__(self, embedder, normalize):
+        self.embedder, self.normalize = embedder, normalize
+        self.model_id, self.descriptor_dim, self.long_sides = embedder.model_id, embedder.descriptor_dim, \
+            embedder.long_sides
+
+    @property
+    def images_embedded(self) -> int:
+        return self.embedder.images_embedded
+
+    def embed_pixels(self, images, progress=None):
+        return self.embedder.embed_pixels([self.normalize(image) for image in images], progress)
+
+    def embed_files(self, paths, progress=None):  # one image a pass, as this lever was measured
+        return np.concatenate([self.embed_pixels([decode_image(p).pixels], progress) for p in paths])
 
 
 def city_for(database: str, embedder, base_model_id: str) -> str:
@@ -156,15 +177,16 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     pairs = PAIRS if args.pairs == "all" else [PAIRS[int(i)] for i in args.pairs.split(",")]
+    from vpr.embedding import Embedder
     from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
-    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
+    from vpr.multiscale import DEFAULT_LONG_SIDES
     from vpr.rerank import MULTI_SCALE_SETTINGS, SINGLE_SCALE_SETTINGS
     model = load_model(args.model or DEFAULT_MODEL)
     forward = build_forward(args.engine, model, threads=args.threads, cache_dir=args.store / ".onnx-cache")
     args.forward = forward
-    single = MultiScaleEmbedder(model, (model.input_long_side,), forward)   # the model's own descriptor
-    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES, forward)
+    single = Embedder(model, (model.input_long_side,), forward)   # the model's own descriptor
+    multi = Embedder(model, DEFAULT_LONG_SIDES, forward)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     rows = []
     for database, queries in ([] if args.ablation_only else pairs):
@@ -215,22 +237,23 @@ def run_ablation(args, pairs, model) -> list[dict]:
     """Each lever alone on top of its baseline (global levers on the global 320 search, re-ranking levers
     on the previous re-ranking settings), then the chosen combination. +ms: added per query vs the global
     320 search, interleaved in the same loop (second passes included); +KB/img: gallery local features."""
+    from vpr.embedding import Embedder
     from vpr.forward import build_forward
     from vpr.models import DEFAULT_MODEL, load_model
-    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, QueryNormalizingEmbedder
+    from vpr.multiscale import DEFAULT_LONG_SIDES
     from vpr.rerank import MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, SINGLE_SCALE_SETTINGS, normalize_illumination
     gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
-    single = MultiScaleEmbedder(model, (model.input_long_side,), args.forward)
-    multi = MultiScaleEmbedder(model, DEFAULT_LONG_SIDES, args.forward)
+    single = Embedder(model, (model.input_long_side,), args.forward)
+    multi = Embedder(model, DEFAULT_LONG_SIDES, args.forward)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     P, R = PREVIOUS_SETTINGS, dataclasses.replace
     levers = [  # label, embedder (gallery and queries), re-rank settings or None, query-only normalisation
         ("global 320, base", single, None, None),
         (f"global multi-scale {scales}", multi, None, None),
-        ("global multi-scale 320+640", MultiScaleEmbedder(model, (320, 640), args.forward), None, None),
-        ("global GeM p=4", MultiScaleEmbedder(gem4, (320,), build_forward(
+        ("global multi-scale 320+640", Embedder(model, (320, 640), args.forward), None, None),
+        ("global GeM p=4", Embedder(gem4, (320,), build_forward(
             args.engine, gem4, threads=args.threads, cache_dir=args.store / ".onnx-cache")), None, None),
         ("global, query CLAHE", single, None, "clahe"),
         ("re-rank previous (320 F 0.4)", single, P, None),

@@ -21,10 +21,11 @@ import numpy as np
 import torch
 
 from vpr.demo import demo_cities
+from vpr.embedding import Embedder
 from vpr.gallery.store import GalleryStore
 from vpr.images import decode_image, resize_long_side
 from vpr.models import fit_projection, load_model
-from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
+from vpr.multiscale import DEFAULT_LONG_SIDES
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "gardens_point"
 PAIRS = [("day_right", "night_right"), ("day_left", "night_right"), ("day_left", "day_right")]
@@ -73,10 +74,10 @@ def main() -> None:
             rows = list(csv.DictReader(handle))
         walks[name] = ([str(args.data / r["path"]) for r in rows], np.array([int(r["frame"]) for r in rows]))
     print(f"{'descriptor':<24}" + "".join(f"{db} → {q}".rjust(28) for db, q in PAIRS))
-    rows = [("multi-scale, unprojected", MultiScaleEmbedder(model))]
+    rows = [("multi-scale, unprojected", Embedder(model, DEFAULT_LONG_SIDES))]
     for dim in (int(x) for x in args.dims.split(",")):
         for whiten in (False, True):
-            rows.append((f"{'whitened' if whiten else 'PCA'}-{dim}", MultiScaleEmbedder(fit_projection(model, learned, dim, whiten))))
+            rows.append((f"{'whitened' if whiten else 'PCA'}-{dim}", Embedder(fit_projection(model, learned, dim, whiten), DEFAULT_LONG_SIDES)))
     for label, embedder in rows:
         print(f"{label:<24}" + "".join(f"{r:28.3f}" for r in recall_at_1(embedder, walks)), flush=True)
 

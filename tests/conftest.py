@@ -29,8 +29,8 @@ def model():
 @pytest.fixture
 def embedder(model):
     """A fresh counter over the session's model: tests read `images_embedded`."""
-    from vpr.embedding import ImageEmbedder
-    return ImageEmbedder(model, batch_size=8)
+    from vpr.embedding import Embedder
+    return Embedder(model)
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ from factories import textured_image
 from PIL import Image
 from prometheus_client import REGISTRY
 
-from services.embedder.backends import BackendProbeError, OnnxBackend, TorchBackend
+from services.embedder.backends import BackendProbeError
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.embedder.config import EmbedderSettings
 from services.embedder.server import SERVICE_NAME, create_server
@@ -33,7 +33,8 @@ from services.settings import SettingsError, load_settings
 from services.shard.config import ShardSettings
 from vpr.cluster.channels import channel_target
 from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
-from vpr.embedding import ImageEmbedder
+from vpr.embedding import Embedder
+from vpr.forward import OnnxForward, TorchForward
 from vpr.images import decode_image
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 
@@ -92,12 +93,12 @@ def gate(monkeypatch):
     """An open gate in front of every torch forward pass; close it to hold batches in flight."""
     event = threading.Event()
     event.set()
-    original = TorchBackend.run
+    original = TorchForward.run
 
     def gated(self, batch):
         assert event.wait(30), "gate never reopened"
         return original(self, batch)
-    monkeypatch.setattr(TorchBackend, "run", gated)
+    monkeypatch.setattr(TorchForward, "run", gated)
     yield event
     event.set()
 
@@ -126,7 +127,7 @@ def test_embed_matches_the_library_embedder(start_embedder, model):
         decoded = [decode_image(data).pixels for data in encoded]
         from_pixels = client.embed(decoded, expected_model_id=result.model_id)  # pre-decoded tensors
 
-    reference = ImageEmbedder(model)  # conftest's model: the same lite0-gem at 128 px, in process
+    reference = Embedder(model)  # conftest's model: the same lite0-gem at 128 px, in process
     expected = reference.embed_pixels(decoded)
     assert result.model_id == reference.model_id == info.model_id
     assert (info.backend, info.input_long_side, info.descriptor_dim) == ("torch", LONG_SIDE, 1280)
@@ -144,14 +145,13 @@ def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_loca
                                                                                         backend):
     """VPR_EMBEDDER_LONG_SIDES=128,192: the micro-batched path and the re-ranked-query path (descriptor and
     local features from the same passes) both give vpr.multiscale's descriptor, under its model id."""
-    from vpr.multiscale import MultiScaleEmbedder
     embedder = start_embedder(engine=backend, long_sides="128,192")
     decoded = [decode_image(jpeg(image)).pixels for image in sample_images()]
     with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=60) as client:
         info = client.info()
         plain = client.embed(decoded)
         reranked = client.embed(decoded, local_features=True)
-    library = MultiScaleEmbedder(model, (128, 192))
+    library = Embedder(model, (128, 192))
     assert plain.model_id == reranked.model_id == info.model_id == library.model_id == f"{model.model_id}-ms128+192"
     assert list(info.long_sides) == [128, 192] and info.input_long_side == LONG_SIDE
     expected = library.embed_pixels(decoded)
@@ -163,7 +163,7 @@ def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_loca
 def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedder, model, tmp_path):
     first = start_embedder(engine="onnxruntime")
     backend = first.servicer.backend
-    assert isinstance(backend, OnnxBackend) and backend.exported
+    assert isinstance(backend, OnnxForward) and backend.exported
     export = backend.path
     mtime = export.stat().st_mtime_ns
     assert [p.name for p in export.parent.iterdir()] == [export.name]  # no partial file left behind
@@ -174,7 +174,7 @@ def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedde
         async with EmbedderClient(f"127.0.0.1:{port}", timeout_s=30) as client:
             return await client.embed([jpeg(image) for image in images])
     result = loop.run(embed_async(first.port))
-    expected = ImageEmbedder(model).embed_pixels([decode_image(jpeg(image)).pixels for image in images])
+    expected = Embedder(model).embed_pixels([decode_image(jpeg(image)).pixels for image in images])
     assert result.model_id == model.model_id
     assert cosines(result.descriptors, expected).min() >= 0.999
     loop.run(first.stop(0))
@@ -185,7 +185,7 @@ def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedde
 
 
 def test_a_backend_that_disagrees_with_torch_is_never_served(loop, start_embedder, monkeypatch):
-    monkeypatch.setattr(TorchBackend, "run", lambda self, batch: np.random.default_rng(0).standard_normal(
+    monkeypatch.setattr(TorchForward, "run", lambda self, batch: np.random.default_rng(0).standard_normal(
         (len(batch), self.descriptor_dim)).astype(np.float32))
     embedder = start_embedder(load=False)
     address = f"127.0.0.1:{embedder.port}"

@@ -6,9 +6,10 @@ import pytest
 import torch
 from test_rerank import scene
 
+from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.forward import LOCAL_BLOCK, OnnxForward, TorchForward, build_forward
-from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
+from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.rerank import MULTI_SCALE_SETTINGS, LocalFeatureExtractor, mutual_matches
 
 
@@ -49,8 +50,8 @@ def test_multi_scale_search_with_local_features_is_engine_independent(lite0, onn
     images = [scene(3), scene(4, 240, 320)]
     results = []
     for forward in (TorchForward(lite0), onnx):
-        embedder = MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES, forward)
-        extractor = LocalFeatureExtractor(embedder.model, MULTI_SCALE_SETTINGS)
+        embedder = Embedder(lite0, DEFAULT_LONG_SIDES, forward)
+        extractor = LocalFeatureExtractor(embedder, MULTI_SCALE_SETTINGS)
         assert extractor.shares_global_pass
         descriptors, local = extractor.embed_with_local_features(images)
         np.testing.assert_allclose(descriptors, embedder.embed_pixels(images), atol=1e-5)
@@ -60,8 +61,8 @@ def test_multi_scale_search_with_local_features_is_engine_independent(lite0, onn
     for a, b in zip(l_torch, l_onnx):
         for x, y in zip((a, *a.levels), (b, *b.levels)):
             assert x.grid == y.grid and np.abs(x.descriptors.astype(int) - y.descriptors.astype(int)).max() <= 1
-    assert MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES).model_id == f"{lite0.model_id}-ms320+512"
-    assert MultiScaleEmbedder(lite0, (lite0.input_long_side,)).model_id == lite0.model_id
+    assert Embedder(lite0, DEFAULT_LONG_SIDES).model_id == f"{lite0.model_id}-ms320+512"
+    assert Embedder(lite0, (lite0.input_long_side,)).model_id == lite0.model_id
 
 
 def test_mutual_matches_agree_with_brute_force():
@@ -87,7 +88,7 @@ def test_settings_for_another_block_fall_back_to_their_own_pass(lite0, onnx):
     settings = RerankSettings(block=8)
     results = []
     for forward in (TorchForward(lite0), onnx):
-        extractor = LocalFeatureExtractor(MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES, forward).model, settings)
+        extractor = LocalFeatureExtractor(Embedder(lite0, DEFAULT_LONG_SIDES, forward), settings)
         assert extractor.shares_global_pass == (forward is not onnx)
         results.append(extractor.embed_with_local_features(images))
     (d_torch, (l_torch,)), (d_onnx, (l_onnx,)) = results

@@ -49,11 +49,11 @@ def test_remove_and_replace_need_no_model(store, embedder, image_records):
 
 
 def test_model_change_means_full_reembed(store, embedder, image_records, model):
-    from vpr.embedding import ImageEmbedder
+    from vpr.embedding import Embedder
     from vpr.models import load_model
     records = image_records(6)
     store.build("turin", records, embedder)
-    other = ImageEmbedder(load_model(input_long_side=224))
+    other = Embedder(load_model(input_long_side=224))
     assert other.model_id != embedder.model_id
     report = store.build("turin", records, other)
     assert report.embedded == 6 and store.open("turin").model_id == other.model_id

@@ -75,12 +75,12 @@ def test_one_pass_matches_two_passes(lite0):
     """Capturing the block during the global pass gives the same descriptors and local features: with the
     single-scale model at 320 px, and with the multi-scale 320+512 model (the defaults' 512 px features
     come from its 512 pass)."""
-    from vpr.embedding import ImageEmbedder
-    from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder
+    from vpr.embedding import Embedder
+    from vpr.multiscale import DEFAULT_LONG_SIDES
     images = [scene(11), scene(12, 240, 320)]
     at_320 = RerankSettings(long_side=320)
-    for embedder, settings in ((ImageEmbedder(lite0), at_320), (MultiScaleEmbedder(lite0, DEFAULT_LONG_SIDES), SETTINGS)):
-        extractor = LocalFeatureExtractor(embedder.model, settings)
+    for embedder, settings in ((Embedder(lite0), at_320), (Embedder(lite0, DEFAULT_LONG_SIDES), SETTINGS)):
+        extractor = LocalFeatureExtractor(embedder, settings)
         assert extractor.shares_global_pass
         descriptors, local = extractor.embed_with_local_features(images)
         np.testing.assert_allclose(descriptors, embedder.embed_pixels(images), atol=1e-5)
@@ -92,7 +92,7 @@ def test_one_pass_matches_two_passes(lite0):
     extractor = LocalFeatureExtractor(lite0, SETTINGS)
     assert not extractor.shares_global_pass
     descriptors, local = extractor.embed_with_local_features(images)
-    np.testing.assert_allclose(descriptors, ImageEmbedder(lite0).embed_pixels(images), atol=1e-5)
+    np.testing.assert_allclose(descriptors, Embedder(lite0).embed_pixels(images), atol=1e-5)
     assert local[0].grid == (18, 32)  # 320×180 at 512 px: 512×288, stride 16
     assert [level.grid for level in local[0].levels] == [(11, 20)]  # and at 320 px (the extra scale)
 
@@ -210,9 +210,9 @@ def _gallery(tmp_path, count=6):
 
 def test_evaluate_with_rerank_writes_reports(lite0, tmp_path):
     from vpr.api import VPR
-    from vpr.embedding import ImageEmbedder
+    from vpr.embedding import Embedder
     db, queries, truth = _gallery(tmp_path)
-    api = VPR(tmp_path / "store", progress=False, embedder=ImageEmbedder(lite0))
+    api = VPR(tmp_path / "store", progress=False, embedder=Embedder(lite0))
     api.build("synth", db)
     prepared = api.prepare_rerank("synth")
     assert prepared["files"] == 6 and prepared["bytes_per_image"] > 0

@@ -21,12 +21,12 @@ from PIL import Image
 def apis(gateway_cluster):
     from vpr.api import VPR
     from vpr.cluster.remote import RemoteEmbedder
+    from vpr.embedding import Embedder
     from vpr.models import load_model
-    from vpr.multiscale import MultiScaleEmbedder
 
     remote = RemoteEmbedder(gateway_cluster.embedder_addr)
     cluster = VPR(gateway_cluster.store_root, embedder=remote, router=gateway_cluster.router_addr, progress=False)
-    local = VPR(gateway_cluster.store_root, embedder=MultiScaleEmbedder(load_model(input_long_side=64), CLUSTER_LONG_SIDES),
+    local = VPR(gateway_cluster.store_root, embedder=Embedder(load_model(input_long_side=64), CLUSTER_LONG_SIDES),
                 progress=False)
     yield cluster, local
     remote.close()

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vpr.cluster.remote import ClusterSearcher, wait_for_local_features, wait_for_version
+from vpr.cluster.remote import ClusterSearcher, RemoteEmbedder, wait_for_local_features, wait_for_version
 from vpr.cropping import crop_records
 from vpr.datasets import ImageRecord, read_images, read_panorama_metadata
-from vpr.embedding import ImageEmbedder
+from vpr.descriptor import DescriptorSpec
+from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.evaluation import (
     RecallReport,
@@ -33,15 +34,14 @@ from vpr.evaluation import (
     recall_report,
     write_eval_outputs,
 )
-from vpr.forward import build_forward
 from vpr.gallery.store import BuildReport, GalleryStore, check_city
 from vpr.geo import haversine_m
 from vpr.images import decode_image
-from vpr.models import DEFAULT_MODEL, load_model
-from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder, parse_long_sides
+from vpr.models import DEFAULT_MODEL
+from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
 from vpr.panorama import PanoramaConfig
 from vpr.poi import read_pois
-from vpr.rerank import GalleryReranker, global_sides, settings_for
+from vpr.rerank import GalleryReranker, settings_for
 from vpr.search import EVAL_RETRY_DELAYS_S, LocalSearcher, Prediction, QueryLocalFeatures, SearchOptions, until_complete
 
 ImageInput = str | Path | bytes | np.ndarray
@@ -69,28 +69,27 @@ GATEWAY_BATCH = 4  # query images per gateway request in `evaluate`
 class VPR:
     def __init__(self, store: str | Path = "var/gallery", model: str | None = None,
                  checkpoint: str | Path | None = None, progress: bool = True,
-                 embedder: ImageEmbedder | None = None, router: str | None = None,
+                 embedder: Embedder | RemoteEmbedder | None = None, router: str | None = None,
                  long_sides: Sequence[int] | str | None = None, engine: str = "torch"):
         self.store = GalleryStore(store)
-        self.model_name = model
-        self.checkpoint = checkpoint
         # The descriptor: the model averaged over these long sides (vpr.multiscale; default 320+512, the
         # cluster's embedders' default too, so a store built here is served as it is); () = its input size.
-        self.long_sides = DEFAULT_LONG_SIDES if long_sides is None else parse_long_sides(long_sides)
-        self.engine = engine  # "torch" or "onnxruntime" (vpr.forward; exported once under <store>/.onnx-cache)
+        # The engine: "torch" or "onnxruntime" (vpr.forward; exported once under <store>/.onnx-cache).
+        self.descriptor = DescriptorSpec(model_name=model or DEFAULT_MODEL,
+                                         checkpoint=Path(checkpoint) if checkpoint else None,
+                                         long_sides=DEFAULT_LONG_SIDES if long_sides is None else
+                                         parse_long_sides(long_sides), engine=engine)
         self.progress = progress
-        self._embedder = embedder  # anything with model_id, descriptor_dim, embed_pixels, embed_files
+        self._embedder = embedder  # a given embedder (local, or the cluster's replicas) instead of the spec's
         self.router = router  # a router address: searches go through the cluster instead of this process
         self.rerank_settings = None  # vpr.rerank.RerankSettings; None: the frozen ones for the descriptor (settings_for)
         self._reranker = None
 
     @property
-    def embedder(self) -> ImageEmbedder:
+    def embedder(self) -> Embedder | RemoteEmbedder:
         """Loaded on first use: listing or rolling back galleries needs no model."""
         if self._embedder is None:
-            model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
-            forward = build_forward(self.engine, model, cache_dir=self.store.root / ".onnx-cache")
-            self._embedder = MultiScaleEmbedder(model, self.long_sides or (model.input_long_side,), forward)
+            self._embedder = self.descriptor.embedder(cache_dir=self.store.root / ".onnx-cache")
         return self._embedder
 
     # ---- galleries -------------------------------------------------------------------------
@@ -161,19 +160,16 @@ class VPR:
 
     def reranker(self, settings=None):
         """The GalleryReranker of this store (gallery local features cached under each city's folder).
-        Local features come from the local copy of the model, also when embedding is remote."""
+        Local features come from the embedder's own passes, or from a local copy of the spec's model when
+        embedding is remote."""
         settings = settings or self._rerank_settings()
         if self._reranker is None or self._reranker.settings != settings:
-            model = getattr(self.embedder, "model", None)
-            if model is None:
-                model = load_model(self.model_name or DEFAULT_MODEL, self.checkpoint)
-            self._reranker = GalleryReranker(self.store.root, model, settings)
+            local = self.embedder if isinstance(self.embedder, Embedder) else self.descriptor.load_model()
+            self._reranker = GalleryReranker(self.store.root, local, settings)
         return self._reranker
 
     def _rerank_settings(self):
-        # a RemoteEmbedder says which scales its replicas average; a local embedder's model knows
-        sides = getattr(self.embedder, "long_sides", None) or global_sides(self.embedder.model)
-        return self.rerank_settings or settings_for(sides)
+        return self.rerank_settings or settings_for(self.embedder.long_sides)
 
     def prepare_rerank(self, city: str) -> dict:
         """Extract and cache the local features of every item of `city` (what a re-ranked search would
@@ -185,10 +181,10 @@ class VPR:
     def _embed_for_rerank(self, pixels: list[np.ndarray]):
         """Descriptors and QueryLocalFeatures: from the embedder replicas when embedding is remote, else
         from the local model (one forward pass when the local features lie on the global pass)."""
-        if hasattr(self.embedder, "embed_with_local_features"):
+        if isinstance(self.embedder, RemoteEmbedder):
             return self.embedder.embed_with_local_features(pixels)
         reranker = self.reranker()
-        if getattr(self.embedder, "model", None) is reranker.extractor.model:
+        if reranker.extractor.embedder is self.embedder:
             descriptors, local = reranker.query_features(pixels)
             self.embedder.images_embedded += len(pixels)
         else:

@@ -44,12 +44,17 @@ def _nchw(batch: np.ndarray) -> np.ndarray:
 
 
 class TorchForward:
-    """Eager torch on a VPRModel; the block's output is taken by a forward hook during the same pass."""
+    """Eager torch on a VPRModel; the block's output is taken by a forward hook during the same pass.
+    With `threads`, every pass runs at that many intra-op threads (an embedder replica's setting)."""
     name = "torch"
 
-    def __init__(self, model):
+    def __init__(self, model, threads: int | None = None):
         self.model = model.eval()
         self.model_id = model.model_id
+        self.descriptor_dim = model.descriptor_dim
+        self.threads = threads
+        if threads:
+            torch.set_num_threads(threads)
 
     def captures(self, block: int) -> bool:
         """Whether a pass can also return this block's map (any block, by a hook)."""
@@ -57,6 +62,8 @@ class TorchForward:
 
     @torch.inference_mode()
     def __call__(self, batch: np.ndarray, block: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
+        if self.threads and torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
+            torch.set_num_threads(self.threads)
         captured: list[torch.Tensor] = []
         hook = None if block is None else self.model.backbone._blocks[block].register_forward_hook(
             lambda _m, _i, output: captured.append(output))
@@ -66,6 +73,10 @@ class TorchForward:
             if hook is not None:
                 hook.remove()
         return descriptors.float().numpy(), (captured[-1] if captured else None)
+
+    def run(self, batch: np.ndarray) -> np.ndarray:
+        """Descriptors only: (N, H, W, 3) uint8 of one shape -> (N, D) float32."""
+        return self(batch)[0]
 
 
 class OnnxForward:
@@ -132,6 +143,10 @@ class OnnxForward:
         outputs = self.session.run(names, {"images": _nchw(batch)})
         maps = torch.from_numpy(outputs[1]) if block is not None else None
         return outputs[0].astype(np.float32, copy=False), maps
+
+    def run(self, batch: np.ndarray) -> np.ndarray:
+        """Descriptors only: (N, H, W, 3) uint8 of one shape -> (N, D) float32."""
+        return self(batch)[0]
 
 
 def _export_atomically(model, path: Path, local_block: int | None) -> None:

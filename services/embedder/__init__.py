@@ -3,5 +3,5 @@
     python -m services.embedder            # configured by VPR_EMBEDDER_* environment variables
 
 config.EmbedderSettings, server.create_server, servicer.EmbedderServicer, batcher.MicroBatcher,
-backends.TorchBackend / OnnxBackend. Clients use vpr.cluster.clients.EmbedderClient.
+backends.build_backend (a vpr.forward engine) and its probe. Clients use vpr.cluster.clients.EmbedderClient.
 """

@@ -1,13 +1,14 @@
-"""Inference backends behind one interface, and the start-up probe that vouches for them.
+"""The inference backend is a forward engine of vpr.forward, and the start-up probe vouches for it.
 
-A backend takes a batch of prepared images (N, H, W, 3) uint8, all of one shape, already at the
-model's input size (ImageEmbedder.prepare), and returns (N, descriptor_dim) float32 descriptors.
+A backend takes a batch of prepared images (N, H, W, 3) uint8, all of one shape, already resized, and
+returns (N, descriptor_dim) float32 descriptors (`run`):
 
-  TorchBackend  eager PyTorch through vpr.embedding.ImageEmbedder (the library's forward pass).
-  OnnxBackend   ONNX Runtime on a graph exported by vpr.models.export_onnx from the same torch
-                module, with the uint8 normalisation inside the graph (vpr.forward.OnnxForward:
-                cached on disk under the model id, so a restart, or another replica on the same
-                volume, loads it instead of tracing again).
+  torch         vpr.forward.TorchForward, eager PyTorch at the replica's thread count.
+  onnxruntime   vpr.forward.OnnxForward on a graph exported by vpr.models.export_onnx from the same torch
+                module, with the uint8 normalisation inside the graph (cached on disk under the model id, so
+                a restart, or another replica on the same volume, loads it instead of tracing again; its
+                second output, the local block's map, gives re-ranked queries their local features from the
+                same pass).
 
 Whatever the backend, `probe_backend` compares it with eager torch on a few deterministic images of
 two shapes before the replica reports SERVING; a backend that disagrees is never served.
@@ -19,63 +20,27 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
-import torch
 
 from services.runtime import RefusedToServe
-from vpr.embedding import ImageEmbedder
-from vpr.forward import OnnxForward
+from vpr.forward import OnnxForward, TorchForward, build_forward
+from vpr.images import resize_long_side
 from vpr.models import VPRModel
 
 log = logging.getLogger(__name__)
 
-
-class InferenceBackend(Protocol):
-    name: str            # "torch" | "onnxruntime": the metrics label and EmbedderInfo.backend
-    model_id: str
-    descriptor_dim: int
-
-    def run(self, batch: np.ndarray) -> np.ndarray:
-        """(N, H, W, 3) uint8 of one shape -> (N, descriptor_dim) float32, L2-normalised."""
+InferenceBackend = TorchForward | OnnxForward
 
 
-class TorchBackend:
-    name = "torch"
-
-    def __init__(self, embedder: ImageEmbedder, threads: int):
-        self.embedder = embedder
-        self.threads = threads
-        self.model_id = embedder.model_id
-        self.descriptor_dim = embedder.descriptor_dim
-        torch.set_num_threads(threads)
-
-    def run(self, batch: np.ndarray) -> np.ndarray:
-        # torch's intra-op thread count is per calling thread under OpenMP: set it where we run.
-        if torch.get_num_threads() != self.threads:
-            torch.set_num_threads(self.threads)
-        return self.embedder.embed_prepared(list(batch))
-
-
-class OnnxBackend(OnnxForward):
-    """vpr.forward.OnnxForward as a backend: the cached export (whose second output, the local block's
-    map, gives re-ranked queries their local features from the same pass), descriptors only here."""
-
-    def run(self, batch: np.ndarray) -> np.ndarray:
-        return self(batch)[0]
-
-
-def build_backend(name: str, model: VPRModel, *, threads: int, max_batch: int,
-                  onnx_cache_dir: Path) -> tuple[InferenceBackend, ImageEmbedder]:
-    """The chosen backend plus the eager-torch reference it must agree with."""
-    reference = ImageEmbedder(model, batch_size=max_batch)
-    torch.set_num_threads(threads)
-    if name == "torch":
-        return TorchBackend(reference, threads), reference
-    if name == "onnxruntime":
-        return OnnxBackend.from_model(model, onnx_cache_dir, threads), reference
-    raise ValueError(f"unknown backend {name!r}; allowed: torch, onnxruntime")
+def build_backend(engine: str, model: VPRModel, *, threads: int,
+                  onnx_cache_dir: Path) -> tuple[InferenceBackend, TorchForward]:
+    """The chosen engine plus the eager-torch reference it must agree with (its own instance, even when the
+    engine is torch too)."""
+    reference = TorchForward(model, threads=threads)
+    if engine == "torch":
+        return TorchForward(model, threads=threads), reference
+    return build_forward(engine, model, threads=threads, cache_dir=onnx_cache_dir), reference
 
 
 class BackendProbeError(RefusedToServe):
@@ -103,15 +68,17 @@ def probe_images(prepare) -> list[np.ndarray]:
     return images
 
 
-def probe_backend(backend: InferenceBackend, reference: ImageEmbedder, min_cosine: float) -> ProbeReport:
+def probe_backend(backend: InferenceBackend, reference: TorchForward, min_cosine: float) -> ProbeReport:
     """Raise BackendProbeError unless every probe descriptor has cosine ≥ min_cosine with eager torch."""
     if backend.model_id != reference.model_id:
         raise BackendProbeError(f"backend serves model {backend.model_id}, torch module is {reference.model_id}")
-    images = probe_images(reference.prepare)
+    images = probe_images(lambda pixels: resize_long_side(pixels, reference.model.input_long_side))
     by_shape: dict[tuple, list[int]] = {}
     for index, image in enumerate(images):
         by_shape.setdefault(image.shape, []).append(index)
-    expected = reference.embed_prepared(images)
+    expected = np.zeros((len(images), reference.descriptor_dim), np.float32)
+    for indices in by_shape.values():
+        expected[indices] = reference(np.stack([images[i] for i in indices]))[0]  # the pass itself, not `run`
     got = np.zeros_like(expected)
     elapsed = 0.0
     for _ in range(2):  # first pass warms the backend up (kernel selection per shape); time the second

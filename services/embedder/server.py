@@ -21,8 +21,7 @@ from services.embedder.batcher import MicroBatcher
 from services.embedder.config import EmbedderSettings
 from services.embedder.servicer import EmbedderServicer
 from services.runtime import GrpcService
-from vpr.embedding import ImageEmbedder
-from vpr.forward import OnnxForward, TorchForward
+from vpr.forward import TorchForward
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -30,22 +29,15 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = embedder_pb2.DESCRIPTOR.services_by_name["Embedder"].full_name  # "vpr.v1.Embedder"
 
 
-def load_backend(settings: EmbedderSettings) -> tuple[InferenceBackend, ImageEmbedder, ProbeReport]:
+def load_backend(settings: EmbedderSettings) -> tuple[InferenceBackend, TorchForward, ProbeReport]:
     """Model + backend, probed against eager torch (BackendProbeError when they disagree). Blocking."""
     model = settings.descriptor.load_model()
     backend, reference = build_backend(settings.engine, model, threads=settings.threads,
-                                       max_batch=settings.max_batch, onnx_cache_dir=settings.onnx_cache_dir)
+                                       onnx_cache_dir=settings.onnx_cache_dir)
     report = probe_backend(backend, reference, settings.probe_min_cosine)
     log.info("backend %s serves %s: probe cosine %.6f on shapes %s, %.1f ms/image", backend.name,
              backend.model_id, report.min_cosine, report.shapes, report.seconds_per_image * 1000)
     return backend, reference, report
-
-
-def multi_scale_model(backend: InferenceBackend, model, settings: EmbedderSettings):
-    """The replica's descriptor: the model at the spec's long sides, each pass run by the backend's engine, so
-    that a re-ranked query's descriptor and local features come out of the same passes."""
-    forward = backend if isinstance(backend, OnnxForward) else TorchForward(model)
-    return settings.descriptor.build(model=model, forward=forward)
 
 
 class EmbedderServer(GrpcService):
@@ -69,7 +61,9 @@ class EmbedderServer(GrpcService):
         batcher = MicroBatcher(backend.run, backend=backend.name, max_batch=settings.max_batch,
                                max_wait_ms=settings.max_wait_ms, max_queue=settings.max_queue,
                                decode_workers=settings.decode_workers, seconds_per_image=report.seconds_per_image)
-        self.servicer.attach(backend, batcher, multi_scale_model(backend, reference.model, settings),
+        # the spec's scales, each pass on the backend itself: a re-ranked query's descriptor and local
+        # features come out of the same passes
+        self.servicer.attach(backend, batcher, settings.descriptor.embedder(model=reference.model, forward=backend),
                              threads=settings.threads)
         await self.set_serving(True)
         return report

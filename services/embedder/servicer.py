@@ -2,7 +2,7 @@
 
 Nothing here decodes on the event loop: `prepare_input` runs in the batcher's decode threads and goes
 through vpr.images.decode_image (the product's one decoder, with its pixel and format limits) and
-ImageEmbedder.prepare (the product's one resize policy).
+vpr.images.resize_long_side (the product's one resize policy).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from services.embedder.backends import InferenceBackend
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.runtime import abort
 from vpr.cluster.channels import RETRY_AFTER_KEY
+from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
 from vpr.multiscale import combine_scales
@@ -81,9 +82,9 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.max_pixels = max_pixels
         self.backend: InferenceBackend | None = None
         self.batcher: MicroBatcher | None = None
-        self.model = None      # vpr.multiscale.MultiScaleModel: the model, its long sides, the backend's engine
+        self.embedder = None   # vpr.embedding.Embedder: the model, its long sides, the backend as its engine
         self.model_id = ""     # the descriptors' id: the model's, plus "-ms320+512" when multi-scale
-        self.extractor = None  # vpr.rerank.LocalFeatureExtractor on that model
+        self.extractor = None  # vpr.rerank.LocalFeatureExtractor on that embedder
         # Re-ranked queries (local features asked for) run in this thread, one at a time, on the same thread
         # budget: their descriptor and local features come out of the same forward passes.
         self._local_pool = ThreadPoolExecutor(1, thread_name_prefix="local-features")
@@ -91,11 +92,11 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
         self.images_served = 0
 
-    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, model, threads: int = 1) -> None:
-        """`model`: a vpr.multiscale.MultiScaleModel whose passes run on `backend`'s engine."""
-        self.backend, self.batcher, self.model, self.threads = backend, batcher, model, threads
-        self.model_id = model.descriptor_model_id
-        self.extractor = LocalFeatureExtractor(model)  # the frozen settings for these scales (settings_for)
+    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, embedder: Embedder, threads: int = 1) -> None:
+        """`embedder`: the replica's descriptor, its passes run on `backend`."""
+        self.backend, self.batcher, self.embedder, self.threads = backend, batcher, embedder, threads
+        self.model_id = embedder.model_id
+        self.extractor = LocalFeatureExtractor(embedder)  # the frozen settings for these scales (settings_for)
 
     def _with_local_features(self, images: list[np.ndarray]) -> tuple[np.ndarray, QueryLocalFeatures]:
         if torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
@@ -105,9 +106,9 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     async def _descriptors(self, prepared: list[PreparedImage]) -> np.ndarray:
         """Each scale through the micro-batcher; a multi-scale descriptor is the L2-normalised sum of the
-        image's descriptors at its scales (as vpr.multiscale.MultiScaleModel.embed_image computes it)."""
+        image's descriptors at its scales (vpr.multiscale.combine_scales, as vpr.embedding.Embedder computes it)."""
         rows = await self.batcher.embed([scale for item in prepared for scale in item.scales])
-        return combine_scales(rows.reshape(len(prepared), len(self.model.long_sides), -1))
+        return combine_scales(rows.reshape(len(prepared), len(self.embedder.long_sides), -1))
 
     async def _require_ready(self, context) -> None:
         if self.backend is None:
@@ -136,7 +137,7 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         try:
             with self.batcher.admit(count):
                 jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels,
-                                long_sides=() if request.local_features else self.model.long_sides,
+                                long_sides=() if request.local_features else self.embedder.long_sides,
                                 keep_original=request.local_features)
                         for index, image in enumerate(request.images)]
                 prepared = await self.batcher.decode(jobs)
@@ -171,5 +172,5 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
     async def Info(self, request: embedder_pb2.EmbedderInfoRequest, context) -> embedder_pb2.EmbedderInfo:
         await self._require_ready(context)
         return embedder_pb2.EmbedderInfo(model_id=self.model_id, descriptor_dim=self.backend.descriptor_dim,
-                                         input_long_side=self.model.input_long_side, backend=self.backend.name,
-                                         max_batch=self.batcher.max_batch, long_sides=self.model.long_sides)
+                                         input_long_side=self.embedder.model.input_long_side, backend=self.backend.name,
+                                         max_batch=self.batcher.max_batch, long_sides=self.embedder.long_sides)

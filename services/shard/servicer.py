@@ -200,19 +200,19 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
 
     def reranker(self, gallery: GalleryVersion):
-        """Re-ranking happens here rather than in the router: a gallery item's local features are ~65 KB
-        (vpr/rerank.py), so verifying in the router would pull K × 65 KB (~1.3 MB at K = 20) per query
-        from every shard, while this way only the query's features (about as large as one item's)
-        travel, once per shard, and the features stay beside the index that found the candidates. Loads the
-        model on first use (in the search thread)."""
+        """Re-ranking happens here rather than in the router: verifying in the router would pull K gallery
+        items' local features per query from every shard, while this way only the query's features (about
+        as large as one item's) travel, once per shard, and the features stay beside the index that found
+        the candidates (vpr.rerank.GalleryReranker says more). Loads the model on first use (in the search
+        thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
                 # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
-                model = self.settings.descriptor.build(model=self.spec_model(),
-                                                       cache_dir=self.store.root / ".onnx-cache")
-                self._reranker = GalleryReranker(self.store.root, model)
+                embedder = self.settings.descriptor.embedder(model=self.spec_model(),
+                                                             cache_dir=self.store.root / ".onnx-cache")
+                self._reranker = GalleryReranker(self.store.root, embedder)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
-        served = self._reranker.extractor.model.descriptor_model_id
+        served = self._reranker.extractor.embedder.model_id
         if served != gallery.model_id:
             raise ModelMismatchError(f"re-ranking model {served} is not the "
                                      f"gallery's {gallery.model_id}: set VPR_MODEL / VPR_CHECKPOINT / "

@@ -22,7 +22,7 @@ How it works (all of it batched in torch over the K candidates, no per-candidate
 4. Score = inliers + fusion_weight × global cosine similarity; candidates are re-sorted by it.
 
 When the extractor's resolutions are among the global descriptor's input sizes (the model's input size,
-or a vpr.multiscale.MultiScaleModel's long sides: MULTI_SCALE_SETTINGS take local features at 512 and
+or an Embedder's long sides: MULTI_SCALE_SETTINGS take local features at 512 and
 320 px from the two passes of the multi-scale 320+512 descriptor) and its block lies on the global model's
 path, the query's local features are a by-product of the global forward passes (`embed_with_local_features`),
 so a re-ranked search costs no extra forward pass (vpr.forward: in ONNX Runtime the export outputs the
@@ -51,14 +51,13 @@ from vpr.rerank.settings import (
                                  STORAGE_DTYPES,
                                  TRANSFORMS,
                                  RerankSettings,
-                                 global_sides,
                                  settings_for,
 )
 from vpr.rerank.verification import mutual_matches, verify
 
 __all__ = [
     "GEOMETRIES", "ILLUMINATIONS", "LOCAL_CODE_VERSION", "MULTI_SCALE_SETTINGS", "PREVIOUS_SETTINGS",
-    "SINGLE_SCALE_SETTINGS", "STORAGE_DTYPES", "TRANSFORMS", "RerankSettings", "global_sides", "settings_for",
+    "SINGLE_SCALE_SETTINGS", "STORAGE_DTYPES", "TRANSFORMS", "RerankSettings", "settings_for",
     "LocalFeatures", "features_from_map", "normalize_illumination",
     "LocalFeatureExtractor",
     "LocalFeatureCache",

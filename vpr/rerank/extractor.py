@@ -11,40 +11,41 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
-from vpr.multiscale import MultiScaleModel
+from vpr.models import VPRModel
 from vpr.rerank.features import LocalFeatures, features_from_map, normalize_illumination
-from vpr.rerank.settings import LOCAL_CODE_VERSION, RerankSettings, global_sides, settings_for
+from vpr.rerank.settings import LOCAL_CODE_VERSION, RerankSettings, settings_for
 
 
 class LocalFeatureExtractor:
     """Local features from a Lite0 VPRModel's intermediate block (the global model's own weights).
 
-    `model` is the global VPRModel (its backbone's first `block + 1` blocks are reused, not copied).
-    `settings_id` names everything that changes the stored features: the model id, the block, the
-    resolution, the keypoint budget and the storage type; caches are keyed by it.
+    `embedder` is the global descriptor's vpr.embedding.Embedder (a bare VPRModel stands for its own
+    single-scale one): its model's backbone's first `block + 1` blocks are reused, not copied, and its
+    passes give query local features without a pass of their own. `settings_id` names everything that
+    changes the stored features: the model id, the block, the resolution, the keypoint budget and the
+    storage type; caches are keyed by it.
     """
 
-    def __init__(self, model, settings: RerankSettings | None = None):
-        settings = settings or settings_for(global_sides(model))
+    def __init__(self, embedder: Embedder | VPRModel, settings: RerankSettings | None = None):
+        self.embedder = embedder if isinstance(embedder, Embedder) else Embedder(embedder)
+        model = self.embedder.model
+        settings = settings or settings_for(self.embedder.long_sides)
         backbone = model.backbone
         if not hasattr(backbone, "_blocks"):
             raise InputError("local features need a Lite0 backbone (its MBConv blocks)", field="model")
         if not 0 <= settings.block < len(backbone._blocks):
             raise InputError(f"block {settings.block} is not in the model's {len(backbone._blocks)} blocks",
                              field="block")
-        self.model, self.settings = model.eval(), settings
-        # The global descriptor's model as a MultiScaleModel (a plain VPRModel: its own input size, in eager
-        # torch), whose `forward` is the engine that runs its passes.
-        self.global_model = model if isinstance(model, MultiScaleModel) else \
-            MultiScaleModel(model, (model.input_long_side,))
+        self.model, self.settings = model, settings
         self.stride = 2
         for b in list(backbone._blocks)[:settings.block + 1]:
             s = b._block_args.stride
             self.stride *= s[0] if isinstance(s, (list, tuple)) else s
         self.channels = backbone._blocks[settings.block]._block_args.output_filters
-        self.levels = [LocalFeatureExtractor(model, level) for level in settings.levels()[1:]]
+        self.levels = [LocalFeatureExtractor(self.embedder, level) for level in settings.levels()[1:]]
         payload = json.dumps({"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()},
                              sort_keys=True)
         self.settings_id = (f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
@@ -53,15 +54,15 @@ class LocalFeatureExtractor:
 
     @property
     def global_sides(self) -> tuple[int, ...]:
-        """The long sides of the global descriptor: (input_long_side,), or a MultiScaleModel's long_sides."""
-        return global_sides(self.model)
+        """The long sides of the global descriptor's passes."""
+        return self.embedder.long_sides
 
     @property
     def shares_global_pass(self) -> bool:
         """True when the query's local features can be captured during the global forward pass (one of
         the global descriptor's passes runs at each of the local features' resolutions, and its engine can
         return the block's map: eager torch always, an ONNX export only for the block it outputs)."""
-        if not self.global_model.forward.captures(self.settings.block):
+        if not self.embedder.forward.captures(self.settings.block):
             return False
         return all(side in self.global_sides for side in (self.settings.long_side, *self.settings.extra_scales))
 
@@ -73,10 +74,10 @@ class LocalFeatureExtractor:
     @torch.inference_mode()
     def feature_maps(self, batch: np.ndarray) -> torch.Tensor:
         """(N, H, W, 3) uint8 at the extraction size -> block activations (N, C, h, w). On a model whose
-        passes run in ONNX Runtime (a MultiScaleModel with an OnnxForward exporting this block), a whole
+        passes run in ONNX Runtime (an Embedder whose OnnxForward exports this block), a whole
         pass there, which is faster than eager torch's partial pass to the block (that one pays only where
         the engine is torch)."""
-        forward = self.global_model.forward
+        forward = self.embedder.forward
         if getattr(forward, "local_block", None) == self.settings.block:
             return forward(np.ascontiguousarray(batch), self.settings.block)[1]
         bb = self.model.backbone
@@ -120,19 +121,19 @@ class LocalFeatureExtractor:
     @torch.inference_mode()
     def embed_with_local_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
         """Global descriptors and query local features, the block's output captured by a hook during the
-        global pass at each local scale (shares_global_pass): no extra forward pass. With a multi-scale
-        model (vpr.multiscale.MultiScaleModel) the global descriptor is its multi-scale one. Scales the
+        global pass at each local scale (shares_global_pass): no extra forward pass. The global descriptor
+        is the embedder's (multi-scale when it averages several scales). Scales the
         global passes do not cover, and all of them with query illumination normalisation (which must
         not change the global descriptor), take their own partial pass."""
         normalising = self.settings.illumination is not None
         sides = [self.settings.long_side, *self.settings.extra_scales]
         extractors = [self, *self.levels]
-        model = self.global_model
-        capturing = not normalising and model.forward.captures(self.settings.block)
+        embedder = self.embedder
+        capturing = not normalising and embedder.forward.captures(self.settings.block)
         captured_sides = [x for x in sides if x in self.global_sides] if capturing else []
         descriptors, local = [], []
         for image in images:
-            d, maps = model.embed_image(image, self.settings.block, captured_sides)
+            d, maps = embedder.embed_image(image, self.settings.block, captured_sides)
             descriptors.append(d.numpy())
             parts = []
             for side, extractor in zip(sides, extractors):

@@ -104,8 +104,3 @@ def settings_for(long_sides: Sequence[int]) -> RerankSettings:
     SINGLE_SCALE_SETTINGS."""
     wanted = (MULTI_SCALE_SETTINGS.long_side, *MULTI_SCALE_SETTINGS.extra_scales)
     return MULTI_SCALE_SETTINGS if all(side in tuple(long_sides) for side in wanted) else SINGLE_SCALE_SETTINGS
-
-
-def global_sides(model) -> tuple[int, ...]:
-    """The long sides of a model's global descriptor: a MultiScaleModel's long_sides, or its input size."""
-    return tuple(getattr(model, "long_sides", None) or (model.input_long_side,))
