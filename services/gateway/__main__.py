@@ -16,27 +16,26 @@ import logging
 import secrets
 import sys
 
+import uvicorn
+
+from services.gateway.app import create_app
+from services.gateway.auth import Authenticator, Passwords
 from services.gateway.config import SettingsError, load_settings
+from services.gateway.db import Database, migrate
+from services.gateway.errors import ApiError
+from services.gateway.state import utc_now
 from services.runtime import configure_logging
 
 log = logging.getLogger("services.gateway")
 
 
 def serve(settings) -> None:
-    import uvicorn
-
-    from services.gateway.app import create_app
     # uvicorn's own access log prints the raw query string (apiKey included): ours redacts it instead.
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, access_log=False, log_config=None,
                 timeout_graceful_shutdown=10)
 
 
 def create_admin(settings, username: str, password_from_stdin: bool) -> int:
-    from services.gateway.auth import Authenticator, Passwords
-    from services.gateway.app import utc_now
-    from services.gateway.db import Database, migrate
-    from services.gateway.errors import ApiError
-
     password = sys.stdin.readline().rstrip("\n") if password_from_stdin else secrets.token_urlsafe(18)
     database = Database.connect(settings.database_url)
     try:
@@ -74,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "create-admin":
         return create_admin(settings, args.username, args.password_stdin)
     if args.command == "migrate":
-        from services.gateway.db import Database, migrate
         database = Database.connect(settings.database_url)
         migrate(database.engine)
         database.dispose()

@@ -1,4 +1,4 @@
-"""Passwords, web sessions and API keys; the FastAPI dependencies that turn a request into a Principal.
+"""Passwords, web sessions and API keys, and the Principal they identify (deps.py turns a request into one).
 
 - Passwords: argon2id (argon2-cffi), rehashed on login when the cost settings changed.
 - Web sessions: a random opaque cookie; the database keeps only its sha256, with the last activity.
@@ -24,7 +24,6 @@ import sqlalchemy as sa
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Request
-from starlette.concurrency import run_in_threadpool
 
 from services.gateway.errors import ApiError
 from services.gateway.models import ROLES, ApiKey, User, WebSession
@@ -224,41 +223,3 @@ def key_from_request(request: Request, form=None) -> str | None:
                 if isinstance(value, str) and value:
                     return value.strip()
     return None
-
-
-def _form_content(request: Request) -> bool:
-    content_type = request.headers.get("content-type", "").lower()
-    return content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded"))
-
-
-def _identify(gateway, request: Request, key: str | None) -> Principal:
-    if key:
-        return gateway.auth.key_principal(key)
-    token = request.cookies.get(gateway.settings.session_cookie)
-    if token:
-        return gateway.auth.session_principal(token)
-    raise ApiError(401, "authentication required: send an API key (X-API-Key header or apiKey parameter) "
-                        "or log in", headers={"WWW-Authenticate": "Bearer"})
-
-
-async def current_principal(request: Request) -> Principal:
-    """Dependency of every protected route: who is calling, or 401; then the per-caller rate limit (429)."""
-    gateway = request.app.state.gateway
-    key = key_from_request(request)
-    if key is None and request.method == "POST" and _form_content(request) and \
-            request.cookies.get(gateway.settings.session_cookie) is None:
-        # The thesis's clients put apiKey in the form; read it (Starlette caches the parsed form for the route).
-        key = key_from_request(request, await gateway.read_form(request))
-    principal = await run_in_threadpool(_identify, gateway, request, key)
-    identity = f"key{principal.key_id}" if principal.key_id is not None else f"user{principal.user_id}"
-    await run_in_threadpool(gateway.limiter.hit, "requests", identity, gateway.settings.key_rate_limit,
-                            gateway.settings.key_rate_window_s)
-    request.state.user_id = principal.user_id  # for the access log
-    return principal
-
-
-async def admin_principal(request: Request) -> Principal:
-    principal = await current_principal(request)
-    if not principal.is_admin:
-        raise ApiError(403, "this needs the admin role")
-    return principal

@@ -10,7 +10,9 @@ from pathlib import Path
 
 from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
 
+from services.gateway.auth import check_username
 from vpr.images import DEFAULT_MAX_PIXELS
 from vpr.search import MAX_K
 
@@ -88,13 +90,11 @@ class GatewaySettings(BaseSettings):
     @field_validator("admin_username")
     @classmethod
     def _admin_name(cls, value: str | None) -> str | None:
-        from services.gateway.auth import check_username
         return None if value is None else check_username(value)
 
     @field_validator("database_url")
     @classmethod
     def _known_database(cls, value: str) -> str:
-        from sqlalchemy.engine import make_url
         try:
             backend = make_url(value).get_backend_name()
         except Exception as error:  # noqa: BLE001 - sqlalchemy raises several types for a bad URL

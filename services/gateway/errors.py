@@ -77,7 +77,8 @@ def _validation_field(loc: tuple) -> str | None:
     return ".".join(parts) or None
 
 
-def install_error_handlers(app: FastAPI) -> None:
+def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
+    """The handlers that put every failure in the envelope; the limit is the one GatewayMiddleware enforces."""
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, error: ApiError):
         return error_response(error.status, error.message, error.field, error.code, error.headers)
@@ -103,8 +104,7 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(request: Request, error: StarletteHTTPException):
         message = error.detail if isinstance(error.detail, str) else str(error.detail)
         if error.status_code == 413:
-            limit = request.app.state.gateway.settings.max_request_bytes
-            message = f"the request body is larger than the limit of {limit} bytes"
+            message = f"the request body is larger than the limit of {max_request_bytes} bytes"
         return error_response(error.status_code, message, headers=getattr(error, "headers", None))
 
     @app.exception_handler(Exception)

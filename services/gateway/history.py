@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import sqlalchemy as sa
 
+from services.gateway.auth import Principal
 from services.gateway.models import SearchRecord
-from services.gateway.searching import top_predictions
+from services.gateway.searching import SearchParams, Upload, top_predictions
+
+if TYPE_CHECKING:  # state.Gateway holds a JobRunner, which records searches: a cycle at run time
+    from services.gateway.state import Gateway
 
 
-def record_search(gateway, principal, endpoint: str, params, uploads, latency_ms: float, *, entries=None,
+def record_search(gateway: Gateway, principal: Principal, endpoint: str, params: SearchParams,
+                  uploads: list[Upload], latency_ms: float, *, entries: list[dict] | None = None,
                   folder: str | None = None, error: str | None = None) -> int:
     parameters = {**params.to_record(), "files": [u.name for u in uploads]}
     with gateway.database.session() as db:

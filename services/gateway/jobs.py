@@ -12,6 +12,7 @@ import logging
 import time
 import uuid
 from datetime import timedelta
+from typing import TYPE_CHECKING
 
 from starlette.concurrency import run_in_threadpool
 
@@ -19,12 +20,16 @@ from services.gateway.errors import ApiError
 from services.gateway.history import record_search
 from services.gateway.metrics import SEARCHES
 from services.gateway.models import SearchJob, SearchRecord
+from services.gateway.searching import save_predictions, shape_results
+
+if TYPE_CHECKING:  # state.Gateway holds a JobRunner: imported at run time it would be a cycle
+    from services.gateway.state import Gateway
 
 log = logging.getLogger(__name__)
 
 
 class JobRunner:
-    def __init__(self, gateway):
+    def __init__(self, gateway: Gateway):
         self.gateway = gateway
         self._tasks: set[asyncio.Task] = set()  # strong references: the loop keeps only weak ones
 
@@ -51,9 +56,6 @@ class JobRunner:
             job.updated_at = self.gateway.clock()
 
     async def _run(self, job_id: str, principal, uploads, params) -> None:
-        from services.gateway.routes_search import save_predictions
-        from services.gateway.searching import shape_results
-
         gateway = self.gateway
         started = time.perf_counter()
         results: list[dict] = []

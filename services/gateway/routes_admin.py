@@ -9,18 +9,17 @@ from __future__ import annotations
 from typing import Annotated
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, Field
 
-from services.gateway.auth import Principal, admin_principal, current_principal
+from services.gateway.deps import AdminDep, CallerDep, GatewayDep, admin_principal, current_principal
 from services.gateway.errors import ApiError
 from services.gateway.history import search_rows
 from services.gateway.models import ApiKey, User, WebSession
+from services.gateway.state import Gateway
 
 me_router = APIRouter(prefix="/api/v1/me", dependencies=[Depends(current_principal)], tags=["me"])
 admin_router = APIRouter(prefix="/api/v1/admin", dependencies=[Depends(admin_principal)], tags=["admin"])
-CallerDep = Annotated[Principal, Depends(current_principal)]
-AdminDep = Annotated[Principal, Depends(admin_principal)]
 
 
 class NewKey(BaseModel):
@@ -40,10 +39,6 @@ class NewUser(BaseModel):
 
 class PasswordReset(BaseModel):
     password: str
-
-
-def _gateway(request: Request):
-    return request.app.state.gateway
 
 
 def key_dict(row: ApiKey, clock) -> dict:
@@ -70,8 +65,7 @@ def me(principal: CallerDep):
 
 
 @me_router.post("/password", summary="Change my password (ends my web sessions)")
-def change_password(body: PasswordChange, request: Request, principal: CallerDep):
-    gateway = _gateway(request)
+def change_password(body: PasswordChange, principal: CallerDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, principal.user_id)
         if not gateway.auth.passwords.verify(user.password_hash, body.current_password):
@@ -82,14 +76,13 @@ def change_password(body: PasswordChange, request: Request, principal: CallerDep
 
 
 @me_router.get("/keys", summary="My API keys (never the keys themselves)")
-def my_keys(request: Request, principal: CallerDep):
-    gateway = _gateway(request)
+def my_keys(principal: CallerDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         rows = db.scalars(sa.select(ApiKey).where(ApiKey.user_id == principal.user_id).order_by(ApiKey.id))
         return {"keys": [key_dict(row, gateway.clock) for row in rows]}
 
 
-def _create_key(gateway, user_id: int, body: NewKey | None) -> dict:
+def _create_key(gateway: Gateway, user_id: int, body: NewKey | None) -> dict:
     with gateway.database.session() as db:
         _user(db, user_id)
         row, key = gateway.auth.create_key(db, user_id, body.name if body else "key")
@@ -97,22 +90,22 @@ def _create_key(gateway, user_id: int, body: NewKey | None) -> dict:
 
 
 @me_router.post("/keys", status_code=201, summary="Create an API key: shown once, in this answer only")
-def create_my_key(request: Request, principal: CallerDep, body: NewKey | None = None):
-    return _create_key(_gateway(request), principal.user_id, body)
+def create_my_key(principal: CallerDep, gateway: GatewayDep, body: NewKey | None = None):
+    return _create_key(gateway, principal.user_id, body)
 
 
 @me_router.delete("/keys/{key_id}", summary="Revoke one of my API keys")
-def revoke_my_key(key_id: int, request: Request, principal: CallerDep):
-    return _revoke(_gateway(request), key_id, owner=principal.user_id)
+def revoke_my_key(key_id: int, principal: CallerDep, gateway: GatewayDep):
+    return _revoke(gateway, key_id, owner=principal.user_id)
 
 
 @me_router.get("/searches", summary="My last searches")
-def my_searches(request: Request, principal: CallerDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50):
-    with _gateway(request).database.session() as db:
+def my_searches(principal: CallerDep, gateway: GatewayDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50):
+    with gateway.database.session() as db:
         return {"searches": search_rows(db, principal.user_id, limit)}
 
 
-def _revoke(gateway, key_id: int, owner: int | None) -> dict:
+def _revoke(gateway: Gateway, key_id: int, owner: int | None) -> dict:
     with gateway.database.session() as db:
         row = db.get(ApiKey, key_id)
         if row is None or (owner is not None and row.user_id != owner):
@@ -133,16 +126,14 @@ def user_dict(db, user: User, now, idle) -> dict:
 
 
 @admin_router.get("/users", summary="All users, with their active sessions and keys")
-def list_users(request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def list_users(principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         users = db.scalars(sa.select(User).order_by(User.id)).all()
         return {"users": [user_dict(db, u, gateway.clock(), gateway.auth.idle) for u in users]}
 
 
 @admin_router.post("/users", status_code=201, summary="Create a user")
-def create_user(body: NewUser, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def create_user(body: NewUser, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = gateway.auth.create_user(db, body.username, body.password, body.role)
         return user_dict(db, user, gateway.clock(), gateway.auth.idle)
@@ -154,8 +145,7 @@ def _other_enabled_admins(db, user: User) -> int:
 
 
 @admin_router.post("/users/{user_id}/disable", summary="Disable a user: their sessions end at once, keys stop")
-def disable_user(user_id: int, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def disable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         if user.role == "admin" and not user.disabled and _other_enabled_admins(db, user) == 0:
@@ -166,8 +156,7 @@ def disable_user(user_id: int, request: Request, principal: AdminDep):
 
 
 @admin_router.post("/users/{user_id}/enable", summary="Enable a user again")
-def enable_user(user_id: int, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def enable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         user.disabled = False
@@ -175,8 +164,7 @@ def enable_user(user_id: int, request: Request, principal: AdminDep):
 
 
 @admin_router.delete("/users/{user_id}", summary="Delete a user with their keys, sessions and history")
-def delete_user(user_id: int, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def delete_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         if user.role == "admin" and _other_enabled_admins(db, user) == 0:
@@ -186,16 +174,14 @@ def delete_user(user_id: int, request: Request, principal: AdminDep):
 
 
 @admin_router.post("/users/{user_id}/password", summary="Reset a user's password (ends their web sessions)")
-def reset_password(user_id: int, body: PasswordReset, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def reset_password(user_id: int, body: PasswordReset, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         gateway.auth.set_password(db, _user(db, user_id), body.password)
     return {"reset": True}
 
 
 @admin_router.get("/users/{user_id}/keys", summary="A user's API keys")
-def user_keys(user_id: int, request: Request, principal: AdminDep):
-    gateway = _gateway(request)
+def user_keys(user_id: int, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         _user(db, user_id)
         rows = db.scalars(sa.select(ApiKey).where(ApiKey.user_id == user_id).order_by(ApiKey.id))
@@ -204,34 +190,34 @@ def user_keys(user_id: int, request: Request, principal: AdminDep):
 
 @admin_router.post("/users/{user_id}/keys", status_code=201,
                    summary="Create an API key for a user: shown once, in this answer only")
-def create_user_key(user_id: int, request: Request, principal: AdminDep, body: NewKey | None = None):
-    return _create_key(_gateway(request), user_id, body)
+def create_user_key(user_id: int, principal: AdminDep, gateway: GatewayDep, body: NewKey | None = None):
+    return _create_key(gateway, user_id, body)
 
 
 @admin_router.delete("/keys/{key_id}", summary="Revoke any API key")
-def revoke_key(key_id: int, request: Request, principal: AdminDep):
-    return _revoke(_gateway(request), key_id, owner=None)
+def revoke_key(key_id: int, principal: AdminDep, gateway: GatewayDep):
+    return _revoke(gateway, key_id, owner=None)
 
 
 @admin_router.get("/users/{user_id}/searches", summary="A user's last searches")
-def user_searches(user_id: int, request: Request, principal: AdminDep,
+def user_searches(user_id: int, principal: AdminDep, gateway: GatewayDep,
                   limit: Annotated[int, Query(ge=1, le=1000)] = 50):
-    with _gateway(request).database.session() as db:
+    with gateway.database.session() as db:
         _user(db, user_id)
         return {"searches": search_rows(db, user_id, limit)}
 
 
 @admin_router.get("/searches", summary="The last searches of everyone")
-def all_searches(request: Request, principal: AdminDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50):
-    with _gateway(request).database.session() as db:
+def all_searches(principal: AdminDep, gateway: GatewayDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50):
+    with gateway.database.session() as db:
         return {"searches": search_rows(db, None, limit)}
 
 
 @admin_router.get("/sessions", summary="How many web sessions are active")
-def sessions(request: Request, principal: AdminDep):
-    return {"active_sessions": _gateway(request).auth.active_sessions()}
+def sessions(principal: AdminDep, gateway: GatewayDep):
+    return {"active_sessions": gateway.auth.active_sessions()}
 
 
 @admin_router.post("/maintenance/sweep", summary="Run the retention sweep now (saved predictions, idle sessions)")
-def sweep(request: Request, principal: AdminDep):
-    return _gateway(request).sweep()
+def sweep(principal: AdminDep, gateway: GatewayDep):
+    return gateway.sweep()

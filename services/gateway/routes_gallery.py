@@ -11,9 +11,9 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from services.gateway.auth import current_principal
+from services.gateway.deps import GatewayDep, current_principal
 from services.gateway.errors import ApiError
-from services.gateway.routes_search import values_and_files, multipart_body
+from services.gateway.forms import multipart_body, values_and_files
 from services.gateway.searching import read_uploads
 
 router = APIRouter(dependencies=[Depends(current_principal)], tags=["gallery"])
@@ -21,8 +21,7 @@ MAX_POINTS = 50_000
 
 
 @router.get("/api/v1/cities", summary="Cities: bounding box, item count, versions, serving shards, POIs")
-async def cities(request: Request, pois: bool = True):
-    gateway = request.app.state.gateway
+async def cities(gateway: GatewayDep, pois: bool = True):
     shards: dict[str, list[dict]] = {}
     router_error = None
     try:
@@ -52,20 +51,20 @@ async def cities(request: Request, pois: bool = True):
 
 
 @router.get("/api/v1/gallery/{city}/items/image", summary="A gallery item's image (its crop)")
-async def item_image(city: str, request: Request, key: Annotated[str, Query(max_length=1024)]):
-    data, media_type = await run_in_threadpool(request.app.state.gateway.catalog.image, city, key)
+async def item_image(city: str, gateway: GatewayDep, key: Annotated[str, Query(max_length=1024)]):
+    data, media_type = await run_in_threadpool(gateway.catalog.image, city, key)
     return Response(data, media_type=media_type, headers={"Cache-Control": "private, max-age=86400"})
 
 
 @router.get("/api/v1/gallery/{city}/items/thumbnail", summary="A gallery item's thumbnail (JPEG)")
-async def item_thumbnail(city: str, request: Request, key: Annotated[str, Query(max_length=1024)],
+async def item_thumbnail(city: str, gateway: GatewayDep, key: Annotated[str, Query(max_length=1024)],
                          size: Annotated[int, Query(ge=16, le=1024)] = 256):
-    data = await run_in_threadpool(request.app.state.gateway.catalog.thumbnail, city, key, size)
+    data = await run_in_threadpool(gateway.catalog.thumbnail, city, key, size)
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400"})
 
 
 @router.get("/api/v1/gallery/points", summary="Gallery points inside a bounding box (for the offline map)")
-async def points(request: Request, min_lat: Annotated[float, Query(ge=-90, le=90)],
+async def points(gateway: GatewayDep, min_lat: Annotated[float, Query(ge=-90, le=90)],
                  min_lng: Annotated[float, Query(ge=-180, le=180)], max_lat: Annotated[float, Query(ge=-90, le=90)],
                  max_lng: Annotated[float, Query(ge=-180, le=180)],
                  cities: Annotated[list[str] | None, Query()] = None,
@@ -75,7 +74,7 @@ async def points(request: Request, min_lat: Annotated[float, Query(ge=-90, le=90
     if min_lng > max_lng:
         raise ApiError(400, f"min_lng {min_lng} is east of max_lng {max_lng} (boxes across ±180° are not supported)",
                        field="min_lng")
-    catalog = request.app.state.gateway.catalog
+    catalog = gateway.catalog
     wanted = [c.strip() for entry in cities or [] for c in entry.split(",") if c.strip()] or catalog.cities()
     found, truncated = await run_in_threadpool(catalog.points, wanted, (min_lat, min_lng, max_lat, max_lng), limit)
     return {"points": found, "count": len(found), "truncated": truncated}
@@ -83,9 +82,8 @@ async def points(request: Request, min_lat: Annotated[float, Query(ge=-90, le=90
 
 @router.post("/api/v1/embed", summary="Images in (multipart `files`), descriptors and model id out", tags=["model"],
              openapi_extra=multipart_body("files", {}))
-async def embed(request: Request):
-    gateway = request.app.state.gateway
-    _, files = await values_and_files(request, ("files", "files[]", "file", "file[]"))
+async def embed(request: Request, gateway: GatewayDep):
+    _, files = await values_and_files(request, gateway.settings, ("files", "files[]", "file", "file[]"))
     uploads = await read_uploads(files, gateway.settings)
     started = time.perf_counter()
     embedding = await gateway.engine.embed(uploads)

@@ -9,24 +9,31 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse, JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from services.gateway.auth import Principal, current_principal
+from services.gateway.auth import Principal
+from services.gateway.deps import CallerDep, GatewayDep, current_principal
 from services.gateway.errors import ApiError
+from services.gateway.forms import multipart_body, values_and_files
 from services.gateway.history import record_search
 from services.gateway.metrics import SEARCHES
-from services.gateway.querystring import lenient_query
-from services.gateway.searching import (SearchParams, Upload, parse_search_params, read_uploads, shape_results,
-                                        thesis_entry)
+from services.gateway.searching import (
+    SearchParams,
+    Upload,
+    parse_search_params,
+    read_uploads,
+    save_predictions,
+    shape_results,
+    thesis_entry,
+)
+from services.gateway.state import Gateway
 
 log = logging.getLogger(__name__)
 
 router = APIRouter(dependencies=[Depends(current_principal)], tags=["search"])
-CallerDep = Annotated[Principal, Depends(current_principal)]
 
 V1_FILE_FIELDS = ("files", "files[]", "file", "file[]")
 PARAMETERS = {
@@ -42,41 +49,13 @@ PARAMETERS = {
 }
 
 
-def multipart_body(file_field: str, extra: dict[str, tuple[str, str]]) -> dict:
-    """OpenAPI requestBody for a handler that parses the form itself (to accept the thesis's spellings)."""
-    properties = {file_field: {"type": "array", "items": {"type": "string", "format": "binary"}}}
-    properties.update({name: {"type": kind, "description": text} for name, (kind, text) in extra.items()})
-    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-        "type": "object", "required": [file_field], "properties": properties}}}}}
-
-
-async def values_and_files(request: Request, file_fields: tuple[str, ...]) -> tuple[dict, list]:
-    gateway = request.app.state.gateway
-    content_type = request.headers.get("content-type", "").lower()
-    if not content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded")):
-        raise ApiError(415, "send the images as multipart/form-data "
-                            f"(fields {', '.join(file_fields)})", field="files")
-    form = await gateway.read_form(request)
-    values = {name: list(found) for name, found in lenient_query(request).items()}
-    files = []
-    for name, value in form.multi_items():
-        if isinstance(value, str):
-            values.setdefault(name, []).append(value)  # appended after the query string's: the form wins
-        elif name in file_fields:
-            files.append((name, value))
-        else:
-            raise ApiError(400, f"unexpected file field {name!r}; allowed: {', '.join(file_fields)}", field=name)
-    return values, files
-
-
 def _server_timing(latency: dict[str, float]) -> str:
     return ", ".join(f"{name.removesuffix('_ms')};dur={value:.1f}" for name, value in latency.items())
 
 
-async def run_search(request: Request, principal: Principal, uploads: list[Upload], params: SearchParams,
+async def run_search(gateway: Gateway, principal: Principal, uploads: list[Upload], params: SearchParams,
                      endpoint: str) -> tuple[list[dict], dict, int]:
     """Search, save, log history. Returns (entries, latency per tier, history id)."""
-    gateway = request.app.state.gateway
     started = time.perf_counter()
     try:
         outcome = await gateway.engine.search(uploads, params)
@@ -97,32 +76,10 @@ async def run_search(request: Request, principal: Principal, uploads: list[Uploa
     return entries, latency, search_id
 
 
-async def save_predictions(gateway, principal: Principal, outcome, params: SearchParams, folder: str | None = None,
-                           offset: int = 0):
-    """Query images and top-N gallery images into one folder; ({(query, rank): url}, {query: url}, folder, ms)."""
-    if params.save <= 0:
-        return {}, {}, None, 0.0
-    started = time.perf_counter()
-
-    def save():
-        name = folder or gateway.storage.new_folder(principal.user_id)
-        saved, queries = {}, {}
-        for index, (upload, hits) in enumerate(zip(outcome.queries, outcome.results)):
-            queries[index] = gateway.storage.save_query(name, index + offset, upload.name, upload.data)
-            for rank, hit in enumerate(hits[:params.save], start=1):
-                url = gateway.storage.save_prediction(name, index + offset, rank, hit.item.image_path)
-                if url:
-                    saved[(index, rank)] = url
-        return saved, queries, name
-    saved, queries, name = await run_in_threadpool(save)
-    return saved, queries, name, (time.perf_counter() - started) * 1000
-
-
 @router.post("/api/v1/search", summary="Search 1..N images (multipart `files`); `async=true` runs it as a job",
              openapi_extra=multipart_body("files", {**PARAMETERS, "async": ("boolean", "run as a job, poll it")}))
-async def search(request: Request, principal: CallerDep):
-    gateway = request.app.state.gateway
-    values, files = await values_and_files(request, V1_FILE_FIELDS)
+async def search(request: Request, principal: CallerDep, gateway: GatewayDep):
+    values, files = await values_and_files(request, gateway.settings, V1_FILE_FIELDS)
     params = parse_search_params(values, gateway.settings)
     asynchronous = (values.get("async", [""])[-1] or "").strip().lower()
     if asynchronous not in ("", "0", "1", "true", "false", "on", "off", "yes", "no"):
@@ -131,14 +88,14 @@ async def search(request: Request, principal: CallerDep):
     if asynchronous in ("1", "true", "on", "yes"):
         job = await gateway.jobs.start(principal, uploads, params)
         return JSONResponse(job, status_code=202, headers={"Location": job["poll"]})
-    entries, latency, search_id = await run_search(request, principal, uploads, params, "v1")
+    entries, latency, search_id = await run_search(gateway, principal, uploads, params, "v1")
     return JSONResponse({"search_id": search_id, "results": entries, "latency_ms": latency,
                          "parameters": params.to_record()}, headers={"Server-Timing": _server_timing(latency)})
 
 
 @router.get("/api/v1/search/jobs/{job_id}", summary="An async search's per-image progress and results")
-async def job_status(job_id: str, request: Request, principal: CallerDep):
-    return await run_in_threadpool(request.app.state.gateway.jobs.status, job_id, principal)
+async def job_status(job_id: str, principal: CallerDep, gateway: GatewayDep):
+    return await run_in_threadpool(gateway.jobs.status, job_id, principal)
 
 
 @router.post("/api/v1/searchengine/search/uploadAndProcessSet",
@@ -146,9 +103,8 @@ async def job_status(job_id: str, request: Request, principal: CallerDep):
              openapi_extra=multipart_body("file[]", {
                  **PARAMETERS, "uid": ("integer", "the API key owner's user id (403 otherwise)"),
                  "tot_q": ("integer", "informational; ignored"), "apiKey": ("string", "API key (or APIKey)")}))
-async def upload_and_process_set(request: Request, principal: CallerDep):
-    gateway = request.app.state.gateway
-    values, files = await values_and_files(request, ("file[]", "files[]", "file", "files"))
+async def upload_and_process_set(request: Request, principal: CallerDep, gateway: GatewayDep):
+    values, files = await values_and_files(request, gateway.settings, ("file[]", "files[]", "file", "files"))
     uid = (values.get("uid", [""])[-1] or "").strip()
     if uid:
         if not uid.isdigit():
@@ -157,12 +113,12 @@ async def upload_and_process_set(request: Request, principal: CallerDep):
             raise ApiError(403, f"uid {uid} is not the owner of this API key", field="uid")
     params = parse_search_params(values, gateway.settings)
     uploads = await read_uploads(files, gateway.settings)
-    entries, latency, _ = await run_search(request, principal, uploads, params, "thesis")
+    entries, latency, _ = await run_search(gateway, principal, uploads, params, "thesis")
     return JSONResponse([thesis_entry(entry) for entry in entries], headers={"Server-Timing": _server_timing(latency)})
 
 
 @router.get("/predictions/{folder}/{name}", summary="A saved query or prediction image (owner or admin)",
             tags=["saved predictions"])
-async def saved_prediction(folder: str, name: str, request: Request, principal: CallerDep):
-    path = request.app.state.gateway.storage.resolve(folder, name, principal.user_id, principal.is_admin)
+async def saved_prediction(folder: str, name: str, principal: CallerDep, gateway: GatewayDep):
+    path = gateway.storage.resolve(folder, name, principal.user_id, principal.is_admin)
     return FileResponse(path, headers={"Cache-Control": "private, max-age=3600"})

@@ -3,7 +3,8 @@
     params = parse_search_params(values, settings)           # 4xx naming the field on bad input
     uploads = await read_uploads(files, settings)            # size limits + the library's decoder
     outcome = await engine.search(uploads, params)           # gRPC: embedder, then router
-    results = engine.finish(outcome, principal, ...)         # saved predictions + history row
+    saved, queries, folder, ms = await save_predictions(gateway, principal, outcome, params)
+    entries = shape_results(outcome, saved, queries)         # then a history row (history.record_search)
 
 Confidence is the library's (vpr.search.confidences): a softmax over the returned candidates' negative
 descriptor distances, 100·exp(−dᵢ/T)/Σⱼexp(−dⱼ/T) with T = 0.1, rounded to an integer 0–100; with
@@ -18,22 +19,28 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
+from urllib.parse import quote
 
 import grpc
 from starlette.concurrency import run_in_threadpool
 
+from services.gateway.auth import Principal
 from services.gateway.errors import ApiError, from_grpc_error
 from services.gateway.metrics import TIER_LATENCY
+from vpr.cluster.clients import Embedding
+from vpr.cluster.embedding import embed_in_chunks
+from vpr.cluster.requests import deadline_s, search_request
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.cluster.clients import Embedding
-from vpr.cluster.embedding import embed_in_chunks
-from vpr.cluster.requests import deadline_s, search_request
 from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import hit_confidences
+
+if TYPE_CHECKING:  # state.Gateway holds a SearchEngine: imported at run time it would be a cycle
+    from services.gateway.state import Gateway
 
 log = logging.getLogger(__name__)
 
@@ -232,9 +239,30 @@ class SearchEngine:
                              gallery_versions=dict(response.gallery_versions), latency_ms=latency)
 
 
+# -- saving ------------------------------------------------------------------------------------------------
+async def save_predictions(gateway: Gateway, principal: Principal, outcome: SearchOutcome, params: SearchParams,
+                           folder: str | None = None, offset: int = 0):
+    """Query images and top-N gallery images into one folder; ({(query, rank): url}, {query: url}, folder, ms)."""
+    if params.save <= 0:
+        return {}, {}, None, 0.0
+    started = time.perf_counter()
+
+    def save():
+        name = folder or gateway.storage.new_folder(principal.user_id)
+        saved, queries = {}, {}
+        for index, (upload, hits) in enumerate(zip(outcome.queries, outcome.results)):
+            queries[index] = gateway.storage.save_query(name, index + offset, upload.name, upload.data)
+            for rank, hit in enumerate(hits[:params.save], start=1):
+                url = gateway.storage.save_prediction(name, index + offset, rank, hit.item.image_path)
+                if url:
+                    saved[(index, rank)] = url
+        return saved, queries, name
+    saved, queries, name = await run_in_threadpool(save)
+    return saved, queries, name, (time.perf_counter() - started) * 1000
+
+
 # -- shaping -----------------------------------------------------------------------------------------------
 def item_image_url(city: str, key: str) -> str:
-    from urllib.parse import quote
     return f"/api/v1/gallery/{city}/items/image?key={quote(key, safe='')}"
 
 

@@ -23,7 +23,8 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 
-from services.gateway.auth import current_principal
+from services.gateway.config import GatewaySettings
+from services.gateway.deps import GatewayDep, current_principal
 from services.gateway.errors import ApiError
 
 log = logging.getLogger(__name__)
@@ -54,14 +55,13 @@ def _environment() -> Environment:
                        trim_blocks=True, lstrip_blocks=True)
 
 
-def install_web(app: FastAPI, gateway) -> None:
+def install_web(app: FastAPI, settings: GatewaySettings) -> None:
     """Mount /static and the pages on `app`, plus the demo-query lookup (authenticated)."""
     missing = missing_vendor_files()
     if missing:
         log.error("web interface disabled: vendored assets missing (%s); %s", ", ".join(missing), INSTALL_HINT)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     templates = _environment()
-    settings = gateway.settings
     page_config = {"tileUrl": settings.map_tile_url, "tileAttribution": settings.map_tile_attribution,
                    "idleTimeoutS": settings.session_idle_s, "warnBeforeS": min(30.0, settings.session_idle_s / 2),
                    "maxFiles": settings.max_files_per_request, "maxK": settings.max_k,
@@ -120,8 +120,8 @@ def demo_queries(root: Path) -> dict[str, dict]:
 
 
 @demo_router.get("/queries", summary="The true position of a demo query, by file name (404 when not a demo query)")
-def demo_query(request: Request, name: Annotated[str, Query(min_length=1, max_length=255)]):
-    root = request.app.state.gateway.settings.demo_data_dir
+def demo_query(gateway: GatewayDep, name: Annotated[str, Query(min_length=1, max_length=255)]):
+    root = gateway.settings.demo_data_dir
     if root is None or not Path(root).is_dir():
         raise ApiError(404, "no demo data on this gateway (VPR_GATEWAY_DEMO_DATA_DIR)", field="name")
     entry = demo_queries(Path(root)).get(Path(name).name)

@@ -1,0 +1,53 @@
+"""Reading forms: the upload limits on every parse, query string and form merged, files by field name, and the
+OpenAPI description of a handler that parses its form itself. Shared by the routers, so none imports another.
+
+Handlers parse the form themselves (rather than declaring Form/File parameters) to accept the thesis's
+spellings: `file[]` or `files`, and any parameter in the query string or the form.
+"""
+
+from __future__ import annotations
+
+from fastapi import Request
+
+from services.gateway.config import GatewaySettings
+from services.gateway.errors import ApiError
+from services.gateway.querystring import lenient_query
+
+FORM_TYPES = ("multipart/form-data", "application/x-www-form-urlencoded")
+
+
+def is_form(request: Request) -> bool:
+    return request.headers.get("content-type", "").lower().startswith(FORM_TYPES)
+
+
+async def read_form(request: Request, settings: GatewaySettings):
+    """The request's form, parsed once (Starlette caches it) under the upload limits."""
+    return await request.form(max_files=settings.max_files_per_request + 1, max_fields=200,
+                              max_part_size=64 * 1024)
+
+
+async def values_and_files(request: Request, settings: GatewaySettings,
+                           file_fields: tuple[str, ...]) -> tuple[dict, list]:
+    """(name -> values from the query string then the form, [(field, upload)]); 415 unless it is a form."""
+    if not is_form(request):
+        raise ApiError(415, "send the images as multipart/form-data "
+                            f"(fields {', '.join(file_fields)})", field="files")
+    form = await read_form(request, settings)
+    values = {name: list(found) for name, found in lenient_query(request).items()}
+    files = []
+    for name, value in form.multi_items():
+        if isinstance(value, str):
+            values.setdefault(name, []).append(value)  # appended after the query string's: the form wins
+        elif name in file_fields:
+            files.append((name, value))
+        else:
+            raise ApiError(400, f"unexpected file field {name!r}; allowed: {', '.join(file_fields)}", field=name)
+    return values, files
+
+
+def multipart_body(file_field: str, extra: dict[str, tuple[str, str]]) -> dict:
+    """OpenAPI requestBody for a handler that parses the form itself (to accept the thesis's spellings)."""
+    properties = {file_field: {"type": "array", "items": {"type": "string", "format": "binary"}}}
+    properties.update({name: {"type": kind, "description": text} for name, (kind, text) in extra.items()})
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": [file_field], "properties": properties}}}}}
