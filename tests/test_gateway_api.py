@@ -16,10 +16,13 @@ import sqlalchemy as sa
 from PIL import Image
 
 from gateway_fixtures import CITY_CENTRES, ITEMS_PER_CITY
+from services.gateway.config import load_settings
+from services.gateway.errors import ApiError
 from services.gateway.models import SearchRecord
+from services.gateway.searching import parse_search_params
 from vpr.geo import haversine_m
 from vpr.sdk import Client, GatewayError
-from vpr.search import confidences
+from vpr.search import SearchOptions, confidences
 
 THESIS = "/api/v1/searchengine/search/uploadAndProcessSet"
 
@@ -97,6 +100,29 @@ def test_bad_parameters_name_the_field_and_what_is_allowed(gw, params, field, al
     assert response.status_code == 400
     error = response.json()["error"]
     assert error["field"] == field and allowed in error["message"] and error["code"] == "invalid_argument"
+
+
+def test_search_parameters_are_the_library_options_and_its_refusals_name_the_http_field():
+    """The ranges are vpr.search.SearchOptions' to check: what it accepts is what the router is sent, and what it
+    refuses comes back naming the field the client used, in that field's terms (the gateway's own max_k)."""
+    settings = load_settings(max_k=50, rerank_candidates=30)
+    params = parse_search_params({"num_predictions": ["7"], "precision": ["2"], "center_lat": ["45"],
+                                  "center_lng": ["7.5"], "radius": ["300"], "cities": ["milan,turin,milan"],
+                                  "rerank": ["on"], "num_preds_to_save": ["9"]}, settings)
+    assert params.options == SearchOptions(k=7, center=(45.0, 7.5), radius_m=300.0, cities=("milan", "turin"),
+                                           precision=2, rerank_k=30)
+    assert params.save == 7 and params.rerank and params.circle == (45.0, 7.5, 300.0)
+    assert parse_search_params({"rerank": ["off"]}, settings).options == SearchOptions(k=settings.default_k)
+    for values, field, allowed in [({"num_predictions": ["0"]}, "num_predictions", "1 to 50"),
+                                   ({"num_preds_per_query": ["51"]}, "num_preds_per_query", "1 to 50"),
+                                   ({"precision": ["-1"]}, "precision", "0 to 5"),
+                                   ({"center_lat": ["45"], "center_lng": ["-181"]}, "center_lng", "-180 to 180"),
+                                   ({"center_lat": ["nan"]}, "center_lat", "-90 to 90"),  # alone, still checked
+                                   ({"radius": ["-inf"]}, "radius", "more than 0"),
+                                   ({"radius": ["nan"]}, "radius", "more than 0")]:
+        with pytest.raises(ApiError) as refused:
+            parse_search_params(values, settings)
+        assert (refused.value.status, refused.value.field) == (400, field) and allowed in refused.value.message
 
 
 def test_an_unknown_city_is_refused_by_the_router_with_the_list(gw):

@@ -26,6 +26,7 @@ import grpc
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.auth import Principal
+from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError, from_grpc_error
 from services.gateway.metrics import TIER_LATENCY
 from vpr.cluster.clients import Embedding
@@ -33,6 +34,7 @@ from vpr.cluster.embedding import embed_in_chunks
 from vpr.cluster.requests import deadline_s, search_request
 from vpr.errors import InputError
 from vpr.gallery.store import check_city
+from vpr.geo import check_lat_lng
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
 from vpr.search import SearchOptions
@@ -45,18 +47,40 @@ if TYPE_CHECKING:  # state.Gateway holds a SearchEngine: imported at run time it
 log = logging.getLogger(__name__)
 
 MODEL_ID_TTL_S = 30.0
+MAX_RADIUS_M = 20_037_509  # half the Earth's circumference: every point on Earth lies inside such a circle
 TRUE, FALSE = ("1", "true", "on", "yes"), ("0", "false", "off", "no", "")
 
 
 @dataclass(frozen=True)
 class SearchParams:
-    k: int
+    """A search request's parameters: the library's options, as the library validated them, and what only the
+    gateway does with a search (how many predictions per query to save)."""
+    options: SearchOptions
     save: int
-    precision: int
-    center: tuple[float, float] | None
-    radius_m: float | None
-    cities: tuple[str, ...]
-    rerank: bool = False
+
+    @property
+    def k(self) -> int:
+        return self.options.k
+
+    @property
+    def precision(self) -> int:
+        return self.options.precision
+
+    @property
+    def center(self) -> tuple[float, float] | None:
+        return self.options.center
+
+    @property
+    def radius_m(self) -> float | None:
+        return self.options.radius_m
+
+    @property
+    def cities(self) -> tuple[str, ...]:
+        return self.options.cities
+
+    @property
+    def rerank(self) -> bool:
+        return self.options.rerank_k > 0
 
     @property
     def circle(self) -> tuple[float, float, float] | None:
@@ -64,11 +88,6 @@ class SearchParams:
         if self.center is None or self.radius_m is None:
             return None
         return self.center[0], self.center[1], self.radius_m
-
-    def options(self, rerank_candidates: int) -> SearchOptions:
-        """The library's options; a re-ranked search verifies the top max(k, rerank_candidates) per city."""
-        return SearchOptions(k=self.k, center=self.center, radius_m=self.radius_m, cities=self.cities,
-                             precision=self.precision, rerank_k=rerank_candidates if self.rerank else 0)
 
     def to_record(self) -> dict:
         return {"k": self.k, "save": self.save, "precision": self.precision,
@@ -80,45 +99,63 @@ def _blank(value: str | None) -> bool:
     return value is None or value.strip() == ""
 
 
-def _integer(name: str, value: str | None, low: int, high: int, default: int) -> int:
+def _shown(number: int | float) -> str:
+    return f"{number:g}" if isinstance(number, float) else str(number)
+
+
+def _refused(name: str, number: int | float, allowed: str) -> ApiError:
+    return ApiError(400, f"{_shown(number)} is not allowed; allowed: {allowed}", field=name)
+
+
+def _integer(name: str, value: str | None, default: int, allowed: str) -> int:
     if _blank(value):
         return default
     try:
-        number = int(value.strip())
+        return int(value.strip())
     except ValueError:
-        raise ApiError(400, f"{value!r} is not an integer; allowed: {low} to {high}", field=name) from None
-    if not low <= number <= high:
-        raise ApiError(400, f"{number} is not allowed; allowed: {low} to {high}", field=name)
-    return number
+        raise ApiError(400, f"{value!r} is not an integer; allowed: {allowed}", field=name) from None
 
 
-def _number(name: str, value: str | None, low: float, high: float, *, open_low: bool = False) -> float | None:
+def _number(name: str, value: str | None) -> float | None:
     if _blank(value):
         return None
     try:
-        number = float(value.strip())
+        return float(value.strip())
     except ValueError:
         raise ApiError(400, f"{value!r} is not a number", field=name) from None
-    if not math.isfinite(number) or number > high or number < low or (open_low and number == low):
-        bound = f"more than {low:g}" if open_low else f"{low:g}"
-        raise ApiError(400, f"{number:g} is not allowed; allowed: {bound} to {high:g}", field=name)
-    return number
 
 
-def parse_search_params(values: Mapping[str, Sequence[str]], settings) -> SearchParams:
-    """Parameters from merged query/form values (name -> values). Unknown names are ignored."""
+def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySettings) -> SearchParams:
+    """Parameters from merged query/form values (name -> values). Unknown names are ignored.
+
+    The gateway turns the strings into numbers and applies only its own limits: max_k, the saved-prediction
+    limit, the radius cap, rerank's words and city names. vpr.search.SearchOptions judges the rest (k and
+    precision ranges, coordinates, a positive finite radius), so the rules live once, in the library; its
+    refusal comes back as a 400 naming the HTTP field the client used and what that field allows.
+    """
     def one(name: str) -> str | None:
         found = values.get(name)
         return found[-1] if found else None
 
     k_field = "num_preds_per_query" if not _blank(one("num_preds_per_query")) else "num_predictions"
-    k = _integer(k_field, one(k_field), 1, settings.max_k, settings.default_k)
-    # More to save than predictions asked for saves them all.
-    save = min(k, _integer("num_preds_to_save", one("num_preds_to_save"), 0, settings.max_saved_predictions, 0))
-    precision = _integer("precision", one("precision"), 0, 5, 5)
-    lat = _number("center_lat", one("center_lat"), -90, 90)
-    lng = _number("center_lng", one("center_lng"), -180, 180)
-    radius = _number("radius", one("radius"), 0, 20_037_509, open_low=True)  # up to half the Earth's circumference
+    # The library's field -> (the HTTP field, what the client may send there): the words of a refusal.
+    allowed = {"k": (k_field, f"1 to {settings.max_k}"), "precision": ("precision", "0 to 5"),
+               "radius_m": ("radius", f"more than 0 to {MAX_RADIUS_M:g}"),
+               "lat": ("center_lat", "-90 to 90"), "lng": ("center_lng", "-180 to 180")}
+    k = _integer(k_field, one(k_field), settings.default_k, allowed["k"][1])
+    if k > settings.max_k:
+        raise _refused(k_field, k, allowed["k"][1])
+    save_allowed = f"0 to {settings.max_saved_predictions}"
+    save = _integer("num_preds_to_save", one("num_preds_to_save"), 0, save_allowed)
+    if not 0 <= save <= settings.max_saved_predictions:
+        raise _refused("num_preds_to_save", save, save_allowed)
+    save = min(k, save)  # more to save than predictions asked for saves them all
+    precision = _integer("precision", one("precision"), 5, allowed["precision"][1])
+    lat = _number("center_lat", one("center_lat"))
+    lng = _number("center_lng", one("center_lng"))
+    radius = _number("radius", one("radius"))
+    if radius is not None and radius > MAX_RADIUS_M:
+        raise _refused("radius", radius, allowed["radius_m"][1])
     cities: list[str] = []
     for entry in values.get("cities", []) + values.get("cities[]", []):
         for city in entry.split(","):
@@ -131,8 +168,20 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings) -> Search
     if rerank_value not in TRUE + FALSE:
         raise ApiError(400, f"{rerank_value!r} is not allowed; allowed: on, off", field="rerank")
     center = (lat, lng) if lat is not None and lng is not None else None
-    return SearchParams(k=k, save=save, precision=precision, center=center, radius_m=radius,
-                        cities=tuple(dict.fromkeys(cities)), rerank=rerank_value in TRUE)
+    sent = {"k": k, "precision": precision, "radius_m": radius, "lat": lat, "lng": lng}
+    try:
+        if center is None and (lat is not None or lng is not None):
+            # A lone coordinate filters nothing, yet one out of range is refused as it would be in a pair.
+            check_lat_lng(0.0 if lat is None else lat, 0.0 if lng is None else lng)
+        options = SearchOptions(k=k, center=center, radius_m=radius, cities=tuple(dict.fromkeys(cities)),
+                                precision=precision,
+                                rerank_k=settings.rerank_candidates if rerank_value in TRUE else 0)
+    except InputError as error:
+        if error.field not in allowed:
+            raise ApiError(400, error.message, field=error.field) from None
+        name, words = allowed[error.field]
+        raise _refused(name, sent[error.field], words) from None
+    return SearchParams(options=options, save=save)
 
 
 @dataclass(frozen=True)
@@ -225,7 +274,7 @@ class SearchEngine:
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
         request = search_request(embedding.descriptors, embedding.model_id,
-                                 params.options(self.settings.rerank_candidates), embedding.local)
+                                 params.options, embedding.local)
         routed = time.perf_counter()
         try:
             response = await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
