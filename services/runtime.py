@@ -32,7 +32,7 @@ from grpc_reflection.v1alpha import reflection
 from grpc_status import rpc_status
 from prometheus_client import Counter, Histogram, start_http_server
 
-from services.settings import ServiceSettings, SettingsError, load_settings
+from services.settings import ServiceSettings, settings_or_exit
 from vpr.cluster.request_id import REQUEST_ID, REQUEST_ID_HEADER
 from vpr.errors import CorruptFileError, NotFoundError, VPRError
 
@@ -205,11 +205,7 @@ def run_tier(settings_class: type[ServiceSettings], create: Callable[[ServiceSet
     """A tier's whole __main__: settings (exit 2 naming each bad variable), JSON logs, /metrics, serve.
     Exit 0 after a drain, 3 when the tier refused to serve (a model that fails its probe, a gallery of
     another model)."""
-    try:
-        settings = load_settings(settings_class)
-    except SettingsError as error:
-        print(error, file=sys.stderr)
-        return 2
+    settings = settings_or_exit(settings_class)
     configure_logging(settings.log_level)
     metrics_port = start_metrics(settings)
     if metrics_port is not None:

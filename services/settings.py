@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import warnings
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar
@@ -133,6 +134,15 @@ def load_settings(settings_class: type[SettingsT], **values) -> SettingsT:
         raise SettingsError(describe(settings_class, error)) from None
 
 
+def settings_or_exit(settings_class: type[SettingsT]) -> SettingsT:
+    """A tier's `__main__`: the settings, or the error naming each bad variable on stderr and exit status 2."""
+    try:
+        return load_settings(settings_class)
+    except SettingsError as error:
+        print(error, file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def _env_names(settings_class: type[BaseSettings], field: str) -> list[str]:
     info = settings_class.model_fields.get(field)
     if info is not None and isinstance(info.validation_alias, AliasChoices):
@@ -159,7 +169,8 @@ def describe(settings_class: type[BaseSettings], error: ValidationError) -> str:
         else:
             where = f"{prefix}* settings"
         secret = "password" in field or "secret" in field or "token" in field
-        given = f" (got {problem['input']!r})" if field and "input" in problem and not secret else ""
+        shown = field and "input" in problem and not secret and problem["type"] != "missing"
+        given = f" (got {problem['input']!r})" if shown else ""
         lines.append(f"{where}: {problem['msg'].removeprefix('Value error, ')}{given}")
     tier = prefix.removeprefix("VPR_").rstrip("_").lower() or "vpr"
     return f"invalid {tier} settings:\n  " + "\n  ".join(lines)

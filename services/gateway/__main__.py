@@ -25,7 +25,7 @@ from services.gateway.db import Database, migrate
 from services.gateway.errors import ApiError
 from services.gateway.state import utc_now
 from services.runtime import configure_logging
-from services.settings import SettingsError, load_settings
+from services.settings import settings_or_exit
 
 log = logging.getLogger("services.gateway")
 
@@ -65,11 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     admin.add_argument("--username", required=True)
     admin.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     args = parser.parse_args(argv)
-    try:
-        settings = load_settings(GatewaySettings)
-    except SettingsError as error:
-        print(error, file=sys.stderr)
-        return 2
+    settings = settings_or_exit(GatewaySettings)
     configure_logging(settings.log_level)
     if args.command == "create-admin":
         return create_admin(settings, args.username, args.password_stdin)
