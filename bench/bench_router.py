@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT))
 
-from cluster_support import (  # noqa: E402
+from tests.support.cluster import (  # noqa: E402
     PrivateRedis,
     ShardProcess,
     free_port,
@@ -38,7 +38,6 @@ from cluster_support import (  # noqa: E402
     unit_rows,
     wait_until,
 )
-
 from vpr.cluster.clients import RouterClient, ShardClient  # noqa: E402
 from vpr.gallery.store import GalleryStore  # noqa: E402
 from vpr.v1 import shard_pb2  # noqa: E402

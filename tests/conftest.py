@@ -1,22 +1,16 @@
-"""Shared fixtures: the pretrained model (loaded once), the shared benchmark data, small synthetic cities."""
+"""Fixtures several folders share: the pretrained model (loaded once), an asyncio loop thread for gRPC servers,
+and the gateway's session cluster (embedder, a shard per city, router) that the gateway and web tests search.
 
+Folder-specific fixtures live beside their tests: tests/library/conftest.py (benchmark data, image records) and
+tests/gateway/conftest.py (the databases and the `gw` app). Plain helpers are in tests/support/.
+"""
+
+import json
 from pathlib import Path
 
 import pytest
-from factories import textured_image
 
-# The gateway's session fixtures (one cluster, one app per database); imported here so every module sees them.
-from gateway_fixtures import gateway_cluster, gateway_databases, gw  # noqa: F401
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-
-
-@pytest.fixture(scope="session")
-def shared_data() -> Path:
-    data = SHARED / "data"
-    if not (data / "gardens_point").is_dir():
-        pytest.skip(f"benchmark data not found at {data}")
-    return data
+from tests.support.gateway import CITY_CENTRES, CLUSTER_LONG_SIDES, ITEMS_PER_CITY, Cluster, jpeg_bytes
 
 
 @pytest.fixture(scope="session")
@@ -26,39 +20,89 @@ def model():
     return load_model(input_long_side=128)
 
 
-@pytest.fixture
-def embedder(model):
-    """A fresh counter over the session's model: tests read `images_embedded`."""
-    from vpr.embedding import ImageEmbedder
-    return ImageEmbedder(model, batch_size=8)
-
-
-@pytest.fixture
-def image_records(tmp_path):
-    """Make `count` geo-tagged JPEGs spread over ~1 km around Turin; returns ImageRecords."""
-    from PIL import Image
-
-    from vpr.datasets import ImageRecord
-    from vpr.geo import offset_to_lat_lng
-
-    def make(count: int, start: int = 0, folder: str = "images"):
-        out = tmp_path / folder
-        out.mkdir(exist_ok=True)
-        records = []
-        for seed in range(start, start + count):
-            path = out / f"img{seed:04d}.jpg"
-            Image.fromarray(textured_image(seed)).save(path, quality=92)
-            lat, lng = offset_to_lat_lng(45.07, 7.68, (seed % 10) * 100.0, (seed // 10) * 100.0)
-            records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city="turin",
-                                       date="2020-01", pano_id=f"p{seed}", crop_index=0))
-        return records
-    return make
-
-
 @pytest.fixture(scope="module")
 def loop():
     """An asyncio loop in a thread, for starting grpc.aio servers and clients from sync tests."""
-    from cluster_support import LoopThread
+    from tests.support.cluster import LoopThread
     thread = LoopThread()
     yield thread
     thread.close()
+
+
+@pytest.fixture(scope="session")
+def gateway_cluster(tmp_path_factory):
+    import numpy as np
+
+    from services.embedder.config import EmbedderSettings
+    from services.embedder.server import create_server as create_embedder
+    from services.router.config import RouterSettings
+    from services.router.server import create_server as create_router
+    from services.settings import load_settings
+    from services.shard.config import ShardSettings
+    from tests.support.cluster import LoopThread
+    from tests.support.factories import textured_image
+    from vpr.cluster.clients import BlockingEmbedderClient
+    from vpr.datasets import ImageRecord
+    from vpr.gallery.store import GalleryStore, item_from_record
+    from vpr.geo import offset_to_lat_lng
+    from vpr.poi import PoiTable
+
+    loop = LoopThread()
+    root = tmp_path_factory.mktemp("gateway-cluster")
+    # Multi-scale, as served by default (320+512 there), at small sizes so that the suite stays quick.
+    settings = load_settings(EmbedderSettings, engine="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
+                                 decode_workers=1, grace_s=0, onnx_cache_dir=root / "onnx")
+
+    async def start_embedder():
+        server = create_embedder(settings)
+        await server.start()
+        return server
+    embedder = loop.run(start_embedder(), timeout=180)
+    embedder_addr = f"127.0.0.1:{embedder.port}"
+
+    store = GalleryStore(root / "gallery")
+    items = {}
+    with BlockingEmbedderClient(embedder_addr, timeout_s=60) as client:
+        for city_index, (city, (lat0, lng0)) in enumerate(CITY_CENTRES.items()):
+            folder = root / "images" / city
+            folder.mkdir(parents=True)
+            records = []
+            for i in range(ITEMS_PER_CITY):
+                path = folder / f"{city}_{i:02d}.jpg"
+                path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
+                lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
+                records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city=city,
+                                           date="2016-09", pano_id=f"{city[0]}{i}", crop_index=i % 7,
+                                           heading=45.0 * (i % 8), pano_path=str(folder / f"pano{i}.jpg")))
+            embedding = client.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
+            pois = PoiTable([f"{city.title()} Centrale", f"{city.title()} Porta"], ["metro", "metro"],
+                            np.array([lat0, lat0 + 0.002]), np.array([lng0, lng0 + 0.002]))
+            city_items = [item_from_record(r, city) for r in records]
+            store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
+            items[city] = [(item, Path(item["path"])) for item in city_items]
+        model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
+
+    # input_long_side and long sides as the embedder has them: a re-ranking shard loads the same model
+    # (same model id).
+    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0,
+                                             input_long_side=64, long_sides=CLUSTER_LONG_SIDES,
+                                             rerank_prepare=True))
+              for city in CITY_CENTRES]
+    for shard, _ in shards:
+        shard.servicer.wait_local_features(timeout_s=120)
+    shards_file = root / "shards.json"
+    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]}
+                                                  for c, (_, a) in zip(CITY_CENTRES, shards)]}))
+
+    async def start_router():
+        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        port = router.port
+        await router.start()
+        return router, port
+    router, router_port = loop.run(start_router())
+    yield Cluster(loop, embedder_addr, f"127.0.0.1:{router_port}", store.root, model_id, dim, items)
+    loop.run(router.stop(0))
+    for shard, _ in shards:
+        loop.run(shard.stop(0))
+    loop.run(embedder.stop(0))
+    loop.close()

@@ -10,8 +10,9 @@ import subprocess
 import threading
 
 import pytest
-from cluster_support import free_port, wait_until
-from gateway_fixtures import FakeClock, gateway_settings
+
+from tests.support.cluster import free_port, wait_until
+from tests.support.gateway import FakeClock, gateway_settings
 
 pytestmark = pytest.mark.skipif(shutil.which("curl") is None, reason="needs the curl binary")
 

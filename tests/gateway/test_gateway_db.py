@@ -11,13 +11,13 @@ import pytest
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from cluster_support import ROOT
-from gateway_fixtures import FakeClock, gateway_settings
 
 from services.gateway.config import GatewaySettings
 from services.gateway.db import VERSION_TABLE, create_db_engine, current_revision, downgrade, head_revision, migrate
 from services.gateway.models import Base
 from services.settings import SettingsError, load_settings
+from tests.support.cluster import ROOT
+from tests.support.gateway import FakeClock, gateway_settings
 
 TABLES = {"gateway_users", "gateway_api_keys", "gateway_sessions", "gateway_searches", "gateway_jobs"}
 

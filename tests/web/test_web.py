@@ -21,11 +21,12 @@ import uuid
 from pathlib import Path
 
 import pytest
-from gateway_fixtures import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings
+
+from tests.support.gateway import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VENDOR = ROOT / "services" / "gateway" / "static" / "vendor"
 AXE = VENDOR / "axe-core" / "axe.min.js"
 SCREENSHOTS = ROOT / "artifacts" / "screenshots"

@@ -1,7 +1,7 @@
 """The embedder service over real gRPC on ephemeral ports: parity with the library, ONNX export cache,
 backpressure, refusals, health and drain, client-side balancing over replicas, settings errors.
 
-Servers run in one asyncio loop thread (cluster_support.LoopThread); the blocking client calls them
+Servers run in one asyncio loop thread (tests.support.cluster.LoopThread); the blocking client calls them
 from the test thread, the async client from inside the loop. The model runs at input_long_side=128 on
 one thread to keep CPU time low. Tests that need the queue to stay full gate the backend on a
 threading.Event instead of sleeping.
@@ -20,8 +20,6 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 import numpy as np
 import pytest
-from cluster_support import ROOT, health_status, wait_until
-from factories import textured_image
 from PIL import Image
 from prometheus_client import REGISTRY
 
@@ -31,6 +29,8 @@ from services.embedder.config import EmbedderSettings
 from services.embedder.server import SERVICE_NAME, create_server
 from services.settings import SettingsError, load_settings
 from services.shard.config import ShardSettings
+from tests.support.cluster import ROOT, health_status, wait_until
+from tests.support.factories import textured_image
 from vpr.cluster.channels import channel_target
 from vpr.cluster.clients import BlockingEmbedderClient, EmbedderClient, embed_request
 from vpr.embedding import ImageEmbedder
@@ -381,7 +381,7 @@ def test_main_exits_with_the_settings_error():
 
 
 def test_main_serves_until_sigterm_then_drains(tmp_path):
-    from cluster_support import free_port
+    from tests.support.cluster import free_port
     port = free_port()
     env = {**os.environ, "VPR_EMBEDDER_PORT": str(port), "VPR_ENGINE": "torch",
            "VPR_INPUT_LONG_SIDE": str(LONG_SIDE), "VPR_EMBEDDER_THREADS": "1",

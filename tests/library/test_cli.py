@@ -4,9 +4,9 @@ import csv
 import json
 
 import pytest
-from factories import textured_image
 from PIL import Image
 
+from tests.support.factories import textured_image
 from vpr.cli import main
 
 

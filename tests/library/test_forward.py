@@ -4,8 +4,8 @@ a multi-scale search with local features is the same whichever engine runs it.""
 import numpy as np
 import pytest
 import torch
-from test_rerank import scene
 
+from tests.library.test_rerank import scene
 from vpr.errors import InputError
 from vpr.forward import LOCAL_BLOCK, OnnxForward, TorchForward, build_forward
 from vpr.multiscale import DEFAULT_LONG_SIDES, MultiScaleEmbedder

@@ -11,7 +11,6 @@ import faiss
 import grpc
 import numpy as np
 import pytest
-from cluster_support import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import REGISTRY
@@ -22,6 +21,7 @@ from services.router.selection import distance_to_bbox_m
 from services.router.server import create_server as create_router
 from services.router.voting import vote
 from services.shard.config import ShardSettings
+from tests.support.cluster import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
 from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 from vpr.geo import haversine_m
@@ -314,7 +314,7 @@ def test_a_late_shard_is_reported_within_the_request_deadline(loop, cluster, mak
     try:
         router, client = make_router({"milan": [late_address], "turin": [cluster["shards"]["turin"][1]]},
                                      cache_memory_entries=0, request_deadline_s=0.4, shard_deadline_s=0.3)
-        from cluster_support import health_status
+        from tests.support.cluster import health_status
         assert health_status(f"127.0.0.1:{router.port}") == 1
         partial_before = _metric("vpr_router_partial_results_total")
         started = time.perf_counter()

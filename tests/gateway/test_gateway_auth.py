@@ -168,7 +168,7 @@ def test_admins_manage_users_and_users_change_their_password(gw):
                               json={"username": "erin", "password": "a long password", "role": "root"})
     assert bad_role.status_code == 400 and "admin, user" in bad_role.json()["error"]["message"]
 
-    from gateway_fixtures import GatewayUser
+    from tests.support.gateway import GatewayUser
     session = gw.login(GatewayUser(carla["id"], "carla.r", "a long password", "", 0, "user"))
     changed = gw.client.post("/api/v1/me/password", headers=session,
                              json={"current_password": "wrong one!", "new_password": "another long one"})
@@ -200,10 +200,9 @@ def test_logout_ends_the_session(gw):
 def test_rate_limits_count_in_redis_and_fall_back_to_process_memory():
     import uuid
 
-    from gateway_fixtures import FakeClock
-
     from services.gateway.errors import ApiError
     from services.gateway.ratelimit import RateLimiter
+    from tests.support.gateway import FakeClock
 
     clock = FakeClock()
     prefix = f"vpr:gateway:test:{uuid.uuid4().hex[:8]}:"

@@ -1,6 +1,6 @@
 """Re-ranking served by the cluster: the embedder extracts the query's local features, each shard verifies
 its own top candidates against the gallery's cached local features, the router merges by fused score,
-the gateway exposes it as rerank=on. Runs on the real session cluster of tests/gateway_fixtures.py.
+the gateway exposes it as rerank=on. Runs on the real session cluster of tests/conftest.py.
 
 The reference is the library's local path (vpr.search.LocalSearcher with the same model): the cluster
 must give the same predictions, inliers and scores.
@@ -13,8 +13,9 @@ import io
 import grpc
 import numpy as np
 import pytest
-from gateway_fixtures import CLUSTER_LONG_SIDES
 from PIL import Image
+
+from tests.support.gateway import CLUSTER_LONG_SIDES
 
 
 @pytest.fixture(scope="module")

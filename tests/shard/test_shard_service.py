@@ -10,11 +10,11 @@ import grpc
 import numpy as np
 import pytest
 import redis
-from cluster_support import MODEL_ID, health_status, publish, random_city, wait_until
 from prometheus_client import REGISTRY
 
 from services.shard.config import ShardSettings
 from services.shard.server import create_server
+from tests.support.cluster import MODEL_ID, health_status, publish, random_city, wait_until
 from vpr.cluster.clients import ShardClient
 from vpr.errors import ModelMismatchError
 from vpr.gallery.store import GalleryStore

@@ -23,7 +23,7 @@ from PIL import Image
 
 from vpr.ingest.http_source import CSV_HEADER, _RateLimiter, fetch_http_panoramas
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FAILURE_MODES = ("500", "503", "429", "drop", "truncate", "slow", "stall")
 
 

@@ -9,7 +9,12 @@ import uuid
 import numpy as np
 import pytest
 import redis
-from cluster_support import (
+from prometheus_client import REGISTRY
+
+from services.router.config import RouterSettings
+from services.router.server import create_server as create_router
+from services.shard.config import ShardSettings
+from tests.support.cluster import (
     PrivateRedis,
     QueryStream,
     ShardProcess,
@@ -19,11 +24,6 @@ from cluster_support import (
     unit_rows,
     wait_until,
 )
-from prometheus_client import REGISTRY
-
-from services.router.config import RouterSettings
-from services.router.server import create_server as create_router
-from services.shard.config import ShardSettings
 from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 

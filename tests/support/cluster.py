@@ -27,7 +27,7 @@ from vpr.geo import offset_to_lat_lng
 from vpr.search import SearchOptions
 from vpr.v1 import router_pb2
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository root (this file is tests/support/cluster.py)
 MODEL_ID = "test-model-d16"
 DIM = 16
 CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19), "rome": (41.90, 12.50)}

@@ -1,9 +1,12 @@
-"""Fixtures for the gateway tests (imported by conftest.py): one real cluster per session, one gateway per database.
+"""Helpers for the gateway tests: one real cluster per session, one gateway per database.
+
+The fixtures built from these live in conftest.py files: `gateway_cluster` in tests/conftest.py (the gateway,
+web and re-ranking tests share it), `gateway_databases` and `gw` in tests/gateway/conftest.py.
 
 - `gateway_cluster`: a real embedder (torch, 64 px input, one thread), one shard per city and a router,
   all gRPC on ephemeral ports in one loop thread; the tiny galleries are embedded through that embedder,
   so a gallery image searched as a query finds itself.
-- `gateway_database_url`: parametrised over SQLite, MariaDB and PostgreSQL. Each run gets a database of
+- `gateway_databases`: parametrised over SQLite, MariaDB and PostgreSQL. Each run gets a database of
   its own (a fresh MariaDB database, a fresh PostgreSQL schema in `test`), dropped at the end, so
   parallel runs never meet. A server that does not answer is skipped, unless VPR_TEST_REQUIRE_DATABASES=1
   (CI) makes that a failure.
@@ -13,7 +16,6 @@
 from __future__ import annotations
 
 import io
-import json
 import os
 import uuid
 from dataclasses import dataclass
@@ -105,12 +107,6 @@ class FreshDatabase:
         self.admin.dispose()
 
 
-@pytest.fixture(scope="session", params=["sqlite", "mariadb", "postgresql"])
-def gateway_databases(request, tmp_path_factory):
-    databases = FreshDatabase(request.param, tmp_path_factory)
-    yield databases
-    databases.drop_all()
-
 
 # -- the cluster ---------------------------------------------------------------------------------------------
 @dataclass
@@ -122,85 +118,6 @@ class Cluster:
     model_id: str
     descriptor_dim: int
     items: dict  # city -> list of (item dict, image path)
-
-
-@pytest.fixture(scope="session")
-def gateway_cluster(tmp_path_factory):
-    import numpy as np
-    from cluster_support import LoopThread
-    from factories import textured_image
-
-    from services.embedder.config import EmbedderSettings
-    from services.embedder.server import create_server as create_embedder
-    from services.router.config import RouterSettings
-    from services.router.server import create_server as create_router
-    from services.settings import load_settings
-    from services.shard.config import ShardSettings
-    from vpr.cluster.clients import BlockingEmbedderClient
-    from vpr.datasets import ImageRecord
-    from vpr.gallery.store import GalleryStore, item_from_record
-    from vpr.geo import offset_to_lat_lng
-    from vpr.poi import PoiTable
-
-    loop = LoopThread()
-    root = tmp_path_factory.mktemp("gateway-cluster")
-    # Multi-scale, as served by default (320+512 there), at small sizes so that the suite stays quick.
-    settings = load_settings(EmbedderSettings, engine="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
-                                 decode_workers=1, grace_s=0, onnx_cache_dir=root / "onnx")
-
-    async def start_embedder():
-        server = create_embedder(settings)
-        await server.start()
-        return server
-    embedder = loop.run(start_embedder(), timeout=180)
-    embedder_addr = f"127.0.0.1:{embedder.port}"
-
-    store = GalleryStore(root / "gallery")
-    items = {}
-    with BlockingEmbedderClient(embedder_addr, timeout_s=60) as client:
-        for city_index, (city, (lat0, lng0)) in enumerate(CITY_CENTRES.items()):
-            folder = root / "images" / city
-            folder.mkdir(parents=True)
-            records = []
-            for i in range(ITEMS_PER_CITY):
-                path = folder / f"{city}_{i:02d}.jpg"
-                path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
-                lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
-                records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city=city,
-                                           date="2016-09", pano_id=f"{city[0]}{i}", crop_index=i % 7,
-                                           heading=45.0 * (i % 8), pano_path=str(folder / f"pano{i}.jpg")))
-            embedding = client.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
-            pois = PoiTable([f"{city.title()} Centrale", f"{city.title()} Porta"], ["metro", "metro"],
-                            np.array([lat0, lat0 + 0.002]), np.array([lng0, lng0 + 0.002]))
-            city_items = [item_from_record(r, city) for r in records]
-            store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
-            items[city] = [(item, Path(item["path"])) for item in city_items]
-        model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
-
-    # input_long_side and long sides as the embedder has them: a re-ranking shard loads the same model
-    # (same model id).
-    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0,
-                                             input_long_side=64, long_sides=CLUSTER_LONG_SIDES,
-                                             rerank_prepare=True))
-              for city in CITY_CENTRES]
-    for shard, _ in shards:
-        shard.servicer.wait_local_features(timeout_s=120)
-    shards_file = root / "shards.json"
-    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]}
-                                                  for c, (_, a) in zip(CITY_CENTRES, shards)]}))
-
-    async def start_router():
-        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
-        port = router.port
-        await router.start()
-        return router, port
-    router, router_port = loop.run(start_router())
-    yield Cluster(loop, embedder_addr, f"127.0.0.1:{router_port}", store.root, model_id, dim, items)
-    loop.run(router.stop(0))
-    for shard, _ in shards:
-        loop.run(shard.stop(0))
-    loop.run(embedder.stop(0))
-    loop.close()
 
 
 # -- the gateway ---------------------------------------------------------------------------------------------
@@ -264,20 +181,3 @@ def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overr
                   max_pixels=1_000_000, prediction_retention_days=7, retention_interval_s=3600)
     fields.update(overrides)
     return load_settings(GatewaySettings, **fields)
-
-
-@pytest.fixture(scope="session")
-def gw(gateway_databases, gateway_cluster, tmp_path_factory):
-    from fastapi.testclient import TestClient
-
-    from services.gateway.app import create_app
-    from services.gateway.db import downgrade
-
-    url = gateway_databases.new()
-    clock = FakeClock()
-    settings = gateway_settings(gateway_cluster, url, tmp_path_factory.mktemp("gateway-storage"))
-    app = create_app(settings, clock=clock)
-    with TestClient(app) as client:
-        yield GatewayHarness(app, client, clock, gateway_cluster, settings, url)
-    downgrade(app.state.gateway.database.engine)  # the migrations also run down, then the database goes
-    app.state.gateway.database.dispose()

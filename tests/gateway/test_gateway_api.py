@@ -1,6 +1,6 @@
 """The gateway's API against a real cluster (embedder, shards, router over gRPC), on SQLite, MariaDB and PostgreSQL.
 
-`gw` (tests/gateway_fixtures.py) is one app per database behind FastAPI's TestClient, with a FakeClock.
+`gw` (tests/gateway/conftest.py) is one app per database behind FastAPI's TestClient, with a FakeClock.
 Each test makes its own users, so tests share the app without sharing state.
 """
 
@@ -13,10 +13,10 @@ import math
 import numpy as np
 import pytest
 import sqlalchemy as sa
-from gateway_fixtures import CITY_CENTRES, ITEMS_PER_CITY
 from PIL import Image
 
 from services.gateway.models import SearchRecord
+from tests.support.gateway import CITY_CENTRES, ITEMS_PER_CITY
 from vpr.geo import haversine_m
 from vpr.sdk import Client, GatewayError
 from vpr.search import confidences
@@ -229,7 +229,7 @@ def test_thesis_parameters_in_the_form_files_synonyms_and_uid(gw):
 
 # -- async jobs -------------------------------------------------------------------------------------------
 def test_an_async_batch_reports_progress_and_results(gw):
-    from cluster_support import wait_until
+    from tests.support.cluster import wait_until
 
     user, stranger = gw.user(), gw.user()
     images = [gw.query_image("turin", i)[0] for i in (0, 6)]

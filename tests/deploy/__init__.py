@@ -1,0 +1,1 @@
+"""deploy/ manifests and the one-command launcher (services/launch)."""

@@ -1,0 +1,1 @@
+"""The embedder service (services/embedder) over real gRPC."""

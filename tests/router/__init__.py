@@ -1,0 +1,1 @@
+"""The router service (services/router) over real shards, and the cluster under faults."""

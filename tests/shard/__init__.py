@@ -1,0 +1,1 @@
+"""The shard service (services/shard) over real gRPC."""
