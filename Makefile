@@ -30,6 +30,7 @@ test: install
 	# The layering contracts and the lint rules hold before any test runs.
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	# Everything is installed and up, so a database or browser test that cannot run fails instead of skipping.
 	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 $(VENV)/bin/pytest -q
 

@@ -84,10 +84,15 @@ def latency(runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int, rerank_k
             wall[i].append(1000 * (time.perf_counter() - w))
             cpu[i].append(1000 * (time.process_time() - c))
     med = statistics.median
-    return [{"ms": med(wall[i]), "cpu_ms": med(cpu[i]),
-             "added_ms": med([b - a for a, b in zip(wall[0], wall[i])]) if i else None,
-             "added_cpu_ms": med([b - a for a, b in zip(cpu[0], cpu[i])]) if i else None}
-            for i in range(len(runs))]
+    return [
+        {
+            "ms": med(wall[i]),
+            "cpu_ms": med(cpu[i]),
+            "added_ms": med([b - a for a, b in zip(wall[0], wall[i])]) if i else None,
+            "added_cpu_ms": med([b - a for a, b in zip(cpu[0], cpu[i])]) if i else None,
+        }
+        for i in range(len(runs))
+    ]
 
 
 class QueryNormalizingEmbedder:
@@ -96,8 +101,11 @@ class QueryNormalizingEmbedder:
 
     def __init__(self, embedder, normalize):
         self.embedder, self.normalize = embedder, normalize
-        self.model_id, self.descriptor_dim, self.long_sides = embedder.model_id, embedder.descriptor_dim, \
-            embedder.long_sides
+        self.model_id, self.descriptor_dim, self.long_sides = (
+            embedder.model_id,
+            embedder.descriptor_dim,
+            embedder.long_sides,
+        )
 
     @property
     def images_embedded(self) -> int:
@@ -116,8 +124,11 @@ def city_for(database: str, embedder, base_model_id: str) -> str:
     city = database.replace("_", "-")
     if embedder.model_id == base_model_id:
         return city
-    tail = embedder.model_id[len(base_model_id):] if embedder.model_id.startswith(base_model_id) else \
-        embedder.model_id.split("-")[-1][:8]
+    tail = (
+        embedder.model_id[len(base_model_id) :]
+        if embedder.model_id.startswith(base_model_id)
+        else embedder.model_id.split("-")[-1][:8]
+    )
     return (city + "-" + "".join(c if c.isalnum() else "-" for c in tail.replace("+", "-")).strip("-"))[:64]
 
 
@@ -137,8 +148,7 @@ def run_pair(api: VPR, data: Path, database: str, queries: str, city: str, reran
     return row
 
 
-def add_latency(rows: list[dict], runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int,
-                rerank_k: int) -> None:
+def add_latency(rows: list[dict], runs: list[tuple[VPR, str, bool]], q_csv: Path, count: int, rerank_k: int) -> None:
     """Interleaved latency of runs (runs[0] = the global-only base) into rows (one per run)."""
     if not count:
         return
@@ -148,29 +158,41 @@ def add_latency(rows: list[dict], runs: list[tuple[VPR, str, bool]], q_csv: Path
 
 def print_table(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
-    print(f"{'database → queries':<27} {'method':<34} {'R@1':>6} {'R@5':>6} {'R@10':>6} {'R@20':>6} {'exact':>6}"
-          f" {'AP':>6} {'ms/q':>7} {'+ms':>6} {'+cpu':>6} {'+KB/img':>8}")
+    print(
+        f"{'database → queries':<27} {'method':<34} {'R@1':>6} {'R@5':>6} {'R@10':>6} {'R@20':>6} {'exact':>6}"
+        f" {'AP':>6} {'ms/q':>7} {'+ms':>6} {'+cpu':>6} {'+KB/img':>8}"
+    )
     for r in rows:
         ms = f"{r['ms_query']:7.1f}" if r.get("ms_query") is not None else f"{'-':>7}"
         added = f"{r['added_ms']:6.1f}" if r.get("added_ms") is not None else f"{'-':>6}"
         cpu = f"{r['added_cpu_ms']:6.1f}" if r.get("added_cpu_ms") is not None else f"{'-':>6}"
-        print(f"{r['pair']:<27} {r['method']:<34} {r['R@1']:>6.3f} {r['R@5']:>6.3f} {r['R@10']:>6.3f} {r['R@20']:>6.3f}"
-              f" {r['exact_R@1']:>6.3f} {r['ap']:>6.3f} {ms} {added} {cpu} {r['local_kb_per_image']:>8.1f}")
+        print(
+            f"{r['pair']:<27} {r['method']:<34} {r['R@1']:>6.3f} {r['R@5']:>6.3f} {r['R@10']:>6.3f} {r['R@20']:>6.3f}"
+            f" {r['exact_R@1']:>6.3f} {r['ap']:>6.3f} {ms} {added} {cpu} {r['local_kb_per_image']:>8.1f}"
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--out", type=Path, default=Path("var/bench"))
-    parser.add_argument("--store", type=Path, default=Path("var/bench/gardens_point_store"),
-                        help="Gallery store (kept: re-runs reuse descriptors and gallery local features).")
+    parser.add_argument(
+        "--store",
+        type=Path,
+        default=Path("var/bench/gardens_point_store"),
+        help="Gallery store (kept: re-runs reuse descriptors and gallery local features).",
+    )
     parser.add_argument("--model", default=None)
     parser.add_argument("--rerank-k", type=int, default=20)
     parser.add_argument("--latency-queries", type=int, default=40, help="Single-image searches timed per row.")
     parser.add_argument("--ablation-latency-queries", type=int, default=20, help="The same, for ablation rows.")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores).")
-    parser.add_argument("--engine", default="onnxruntime", choices=("onnxruntime", "torch"),
-                        help="Forward passes of queries and galleries (the embedders serve onnxruntime).")
+    parser.add_argument(
+        "--engine",
+        default="onnxruntime",
+        choices=("onnxruntime", "torch"),
+        help="Forward passes of queries and galleries (the embedders serve onnxruntime).",
+    )
     parser.add_argument("--ablation", action="store_true", help="Also measure each lever alone.")
     parser.add_argument("--ablation-only", action="store_true", help="Only the ablation table.")
     parser.add_argument("--pairs", default="all", help="Comma-separated pair indices 0-2 (default all).")
@@ -182,14 +204,15 @@ def main() -> None:
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES
     from vpr.rerank import MULTI_SCALE_SETTINGS, SINGLE_SCALE_SETTINGS
+
     model = load_model(args.model or DEFAULT_MODEL)
     forward = build_forward(args.engine, model, threads=args.threads, cache_dir=args.store / ".onnx-cache")
     args.forward = forward
-    single = Embedder(model, (model.input_long_side,), forward)   # the model's own descriptor
+    single = Embedder(model, (model.input_long_side,), forward)  # the model's own descriptor
     multi = Embedder(model, DEFAULT_LONG_SIDES, forward)
     scales = "+".join(map(str, DEFAULT_LONG_SIDES))
     rows = []
-    for database, queries in ([] if args.ablation_only else pairs):
+    for database, queries in [] if args.ablation_only else pairs:
         base_api = VPR(args.store, progress=False, embedder=single)
         ms_api = VPR(args.store, progress=False, embedder=multi)  # re-ranks with settings_for(320+512)
         base_city, ms_city = city_for(database, single, model.model_id), city_for(database, multi, model.model_id)
@@ -201,34 +224,61 @@ def main() -> None:
         ms["method"] = f"global multi-scale {scales}"
         served = run_pair(ms_api, args.data, database, queries, ms_city, True, args.rerank_k)
         served["method"] = f"ms {scales} + re-rank {args.rerank_k} (served)"  # local features 512 + 320
-        add_latency([base, single_rr, ms, served], [(base_api, base_city, False), (base_api, base_city, True),
-                                                    (ms_api, ms_city, False), (ms_api, ms_city, True)],
-                    args.data / f"{queries}.csv", args.latency_queries, args.rerank_k)
+        add_latency(
+            [base, single_rr, ms, served],
+            [
+                (base_api, base_city, False),
+                (base_api, base_city, True),
+                (ms_api, ms_city, False),
+                (ms_api, ms_city, True),
+            ],
+            args.data / f"{queries}.csv",
+            args.latency_queries,
+            args.rerank_k,
+        )
         rows += [base, single_rr, ms, served]
     if rows:
-        print_table(f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
-                    f"ms/q = one single-image search (median wall ms, {args.engine}, {args.threads} threads), +ms = added "
-                    f"vs the global 320 search (median of interleaved per-query differences), +cpu = the same in "
-                    f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
-                    f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
-                    rows)
-        print(f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings served (multi-scale) "
-              f"{json.dumps(MULTI_SCALE_SETTINGS.to_dict())}; single-scale {json.dumps(SINGLE_SCALE_SETTINGS.to_dict())}")
+        print_table(
+            f"Gardens Point, R@N at 25 m (±2 frames); exact = exact-frame protocol (±8 ignored); "
+            f"ms/q = one single-image search (median wall ms, {args.engine}, {args.threads} threads), +ms = added "
+            f"vs the global 320 search (median of interleaved per-query differences), +cpu = the same in "
+            f"process CPU ms; +KB/img = gallery local features on disk (the global descriptor is "
+            f"{model.descriptor_dim * 4 / 1024:.0f} KB/img in every row); settings chosen on {TUNED_ON} only",
+            rows,
+        )
+        print(
+            f"model {rows[0]['model_id']}; multi-scale {scales}; re-rank settings served (multi-scale) "
+            f"{json.dumps(MULTI_SCALE_SETTINGS.to_dict())}; single-scale {json.dumps(SINGLE_SCALE_SETTINGS.to_dict())}"
+        )
     ablation = run_ablation(args, pairs, model) if (args.ablation or args.ablation_only) else []
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out / f"gardens_point-{stamp}.json"
-    out.write_text(json.dumps({"rows": rows, "ablation": ablation, "tuned_on": TUNED_ON,
-                               "multi_scale": list(DEFAULT_LONG_SIDES),
-                               "engine": args.engine, "rerank_settings": MULTI_SCALE_SETTINGS.to_dict(),
-                               "single_scale_rerank_settings": SINGLE_SCALE_SETTINGS.to_dict()},
-                              indent=2, ensure_ascii=False))
+    out.write_text(
+        json.dumps(
+            {
+                "rows": rows,
+                "ablation": ablation,
+                "tuned_on": TUNED_ON,
+                "multi_scale": list(DEFAULT_LONG_SIDES),
+                "engine": args.engine,
+                "rerank_settings": MULTI_SCALE_SETTINGS.to_dict(),
+                "single_scale_rerank_settings": SINGLE_SCALE_SETTINGS.to_dict(),
+            },
+            indent=2,
+            ensure_ascii=False,
+        )
+    )
     written = [str(out)]
     if rows:
         from vpr.evaluation import plot_recall, recall_curve
+
         plot = args.out / f"gardens_point-{stamp}-recall.png"
-        plot_recall({f"{r['pair']}, {r['method']}": recall_curve(r["first_positive_rank"], 20) for r in rows},
-                    plot, "Gardens Point, 25 m")
+        plot_recall(
+            {f"{r['pair']}, {r['method']}": recall_curve(r["first_positive_rank"], 20) for r in rows},
+            plot,
+            "Gardens Point, 25 m",
+        )
         written.append(str(plot))
     print(f"written {' and '.join(written)}")
 
@@ -242,6 +292,7 @@ def run_ablation(args, pairs, model) -> list[dict]:
     from vpr.models import DEFAULT_MODEL, load_model
     from vpr.multiscale import DEFAULT_LONG_SIDES
     from vpr.rerank import MULTI_SCALE_SETTINGS, PREVIOUS_SETTINGS, SINGLE_SCALE_SETTINGS, normalize_illumination
+
     gem4 = load_model(args.model or DEFAULT_MODEL)
     with torch.no_grad():
         gem4.pool.p.fill_(4.0)
@@ -253,8 +304,16 @@ def run_ablation(args, pairs, model) -> list[dict]:
         ("global 320, base", single, None, None),
         (f"global multi-scale {scales}", multi, None, None),
         ("global multi-scale 320+640", Embedder(model, (320, 640), args.forward), None, None),
-        ("global GeM p=4", Embedder(gem4, (320,), build_forward(
-            args.engine, gem4, threads=args.threads, cache_dir=args.store / ".onnx-cache")), None, None),
+        (
+            "global GeM p=4",
+            Embedder(
+                gem4,
+                (320,),
+                build_forward(args.engine, gem4, threads=args.threads, cache_dir=args.store / ".onnx-cache"),
+            ),
+            None,
+            None,
+        ),
         ("global, query CLAHE", single, None, "clahe"),
         ("re-rank previous (320 F 0.4)", single, P, None),
         ("  + centred descriptors", single, R(P, transform="center"), None),
@@ -278,21 +337,32 @@ def run_ablation(args, pairs, model) -> list[dict]:
             city = city_for(database, embedder, model.model_id)
             api.build(city, args.data / f"{database}.csv")
             if illumination:
-                api = VPR(args.store, progress=False,
-                          embedder=QueryNormalizingEmbedder(embedder, lambda p: normalize_illumination(p, illumination)))
+                api = VPR(
+                    args.store,
+                    progress=False,
+                    embedder=QueryNormalizingEmbedder(embedder, lambda p: normalize_illumination(p, illumination)),
+                )
             api.rerank_settings = settings
             row = run_pair(api, args.data, database, queries, city, settings is not None, args.rerank_k)
             row["method"] = label
             base_row: dict = {}
-            add_latency([base_row, row], [(base_api, base_city, False), (api, city, settings is not None)],
-                        q_csv, args.ablation_latency_queries, args.rerank_k)
+            add_latency(
+                [base_row, row],
+                [(base_api, base_city, False), (api, city, settings is not None)],
+                q_csv,
+                args.ablation_latency_queries,
+                args.rerank_k,
+            )
             if label == "global 320, base":
                 row["added_ms"] = row["added_cpu_ms"] = None
             row["global_kb_per_image"] = embedder.descriptor_dim * 4 / 1024
             rows.append(row)
             print_table("", [row])
-    print_table("Ablation (each lever alone; +ms / +cpu vs the global 320 search, interleaved; +KB/img = gallery "
-                "local features on disk; the global descriptor is 5 KB/img in every row)", rows)
+    print_table(
+        "Ablation (each lever alone; +ms / +cpu vs the global 320 search, interleaved; +KB/img = gallery "
+        "local features on disk; the global descriptor is 5 KB/img in every row)",
+        rows,
+    )
     return rows
 
 

@@ -48,10 +48,16 @@ MODEL_ID = "bench-model"
 
 def start_router(shards_file: Path, **env) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    variables = {**os.environ, "VPR_ROUTER_SHARDS_FILE": str(shards_file), "VPR_ROUTER_PORT": str(port),
-                 "VPR_ROUTER_LOG_LEVEL": "WARNING", **{f"VPR_ROUTER_{k.upper()}": str(v) for k, v in env.items()}}
-    process = subprocess.Popen([sys.executable, "-m", "services.router"], cwd=ROOT, env=variables,
-                               stdout=subprocess.DEVNULL)
+    variables = {
+        **os.environ,
+        "VPR_ROUTER_SHARDS_FILE": str(shards_file),
+        "VPR_ROUTER_PORT": str(port),
+        "VPR_ROUTER_LOG_LEVEL": "WARNING",
+        **{f"VPR_ROUTER_{k.upper()}": str(v) for k, v in env.items()},
+    }
+    process = subprocess.Popen(
+        [sys.executable, "-m", "services.router"], cwd=ROOT, env=variables, stdout=subprocess.DEVNULL
+    )
     address = f"127.0.0.1:{port}"
     wait_until(lambda: process.poll() is not None or health_status(address) == 1, 30, what="router")
     return process, address
@@ -66,8 +72,12 @@ async def measure(args, shard_address: str, plain_router: str, cached_router: st
     shard = ShardClient(shard_address, timeout_s=10)
     router = RouterClient(plain_router, timeout_s=10)
     cached = RouterClient(cached_router, timeout_s=10)
-    timings: dict[str, list[float]] = {"shard direct": [], "router (no cache)": [], "router cache miss": [],
-                                       "router cache hit": []}
+    timings: dict[str, list[float]] = {
+        "shard direct": [],
+        "router (no cache)": [],
+        "router cache miss": [],
+        "router cache hit": [],
+    }
     repeated = router_request(unit_rows(rng, args.batch, args.dim), args.k, model_id=MODEL_ID)
 
     async def timed(name, call):
@@ -79,14 +89,16 @@ async def measure(args, shard_address: str, plain_router: str, cached_router: st
     await cached.search(repeated)  # the entry the hits will read
     for round_number in range(args.rounds + 10):
         queries = unit_rows(rng, args.batch, args.dim)
-        shard_request = shard_pb2.ShardSearchRequest(queries=descriptors_to_proto(queries, MODEL_ID), k=args.k,
-                                                     precision=5)
-        calls = [("shard direct", lambda: shard.search(shard_request)),
-                 ("router (no cache)", lambda: router.search(router_request(queries, args.k, model_id=MODEL_ID))),
-                 ("router cache miss", lambda: cached.search(router_request(queries + 1e-3, args.k,
-                                                                            model_id=MODEL_ID))),
-                 ("router cache hit", lambda: cached.search(repeated))]
-        for name, call in calls[round_number % 4:] + calls[:round_number % 4]:
+        shard_request = shard_pb2.ShardSearchRequest(
+            queries=descriptors_to_proto(queries, MODEL_ID), k=args.k, precision=5
+        )
+        calls = [
+            ("shard direct", lambda: shard.search(shard_request)),
+            ("router (no cache)", lambda: router.search(router_request(queries, args.k, model_id=MODEL_ID))),
+            ("router cache miss", lambda: cached.search(router_request(queries + 1e-3, args.k, model_id=MODEL_ID))),
+            ("router cache hit", lambda: cached.search(repeated)),
+        ]
+        for name, call in calls[round_number % 4 :] + calls[: round_number % 4]:
             response = await timed(name, call())
             if name == "router cache hit":
                 assert response.cached
@@ -133,25 +145,42 @@ def main() -> None:
 
     base = statistics.median(timings["shard direct"])
     rows = []
-    print(f"\n{args.items} items × {args.dim}-d flat index, {args.batch} descriptors/request, k={args.k}, "
-          f"{args.rounds} requests per path, sequential, one client\n")
+    print(
+        f"\n{args.items} items × {args.dim}-d flat index, {args.batch} descriptors/request, k={args.k}, "
+        f"{args.rounds} requests per path, sequential, one client\n"
+    )
     print(f"{'path':<22}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'× shard p50':>13}")
     for name, samples in timings.items():
         p50 = statistics.median(samples)
-        row = {"path": name, "p50_ms": p50 * 1000, "p90_ms": percentile_ms(samples, 90),
-               "p99_ms": percentile_ms(samples, 99), "ratio_to_shard_p50": p50 / base}
+        row = {
+            "path": name,
+            "p50_ms": p50 * 1000,
+            "p90_ms": percentile_ms(samples, 90),
+            "p99_ms": percentile_ms(samples, 99),
+            "ratio_to_shard_p50": p50 / base,
+        }
         rows.append(row)
-        print(f"{name:<22}{row['p50_ms']:>9.2f}{row['p90_ms']:>9.2f}{row['p99_ms']:>9.2f}{row['ratio_to_shard_p50']:>13.3f}")
+        print(
+            f"{name:<22}{row['p50_ms']:>9.2f}{row['p90_ms']:>9.2f}{row['p99_ms']:>9.2f}{row['ratio_to_shard_p50']:>13.3f}"
+        )
     ratio = rows[1]["ratio_to_shard_p50"]
     hit_vs_miss = rows[3]["p50_ms"] / rows[2]["p50_ms"]
-    print(f"\nrouter/shard p50 ratio {ratio:.3f} (goal ≤ 1.15: {'met' if ratio <= 1.15 else 'NOT met'}); "
-          f"cache hit p50 is {hit_vs_miss:.3f}× a miss")
+    print(
+        f"\nrouter/shard p50 ratio {ratio:.3f} (goal ≤ 1.15: {'met' if ratio <= 1.15 else 'NOT met'}); "
+        f"cache hit p50 is {hit_vs_miss:.3f}× a miss"
+    )
     out = ROOT / "var" / "bench"
     out.mkdir(parents=True, exist_ok=True)
-    report = {"benchmark": "router", "settings": vars(args), "rows": rows, "router_over_shard_p50": ratio,
-              "cache_hit_over_miss_p50": hit_vs_miss, "goal_router_over_shard_p50": 1.15,
-              "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
-              "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    report = {
+        "benchmark": "router",
+        "settings": vars(args),
+        "rows": rows,
+        "router_over_shard_p50": ratio,
+        "cache_hit_over_miss_p50": hit_vs_miss,
+        "goal_router_over_shard_p50": 1.15,
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+        "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     (out / "bench_router.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {out / 'bench_router.json'}")
 

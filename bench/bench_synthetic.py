@@ -32,10 +32,12 @@ def main() -> None:
         "panorama band 512x3584 (day)": lambda: city.render_band(east, north, 33.0),
         "panorama band 512x3584 (night)": lambda: city.render_band(east, north, 33.0, night=True),
         "full panorama 1792x3584 (day)": lambda: city.render_panorama(east, north, 33.0),
-        f"query photo {q.width}x{q.height} fov 75 (day)": lambda: city.render_perspective(east + 3, north, 120.0, 75.0,
-                                                                                         q.width, q.height),
+        f"query photo {q.width}x{q.height} fov 75 (day)": lambda: city.render_perspective(
+            east + 3, north, 120.0, 75.0, q.width, q.height
+        ),
         f"query photo {q.width}x{q.height} fov 75 (night)": lambda: city.render_perspective(
-            east + 3, north, 120.0, 75.0, q.width, q.height, night=True),
+            east + 3, north, 120.0, 75.0, q.width, q.height, night=True
+        ),
     }
     for name, fn in cases.items():
         wall, cpu = timed(fn)

@@ -65,7 +65,7 @@ def main() -> None:
     cities = [city for city in demo_cities() if city in store.cities()]
     if not cities:
         raise SystemExit(f"no demo galleries in {args.learn_store}: run `make demo` once first")
-    paths = [item["path"] for city in cities for item in store.open(city).items][::args.every]
+    paths = [item["path"] for city in cities for item in store.open(city).items][:: args.every]
     print(f"learning on {len(paths)} synthetic crops of {', '.join(cities)} at {DEFAULT_LONG_SIDES}", flush=True)
     learned = np.stack([d for path in paths for d in unprojected(model, path)])
     walks = {}
@@ -77,7 +77,12 @@ def main() -> None:
     rows = [("multi-scale, unprojected", Embedder(model, DEFAULT_LONG_SIDES))]
     for dim in (int(x) for x in args.dims.split(",")):
         for whiten in (False, True):
-            rows.append((f"{'whitened' if whiten else 'PCA'}-{dim}", Embedder(fit_projection(model, learned, dim, whiten), DEFAULT_LONG_SIDES)))
+            rows.append(
+                (
+                    f"{'whitened' if whiten else 'PCA'}-{dim}",
+                    Embedder(fit_projection(model, learned, dim, whiten), DEFAULT_LONG_SIDES),
+                )
+            )
     for label, embedder in rows:
         print(f"{label:<24}" + "".join(f"{r:28.3f}" for r in recall_at_1(embedder, walks)), flush=True)
 

@@ -1,7 +1,8 @@
 """Adds full-forward global descriptors at extra long sides to the var/tune dumps (see tune_rerank_gp.py).
 
-    .venv/bin/python bench/tune_dump_globals.py 448,512 day_left day_right night_right
+.venv/bin/python bench/tune_dump_globals.py 448,512 day_left day_right night_right
 """
+
 import sys
 from pathlib import Path
 
@@ -23,7 +24,11 @@ for name in sys.argv[2:]:
     for side in sides:
         if side in data["global"]:
             continue
-        data["global"][side] = torch.stack([forward(model, normalize_illumination(decode_image(p).pixels, variant),
-                                                    side, True)[0] for p in data["paths"]])
+        data["global"][side] = torch.stack(
+            [
+                forward(model, normalize_illumination(decode_image(p).pixels, variant), side, True)[0]
+                for p in data["paths"]
+            ]
+        )
         print(name, side, flush=True)
     torch.save(data, OUT / f"{name}.pt")

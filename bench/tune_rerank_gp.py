@@ -41,8 +41,8 @@ OUT = Path("var/tune")
 FOLDERS = ("day_left", "day_right", "night_right")
 PAIRS = [("day_right", "night_right"), ("day_left", "night_right"), ("day_left", "day_right")]
 BLOCKS = (8, 10, 12)
-GLOBAL_SIDES = (320, 640)       # full forward (global descriptor + block maps)
-LOCAL_SIDES = (448, 512)        # partial forward to the last captured block (maps only)
+GLOBAL_SIDES = (320, 640)  # full forward (global descriptor + block maps)
+LOCAL_SIDES = (448, 512)  # partial forward to the last captured block (maps only)
 
 
 def paths(folder: str) -> list[str]:
@@ -54,12 +54,12 @@ def paths(folder: str) -> list[str]:
 @torch.inference_mode()
 def forward(model, pixels: np.ndarray, side: int, full: bool):
     bb = model.backbone
-    x = model.preprocess(torch.from_numpy(np.ascontiguousarray(resize_long_side(pixels, side)))[None]
-                         .permute(0, 3, 1, 2).contiguous())
+    x = model.preprocess(
+        torch.from_numpy(np.ascontiguousarray(resize_long_side(pixels, side)))[None].permute(0, 3, 1, 2).contiguous()
+    )
     maps = {}
     if full:
-        hooks = [bb._blocks[b].register_forward_hook(lambda _m, _i, o, b=b: maps.__setitem__(b, o[0]))
-                 for b in BLOCKS]
+        hooks = [bb._blocks[b].register_forward_hook(lambda _m, _i, o, b=b: maps.__setitem__(b, o[0])) for b in BLOCKS]
         try:
             d = model(x)[0].float()
         finally:
@@ -67,7 +67,7 @@ def forward(model, pixels: np.ndarray, side: int, full: bool):
                 h.remove()
         return d, maps
     x = bb._swish(bb._bn0(bb._conv_stem(x)))
-    for i, block in enumerate(list(bb._blocks)[:max(BLOCKS) + 1]):
+    for i, block in enumerate(list(bb._blocks)[: max(BLOCKS) + 1]):
         x = block(x)
         if i in BLOCKS:
             maps[i] = x[0]
@@ -134,14 +134,21 @@ def local_features(name: str, side: int, s: RerankSettings) -> list:
     if key not in _FEATURES:
         maps = load(name)["maps"][(side, s.block)]
         stride = 2 ** (4 if s.block <= 10 else 5)
-        _FEATURES[key] = [features_from_map(m.float(), stride, s.max_keypoints, s.storage, s.transform)
-                          for m in maps]
+        _FEATURES[key] = [features_from_map(m.float(), stride, s.max_keypoints, s.storage, s.transform) for m in maps]
     return _FEATURES[key]
 
 
-def evaluate(db: str, q: str, s: RerankSettings | None, qvariant: str | None = None,
-             global_sides: tuple[int, ...] = (320,), local_qvariant: str | None = "same", k: int = 20,
-             query_sides: tuple[int, ...] | None = None, also: list[RerankSettings] = ()) -> dict:
+def evaluate(
+    db: str,
+    q: str,
+    s: RerankSettings | None,
+    qvariant: str | None = None,
+    global_sides: tuple[int, ...] = (320,),
+    local_qvariant: str | None = "same",
+    k: int = 20,
+    query_sides: tuple[int, ...] | None = None,
+    also: list[RerankSettings] = (),
+) -> dict:
     qname = q + (f"-{qvariant}" if qvariant else "")
     gd, gq = global_desc(db, global_sides), global_desc(qname, query_sides or global_sides)
     sim = gq @ gd.T
@@ -174,8 +181,14 @@ def evaluate(db: str, q: str, s: RerankSettings | None, qvariant: str | None = N
 def fmt(label: str, row: dict) -> str:
     b = row["base"]
     r = row.get("rerank", {})
-    tail = (f" | rr R@1 {r['R@1']:.3f} R@5 {r['R@5']:.3f} R@20 {r['R@20']:.3f} same-frame@1 {row['exact_R@1']:.3f}"
-            f" {row['verify_ms']:.0f}ms") if r else ""
+    tail = (
+        (
+            f" | rr R@1 {r['R@1']:.3f} R@5 {r['R@5']:.3f} R@20 {r['R@20']:.3f} same-frame@1 {row['exact_R@1']:.3f}"
+            f" {row['verify_ms']:.0f}ms"
+        )
+        if r
+        else ""
+    )
     return f"{label:<58} base R@1 {b['R@1']:.3f} R@20 {b['R@20']:.3f}{tail}"
 
 
@@ -187,11 +200,12 @@ def sweep(args) -> None:
     for db, q in pairs:
         print(f"== {db} -> {q}", flush=True)
         if configs is None:
-            for gs, qs in [((320,), None), ((640,), None), ((320, 640), None), ((320,), (320, 640)),
-                           ((320,), (640,))]:
-                for qv in ([None, "gamma", "clahe"] if q.startswith("night") else [None]):
-                    print(fmt(f"global db {gs} q {qs or gs} q={qv}", evaluate(db, q, None, qv, gs, query_sides=qs)),
-                          flush=True)
+            for gs, qs in [((320,), None), ((640,), None), ((320, 640), None), ((320,), (320, 640)), ((320,), (640,))]:
+                for qv in [None, "gamma", "clahe"] if q.startswith("night") else [None]:
+                    print(
+                        fmt(f"global db {gs} q {qs or gs} q={qv}", evaluate(db, q, None, qv, gs, query_sides=qs)),
+                        flush=True,
+                    )
             continue
         for c in configs:
             c = dict(c)
@@ -199,8 +213,13 @@ def sweep(args) -> None:
             qs = tuple(c.pop("global_q")) if "global_q" in c else None
             also = [dataclasses.replace(D, **a) for a in c.pop("also", [])]
             s = dataclasses.replace(D, **c)
-            print(fmt(f"{json.dumps(c)} q={qv}/{lqv} g={gs}/{qs} +{len(also)}",
-                      evaluate(db, q, s, qv, gs, lqv, query_sides=qs, also=also)), flush=True)
+            print(
+                fmt(
+                    f"{json.dumps(c)} q={qv}/{lqv} g={gs}/{qs} +{len(also)}",
+                    evaluate(db, q, s, qv, gs, lqv, query_sides=qs, also=also),
+                ),
+                flush=True,
+            )
 
 
 def main() -> None:
@@ -208,8 +227,9 @@ def main() -> None:
     parser.add_argument("what", choices=("dump", "sweep"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--pair", default="1")
-    parser.add_argument("--configs", default=None, help="JSON list of RerankSettings overrides (+ qvariant, "
-                                                        "global, local_q)")
+    parser.add_argument(
+        "--configs", default=None, help="JSON list of RerankSettings overrides (+ qvariant, global, local_q)"
+    )
     args = parser.parse_args()
     dump(args) if args.what == "dump" else sweep(args)
 

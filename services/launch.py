@@ -78,7 +78,10 @@ def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: 
             if process.poll() is not None:
                 raise RuntimeError(f"{name} exited with code {process.returncode}; see its log")
             try:
-                if stub.Check(health_pb2.HealthCheckRequest(), timeout=1.0).status == health_pb2.HealthCheckResponse.SERVING:
+                if (
+                    stub.Check(health_pb2.HealthCheckRequest(), timeout=1.0).status
+                    == health_pb2.HealthCheckResponse.SERVING
+                ):
                     return
             except grpc.RpcError:
                 pass
@@ -94,8 +97,14 @@ class Cluster:
     def start(self, name: str, module: str, env: dict[str, str]) -> subprocess.Popen:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = open(self.logs / f"{name}.log", "ab")
-        process = subprocess.Popen([sys.executable, "-m", module], env={**os.environ, **env}, cwd=ROOT,
-                                   stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        process = subprocess.Popen(
+            [sys.executable, "-m", module],
+            env={**os.environ, **env},
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         self.processes.append((name, process))
         return process
 
@@ -128,9 +137,14 @@ def launch(args) -> None:
         embedders = []
         for index in range(args.embedders):
             port = free_port()
-            env = {"VPR_EMBEDDER_PORT": str(port), "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
-                   "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders))}
-            embedders.append((f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env)))
+            env = {
+                "VPR_EMBEDDER_PORT": str(port),
+                "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
+                "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders)),
+            }
+            embedders.append(
+                (f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env))
+            )
         for name, address, process in embedders:
             wait_serving(address, process, name, args.timeout_s)
         embedder_addresses = ",".join(address for _, address, _ in embedders)
@@ -148,8 +162,12 @@ def launch(args) -> None:
 
         def start_shard(city: str) -> tuple[str, str, subprocess.Popen]:
             port = free_port()
-            env = {"VPR_SHARD_PORT": str(port), "VPR_SHARD_STORE_ROOT": str(store), "VPR_SHARD_CITY": city,
-                   "VPR_SHARD_RERANK_PREPARE": "1"}  # the demo's re-rank box works from the first search
+            env = {
+                "VPR_SHARD_PORT": str(port),
+                "VPR_SHARD_STORE_ROOT": str(store),
+                "VPR_SHARD_CITY": city,
+                "VPR_SHARD_RERANK_PREPARE": "1",
+            }  # the demo's re-rank box works from the first search
             if registry:
                 env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
             return city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
@@ -164,8 +182,13 @@ def launch(args) -> None:
         env = {"VPR_ROUTER_PORT": str(router_port), "VPR_ROUTER_SHARDS_FILE": str(shards_file)}
         cache = "in-process cache"
         if registry:
-            env.update({"VPR_ROUTER_CACHE_REDIS_URL": registry, "VPR_ROUTER_REGISTRY_REDIS_URL": registry,
-                        "VPR_ROUTER_REGISTRY_PREFIX": registry_prefix})
+            env.update(
+                {
+                    "VPR_ROUTER_CACHE_REDIS_URL": registry,
+                    "VPR_ROUTER_REGISTRY_REDIS_URL": registry,
+                    "VPR_ROUTER_REGISTRY_PREFIX": registry_prefix,
+                }
+            )
             cache = f"Redis cache and shard registry at {registry}"
         router = cluster.start("router", "services.router", env)
         router_address = f"127.0.0.1:{router_port}"
@@ -177,26 +200,37 @@ def launch(args) -> None:
         (gateway_state / "gateway.db").unlink(missing_ok=True)
         password = secrets.token_urlsafe(12)
         gateway_port = args.gateway_port or free_port()
-        env = {"VPR_GATEWAY_PORT": str(gateway_port), "VPR_GATEWAY_EMBEDDER_ADDR": embedder_addresses,
-               "VPR_GATEWAY_ROUTER_ADDR": router_address, "VPR_GATEWAY_STORE_ROOT": str(store),
-               "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
-               "VPR_GATEWAY_STORAGE_DIR": str(gateway_state), "VPR_GATEWAY_ADMIN_USERNAME": "admin",
-               "VPR_GATEWAY_DEMO_DATA_DIR": str(data),
-               "VPR_GATEWAY_ADMIN_PASSWORD": password}
+        env = {
+            "VPR_GATEWAY_PORT": str(gateway_port),
+            "VPR_GATEWAY_EMBEDDER_ADDR": embedder_addresses,
+            "VPR_GATEWAY_ROUTER_ADDR": router_address,
+            "VPR_GATEWAY_STORE_ROOT": str(store),
+            "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
+            "VPR_GATEWAY_STORAGE_DIR": str(gateway_state),
+            "VPR_GATEWAY_ADMIN_USERNAME": "admin",
+            "VPR_GATEWAY_DEMO_DATA_DIR": str(data),
+            "VPR_GATEWAY_ADMIN_PASSWORD": password,
+        }
         gateway = cluster.start("gateway", "services.gateway", env)
         gateway_url = f"http://127.0.0.1:{gateway_port}"
         wait_http_ready(f"{gateway_url}/readyz", gateway, "gateway", args.timeout_s)
         user_id, key = demo_api_key(gateway_url, "admin", password)
 
-        print(f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
-              f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
-              f"logs in {logs}")
+        print(
+            f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
+            f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
+            f"logs in {logs}"
+        )
         # a demo query photo (cities built later, e.g. by `vpr eval`, have none under the demo data)
         example = next((p for city in cities for p in sorted((data / city / "queries").glob("*.jpg"))), "photo.jpg")
-        print(f"web page: {gateway_url}/   login: admin / {password}   API key (user id {user_id}): {key}   "
-              f"docs: {gateway_url}/docs")
+        print(
+            f"web page: {gateway_url}/   login: admin / {password}   API key (user id {user_id}): {key}   "
+            f"docs: {gateway_url}/docs"
+        )
         print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
-        print(f"or:  curl -H 'X-API-Key: {key}' -F files=@{example} -F num_preds_per_query=5 {gateway_url}/api/v1/search")
+        print(
+            f"or:  curl -H 'X-API-Key: {key}' -F files=@{example} -F num_preds_per_query=5 {gateway_url}/api/v1/search"
+        )
         print("Ctrl-C stops everything.", flush=True)
         if args.exit_when_ready:
             return

@@ -39,14 +39,23 @@ from vpr.errors import CorruptFileError, NotFoundError, VPRError
 log = logging.getLogger(__name__)
 
 RPC_REQUESTS = Counter("vpr_rpc_requests_total", "gRPC requests handled", ["tier", "method", "code"])
-RPC_LATENCY = Histogram("vpr_rpc_latency_seconds", "gRPC handler latency", ["tier", "method"],
-                        buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
+RPC_LATENCY = Histogram(
+    "vpr_rpc_latency_seconds",
+    "gRPC handler latency",
+    ["tier", "method"],
+    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
+)
 
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        entry = {"ts": round(record.created, 3), "level": record.levelname, "logger": record.name,
-                 "msg": record.getMessage(), "request_id": REQUEST_ID.get()}
+        entry = {
+            "ts": round(record.created, 3),
+            "level": record.levelname,
+            "logger": record.name,
+            "msg": record.getMessage(),
+            "request_id": REQUEST_ID.get(),
+        }
         if record.exc_info:
             entry["exc"] = self.formatException(record.exc_info)
         return json.dumps(entry)
@@ -92,15 +101,18 @@ class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
                 RPC_REQUESTS.labels(tier, method, code).inc()
                 RPC_LATENCY.labels(tier, method).observe(time.perf_counter() - started)
 
-        return grpc.unary_unary_rpc_method_handler(observed, request_deserializer=handler.request_deserializer,
-                                                   response_serializer=handler.response_serializer)
+        return grpc.unary_unary_rpc_method_handler(
+            observed, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer
+        )
 
 
 def create_grpc_server(settings: ServiceSettings, tier: str, register: Callable[[grpc.aio.Server], None]):
     """A grpc.aio server with limits, interceptors, health and reflection (not started); `register(server)`
     adds the tier's servicers. Returns (server, port, health servicer)."""
-    options = [("grpc.max_receive_message_length", settings.max_message_bytes),
-               ("grpc.max_send_message_length", settings.max_message_bytes)]
+    options = [
+        ("grpc.max_receive_message_length", settings.max_message_bytes),
+        ("grpc.max_send_message_length", settings.max_message_bytes),
+    ]
     server = grpc.aio.server(interceptors=[ObservabilityInterceptor(tier)], options=options)
     register(server)
     health = health_aio.HealthServicer()
@@ -122,8 +134,10 @@ class GrpcService:
     def __init__(self, settings: ServiceSettings):
         self.settings = settings
         self.server, self.port, self.health = create_grpc_server(settings, self.tier, self.register)
-        reflection.enable_server_reflection([*self.service_names, health_pb2.DESCRIPTOR.services_by_name["Health"]
-                                             .full_name, reflection.SERVICE_NAME], self.server)
+        reflection.enable_server_reflection(
+            [*self.service_names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME],
+            self.server,
+        )
         self.tasks: list[asyncio.Task] = []
 
     def register(self, server: grpc.aio.Server) -> None:
@@ -151,10 +165,10 @@ class GrpcService:
         await self.listen()
         await self.prepare()
 
-    def every(self, interval_s: float | Callable[[], float], work: Callable[[], Awaitable[object]],
-              name: str) -> None:
+    def every(self, interval_s: float | Callable[[], float], work: Callable[[], Awaitable[object]], name: str) -> None:
         """Run `work` every `interval_s` (a number, or a function asked before each sleep) until close;
         an exception is logged and never ends the loop."""
+
         async def loop() -> None:
             while True:
                 await asyncio.sleep(interval_s() if callable(interval_s) else interval_s)
@@ -162,6 +176,7 @@ class GrpcService:
                     await work()
                 except Exception:  # noqa: BLE001 - one failed round must not end the loop
                     log.exception("%s: %s failed", self.tier, name)
+
         self.tasks.append(asyncio.create_task(loop(), name=f"{self.tier} {name}"))
 
     async def close(self) -> None:
@@ -210,8 +225,10 @@ def run_tier(settings_class: type[ServiceSettings], create: Callable[[ServiceSet
     metrics_port = start_metrics(settings)
     if metrics_port is not None:
         log.info("metrics on http://%s:%d/metrics", settings.host, metrics_port)
+
     async def created_and_served() -> None:  # a grpc.aio server belongs to the loop it is created in
         await serve(create(settings))
+
     try:
         asyncio.run(created_and_served())
     except (VPRError, RefusedToServe) as error:
@@ -254,12 +271,16 @@ def error_status(code: grpc.StatusCode, message: str, field: str | None = None) 
         detail = any_pb2.Any()
         detail.Pack(error_details_pb2.BadRequest(field_violations=[violation]))
         details.append(detail)
-    return rpc_status.to_status(status_pb2.Status(code=getattr(code_pb2, code.name), message=message,
-                                                  details=details))
+    return rpc_status.to_status(status_pb2.Status(code=getattr(code_pb2, code.name), message=message, details=details))
 
 
-async def abort(context: grpc.aio.ServicerContext, code: grpc.StatusCode, message: str,
-                field: str | None = None, trailing_metadata: tuple = ()) -> None:
+async def abort(
+    context: grpc.aio.ServicerContext,
+    code: grpc.StatusCode,
+    message: str,
+    field: str | None = None,
+    trailing_metadata: tuple = (),
+) -> None:
     """End the rpc with `code` and `message`, the field in the rich details when known."""
     status = error_status(code, message, field)
     await context.abort(code, message, trailing_metadata=tuple(trailing_metadata) + tuple(status.trailing_metadata))

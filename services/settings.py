@@ -62,11 +62,16 @@ def _names(new: str, *old: str) -> AliasChoices:
 
 # Old names of the descriptor's fields -> the name that replaces them.
 DEPRECATED_NAMES = {
-    "VPR_EMBEDDER_MODEL_NAME": "VPR_MODEL", "VPR_SHARD_MODEL_NAME": "VPR_MODEL",
-    "VPR_EMBEDDER_CHECKPOINT": "VPR_CHECKPOINT", "VPR_SHARD_CHECKPOINT": "VPR_CHECKPOINT",
-    "VPR_EMBEDDER_INPUT_LONG_SIDE": "VPR_INPUT_LONG_SIDE", "VPR_SHARD_INPUT_LONG_SIDE": "VPR_INPUT_LONG_SIDE",
-    "VPR_EMBEDDER_LONG_SIDES": "VPR_LONG_SIDES", "VPR_SHARD_LONG_SIDES": "VPR_LONG_SIDES",
-    "VPR_EMBEDDER_BACKEND": "VPR_ENGINE", "VPR_SHARD_ENGINE": "VPR_ENGINE",
+    "VPR_EMBEDDER_MODEL_NAME": "VPR_MODEL",
+    "VPR_SHARD_MODEL_NAME": "VPR_MODEL",
+    "VPR_EMBEDDER_CHECKPOINT": "VPR_CHECKPOINT",
+    "VPR_SHARD_CHECKPOINT": "VPR_CHECKPOINT",
+    "VPR_EMBEDDER_INPUT_LONG_SIDE": "VPR_INPUT_LONG_SIDE",
+    "VPR_SHARD_INPUT_LONG_SIDE": "VPR_INPUT_LONG_SIDE",
+    "VPR_EMBEDDER_LONG_SIDES": "VPR_LONG_SIDES",
+    "VPR_SHARD_LONG_SIDES": "VPR_LONG_SIDES",
+    "VPR_EMBEDDER_BACKEND": "VPR_ENGINE",
+    "VPR_SHARD_ENGINE": "VPR_ENGINE",
 }
 
 
@@ -80,21 +85,36 @@ class DescriptorSettings(BaseSettings):
 
     model_config = SettingsConfigDict(populate_by_name=True)
 
-    model_name: str = Field(DEFAULT_MODEL, validation_alias=_names("VPR_MODEL", *_old("VPR_MODEL")),
-                            description="a name from vpr.models.MODEL_CONFIGS")
-    checkpoint: Path | None = Field(None, validation_alias=_names("VPR_CHECKPOINT", *_old("VPR_CHECKPOINT")),
-                                    description="weights file (any layout vpr.models reads)")
-    input_long_side: int | None = Field(None, ge=32, le=4096,
-                                        validation_alias=_names("VPR_INPUT_LONG_SIDE", *_old("VPR_INPUT_LONG_SIDE")),
-                                        description="override the model's input size (changes the model id)")
+    model_name: str = Field(
+        DEFAULT_MODEL,
+        validation_alias=_names("VPR_MODEL", *_old("VPR_MODEL")),
+        description="a name from vpr.models.MODEL_CONFIGS",
+    )
+    checkpoint: Path | None = Field(
+        None,
+        validation_alias=_names("VPR_CHECKPOINT", *_old("VPR_CHECKPOINT")),
+        description="weights file (any layout vpr.models reads)",
+    )
+    input_long_side: int | None = Field(
+        None,
+        ge=32,
+        le=4096,
+        validation_alias=_names("VPR_INPUT_LONG_SIDE", *_old("VPR_INPUT_LONG_SIDE")),
+        description="override the model's input size (changes the model id)",
+    )
     # Multi-scale descriptors (vpr.multiscale): the mean of the model's descriptors at these long sides; the
     # model id then ends in "-ms320+512", so galleries of other scales refuse these queries. Empty: the
     # model's input size alone.
-    long_sides: LongSides = Field(DEFAULT_LONG_SIDES, validation_alias=_names("VPR_LONG_SIDES", *_old("VPR_LONG_SIDES")),
-                                  description="comma-separated long sides whose descriptors are averaged, e.g. 320,512")
+    long_sides: LongSides = Field(
+        DEFAULT_LONG_SIDES,
+        validation_alias=_names("VPR_LONG_SIDES", *_old("VPR_LONG_SIDES")),
+        description="comma-separated long sides whose descriptors are averaged, e.g. 320,512",
+    )
     engine: Literal["onnxruntime", "torch"] = Field(
-        "onnxruntime", validation_alias=_names("VPR_ENGINE", *_old("VPR_ENGINE")),
-        description=f"what runs the forward passes: {', '.join(ENGINES)}")
+        "onnxruntime",
+        validation_alias=_names("VPR_ENGINE", *_old("VPR_ENGINE")),
+        description=f"what runs the forward passes: {', '.join(ENGINES)}",
+    )
 
     @field_validator("model_name")
     @classmethod
@@ -112,8 +132,13 @@ class DescriptorSettings(BaseSettings):
 
     @property
     def descriptor(self) -> DescriptorSpec:
-        return DescriptorSpec(model_name=self.model_name, checkpoint=self.checkpoint,
-                              input_long_side=self.input_long_side, long_sides=self.long_sides, engine=self.engine)
+        return DescriptorSpec(
+            model_name=self.model_name,
+            checkpoint=self.checkpoint,
+            input_long_side=self.input_long_side,
+            long_sides=self.long_sides,
+            engine=self.engine,
+        )
 
 
 class SettingsError(ValueError):

@@ -17,6 +17,7 @@ from tests.support.gateway import CITY_CENTRES, CLUSTER_LONG_SIDES, ITEMS_PER_CI
 def model():
     """The real pretrained default model, at a small input size so store tests run quickly."""
     from vpr.models import load_model
+
     return load_model(input_long_side=128)
 
 
@@ -24,6 +25,7 @@ def model():
 def loop():
     """An asyncio loop in a thread, for starting grpc.aio servers and clients from sync tests."""
     from tests.support.cluster import LoopThread
+
     thread = LoopThread()
     yield thread
     thread.close()
@@ -50,13 +52,22 @@ def gateway_cluster(tmp_path_factory):
     loop = LoopThread()
     root = tmp_path_factory.mktemp("gateway-cluster")
     # Multi-scale, as served by default (320+512 there), at small sizes so that the suite stays quick.
-    settings = load_settings(EmbedderSettings, engine="torch", input_long_side=64, long_sides=CLUSTER_LONG_SIDES, threads=1,
-                                 decode_workers=1, grace_s=0, onnx_cache_dir=root / "onnx")
+    settings = load_settings(
+        EmbedderSettings,
+        engine="torch",
+        input_long_side=64,
+        long_sides=CLUSTER_LONG_SIDES,
+        threads=1,
+        decode_workers=1,
+        grace_s=0,
+        onnx_cache_dir=root / "onnx",
+    )
 
     async def start_embedder():
         server = create_embedder(settings)
         await server.start()
         return server
+
     embedder = loop.run(start_embedder(), timeout=180)
     embedder_addr = f"127.0.0.1:{embedder.port}"
 
@@ -71,12 +82,26 @@ def gateway_cluster(tmp_path_factory):
                 path = folder / f"{city}_{i:02d}.jpg"
                 path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
                 lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
-                records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city=city,
-                                           date="2016-09", pano_id=f"{city[0]}{i}", crop_index=i % 7,
-                                           heading=45.0 * (i % 8), pano_path=str(folder / f"pano{i}.jpg")))
+                records.append(
+                    ImageRecord(
+                        path=str(path),
+                        lat=float(lat),
+                        lng=float(lng),
+                        city=city,
+                        date="2016-09",
+                        pano_id=f"{city[0]}{i}",
+                        crop_index=i % 7,
+                        heading=45.0 * (i % 8),
+                        pano_path=str(folder / f"pano{i}.jpg"),
+                    )
+                )
             embedding = client.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
-            pois = PoiTable([f"{city.title()} Centrale", f"{city.title()} Porta"], ["metro", "metro"],
-                            np.array([lat0, lat0 + 0.002]), np.array([lng0, lng0 + 0.002]))
+            pois = PoiTable(
+                [f"{city.title()} Centrale", f"{city.title()} Porta"],
+                ["metro", "metro"],
+                np.array([lat0, lat0 + 0.002]),
+                np.array([lng0, lng0 + 0.002]),
+            )
             city_items = [item_from_record(r, city) for r in records]
             store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
             items[city] = [(item, Path(item["path"])) for item in city_items]
@@ -84,21 +109,33 @@ def gateway_cluster(tmp_path_factory):
 
     # input_long_side and long sides as the embedder has them: a re-ranking shard loads the same model
     # (same model id).
-    shards = [loop.start_shard(ShardSettings(store_root=store.root, city=city, watch_interval_s=0, grace_s=0,
-                                             input_long_side=64, long_sides=CLUSTER_LONG_SIDES,
-                                             rerank_prepare=True))
-              for city in CITY_CENTRES]
+    shards = [
+        loop.start_shard(
+            ShardSettings(
+                store_root=store.root,
+                city=city,
+                watch_interval_s=0,
+                grace_s=0,
+                input_long_side=64,
+                long_sides=CLUSTER_LONG_SIDES,
+                rerank_prepare=True,
+            )
+        )
+        for city in CITY_CENTRES
+    ]
     for shard, _ in shards:
         shard.servicer.wait_local_features(timeout_s=120)
     shards_file = root / "shards.json"
-    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]}
-                                                  for c, (_, a) in zip(CITY_CENTRES, shards)]}))
+    shards_file.write_text(
+        json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in zip(CITY_CENTRES, shards)]})
+    )
 
     async def start_router():
         router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
         port = router.port
         await router.start()
         return router, port
+
     router, router_port = loop.run(start_router())
     yield Cluster(loop, embedder_addr, f"127.0.0.1:{router_port}", store.root, model_id, dim, items)
     loop.run(router.stop(0))

@@ -1,9 +1,9 @@
 """The Python API. The CLI is a thin layer over this class; so are the examples in the README.
 
-    from vpr.api import VPR
-    vpr = VPR("var/gallery")
-    vpr.build("turin", panoramas="data/turin/panoramas.csv", pois="data/turin/pois.csv")
-    [predictions] = vpr.search(["photo.jpg"], k=5, center=(45.07, 7.68), radius_m=500)
+from vpr.api import VPR
+vpr = VPR("var/gallery")
+vpr.build("turin", panoramas="data/turin/panoramas.csv", pois="data/turin/pois.csv")
+[predictions] = vpr.search(["photo.jpg"], k=5, center=(45.07, 7.68), radius_m=500)
 """
 
 from __future__ import annotations
@@ -67,22 +67,33 @@ GATEWAY_BATCH = 4  # query images per gateway request in `evaluate`
 
 
 class VPR:
-    def __init__(self, store: str | Path = "var/gallery", model: str | None = None,
-                 checkpoint: str | Path | None = None, progress: bool = True,
-                 embedder: Embedder | RemoteEmbedder | None = None, router: str | None = None,
-                 long_sides: Sequence[int] | str | None = None, engine: str = "torch"):
+    def __init__(
+        self,
+        store: str | Path = "var/gallery",
+        model: str | None = None,
+        checkpoint: str | Path | None = None,
+        progress: bool = True,
+        embedder: Embedder | RemoteEmbedder | None = None,
+        router: str | None = None,
+        long_sides: Sequence[int] | str | None = None,
+        engine: str = "torch",
+    ):
         self.store = GalleryStore(store)
         # The descriptor: the model averaged over these long sides (vpr.multiscale; default 320+512, the
         # cluster's embedders' default too, so a store built here is served as it is); () = its input size.
         # The engine: "torch" or "onnxruntime" (vpr.forward; exported once under <store>/.onnx-cache).
-        self.descriptor = DescriptorSpec(model_name=model or DEFAULT_MODEL,
-                                         checkpoint=Path(checkpoint) if checkpoint else None,
-                                         long_sides=DEFAULT_LONG_SIDES if long_sides is None else
-                                         parse_long_sides(long_sides), engine=engine)
+        self.descriptor = DescriptorSpec(
+            model_name=model or DEFAULT_MODEL,
+            checkpoint=Path(checkpoint) if checkpoint else None,
+            long_sides=DEFAULT_LONG_SIDES if long_sides is None else parse_long_sides(long_sides),
+            engine=engine,
+        )
         self.progress = progress
         self._embedder = embedder  # a given embedder (local, or the cluster's replicas) instead of the spec's
         self.router = router  # a router address: searches go through the cluster instead of this process
-        self.rerank_settings = None  # vpr.rerank.RerankSettings; None: the frozen ones for the descriptor (settings_for)
+        self.rerank_settings = (
+            None  # vpr.rerank.RerankSettings; None: the frozen ones for the descriptor (settings_for)
+        )
         self._reranker = None
 
     @property
@@ -93,15 +104,28 @@ class VPR:
         return self._embedder
 
     # ---- galleries -------------------------------------------------------------------------
-    def crop(self, panoramas: str | Path | list[ImageRecord], out_dir: str | Path, city: str | None = None,
-             config: PanoramaConfig = PanoramaConfig()) -> list[ImageRecord]:
+    def crop(
+        self,
+        panoramas: str | Path | list[ImageRecord],
+        out_dir: str | Path,
+        city: str | None = None,
+        config: PanoramaConfig = PanoramaConfig(),
+    ) -> list[ImageRecord]:
         records = read_panorama_metadata(panoramas, city) if isinstance(panoramas, (str, Path)) else panoramas
         with _Bar(self.progress, len(records), "cropping panoramas") as bar:
             return crop_records(records, out_dir, config, progress=bar)
 
-    def build(self, city: str, images: str | Path | list[ImageRecord] | None = None, *,
-              panoramas: str | Path | None = None, pois: str | Path | None = None, index_type: str = "flat",
-              add: bool = False, config: PanoramaConfig = PanoramaConfig()) -> BuildReport:
+    def build(
+        self,
+        city: str,
+        images: str | Path | list[ImageRecord] | None = None,
+        *,
+        panoramas: str | Path | None = None,
+        pois: str | Path | None = None,
+        index_type: str = "flat",
+        add: bool = False,
+        config: PanoramaConfig = PanoramaConfig(),
+    ) -> BuildReport:
         """Publish a new version of `city` from gallery images, or from panoramas (cropped first).
 
         With `add`, the items join the current version's; otherwise they replace them. Either way
@@ -118,8 +142,9 @@ class VPR:
             records = list(images)
         poi_table = read_pois(pois) if pois else None
         with _Bar(self.progress, len(records), f"embedding {city}") as bar:
-            report = self.store.build(city, records, self.embedder, index_type=index_type, pois=poi_table,
-                                      add_to_current=add, progress=bar)
+            report = self.store.build(
+                city, records, self.embedder, index_type=index_type, pois=poi_table, add_to_current=add, progress=bar
+            )
         if self.router:
             # Publishing through a cluster returns once every replica of the city serves the new version.
             wait_for_version(self.router, city, report.version)
@@ -144,13 +169,27 @@ class VPR:
         return out
 
     # ---- search ----------------------------------------------------------------------------
-    def search(self, images: Sequence[ImageInput], k: int = 10, center: tuple[float, float] | None = None,
-               radius_m: float | None = None, cities: Sequence[str] = (), precision: int = 5,
-               rerank: bool = False, rerank_k: int = 20) -> list[list[Prediction]]:
+    def search(
+        self,
+        images: Sequence[ImageInput],
+        k: int = 10,
+        center: tuple[float, float] | None = None,
+        radius_m: float | None = None,
+        cities: Sequence[str] = (),
+        precision: int = 5,
+        rerank: bool = False,
+        rerank_k: int = 20,
+    ) -> list[list[Prediction]]:
         """Top-k predictions per image, merged over the cities by descriptor distance. With `rerank`,
         the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank)."""
-        options = SearchOptions(k=k, center=center, radius_m=radius_m, cities=tuple(cities), precision=precision,
-                                rerank_k=rerank_k if rerank else 0)
+        options = SearchOptions(
+            k=k,
+            center=center,
+            radius_m=radius_m,
+            cities=tuple(cities),
+            precision=precision,
+            rerank_k=rerank_k if rerank else 0,
+        )
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
         if rerank:
             descriptors, local = self._embed_for_rerank(pixels)
@@ -196,18 +235,31 @@ class VPR:
         """Local faiss search over the store, or the cluster's router when one is configured (which, with
         `retry_incomplete`, asks again for queries some city did not answer in time)."""
         if self.router:
-            return ClusterSearcher(self.router, self.embedder,
-                                   retry_delays_s=EVAL_RETRY_DELAYS_S if retry_incomplete else ())
+            return ClusterSearcher(
+                self.router, self.embedder, retry_delays_s=EVAL_RETRY_DELAYS_S if retry_incomplete else ()
+            )
         return LocalSearcher(self.store, self.embedder, self.reranker)
 
     def _embed_with_bar(self, pixels: list[np.ndarray], description: str) -> np.ndarray:
         with _Bar(self.progress and len(pixels) > 8, len(pixels), description) as bar:
             return self.embedder.embed_pixels(pixels, progress=bar)
 
-    def evaluate(self, queries: str | Path | list[ImageRecord], *, database: str | Path | None = None,
-                 city: str | None = None, radius_m: float = 25.0, k: int = 20, precision: int = 5,
-                 positives: str | Path | dict | None = None, rerank: bool = False, rerank_k: int = 20,
-                 out_dir: str | Path | None = None, name: str | None = None, gateway=None) -> dict:
+    def evaluate(
+        self,
+        queries: str | Path | list[ImageRecord],
+        *,
+        database: str | Path | None = None,
+        city: str | None = None,
+        radius_m: float = 25.0,
+        k: int = 20,
+        precision: int = 5,
+        positives: str | Path | dict | None = None,
+        rerank: bool = False,
+        rerank_k: int = 20,
+        out_dir: str | Path | None = None,
+        name: str | None = None,
+        gateway=None,
+    ) -> dict:
         """Recall@k of the queries' ground truth, through the same search path as `search`.
 
         With `database`, it is built first as gallery `city`. Positives are the gallery items within
@@ -219,8 +271,11 @@ class VPR:
         cities=[city] (its shards re-rank, K = the gateway's rerank_candidates); a `database` is then
         built through the cluster (this VPR's embedder replicas and router) into the shared store."""
         if gateway is not None and database is not None and not self.router:
-            raise InputError("building the database for a gateway evaluation goes through the cluster: give the "
-                             "embedder and router addresses, and the cluster's gallery store", field="database")
+            raise InputError(
+                "building the database for a gateway evaluation goes through the cluster: give the "
+                "embedder and router addresses, and the cluster's gallery store",
+                field="database",
+            )
         if database is not None:
             city = city or "eval"
             self.build(city, database)
@@ -231,45 +286,67 @@ class VPR:
             positives = read_positives(positives)
         if rerank and self.router and city:
             self._wait_for_local_features(city)
-        results, timing, settings_id, incomplete = self._eval_search(records, city, k, precision, rerank, rerank_k,
-                                                                     gateway)
+        results, timing, settings_id, incomplete = self._eval_search(
+            records, city, k, precision, rerank, rerank_k, gateway
+        )
         results = [preds[:k] for preds in results]
         query_paths = [str(Path(r.path).resolve()) for r in records]
         if positives is not None:
-            ranks = first_positive_ranks_by_path(query_paths, [[str(Path(p.image_path).resolve()) for p in preds]
-                                                               for preds in results], positives)
+            ranks = first_positive_ranks_by_path(
+                query_paths, [[str(Path(p.image_path).resolve()) for p in preds] for preds in results], positives
+            )
         else:
             truth = np.array([[r.lat, r.lng] for r in records]).reshape(-1, 2)
             ranks = first_positive_ranks(truth, [[(p.lat, p.lng) for p in preds] for preds in results], radius_m)
         report: RecallReport = recall_report(ranks, radius_m)
         versions = sorted({p.gallery_version for preds in results for p in preds})
         # top-1 score for the PR curve: the fused re-rank score, or minus the global distance
-        top_scores = np.array([-np.inf if not preds else preds[0].rerank_score if rerank else -preds[0].distance
-                               for preds in results], np.float64)
+        top_scores = np.array(
+            [-np.inf if not preds else preds[0].rerank_score if rerank else -preds[0].distance for preds in results],
+            np.float64,
+        )
         _, _, ap = precision_recall(top_scores, np.array([r == 1 for r in ranks]))
         n = max(len(records), 1)
         model_id = self.store.open(city).model_id if gateway else self.embedder.model_id
-        out = {**report.to_dict(), "name": name or "vpr eval", "model_id": model_id,
-               "gallery_versions": versions, "git_commit": git_commit(), "ap": ap,
-               "incomplete_queries": incomplete,  # some city did not answer them, even after retries
-               "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
-               "settings": {"k": k, "precision": precision, "radius_m": radius_m, "city": city,
-                            "rerank": rerank, "rerank_k": rerank_k if rerank else None,
-                            "rerank_settings": self._rerank_settings().to_dict() if rerank else None,
-                            "local_settings_id": settings_id, "through": "gateway" if gateway else
-                            "cluster" if self.router else "local"},
-               "timing_ms_per_query": {key.replace("_s", ""): 1000 * v / n for key, v in timing.items()},
-               "recall_curve": recall_curve(ranks, max(k, 1)),
-               "queries": [r.path for r in records],
-               "top1": [(preds[0].lat, preds[0].lng) if preds else None for preds in results],
-               "per_query": [{"query": r.path, "first_positive_rank": rank,
-                              "top1": preds[0].image_path if preds else None,
-                              "top1_lat_lng": [preds[0].lat, preds[0].lng] if preds else None,
-                              "ranked": [p.image_path for p in preds]}
-                             for r, rank, preds in zip(records, ranks, results)]}
+        out = {
+            **report.to_dict(),
+            "name": name or "vpr eval",
+            "model_id": model_id,
+            "gallery_versions": versions,
+            "git_commit": git_commit(),
+            "ap": ap,
+            "incomplete_queries": incomplete,  # some city did not answer them, even after retries
+            "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
+            "settings": {
+                "k": k,
+                "precision": precision,
+                "radius_m": radius_m,
+                "city": city,
+                "rerank": rerank,
+                "rerank_k": rerank_k if rerank else None,
+                "rerank_settings": self._rerank_settings().to_dict() if rerank else None,
+                "local_settings_id": settings_id,
+                "through": "gateway" if gateway else "cluster" if self.router else "local",
+            },
+            "timing_ms_per_query": {key.replace("_s", ""): 1000 * v / n for key, v in timing.items()},
+            "recall_curve": recall_curve(ranks, max(k, 1)),
+            "queries": [r.path for r in records],
+            "top1": [(preds[0].lat, preds[0].lng) if preds else None for preds in results],
+            "per_query": [
+                {
+                    "query": r.path,
+                    "first_positive_rank": rank,
+                    "top1": preds[0].image_path if preds else None,
+                    "top1_lat_lng": [preds[0].lat, preds[0].lng] if preds else None,
+                    "ranked": [p.image_path for p in preds],
+                }
+                for r, rank, preds in zip(records, ranks, results)
+            ],
+        }
         if out_dir is not None:
-            out["files"] = write_eval_outputs(out, out_dir, self._failures(records, ranks, results, positives,
-                                                                         city, radius_m))
+            out["files"] = write_eval_outputs(
+                out, out_dir, self._failures(records, ranks, results, positives, city, radius_m)
+            )
         return out
 
     def _wait_for_local_features(self, city: str) -> None:
@@ -301,8 +378,9 @@ class VPR:
             with _Bar(self.progress, len(records), "embedding queries") as bar:
                 descriptors = self.embedder.embed_files([r.path for r in records], progress=bar)
         timing = {"embed_s": time.perf_counter() - started}
-        options = SearchOptions(k=k, cities=(city,) if city else (), precision=precision,
-                                rerank_k=rerank_k if rerank else 0)
+        options = SearchOptions(
+            k=k, cities=(city,) if city else (), precision=precision, rerank_k=rerank_k if rerank else 0
+        )
         started = time.perf_counter()
         searcher = self.searcher(retry_incomplete=True)
         results = searcher.search_descriptors(descriptors, options, local)
@@ -317,19 +395,39 @@ class VPR:
         results, incomplete = [], 0
         with _Bar(self.progress, len(records), "searching through the gateway") as bar:
             for start in range(0, len(records), GATEWAY_BATCH):
-                batch = [r.path for r in records[start:start + GATEWAY_BATCH]]
+                batch = [r.path for r in records[start : start + GATEWAY_BATCH]]
                 answers, complete = until_complete(
                     lambda: client.search(batch, k=k, cities=[city], precision=precision, rerank=rerank),
-                    lambda found: all(answer.coverage.complete for answer in found))
+                    lambda found: all(answer.coverage.complete for answer in found),
+                )
                 incomplete += 0 if complete else len(batch)
                 for answer in answers:
-                    results.append([Prediction(
-                        rank=p.rank, city=p.city, item_key=p.item_key, pano_id=p.pano_id, crop_index=p.cropped_index,
-                        heading=p.heading, lat=p.lat, lng=p.lng, date=p.date, distance=p.knn_d,
-                        confidence=p.confidence, metro=p.metro, poi_name=p.poi_name or "",
-                        poi_distance_m=p.poi_distance_m, image_path=paths.get(p.item_key, p.url),
-                        pano_path=p.pano_path, gallery_version=p.gallery_version, rerank_score=p.rerank_score,
-                        inliers=p.inliers) for p in answer.predictions])
+                    results.append(
+                        [
+                            Prediction(
+                                rank=p.rank,
+                                city=p.city,
+                                item_key=p.item_key,
+                                pano_id=p.pano_id,
+                                crop_index=p.cropped_index,
+                                heading=p.heading,
+                                lat=p.lat,
+                                lng=p.lng,
+                                date=p.date,
+                                distance=p.knn_d,
+                                confidence=p.confidence,
+                                metro=p.metro,
+                                poi_name=p.poi_name or "",
+                                poi_distance_m=p.poi_distance_m,
+                                image_path=paths.get(p.item_key, p.url),
+                                pano_path=p.pano_path,
+                                gallery_version=p.gallery_version,
+                                rerank_score=p.rerank_score,
+                                inliers=p.inliers,
+                            )
+                            for p in answer.predictions
+                        ]
+                    )
                 bar(len(batch))
         return results, incomplete
 
@@ -353,14 +451,21 @@ class VPR:
                 caption = f"true: {Path(truth).name} ({d[j]:.0f} m)" if j >= 0 else "no gallery item"
             top = preds[0] if preds else None
             off = haversine_m(r.lat, r.lng, top.lat, top.lng) if top else float("nan")
-            rows.append({"query": r.path, "top1": top.image_path if top else None, "truth": truth,
-                         "query_caption": f"{Path(r.path).name} (rank {rank or '>' + str(len(preds))})",
-                         "top1_caption": f"top-1: {Path(top.image_path).name} ({float(off):.0f} m)" if top else "-",
-                         "truth_caption": caption})
+            rows.append(
+                {
+                    "query": r.path,
+                    "top1": top.image_path if top else None,
+                    "truth": truth,
+                    "query_caption": f"{Path(r.path).name} (rank {rank or '>' + str(len(preds))})",
+                    "top1_caption": f"top-1: {Path(top.image_path).name} ({float(off):.0f} m)" if top else "-",
+                    "truth_caption": caption,
+                }
+            )
         return rows
 
-    def chance_rate(self, records: list[ImageRecord], radius_m: float = 25.0, seed: int = 0,
-                    cities: Sequence[str] = ()) -> float:
+    def chance_rate(
+        self, records: list[ImageRecord], radius_m: float = 25.0, seed: int = 0, cities: Sequence[str] = ()
+    ) -> float:
         """Top-1 rate of a random prediction: one gallery item drawn uniformly per query."""
         rng = random.Random(seed)
         items = [item for name in (cities or self.store.cities()) for item in self.store.open(name).items]

@@ -29,19 +29,42 @@ def _center(value: str | None) -> tuple[float, float] | None:
 
 
 @click.group()
-@click.option("--store", envvar="VPR_STORE", default="var/gallery", show_default=True,
-              help="Gallery store folder (env VPR_STORE).")
+@click.option(
+    "--store",
+    envvar="VPR_STORE",
+    default="var/gallery",
+    show_default=True,
+    help="Gallery store folder (env VPR_STORE).",
+)
 @click.option("--model", envvar="VPR_MODEL", default=None, help="Model name (default lite0-gem; env VPR_MODEL).")
 @click.option("--checkpoint", envvar="VPR_CHECKPOINT", default=None, help="Checkpoint file for the model.")
-@click.option("--long-sides", envvar="VPR_LONG_SIDES", default=None,
-              help="Scales of the multi-scale descriptor, e.g. 320,512 (the default, as the cluster's embedders); "
-                   "'' for the model's input size only (env VPR_LONG_SIDES).")
-@click.option("--engine", envvar="VPR_ENGINE", type=click.Choice(["torch", "onnxruntime"]), default="torch",
-              show_default=True, help="Forward passes in eager torch or ONNX Runtime (exported once into the store).")
-@click.option("--embedder", envvar="VPR_EMBEDDER_ADDR", default=None,
-              help="Embed through these embedder replicas (host:port[,host:port]) instead of in process.")
-@click.option("--router", envvar="VPR_ROUTER_ADDR", default=None,
-              help="Search through this router (host:port); builds wait until its shards serve the new version.")
+@click.option(
+    "--long-sides",
+    envvar="VPR_LONG_SIDES",
+    default=None,
+    help="Scales of the multi-scale descriptor, e.g. 320,512 (the default, as the cluster's embedders); "
+    "'' for the model's input size only (env VPR_LONG_SIDES).",
+)
+@click.option(
+    "--engine",
+    envvar="VPR_ENGINE",
+    type=click.Choice(["torch", "onnxruntime"]),
+    default="torch",
+    show_default=True,
+    help="Forward passes in eager torch or ONNX Runtime (exported once into the store).",
+)
+@click.option(
+    "--embedder",
+    envvar="VPR_EMBEDDER_ADDR",
+    default=None,
+    help="Embed through these embedder replicas (host:port[,host:port]) instead of in process.",
+)
+@click.option(
+    "--router",
+    envvar="VPR_ROUTER_ADDR",
+    default=None,
+    help="Search through this router (host:port); builds wait until its shards serve the new version.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.pass_context
 def cli(ctx, store, model, checkpoint, long_sides, engine, embedder, router, quiet):
@@ -53,8 +76,16 @@ def cli(ctx, store, model, checkpoint, long_sides, engine, embedder, router, qui
     if embedder:
         remote = ctx.with_resource(RemoteEmbedder(embedder))
     try:
-        ctx.obj = VPR(store, model=model, checkpoint=checkpoint, progress=not quiet, embedder=remote, router=router,
-                      long_sides=long_sides, engine=engine)
+        ctx.obj = VPR(
+            store,
+            model=model,
+            checkpoint=checkpoint,
+            progress=not quiet,
+            embedder=remote,
+            router=router,
+            long_sides=long_sides,
+            engine=engine,
+        )
     except InputError as error:
         raise click.BadParameter(error.message, param_hint="--long-sides") from None
 
@@ -87,8 +118,9 @@ def ingest():
 def ingest_http(api: VPR, ids_file, metadata_url, image_url, out, city, workers, rate):
     """Fetch from a Street-View-like HTTP source; resumes where a killed run stopped."""
     ids = [line.strip() for line in Path(ids_file).read_text().splitlines() if line.strip()]
-    summary = fetch_http_panoramas(ids, metadata_url, image_url, out, city=city, workers=workers,
-                                   max_requests_per_s=rate, progress=api.progress)
+    summary = fetch_http_panoramas(
+        ids, metadata_url, image_url, out, city=city, workers=workers, max_requests_per_s=rate, progress=api.progress
+    )
     click.echo(dump_json(dataclasses.asdict(summary)))
     if summary.failed:
         sys.exit(1)
@@ -100,13 +132,17 @@ def gallery():
 
 
 def _build_options(command):
-    for option in reversed([
-        click.argument("city"),
-        click.argument("source", type=click.Path()),
-        click.option("--panoramas", "as_panoramas", is_flag=True, help="SOURCE is panorama metadata: crop first."),
-        click.option("--pois", type=click.Path(), default=None, help="name,lat,lng,kind CSV of points of interest."),
-        click.option("--index", "index_type", type=click.Choice(INDEX_TYPES), default="flat", show_default=True),
-    ]):
+    for option in reversed(
+        [
+            click.argument("city"),
+            click.argument("source", type=click.Path()),
+            click.option("--panoramas", "as_panoramas", is_flag=True, help="SOURCE is panorama metadata: crop first."),
+            click.option(
+                "--pois", type=click.Path(), default=None, help="name,lat,lng,kind CSV of points of interest."
+            ),
+            click.option("--index", "index_type", type=click.Choice(INDEX_TYPES), default="flat", show_default=True),
+        ]
+    ):
         command = option(command)
     return command
 
@@ -177,20 +213,44 @@ def gallery_gc(api: VPR, city, keep):
 @click.option("--city", "cities", multiple=True, help="Only these cities (repeatable).")
 @click.option("--precision", default=5, show_default=True, type=click.IntRange(0, 5))
 @click.option("--format", "output", type=click.Choice(["table", "json"]), default="table", show_default=True)
-@click.option("--gateway", envvar="VPR_GATEWAY_URL", default=None,
-              help="Search through a remote gateway (http://host:port) with the Python SDK.")
+@click.option(
+    "--gateway",
+    envvar="VPR_GATEWAY_URL",
+    default=None,
+    help="Search through a remote gateway (http://host:port) with the Python SDK.",
+)
 @click.option("--api-key", envvar="VPR_API_KEY", default=None, help="API key for --gateway (env VPR_API_KEY).")
-@click.option("--rerank/--no-rerank", default=False, show_default=True,
-              help="Re-rank the top 20 candidates by spatial verification of local features.")
+@click.option(
+    "--rerank/--no-rerank",
+    default=False,
+    show_default=True,
+    help="Re-rank the top 20 candidates by spatial verification of local features.",
+)
 @click.pass_obj
 def search(api: VPR, images, k, center, radius_m, cities, precision, output, gateway, api_key, rerank):
     """Where were IMAGES taken? Top-k gallery matches for each."""
     if gateway:
-        rows = _gateway_rows(gateway, api_key, list(images), k=k, center=_center(center), radius_m=radius_m,
-                             cities=cities, precision=precision, rerank=rerank)
+        rows = _gateway_rows(
+            gateway,
+            api_key,
+            list(images),
+            k=k,
+            center=_center(center),
+            radius_m=radius_m,
+            cities=cities,
+            precision=precision,
+            rerank=rerank,
+        )
     else:
-        results = api.search(list(images), k=k, center=_center(center), radius_m=radius_m, cities=cities,
-                             precision=precision, rerank=rerank)
+        results = api.search(
+            list(images),
+            k=k,
+            center=_center(center),
+            radius_m=radius_m,
+            cities=cities,
+            precision=precision,
+            rerank=rerank,
+        )
         rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":
         click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, rows)]))
@@ -200,8 +260,10 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
         click.echo(f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7} {'conf':>4}  {'pano':<14} crop  metro")
         for p in predictions:
             crop = "" if p["crop_index"] is None else p["crop_index"]
-            click.echo(f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}"
-                       f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}")
+            click.echo(
+                f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}"
+                f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}"
+            )
 
 
 def _gateway_client(url: str, api_key: str | None):
@@ -217,8 +279,18 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
             results = client.search(images, **options)
     except GatewayError as error:
         raise click.ClickException(str(error)) from None
-    return [[{**dataclasses.asdict(p), "distance": p.knn_d, "crop_index": p.cropped_index,
-              "label": p.pano_id or p.item_key} for p in result.predictions] for result in results]
+    return [
+        [
+            {
+                **dataclasses.asdict(p),
+                "distance": p.knn_d,
+                "crop_index": p.cropped_index,
+                "label": p.pano_id or p.item_key,
+            }
+            for p in result.predictions
+        ]
+        for result in results
+    ]
 
 
 @cli.command("eval")
@@ -226,20 +298,48 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
 @click.option("--queries", required=True, type=click.Path(), help="Query images with ground truth.")
 @click.option("--city", default=None, help="Gallery to search (default 'eval' when --database is given).")
 @click.option("--radius-m", default=25.0, show_default=True, help="A prediction this close to the truth is right.")
-@click.option("--positives", type=click.Path(exists=True), default=None,
-              help="Explicit ground truth instead of the radius: CSV query_path,positive_path (one row per positive).")
-@click.option("--rerank/--no-rerank", default=False, show_default=True,
-              help="Re-rank the top candidates by spatial verification of local features.")
-@click.option("--rerank-k", default=20, show_default=True, type=click.IntRange(1, 100),
-              help="Global candidates re-ranked per query.")
-@click.option("-k", "--top-k", "k", default=20, show_default=True, type=click.IntRange(1, 100),
-              help="Predictions per query (recall is reported up to this N).")
-@click.option("--out", type=click.Path(), default=None,
-              help="Folder for report.json, report.md, recall.png, failures.png/.html (a path ending in .json: "
-                   "only the JSON report, there).")
-@click.option("--gateway", envvar="VPR_GATEWAY_URL", default=None,
-              help="Query through a running cluster's gateway (http://host:port) with cities=[--city]; with "
-                   "--database, build it through the cluster first (--embedder, --router and its --store).")
+@click.option(
+    "--positives",
+    type=click.Path(exists=True),
+    default=None,
+    help="Explicit ground truth instead of the radius: CSV query_path,positive_path (one row per positive).",
+)
+@click.option(
+    "--rerank/--no-rerank",
+    default=False,
+    show_default=True,
+    help="Re-rank the top candidates by spatial verification of local features.",
+)
+@click.option(
+    "--rerank-k",
+    default=20,
+    show_default=True,
+    type=click.IntRange(1, 100),
+    help="Global candidates re-ranked per query.",
+)
+@click.option(
+    "-k",
+    "--top-k",
+    "k",
+    default=20,
+    show_default=True,
+    type=click.IntRange(1, 100),
+    help="Predictions per query (recall is reported up to this N).",
+)
+@click.option(
+    "--out",
+    type=click.Path(),
+    default=None,
+    help="Folder for report.json, report.md, recall.png, failures.png/.html (a path ending in .json: "
+    "only the JSON report, there).",
+)
+@click.option(
+    "--gateway",
+    envvar="VPR_GATEWAY_URL",
+    default=None,
+    help="Query through a running cluster's gateway (http://host:port) with cities=[--city]; with "
+    "--database, build it through the cluster first (--embedder, --router and its --store).",
+)
 @click.option("--api-key", envvar="VPR_API_KEY", default=None, help="API key for --gateway (env VPR_API_KEY).")
 @click.pass_obj
 def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rerank_k, k, out, gateway, api_key):
@@ -247,9 +347,18 @@ def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rer
     as_json_file = bool(out) and out.endswith(".json")
     client = _gateway_client(gateway, api_key) if gateway else None
     try:
-        report = api.evaluate(queries, database=database, city=city, radius_m=radius_m, positives=positives, k=k,
-                              rerank=rerank, rerank_k=rerank_k, out_dir=None if (not out or as_json_file) else out,
-                              gateway=client)
+        report = api.evaluate(
+            queries,
+            database=database,
+            city=city,
+            radius_m=radius_m,
+            positives=positives,
+            k=k,
+            rerank=rerank,
+            rerank_k=rerank_k,
+            out_dir=None if (not out or as_json_file) else out,
+            gateway=client,
+        )
     except GatewayError as error:
         raise click.ClickException(str(error)) from None
     finally:
@@ -263,15 +372,23 @@ def evaluate(api: VPR, database, queries, city, radius_m, positives, rerank, rer
     click.echo(f"re-ranking {'top ' + str(rerank_k) if rerank else 'off'}; ms per query: {timing}")
     click.echo(f"model {report['model_id']}, gallery {', '.join(report['gallery_versions'])}")
     if report["incomplete_queries"]:
-        click.echo(f"warning: {report['incomplete_queries']} queries lack some city's answer (shards missed their "
-                   "deadline even after retries); they count as misses", err=True)
+        click.echo(
+            f"warning: {report['incomplete_queries']} queries lack some city's answer (shards missed their "
+            "deadline even after retries); they count as misses",
+            err=True,
+        )
     if report.get("files"):
         click.echo(f"reports in {out}: " + ", ".join(Path(f).name for f in report["files"].values()))
 
 
 @cli.command()
-@click.option("--data", default="var/demo-data", show_default=True, type=click.Path(),
-              help="Where the synthetic panoramas and queries are generated.")
+@click.option(
+    "--data",
+    default="var/demo-data",
+    show_default=True,
+    type=click.Path(),
+    help="Where the synthetic panoramas and queries are generated.",
+)
 @click.option("--panoramas", default=100, show_default=True, help="Panoramas per city.")
 @click.option("--queries", default=60, show_default=True, help="Query photos per city.")
 @click.option("--serve/--no-serve", default=True, help="After the check, answer searches typed at the prompt.")

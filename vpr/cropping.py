@@ -24,8 +24,9 @@ def _save_jpeg(pixels: np.ndarray, path: Path, quality: int = 90) -> None:
     os.replace(temporary, path)
 
 
-def crop_records(panoramas: list[ImageRecord], out_dir: str | Path, config: PanoramaConfig = PanoramaConfig(),
-                 progress=None) -> list[ImageRecord]:
+def crop_records(
+    panoramas: list[ImageRecord], out_dir: str | Path, config: PanoramaConfig = PanoramaConfig(), progress=None
+) -> list[ImageRecord]:
     """Cut each panorama into crops under `out_dir/crops/`; writes `out_dir/crops.csv`.
 
     Panoramas whose crops all exist already are not decoded again, so a rerun after a kill
@@ -46,9 +47,15 @@ def crop_records(panoramas: list[ImageRecord], out_dir: str | Path, config: Pano
             for crop, path in zip(crop_panorama(equirect, panorama.heading or 0.0, config, panorama.path), crop_paths):
                 _save_jpeg(crop.pixels, path)
         for index, path in enumerate(crop_paths):
-            records.append(replace(panorama, path=str(path.resolve()), crop_index=index,
-                                   heading=((panorama.heading or 0.0) + headings[index]) % 360.0,
-                                   pano_path=str(band_path.resolve())))
+            records.append(
+                replace(
+                    panorama,
+                    path=str(path.resolve()),
+                    crop_index=index,
+                    heading=((panorama.heading or 0.0) + headings[index]) % 360.0,
+                    pano_path=str(band_path.resolve()),
+                )
+            )
         if progress:
             progress(1)
     write_crop_manifest(records, out_dir / "crops.csv")
@@ -62,6 +69,17 @@ def write_crop_manifest(records: list[ImageRecord], path: Path) -> None:
         writer = csv.writer(handle)
         writer.writerow(CROP_COLUMNS)
         for r in records:
-            writer.writerow([os.path.relpath(r.path, base), f"{r.lat:.7f}", f"{r.lng:.7f}", r.city, r.date,
-                             f"{r.heading:.2f}", r.pano_id, r.crop_index, os.path.relpath(r.pano_path, base)])
+            writer.writerow(
+                [
+                    os.path.relpath(r.path, base),
+                    f"{r.lat:.7f}",
+                    f"{r.lng:.7f}",
+                    r.city,
+                    r.date,
+                    f"{r.heading:.2f}",
+                    r.pano_id,
+                    r.crop_index,
+                    os.path.relpath(r.pano_path, base),
+                ]
+            )
     os.replace(temporary, path)

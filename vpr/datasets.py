@@ -41,8 +41,17 @@ class ImageRecord:
 
 
 _KNOWN = ("path", "lat", "lng", "city", "date", "heading", "pano_id", "crop_index", "pano_path")
-_SYNONYMS = {"lon": "lng", "long": "lng", "longitude": "lng", "latitude": "lat", "image": "path",
-             "file": "path", "filename": "path", "year": "date", "cropped_index": "crop_index"}
+_SYNONYMS = {
+    "lon": "lng",
+    "long": "lng",
+    "longitude": "lng",
+    "latitude": "lat",
+    "image": "path",
+    "file": "path",
+    "filename": "path",
+    "year": "date",
+    "cropped_index": "crop_index",
+}
 
 
 def read_manifest(csv_path: str | Path, city: str | None = None) -> list[ImageRecord]:
@@ -75,8 +84,9 @@ def read_panorama_metadata(path: str | Path, city: str | None = None) -> list[Im
         if not pano_id:
             raise InputError("missing pano_id", source=str(path), line=line, field="pano_id")
         if pano_id in seen:
-            raise InputError(f"pano_id {pano_id!r} repeats line {seen[pano_id]}", source=str(path), line=line,
-                             field="pano_id")
+            raise InputError(
+                f"pano_id {pano_id!r} repeats line {seen[pano_id]}", source=str(path), line=line, field="pano_id"
+            )
         seen[pano_id] = line
         if not row.get("path"):
             candidates = [base / "panoramas" / f"{pano_id}.jpg", base / f"{pano_id}.jpg"]
@@ -95,12 +105,20 @@ def read_vpr_folder(root: str | Path, split: str) -> list[ImageRecord]:
     for image in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES):
         fields = image.name.split("@")
         if len(fields) < 7:
-            raise InputError("name must be @utm_east@utm_north@zone@letter@lat@lon@pano_id@...@",
-                             source=str(image), field="filename")
+            raise InputError(
+                "name must be @utm_east@utm_north@zone@letter@lat@lon@pano_id@...@", source=str(image), field="filename"
+            )
         lat, lng = check_lat_lng(fields[5], fields[6], source=str(image))
         pano_id = fields[7] if len(fields) > 8 else ""
-        records.append(ImageRecord(path=str(image.resolve()), lat=lat, lng=lng, pano_id=pano_id,
-                                   extra={"utm_east": fields[1], "utm_north": fields[2]}))
+        records.append(
+            ImageRecord(
+                path=str(image.resolve()),
+                lat=lat,
+                lng=lng,
+                pano_id=pano_id,
+                extra={"utm_east": fields[1], "utm_north": fields[2]},
+            )
+        )
     if not records:
         raise InputError("holds no images", source=str(folder))
     return records
@@ -128,15 +146,20 @@ def _read_csv(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict]]:
             columns = [_SYNONYMS.get(h.strip().lower(), h.strip().lower()) for h in header]
             missing = [name for name in required if name not in columns]
             if missing:
-                raise InputError(f"missing column(s) {', '.join(missing)}; found {', '.join(header)}",
-                                 source=str(path), line=1, field=missing[0])
+                raise InputError(
+                    f"missing column(s) {', '.join(missing)}; found {', '.join(header)}",
+                    source=str(path),
+                    line=1,
+                    field=missing[0],
+                )
             rows = []
             for number, values in enumerate(reader, start=2):
                 if not any(v.strip() for v in values):
                     continue
                 if len(values) != len(columns):
-                    raise InputError(f"has {len(values)} values, the header has {len(columns)}",
-                                     source=str(path), line=number)
+                    raise InputError(
+                        f"has {len(values)} values, the header has {len(columns)}", source=str(path), line=number
+                    )
                 rows.append((number, {c: v.strip() for c, v in zip(columns, values)}))
             return rows
     except FileNotFoundError:
@@ -155,7 +178,7 @@ def _read_json_rows(path: Path) -> list[tuple[int, dict]]:
     if isinstance(data, dict):
         data = data.get("panoramas", data.get("items"))
     if not isinstance(data, list) or not all(isinstance(row, dict) for row in data):
-        raise InputError("expected a list of objects (or {\"panoramas\": [...]})", source=str(path))
+        raise InputError('expected a list of objects (or {"panoramas": [...]})', source=str(path))
     # "line" is the 1-based position in the list, the closest thing JSON has to a line number.
     return [(i, {_SYNONYMS.get(k.lower(), k.lower()): v for k, v in row.items()}) for i, row in enumerate(data, 1)]
 
@@ -170,12 +193,17 @@ def _record(row: dict, line: int, source: str, base: Path, city: str | None) -> 
     if heading is not None and not -360.0 <= heading <= 360.0:
         raise InputError(f"{heading} is out of range [-360, 360]", source=source, line=line, field="heading")
     return ImageRecord(
-        path=str((base / path).resolve()), lat=lat, lng=lng,
-        city=str(row.get("city") or city or "").strip(), date=str(row.get("date") or "").strip(),
-        heading=heading, pano_id=str(row.get("pano_id") or "").strip(),
+        path=str((base / path).resolve()),
+        lat=lat,
+        lng=lng,
+        city=str(row.get("city") or city or "").strip(),
+        date=str(row.get("date") or "").strip(),
+        heading=heading,
+        pano_id=str(row.get("pano_id") or "").strip(),
         crop_index=None if crop_index is None else int(crop_index),
         pano_path=str(row.get("pano_path") or "").strip(),
-        extra={k: v for k, v in row.items() if k not in _KNOWN})
+        extra={k: v for k, v in row.items() if k not in _KNOWN},
+    )
 
 
 def _optional_number(value, name: str, source: str, line: int) -> float | None:

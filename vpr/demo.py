@@ -17,8 +17,9 @@ def demo_cities() -> dict[str, tuple[float, float]]:
     return DEMO_CITIES
 
 
-def build_demo(api: VPR, data: Path, panoramas: int = 100, queries: int = 60,
-               cities: dict[str, tuple[float, float]] | None = None) -> list[str]:
+def build_demo(
+    api: VPR, data: Path, panoramas: int = 100, queries: int = 60, cities: dict[str, tuple[float, float]] | None = None
+) -> list[str]:
     """Generate what is missing and build the galleries that are missing or of another size."""
     cities = cities or demo_cities()
     built = []
@@ -43,8 +44,10 @@ def check_demo(api: VPR, data: Path, cities: list[str] | None = None) -> dict:
     chance = api.chance_rate(records, DEMO_RADIUS_M, cities=cities)
     night = [i for i, r in enumerate(records) if str(r.extra.get("night", "")).lower() in ("1", "true")]
     night_rate = (sum(1 for i in night if report["first_positive_rank"][i] == 1) / len(night)) if night else 0.0
-    summary = (f"demo check over {len(records)} queries ({len(night)} at night): top-1 within {DEMO_RADIUS_M:g} m "
-               f"{top1:.3f} (night {night_rate:.3f}); random prediction {chance:.3f}")
+    summary = (
+        f"demo check over {len(records)} queries ({len(night)} at night): top-1 within {DEMO_RADIUS_M:g} m "
+        f"{top1:.3f} (night {night_rate:.3f}); random prediction {chance:.3f}"
+    )
     return {"count": len(records), "top1": top1, "chance": chance, "night_top1": night_rate, "summary": summary}
 
 

@@ -25,19 +25,21 @@ ENGINES = ("onnxruntime", "torch")
 class DescriptorSpec:
     model_name: str = DEFAULT_MODEL
     checkpoint: Path | None = None
-    input_long_side: int | None = None   # overrides the model's own input size (changes the model id)
+    input_long_side: int | None = None  # overrides the model's own input size (changes the model id)
     long_sides: tuple[int, ...] = DEFAULT_LONG_SIDES  # () = the model's input size alone
-    engine: str = "torch"                # "torch" or "onnxruntime" (vpr.forward)
+    engine: str = "torch"  # "torch" or "onnxruntime" (vpr.forward)
 
     def load_model(self) -> VPRModel:
         overrides = {"input_long_side": self.input_long_side} if self.input_long_side else {}
         return load_model(self.model_name, self.checkpoint, **overrides)
 
-    def embedder(self, *, model: VPRModel | None = None, forward=None, threads: int = 1,
-                 cache_dir: str | Path = "var/onnx-cache") -> Embedder:
+    def embedder(
+        self, *, model: VPRModel | None = None, forward=None, threads: int = 1, cache_dir: str | Path = "var/onnx-cache"
+    ) -> Embedder:
         """The model at this spec's scales, each pass run by its engine. An already loaded `model`, or an
         already built `forward` engine for it, is used instead of loading or exporting again."""
         model = model if model is not None else self.load_model()
-        forward = forward if forward is not None else build_forward(self.engine, model, threads=threads,
-                                                                     cache_dir=cache_dir)
+        forward = (
+            forward if forward is not None else build_forward(self.engine, model, threads=threads, cache_dir=cache_dir)
+        )
         return Embedder(model, self.long_sides, forward)

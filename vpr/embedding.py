@@ -55,10 +55,16 @@ class Embedder:
             by_shape.setdefault(image.shape, []).append(index)
         for indices in by_shape.values():
             for start in range(0, len(indices), BATCH):
-                chunk = indices[start:start + BATCH]
-                out[chunk] = combine_scales(np.stack([
-                    self.forward(np.stack([resize_long_side(images[i], side) for i in chunk]))[0]
-                    for side in self.long_sides], axis=1))
+                chunk = indices[start : start + BATCH]
+                out[chunk] = combine_scales(
+                    np.stack(
+                        [
+                            self.forward(np.stack([resize_long_side(images[i], side) for i in chunk]))[0]
+                            for side in self.long_sides
+                        ],
+                        axis=1,
+                    )
+                )
                 self.images_embedded += len(chunk)
                 if progress:
                     progress(len(chunk))
@@ -67,12 +73,15 @@ class Embedder:
     def embed_files(self, paths: Iterable[str], progress: Progress | None = None) -> np.ndarray:
         """Decode (with the product's safety limits) and embed, a window of files at a time (bounded memory)."""
         paths = list(paths)
-        parts = [self.embed_pixels([decode_image(p).pixels for p in paths[start:start + 8 * BATCH]], progress)
-                 for start in range(0, len(paths), 8 * BATCH)]
+        parts = [
+            self.embed_pixels([decode_image(p).pixels for p in paths[start : start + 8 * BATCH]], progress)
+            for start in range(0, len(paths), 8 * BATCH)
+        ]
         return np.concatenate(parts) if parts else np.zeros((0, self.descriptor_dim), np.float32)
 
-    def embed_image(self, image: np.ndarray, block: int | None = None,
-                    capture: Sequence[int] = ()) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+    def embed_image(
+        self, image: np.ndarray, block: int | None = None, capture: Sequence[int] = ()
+    ) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
         """One image -> (its descriptor (D,), {long side: block output (C, h, w)} for the sides in
         `capture`, taken from those sides' own passes)."""
         per_scale, maps = [], {}

@@ -6,8 +6,7 @@ from __future__ import annotations
 class VPRError(Exception):
     """Base class: a clear message plus where the bad input was."""
 
-    def __init__(self, message: str, *, source: str | None = None, line: int | None = None,
-                 field: str | None = None):
+    def __init__(self, message: str, *, source: str | None = None, line: int | None = None, field: str | None = None):
         self.message = message
         self.source = source
         self.line = line

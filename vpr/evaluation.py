@@ -27,13 +27,17 @@ class RecallReport:
     first_positive_rank: list[int | None]  # per query, 1-based; None when no positive in the top N
 
     def to_dict(self) -> dict:
-        return {"count": self.count, "radius_m": self.radius_m,
-                "recall": {f"R@{k}": v for k, v in self.recall.items()},
-                "first_positive_rank": self.first_positive_rank}
+        return {
+            "count": self.count,
+            "radius_m": self.radius_m,
+            "recall": {f"R@{k}": v for k, v in self.recall.items()},
+            "first_positive_rank": self.first_positive_rank,
+        }
 
 
-def first_positive_ranks(query_positions: np.ndarray, predicted_positions: list[np.ndarray],
-                         radius_m: float) -> list[int | None]:
+def first_positive_ranks(
+    query_positions: np.ndarray, predicted_positions: list[np.ndarray], radius_m: float
+) -> list[int | None]:
     """Per query, the 1-based rank of the first prediction within `radius_m` of the truth."""
     ranks: list[int | None] = []
     for (lat, lng), predicted in zip(query_positions, predicted_positions):
@@ -76,9 +80,12 @@ def _absolute(path: str, base: Path) -> str:
     return str(p if p.is_absolute() else (base / p).resolve())
 
 
-def first_positive_ranks_by_path(query_paths: list[str], predicted_paths: list[list[str]],
-                                 positives: dict[str, set[str]],
-                                 ignored: dict[str, set[str]] | None = None) -> list[int | None]:
+def first_positive_ranks_by_path(
+    query_paths: list[str],
+    predicted_paths: list[list[str]],
+    positives: dict[str, set[str]],
+    ignored: dict[str, set[str]] | None = None,
+) -> list[int | None]:
     """1-based rank of the first prediction whose image is a positive of the query; predictions in
     `ignored[query]` are skipped without taking a rank (the VPR tutorial's exact-frame protocol)."""
     ranks: list[int | None] = []
@@ -121,10 +128,15 @@ def git_commit(path: str | Path | None = None) -> str:
     """HEAD of the repository holding this package (+ '-dirty' with local changes), or 'unknown'."""
     where = Path(path) if path else Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        head = subprocess.run(
+            ["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
         return head + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -133,14 +145,21 @@ def git_commit(path: str | Path | None = None) -> str:
 def markdown_table(report: dict) -> str:
     recall = report["recall"]
     positives = report.get("positives") or f"within {report['radius_m']:g} m"
-    lines = [f"# Evaluation: {report.get('name', 'vpr eval')}", "",
-             f"- model: `{report.get('model_id')}`", f"- gallery: {', '.join(report.get('gallery_versions', []))}",
-             f"- commit: `{report.get('git_commit')}`", f"- queries: {report['count']}, positives: {positives}",
-             f"- re-ranking: {'top ' + str(report['settings']['rerank_k']) if report['settings'].get('rerank') else 'off'}",
-             "", "| " + " | ".join(list(recall) + (["AP"] if "ap" in report else [])) + " |",
-             "|" + "---|" * (len(recall) + ("ap" in report)),
-             "| " + " | ".join([f"{v:.3f}" for v in recall.values()] + ([f"{report['ap']:.3f}"] if "ap" in report
-                                                                       else [])) + " |"]
+    lines = [
+        f"# Evaluation: {report.get('name', 'vpr eval')}",
+        "",
+        f"- model: `{report.get('model_id')}`",
+        f"- gallery: {', '.join(report.get('gallery_versions', []))}",
+        f"- commit: `{report.get('git_commit')}`",
+        f"- queries: {report['count']}, positives: {positives}",
+        f"- re-ranking: {'top ' + str(report['settings']['rerank_k']) if report['settings'].get('rerank') else 'off'}",
+        "",
+        "| " + " | ".join(list(recall) + (["AP"] if "ap" in report else [])) + " |",
+        "|" + "---|" * (len(recall) + ("ap" in report)),
+        "| "
+        + " | ".join([f"{v:.3f}" for v in recall.values()] + ([f"{report['ap']:.3f}"] if "ap" in report else []))
+        + " |",
+    ]
     timing = report.get("timing_ms_per_query")
     if timing:
         lines += ["", "| per query | ms |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in timing.items()]
@@ -152,8 +171,10 @@ def plot_recall(curves: dict[str, list[float]], path: str | Path, title: str = "
     # matplotlib (pyplot above all) is slow to import and only evaluations that write report files need it:
     # imported here, so that importing vpr.evaluation (every CLI start, through vpr.api) does not pay for it.
     import matplotlib  # noqa: PLC0415
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # after use("Agg"); kept here for the same reason  # noqa: PLC0415
+
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for label, values in curves.items():
         ax.plot(range(1, len(values) + 1), values, marker="o", markersize=3, label=label)
@@ -177,7 +198,9 @@ def failure_grid(failures: list[dict], path: str | Path, thumb: int = 200, limit
     width, height = 3 * thumb + 4 * 4, max(1, len(rows)) * (th + label_h + 4) + 20
     canvas = Image.new("RGB", (width, height), (255, 255, 255))
     draw = ImageDraw.Draw(canvas)
-    draw.text((4, 4), f"{len(failures)} wrong queries (showing {len(rows)}): query | top-1 | true match", fill=(0, 0, 0))
+    draw.text(
+        (4, 4), f"{len(failures)} wrong queries (showing {len(rows)}): query | top-1 | true match", fill=(0, 0, 0)
+    )
     for r, row in enumerate(rows):
         y = 20 + r * (th + label_h + 4)
         for c, key in enumerate(("query", "top1", "truth")):
@@ -200,21 +223,30 @@ def failure_html(failures: list[dict], path: str | Path) -> None:
     """The same failures as an HTML table linking the original images."""
     cells = []
     for row in failures:
-        tds = "".join(f'<td><img src="file://{html.escape(str(row.get(k) or ""))}" width="240"><br>'
-                      f'{html.escape(str(row.get(k + "_caption") or Path(str(row.get(k) or "-")).name))}</td>'
-                      for k in ("query", "top1", "truth"))
+        tds = "".join(
+            f'<td><img src="file://{html.escape(str(row.get(k) or ""))}" width="240"><br>'
+            f"{html.escape(str(row.get(k + '_caption') or Path(str(row.get(k) or '-')).name))}</td>"
+            for k in ("query", "top1", "truth")
+        )
         cells.append(f"<tr>{tds}</tr>")
-    Path(path).write_text("<!doctype html><meta charset=utf-8><title>failures</title>"
-                          f"<p>{len(failures)} wrong queries</p><table border=1><tr><th>query</th><th>top-1</th>"
-                          f"<th>true match</th></tr>{''.join(cells)}</table>\n")
+    Path(path).write_text(
+        "<!doctype html><meta charset=utf-8><title>failures</title>"
+        f"<p>{len(failures)} wrong queries</p><table border=1><tr><th>query</th><th>top-1</th>"
+        f"<th>true match</th></tr>{''.join(cells)}</table>\n"
+    )
 
 
 def write_eval_outputs(report: dict, out_dir: str | Path, failures: list[dict]) -> dict[str, str]:
     """report.json, report.md, recall.png, failures.png and failures.html in out_dir."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files = {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "recall.png",
-             "failures_png": out / "failures.png", "failures_html": out / "failures.html"}
+    files = {
+        "json": out / "report.json",
+        "markdown": out / "report.md",
+        "plot": out / "recall.png",
+        "failures_png": out / "failures.png",
+        "failures_html": out / "failures.html",
+    }
     files_s = {k: str(v) for k, v in files.items()}
     report = {**report, "files": files_s}
     files["json"].write_text(json.dumps(report, indent=2, default=str))

@@ -38,14 +38,16 @@ _EXPORT_LOCK = threading.Lock()
 
 def _nchw(batch: np.ndarray) -> np.ndarray:
     if batch.dtype != np.uint8 or batch.ndim != 4 or batch.shape[-1] != 3:
-        raise InputError(f"a forward pass takes (N, H, W, 3) uint8 images, got {batch.dtype} {batch.shape}",
-                         field="images")
+        raise InputError(
+            f"a forward pass takes (N, H, W, 3) uint8 images, got {batch.dtype} {batch.shape}", field="images"
+        )
     return np.ascontiguousarray(batch.transpose(0, 3, 1, 2))
 
 
 class TorchForward:
     """Eager torch on a VPRModel; the block's output is taken by a forward hook during the same pass.
     With `threads`, every pass runs at that many intra-op threads (an embedder replica's setting)."""
+
     name = "torch"
 
     def __init__(self, model, threads: int | None = None):
@@ -65,8 +67,13 @@ class TorchForward:
         if self.threads and torch.get_num_threads() != self.threads:  # per calling thread under OpenMP
             torch.set_num_threads(self.threads)
         captured: list[torch.Tensor] = []
-        hook = None if block is None else self.model.backbone._blocks[block].register_forward_hook(
-            lambda _m, _i, output: captured.append(output))
+        hook = (
+            None
+            if block is None
+            else self.model.backbone._blocks[block].register_forward_hook(
+                lambda _m, _i, output: captured.append(output)
+            )
+        )
         try:
             descriptors = self.model(self.model.preprocess(torch.from_numpy(_nchw(batch))))
         finally:
@@ -82,6 +89,7 @@ class TorchForward:
 class OnnxForward:
     """ONNX Runtime on a graph exported by vpr.models.export_onnx (uint8 input, normalisation inside the
     graph, outputs "descriptors" and, when exported with a local block, "local_map")."""
+
     name = "onnxruntime"
 
     def __init__(self, path: str | Path, threads: int, *, exported: bool = False):
@@ -122,8 +130,12 @@ class OnnxForward:
                     if forward.model_id == model.model_id and forward.local_block == local_block:
                         log.info("using cached ONNX export %s", path)
                         return forward
-                    log.warning("cached ONNX export %s holds model %s (block %s); exporting again", path,
-                                forward.model_id, forward.local_block)
+                    log.warning(
+                        "cached ONNX export %s holds model %s (block %s); exporting again",
+                        path,
+                        forward.model_id,
+                        forward.local_block,
+                    )
                 except Exception as error:  # a truncated or foreign file: replace it rather than refuse to start
                     log.warning("cached ONNX export %s is unreadable (%s); exporting again", path, error)
             started = time.perf_counter()
@@ -137,8 +149,9 @@ class OnnxForward:
 
     def __call__(self, batch: np.ndarray, block: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
         if block is not None and block != self.local_block:
-            raise InputError(f"this ONNX export outputs block {self.local_block}'s map, not block {block}",
-                             field="block")
+            raise InputError(
+                f"this ONNX export outputs block {self.local_block}'s map, not block {block}", field="block"
+            )
         names = ["descriptors"] + (["local_map"] if block is not None else [])
         outputs = self.session.run(names, {"images": _nchw(batch)})
         maps = torch.from_numpy(outputs[1]) if block is not None else None
@@ -164,7 +177,7 @@ def _export_atomically(model, path: Path, local_block: int | None) -> None:
 
 
 def build_forward(engine: str, model, *, threads: int = 1, cache_dir: str | Path = "var/onnx-cache"):
-    """"torch" or "onnxruntime" (a Lite0 exported with LOCAL_BLOCK's map as a second output)."""
+    """ "torch" or "onnxruntime" (a Lite0 exported with LOCAL_BLOCK's map as a second output)."""
     if engine == "torch":
         return TorchForward(model)
     if engine == "onnxruntime":

@@ -28,8 +28,7 @@ def check_lat_lng(lat: float, lng: float, *, source: str | None = None, line: in
         except (TypeError, ValueError):
             raise InputError(f"{value!r} is not a number", source=source, line=line, field=name) from None
         if not np.isfinite(number) or abs(number) > limit:
-            raise InputError(f"{number} is out of range [-{limit:g}, {limit:g}]", source=source, line=line,
-                             field=name)
+            raise InputError(f"{number} is out of range [-{limit:g}, {limit:g}]", source=source, line=line, field=name)
         out.append(number)
     return out[0], out[1]
 

@@ -31,9 +31,13 @@ class DecodedImage:
     exif_gps: tuple[float, float] | None = None
 
 
-def decode_image(data: bytes | str | Path, *, source: str | None = None,
-                 max_pixels: int = DEFAULT_MAX_PIXELS,
-                 allowed_formats: tuple[str, ...] = ALLOWED_FORMATS) -> DecodedImage:
+def decode_image(
+    data: bytes | str | Path,
+    *,
+    source: str | None = None,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    allowed_formats: tuple[str, ...] = ALLOWED_FORMATS,
+) -> DecodedImage:
     """Decode bytes or a file into upright 8-bit RGB, refusing anything unsafe or unknown."""
     if isinstance(data, (str, Path)):
         source = source or str(data)
@@ -50,12 +54,14 @@ def decode_image(data: bytes | str | Path, *, source: str | None = None,
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             image = Image.open(io.BytesIO(data))
             if image.format not in allowed_formats:
-                raise InputError(f"format {image.format} is not allowed; allowed: {', '.join(allowed_formats)}",
-                                 source=source)
+                raise InputError(
+                    f"format {image.format} is not allowed; allowed: {', '.join(allowed_formats)}", source=source
+                )
             width, height = image.size
             if width * height > max_pixels:
-                raise InputError(f"{width}×{height} = {width * height} pixels exceeds the limit of {max_pixels}",
-                                 source=source)
+                raise InputError(
+                    f"{width}×{height} = {width * height} pixels exceeds the limit of {max_pixels}", source=source
+                )
             exif_gps = _exif_gps(image)
             image = ImageOps.exif_transpose(image)
             pixels = _to_rgb(image)
@@ -92,9 +98,11 @@ def _exif_gps(image: Image.Image) -> tuple[float, float] | None:
     if not gps or 2 not in gps or 4 not in gps:
         return None
     try:
+
         def degrees(value) -> float:
             d, m, s = (float(x) for x in value)
             return d + m / 60.0 + s / 3600.0
+
         lat = degrees(gps[2]) * (-1 if str(gps.get(1, "N")).upper().startswith("S") else 1)
         lng = degrees(gps[4]) * (-1 if str(gps.get(3, "E")).upper().startswith("W") else 1)
     except (TypeError, ValueError, ZeroDivisionError):

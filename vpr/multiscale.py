@@ -20,15 +20,16 @@ DEFAULT_LONG_SIDES = (320, 512)
 
 
 def parse_long_sides(value) -> tuple[int, ...]:
-    """"320,512" or a sequence of ints -> (320, 512); "" or None -> () (the model's own input size only)."""
+    """ "320,512" or a sequence of ints -> (320, 512); "" or None -> () (the model's own input size only)."""
     if value is None or value == "" or value == ():
         return ()
     parts = value.split(",") if isinstance(value, str) else list(value)
     try:
         sides = tuple(int(str(part).strip()) for part in parts)
     except ValueError:
-        raise InputError(f"long sides must be comma-separated pixel counts such as 320,512, got {value!r}",
-                         field="long_sides") from None
+        raise InputError(
+            f"long sides must be comma-separated pixel counts such as 320,512, got {value!r}", field="long_sides"
+        ) from None
     if any(not 32 <= side <= 4096 for side in sides) or len(set(sides)) != len(sides):
         raise InputError(f"long sides must be distinct, each 32 to 4096 pixels, got {value!r}", field="long_sides")
     return sides

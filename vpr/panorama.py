@@ -70,8 +70,9 @@ def to_equirectangular(pixels: np.ndarray, config: PanoramaConfig, source: str =
     """Check the 2:1 shape and resize to the configured width."""
     height, width = pixels.shape[:2]
     if abs(width - 2 * height) > max(2, 0.01 * width):
-        raise InputError(f"{width}×{height} is not an equirectangular panorama (width must be 2 × height)",
-                         source=source)
+        raise InputError(
+            f"{width}×{height} is not an equirectangular panorama (width must be 2 × height)", source=source
+        )
     size = (config.width, config.width // 2)
     if (width, height) == size:
         return pixels
@@ -83,11 +84,15 @@ def cut_band(equirect: np.ndarray, config: PanoramaConfig) -> np.ndarray:
     height = equirect.shape[0]
     center_row = (90.0 - config.band_center_deg) / 180.0 * height
     top = int(round(center_row - config.band_height / 2))
-    return equirect[top:top + config.band_height]
+    return equirect[top : top + config.band_height]
 
 
-def crop_panorama(pixels: np.ndarray, pano_heading_deg: float = 0.0, config: PanoramaConfig = PanoramaConfig(),
-                  source: str = "<panorama>") -> list[Crop]:
+def crop_panorama(
+    pixels: np.ndarray,
+    pano_heading_deg: float = 0.0,
+    config: PanoramaConfig = PanoramaConfig(),
+    source: str = "<panorama>",
+) -> list[Crop]:
     """Cut a panorama into `crop_count` gnomonic crops spanning the band, labelled by index and heading."""
     equirect = to_equirectangular(pixels, config, source)
     height, width = config.crop_size
@@ -95,6 +100,11 @@ def crop_panorama(pixels: np.ndarray, pano_heading_deg: float = 0.0, config: Pan
     crops = []
     for index, azimuth in enumerate(config.crop_azimuths()):
         view = py360convert.e2p(equirect, fov, azimuth, config.band_center_deg, (height, width), mode="bilinear")
-        crops.append(Crop(index=index, heading_deg=(pano_heading_deg + azimuth) % 360.0,
-                          pixels=np.ascontiguousarray(view.astype(np.uint8))))
+        crops.append(
+            Crop(
+                index=index,
+                heading_deg=(pano_heading_deg + azimuth) % 360.0,
+                pixels=np.ascontiguousarray(view.astype(np.uint8)),
+            )
+        )
     return crops

@@ -42,8 +42,10 @@ class PoiTable:
         return NearestPoi(self.names[best], self.kinds[best], float(distances[best]))
 
     def to_rows(self) -> list[dict]:
-        return [{"name": n, "kind": k, "lat": float(a), "lng": float(b)}
-                for n, k, a, b in zip(self.names, self.kinds, self.lat, self.lng)]
+        return [
+            {"name": n, "kind": k, "lat": float(a), "lng": float(b)}
+            for n, k, a, b in zip(self.names, self.kinds, self.lat, self.lng)
+        ]
 
 
 def read_pois(path: str | Path) -> PoiTable:
@@ -56,8 +58,12 @@ def read_pois(path: str | Path) -> PoiTable:
         reader = csv.DictReader(handle)
         missing = [c for c in ("name", "lat", "lng") if c not in (reader.fieldnames or [])]
         if missing:
-            raise InputError(f"missing column(s) {', '.join(missing)}; expected {','.join(POI_COLUMNS)}",
-                             source=str(path), line=1, field=missing[0])
+            raise InputError(
+                f"missing column(s) {', '.join(missing)}; expected {','.join(POI_COLUMNS)}",
+                source=str(path),
+                line=1,
+                field=missing[0],
+            )
         for line, row in enumerate(reader, start=2):
             if not (row.get("name") or "").strip():
                 raise InputError("empty name", source=str(path), line=line, field="name")

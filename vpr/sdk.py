@@ -21,8 +21,9 @@ ImageInput = str | Path | bytes
 
 
 class GatewayError(Exception):
-    def __init__(self, status: int, code: str, message: str, field: str | None = None,
-                 retry_after_s: float | None = None):
+    def __init__(
+        self, status: int, code: str, message: str, field: str | None = None, retry_after_s: float | None = None
+    ):
         super().__init__(f"{status} {code}: {message}" + (f" (field {field})" if field else ""))
         self.status, self.code, self.message, self.field = status, code, message, field
         self.retry_after_s = retry_after_s
@@ -53,13 +54,27 @@ class RemotePrediction:
     @classmethod
     def from_json(cls, data: dict) -> RemotePrediction:
         poi = data.get("poi") or {}
-        return cls(rank=data["rank"], city=data["city"], confidence=data["confidence"], lat=data["lat"],
-                   lng=data["lng"], knn_d=data["knn_d"], pano_id=data["pano_id"],
-                   cropped_index=data["cropped_index"], date=data["date"], metro=data["metro"],
-                   pano_path=data["pano_path"], url=data["url"], item_key=data["item_key"], heading=data["heading"],
-                   gallery_version=data["gallery_version"], poi_name=poi.get("name"),
-                   poi_distance_m=poi.get("distance_m"), rerank_score=data.get("rerank_score"),
-                   inliers=data.get("inliers"))
+        return cls(
+            rank=data["rank"],
+            city=data["city"],
+            confidence=data["confidence"],
+            lat=data["lat"],
+            lng=data["lng"],
+            knn_d=data["knn_d"],
+            pano_id=data["pano_id"],
+            cropped_index=data["cropped_index"],
+            date=data["date"],
+            metro=data["metro"],
+            pano_path=data["pano_path"],
+            url=data["url"],
+            item_key=data["item_key"],
+            heading=data["heading"],
+            gallery_version=data["gallery_version"],
+            poi_name=poi.get("name"),
+            poi_distance_m=poi.get("distance_m"),
+            rerank_score=data.get("rerank_score"),
+            inliers=data.get("inliers"),
+        )
 
 
 @dataclass(frozen=True)
@@ -96,13 +111,21 @@ class QueryResult:
     def from_json(cls, data: dict, latency_ms: dict | None = None) -> QueryResult:
         query, coverage = data["query"], data["coverage"]
         gps = query.get("exif_gps")
-        return cls(query_id=query["id"], name=query.get("name", ""),
-                   predictions=[RemotePrediction.from_json(p) for p in data["predictions"]],
-                   coverage=Coverage(coverage["asked"], coverage["answered"],
-                                     [ShardFailure(**f) for f in coverage["failed"]], coverage.get("hedged", 0)),
-                   gallery_versions=dict(data["gallery_versions"]),
-                   exif_gps=(gps["lat"], gps["lng"]) if gps else None, saved_url=query.get("url"),
-                   latency_ms=dict(latency_ms or {}))
+        return cls(
+            query_id=query["id"],
+            name=query.get("name", ""),
+            predictions=[RemotePrediction.from_json(p) for p in data["predictions"]],
+            coverage=Coverage(
+                coverage["asked"],
+                coverage["answered"],
+                [ShardFailure(**f) for f in coverage["failed"]],
+                coverage.get("hedged", 0),
+            ),
+            gallery_versions=dict(data["gallery_versions"]),
+            exif_gps=(gps["lat"], gps["lng"]) if gps else None,
+            saved_url=query.get("url"),
+            latency_ms=dict(latency_ms or {}),
+        )
 
 
 class Client:
@@ -134,15 +157,27 @@ class Client:
             raise ValueError("search needs at least one image")
         return files
 
-    def search(self, paths_or_bytes: Sequence[ImageInput] | ImageInput, *, k: int = 10,
-               center: tuple[float, float] | None = None, radius_m: float | None = None,
-               cities: Sequence[str] = (), precision: int = 5, save: int = 0,
-               rerank: bool = False) -> list[QueryResult]:
+    def search(
+        self,
+        paths_or_bytes: Sequence[ImageInput] | ImageInput,
+        *,
+        k: int = 10,
+        center: tuple[float, float] | None = None,
+        radius_m: float | None = None,
+        cities: Sequence[str] = (),
+        precision: int = 5,
+        save: int = 0,
+        rerank: bool = False,
+    ) -> list[QueryResult]:
         """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
         re-ranks the top candidates by spatial verification (the cluster's shards do it)."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
-        data: dict[str, str | list[str]] = {"num_preds_per_query": str(k), "precision": str(precision),
-                                            "num_preds_to_save": str(save), "rerank": "on" if rerank else "off"}
+        data: dict[str, str | list[str]] = {
+            "num_preds_per_query": str(k),
+            "precision": str(precision),
+            "num_preds_to_save": str(save),
+            "rerank": "on" if rerank else "off",
+        }
         if center is not None:
             data["center_lat"], data["center_lng"] = str(center[0]), str(center[1])
         if radius_m is not None:
@@ -175,7 +210,12 @@ def _error(response: httpx.Response) -> GatewayError:
     retry = response.headers.get("retry-after")
     try:
         error = response.json()["error"]
-        return GatewayError(response.status_code, error.get("code", "error"), error.get("message", ""),
-                            error.get("field"), float(retry) if retry else None)
+        return GatewayError(
+            response.status_code,
+            error.get("code", "error"),
+            error.get("message", ""),
+            error.get("field"),
+            float(retry) if retry else None,
+        )
     except (ValueError, KeyError, TypeError):
         return GatewayError(response.status_code, "error", response.text[:500], None, float(retry) if retry else None)

@@ -40,8 +40,9 @@ class SearchOptions:
         if not 0 <= self.rerank_k <= MAX_K:
             raise InputError(f"{self.rerank_k} is not allowed; rerank_k is 0 (off) to {MAX_K}", field="rerank_k")
         if not 0 <= self.precision <= 5:
-            raise InputError(f"{self.precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)",
-                             field="precision")
+            raise InputError(
+                f"{self.precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)", field="precision"
+            )
         if self.radius_m is not None and not (self.radius_m > 0 and math.isfinite(self.radius_m)):
             raise InputError(f"{self.radius_m} is not allowed; radius is metres > 0", field="radius_m")
         if self.center is not None:
@@ -61,16 +62,18 @@ class SearchOptions:
 
 class QueryLocalFeatures(NamedTuple):
     """The queries' local features for re-ranking, one per query, and the settings that made them."""
+
     features: list  # vpr.rerank.LocalFeatures
     settings_id: str
 
 
 class Hit(NamedTuple):
     """One city's search result before it becomes a Prediction (or a vpr.v1 Hit on the wire)."""
+
     distance: float
     gallery: GalleryVersion
     position: int
-    score: float | None = None   # re-ranked: verified inliers + fusion weight × global cosine similarity
+    score: float | None = None  # re-ranked: verified inliers + fusion weight × global cosine similarity
     inliers: int | None = None
 
 
@@ -126,8 +129,9 @@ def rerank_hits(reranker, query, hits: list[Hit], k: int) -> list[Hit]:
     if not top:
         return []
     items = [hit.gallery.items[hit.position] for hit in top]
-    features = reranker.cache(top[0].gallery.city).get_many([item["key"] for item in items],
-                                                            [item["path"] for item in items])
+    features = reranker.cache(top[0].gallery.city).get_many(
+        [item["key"] for item in items], [item["path"] for item in items]
+    )
     result = rerank(query, features, [hit.distance for hit in top], reranker.settings)
     return [top[i]._replace(score=float(result.scores[i]), inliers=int(result.inliers[i])) for i in result.order]
 
@@ -145,14 +149,29 @@ def predictions_for(hits: list[Hit]) -> list[Prediction]:
     for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
         item = gallery.items[position]
         poi = gallery.pois.nearest(item["lat"], item["lng"])
-        predictions.append(Prediction(
-            rank=rank, city=gallery.city, item_key=item["key"], pano_id=item["pano_id"],
-            crop_index=item["crop_index"], heading=item["heading"], lat=item["lat"], lng=item["lng"],
-            date=item["date"], distance=round(distance, 6), confidence=confidence,
-            metro=poi.label if poi else "", poi_name=poi.name if poi else "",
-            poi_distance_m=round(poi.distance_m, 1) if poi else None, image_path=item["path"],
-            pano_path=item["pano_path"], gallery_version=gallery.version,
-            rerank_score=None if score is None else round(score, 4), inliers=inliers))
+        predictions.append(
+            Prediction(
+                rank=rank,
+                city=gallery.city,
+                item_key=item["key"],
+                pano_id=item["pano_id"],
+                crop_index=item["crop_index"],
+                heading=item["heading"],
+                lat=item["lat"],
+                lng=item["lng"],
+                date=item["date"],
+                distance=round(distance, 6),
+                confidence=confidence,
+                metro=poi.label if poi else "",
+                poi_name=poi.name if poi else "",
+                poi_distance_m=round(poi.distance_m, 1) if poi else None,
+                image_path=item["path"],
+                pano_path=item["pano_path"],
+                gallery_version=gallery.version,
+                rerank_score=None if score is None else round(score, 4),
+                inliers=inliers,
+            )
+        )
     return predictions
 
 
@@ -177,36 +196,53 @@ class LocalSearcher:
         available = self.store.cities()
         unknown = [c for c in wanted if c not in available]
         if unknown:
-            raise NotFoundError(f"unknown city {unknown[0]!r}; cities: {', '.join(available) or 'none'}",
-                                field="cities")
+            raise NotFoundError(
+                f"unknown city {unknown[0]!r}; cities: {', '.join(available) or 'none'}", field="cities"
+            )
         if not available:
             raise NotFoundError(f"the gallery store {self.store.root} holds no city yet", field="cities")
         return list(wanted) or available
 
-    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions,
-                           local: QueryLocalFeatures | None = None) -> list[list[Prediction]]:
+    def search_descriptors(
+        self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
+    ) -> list[list[Prediction]]:
         reranker = checked_reranker(options, local, len(descriptors), self.reranker)
-        per_city = [search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
-                    for city in self.cities(options.cities)]
-        return [predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None))
-                for q in range(len(descriptors))]
+        per_city = [
+            search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
+            for city in self.cities(options.cities)
+        ]
+        return [
+            predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None))
+            for q in range(len(descriptors))
+        ]
 
     def search_images(self, images: list[np.ndarray], options: SearchOptions) -> list[list[Prediction]]:
         return self.search_descriptors(self.embedder.embed_pixels(images), options)
 
 
-
-def search_city(gallery: GalleryVersion, descriptors: np.ndarray, model_id: str, options: SearchOptions,
-                reranker=None, local: QueryLocalFeatures | None = None) -> list[list[Hit]]:
+def search_city(
+    gallery: GalleryVersion,
+    descriptors: np.ndarray,
+    model_id: str,
+    options: SearchOptions,
+    reranker=None,
+    local: QueryLocalFeatures | None = None,
+) -> list[list[Hit]]:
     """One city's top-k per query: faiss over `options.candidates`, then (with a reranker) spatial
     verification of those, best first. The shard's Search and LocalSearcher both run exactly this."""
     geo = options.geo_filter
-    found = gallery.search(descriptors, options.candidates, model_id, center=geo[0] if geo else None,
-                           radius_m=geo[1] if geo else None, precision=options.precision)
+    found = gallery.search(
+        descriptors,
+        options.candidates,
+        model_id,
+        center=geo[0] if geo else None,
+        radius_m=geo[1] if geo else None,
+        precision=options.precision,
+    )
     rows = [[Hit(d, gallery, p) for d, p in row] for row in found]
     if reranker is None:
-        return [row[:options.k] for row in rows]
-    return [rerank_hits(reranker, q, row, options.candidates)[:options.k] for q, row in zip(local.features, rows)]
+        return [row[: options.k] for row in rows]
+    return [rerank_hits(reranker, q, row, options.candidates)[: options.k] for q, row in zip(local.features, rows)]
 
 
 def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, queries: int, reranker_factory):
@@ -218,8 +254,11 @@ def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, q
         raise InputError("re-ranking is not configured here", field="rerank")
     reranker = reranker_factory()
     if local.settings_id != reranker.extractor.settings_id:
-        raise InputError(f"query local features were extracted with {local.settings_id}; this gallery is "
-                         f"verified with {reranker.extractor.settings_id}", field="local_features")
+        raise InputError(
+            f"query local features were extracted with {local.settings_id}; this gallery is "
+            f"verified with {reranker.extractor.settings_id}",
+            field="local_features",
+        )
     return reranker
 
 
@@ -229,8 +268,9 @@ def needs_local_features(options: SearchOptions, local: QueryLocalFeatures | Non
         return False
     if local is None or len(local.features) != queries:
         have = 0 if local is None else len(local.features)
-        raise InputError(f"re-ranking needs the local features of each of the {queries} queries, got {have}",
-                         field="local_features")
+        raise InputError(
+            f"re-ranking needs the local features of each of the {queries} queries, got {have}", field="local_features"
+        )
     return True
 
 

@@ -28,38 +28,81 @@ from vpr.errors import InputError, NotFoundError
 from vpr.geo import haversine_m, offset_to_lat_lng
 
 DEMO_CITIES: dict[str, tuple[float, float]] = {
-    "turin": (45.0703, 7.6869), "milan": (45.4642, 9.1900), "rome": (41.8933, 12.4829)}
+    "turin": (45.0703, 7.6869),
+    "milan": (45.4642, 9.1900),
+    "rome": (41.8933, 12.4829),
+}
 
 BLOCK_M, STREET_M = 40.0, 14.0
-PITCH_M = BLOCK_M + STREET_M          # street centre lines at x, y = k * PITCH_M
-ROAD_HALF_M = 4.0                     # carriageway half width; sidewalk from there to the facade
+PITCH_M = BLOCK_M + STREET_M  # street centre lines at x, y = k * PITCH_M
+ROAD_HALF_M = 4.0  # carriageway half width; sidewalk from there to the facade
 CAMERA_HEIGHT_M = 2.5
 PANO_SPACING_M = PITCH_M / 4
-GRID_BLOCKS = 12                      # blocks per side, centred on the origin
-PIAZZA_FRACTION = 0.1                 # blocks left open
-MAX_RANGE_M = 240.0                   # fog hides what is farther
+GRID_BLOCKS = 12  # blocks per side, centred on the origin
+PIAZZA_FRACTION = 0.1  # blocks left open
+MAX_RANGE_M = 240.0  # fog hides what is farther
 LAMP_U_M, LAMP_LAT_M, POLE_H_M = (10.0, 30.0), 4.6, 6.0
-Z_RES, Z_MAX_M = 16, 56               # vertical profile samples per metre, tallest building
+Z_RES, Z_MAX_M = 16, 56  # vertical profile samples per metre, tallest building
 _QN = Z_RES * Z_MAX_M + 1
-_KSEG = 5                             # most buildings on one block face
-_ROWS_PER_CHUNK = 48                  # keeps the per-pixel temporaries in cache
+_KSEG = 5  # most buildings on one block face
+_ROWS_PER_CHUNK = 48  # keeps the per-pixel temporaries in cache
 
 # Vertical zones of a facade (a function of height only); the column class (window, shutter, shop...) then
 # decides each zone's material, so a pixel costs one profile lookup and one colour lookup.
-(Z_GROUND, Z_WALL, Z_GLASS, Z_GLASS_TOP, Z_GLASS_BAR, Z_SILL, Z_STRING, Z_BALC, Z_CORNICE, Z_GF, Z_PLINTH, Z_SHOP,
- Z_SHOP_BAR, Z_AWNING, Z_SIGN, Z_TXT_T, Z_TXT_M, Z_TXT_B, Z_SKY) = range(19)
+(
+    Z_GROUND,
+    Z_WALL,
+    Z_GLASS,
+    Z_GLASS_TOP,
+    Z_GLASS_BAR,
+    Z_SILL,
+    Z_STRING,
+    Z_BALC,
+    Z_CORNICE,
+    Z_GF,
+    Z_PLINTH,
+    Z_SHOP,
+    Z_SHOP_BAR,
+    Z_AWNING,
+    Z_SIGN,
+    Z_TXT_T,
+    Z_TXT_M,
+    Z_TXT_B,
+    Z_SKY,
+) = range(19)
 _NZ = 19
-_NCODE = 4 * _NZ                      # code = zone + NZ * (pattern bit + 2 * lit)
-(M_WALL, M_WALL_ALT, M_GLASS, M_GLASS_DARK, M_SURROUND, M_SHUTTER, M_PILASTER, M_STRING, M_BALCONY, M_CORNICE,
- M_EDGE, M_GF_WALL, M_GF_MORTAR, M_PLINTH, M_SHOP_GLASS, M_FRAME, M_DOOR, M_SIGN, M_INK, M_AWN_A, M_AWN_B,
- M_LIT) = range(22)
+_NCODE = 4 * _NZ  # code = zone + NZ * (pattern bit + 2 * lit)
+(
+    M_WALL,
+    M_WALL_ALT,
+    M_GLASS,
+    M_GLASS_DARK,
+    M_SURROUND,
+    M_SHUTTER,
+    M_PILASTER,
+    M_STRING,
+    M_BALCONY,
+    M_CORNICE,
+    M_EDGE,
+    M_GF_WALL,
+    M_GF_MORTAR,
+    M_PLINTH,
+    M_SHOP_GLASS,
+    M_FRAME,
+    M_DOOR,
+    M_SIGN,
+    M_INK,
+    M_AWN_A,
+    M_AWN_B,
+    M_LIT,
+) = range(22)
 _NMAT = 22
 U_WALL, U_WIN, U_MULL, U_SURR, U_SHUT, U_PIL, U_EDGE = range(7)
 G_PIER, G_GLASS_A, G_GLASS_B, G_FRAME, G_DOOR = range(5)
 _GLYPHS = ((), ("t", "m", "b"), ("t", "b"), ("t", "m"), ("m", "b"), ("t",))  # sign-letter column strokes
 P_PLAIN, P_GROOVE, P_BANDS, P_VSTRIPES, P_CHECKER, P_GRID = range(6)
 G_ASPHALT, G_SIDEWALK, G_KERB, G_MARK = range(4)
-_GROUND_RGB = np.array([[.29, .29, .31], [.62, .59, .54], [.50, .50, .48], [.88, .88, .84]], np.float32)
+_GROUND_RGB = np.array([[0.29, 0.29, 0.31], [0.62, 0.59, 0.54], [0.50, 0.50, 0.48], [0.88, 0.88, 0.84]], np.float32)
 _NIGHT_LEVELS = 16
 
 
@@ -74,15 +117,22 @@ def _material_table() -> np.ndarray:
             shop = gwall if u == U_EDGE or g == G_PIER else {G_DOOR: M_DOOR, G_FRAME: M_FRAME}.get(g, M_SHOP_GLASS)
             for k, strokes in enumerate(_GLYPHS):
                 sign = M_EDGE if u == U_EDGE else M_SIGN
-                m = {Z_WALL: wallish, Z_CORNICE: M_CORNICE, Z_GF: gwall, Z_SIGN: sign,
-                     Z_STRING: M_EDGE if u == U_EDGE else M_STRING,
-                     Z_GLASS: {U_WIN: M_GLASS, U_MULL: M_SURROUND, U_SURR: M_SURROUND,
-                               U_SHUT: M_SHUTTER}.get(u, wallish),
-                     Z_SILL: M_SURROUND if opening else wallish,
-                     Z_BALC: M_BALCONY if opening or u == U_SHUT else wallish,
-                     Z_PLINTH: gwall if u == U_EDGE else (M_DOOR if g == G_DOOR else M_PLINTH),
-                     Z_SHOP: shop, Z_SHOP_BAR: M_FRAME if shop in (M_SHOP_GLASS, M_DOOR) else shop,
-                     Z_AWNING: shop if shop == gwall else (M_AWN_B if g == G_GLASS_B else M_AWN_A)}
+                m = {
+                    Z_WALL: wallish,
+                    Z_CORNICE: M_CORNICE,
+                    Z_GF: gwall,
+                    Z_SIGN: sign,
+                    Z_STRING: M_EDGE if u == U_EDGE else M_STRING,
+                    Z_GLASS: {U_WIN: M_GLASS, U_MULL: M_SURROUND, U_SURR: M_SURROUND, U_SHUT: M_SHUTTER}.get(
+                        u, wallish
+                    ),
+                    Z_SILL: M_SURROUND if opening else wallish,
+                    Z_BALC: M_BALCONY if opening or u == U_SHUT else wallish,
+                    Z_PLINTH: gwall if u == U_EDGE else (M_DOOR if g == G_DOOR else M_PLINTH),
+                    Z_SHOP: shop,
+                    Z_SHOP_BAR: M_FRAME if shop in (M_SHOP_GLASS, M_DOOR) else shop,
+                    Z_AWNING: shop if shop == gwall else (M_AWN_B if g == G_GLASS_B else M_AWN_A),
+                }
                 m[Z_GLASS_TOP] = M_GLASS_DARK if u == U_WIN else m[Z_GLASS]
                 m[Z_GLASS_BAR] = M_SURROUND if u == U_WIN else m[Z_GLASS]
                 for zone, band in ((Z_TXT_T, "t"), (Z_TXT_M, "m"), (Z_TXT_B, "b")):
@@ -120,7 +170,7 @@ class QueryDefaults:
     night_fraction: float = 1 / 3
     width: int = 640
     height: int = 480
-    max_lateral_m: float = 3.5       # queries stand on the carriageway, never inside a building
+    max_lateral_m: float = 3.5  # queries stand on the carriageway, never inside a building
 
 
 class SyntheticCity:
@@ -159,18 +209,21 @@ class SyntheticCity:
                 base = [*self._key, int(i) + 1000, int(j) + 1000, face]
                 n = int(np.random.default_rng(base).integers(2, _KSEG + 1))
                 widths = 6.0 + (BLOCK_M - 6.0 * n) * np.random.default_rng(base + [99]).dirichlet(np.ones(n))
-                cuts[blk, face, :n + 1] = np.concatenate([[0.0], np.cumsum(widths)])
+                cuts[blk, face, : n + 1] = np.concatenate([[0.0], np.cumsum(widths)])
                 cuts[blk, face, n] = BLOCK_M
                 for seg in range(n):
                     draws[(blk * 4 + face) * _KSEG + seg] = np.random.default_rng(base + [seg]).random(80)
         self._cuts = cuts
         r = iter(draws.T)
         u = lambda lo=0.0, hi=1.0: lo + (hi - lo) * next(r)  # noqa: E731  (one fresh uniform per building)
-        b = {"start": np.append(cuts[:, :, :_KSEG].ravel(), 0.0),
-             "width": np.append(np.diff(np.where(np.isinf(cuts), BLOCK_M, cuts), axis=2).ravel(), 1.0)}
+        b = {
+            "start": np.append(cuts[:, :, :_KSEG].ravel(), 0.0),
+            "width": np.append(np.diff(np.where(np.isinf(cuts), BLOCK_M, cuts), axis=2).ravel(), 1.0),
+        }
         # A skyline of low, middling and tall buildings: the sky line is a strong cue for a global descriptor.
-        b["floors"] = np.choose(np.searchsorted([0.2, 0.8], u()), [np.floor(u(1, 3)), np.floor(u(3, 8)),
-                                                                   np.floor(u(8, 12))])
+        b["floors"] = np.choose(
+            np.searchsorted([0.2, 0.8], u()), [np.floor(u(1, 3)), np.floor(u(3, 8)), np.floor(u(8, 12))]
+        )
         b["fh"], b["gf"] = u(2.9, 3.8), u(3.6, 5.0)
         b["height"] = b["gf"] + b["floors"] * b["fh"] + u(0.4, 1.6)
         b["ws"] = u(1.8, 4.2)
@@ -181,8 +234,9 @@ class SyntheticCity:
         b["balcony"], b["bal_every"] = u() < 0.35, 1 + (u() < 0.5)
         # Wall pattern: its height bit lives in the profile, its width bit in the column classes.
         b["pattern"] = np.searchsorted([0.1, 0.3, 0.45, 0.65, 0.8], u(), side="right")
-        b["pattern_p"] = np.choose(b["pattern"], [np.ones(nb + 1), u(0.3, 0.6), u(0.8, 1.6), u(0.4, 1.2), u(0.4, 1.0),
-                                                  u(0.6, 1.5)])
+        b["pattern_p"] = np.choose(
+            b["pattern"], [np.ones(nb + 1), u(0.3, 0.6), u(0.8, 1.6), u(0.4, 1.2), u(0.4, 1.0), u(0.6, 1.5)]
+        )
         b["rustic"], b["shop_w"], b["door_at"] = u() < 0.4, u(3.0, 6.0), u(0.25, 0.75)
         b["sign"], b["awning"] = u() < 0.75, u() < 0.45
         b["lit_frac"], b["shop_lit"], b["sign_lit"] = u(0.12, 0.57), u() < 0.6, u() < 0.5
@@ -195,15 +249,33 @@ class SyntheticCity:
         vivid = [_hsv(u(), u(0.55, 0.95), u(0.55, 0.95)) for _ in range(3)]
         shutter_hue = np.array([0.33, 0.08, 0.0, 0.58, 0.12])[(u() * 5).astype(int)]  # green, brown, red, blue, ochre
         colours = {
-            M_WALL: wall, M_GLASS: glass, M_GLASS_DARK: glass * 0.55, M_CORNICE: np.minimum(wall * 1.15, 1),
-            M_WALL_ALT: np.where((b["pattern"] == P_GROOVE)[:, None], wall * 0.68,
-                                 pick(0.5, wall * u(0.55, 0.8)[:, None], _hsv(u(), u(0.1, 0.6), u(0.4, 0.9)))),
-            M_SURROUND: pick(0.35, wall * 0.8, light), M_SHUTTER: _hsv(shutter_hue, u(0.35, 0.7), u(0.25, 0.6)),
-            M_PILASTER: pick(0.5, light, wall * 0.8), M_STRING: light * 0.95, M_BALCONY: pick(0.4, 0.15, light),
-            M_EDGE: wall * 0.55, M_GF_WALL: gf_wall, M_GF_MORTAR: gf_wall * 0.62, M_PLINTH: gf_wall * 0.6,
-            M_SHOP_GLASS: _hsv(u(), u(0.1, 0.5), u(0.2, 0.5)), M_FRAME: pick(0.5, dark, 0.12), M_DOOR: dark,
-            M_SIGN: vivid[0], M_INK: pick(0.5, 0.97, 0.08), M_AWN_A: vivid[1], M_AWN_B: pick(0.5, 0.93, vivid[2]),
-            M_LIT: np.stack([np.ones(nb + 1), u(0.78, 0.9), u(0.42, 0.62)], 1)}
+            M_WALL: wall,
+            M_GLASS: glass,
+            M_GLASS_DARK: glass * 0.55,
+            M_CORNICE: np.minimum(wall * 1.15, 1),
+            M_WALL_ALT: np.where(
+                (b["pattern"] == P_GROOVE)[:, None],
+                wall * 0.68,
+                pick(0.5, wall * u(0.55, 0.8)[:, None], _hsv(u(), u(0.1, 0.6), u(0.4, 0.9))),
+            ),
+            M_SURROUND: pick(0.35, wall * 0.8, light),
+            M_SHUTTER: _hsv(shutter_hue, u(0.35, 0.7), u(0.25, 0.6)),
+            M_PILASTER: pick(0.5, light, wall * 0.8),
+            M_STRING: light * 0.95,
+            M_BALCONY: pick(0.4, 0.15, light),
+            M_EDGE: wall * 0.55,
+            M_GF_WALL: gf_wall,
+            M_GF_MORTAR: gf_wall * 0.62,
+            M_PLINTH: gf_wall * 0.6,
+            M_SHOP_GLASS: _hsv(u(), u(0.1, 0.5), u(0.2, 0.5)),
+            M_FRAME: pick(0.5, dark, 0.12),
+            M_DOOR: dark,
+            M_SIGN: vivid[0],
+            M_INK: pick(0.5, 0.97, 0.08),
+            M_AWN_A: vivid[1],
+            M_AWN_B: pick(0.5, 0.93, vivid[2]),
+            M_LIT: np.stack([np.ones(nb + 1), u(0.78, 0.9), u(0.42, 0.62)], 1),
+        }
         pal = np.zeros((nb + 1, _NMAT, 3))
         for mat, rgb in colours.items():
             pal[:, mat] = rgb
@@ -224,16 +296,27 @@ class SyntheticCity:
         glass = up & (fv >= sill) & (fv < sill + wh)
         bar = sill + 0.62 * wh
         zone = np.where(z < b["height"], Z_CORNICE, Z_SKY).astype(np.uint8)
-        rules = [(up, Z_WALL), (up & ((fv >= sill - sur) & (fv < sill + wh + sur)), Z_SILL),
-                 (glass, Z_GLASS), (glass & (fv >= sill + 0.85 * wh), Z_GLASS_TOP),
-                 (glass & (b["mullion"] > 0) & (fv >= bar) & (fv < bar + 0.06 / b["fh"]), Z_GLASS_BAR),
-                 (up & (b["string"] > 0) & (fv < 0.05), Z_STRING),
-                 (up & (b["balcony"] > 0) & (fl - np.floor(fl / b["bal_every"]) * b["bal_every"] == 0) &
-                  (fv < 1.05 / b["fh"]), Z_BALC),
-                 (z < gf, Z_GF), ((z < gf - 1.1) & (z >= 0.35), Z_SHOP),
-                 ((z < gf - 1.1) & (z >= gf - 1.22), Z_SHOP_BAR),
-                 (z < 0.35, Z_PLINTH), ((b["awning"] > 0) & (z >= gf - 1.75) & (z < gf - 1.1), Z_AWNING),
-                 ((b["sign"] > 0) & (z >= gf - 0.95) & (z < gf - 0.3), Z_SIGN)]
+        rules = [
+            (up, Z_WALL),
+            (up & ((fv >= sill - sur) & (fv < sill + wh + sur)), Z_SILL),
+            (glass, Z_GLASS),
+            (glass & (fv >= sill + 0.85 * wh), Z_GLASS_TOP),
+            (glass & (b["mullion"] > 0) & (fv >= bar) & (fv < bar + 0.06 / b["fh"]), Z_GLASS_BAR),
+            (up & (b["string"] > 0) & (fv < 0.05), Z_STRING),
+            (
+                up
+                & (b["balcony"] > 0)
+                & (fl - np.floor(fl / b["bal_every"]) * b["bal_every"] == 0)
+                & (fv < 1.05 / b["fh"]),
+                Z_BALC,
+            ),
+            (z < gf, Z_GF),
+            ((z < gf - 1.1) & (z >= 0.35), Z_SHOP),
+            ((z < gf - 1.1) & (z >= gf - 1.22), Z_SHOP_BAR),
+            (z < 0.35, Z_PLINTH),
+            ((b["awning"] > 0) & (z >= gf - 1.75) & (z < gf - 1.1), Z_AWNING),
+            ((b["sign"] > 0) & (z >= gf - 0.95) & (z < gf - 0.3), Z_SIGN),
+        ]
         for k, zone_id in enumerate((Z_TXT_B, Z_TXT_M, Z_TXT_T)):
             rules.append(((b["sign"] > 0) & (z >= gf - 0.85 + 0.15 * k) & (z < gf - 0.7 + 0.15 * k), zone_id))
         for mask, value in rules:
@@ -274,8 +357,13 @@ class SyntheticCity:
     # ---------------------------------------------------------------- ray casting
     def _cast(self, cx: float, cy: float, sx: np.ndarray, sy: np.ndarray):
         """Nearest block face along unit horizontal rays: distance (inf: none), building id, face."""
-        near = np.hypot(np.maximum.reduce([self._x0 - cx, cx - self._x0 - BLOCK_M, 0 * self._x0]),
-                        np.maximum.reduce([self._y0 - cy, cy - self._y0 - BLOCK_M, 0 * self._y0])) < MAX_RANGE_M
+        near = (
+            np.hypot(
+                np.maximum.reduce([self._x0 - cx, cx - self._x0 - BLOCK_M, 0 * self._x0]),
+                np.maximum.reduce([self._y0 - cy, cy - self._y0 - BLOCK_M, 0 * self._y0]),
+            )
+            < MAX_RANGE_M
+        )
         blocks = np.flatnonzero(near & ~self._piazza)
         if not len(blocks):
             none = np.zeros(len(sx), int)
@@ -314,14 +402,14 @@ class SyntheticCity:
         rel = self._lamps - (cx, cy)
         rel = rel[np.hypot(*rel.T) < 80.0]
         tc = rel[:, :1] * sx + rel[:, 1:] * sy
-        b2 = (rel ** 2).sum(1)[:, None] - tc ** 2
-        tc = np.where((b2 < 0.2 ** 2) & (tc > 0.3), tc, np.inf)
+        b2 = (rel**2).sum(1)[:, None] - tc**2
+        tc = np.where((b2 < 0.2**2) & (tc > 0.3), tc, np.inf)
         if not len(rel):
             return np.full(len(sx), np.inf), np.zeros(len(sx), bool)
         k = np.argmin(tc, axis=0)
         cols = np.arange(len(sx))
         tp = tc[k, cols]
-        return np.where(tp < d, tp, np.inf), b2[k, cols] < 0.08 ** 2
+        return np.where(tp < d, tp, np.inf), b2[k, cols] < 0.08**2
 
     # ---------------------------------------------------------------- shading
     def _column_materials(self, bid, u):
@@ -365,8 +453,11 @@ class SyntheticCity:
         """One uint8 colour table for the whole image: per column x code, per row sky, per row x ground
         material x lamp light, per column lamp post; fog and lighting are baked in, so a pixel is one lookup."""
         b = self._b
-        fog_rgb, zen_rgb, fog_m = ((np.array([.10, .11, .17]), np.array([.02, .03, .08]), 140.0) if night else
-                                   (np.array([.78, .85, .93]), np.array([.32, .52, .85]), 250.0))
+        fog_rgb, zen_rgb, fog_m = (
+            (np.array([0.10, 0.11, 0.17]), np.array([0.02, 0.03, 0.08]), 140.0)
+            if night
+            else (np.array([0.78, 0.85, 0.93]), np.array([0.32, 0.52, 0.85]), 250.0)
+        )
         fog = lambda dist: (1 - np.exp(-np.where(np.isfinite(dist), dist, 1e9) / fog_m))  # noqa: E731
         rgb = self._pal[bid]
         if night:
@@ -385,11 +476,20 @@ class SyntheticCity:
         f = np.exp(-np.maximum(np.arctan(tan_rows), 0) / 0.35)[:, None]
         sky_tab = zen_rgb * (1 - f) + fog_rgb * f
         nlev = _NIGHT_LEVELS if night else 1
-        ground = _GROUND_RGB[:, None, :] * (0.07 if night else 1.0) + (np.arange(nlev) / (_NIGHT_LEVELS - 1))[
-            None, :, None] * np.array([1.0, 0.75, 0.45]) * 0.55 * _GROUND_RGB[:, None, :]
+        ground = (
+            _GROUND_RGB[:, None, :] * (0.07 if night else 1.0)
+            + (np.arange(nlev) / (_NIGHT_LEVELS - 1))[None, :, None]
+            * np.array([1.0, 0.75, 0.45])
+            * 0.55
+            * _GROUND_RGB[:, None, :]
+        )
         f = fog(cam_h / np.maximum(-tan_rows, 1e-9))[:, None, None, None]
         ground_tab = ground[None] * (1 - f) + fog_rgb * f
-        pole = np.array([[.03, .03, .035], [1.0, .92, .7]]) if night else np.array([[.2, .23, .22], [.33, .33, .31]])
+        pole = (
+            np.array([[0.03, 0.03, 0.035], [1.0, 0.92, 0.7]])
+            if night
+            else np.array([[0.2, 0.23, 0.22], [0.33, 0.33, 0.31]])
+        )
         f = fog(tp)[:, None, None]
         pole_tab = pole[None] * (1 - f) + fog_rgb * f
         tables = [col_tab, _to_u8(sky_tab), _to_u8(ground_tab.reshape(-1, 3)), _to_u8(pole_tab.reshape(-1, 3))]
@@ -405,16 +505,23 @@ class SyntheticCity:
         gm = (lat >= road).view(np.uint8) * np.uint8(nlev * G_SIDEWALK)
         gm[(lat >= road - np.float32(0.2) * per_m) & (lat < road)] = nlev * G_KERB
         dash = (lat < np.float32(0.08) * per_m) & (along > np.float32(STREET_M / 2 + 3) * per_m)
-        zebra = ((along > np.float32(STREET_M / 2 + 0.5) * per_m) & (along < np.float32(STREET_M / 2 + 3.5) * per_m)
-                 & (lat < road - np.float32(0.3) * per_m))
+        zebra = (
+            (along > np.float32(STREET_M / 2 + 0.5) * per_m)
+            & (along < np.float32(STREET_M / 2 + 3.5) * per_m)
+            & (lat < road - np.float32(0.3) * per_m)
+        )
         for cand, coord, period in ((dash, along, 6.0), (zebra, lat, 0.9)):  # 3 m dashes; 45 cm zebra stripes
             sel = np.flatnonzero(cand)
             v = coord.ravel()[sel] * np.float32(PITCH_M / period)
             gm.ravel()[sel[v - np.floor(v) < 0.5]] = nlev * G_MARK
         if night:
-            pool = np.exp(((lat - np.float32(LAMP_LAT_M) * per_m) ** 2 +
-                           (along - np.float32(STREET_M / 2 + LAMP_U_M[0]) * per_m) ** 2) *
-                          np.float32(-PITCH_M ** 2 / 18.0))
+            pool = np.exp(
+                (
+                    (lat - np.float32(LAMP_LAT_M) * per_m) ** 2
+                    + (along - np.float32(STREET_M / 2 + LAMP_U_M[0]) * per_m) ** 2
+                )
+                * np.float32(-(PITCH_M**2) / 18.0)
+            )
             gm += np.minimum(pool * nlev, nlev - 1).astype(np.uint8)
         return gm
 
@@ -440,7 +547,7 @@ class SyntheticCity:
         c0x, c0y = np.float32(cx / PITCH_M), np.float32(cy / PITCH_M)
         out = np.empty((len(tan_rows), ncol, 3), np.uint8)
         for r0 in range(0, len(tan_rows), _ROWS_PER_CHUNK):
-            tr = tan_rows[r0:r0 + _ROWS_PER_CHUNK].astype(np.float32)[:, None]
+            tr = tan_rows[r0 : r0 + _ROWS_PER_CHUNK].astype(np.float32)[:, None]
             rows = np.arange(r0, r0 + len(tr), dtype=np.int32)[:, None]
             q = tr * dq
             q += q0
@@ -472,15 +579,23 @@ class SyntheticCity:
                 np.copyto(sub, pole_idx, where=(zp >= 0) & (zp < POLE_H_M - 0.5) & shaft[pole_cols])
                 np.copyto(sub, pole_idx + 1, where=(zp >= POLE_H_M - 0.5) & (zp < POLE_H_M))
                 idx[:, pole_cols] = sub
-            np.take(table, idx, axis=0, out=out[r0:r0 + len(tr)])
+            np.take(table, idx, axis=0, out=out[r0 : r0 + len(tr)])
         if night:
             # Sensor noise: two uniform 3-bit draws per channel, added and subtracted with saturation.
             noise = np.random.default_rng([*self._key, *seed_extra]).integers(0, 256, out.shape, dtype=np.uint8)
             out = cv2.subtract(cv2.add(out, noise & 7), noise >> 5)
         return out
 
-    def render_panorama(self, east: float, north: float, heading_deg: float = 0.0, night: bool = False,
-                        height: int = 1792, width: int = 3584, band_rows: int | None = None) -> np.ndarray:
+    def render_panorama(
+        self,
+        east: float,
+        north: float,
+        heading_deg: float = 0.0,
+        night: bool = False,
+        height: int = 1792,
+        width: int = 3584,
+        band_rows: int | None = None,
+    ) -> np.ndarray:
         """Equirectangular H x W x 3 uint8. With band_rows, only that many central rows are ray cast and
         the rest is a flat fill (sky colour above, ground colour below), for callers that only crop the band."""
         if band_rows is None:
@@ -488,13 +603,21 @@ class SyntheticCity:
         band = self.render_band(east, north, heading_deg, night, height, width, band_rows)
         r0 = (height - band.shape[0]) // 2
         out = np.empty((height, width, 3), np.uint8)
-        out[r0:r0 + len(band)] = band
+        out[r0 : r0 + len(band)] = band
         out[:r0] = band[0].mean(axis=0).astype(np.uint8)
-        out[r0 + len(band):] = band[-1].mean(axis=0).astype(np.uint8)
+        out[r0 + len(band) :] = band[-1].mean(axis=0).astype(np.uint8)
         return out
 
-    def render_band(self, east: float, north: float, heading_deg: float = 0.0, night: bool = False,
-                    height: int = 1792, width: int = 3584, band_rows: int = 512) -> np.ndarray:
+    def render_band(
+        self,
+        east: float,
+        north: float,
+        heading_deg: float = 0.0,
+        night: bool = False,
+        height: int = 1792,
+        width: int = 3584,
+        band_rows: int = 512,
+    ) -> np.ndarray:
         """Only the band_rows central rows of the H x W panorama (|elevation| <= band_rows / H * 90 degrees)."""
         if not (0 < band_rows <= height and width > 0):
             raise InputError(f"band of {band_rows} rows does not fit a {height}-row panorama", field="band_rows")
@@ -504,9 +627,17 @@ class SyntheticCity:
         key = (int(round(east * 100)) % 2**31, int(round(north * 100)) % 2**31, int(heading_deg * 100) % 36000)
         return self._render(float(east), float(north), np.sin(az), np.cos(az), np.tan(elev), night, seed_extra=key)
 
-    def render_perspective(self, east: float, north: float, heading_deg: float, fov_deg: float,
-                           width: int = 640, height: int = 480, night: bool = False,
-                           camera_height_m: float = CAMERA_HEIGHT_M) -> np.ndarray:
+    def render_perspective(
+        self,
+        east: float,
+        north: float,
+        heading_deg: float,
+        fov_deg: float,
+        width: int = 640,
+        height: int = 480,
+        night: bool = False,
+        camera_height_m: float = CAMERA_HEIGHT_M,
+    ) -> np.ndarray:
         """Pinhole photo, pitch 0, square pixels, horizontal field of view fov_deg."""
         if not 0 < fov_deg < 180:
             raise InputError(f"{fov_deg} is not in (0, 180)", field="fov_deg")
@@ -514,8 +645,16 @@ class SyntheticCity:
         a = ((np.arange(width) + 0.5) / width * 2 - 1) * tf
         bv = (1 - (np.arange(height) + 0.5) / height * 2) * tf * height / width
         key = (int(round(east * 100)) % 2**31, int(round(north * 100)) % 2**31, int(heading_deg * 100) % 36000, 1)
-        return self._render(float(east), float(north), math.sin(h) + a * math.cos(h), math.cos(h) - a * math.sin(h),
-                            bv, night, cam_h=camera_height_m, seed_extra=key)
+        return self._render(
+            float(east),
+            float(north),
+            math.sin(h) + a * math.cos(h),
+            math.cos(h) - a * math.sin(h),
+            bv,
+            night,
+            cam_h=camera_height_m,
+            seed_extra=key,
+        )
 
     # ---------------------------------------------------------------- places
     def pano_positions(self, n: int) -> np.ndarray:
@@ -533,16 +672,44 @@ class SyntheticCity:
     def pois(self) -> list[dict]:
         """Metro stops at some intersections and a few landmarks mid-block, with plausible Italian names."""
         rng = np.random.default_rng([*self._key, 3])
-        names = ["Garibaldi", "Cavour", "Mazzini", "Verdi", "Dante", "Marconi", "San Carlo", "Solferino", "Castello",
-                 "Vittorio Veneto", "Repubblica", "Duomo", "Porta Nuova", "San Marco", "Carducci", "Machiavelli",
-                 "Colombo", "Galilei", "Leopardi", "Bellini", "Rossini", "Manzoni", "Volta", "Fermi"]
+        names = [
+            "Garibaldi",
+            "Cavour",
+            "Mazzini",
+            "Verdi",
+            "Dante",
+            "Marconi",
+            "San Carlo",
+            "Solferino",
+            "Castello",
+            "Vittorio Veneto",
+            "Repubblica",
+            "Duomo",
+            "Porta Nuova",
+            "San Marco",
+            "Carducci",
+            "Machiavelli",
+            "Colombo",
+            "Galilei",
+            "Leopardi",
+            "Bellini",
+            "Rossini",
+            "Manzoni",
+            "Volta",
+            "Fermi",
+        ]
         names = [names[i] for i in rng.permutation(len(names))]
         span = np.arange(-4, 5)
         ij = np.stack(np.meshgrid(span, span), -1).reshape(-1, 2)
         stops = ij[rng.choice(len(ij), 7, replace=False)] * PITCH_M
         out = [("Metro " + names[i], *stops[i], "metro") for i in range(7)]
-        kinds = [("Piazza", "square"), ("Museo", "museum"), ("Chiesa di", "church"), ("Mercato", "market"),
-                 ("Teatro", "theatre")]
+        kinds = [
+            ("Piazza", "square"),
+            ("Museo", "museum"),
+            ("Chiesa di", "church"),
+            ("Mercato", "market"),
+            ("Teatro", "theatre"),
+        ]
         spots = ij[rng.choice(len(ij), len(kinds), replace=False)]
         for n, ((prefix, kind), (i, j)) in enumerate(zip(kinds, spots)):
             out.append((f"{prefix} {names[7 + n]}", i * PITCH_M + PITCH_M / 2, j * PITCH_M, kind))
@@ -568,22 +735,36 @@ class SyntheticCity:
             lat_m, _ = self._street_offsets(p[0], p[1])
             nearest = np.hypot(*(panos - p).T).min()
             if lat_m <= defaults.max_lateral_m and lo <= nearest <= hi:
-                out.append({"east": float(p[0]), "north": float(p[1]),
-                            "heading": round(float(rng.uniform(0, 360)), 2),
-                            "fov_deg": round(float(rng.uniform(defaults.min_fov_deg, defaults.max_fov_deg)), 1)})
+                out.append(
+                    {
+                        "east": float(p[0]),
+                        "north": float(p[1]),
+                        "heading": round(float(rng.uniform(0, 360)), 2),
+                        "fov_deg": round(float(rng.uniform(defaults.min_fov_deg, defaults.max_fov_deg)), 1),
+                    }
+                )
         night = rng.permutation(n) < round(n * defaults.night_fraction)
         for q, is_night in zip(out, night):
             q["night"] = bool(is_night)
         return out
 
 
-def write_city(name: str, out_dir, n_panoramas: int = 100, n_queries: int = 60, seed: int = 0,
-               query_defaults: QueryDefaults = QueryDefaults(), progress: Callable[[int, int], None] | None = None,
-               pano_height: int = 1792, center: tuple[float, float] | None = None) -> dict:
+def write_city(
+    name: str,
+    out_dir,
+    n_panoramas: int = 100,
+    n_queries: int = 60,
+    seed: int = 0,
+    query_defaults: QueryDefaults = QueryDefaults(),
+    progress: Callable[[int, int], None] | None = None,
+    pano_height: int = 1792,
+    center: tuple[float, float] | None = None,
+) -> dict:
     """Generate a city's panoramas, POIs and ground-truth queries under out_dir; returns the paths written."""
     if center is None and name not in DEMO_CITIES:
-        raise NotFoundError(f"unknown demo city {name!r}; known: {', '.join(DEMO_CITIES)} (or pass center)",
-                            field="city")
+        raise NotFoundError(
+            f"unknown demo city {name!r}; known: {', '.join(DEMO_CITIES)} (or pass center)", field="city"
+        )
     city = SyntheticCity(name, *(center or DEMO_CITIES[name]), seed=seed)
     out = Path(out_dir)
     (out / "panoramas").mkdir(parents=True, exist_ok=True)
@@ -619,15 +800,28 @@ def write_city(name: str, out_dir, n_panoramas: int = 100, n_queries: int = 60, 
         for k, q in enumerate(city.sample_queries(panos, n_queries, query_defaults)):
             lat, lng = (round(float(v), 7) for v in offset_to_lat_lng(city.lat, city.lng, q["east"], q["north"]))
             offset = float(haversine_m(lat, lng, pano_ll[:, 0], pano_ll[:, 1]).min())
-            image = city.render_perspective(q["east"], q["north"], q["heading"], q["fov_deg"], query_defaults.width,
-                                            query_defaults.height, night=q["night"])
+            image = city.render_perspective(
+                q["east"],
+                q["north"],
+                q["heading"],
+                q["fov_deg"],
+                query_defaults.width,
+                query_defaults.height,
+                night=q["night"],
+            )
             path = f"queries/{name}_q{k:04d}.jpg"
             Image.fromarray(image).save(out / path, quality=90)
-            w.writerow([path, f"{lat:.7f}", f"{lng:.7f}", name, q["heading"], q["fov_deg"], int(q["night"]),
-                        f"{offset:.2f}"])
+            w.writerow(
+                [path, f"{lat:.7f}", f"{lng:.7f}", name, q["heading"], q["fov_deg"], int(q["night"]), f"{offset:.2f}"]
+            )
             done += 1
             if progress:
                 progress(done, total)
-    return {"root": str(out), "panoramas_csv": str(out / "panoramas.csv"), "queries_csv": str(out / "queries.csv"),
-            "pois_csv": str(out / "pois.csv"), "panoramas_dir": str(out / "panoramas"),
-            "queries_dir": str(out / "queries")}
+    return {
+        "root": str(out),
+        "panoramas_csv": str(out / "panoramas.csv"),
+        "queries_csv": str(out / "queries.csv"),
+        "pois_csv": str(out / "pois.csv"),
+        "panoramas_dir": str(out / "panoramas"),
+        "queries_dir": str(out / "queries"),
+    }

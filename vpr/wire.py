@@ -15,8 +15,9 @@ from vpr.v1 import common_pb2
 
 def descriptors_to_proto(descriptors: np.ndarray, model_id: str) -> common_pb2.DescriptorBatch:
     matrix = np.ascontiguousarray(np.atleast_2d(descriptors), dtype="<f4")
-    return common_pb2.DescriptorBatch(data=matrix.tobytes(), count=matrix.shape[0], dim=matrix.shape[1],
-                                      model_id=model_id)
+    return common_pb2.DescriptorBatch(
+        data=matrix.tobytes(), count=matrix.shape[0], dim=matrix.shape[1], model_id=model_id
+    )
 
 
 def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
@@ -25,8 +26,9 @@ def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
         raise InputError("descriptor batch carries no model id", field="model_id")
     expected = batch.count * batch.dim * 4
     if batch.dim == 0 or len(batch.data) != expected:
-        raise InputError(f"{len(batch.data)} bytes for {batch.count}×{batch.dim} float32 (needs {expected})",
-                         field="descriptors")
+        raise InputError(
+            f"{len(batch.data)} bytes for {batch.count}×{batch.dim} float32 (needs {expected})", field="descriptors"
+        )
     return np.frombuffer(batch.data, dtype="<f4").reshape(batch.count, batch.dim).astype(np.float32)
 
 
@@ -34,13 +36,26 @@ def hit_to_proto(hit: Hit) -> common_pb2.Hit:
     gallery, item = hit.gallery, hit.gallery.items[hit.position]
     poi = gallery.pois.nearest(item["lat"], item["lng"])
     rerank = {} if hit.score is None else {"reranked": True, "score": hit.score, "inliers": hit.inliers}
-    return common_pb2.Hit(distance=hit.distance, gallery_version=gallery.version, **rerank, item=common_pb2.GalleryItem(
-        key=item["key"], city=gallery.city, pano_id=item["pano_id"] or "",
-        crop_index=-1 if item["crop_index"] is None else int(item["crop_index"]),
-        heading=math.nan if item["heading"] is None else float(item["heading"]),
-        lat=item["lat"], lng=item["lng"], date=item["date"] or "", image_path=item["path"],
-        pano_path=item["pano_path"] or "", poi_name=poi.name if poi else "",
-        poi_distance_m=poi.distance_m if poi else 0.0, poi_kind=poi.kind if poi else ""))
+    return common_pb2.Hit(
+        distance=hit.distance,
+        gallery_version=gallery.version,
+        **rerank,
+        item=common_pb2.GalleryItem(
+            key=item["key"],
+            city=gallery.city,
+            pano_id=item["pano_id"] or "",
+            crop_index=-1 if item["crop_index"] is None else int(item["crop_index"]),
+            heading=math.nan if item["heading"] is None else float(item["heading"]),
+            lat=item["lat"],
+            lng=item["lng"],
+            date=item["date"] or "",
+            image_path=item["path"],
+            pano_path=item["pano_path"] or "",
+            poi_name=poi.name if poi else "",
+            poi_distance_m=poi.distance_m if poi else 0.0,
+            poi_kind=poi.kind if poi else "",
+        ),
+    )
 
 
 def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
@@ -60,30 +75,44 @@ def predictions_from_hits(hits) -> list[Prediction]:
     for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
         item = hit.item
         has_poi = bool(item.poi_name)
-        predictions.append(Prediction(
-            rank=rank, city=item.city, item_key=item.key, pano_id=item.pano_id,
-            crop_index=None if item.crop_index < 0 else item.crop_index,
-            heading=None if math.isnan(item.heading) else item.heading, lat=item.lat, lng=item.lng, date=item.date,
-            distance=round(float(hit.distance), 6), confidence=confidence,
-            metro=NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m).label if has_poi else "",
-            poi_name=item.poi_name, poi_distance_m=round(item.poi_distance_m, 1) if has_poi else None,
-            image_path=item.image_path, pano_path=item.pano_path, gallery_version=hit.gallery_version,
-            rerank_score=round(float(hit.score), 4) if hit.reranked else None,
-            inliers=int(hit.inliers) if hit.reranked else None))
+        predictions.append(
+            Prediction(
+                rank=rank,
+                city=item.city,
+                item_key=item.key,
+                pano_id=item.pano_id,
+                crop_index=None if item.crop_index < 0 else item.crop_index,
+                heading=None if math.isnan(item.heading) else item.heading,
+                lat=item.lat,
+                lng=item.lng,
+                date=item.date,
+                distance=round(float(hit.distance), 6),
+                confidence=confidence,
+                metro=NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m).label if has_poi else "",
+                poi_name=item.poi_name,
+                poi_distance_m=round(item.poi_distance_m, 1) if has_poi else None,
+                image_path=item.image_path,
+                pano_path=item.pano_path,
+                gallery_version=hit.gallery_version,
+                rerank_score=round(float(hit.score), 4) if hit.reranked else None,
+                inliers=int(hit.inliers) if hit.reranked else None,
+            )
+        )
     return predictions
 
 
 def local_features_to_proto(local: QueryLocalFeatures) -> common_pb2.LocalFeatureBatch:
-    return common_pb2.LocalFeatureBatch(features=[f.to_bytes() for f in local.features],
-                                        settings_id=local.settings_id)
+    return common_pb2.LocalFeatureBatch(features=[f.to_bytes() for f in local.features], settings_id=local.settings_id)
 
 
 def local_features_from_proto(batch: common_pb2.LocalFeatureBatch) -> QueryLocalFeatures:
     """Refuses a batch without settings id; CorruptFileError names the unreadable entry."""
     if not batch.settings_id:
         raise InputError("local feature batch carries no settings id", field="local_features")
-    return QueryLocalFeatures([LocalFeatures.from_bytes(data, f"local_features[{i}]")
-                               for i, data in enumerate(batch.features)], batch.settings_id)
+    return QueryLocalFeatures(
+        [LocalFeatures.from_bytes(data, f"local_features[{i}]") for i, data in enumerate(batch.features)],
+        batch.settings_id,
+    )
 
 
 def rerank_to_proto(local: QueryLocalFeatures, k: int) -> common_pb2.RerankRequest:

@@ -33,8 +33,9 @@ log = logging.getLogger(__name__)
 InferenceBackend = TorchForward | OnnxForward
 
 
-def build_backend(engine: str, model: VPRModel, *, threads: int,
-                  onnx_cache_dir: Path) -> tuple[InferenceBackend, TorchForward]:
+def build_backend(
+    engine: str, model: VPRModel, *, threads: int, onnx_cache_dir: Path
+) -> tuple[InferenceBackend, TorchForward]:
     """The chosen engine plus the eager-torch reference it must agree with (its own instance, even when the
     engine is torch too)."""
     reference = TorchForward(model, threads=threads)
@@ -60,10 +61,11 @@ def probe_images(prepare) -> list[np.ndarray]:
     for seed, (height, width) in enumerate([(360, 640), (360, 640), (640, 480)]):
         rng = np.random.default_rng(seed)
         ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
-        channels = [127 + 120 * np.sin(xs / rng.uniform(5, 40) + ys / rng.uniform(5, 40) + rng.uniform(0, 6))
-                    for _ in range(3)]
+        channels = [
+            127 + 120 * np.sin(xs / rng.uniform(5, 40) + ys / rng.uniform(5, 40) + rng.uniform(0, 6)) for _ in range(3)
+        ]
         image = np.stack(channels, axis=-1)
-        image[rng.integers(0, height // 2):, : rng.integers(width // 4, width)] *= 0.4  # a dark block
+        image[rng.integers(0, height // 2) :, : rng.integers(width // 4, width)] *= 0.4  # a dark block
         images.append(prepare(np.clip(image, 0, 255).astype(np.uint8)))
     return images
 
@@ -93,6 +95,8 @@ def probe_backend(backend: InferenceBackend, reference: TorchForward, min_cosine
     worst = float(np.nan_to_num(cosines, nan=-1.0).min())
     shapes = tuple((shape[0], shape[1]) for shape in by_shape)
     if worst < min_cosine:
-        raise BackendProbeError(f"backend {backend.name} disagrees with eager torch on the probe images: "
-                                f"cosine {worst:.6f} < required {min_cosine} (shapes {shapes}); refusing to serve")
+        raise BackendProbeError(
+            f"backend {backend.name} disagrees with eager torch on the probe images: "
+            f"cosine {worst:.6f} < required {min_cosine} (shapes {shapes}); refusing to serve"
+        )
     return ProbeReport(min_cosine=worst, shapes=shapes, seconds_per_image=elapsed / len(images))

@@ -50,15 +50,23 @@ from prometheus_client import Counter, Gauge, Histogram
 
 log = logging.getLogger(__name__)
 
-BATCH_SIZE = Histogram("vpr_embedder_batch_size", "Images per forward pass", ["backend"],
-                       buckets=(1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128, 256))
-INFERENCE_SECONDS = Histogram("vpr_embedder_inference_seconds", "Forward-pass time per batch", ["backend"],
-                              buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5))
+BATCH_SIZE = Histogram(
+    "vpr_embedder_batch_size",
+    "Images per forward pass",
+    ["backend"],
+    buckets=(1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128, 256),
+)
+INFERENCE_SECONDS = Histogram(
+    "vpr_embedder_inference_seconds",
+    "Forward-pass time per batch",
+    ["backend"],
+    buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5),
+)
 QUEUE_DEPTH = Gauge("vpr_embedder_queue_depth_images", "Images admitted and not yet answered", ["backend"])
-IMAGES_EMBEDDED = Counter("vpr_embedder_images_embedded_total", "Images embedded (rate() gives images/s)",
-                          ["backend"])
-IMAGES_REJECTED = Counter("vpr_embedder_images_rejected_total", "Images refused because the queue was full",
-                          ["backend"])
+IMAGES_EMBEDDED = Counter("vpr_embedder_images_embedded_total", "Images embedded (rate() gives images/s)", ["backend"])
+IMAGES_REJECTED = Counter(
+    "vpr_embedder_images_rejected_total", "Images refused because the queue was full", ["backend"]
+)
 
 RETRY_AFTER_MIN_MS, RETRY_AFTER_MAX_MS = 10, 10_000
 
@@ -68,8 +76,10 @@ class QueueFullError(Exception):
 
     def __init__(self, requested: int, depth: int, capacity: int, retry_after_ms: int):
         self.requested, self.depth, self.capacity, self.retry_after_ms = requested, depth, capacity, retry_after_ms
-        super().__init__(f"embedder queue full: {depth} of {capacity} images in flight, {requested} more "
-                         f"requested; retry after {retry_after_ms} ms")
+        super().__init__(
+            f"embedder queue full: {depth} of {capacity} images in flight, {requested} more "
+            f"requested; retry after {retry_after_ms} ms"
+        )
 
 
 @dataclass
@@ -85,9 +95,18 @@ def _log_crash(task: asyncio.Task) -> None:
 
 
 class MicroBatcher:
-    def __init__(self, run_batch: Callable[[np.ndarray], np.ndarray], *, backend: str, max_batch: int,
-                 max_wait_ms: float, max_queue: int, decode_workers: int, seconds_per_image: float = 0.02,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        run_batch: Callable[[np.ndarray], np.ndarray],
+        *,
+        backend: str,
+        max_batch: int,
+        max_wait_ms: float,
+        max_queue: int,
+        decode_workers: int,
+        seconds_per_image: float = 0.02,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self._run_batch = run_batch
         self.backend = backend
         self.max_batch = max_batch
@@ -134,8 +153,9 @@ class MicroBatcher:
     async def decode(self, jobs: Sequence[Callable[[], object]]) -> list[object]:
         """Run CPU-bound decode jobs in the decode threads; each result or the exception it raised."""
         loop = asyncio.get_running_loop()
-        return await asyncio.gather(*(loop.run_in_executor(self._decode_pool, job) for job in jobs),
-                                    return_exceptions=True)
+        return await asyncio.gather(
+            *(loop.run_in_executor(self._decode_pool, job) for job in jobs), return_exceptions=True
+        )
 
     async def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """Descriptors (N, D) for prepared H×W×3 uint8 images, in order; batched with other requests."""

@@ -26,8 +26,13 @@ class EmbedderSettings(ServiceSettings, DescriptorSettings):
     # on dedicated cores; waiting to fill a batch never paid: the forward pass in flight is the window.
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
-    threads: int = Field(1, ge=1, le=256, description="intra-op threads of the inference backend; "
-                         "raise it only where the replica has that many cores to itself")
+    threads: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="intra-op threads of the inference backend; "
+        "raise it only where the replica has that many cores to itself",
+    )
     decode_workers: int = Field(2, ge=1, le=64, description="threads decoding and resizing images")
     max_batch: int = Field(4, ge=1, le=256, description="images per forward pass, at most")
     max_wait_ms: float = Field(0.0, ge=0, le=1000, description="longest wait to fill a batch")
@@ -35,13 +40,14 @@ class EmbedderSettings(ServiceSettings, DescriptorSettings):
     max_queue: int = Field(64, ge=1, description="images admitted (decoding, queued or running) at once")
     onnx_cache_dir: Path = Field(Path("var/onnx-cache"), description="exported ONNX graphs, by model id")
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="largest decoded image (width × height)")
-    probe_min_cosine: float = Field(0.999, gt=0, le=1,
-                                    description="backend vs eager torch agreement required at start")
+    probe_min_cosine: float = Field(0.999, gt=0, le=1, description="backend vs eager torch agreement required at start")
     max_images_per_request: int = Field(32, ge=1)
 
     @model_validator(mode="after")
     def _request_fits_queue(self) -> EmbedderSettings:
         if self.max_images_per_request > self.max_queue:
-            raise ValueError(f"max_images_per_request ({self.max_images_per_request}) exceeds max_queue "
-                             f"({self.max_queue}): such a request could never be admitted")
+            raise ValueError(
+                f"max_images_per_request ({self.max_images_per_request}) exceeds max_queue "
+                f"({self.max_queue}): such a request could never be admitted"
+            )
         return self

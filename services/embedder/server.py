@@ -32,11 +32,18 @@ SERVICE_NAME = embedder_pb2.DESCRIPTOR.services_by_name["Embedder"].full_name  #
 def load_backend(settings: EmbedderSettings) -> tuple[InferenceBackend, TorchForward, ProbeReport]:
     """Model + backend, probed against eager torch (BackendProbeError when they disagree). Blocking."""
     model = settings.descriptor.load_model()
-    backend, reference = build_backend(settings.engine, model, threads=settings.threads,
-                                       onnx_cache_dir=settings.onnx_cache_dir)
+    backend, reference = build_backend(
+        settings.engine, model, threads=settings.threads, onnx_cache_dir=settings.onnx_cache_dir
+    )
     report = probe_backend(backend, reference, settings.probe_min_cosine)
-    log.info("backend %s serves %s: probe cosine %.6f on shapes %s, %.1f ms/image", backend.name,
-             backend.model_id, report.min_cosine, report.shapes, report.seconds_per_image * 1000)
+    log.info(
+        "backend %s serves %s: probe cosine %.6f on shapes %s, %.1f ms/image",
+        backend.name,
+        backend.model_id,
+        report.min_cosine,
+        report.shapes,
+        report.seconds_per_image * 1000,
+    )
     return backend, reference, report
 
 
@@ -47,8 +54,9 @@ class EmbedderServer(GrpcService):
     service_names = [SERVICE_NAME]
 
     def __init__(self, settings: EmbedderSettings):
-        self.servicer = EmbedderServicer(max_images_per_request=settings.max_images_per_request,
-                                         max_pixels=settings.max_pixels)
+        self.servicer = EmbedderServicer(
+            max_images_per_request=settings.max_images_per_request, max_pixels=settings.max_pixels
+        )
         super().__init__(settings)
 
     def register(self, server: grpc.aio.Server) -> None:
@@ -58,13 +66,23 @@ class EmbedderServer(GrpcService):
         """Load and probe off the event loop (health keeps answering), then attach and go SERVING."""
         settings = self.settings
         backend, reference, report = await asyncio.to_thread(load_backend, settings)
-        batcher = MicroBatcher(backend.run, backend=backend.name, max_batch=settings.max_batch,
-                               max_wait_ms=settings.max_wait_ms, max_queue=settings.max_queue,
-                               decode_workers=settings.decode_workers, seconds_per_image=report.seconds_per_image)
+        batcher = MicroBatcher(
+            backend.run,
+            backend=backend.name,
+            max_batch=settings.max_batch,
+            max_wait_ms=settings.max_wait_ms,
+            max_queue=settings.max_queue,
+            decode_workers=settings.decode_workers,
+            seconds_per_image=report.seconds_per_image,
+        )
         # the spec's scales, each pass on the backend itself: a re-ranked query's descriptor and local
         # features come out of the same passes
-        self.servicer.attach(backend, batcher, settings.descriptor.embedder(model=reference.model, forward=backend),
-                             threads=settings.threads)
+        self.servicer.attach(
+            backend,
+            batcher,
+            settings.descriptor.embedder(model=reference.model, forward=backend),
+            threads=settings.threads,
+        )
         await self.set_serving(True)
         return report
 

@@ -37,40 +37,54 @@ MAX_NAMED_ERRORS = 5
 
 @dataclass(frozen=True)
 class PreparedImage:
-    scales: tuple[np.ndarray, ...]           # resized to each of the replica's long sides
+    scales: tuple[np.ndarray, ...]  # resized to each of the replica's long sides
     exif_gps: tuple[float, float] | None
-    original: np.ndarray | None = None       # as decoded, kept only when local features are asked for
+    original: np.ndarray | None = None  # as decoded, kept only when local features are asked for
 
 
 def image_label(image: embedder_pb2.ImageInput, index: int) -> str:
     return f"images[{index}] ({image.name!r})" if image.name else f"images[{index}]"
 
 
-def prepare_input(image: embedder_pb2.ImageInput, index: int, *, max_pixels: int, long_sides: tuple[int, ...],
-                  keep_original: bool = False) -> PreparedImage:
+def prepare_input(
+    image: embedder_pb2.ImageInput,
+    index: int,
+    *,
+    max_pixels: int,
+    long_sides: tuple[int, ...],
+    keep_original: bool = False,
+) -> PreparedImage:
     """Decode (or unpack) one ImageInput and resize it to each long side (the product's one resize
     policy, vpr.images.resize_long_side); InputError names the image."""
     label = image_label(image, index)
     source = image.WhichOneof("source")
     if source == "encoded":
         decoded = decode_image(image.encoded, source=label, max_pixels=max_pixels)
-        return PreparedImage(tuple(resize_long_side(decoded.pixels, side) for side in long_sides), decoded.exif_gps,
-                             decoded.pixels if keep_original else None)
+        return PreparedImage(
+            tuple(resize_long_side(decoded.pixels, side) for side in long_sides),
+            decoded.exif_gps,
+            decoded.pixels if keep_original else None,
+        )
     if source == "pixels":
         tensor = image.pixels
         height, width = tensor.height, tensor.width
         if height == 0 or width == 0:
             raise InputError(f"pixels: height and width must be positive, got {height}×{width}", source=label)
         if height * width > max_pixels:
-            raise InputError(f"pixels: {width}×{height} = {width * height} pixels exceeds the limit of "
-                             f"{max_pixels}", source=label)
+            raise InputError(
+                f"pixels: {width}×{height} = {width * height} pixels exceeds the limit of {max_pixels}", source=label
+            )
         expected = height * width * 3
         if len(tensor.data) != expected:
-            raise InputError(f"pixels: {len(tensor.data)} bytes for {height}×{width}×3 uint8 "
-                             f"(needs {expected})", source=label)
+            raise InputError(
+                f"pixels: {len(tensor.data)} bytes for {height}×{width}×3 uint8 (needs {expected})", source=label
+            )
         pixels = np.frombuffer(tensor.data, dtype=np.uint8).reshape(height, width, 3)
-        return PreparedImage(tuple(np.ascontiguousarray(resize_long_side(pixels, side)) for side in long_sides),
-                             None, pixels if keep_original else None)
+        return PreparedImage(
+            tuple(np.ascontiguousarray(resize_long_side(pixels, side)) for side in long_sides),
+            None,
+            pixels if keep_original else None,
+        )
     raise InputError("image has neither 'encoded' bytes nor 'pixels'", source=label)
 
 
@@ -82,8 +96,8 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.max_pixels = max_pixels
         self.backend: InferenceBackend | None = None
         self.batcher: MicroBatcher | None = None
-        self.embedder = None   # vpr.embedding.Embedder: the model, its long sides, the backend as its engine
-        self.model_id = ""     # the descriptors' id: the model's, plus "-ms320+512" when multi-scale
+        self.embedder = None  # vpr.embedding.Embedder: the model, its long sides, the backend as its engine
+        self.model_id = ""  # the descriptors' id: the model's, plus "-ms320+512" when multi-scale
         self.extractor = None  # vpr.rerank.LocalFeatureExtractor on that embedder
         # Re-ranked queries (local features asked for) run in this thread, one at a time, on the same thread
         # budget: their descriptor and local features come out of the same forward passes.
@@ -118,28 +132,46 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         await self._require_ready(context)
         model_id = self.model_id
         if request.expected_model_id and request.expected_model_id != model_id:
-            await abort(context, grpc.StatusCode.FAILED_PRECONDITION,
-                        f"expected_model_id: request expects model {request.expected_model_id}, "
-                        f"this replica serves {model_id}", field="expected_model_id")
+            await abort(
+                context,
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"expected_model_id: request expects model {request.expected_model_id}, this replica serves {model_id}",
+                field="expected_model_id",
+            )
         count = len(request.images)
         if count == 0:
-            await abort(context, grpc.StatusCode.INVALID_ARGUMENT, "images: at least one image is required",
-                        field="images")
+            await abort(
+                context, grpc.StatusCode.INVALID_ARGUMENT, "images: at least one image is required", field="images"
+            )
         if count > self.max_images_per_request:
-            await abort(context, grpc.StatusCode.INVALID_ARGUMENT,
-                        f"images: {count} images exceed the limit of {self.max_images_per_request} "
-                        f"per request; split the request", field="images")
+            await abort(
+                context,
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"images: {count} images exceed the limit of {self.max_images_per_request} "
+                f"per request; split the request",
+                field="images",
+            )
         if request.local_features and self.extractor is None:
-            await abort(context, grpc.StatusCode.FAILED_PRECONDITION,
-                        f"local_features: this replica ({self.backend.name}) cannot extract local features",
-                        field="local_features")
+            await abort(
+                context,
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"local_features: this replica ({self.backend.name}) cannot extract local features",
+                field="local_features",
+            )
         local = None
         try:
             with self.batcher.admit(count):
-                jobs = [partial(prepare_input, image, index, max_pixels=self.max_pixels,
-                                long_sides=() if request.local_features else self.embedder.long_sides,
-                                keep_original=request.local_features)
-                        for index, image in enumerate(request.images)]
+                jobs = [
+                    partial(
+                        prepare_input,
+                        image,
+                        index,
+                        max_pixels=self.max_pixels,
+                        long_sides=() if request.local_features else self.embedder.long_sides,
+                        keep_original=request.local_features,
+                    )
+                    for index, image in enumerate(request.images)
+                ]
                 prepared = await self.batcher.decode(jobs)
                 errors = [result for result in prepared if isinstance(result, BaseException)]
                 if errors:
@@ -151,16 +183,25 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                     await abort(context, grpc.StatusCode.INVALID_ARGUMENT, shown + more, field="images")
                 if request.local_features:  # resized per scale inside the passes, as the library does
                     descriptors, local = await asyncio.get_running_loop().run_in_executor(
-                        self._local_pool, self._with_local_features, [item.original for item in prepared])
+                        self._local_pool, self._with_local_features, [item.original for item in prepared]
+                    )
                 else:
                     descriptors = await self._descriptors(prepared)
         except QueueFullError as error:
-            await abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(error),
-                        trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),))
+            await abort(
+                context,
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                str(error),
+                trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),),
+            )
         self.requests_served += 1
         self.images_served += count
-        exif = [embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])
-                if item.exif_gps else embedder_pb2.ExifGps(present=False) for item in prepared]
+        exif = [
+            embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])
+            if item.exif_gps
+            else embedder_pb2.ExifGps(present=False)
+            for item in prepared
+        ]
         response = embedder_pb2.EmbedResponse(descriptors=descriptors_to_proto(descriptors, model_id), exif_gps=exif)
         if local is not None:
             response.local_features.CopyFrom(local_features_to_proto(local))
@@ -171,6 +212,11 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
 
     async def Info(self, request: embedder_pb2.EmbedderInfoRequest, context) -> embedder_pb2.EmbedderInfo:
         await self._require_ready(context)
-        return embedder_pb2.EmbedderInfo(model_id=self.model_id, descriptor_dim=self.backend.descriptor_dim,
-                                         input_long_side=self.embedder.model.input_long_side, backend=self.backend.name,
-                                         max_batch=self.batcher.max_batch, long_sides=self.embedder.long_sides)
+        return embedder_pb2.EmbedderInfo(
+            model_id=self.model_id,
+            descriptor_dim=self.backend.descriptor_dim,
+            input_long_side=self.embedder.model.input_long_side,
+            backend=self.backend.name,
+            max_batch=self.batcher.max_batch,
+            long_sides=self.embedder.long_sides,
+        )

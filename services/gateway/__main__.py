@@ -32,8 +32,14 @@ log = logging.getLogger("services.gateway")
 
 def serve(settings) -> None:
     # uvicorn's own access log prints the raw query string (apiKey included): ours redacts it instead.
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, access_log=False, log_config=None,
-                timeout_graceful_shutdown=10)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        access_log=False,
+        log_config=None,
+        timeout_graceful_shutdown=10,
+    )
 
 
 def create_admin(settings, username: str, password_from_stdin: bool) -> int:

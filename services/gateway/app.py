@@ -35,9 +35,17 @@ from vpr.cluster.clients import EmbedderClient, RouterClient
 log = logging.getLogger(__name__)
 
 # Method and path of every route reachable without credentials; everything else needs a key or session.
-PUBLIC_ROUTES = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics"), ("POST", "/api/v1/auth/login"),
-                 ("POST", "/api/v1/auth/logout"), ("GET", "/openapi.json"), ("GET", "/docs"),
-                 ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
+PUBLIC_ROUTES = {
+    ("GET", "/healthz"),
+    ("GET", "/readyz"),
+    ("GET", "/metrics"),
+    ("POST", "/api/v1/auth/login"),
+    ("POST", "/api/v1/auth/logout"),
+    ("GET", "/openapi.json"),
+    ("GET", "/docs"),
+    ("GET", "/docs/oauth2-redirect"),
+    ("GET", "/redoc"),
+}
 ADMIN_PREFIX = "/api/v1/admin"
 
 
@@ -54,12 +62,16 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
     database = Database.connect(settings.database_url)
     passwords = Passwords(settings)
     gateway = Gateway(
-        settings=settings, clock=clock, database=database,
+        settings=settings,
+        clock=clock,
+        database=database,
         auth=Authenticator(database, settings, clock, passwords),
-        limiter=RateLimiter(clock, settings.redis_url, settings.redis_prefix, settings.redis_timeout_s,
-                            settings.redis_retry_s),
+        limiter=RateLimiter(
+            clock, settings.redis_url, settings.redis_prefix, settings.redis_timeout_s, settings.redis_retry_s
+        ),
         storage=PredictionStore(settings.predictions_dir, clock),
-        catalog=GalleryCatalog(settings.store_root, settings.max_pixels))
+        catalog=GalleryCatalog(settings.store_root, settings.max_pixels),
+    )
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -85,10 +97,14 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
             gateway.limiter.close()
             database.dispose()
 
-    app = FastAPI(title="vpr gateway", version="1", lifespan=lifespan,
-                  description="Visual place recognition over HTTP: where was this photo taken? "
-                              "Authenticate with an API key (X-API-Key header, Bearer token or apiKey parameter) "
-                              "or a web session (POST /api/v1/auth/login).")
+    app = FastAPI(
+        title="vpr gateway",
+        version="1",
+        lifespan=lifespan,
+        description="Visual place recognition over HTTP: where was this photo taken? "
+        "Authenticate with an API key (X-API-Key header, Bearer token or apiKey parameter) "
+        "or a web session (POST /api/v1/auth/login).",
+    )
     app.state.gateway = gateway  # read back through state.gateway_of (deps.GatewayDep in handlers)
     install_error_handlers(app, max_request_bytes=settings.max_request_bytes)
     app.add_middleware(GatewayMiddleware, max_request_bytes=settings.max_request_bytes)

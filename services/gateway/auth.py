@@ -39,8 +39,10 @@ _DUMMY_PASSWORD = "not-a-real-password"
 
 def check_username(value: str) -> str:
     if not USERNAME.match(value or ""):
-        raise ValueError(f"{value!r} is not allowed; a username is 3-64 characters: letters, digits, _ . @ -, "
-                         "starting with a letter or digit")
+        raise ValueError(
+            f"{value!r} is not allowed; a username is 3-64 characters: letters, digits, _ . @ -, "
+            "starting with a letter or digit"
+        )
     return value
 
 
@@ -70,8 +72,11 @@ class Principal:
 class Passwords:
     def __init__(self, settings):
         self.min_length = settings.min_password_length
-        self.hasher = PasswordHasher(time_cost=settings.argon2_time_cost, memory_cost=settings.argon2_memory_kib,
-                                     parallelism=settings.argon2_parallelism)
+        self.hasher = PasswordHasher(
+            time_cost=settings.argon2_time_cost,
+            memory_cost=settings.argon2_memory_kib,
+            parallelism=settings.argon2_parallelism,
+        )
         self._dummy_hash = self.hasher.hash(_DUMMY_PASSWORD)
 
     def check_policy(self, password: str, field: str = "password") -> None:
@@ -112,8 +117,14 @@ class Authenticator:
         if db.scalar(sa.select(User.id).where(User.username == username)) is not None:
             raise ApiError(409, f"user {username!r} exists already", field="username")
         now = self.clock()
-        user = User(username=username, password_hash=self.passwords.hash(password), role=role, disabled=False,
-                    created_at=now, password_changed_at=now)
+        user = User(
+            username=username,
+            password_hash=self.passwords.hash(password),
+            role=role,
+            disabled=False,
+            created_at=now,
+            password_changed_at=now,
+        )
         db.add(user)
         db.flush()
         return user
@@ -155,8 +166,9 @@ class Authenticator:
                 raise ApiError(401, "not logged in (no such session); log in again")
             if now - session.last_seen_at > self.idle:
                 db.delete(session)
-                raise ApiError(401, f"the session expired after {self.settings.session_idle_s:g} s without "
-                                    "activity; log in again")
+                raise ApiError(
+                    401, f"the session expired after {self.settings.session_idle_s:g} s without activity; log in again"
+                )
             user = db.get(User, session.user_id)
             if user is None or user.disabled:
                 self.end_sessions(db, session.user_id)
@@ -167,8 +179,10 @@ class Authenticator:
     def active_sessions(self) -> int:
         cutoff = self.clock() - self.idle
         with self.database.session() as db:
-            return db.scalar(sa.select(sa.func.count()).select_from(WebSession)
-                             .where(WebSession.last_seen_at >= cutoff)) or 0
+            return (
+                db.scalar(sa.select(sa.func.count()).select_from(WebSession).where(WebSession.last_seen_at >= cutoff))
+                or 0
+            )
 
     def purge_sessions(self) -> int:
         """Delete sessions idle past the limit (they would be refused anyway)."""

@@ -19,8 +19,16 @@ from vpr.errors import InputError
 from vpr.gallery.store import GalleryStore, GalleryVersion, check_city
 from vpr.images import decode_image
 
-MEDIA_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png", ".webp": "image/webp",
-               ".bmp": "image/bmp", ".gif": "image/gif", ".tif": "image/tiff", ".tiff": "image/tiff"}
+MEDIA_TYPES = {
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+    ".png": "image/png",
+    ".webp": "image/webp",
+    ".bmp": "image/bmp",
+    ".gif": "image/gif",
+    ".tif": "image/tiff",
+    ".tiff": "image/tiff",
+}
 
 
 class GalleryCatalog:
@@ -40,8 +48,9 @@ class GalleryCatalog:
             raise ApiError(400, error.message, field="city") from None
         current = self.store.current_version(city)
         if current is None:
-            raise ApiError(404, f"no gallery for city {city!r}; cities: {', '.join(self.cities()) or 'none'}",
-                           field="city")
+            raise ApiError(
+                404, f"no gallery for city {city!r}; cities: {', '.join(self.cities()) or 'none'}", field="city"
+            )
         with self._lock:
             cached = self._open.get(city)
             if cached is None or cached[0].version != current:
@@ -51,10 +60,17 @@ class GalleryCatalog:
 
     def describe(self, city: str, with_pois: bool) -> dict:
         gallery, _ = self.gallery(city)
-        entry = {"city": city, "count": len(gallery.items), "version": gallery.version,
-                 "versions": self.store.versions(city), "model_id": gallery.model_id,
-                 "bbox": gallery.bounding_box(), "index_type": gallery.manifest.get("index_type"),
-                 "created_at": gallery.manifest.get("created_at"), "poi_count": len(gallery.pois)}
+        entry = {
+            "city": city,
+            "count": len(gallery.items),
+            "version": gallery.version,
+            "versions": self.store.versions(city),
+            "model_id": gallery.model_id,
+            "bbox": gallery.bounding_box(),
+            "index_type": gallery.manifest.get("index_type"),
+            "created_at": gallery.manifest.get("created_at"),
+            "poi_count": len(gallery.pois),
+        }
         if with_pois:
             entry["pois"] = gallery.pois.to_rows()
         return entry
@@ -88,13 +104,26 @@ class GalleryCatalog:
         truncated = False
         for city in cities:
             gallery, _ = self.gallery(city)
-            inside = np.flatnonzero((gallery.lat >= min_lat) & (gallery.lat <= max_lat) &
-                                    (gallery.lng >= min_lng) & (gallery.lng <= max_lng))
+            inside = np.flatnonzero(
+                (gallery.lat >= min_lat)
+                & (gallery.lat <= max_lat)
+                & (gallery.lng >= min_lng)
+                & (gallery.lng <= max_lng)
+            )
             for position in inside:
                 if len(points) >= limit:
                     truncated = True
                     break
                 item = gallery.items[int(position)]
-                points.append({"city": city, "key": item["key"], "lat": item["lat"], "lng": item["lng"],
-                               "pano_id": item["pano_id"], "crop_index": item["crop_index"], "date": item["date"]})
+                points.append(
+                    {
+                        "city": city,
+                        "key": item["key"],
+                        "lat": item["lat"],
+                        "lng": item["lng"],
+                        "pano_id": item["pano_id"],
+                        "crop_index": item["crop_index"],
+                        "date": item["date"],
+                    }
+                )
         return points, truncated

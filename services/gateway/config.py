@@ -37,8 +37,10 @@ class GatewaySettings(BaseSettings):
     store_root: Path = Field(Path("var/gallery"), description="the gallery store's root (GalleryStore)")
 
     # Persistence. SQLite by default; MySQL/MariaDB or PostgreSQL by URL.
-    database_url: str = Field("sqlite:///var/gateway/gateway.db",
-                              description="SQLAlchemy URL, e.g. mysql+pymysql://u:p@h/db, postgresql+psycopg://u@h/db")
+    database_url: str = Field(
+        "sqlite:///var/gateway/gateway.db",
+        description="SQLAlchemy URL, e.g. mysql+pymysql://u:p@h/db, postgresql+psycopg://u@h/db",
+    )
     migrate_on_start: bool = Field(True, description="run the Alembic migrations to head at start")
     storage_dir: Path = Field(Path("var/gateway"), description="saved predictions go under <storage_dir>/predictions/")
     prediction_retention_days: float = Field(30.0, gt=0, description="saved predictions older than this are deleted")
@@ -110,8 +112,10 @@ class GatewaySettings(BaseSettings):
         if self.admin_password is not None and len(self.admin_password.get_secret_value()) < self.min_password_length:
             raise ValueError(f"admin_password is shorter than min_password_length ({self.min_password_length})")
         if self.max_file_bytes > self.max_request_bytes:
-            raise ValueError(f"max_file_bytes ({self.max_file_bytes}) exceeds max_request_bytes "
-                             f"({self.max_request_bytes}): such a file could never be uploaded")
+            raise ValueError(
+                f"max_file_bytes ({self.max_file_bytes}) exceeds max_request_bytes "
+                f"({self.max_request_bytes}): such a file could never be uploaded"
+            )
         if self.default_k > self.max_k:
             raise ValueError(f"default_k ({self.default_k}) exceeds max_k ({self.max_k})")
         return self

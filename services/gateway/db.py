@@ -38,6 +38,7 @@ def create_db_engine(url: str) -> Engine:
         kwargs["connect_args"] = {"check_same_thread": False, "timeout": 15}
     engine = sa.create_engine(parsed, **kwargs)
     if parsed.get_backend_name() == "sqlite":
+
         @sa.event.listens_for(engine, "connect")
         def _sqlite_pragmas(connection, _record):  # ON DELETE CASCADE needs foreign keys on, per connection
             cursor = connection.cursor()
@@ -45,6 +46,7 @@ def create_db_engine(url: str) -> Engine:
             if database and database != ":memory:":
                 cursor.execute("PRAGMA journal_mode=WAL")  # readers do not wait for a writer
             cursor.close()
+
     return engine
 
 

@@ -36,22 +36,30 @@ def _identify(gateway: Gateway, request: Request, key: str | None) -> Principal:
     token = request.cookies.get(gateway.settings.session_cookie)
     if token:
         return gateway.auth.session_principal(token)
-    raise ApiError(401, "authentication required: send an API key (X-API-Key header or apiKey parameter) "
-                        "or log in", headers={"WWW-Authenticate": "Bearer"})
+    raise ApiError(
+        401,
+        "authentication required: send an API key (X-API-Key header or apiKey parameter) or log in",
+        headers={"WWW-Authenticate": "Bearer"},
+    )
 
 
 async def current_principal(request: Request, gateway: GatewayDep) -> Principal:
     """Dependency of every protected route: who is calling, or 401; then the per-caller rate limit (429)."""
     settings = gateway.settings
     key = key_from_request(request)
-    if key is None and request.method == "POST" and is_form(request) and \
-            request.cookies.get(settings.session_cookie) is None:
+    if (
+        key is None
+        and request.method == "POST"
+        and is_form(request)
+        and request.cookies.get(settings.session_cookie) is None
+    ):
         # The thesis's clients put apiKey in the form; read it (Starlette caches the parsed form for the route).
         key = key_from_request(request, await read_form(request, settings))
     principal = await run_in_threadpool(_identify, gateway, request, key)
     identity = f"key{principal.key_id}" if principal.key_id is not None else f"user{principal.user_id}"
-    await run_in_threadpool(gateway.limiter.hit, "requests", identity, settings.key_rate_limit,
-                            settings.key_rate_window_s)
+    await run_in_threadpool(
+        gateway.limiter.hit, "requests", identity, settings.key_rate_limit, settings.key_rate_window_s
+    )
     request.state.user_id = principal.user_id  # for the access log
     return principal
 

@@ -21,20 +21,44 @@ from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
 log = logging.getLogger(__name__)
 
-CODES = {400: "invalid_argument", 401: "unauthenticated", 403: "forbidden", 404: "not_found",
-         405: "method_not_allowed", 409: "conflict", 413: "too_large", 415: "unsupported_media_type",
-         422: "invalid_argument", 429: "rate_limited", 500: "internal", 502: "bad_gateway",
-         503: "unavailable", 504: "deadline_exceeded"}
+CODES = {
+    400: "invalid_argument",
+    401: "unauthenticated",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "too_large",
+    415: "unsupported_media_type",
+    422: "invalid_argument",
+    429: "rate_limited",
+    500: "internal",
+    502: "bad_gateway",
+    503: "unavailable",
+    504: "deadline_exceeded",
+}
 
 # How a downstream tier's gRPC status reaches an HTTP client.
-GRPC_TO_HTTP = {grpc.StatusCode.INVALID_ARGUMENT: 400, grpc.StatusCode.NOT_FOUND: 404,
-                grpc.StatusCode.FAILED_PRECONDITION: 409, grpc.StatusCode.RESOURCE_EXHAUSTED: 503,
-                grpc.StatusCode.UNAVAILABLE: 503, grpc.StatusCode.DEADLINE_EXCEEDED: 504}
+GRPC_TO_HTTP = {
+    grpc.StatusCode.INVALID_ARGUMENT: 400,
+    grpc.StatusCode.NOT_FOUND: 404,
+    grpc.StatusCode.FAILED_PRECONDITION: 409,
+    grpc.StatusCode.RESOURCE_EXHAUSTED: 503,
+    grpc.StatusCode.UNAVAILABLE: 503,
+    grpc.StatusCode.DEADLINE_EXCEEDED: 504,
+}
 
 
 class ApiError(Exception):
-    def __init__(self, status: int, message: str, *, field: str | None = None, code: str | None = None,
-                 headers: dict[str, str] | None = None):
+    def __init__(
+        self,
+        status: int,
+        message: str,
+        *,
+        field: str | None = None,
+        code: str | None = None,
+        headers: dict[str, str] | None = None,
+    ):
         super().__init__(message)
         self.status, self.message, self.field = status, message, field
         self.code = code or CODES.get(status, "error")
@@ -45,8 +69,9 @@ def error_body(status: int, message: str, field: str | None = None, code: str | 
     return {"error": {"code": code or CODES.get(status, "error"), "message": message, "field": field}}
 
 
-def error_response(status: int, message: str, field: str | None = None, code: str | None = None,
-                   headers: dict[str, str] | None = None) -> JSONResponse:
+def error_response(
+    status: int, message: str, field: str | None = None, code: str | None = None, headers: dict[str, str] | None = None
+) -> JSONResponse:
     return JSONResponse(error_body(status, message, field, code), status_code=status, headers=headers)
 
 
@@ -73,6 +98,7 @@ def _validation_field(loc: tuple) -> str | None:
 
 def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
     """The handlers that put every failure in the envelope; the limit is the one GatewayMiddleware enforces."""
+
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, error: ApiError):
         return error_response(error.status, error.message, error.field, error.code, error.headers)

@@ -22,16 +22,15 @@ def is_form(request: Request) -> bool:
 
 async def read_form(request: Request, settings: GatewaySettings):
     """The request's form, parsed once (Starlette caches it) under the upload limits."""
-    return await request.form(max_files=settings.max_files_per_request + 1, max_fields=200,
-                              max_part_size=64 * 1024)
+    return await request.form(max_files=settings.max_files_per_request + 1, max_fields=200, max_part_size=64 * 1024)
 
 
-async def values_and_files(request: Request, settings: GatewaySettings,
-                           file_fields: tuple[str, ...]) -> tuple[dict, list]:
+async def values_and_files(
+    request: Request, settings: GatewaySettings, file_fields: tuple[str, ...]
+) -> tuple[dict, list]:
     """(name -> values from the query string then the form, [(field, upload)]); 415 unless it is a form."""
     if not is_form(request):
-        raise ApiError(415, "send the images as multipart/form-data "
-                            f"(fields {', '.join(file_fields)})", field="files")
+        raise ApiError(415, f"send the images as multipart/form-data (fields {', '.join(file_fields)})", field="files")
     form = await read_form(request, settings)
     values = {name: list(found) for name, found in lenient_query(request).items()}
     files = []
@@ -49,5 +48,13 @@ def multipart_body(file_field: str, extra: dict[str, tuple[str, str]]) -> dict:
     """OpenAPI requestBody for a handler that parses the form itself (to accept the thesis's spellings)."""
     properties = {file_field: {"type": "array", "items": {"type": "string", "format": "binary"}}}
     properties.update({name: {"type": kind, "description": text} for name, (kind, text) in extra.items()})
-    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-        "type": "object", "required": [file_field], "properties": properties}}}}}
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "multipart/form-data": {
+                    "schema": {"type": "object", "required": [file_field], "properties": properties}
+                }
+            },
+        }
+    }

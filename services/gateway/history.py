@@ -14,16 +14,32 @@ if TYPE_CHECKING:  # state.Gateway holds a JobRunner, which records searches: a 
     from services.gateway.state import Gateway
 
 
-def record_search(gateway: Gateway, principal: Principal, endpoint: str, params: SearchParams,
-                  uploads: list[Upload], latency_ms: float, *, entries: list[dict] | None = None,
-                  folder: str | None = None, error: str | None = None) -> int:
+def record_search(
+    gateway: Gateway,
+    principal: Principal,
+    endpoint: str,
+    params: SearchParams,
+    uploads: list[Upload],
+    latency_ms: float,
+    *,
+    entries: list[dict] | None = None,
+    folder: str | None = None,
+    error: str | None = None,
+) -> int:
     parameters = {**params.to_record(), "files": [u.name for u in uploads]}
     with gateway.database.session() as db:
-        row = SearchRecord(user_id=principal.user_id, created_at=gateway.clock(), endpoint=endpoint,
-                           parameters=parameters, num_queries=len(uploads), latency_ms=round(latency_ms, 2),
-                           status="error" if error else "ok", error=error[:500] if error else None,
-                           top_prediction=top_predictions(entries) if entries is not None else None,
-                           saved_folder=folder)
+        row = SearchRecord(
+            user_id=principal.user_id,
+            created_at=gateway.clock(),
+            endpoint=endpoint,
+            parameters=parameters,
+            num_queries=len(uploads),
+            latency_ms=round(latency_ms, 2),
+            status="error" if error else "ok",
+            error=error[:500] if error else None,
+            top_prediction=top_predictions(entries) if entries is not None else None,
+            saved_folder=folder,
+        )
         db.add(row)
         db.flush()
         return row.id
@@ -37,8 +53,16 @@ def search_rows(db, user_id: int | None, limit: int) -> list[dict]:
 
 
 def search_dict(row: SearchRecord) -> dict:
-    return {"id": row.id, "user_id": row.user_id, "created_at": row.created_at.isoformat() + "Z",
-            "endpoint": row.endpoint, "parameters": row.parameters, "num_queries": row.num_queries,
-            "latency_ms": row.latency_ms, "status": row.status, "error": row.error,
-            "top_prediction": row.top_prediction,
-            "saved_url": f"predictions/{row.saved_folder}/" if row.saved_folder else None}
+    return {
+        "id": row.id,
+        "user_id": row.user_id,
+        "created_at": row.created_at.isoformat() + "Z",
+        "endpoint": row.endpoint,
+        "parameters": row.parameters,
+        "num_queries": row.num_queries,
+        "latency_ms": row.latency_ms,
+        "status": row.status,
+        "error": row.error,
+        "top_prediction": row.top_prediction,
+        "saved_url": f"predictions/{row.saved_folder}/" if row.saved_folder else None,
+    }

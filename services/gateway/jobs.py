@@ -40,8 +40,19 @@ class JobRunner:
         def create():
             now = gateway.clock()
             with gateway.database.session() as db:
-                db.add(SearchJob(id=job_id, user_id=principal.user_id, created_at=now, updated_at=now,
-                                 status="queued", total=len(uploads), done=0, results=[]))
+                db.add(
+                    SearchJob(
+                        id=job_id,
+                        user_id=principal.user_id,
+                        created_at=now,
+                        updated_at=now,
+                        status="queued",
+                        total=len(uploads),
+                        done=0,
+                        results=[],
+                    )
+                )
+
         await run_in_threadpool(create)
         task = asyncio.create_task(self._run(job_id, principal, uploads, params), name=f"search job {job_id}")
         self._tasks.add(task)
@@ -72,8 +83,17 @@ class JobRunner:
                 entry["latency_ms"] = {k: round(v, 2) for k, v in outcome.latency_ms.items()}
                 results.append(entry)
                 await run_in_threadpool(self._update, job_id, done=index + 1, results=list(results))
-            search_id = await run_in_threadpool(record_search, gateway, principal, "job", params, uploads,
-                                                (time.perf_counter() - started) * 1000, entries=results, folder=folder)
+            search_id = await run_in_threadpool(
+                record_search,
+                gateway,
+                principal,
+                "job",
+                params,
+                uploads,
+                (time.perf_counter() - started) * 1000,
+                entries=results,
+                folder=folder,
+            )
             await run_in_threadpool(self._update, job_id, status="done", search_id=search_id)
             SEARCHES.labels("job", "ok").inc()
         except asyncio.CancelledError:
@@ -84,8 +104,16 @@ class JobRunner:
             if not isinstance(error, ApiError):
                 log.exception("search job %s failed", job_id)
             SEARCHES.labels("job", "error").inc()
-            await run_in_threadpool(record_search, gateway, principal, "job", params, uploads,
-                                    (time.perf_counter() - started) * 1000, error=message)
+            await run_in_threadpool(
+                record_search,
+                gateway,
+                principal,
+                "job",
+                params,
+                uploads,
+                (time.perf_counter() - started) * 1000,
+                error=message,
+            )
             await run_in_threadpool(self._update, job_id, status="failed", error=message[:500])
 
     def status(self, job_id: str, principal) -> dict:
@@ -98,12 +126,18 @@ class JobRunner:
             if status in ("queued", "running") and stale:
                 status = "lost"
             record = db.get(SearchRecord, job.search_id) if job.search_id else None
-            return {"job_id": job.id, "status": status, "total": job.total, "done": job.done,
-                    "progress": round(job.done / job.total, 4) if job.total else 1.0, "results": job.results,
-                    "error": job.error if status != "lost" else "the gateway running this job stopped answering",
-                    "search_id": job.search_id,
-                    # the finished search's parameters (circle, k, ...): a results link redraws the circle
-                    "parameters": record.parameters if record is not None else None}
+            return {
+                "job_id": job.id,
+                "status": status,
+                "total": job.total,
+                "done": job.done,
+                "progress": round(job.done / job.total, 4) if job.total else 1.0,
+                "results": job.results,
+                "error": job.error if status != "lost" else "the gateway running this job stopped answering",
+                "search_id": job.search_id,
+                # the finished search's parameters (circle, k, ...): a results link redraws the circle
+                "parameters": record.parameters if record is not None else None,
+            }
 
     async def close(self) -> None:
         for task in list(self._tasks):

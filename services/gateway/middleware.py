@@ -103,17 +103,35 @@ class GatewayMiddleware:
             if received:
                 UPLOAD_BYTES.labels(label).inc(received)
             client = scope.get("client")
-            access_log.info(json.dumps({
-                "method": scope["method"], "path": scope["path"],
-                "query": redact_query(scope.get("query_string", b"").decode("utf-8", "replace")),
-                "status": status, "ms": round(elapsed * 1000, 1), "bytes_in": received,
-                "client": client[0] if client else None, "user_id": scope.get("state", {}).get("user_id")}))
+            access_log.info(
+                json.dumps(
+                    {
+                        "method": scope["method"],
+                        "path": scope["path"],
+                        "query": redact_query(scope.get("query_string", b"").decode("utf-8", "replace")),
+                        "status": status,
+                        "ms": round(elapsed * 1000, 1),
+                        "bytes_in": received,
+                        "client": client[0] if client else None,
+                        "user_id": scope.get("state", {}).get("user_id"),
+                    }
+                )
+            )
             REQUEST_ID.reset(token)
 
     async def _too_large(self, send: Send) -> None:
-        body = json.dumps(error_body(413, f"the request body is larger than the limit of {self.max_request_bytes} "
-                                          "bytes")).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = json.dumps(
+            error_body(413, f"the request body is larger than the limit of {self.max_request_bytes} bytes")
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})

@@ -33,8 +33,7 @@ class User(Base):
     created_at: Mapped[datetime] = mapped_column(Timestamp)
     password_changed_at: Mapped[datetime] = mapped_column(Timestamp)
 
-    keys: Mapped[list[ApiKey]] = relationship(back_populates="user", cascade="all, delete-orphan",
-                                              passive_deletes=True)
+    keys: Mapped[list[ApiKey]] = relationship(back_populates="user", cascade="all, delete-orphan", passive_deletes=True)
 
 
 class ApiKey(Base):

@@ -25,8 +25,11 @@ class RateLimiter:
         self.clock = clock
         self.prefix = prefix
         self.retry_s = retry_s
-        self.redis = (redis.Redis.from_url(redis_url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
-                      if redis_url else None)
+        self.redis = (
+            redis.Redis.from_url(redis_url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+            if redis_url
+            else None
+        )
         self._redis_down_until = 0.0  # time.monotonic(): a real pause, whatever the app's clock says
         self._counts: dict[str, tuple[int, float]] = {}  # key -> (count, end of its window)
         self._lock = threading.Lock()
@@ -48,9 +51,12 @@ class RateLimiter:
             count = self._count_memory(key, now, (window + 1) * window_s)
         if count > limit:
             retry_after = max(1, math.ceil((window + 1) * window_s - now))
-            raise ApiError(429, f"too many {scope} for this {'login' if scope == 'logins' else 'caller'}: "
-                                f"at most {limit} per {window_s:g} s; retry in {retry_after} s",
-                           headers={"Retry-After": str(retry_after)})
+            raise ApiError(
+                429,
+                f"too many {scope} for this {'login' if scope == 'logins' else 'caller'}: "
+                f"at most {limit} per {window_s:g} s; retry in {retry_after} s",
+                headers={"Retry-After": str(retry_after)},
+            )
 
     def _count_redis(self, key: str, window_s: float) -> int | None:
         try:

@@ -42,9 +42,15 @@ class PasswordReset(BaseModel):
 
 
 def key_dict(row: ApiKey, clock) -> dict:
-    return {"id": row.id, "name": row.name, "prefix": row.prefix, "created_at": _iso(row.created_at),
-            "last_used_at": _iso(row.last_used_at), "revoked": row.revoked_at is not None,
-            "revoked_at": _iso(row.revoked_at)}
+    return {
+        "id": row.id,
+        "name": row.name,
+        "prefix": row.prefix,
+        "created_at": _iso(row.created_at),
+        "last_used_at": _iso(row.last_used_at),
+        "revoked": row.revoked_at is not None,
+        "revoked_at": _iso(row.revoked_at),
+    }
 
 
 def _iso(moment) -> str | None:
@@ -117,12 +123,29 @@ def _revoke(gateway: Gateway, key_id: int, owner: int | None) -> dict:
 
 # -- administration ---------------------------------------------------------------------------------------
 def user_dict(db, user: User, now, idle) -> dict:
-    sessions = db.scalar(sa.select(sa.func.count()).select_from(WebSession).where(
-        WebSession.user_id == user.id, WebSession.last_seen_at >= now - idle)) or 0
-    keys = db.scalar(sa.select(sa.func.count()).select_from(ApiKey).where(
-        ApiKey.user_id == user.id, ApiKey.revoked_at.is_(None))) or 0
-    return {"id": user.id, "username": user.username, "role": user.role, "disabled": user.disabled,
-            "created_at": _iso(user.created_at), "active_sessions": sessions, "active_keys": keys}
+    sessions = (
+        db.scalar(
+            sa.select(sa.func.count())
+            .select_from(WebSession)
+            .where(WebSession.user_id == user.id, WebSession.last_seen_at >= now - idle)
+        )
+        or 0
+    )
+    keys = (
+        db.scalar(
+            sa.select(sa.func.count()).select_from(ApiKey).where(ApiKey.user_id == user.id, ApiKey.revoked_at.is_(None))
+        )
+        or 0
+    )
+    return {
+        "id": user.id,
+        "username": user.username,
+        "role": user.role,
+        "disabled": user.disabled,
+        "created_at": _iso(user.created_at),
+        "active_sessions": sessions,
+        "active_keys": keys,
+    }
 
 
 @admin_router.get("/users", summary="All users, with their active sessions and keys")
@@ -140,8 +163,14 @@ def create_user(body: NewUser, principal: AdminDep, gateway: GatewayDep):
 
 
 def _other_enabled_admins(db, user: User) -> int:
-    return db.scalar(sa.select(sa.func.count()).select_from(User).where(
-        User.role == "admin", User.disabled.is_(False), User.id != user.id)) or 0
+    return (
+        db.scalar(
+            sa.select(sa.func.count())
+            .select_from(User)
+            .where(User.role == "admin", User.disabled.is_(False), User.id != user.id)
+        )
+        or 0
+    )
 
 
 @admin_router.post("/users/{user_id}/disable", summary="Disable a user: their sessions end at once, keys stop")
@@ -188,8 +217,9 @@ def user_keys(user_id: int, principal: AdminDep, gateway: GatewayDep):
         return {"keys": [key_dict(row, gateway.clock) for row in rows]}
 
 
-@admin_router.post("/users/{user_id}/keys", status_code=201,
-                   summary="Create an API key for a user: shown once, in this answer only")
+@admin_router.post(
+    "/users/{user_id}/keys", status_code=201, summary="Create an API key for a user: shown once, in this answer only"
+)
 def create_user_key(user_id: int, principal: AdminDep, gateway: GatewayDep, body: NewKey | None = None):
     return _create_key(gateway, user_id, body)
 
@@ -200,8 +230,9 @@ def revoke_key(key_id: int, principal: AdminDep, gateway: GatewayDep):
 
 
 @admin_router.get("/users/{user_id}/searches", summary="A user's last searches")
-def user_searches(user_id: int, principal: AdminDep, gateway: GatewayDep,
-                  limit: Annotated[int, Query(ge=1, le=1000)] = 50):
+def user_searches(
+    user_id: int, principal: AdminDep, gateway: GatewayDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50
+):
     with gateway.database.session() as db:
         _user(db, user_id)
         return {"searches": search_rows(db, user_id, limit)}

@@ -28,14 +28,24 @@ class LoginRequest(BaseModel):
 async def login(request: Request, gateway: GatewayDep):
     settings = gateway.settings
     credentials = await _login_credentials(request, gateway)
-    await run_in_threadpool(gateway.limiter.hit, "logins", credentials.username.lower(),
-                            settings.login_rate_limit, settings.login_rate_window_s)
+    await run_in_threadpool(
+        gateway.limiter.hit,
+        "logins",
+        credentials.username.lower(),
+        settings.login_rate_limit,
+        settings.login_rate_window_s,
+    )
     token, user = await run_in_threadpool(gateway.auth.login, credentials.username, credentials.password)
-    response = JSONResponse({"user": {"id": user.id, "username": user.username, "role": user.role},
-                             "idle_timeout_s": settings.session_idle_s})
+    response = JSONResponse(
+        {
+            "user": {"id": user.id, "username": user.username, "role": user.role},
+            "idle_timeout_s": settings.session_idle_s,
+        }
+    )
     # No Max-Age: the server decides expiry (sliding); SameSite=Strict keeps other sites' forms out.
-    response.set_cookie(settings.session_cookie, token, httponly=True, samesite="strict",
-                        secure=settings.cookie_secure, path="/")
+    response.set_cookie(
+        settings.session_cookie, token, httponly=True, samesite="strict", secure=settings.cookie_secure, path="/"
+    )
     return response
 
 
@@ -59,5 +69,6 @@ async def _login_credentials(request: Request, gateway: Gateway) -> LoginRequest
         form = await read_form(request, gateway.settings)
         return LoginRequest(username=str(form.get("username") or ""), password=str(form.get("password") or ""))
     except (ValueError, TypeError) as error:
-        raise ApiError(400, f"send JSON or a form with username and password ({str(error).splitlines()[0]})",
-                       field="username") from None
+        raise ApiError(
+            400, f"send JSON or a form with username and password ({str(error).splitlines()[0]})", field="username"
+        ) from None

@@ -28,8 +28,15 @@ async def cities(gateway: GatewayDep, pois: bool = True):
         listed = await gateway.engine.router.list_shards(timeout_s=gateway.settings.ready_timeout_s)
         for s in listed.shards:
             bbox = {k: getattr(s.bbox, k) for k in ("min_lat", "min_lng", "max_lat", "max_lng")}
-            shards.setdefault(s.city, []).append({"address": s.address, "healthy": s.healthy, "bbox": bbox,
-                                                  "gallery_version": s.gallery_version, "model_id": s.model_id})
+            shards.setdefault(s.city, []).append(
+                {
+                    "address": s.address,
+                    "healthy": s.healthy,
+                    "bbox": bbox,
+                    "gallery_version": s.gallery_version,
+                    "model_id": s.model_id,
+                }
+            )
     except grpc.aio.AioRpcError as error:
         router_error = f"router: {error.code().name}"  # the store still describes the galleries
 
@@ -47,6 +54,7 @@ async def cities(gateway: GatewayDep, pois: bool = True):
                 entry["bbox"] = served[0]["bbox"]
             entries.append(entry)
         return entries
+
     return {"cities": await run_in_threadpool(describe), "router_error": router_error}
 
 
@@ -57,37 +65,57 @@ async def item_image(city: str, gateway: GatewayDep, key: Annotated[str, Query(m
 
 
 @router.get("/api/v1/gallery/{city}/items/thumbnail", summary="A gallery item's thumbnail (JPEG)")
-async def item_thumbnail(city: str, gateway: GatewayDep, key: Annotated[str, Query(max_length=1024)],
-                         size: Annotated[int, Query(ge=16, le=1024)] = 256):
+async def item_thumbnail(
+    city: str,
+    gateway: GatewayDep,
+    key: Annotated[str, Query(max_length=1024)],
+    size: Annotated[int, Query(ge=16, le=1024)] = 256,
+):
     data = await run_in_threadpool(gateway.catalog.thumbnail, city, key, size)
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400"})
 
 
 @router.get("/api/v1/gallery/points", summary="Gallery points inside a bounding box (for the offline map)")
-async def points(gateway: GatewayDep, min_lat: Annotated[float, Query(ge=-90, le=90)],
-                 min_lng: Annotated[float, Query(ge=-180, le=180)], max_lat: Annotated[float, Query(ge=-90, le=90)],
-                 max_lng: Annotated[float, Query(ge=-180, le=180)],
-                 cities: Annotated[list[str] | None, Query()] = None,
-                 limit: Annotated[int, Query(ge=1, le=MAX_POINTS)] = 10_000):
+async def points(
+    gateway: GatewayDep,
+    min_lat: Annotated[float, Query(ge=-90, le=90)],
+    min_lng: Annotated[float, Query(ge=-180, le=180)],
+    max_lat: Annotated[float, Query(ge=-90, le=90)],
+    max_lng: Annotated[float, Query(ge=-180, le=180)],
+    cities: Annotated[list[str] | None, Query()] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_POINTS)] = 10_000,
+):
     if min_lat > max_lat:
         raise ApiError(400, f"min_lat {min_lat} is above max_lat {max_lat}", field="min_lat")
     if min_lng > max_lng:
-        raise ApiError(400, f"min_lng {min_lng} is east of max_lng {max_lng} (boxes across ±180° are not supported)",
-                       field="min_lng")
+        raise ApiError(
+            400,
+            f"min_lng {min_lng} is east of max_lng {max_lng} (boxes across ±180° are not supported)",
+            field="min_lng",
+        )
     catalog = gateway.catalog
     wanted = [c.strip() for entry in cities or [] for c in entry.split(",") if c.strip()] or catalog.cities()
     found, truncated = await run_in_threadpool(catalog.points, wanted, (min_lat, min_lng, max_lat, max_lng), limit)
     return {"points": found, "count": len(found), "truncated": truncated}
 
 
-@router.post("/api/v1/embed", summary="Images in (multipart `files`), descriptors and model id out", tags=["model"],
-             openapi_extra=multipart_body("files", {}))
+@router.post(
+    "/api/v1/embed",
+    summary="Images in (multipart `files`), descriptors and model id out",
+    tags=["model"],
+    openapi_extra=multipart_body("files", {}),
+)
 async def embed(request: Request, gateway: GatewayDep):
     _, files = await values_and_files(request, gateway.settings, ("files", "files[]", "file", "file[]"))
     uploads = await read_uploads(files, gateway.settings)
     started = time.perf_counter()
     embedding = await gateway.engine.embed(uploads)
-    return {"model_id": embedding.model_id, "descriptor_dim": int(embedding.descriptors.shape[1]),
-            "count": len(uploads), "descriptors": embedding.descriptors.tolist(), "names": [u.name for u in uploads],
-            "exif_gps": [{"lat": g[0], "lng": g[1]} if g else None for g in embedding.exif_gps],
-            "latency_ms": {"embed_ms": round((time.perf_counter() - started) * 1000, 2)}}
+    return {
+        "model_id": embedding.model_id,
+        "descriptor_dim": int(embedding.descriptors.shape[1]),
+        "count": len(uploads),
+        "descriptors": embedding.descriptors.tolist(),
+        "names": [u.name for u in uploads],
+        "exif_gps": [{"lat": g[0], "lng": g[1]} if g else None for g in embedding.exif_gps],
+        "latency_ms": {"embed_ms": round((time.perf_counter() - started) * 1000, 2)},
+    }

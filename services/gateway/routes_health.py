@@ -41,8 +41,7 @@ async def readyz(gateway: GatewayDep):
     ready = checks["router"] == "ok" and checks["embedder"] == "ok"
     if not ready:
         failing = [tier for tier in ("router", "embedder") if checks[tier] != "ok"]
-        return error_response(503, f"not ready: {', '.join(f'{t} {checks[t]}' for t in failing)}",
-                              code="unavailable")
+        return error_response(503, f"not ready: {', '.join(f'{t} {checks[t]}' for t in failing)}", code="unavailable")
     return {"status": "ready", **checks}
 
 

@@ -53,8 +53,9 @@ def _server_timing(latency: dict[str, float]) -> str:
     return ", ".join(f"{name.removesuffix('_ms')};dur={value:.1f}" for name, value in latency.items())
 
 
-async def run_search(gateway: Gateway, principal: Principal, uploads: list[Upload], params: SearchParams,
-                     endpoint: str) -> tuple[list[dict], dict, int]:
+async def run_search(
+    gateway: Gateway, principal: Principal, uploads: list[Upload], params: SearchParams, endpoint: str
+) -> tuple[list[dict], dict, int]:
     """Search, save, log history. Returns (entries, latency per tier, history id)."""
     started = time.perf_counter()
     try:
@@ -65,19 +66,39 @@ async def run_search(gateway: Gateway, principal: Principal, uploads: list[Uploa
         entries = shape_results(outcome, saved, saved_queries)
     except ApiError as error:
         SEARCHES.labels(endpoint, "error").inc()
-        await run_in_threadpool(record_search, gateway, principal, endpoint, params, uploads,
-                                (time.perf_counter() - started) * 1000, error=error.message)
+        await run_in_threadpool(
+            record_search,
+            gateway,
+            principal,
+            endpoint,
+            params,
+            uploads,
+            (time.perf_counter() - started) * 1000,
+            error=error.message,
+        )
         raise
     latency = {**outcome.latency_ms, "total_ms": (time.perf_counter() - started) * 1000}
     latency = {name: round(value, 2) for name, value in latency.items()}
-    search_id = await run_in_threadpool(record_search, gateway, principal, endpoint, params, uploads,
-                                        latency["total_ms"], entries=entries, folder=folder)
+    search_id = await run_in_threadpool(
+        record_search,
+        gateway,
+        principal,
+        endpoint,
+        params,
+        uploads,
+        latency["total_ms"],
+        entries=entries,
+        folder=folder,
+    )
     SEARCHES.labels(endpoint, "ok").inc()
     return entries, latency, search_id
 
 
-@router.post("/api/v1/search", summary="Search 1..N images (multipart `files`); `async=true` runs it as a job",
-             openapi_extra=multipart_body("files", {**PARAMETERS, "async": ("boolean", "run as a job, poll it")}))
+@router.post(
+    "/api/v1/search",
+    summary="Search 1..N images (multipart `files`); `async=true` runs it as a job",
+    openapi_extra=multipart_body("files", {**PARAMETERS, "async": ("boolean", "run as a job, poll it")}),
+)
 async def search(request: Request, principal: CallerDep, gateway: GatewayDep):
     values, files = await values_and_files(request, gateway.settings, V1_FILE_FIELDS)
     params = parse_search_params(values, gateway.settings)
@@ -89,8 +110,10 @@ async def search(request: Request, principal: CallerDep, gateway: GatewayDep):
         job = await gateway.jobs.start(principal, uploads, params)
         return JSONResponse(job, status_code=202, headers={"Location": job["poll"]})
     entries, latency, search_id = await run_search(gateway, principal, uploads, params, "v1")
-    return JSONResponse({"search_id": search_id, "results": entries, "latency_ms": latency,
-                         "parameters": params.to_record()}, headers={"Server-Timing": _server_timing(latency)})
+    return JSONResponse(
+        {"search_id": search_id, "results": entries, "latency_ms": latency, "parameters": params.to_record()},
+        headers={"Server-Timing": _server_timing(latency)},
+    )
 
 
 @router.get("/api/v1/search/jobs/{job_id}", summary="An async search's per-image progress and results")
@@ -98,11 +121,19 @@ async def job_status(job_id: str, principal: CallerDep, gateway: GatewayDep):
     return await run_in_threadpool(gateway.jobs.status, job_id, principal)
 
 
-@router.post("/api/v1/searchengine/search/uploadAndProcessSet",
-             summary="The thesis's endpoint (appendix B): file[]/files[], uid, apiKey; a JSON list back",
-             openapi_extra=multipart_body("file[]", {
-                 **PARAMETERS, "uid": ("integer", "the API key owner's user id (403 otherwise)"),
-                 "tot_q": ("integer", "informational; ignored"), "apiKey": ("string", "API key (or APIKey)")}))
+@router.post(
+    "/api/v1/searchengine/search/uploadAndProcessSet",
+    summary="The thesis's endpoint (appendix B): file[]/files[], uid, apiKey; a JSON list back",
+    openapi_extra=multipart_body(
+        "file[]",
+        {
+            **PARAMETERS,
+            "uid": ("integer", "the API key owner's user id (403 otherwise)"),
+            "tot_q": ("integer", "informational; ignored"),
+            "apiKey": ("string", "API key (or APIKey)"),
+        },
+    ),
+)
 async def upload_and_process_set(request: Request, principal: CallerDep, gateway: GatewayDep):
     values, files = await values_and_files(request, gateway.settings, ("file[]", "files[]", "file", "files"))
     uid = (values.get("uid", [""])[-1] or "").strip()
@@ -117,8 +148,11 @@ async def upload_and_process_set(request: Request, principal: CallerDep, gateway
     return JSONResponse([thesis_entry(entry) for entry in entries], headers={"Server-Timing": _server_timing(latency)})
 
 
-@router.get("/predictions/{folder}/{name}", summary="A saved query or prediction image (owner or admin)",
-            tags=["saved predictions"])
+@router.get(
+    "/predictions/{folder}/{name}",
+    summary="A saved query or prediction image (owner or admin)",
+    tags=["saved predictions"],
+)
 async def saved_prediction(folder: str, name: str, principal: CallerDep, gateway: GatewayDep):
     path = gateway.storage.resolve(folder, name, principal.user_id, principal.is_admin)
     return FileResponse(path, headers={"Cache-Control": "private, max-age=3600"})

@@ -55,6 +55,7 @@ TRUE, FALSE = ("1", "true", "on", "yes"), ("0", "false", "off", "no", "")
 class SearchParams:
     """A search request's parameters: the library's options, as the library validated them, and what only the
     gateway does with a search (how many predictions per query to save)."""
+
     options: SearchOptions
     save: int
 
@@ -90,9 +91,15 @@ class SearchParams:
         return self.center[0], self.center[1], self.radius_m
 
     def to_record(self) -> dict:
-        return {"k": self.k, "save": self.save, "precision": self.precision,
-                "center": list(self.center) if self.center else None, "radius_m": self.radius_m,
-                "cities": list(self.cities), "rerank": self.rerank}
+        return {
+            "k": self.k,
+            "save": self.save,
+            "precision": self.precision,
+            "center": list(self.center) if self.center else None,
+            "radius_m": self.radius_m,
+            "cities": list(self.cities),
+            "rerank": self.rerank,
+        }
 
 
 def _blank(value: str | None) -> bool:
@@ -133,15 +140,20 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
     precision ranges, coordinates, a positive finite radius), so the rules live once, in the library; its
     refusal comes back as a 400 naming the HTTP field the client used and what that field allows.
     """
+
     def one(name: str) -> str | None:
         found = values.get(name)
         return found[-1] if found else None
 
     k_field = "num_preds_per_query" if not _blank(one("num_preds_per_query")) else "num_predictions"
     # The library's field -> (the HTTP field, what the client may send there): the words of a refusal.
-    allowed = {"k": (k_field, f"1 to {settings.max_k}"), "precision": ("precision", "0 to 5"),
-               "radius_m": ("radius", f"more than 0 to {MAX_RADIUS_M:g}"),
-               "lat": ("center_lat", "-90 to 90"), "lng": ("center_lng", "-180 to 180")}
+    allowed = {
+        "k": (k_field, f"1 to {settings.max_k}"),
+        "precision": ("precision", "0 to 5"),
+        "radius_m": ("radius", f"more than 0 to {MAX_RADIUS_M:g}"),
+        "lat": ("center_lat", "-90 to 90"),
+        "lng": ("center_lng", "-180 to 180"),
+    }
     k = _integer(k_field, one(k_field), settings.default_k, allowed["k"][1])
     if k > settings.max_k:
         raise _refused(k_field, k, allowed["k"][1])
@@ -173,9 +185,14 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         if center is None and (lat is not None or lng is not None):
             # A lone coordinate filters nothing, yet one out of range is refused as it would be in a pair.
             check_lat_lng(0.0 if lat is None else lat, 0.0 if lng is None else lng)
-        options = SearchOptions(k=k, center=center, radius_m=radius, cities=tuple(dict.fromkeys(cities)),
-                                precision=precision,
-                                rerank_k=settings.rerank_candidates if rerank_value in TRUE else 0)
+        options = SearchOptions(
+            k=k,
+            center=center,
+            radius_m=radius,
+            cities=tuple(dict.fromkeys(cities)),
+            precision=precision,
+            rerank_k=settings.rerank_candidates if rerank_value in TRUE else 0,
+        )
     except InputError as error:
         if error.field not in allowed:
             raise ApiError(400, error.message, field=error.field) from None
@@ -195,18 +212,23 @@ async def read_uploads(files: list[tuple[str, object]], settings) -> list[Upload
     """(form field, UploadFile) pairs -> checked uploads. Sizes first, then the library's decoder
     (pixel limit, allowed formats), so a bad file is refused before it costs the cluster anything."""
     if not files:
-        raise ApiError(400, "no image uploaded; send 1 to "
-                            f"{settings.max_files_per_request} files as multipart form fields", field="files")
+        raise ApiError(
+            400,
+            f"no image uploaded; send 1 to {settings.max_files_per_request} files as multipart form fields",
+            field="files",
+        )
     if len(files) > settings.max_files_per_request:
-        raise ApiError(400, f"{len(files)} files exceed the limit of {settings.max_files_per_request} per request",
-                       field="files")
+        raise ApiError(
+            400, f"{len(files)} files exceed the limit of {settings.max_files_per_request} per request", field="files"
+        )
     uploads = []
     for index, (name, upload) in enumerate(files):
         label = f"{name}[{index}]" if not name.endswith("]") else f"{name[:-2]}[{index}]"
         data = await upload.read(settings.max_file_bytes + 1)
         if len(data) > settings.max_file_bytes:
-            raise ApiError(413, f"{upload.filename or label} is larger than {settings.max_file_bytes} bytes",
-                           field=label)
+            raise ApiError(
+                413, f"{upload.filename or label} is larger than {settings.max_file_bytes} bytes", field=label
+            )
         uploads.append(Upload(upload.filename or f"query{index}.jpg", data, label))
 
     def check(upload: Upload) -> None:
@@ -214,6 +236,7 @@ async def read_uploads(files: list[tuple[str, object]], settings) -> list[Upload
             decode_image(upload.data, source=upload.name, max_pixels=settings.max_pixels)
         except InputError as error:
             raise ApiError(400, f"{upload.name}: {error.message}", field=upload.field) from None
+
     for upload in uploads:
         await run_in_threadpool(check, upload)
     return uploads
@@ -231,9 +254,12 @@ class SearchOutcome:
 
 
 def coverage_dict(coverage: router_pb2.Coverage) -> dict:
-    return {"asked": list(coverage.asked), "answered": list(coverage.answered),
-            "failed": [{"city": f.city, "address": f.address, "reason": f.reason} for f in coverage.failed],
-            "hedged": coverage.hedged}
+    return {
+        "asked": list(coverage.asked),
+        "answered": list(coverage.answered),
+        "failed": [{"city": f.city, "address": f.address, "reason": f.reason} for f in coverage.failed],
+        "hedged": coverage.hedged,
+    }
 
 
 class SearchEngine:
@@ -257,13 +283,19 @@ class SearchEngine:
         self._model_id = (time.monotonic(), model_id)
         return model_id
 
-    async def embed(self, uploads: list[Upload], expected_model_id: str | None = None,
-                    local_features: bool = False) -> Embedding:
+    async def embed(
+        self, uploads: list[Upload], expected_model_id: str | None = None, local_features: bool = False
+    ) -> Embedding:
         """Descriptors, model id, EXIF positions and (when asked) local features, chunked over the replicas."""
         try:
-            return await embed_in_chunks(self.embedder, [u.data for u in uploads], [u.name for u in uploads],
-                                         expected_model_id=expected_model_id, local_features=local_features,
-                                         timeout_s=self.settings.embedder_timeout_s)
+            return await embed_in_chunks(
+                self.embedder,
+                [u.data for u in uploads],
+                [u.name for u in uploads],
+                expected_model_id=expected_model_id,
+                local_features=local_features,
+                timeout_s=self.settings.embedder_timeout_s,
+            )
         except grpc.aio.AioRpcError as error:
             raise from_grpc_error(error, "embedder") from None
 
@@ -273,8 +305,7 @@ class SearchEngine:
         embedding = await self.embed(uploads, await self.cluster_model_id(), local_features=params.rerank)
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
-        request = search_request(embedding.descriptors, embedding.model_id,
-                                 params.options, embedding.local)
+        request = search_request(embedding.descriptors, embedding.model_id, params.options, embedding.local)
         routed = time.perf_counter()
         try:
             response = await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
@@ -282,15 +313,26 @@ class SearchEngine:
             raise from_grpc_error(error, "router") from None
         latency["route_ms"] = (time.perf_counter() - routed) * 1000
         TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
-        return SearchOutcome(queries=uploads, model_id=embedding.model_id, exif_gps=embedding.exif_gps,
-                             results=[list(hits.hits) for hits in response.results],
-                             coverage=coverage_dict(response.coverage),
-                             gallery_versions=dict(response.gallery_versions), latency_ms=latency)
+        return SearchOutcome(
+            queries=uploads,
+            model_id=embedding.model_id,
+            exif_gps=embedding.exif_gps,
+            results=[list(hits.hits) for hits in response.results],
+            coverage=coverage_dict(response.coverage),
+            gallery_versions=dict(response.gallery_versions),
+            latency_ms=latency,
+        )
 
 
 # -- saving ------------------------------------------------------------------------------------------------
-async def save_predictions(gateway: Gateway, principal: Principal, outcome: SearchOutcome, params: SearchParams,
-                           folder: str | None = None, offset: int = 0):
+async def save_predictions(
+    gateway: Gateway,
+    principal: Principal,
+    outcome: SearchOutcome,
+    params: SearchParams,
+    folder: str | None = None,
+    offset: int = 0,
+):
     """Query images and top-N gallery images into one folder; ({(query, rank): url}, {query: url}, folder, ms)."""
     if params.save <= 0:
         return {}, {}, None, 0.0
@@ -301,11 +343,12 @@ async def save_predictions(gateway: Gateway, principal: Principal, outcome: Sear
         saved, queries = {}, {}
         for index, (upload, hits) in enumerate(zip(outcome.queries, outcome.results)):
             queries[index] = gateway.storage.save_query(name, index + offset, upload.name, upload.data)
-            for rank, hit in enumerate(hits[:params.save], start=1):
+            for rank, hit in enumerate(hits[: params.save], start=1):
                 url = gateway.storage.save_prediction(name, index + offset, rank, hit.item.image_path)
                 if url:
                     saved[(index, rank)] = url
         return saved, queries, name
+
     saved, queries, name = await run_in_threadpool(save)
     return saved, queries, name, (time.perf_counter() - started) * 1000
 
@@ -323,15 +366,27 @@ def prediction_dict(rank: int, hit: common_pb2.Hit, confidence: int, saved_url: 
         nearest = NearestPoi(item.poi_name, item.poi_kind, item.poi_distance_m)
         metro = nearest.label  # the library's "Porta Nuova a 1.25 Km"
         poi = {"name": item.poi_name, "kind": item.poi_kind, "distance_m": round(item.poi_distance_m, 1)}
-    return {"rank": rank, "city": item.city, "confidence": confidence,
-            "cropped_index": None if item.crop_index < 0 else item.crop_index, "date": item.date,
-            "knn_d": round(float(hit.distance), 6), "lat": item.lat, "lng": item.lng, "metro": metro, "poi": poi,
-            "pano_id": item.pano_id, "pano_path": Path(item.pano_path).name if item.pano_path else "",
-            "url": saved_url or item_image_url(item.city, item.key), "saved": saved_url is not None,
-            "item_key": item.key, "heading": None if math.isnan(item.heading) else item.heading,
-            "gallery_version": hit.gallery_version,
-            "rerank_score": round(float(hit.score), 4) if hit.reranked else None,
-            "inliers": int(hit.inliers) if hit.reranked else None}
+    return {
+        "rank": rank,
+        "city": item.city,
+        "confidence": confidence,
+        "cropped_index": None if item.crop_index < 0 else item.crop_index,
+        "date": item.date,
+        "knn_d": round(float(hit.distance), 6),
+        "lat": item.lat,
+        "lng": item.lng,
+        "metro": metro,
+        "poi": poi,
+        "pano_id": item.pano_id,
+        "pano_path": Path(item.pano_path).name if item.pano_path else "",
+        "url": saved_url or item_image_url(item.city, item.key),
+        "saved": saved_url is not None,
+        "item_key": item.key,
+        "heading": None if math.isnan(item.heading) else item.heading,
+        "gallery_version": hit.gallery_version,
+        "rerank_score": round(float(hit.score), 4) if hit.reranked else None,
+        "inliers": int(hit.inliers) if hit.reranked else None,
+    }
 
 
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
@@ -343,10 +398,18 @@ def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], sav
         gps = outcome.exif_gps[index] if index < len(outcome.exif_gps) else None
         if gps:
             query["exif_gps"] = {"lat": gps[0], "lng": gps[1]}
-        predictions = [prediction_dict(rank, hit, score, saved.get((index, rank)))
-                       for rank, (hit, score) in enumerate(zip(hits, scores), start=1)]
-        entries.append({"query": query, "predictions": predictions, "coverage": outcome.coverage,
-                        "gallery_versions": outcome.gallery_versions})
+        predictions = [
+            prediction_dict(rank, hit, score, saved.get((index, rank)))
+            for rank, (hit, score) in enumerate(zip(hits, scores), start=1)
+        ]
+        entries.append(
+            {
+                "query": query,
+                "predictions": predictions,
+                "coverage": outcome.coverage,
+                "gallery_versions": outcome.gallery_versions,
+            }
+        )
     return entries
 
 
@@ -354,11 +417,22 @@ def thesis_entry(entry: dict) -> dict:
     """The thesis's shape (appendix B): strings where it shows strings, relative URLs."""
     predictions = []
     for p in entry["predictions"]:
-        predictions.append({
-            "pano_path": p["pano_path"], "cropped_index": p["cropped_index"],
-            "url": p["url"].lstrip("/"), "lat": f"{p['lat']:08.5f}", "lng": f"{p['lng']:08.5f}",
-            "pano_id": str(p["pano_id"]), "year": p["date"], "date": p["date"], "knn_d": f"{p['knn_d']:.3f}",
-            "confidence": p["confidence"], "metro": p["metro"], "city": p["city"]})
+        predictions.append(
+            {
+                "pano_path": p["pano_path"],
+                "cropped_index": p["cropped_index"],
+                "url": p["url"].lstrip("/"),
+                "lat": f"{p['lat']:08.5f}",
+                "lng": f"{p['lng']:08.5f}",
+                "pano_id": str(p["pano_id"]),
+                "year": p["date"],
+                "date": p["date"],
+                "knn_d": f"{p['knn_d']:.3f}",
+                "confidence": p["confidence"],
+                "metro": p["metro"],
+                "city": p["city"],
+            }
+        )
     query = {"url": entry["query"]["url"] or "", "id": entry["query"]["id"]}
     return {"predictions": predictions, "query": query}
 
@@ -368,6 +442,11 @@ def top_predictions(entries: list[dict]) -> list[dict | None]:
     tops = []
     for entry in entries:
         p = entry["predictions"][0] if entry["predictions"] else None
-        tops.append(None if p is None else {k: p[k] for k in ("city", "lat", "lng", "pano_id", "cropped_index",
-                                                              "confidence", "knn_d", "item_key")})
+        tops.append(
+            None
+            if p is None
+            else {
+                k: p[k] for k in ("city", "lat", "lng", "pano_id", "cropped_index", "confidence", "knn_d", "item_key")
+            }
+        )
     return tops

@@ -51,8 +51,12 @@ def missing_vendor_files(vendor: Path = VENDOR_DIR) -> list[str]:
 
 
 def _environment() -> Environment:
-    return Environment(loader=FileSystemLoader(TEMPLATES_DIR), autoescape=select_autoescape(["html"]),
-                       trim_blocks=True, lstrip_blocks=True)
+    return Environment(
+        loader=FileSystemLoader(TEMPLATES_DIR),
+        autoescape=select_autoescape(["html"]),
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
 
 
 def install_web(app: FastAPI, settings: GatewaySettings) -> None:
@@ -62,10 +66,16 @@ def install_web(app: FastAPI, settings: GatewaySettings) -> None:
         log.error("web interface disabled: vendored assets missing (%s); %s", ", ".join(missing), INSTALL_HINT)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     templates = _environment()
-    page_config = {"tileUrl": settings.map_tile_url, "tileAttribution": settings.map_tile_attribution,
-                   "idleTimeoutS": settings.session_idle_s, "warnBeforeS": min(30.0, settings.session_idle_s / 2),
-                   "maxFiles": settings.max_files_per_request, "maxK": settings.max_k,
-                   "defaultK": settings.default_k, "maxSave": settings.max_saved_predictions}
+    page_config = {
+        "tileUrl": settings.map_tile_url,
+        "tileAttribution": settings.map_tile_attribution,
+        "idleTimeoutS": settings.session_idle_s,
+        "warnBeforeS": min(30.0, settings.session_idle_s / 2),
+        "maxFiles": settings.max_files_per_request,
+        "maxK": settings.max_k,
+        "defaultK": settings.default_k,
+        "maxSave": settings.max_saved_predictions,
+    }
     pages = APIRouter(include_in_schema=False)
 
     def render(path: str):
@@ -76,10 +86,14 @@ def install_web(app: FastAPI, settings: GatewaySettings) -> None:
                 return HTMLResponse(
                     "<!doctype html><html lang=en><title>Web interface unavailable</title><main><h1>Web interface "
                     f"unavailable</h1><p>The vendored assets are missing: {', '.join(missing_vendor_files())}. "
-                    f"An operator must {INSTALL_HINT}.</p></main></html>", status_code=503)
+                    f"An operator must {INSTALL_HINT}.</p></main></html>",
+                    status_code=503,
+                )
             html = templates.get_template(template).render(
-                title=title, path=path, admin_page=admin, config_json=json.dumps(page_config))
+                title=title, path=path, admin_page=admin, config_json=json.dumps(page_config)
+            )
             return HTMLResponse(html, headers={"Cache-Control": "no-store"})
+
         return page
 
     for path in WEB_PAGES:
@@ -109,8 +123,17 @@ def _demo_queries(root: str, mtime_key: tuple) -> dict[str, dict]:
                     continue
                 name = Path(row.get("path") or "").name
                 if name:
-                    found.setdefault(name, {"name": name, "city": row.get("city") or city, "lat": lat, "lng": lng,
-                                            "heading": row.get("heading"), "night": row.get("night")})
+                    found.setdefault(
+                        name,
+                        {
+                            "name": name,
+                            "city": row.get("city") or city,
+                            "lat": lat,
+                            "lng": lng,
+                            "heading": row.get("heading"),
+                            "night": row.get("night"),
+                        },
+                    )
     return found
 
 

@@ -35,8 +35,11 @@ def cache_key(request: router_pb2.RouterSearchRequest, versions: dict[str, str])
     queries = request.queries
     digest.update(struct.pack("<II", queries.count, queries.dim))
     digest.update(queries.data)
-    for text in (queries.model_id, ",".join(sorted(set(request.cities))),
-                 ";".join(f"{city}={version}" for city, version in sorted(versions.items()))):
+    for text in (
+        queries.model_id,
+        ",".join(sorted(set(request.cities))),
+        ";".join(f"{city}={version}" for city, version in sorted(versions.items())),
+    ):
         digest.update(b"\x00" + text.encode())
     digest.update(struct.pack("<III", request.k, request.precision, request.vote_groups))
     if request.HasField("circle"):
@@ -101,8 +104,7 @@ class MemoryCache:
 class RedisCache:
     enabled = True
 
-    def __init__(self, url: str, *, prefix: str, ttl_s: float, timeout_s: float, retry_s: float,
-                 clock=time.monotonic):
+    def __init__(self, url: str, *, prefix: str, ttl_s: float, timeout_s: float, retry_s: float, clock=time.monotonic):
         self.redis = connect_redis(url, timeout_s)
         self.prefix = prefix
         self.ttl_ms = max(1, int(ttl_s * 1000))
@@ -117,8 +119,13 @@ class RedisCache:
     def _failed(self, operation: str, error: Exception) -> None:
         CACHE_ERRORS.inc()
         self._skip_until = self.clock() + self.retry_s
-        self._warn.warning("redis", "router cache %s failed, searching uncached (next try in %.1fs): %s",
-                           operation, self.retry_s, error)
+        self._warn.warning(
+            "redis",
+            "router cache %s failed, searching uncached (next try in %.1fs): %s",
+            operation,
+            self.retry_s,
+            error,
+        )
 
     async def get(self, key: str) -> bytes | None:
         if not self._available():
@@ -143,8 +150,13 @@ class RedisCache:
 
 def make_cache(settings) -> QueryCache:
     if settings.cache_redis_url:
-        return RedisCache(settings.cache_redis_url, prefix=settings.cache_prefix, ttl_s=settings.cache_ttl_s,
-                          timeout_s=settings.cache_timeout_s, retry_s=settings.cache_retry_s)
+        return RedisCache(
+            settings.cache_redis_url,
+            prefix=settings.cache_prefix,
+            ttl_s=settings.cache_ttl_s,
+            timeout_s=settings.cache_timeout_s,
+            retry_s=settings.cache_retry_s,
+        )
     if settings.cache_memory_entries > 0:
         return MemoryCache(settings.cache_memory_entries, settings.cache_ttl_s)
     return NoCache()

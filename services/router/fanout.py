@@ -36,9 +36,16 @@ def _describe(error: grpc.aio.AioRpcError) -> str:
     return f"{error.code().name}: {details[0]}" if details and details[0] else error.code().name
 
 
-async def ask_city(city: str, replicas: list[ShardEndpoint], request: shard_pb2.ShardSearchRequest, *,
-                   deadline: float, shard_deadline_s: float, tracker: LatencyTracker,
-                   registry: ShardRegistry) -> CityOutcome:
+async def ask_city(
+    city: str,
+    replicas: list[ShardEndpoint],
+    request: shard_pb2.ShardSearchRequest,
+    *,
+    deadline: float,
+    shard_deadline_s: float,
+    tracker: LatencyTracker,
+    registry: ShardRegistry,
+) -> CityOutcome:
     """The first good answer among `replicas` (in order) before `deadline` (event-loop time).
 
     The first replica is asked; on an error the next one is (failover); when the first is
@@ -67,8 +74,7 @@ async def ask_city(city: str, replicas: list[ShardEndpoint], request: shard_pb2.
             now = loop.time()
             if now >= deadline:
                 break
-            hedge_at = last_launch + hedge_after if hedge_after is not None and not outcome.hedged and waiting \
-                else None
+            hedge_at = last_launch + hedge_after if hedge_after is not None and not outcome.hedged and waiting else None
             timeout = deadline - now if hedge_at is None else max(0.0, min(deadline, hedge_at) - now)
             done, _ = await asyncio.wait(running, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
             if not done:
@@ -125,19 +131,30 @@ def query_slices(request: shard_pb2.ShardSearchRequest) -> list[shard_pb2.ShardS
     for start in range(0, count, RERANK_QUERIES_PER_CALL):
         end = min(start + RERANK_QUERIES_PER_CALL, count)
         part = shard_pb2.ShardSearchRequest(
-            queries=common_pb2.DescriptorBatch(data=request.queries.data[start * row:end * row], count=end - start,
-                                               dim=request.queries.dim, model_id=request.queries.model_id),
-            k=request.k, precision=request.precision,
-            rerank=common_pb2.RerankRequest(k=request.rerank.k, queries=common_pb2.LocalFeatureBatch(
-                features=request.rerank.queries.features[start:end], settings_id=request.rerank.queries.settings_id)))
+            queries=common_pb2.DescriptorBatch(
+                data=request.queries.data[start * row : end * row],
+                count=end - start,
+                dim=request.queries.dim,
+                model_id=request.queries.model_id,
+            ),
+            k=request.k,
+            precision=request.precision,
+            rerank=common_pb2.RerankRequest(
+                k=request.rerank.k,
+                queries=common_pb2.LocalFeatureBatch(
+                    features=request.rerank.queries.features[start:end], settings_id=request.rerank.queries.settings_id
+                ),
+            ),
+        )
         if request.HasField("circle"):
             part.circle.CopyFrom(request.circle)
         slices.append(part)
     return slices
 
 
-async def ask_city_in_slices(city: str, replicas: list[ShardEndpoint], request: shard_pb2.ShardSearchRequest,
-                             **options) -> CityOutcome:
+async def ask_city_in_slices(
+    city: str, replicas: list[ShardEndpoint], request: shard_pb2.ShardSearchRequest, **options
+) -> CityOutcome:
     """ask_city for each of `query_slices(request)`, concurrently, as one CityOutcome: the slices' results
     in query order, or the first failed slice's failure (coverage is per city, so the city then counts as
     unanswered). Slices answered by different versions (a swap mid-request) report the first's version."""
@@ -145,10 +162,15 @@ async def ask_city_in_slices(city: str, replicas: list[ShardEndpoint], request: 
     if len(parts) == 1:
         return await ask_city(city, replicas, request, **options)
     n = max(1, len(replicas))
-    outcomes = await asyncio.gather(*(ask_city(city, replicas[i % n:] + replicas[:i % n], part, **options)
-                                      for i, part in enumerate(parts)))
-    merged = CityOutcome(city, hedged=sum(o.hedged for o in outcomes), failovers=sum(o.failovers for o in outcomes),
-                         errors=[error for o in outcomes for error in o.errors])
+    outcomes = await asyncio.gather(
+        *(ask_city(city, replicas[i % n :] + replicas[: i % n], part, **options) for i, part in enumerate(parts))
+    )
+    merged = CityOutcome(
+        city,
+        hedged=sum(o.hedged for o in outcomes),
+        failovers=sum(o.failovers for o in outcomes),
+        errors=[error for o in outcomes for error in o.errors],
+    )
     refused = next((o.refused for o in outcomes if o.refused is not None), None)
     failed = next((o for o in outcomes if o.response is None), None)
     if refused is not None:
@@ -159,6 +181,9 @@ async def ask_city_in_slices(city: str, replicas: list[ShardEndpoint], request: 
         first = outcomes[0].response
         merged.endpoint = outcomes[0].endpoint
         merged.response = shard_pb2.ShardSearchResponse(
-            results=[hits for o in outcomes for hits in o.response.results], city=first.city,
-            gallery_version=first.gallery_version, model_id=first.model_id)
+            results=[hits for o in outcomes for hits in o.response.results],
+            city=first.city,
+            gallery_version=first.gallery_version,
+            model_id=first.model_id,
+        )
     return merged

@@ -14,8 +14,14 @@ import numpy as np
 
 
 class LatencyTracker:
-    def __init__(self, window: int = 64, min_samples: int = 16, percentile: float = 95.0,
-                 min_delay_s: float = 0.005, enabled: bool = True):
+    def __init__(
+        self,
+        window: int = 64,
+        min_samples: int = 16,
+        percentile: float = 95.0,
+        min_delay_s: float = 0.005,
+        enabled: bool = True,
+    ):
         self.window = window
         self.min_samples = min_samples
         self.percentile = percentile

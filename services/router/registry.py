@@ -37,8 +37,7 @@ def read_shards_file(path: Path) -> list[tuple[str, str]]:
         raise InputError(f"not valid JSON ({error})", source=str(path)) from None
     entries = document.get("shards") if isinstance(document, dict) else None
     if not isinstance(entries, list):
-        raise InputError('expected {"shards": [{"city": ..., "addresses": [...]}]}', source=str(path),
-                         field="shards")
+        raise InputError('expected {"shards": [{"city": ..., "addresses": [...]}]}', source=str(path), field="shards")
     pairs = []
     for number, entry in enumerate(entries):
         where = f"shards[{number}]"
@@ -103,9 +102,12 @@ class ShardRegistry:
         current = {(e.city, e.address): e for e in self.endpoints()}
         for key in wanted - set(current):
             city, address = key
-            client = ShardClient(address, timeout_s=self.settings.shard_deadline_s,
-                                 max_message_bytes=self.settings.max_message_bytes,
-                                 max_reconnect_backoff_s=self.settings.reconnect_backoff_max_s)
+            client = ShardClient(
+                address,
+                timeout_s=self.settings.shard_deadline_s,
+                max_message_bytes=self.settings.max_message_bytes,
+                max_reconnect_backoff_s=self.settings.reconnect_backoff_max_s,
+            )
             self._cities.setdefault(city, _City()).endpoints.append(ShardEndpoint(city, address, client))
             log.info("shard %s@%s joined", city, address)
         for key in set(current) - wanted:

@@ -26,8 +26,13 @@ class RouterServer(GrpcService):
     service_names = SERVICE_NAMES
 
     def __init__(self, settings: RouterSettings):
-        tracker = LatencyTracker(settings.hedge_window, settings.hedge_min_samples, settings.hedge_percentile,
-                                 settings.hedge_min_delay_s, settings.hedge_enabled)
+        tracker = LatencyTracker(
+            settings.hedge_window,
+            settings.hedge_min_samples,
+            settings.hedge_percentile,
+            settings.hedge_min_delay_s,
+            settings.hedge_enabled,
+        )
         self.servicer = RouterServicer(settings, ShardRegistry(settings), make_cache(settings), tracker)
         self.registry = self.servicer.registry
         super().__init__(settings)

@@ -25,8 +25,9 @@ from vpr.wire import descriptors_from_proto
 
 log = logging.getLogger(__name__)
 
-FANOUT_WIDTH = Histogram("vpr_router_fanout_width", "shards (cities) asked per search",
-                         buckets=(0, 1, 2, 3, 4, 6, 8, 12, 16, 32, 64))
+FANOUT_WIDTH = Histogram(
+    "vpr_router_fanout_width", "shards (cities) asked per search", buckets=(0, 1, 2, 3, 4, 6, 8, 12, 16, 32, 64)
+)
 PARTIAL_RESULTS = Counter("vpr_router_partial_results_total", "searches answered without every selected city")
 HEDGES = Counter("vpr_router_hedges_total", "shard requests re-sent to a second replica", ["city"])
 FAILOVERS = Counter("vpr_router_failovers_total", "shard requests retried on the next replica", ["city"])
@@ -37,8 +38,7 @@ ANSWER_MARGIN_S = 0.005
 
 
 class RouterServicer(router_pb2_grpc.RouterServicer):
-    def __init__(self, settings: RouterSettings, registry: ShardRegistry, cache: QueryCache,
-                 tracker: LatencyTracker):
+    def __init__(self, settings: RouterSettings, registry: ShardRegistry, cache: QueryCache, tracker: LatencyTracker):
         self.settings = settings
         self.registry = registry
         self.cache = cache
@@ -49,15 +49,24 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         descriptors_from_proto(request.queries)
         circle = request.circle if request.HasField("circle") else None
         rerank = request.rerank if request.HasField("rerank") else None
-        options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
-                                radius_m=circle.radius_m if circle else None, precision=request.precision,
-                                rerank_k=max(1, rerank.k) if rerank else 0)
+        options = SearchOptions(
+            k=request.k,
+            center=(circle.lat, circle.lng) if circle else None,
+            radius_m=circle.radius_m if circle else None,
+            precision=request.precision,
+            rerank_k=max(1, rerank.k) if rerank else 0,
+        )
         if rerank and len(rerank.queries.features) != request.queries.count:
-            raise InputError(f"rerank.queries: {len(rerank.queries.features)} local feature sets for "
-                             f"{request.queries.count} queries", field="local_features")
+            raise InputError(
+                f"rerank.queries: {len(rerank.queries.features)} local feature sets for "
+                f"{request.queries.count} queries",
+                field="local_features",
+            )
         if request.vote_groups and request.queries.count % request.vote_groups:
-            raise InputError(f"{request.queries.count} queries cannot form {request.vote_groups} equal groups "
-                             "of crops", field="vote_groups")
+            raise InputError(
+                f"{request.queries.count} queries cannot form {request.vote_groups} equal groups of crops",
+                field="vote_groups",
+            )
         known = self.registry.cities()
         unknown = [city for city in request.cities if city not in known]
         if unknown:
@@ -66,8 +75,10 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if len(models) == 1:
             (cluster_model,) = models
             if request.queries.model_id != cluster_model:
-                raise ModelMismatchError(f"descriptors come from model {request.queries.model_id}, this cluster "
-                                         f"serves {cluster_model}", field="model_id")
+                raise ModelMismatchError(
+                    f"descriptors come from model {request.queries.model_id}, this cluster serves {cluster_model}",
+                    field="model_id",
+                )
         return options
 
     def _mixed_models(self) -> str | None:
@@ -120,17 +131,25 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if remaining is not None:
             budget_s = min(budget_s, remaining - ANSWER_MARGIN_S)
         deadline = loop.time() + max(0.0, budget_s)
-        shard_request = shard_pb2.ShardSearchRequest(queries=request.queries, k=request.k,
-                                                     precision=request.precision)
+        shard_request = shard_pb2.ShardSearchRequest(queries=request.queries, k=request.k, precision=request.precision)
         if request.HasField("circle"):
             shard_request.circle.CopyFrom(request.circle)
         if request.HasField("rerank"):
             shard_request.rerank.CopyFrom(request.rerank)
-        outcomes = await asyncio.gather(*(
-            ask_city_in_slices(city, plan[city], shard_request, deadline=deadline,
-                               shard_deadline_s=deadline_s(self.settings.shard_deadline_s, request), tracker=self.tracker,
-                               registry=self.registry)
-            for city in selected))
+        outcomes = await asyncio.gather(
+            *(
+                ask_city_in_slices(
+                    city,
+                    plan[city],
+                    shard_request,
+                    deadline=deadline,
+                    shard_deadline_s=deadline_s(self.settings.shard_deadline_s, request),
+                    tracker=self.tracker,
+                    registry=self.registry,
+                )
+                for city in selected
+            )
+        )
 
         refused = next((o.refused for o in outcomes if o.refused is not None), None)
         if refused is not None:
@@ -139,8 +158,11 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         answered = [o for o in outcomes if o.response is not None]
         models = {o.response.model_id for o in answered} | {request.queries.model_id}
         if len(models) > 1:
-            await abort(context, grpc.StatusCode.FAILED_PRECONDITION, "shards answered with different model ids, "
-                                f"refusing to merge them: {', '.join(sorted(models))}")
+            await abort(
+                context,
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"shards answered with different model ids, refusing to merge them: {', '.join(sorted(models))}",
+            )
         for outcome in answered:
             if outcome.endpoint.answered_other_version(outcome.response.gallery_version):
                 self.registry.refresh_soon(outcome.endpoint)
@@ -150,14 +172,17 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         else:
             # Re-ranked shard lists come best score first, so they merge by descending score.
             key = (lambda hit: -hit.score) if request.HasField("rerank") else (lambda hit: hit.distance)
-            per_query = [merge_top_k([list(o.response.results[q].hits) for o in answered], request.k, distance=key)
-                         for q in range(request.queries.count)]
+            per_query = [
+                merge_top_k([list(o.response.results[q].hits) for o in answered], request.k, distance=key)
+                for q in range(request.queries.count)
+            ]
             if request.vote_groups:
                 per_query = [vote(group, request.k) for group in group_crops(per_query, request.vote_groups)]
             results = [common_pb2.HitList(hits=hits) for hits in per_query]
 
-        coverage = router_pb2.Coverage(asked=selected, answered=[o.city for o in answered],
-                                       hedged=sum(o.hedged for o in outcomes))
+        coverage = router_pb2.Coverage(
+            asked=selected, answered=[o.city for o in answered], hedged=sum(o.hedged for o in outcomes)
+        )
         for outcome in outcomes:
             if outcome.hedged:
                 HEDGES.labels(outcome.city).inc(outcome.hedged)
@@ -165,12 +190,13 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 FAILOVERS.labels(outcome.city).inc(outcome.failovers)
             if outcome.response is None:
                 SHARD_FAILURES.labels(outcome.city).inc()
-                coverage.failed.append(router_pb2.ShardFailure(city=outcome.city, address=outcome.failed_address,
-                                                               reason=outcome.reason))
+                coverage.failed.append(
+                    router_pb2.ShardFailure(city=outcome.city, address=outcome.failed_address, reason=outcome.reason)
+                )
         versions = {o.city: o.response.gallery_version for o in answered}
         response = router_pb2.RouterSearchResponse(
-            results=results, coverage=coverage,
-            gallery_versions=versions, model_id=request.queries.model_id)
+            results=results, coverage=coverage, gallery_versions=versions, model_id=request.queries.model_id
+        )
         if coverage.failed:
             PARTIAL_RESULTS.inc()
             log.info("partial answer: %s", "; ".join(f"{f.city}@{f.address} {f.reason}" for f in coverage.failed))

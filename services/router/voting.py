@@ -36,7 +36,6 @@ def vote(crop_hits: list[list[common_pb2.Hit]], k: int) -> list[common_pb2.Hit]:
 def group_crops(per_query: list[list[common_pb2.Hit]], groups: int) -> list[list[list[common_pb2.Hit]]]:
     """Split per-crop hit lists into `groups` consecutive, equal groups (one per image)."""
     if len(per_query) % groups:
-        raise InputError(f"{len(per_query)} queries cannot form {groups} equal groups of crops",
-                         field="vote_groups")
+        raise InputError(f"{len(per_query)} queries cannot form {groups} equal groups of crops", field="vote_groups")
     size = len(per_query) // groups
-    return [per_query[i * size:(i + 1) * size] for i in range(groups)]
+    return [per_query[i * size : (i + 1) * size] for i in range(groups)]

@@ -24,14 +24,20 @@ class ShardSettings(ServiceSettings, DescriptorSettings):
     search_threads: int = Field(2, ge=1, le=64, description="threads running faiss searches")
     # Re-ranking verifies candidates against their cached local features (<store>/<city>/local-features/);
     # the model only extracts the ones not cached yet, so it loads on the first re-ranked search.
-    rerank_prepare: bool = Field(False, description="after each load, extract the version's missing local "
-                                 "features in the background, so that the first re-ranked searches find them cached")
+    rerank_prepare: bool = Field(
+        False,
+        description="after each load, extract the version's missing local "
+        "features in the background, so that the first re-ranked searches find them cached",
+    )
     # The descriptor spec (VPR_MODEL, VPR_CHECKPOINT, VPR_INPUT_LONG_SIDE, VPR_LONG_SIDES, VPR_ENGINE, shared with
     # the embedders) must produce the gallery's model id, or the shard refuses to serve it; its model also
     # extracts the gallery local features not cached yet, and its scales pick the frozen re-ranking settings.
-    verify_model: bool = Field(True, description="refuse a gallery whose model id the descriptor spec does not "
-                               "produce; turn off only for descriptors no vpr model made (imported or synthetic), "
-                               "which cannot be re-ranked")
+    verify_model: bool = Field(
+        True,
+        description="refuse a gallery whose model id the descriptor spec does not "
+        "produce; turn off only for descriptors no vpr model made (imported or synthetic), "
+        "which cannot be re-ranked",
+    )
     # Registration in Redis so routers find this shard without a static file (vpr/cluster/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")
     registry_prefix: str = "vpr:shard:"

@@ -31,9 +31,17 @@ class ShardServer(GrpcService):
         self.servicer = ShardServicer(settings, clock=clock, before_search=before_search)
         super().__init__(settings)
         self.address = settings.advertise_address or f"{settings.host}:{self.port}"
-        self.announcer = (ShardAnnouncer(settings.registry_redis_url, settings.registry_prefix, settings.city,
-                                         self.address, settings.registry_ttl_s)
-                          if settings.registry_redis_url else None)
+        self.announcer = (
+            ShardAnnouncer(
+                settings.registry_redis_url,
+                settings.registry_prefix,
+                settings.city,
+                self.address,
+                settings.registry_ttl_s,
+            )
+            if settings.registry_redis_url
+            else None
+        )
         self._serving = False
         self._last_watch = time.monotonic()
 

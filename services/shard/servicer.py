@@ -34,19 +34,32 @@ INDEX_ITEMS = Gauge("vpr_shard_index_items", "items in the served gallery versio
 INDEX_LOADED = Gauge("vpr_shard_index_loaded", "1 while the index is in memory", ["city"])
 INDEX_MEMORY = Gauge("vpr_shard_index_memory_bytes", "memory of the loaded index", ["city"])
 GALLERY = Info("vpr_shard_gallery", "the gallery version and model id served", ["city"])
-SEARCH_LATENCY = Histogram("vpr_shard_search_seconds", "faiss search + hit conversion per batch", ["city"],
-                           buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5))
+SEARCH_LATENCY = Histogram(
+    "vpr_shard_search_seconds",
+    "faiss search + hit conversion per batch",
+    ["city"],
+    buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5),
+)
 
-def _search_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions,
-                  reranker=None, local=None) -> list:
+
+def _search_batch(
+    gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, reranker=None, local=None
+) -> list:
     """The CPU part of a search (faiss, re-ranking, then metadata): runs in the search thread pool."""
-    return [common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
-            for row in search_city(gallery, queries, model_id, options, reranker, local)]
+    return [
+        common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
+        for row in search_city(gallery, queries, model_id, options, reranker, local)
+    ]
 
 
 class ShardServicer(shard_pb2_grpc.ShardServicer):
-    def __init__(self, settings: ShardSettings, *, clock: Callable[[], float] = time.monotonic,
-                 before_search: Callable[[shard_pb2.ShardSearchRequest], Awaitable[None]] | None = None):
+    def __init__(
+        self,
+        settings: ShardSettings,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        before_search: Callable[[shard_pb2.ShardSearchRequest], Awaitable[None]] | None = None,
+    ):
         """`clock` drives idle unloading (tests inject one); `before_search` is a test hook (delays, faults)."""
         self.settings = settings
         self.city = settings.city
@@ -62,7 +75,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self._load_lock = asyncio.Lock()
         self._reranker = None  # vpr.rerank.GalleryReranker, made on the first re-ranked search (or preparation)
         self._local_ready: dict[str, int] = {}  # version -> items whose local features the preparation has seen cached
-        self._local_failed: set[str] = set()     # versions whose preparation raised
+        self._local_failed: set[str] = set()  # versions whose preparation raised
         self._reranker_lock = threading.Lock()
         self._model = None  # the descriptor spec's VPRModel, loaded by the first check or re-ranked search
         self._model_lock = threading.Lock()
@@ -108,7 +121,9 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             raise ModelMismatchError(
                 f"this shard's descriptor spec produces {expected}, but {self.city} {manifest['version']} holds "
                 f"{manifest['model_id']}: set VPR_MODEL / VPR_CHECKPOINT / VPR_INPUT_LONG_SIDE / VPR_LONG_SIDES "
-                "as the embedders have them", field="model_id")
+                "as the embedders have them",
+                field="model_id",
+            )
 
     def _point_at(self, manifest: dict) -> None:
         self.manifest = manifest
@@ -130,8 +145,15 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             INDEX_LOADED.labels(self.city).set(1)
             INDEX_MEMORY.labels(self.city).set(self.memory_bytes)
             self.last_used = self.clock()
-            log.info("%s: serving %s (%d items, model %s; was %s) after %.2fs", self.city, opened.version,
-                     len(opened.items), opened.model_id, previous or "nothing", time.perf_counter() - started)
+            log.info(
+                "%s: serving %s (%d items, model %s; was %s) after %.2fs",
+                self.city,
+                opened.version,
+                len(opened.items),
+                opened.model_id,
+                previous or "nothing",
+                time.perf_counter() - started,
+            )
             if self.settings.rerank_prepare:
                 self._prepare_pool.submit(self._prepare_local_features, opened)
             return opened
@@ -149,8 +171,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
     def check_idle(self) -> bool:
         """Drop the index after `idle_unload_s` without searches; True when it was dropped."""
         idle_s = self.settings.idle_unload_s
-        if (idle_s <= 0 or self.gallery is None or self.in_flight or self._load_lock.locked()
-                or self.clock() - self.last_used < idle_s):
+        if (
+            idle_s <= 0
+            or self.gallery is None
+            or self.in_flight
+            or self._load_lock.locked()
+            or self.clock() - self.last_used < idle_s
+        ):
             return False
         log.info("%s: unloading %s after %.0fs idle", self.city, self.gallery.version, self.clock() - self.last_used)
         self.gallery, self.memory_bytes = None, 0  # in-flight readers (none now) would keep their own reference
@@ -170,8 +197,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             else:
                 self._point_at(await asyncio.to_thread(self._manifest_of, current))
         except VPRError as error:
-            log.error("%s: cannot switch to %s, still serving %s: %s", self.city, current,
-                      self.manifest["version"] if self.manifest else "nothing", error)
+            log.error(
+                "%s: cannot switch to %s, still serving %s: %s",
+                self.city,
+                current,
+                self.manifest["version"] if self.manifest else "nothing",
+                error,
+            )
         return True
 
     def close(self) -> None:
@@ -191,10 +223,17 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
             def one_more(count: int) -> None:  # Info reports it: `vpr eval --rerank` waits for all of them
                 self._local_ready[gallery.version] += count
+
             report = self.reranker(gallery).prepare(gallery, progress=one_more)
-            log.info("%s: local features of %s ready: %d extracted, %d cached (%.1f KB each) in %.1fs", self.city,
-                     gallery.version, report["extracted"], report["files"], report["bytes_per_image"] / 1024,
-                     time.perf_counter() - started)
+            log.info(
+                "%s: local features of %s ready: %d extracted, %d cached (%.1f KB each) in %.1fs",
+                self.city,
+                gallery.version,
+                report["extracted"],
+                report["files"],
+                report["bytes_per_image"] / 1024,
+                time.perf_counter() - started,
+            )
         except Exception:  # noqa: BLE001 - searches still extract what they need
             self._local_failed.add(gallery.version)  # Info stops saying "preparing": nobody waits for it
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
@@ -208,15 +247,19 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
                 # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
-                embedder = self.settings.descriptor.embedder(model=self.spec_model(),
-                                                             cache_dir=self.store.root / ".onnx-cache")
+                embedder = self.settings.descriptor.embedder(
+                    model=self.spec_model(), cache_dir=self.store.root / ".onnx-cache"
+                )
                 self._reranker = GalleryReranker(self.store.root, embedder)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
         served = self._reranker.extractor.embedder.model_id
         if served != gallery.model_id:
-            raise ModelMismatchError(f"re-ranking model {served} is not the "
-                                     f"gallery's {gallery.model_id}: set VPR_MODEL / VPR_CHECKPOINT / "
-                                     "VPR_INPUT_LONG_SIDE / VPR_LONG_SIDES as the embedders have them", field="rerank")
+            raise ModelMismatchError(
+                f"re-ranking model {served} is not the "
+                f"gallery's {gallery.model_id}: set VPR_MODEL / VPR_CHECKPOINT / "
+                "VPR_INPUT_LONG_SIDE / VPR_LONG_SIDES as the embedders have them",
+                field="rerank",
+            )
         return self._reranker
 
     # ---- rpcs ----
@@ -226,9 +269,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             queries = descriptors_from_proto(request.queries)
             circle = request.circle if request.HasField("circle") else None
             rerank = request.rerank if request.HasField("rerank") else None
-            options = SearchOptions(k=request.k, center=(circle.lat, circle.lng) if circle else None,
-                                    radius_m=circle.radius_m if circle else None, precision=request.precision,
-                                    rerank_k=max(1, rerank.k) if rerank else 0)
+            options = SearchOptions(
+                k=request.k,
+                center=(circle.lat, circle.lng) if circle else None,
+                radius_m=circle.radius_m if circle else None,
+                precision=request.precision,
+                rerank_k=max(1, rerank.k) if rerank else 0,
+            )
             local = local_features_from_proto(rerank.queries) if rerank else None
             if self.before_search is not None:
                 await self.before_search(request)
@@ -237,16 +284,18 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 gallery = await self.ensure_loaded()
                 started = time.perf_counter()
                 results = await asyncio.get_running_loop().run_in_executor(
-                    self._executor, functools.partial(self._search, gallery, queries, request.queries.model_id,
-                                                      options, local))
+                    self._executor,
+                    functools.partial(self._search, gallery, queries, request.queries.model_id, options, local),
+                )
                 SEARCH_LATENCY.labels(self.city).observe(time.perf_counter() - started)
             finally:
                 self.in_flight -= 1
                 self.last_used = self.clock()
         except VPRError as error:
             await abort_for(context, error)
-        return shard_pb2.ShardSearchResponse(results=results, city=self.city, gallery_version=gallery.version,
-                                             model_id=gallery.model_id)
+        return shard_pb2.ShardSearchResponse(
+            results=results, city=self.city, gallery_version=gallery.version, model_id=gallery.model_id
+        )
 
     def _search(self, gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, local) -> list:
         gallery.check_model(model_id)  # before the re-ranking model loads: the descriptors' error comes first
@@ -263,12 +312,18 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             manifest = self.manifest
         gallery = self.gallery
         return shard_pb2.ShardInfo(
-            city=self.city, gallery_version=manifest["version"], model_id=manifest["model_id"],
-            count=manifest["count"], bbox=bbox_to_proto(manifest["bbox"]),
-            memory_bytes=self.memory_bytes if gallery is not None else 0, loaded=gallery is not None,
-            descriptor_dim=manifest["descriptor_dim"], index_type=manifest.get("index_type", "flat"),
+            city=self.city,
+            gallery_version=manifest["version"],
+            model_id=manifest["model_id"],
+            count=manifest["count"],
+            bbox=bbox_to_proto(manifest["bbox"]),
+            memory_bytes=self.memory_bytes if gallery is not None else 0,
+            loaded=gallery is not None,
+            descriptor_dim=manifest["descriptor_dim"],
+            index_type=manifest.get("index_type", "flat"),
             local_features_preparing=self.settings.rerank_prepare and manifest["version"] not in self._local_failed,
-            local_features_ready=self._local_ready.get(manifest["version"], 0))
+            local_features_ready=self._local_ready.get(manifest["version"], 0),
+        )
 
     async def Reload(self, request: shard_pb2.ReloadRequest, context) -> shard_pb2.ShardInfo:
         """Loads even a lazy shard: an operator asking for a version wants it ready."""

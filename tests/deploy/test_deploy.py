@@ -77,7 +77,9 @@ def test_every_env_var_is_a_setting_the_service_reads():
             if not match:
                 continue
             settings = settings_for(match.group(1))
-            assert match.group(2).lower() in settings.model_fields, f"{where}: {variable} is not read by {settings.__name__}"
+            assert match.group(2).lower() in settings.model_fields, (
+                f"{where}: {variable} is not read by {settings.__name__}"
+            )
             checked += 1
     assert checked > 20
 
@@ -128,8 +130,12 @@ def test_gateway_manifest_serves_https_and_probes_its_port():
 
 def test_prometheus_scrapes_every_compose_tier():
     config = yaml.safe_load((ROOT / "deploy" / "prometheus" / "prometheus.yml").read_text())
-    targets = {t.split(":")[0] for job in config["scrape_configs"] for sc in job.get("static_configs", [])
-               for t in sc["targets"]}
+    targets = {
+        t.split(":")[0]
+        for job in config["scrape_configs"]
+        for sc in job.get("static_configs", [])
+        for t in sc["targets"]
+    }
     tiers = {name for name, service in compose_services() if "services." in " ".join(service.get("command", []))}
     assert tiers <= targets
 
@@ -146,6 +152,10 @@ def test_grafana_dashboard_queries_metrics_the_code_exports():
     suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count"), "gauge": ("",), "info": ("_info",)}
     exported = {family.name + suffix for family in REGISTRY.collect() for suffix in suffixes.get(family.type, ("",))}
     dashboard = json.loads((ROOT / "deploy" / "grafana" / "vpr-dashboard.json").read_text())
-    queried = {name for panel in dashboard["panels"] for target in panel["targets"]
-               for name in re.findall(r"\b(vpr_[a-z_]+)", target["expr"])}
+    queried = {
+        name
+        for panel in dashboard["panels"]
+        for target in panel["targets"]
+        for name in re.findall(r"\b(vpr_[a-z_]+)", target["expr"])
+    }
     assert queried and not (queried - exported), f"unknown metrics: {sorted(queried - exported)}"

@@ -16,11 +16,31 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def run_launcher(tmp_path, *extra):
     return subprocess.Popen(
-        [sys.executable, "-m", "services.launch", "--store", str(tmp_path / "store"), "--data", str(tmp_path / "data"),
-         "--state", str(tmp_path / "state"), "--embedders", "2", "--panoramas", "2", "--queries", "1", *extra],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "services.launch",
+            "--store",
+            str(tmp_path / "store"),
+            "--data",
+            str(tmp_path / "data"),
+            "--state",
+            str(tmp_path / "state"),
+            "--embedders",
+            "2",
+            "--panoramas",
+            "2",
+            "--queries",
+            "1",
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         # multi-scale as served (320+512 by default), at small sizes; the launcher hands both to the shards
-        env={**os.environ, "VPR_INPUT_LONG_SIDE": "128", "VPR_LONG_SIDES": "128,192"})
+        env={**os.environ, "VPR_INPUT_LONG_SIDE": "128", "VPR_LONG_SIDES": "128,192"},
+    )
 
 
 def read_until(process, marker: str, timeout_s: float) -> str:
@@ -45,8 +65,13 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         output = read_until(process, "Ctrl-C stops everything", 120)
         assert "gallery: reused" in output
         command = next(line for line in output.splitlines() if "search it:" in line).split("search it:")[1].split()
-        searched = subprocess.run([sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"], cwd=ROOT,
-                                  capture_output=True, text=True, timeout=60)
+        searched = subprocess.run(
+            [sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000001"' in searched.stdout
         # A build through the cluster embeds on the embedder replicas and returns once the
@@ -54,34 +79,117 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         embedder, router = command[command.index("--embedder") + 1], command[command.index("--router") + 1]
         extra = tmp_path / "extra.csv"
         extra.write_text(f"path,lat,lng\n{command[-1]},45.0703,7.6869\n")
-        built = subprocess.run([sys.executable, "-m", "vpr.cli", "--quiet", "--store", str(tmp_path / "store"),
-                                "--embedder", embedder, "--router", router, "gallery", "update", "turin", str(extra)],
-                               cwd=ROOT, capture_output=True, text=True, timeout=120)
+        built = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vpr.cli",
+                "--quiet",
+                "--store",
+                str(tmp_path / "store"),
+                "--embedder",
+                embedder,
+                "--router",
+                router,
+                "gallery",
+                "update",
+                "turin",
+                str(extra),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert built.returncode == 0, built.stderr
         assert '"version": "v000002"' in built.stdout and '"embedded": 1' in built.stdout
-        searched = subprocess.run([sys.executable, "-m", "vpr.cli", *command[1:-2], "search", "--city", "turin",
-                                   command[-1], "--format", "json"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        searched = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vpr.cli",
+                *command[1:-2],
+                "search",
+                "--city",
+                "turin",
+                command[-1],
+                "--format",
+                "json",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000002"' in searched.stdout and "v000001" not in searched.stdout
         # The gateway answers the same search over HTTP, with the demo key the launcher printed.
         gateway = re.search(r"gateway at (http://\S+);", output).group(1)
         key = re.search(r"API key \(user id \d+\): (\S+)", output).group(1)
-        remote = subprocess.run([sys.executable, "-m", "vpr.cli", "search", "--gateway", gateway, "--api-key", key,
-                                 "--city", "turin", command[-1], "--format", "json"], cwd=ROOT, capture_output=True,
-                                text=True, timeout=60)
+        remote = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vpr.cli",
+                "search",
+                "--gateway",
+                gateway,
+                "--api-key",
+                key,
+                "--city",
+                "turin",
+                command[-1],
+                "--format",
+                "json",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert remote.returncode == 0, remote.stderr
         over_http = json.loads(remote.stdout)[0]["predictions"]
         over_grpc = json.loads(searched.stdout)[0]["predictions"]
-        assert [(p["item_key"], p["gallery_version"]) for p in over_http] == \
-            [(p["item_key"], p["gallery_version"]) for p in over_grpc]
+        assert [(p["item_key"], p["gallery_version"]) for p in over_http] == [
+            (p["item_key"], p["gallery_version"]) for p in over_grpc
+        ]
         # `vpr eval` through the cluster: the database is built as a new city through the embedders, the
         # launcher starts its shard (Redis registration), and the queries go through the gateway, re-ranked.
         queries = tmp_path / "data" / "turin" / "queries.csv"
-        evaluated = subprocess.run([sys.executable, "-m", "vpr.cli", "--quiet", "--store", str(tmp_path / "store"),
-                                    "--embedder", embedder, "--router", router, "eval", "--gateway", gateway,
-                                    "--api-key", key, "--database", str(queries), "--queries", str(queries),
-                                    "--city", "evaluation", "--rerank", "-k", "1", "--out", str(tmp_path / "eval")],
-                                   cwd=ROOT, capture_output=True, text=True, timeout=180)
+        evaluated = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vpr.cli",
+                "--quiet",
+                "--store",
+                str(tmp_path / "store"),
+                "--embedder",
+                embedder,
+                "--router",
+                router,
+                "eval",
+                "--gateway",
+                gateway,
+                "--api-key",
+                key,
+                "--database",
+                str(queries),
+                "--queries",
+                str(queries),
+                "--city",
+                "evaluation",
+                "--rerank",
+                "-k",
+                "1",
+                "--out",
+                str(tmp_path / "eval"),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         assert evaluated.returncode == 0, evaluated.stderr
         assert "1 queries, positives within 25 m: R@1 1.000" in evaluated.stdout
         report = json.loads((tmp_path / "eval" / "report.json").read_text())

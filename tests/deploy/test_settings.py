@@ -12,18 +12,25 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("module, env, expected", [
-    ("services.router", {"VPR_ROUTER_PORT": "x"}, "VPR_ROUTER_PORT: Input should be a valid integer"),
-    ("services.shard", {"VPR_SHARD_CITY": "turin"}, "VPR_SHARD_STORE_ROOT: Field required"),
-    ("services.shard", {"VPR_SHARD_CITY": "turin", "VPR_SHARD_STORE_ROOT": "/tmp", "VPR_LONG_SIDES": "9"},
-     "VPR_LONG_SIDES: long sides must be distinct, each 32 to 4096 pixels, got '9'"),
-    ("services.embedder", {"VPR_ENGINE": "tensorrt"}, "VPR_ENGINE: Input should be 'onnxruntime' or 'torch'"),
-    ("services.gateway", {"VPR_GATEWAY_PORT": "-1"}, "VPR_GATEWAY_PORT: Input should be greater than or equal"),
-])
+@pytest.mark.parametrize(
+    "module, env, expected",
+    [
+        ("services.router", {"VPR_ROUTER_PORT": "x"}, "VPR_ROUTER_PORT: Input should be a valid integer"),
+        ("services.shard", {"VPR_SHARD_CITY": "turin"}, "VPR_SHARD_STORE_ROOT: Field required"),
+        (
+            "services.shard",
+            {"VPR_SHARD_CITY": "turin", "VPR_SHARD_STORE_ROOT": "/tmp", "VPR_LONG_SIDES": "9"},
+            "VPR_LONG_SIDES: long sides must be distinct, each 32 to 4096 pixels, got '9'",
+        ),
+        ("services.embedder", {"VPR_ENGINE": "tensorrt"}, "VPR_ENGINE: Input should be 'onnxruntime' or 'torch'"),
+        ("services.gateway", {"VPR_GATEWAY_PORT": "-1"}, "VPR_GATEWAY_PORT: Input should be greater than or equal"),
+    ],
+)
 def test_a_tier_with_bad_settings_names_the_variable_and_exits_2(module, env, expected):
     clean = {k: v for k, v in os.environ.items() if not k.startswith("VPR_")}
-    done = subprocess.run([sys.executable, "-m", module], cwd=ROOT, env={**clean, **env}, capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", module], cwd=ROOT, env={**clean, **env}, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 2, done.stderr
     assert expected in done.stderr and "Traceback" not in done.stderr
     assert done.stderr.startswith(f"invalid {module.split('.')[1]} settings:")

@@ -61,9 +61,18 @@ def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.fixture
 def settings_for(tmp_path):
     def make(**overrides):
-        fields = {"engine": "torch", "input_long_side": LONG_SIDE, "long_sides": (), "threads": 1,
-                  "decode_workers": 1, "grace_s": 0, "onnx_cache_dir": tmp_path / "onnx-cache", **overrides}
+        fields = {
+            "engine": "torch",
+            "input_long_side": LONG_SIDE,
+            "long_sides": (),
+            "threads": 1,
+            "decode_workers": 1,
+            "grace_s": 0,
+            "onnx_cache_dir": tmp_path / "onnx-cache",
+            **overrides,
+        }
         return load_settings(EmbedderSettings, **fields)
+
     return make
 
 
@@ -79,6 +88,7 @@ def start_embedder(loop, settings_for):
             embedder = create_server(settings)
             await (embedder.start() if load else embedder.listen())
             return embedder
+
         embedder = loop.run(make(), timeout=120)
         started.append(embedder)
         return embedder
@@ -98,6 +108,7 @@ def gate(monkeypatch):
     def gated(self, batch):
         assert event.wait(30), "gate never reopened"
         return original(self, batch)
+
     monkeypatch.setattr(TorchForward, "run", gated)
     yield event
     event.set()
@@ -141,8 +152,9 @@ def test_embed_matches_the_library_embedder(start_embedder, model):
 
 
 @pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
-def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_local_features(start_embedder, model,
-                                                                                        backend):
+def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_local_features(
+    start_embedder, model, backend
+):
     """VPR_EMBEDDER_LONG_SIDES=128,192: the micro-batched path and the re-ranked-query path (descriptor and
     local features from the same passes) both give vpr.multiscale's descriptor, under its model id."""
     embedder = start_embedder(engine=backend, long_sides="128,192")
@@ -173,6 +185,7 @@ def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedde
     async def embed_async(port):  # the async client, inside the loop
         async with EmbedderClient(f"127.0.0.1:{port}", timeout_s=30) as client:
             return await client.embed([jpeg(image) for image in images])
+
     result = loop.run(embed_async(first.port))
     expected = Embedder(model).embed_pixels([decode_image(jpeg(image)).pixels for image in images])
     assert result.model_id == model.model_id
@@ -185,8 +198,13 @@ def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedde
 
 
 def test_a_backend_that_disagrees_with_torch_is_never_served(loop, start_embedder, monkeypatch):
-    monkeypatch.setattr(TorchForward, "run", lambda self, batch: np.random.default_rng(0).standard_normal(
-        (len(batch), self.descriptor_dim)).astype(np.float32))
+    monkeypatch.setattr(
+        TorchForward,
+        "run",
+        lambda self, batch: np.random.default_rng(0)
+        .standard_normal((len(batch), self.descriptor_dim))
+        .astype(np.float32),
+    )
     embedder = start_embedder(load=False)
     address = f"127.0.0.1:{embedder.port}"
     with pytest.raises(BackendProbeError, match="disagrees with eager torch"):
@@ -201,7 +219,7 @@ def test_full_queue_answers_resource_exhausted_with_retry_after(start_embedder, 
     batcher = embedder.servicer.batcher
     with BlockingEmbedderClient(address, timeout_s=30, max_retries=0) as client, ThreadPoolExecutor(2) as pool:
         gate.clear()
-        held = pool.submit(client.embed, images)            # admitted; its batch waits at the gate
+        held = pool.submit(client.embed, images)  # admitted; its batch waits at the gate
         wait_until(lambda: batcher.depth == 2, what="first request admitted")
         stub = client.stub
         with pytest.raises(grpc.RpcError) as refused:
@@ -224,10 +242,10 @@ def test_full_queue_answers_resource_exhausted_with_retry_after(start_embedder, 
 
 
 def test_bad_requests_get_clear_statuses(start_embedder):
-    embedder = start_embedder(max_images_per_request=2, max_queue=4, max_pixels=200 * 200,
-                              max_message_bytes=64 * 1024)
+    embedder = start_embedder(max_images_per_request=2, max_queue=4, max_pixels=200 * 200, max_message_bytes=64 * 1024)
     good = jpeg(textured_image(5))
     with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=10) as client:
+
         def status(*args, **kwargs):
             with pytest.raises(grpc.RpcError) as error:
                 client.embed(*args, **kwargs)
@@ -306,8 +324,7 @@ def test_micro_batcher_groups_one_shape_per_batch(loop):
         return np.full((len(batch), 2), batch[:, 0, 0, 0][:, None], np.float32)
 
     async def scenario():
-        batcher = MicroBatcher(run, backend="fake", max_batch=3, max_wait_ms=10_000, max_queue=12,
-                               decode_workers=1)
+        batcher = MicroBatcher(run, backend="fake", max_batch=3, max_wait_ms=10_000, max_queue=12, decode_workers=1)
         wide = [np.full((2, 4, 3), i, np.uint8) for i in range(6)]
         tall = [np.full((4, 2, 3), 10 + i, np.uint8) for i in range(3)]
         with batcher.admit(9):
@@ -374,24 +391,41 @@ def test_old_descriptor_variable_names_still_work_with_a_warning(monkeypatch):
 
 def test_main_exits_with_the_settings_error():
     env = {**os.environ, "VPR_EMBEDDER_THREADS": "lots"}
-    result = subprocess.run([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env,
-                            capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2
     assert "VPR_EMBEDDER_THREADS" in result.stderr and "'lots'" in result.stderr
 
 
 def test_main_serves_until_sigterm_then_drains(tmp_path):
     from tests.support.cluster import free_port
+
     port = free_port()
-    env = {**os.environ, "VPR_EMBEDDER_PORT": str(port), "VPR_ENGINE": "torch",
-           "VPR_INPUT_LONG_SIDE": str(LONG_SIDE), "VPR_EMBEDDER_THREADS": "1",
-           "VPR_EMBEDDER_GRACE_S": "1", "VPR_EMBEDDER_ONNX_CACHE_DIR": str(tmp_path)}
-    process = subprocess.Popen([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    env = {
+        **os.environ,
+        "VPR_EMBEDDER_PORT": str(port),
+        "VPR_ENGINE": "torch",
+        "VPR_INPUT_LONG_SIDE": str(LONG_SIDE),
+        "VPR_EMBEDDER_THREADS": "1",
+        "VPR_EMBEDDER_GRACE_S": "1",
+        "VPR_EMBEDDER_ONNX_CACHE_DIR": str(tmp_path),
+    }
+    process = subprocess.Popen(
+        [sys.executable, "-m", "services.embedder"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         address = f"127.0.0.1:{port}"
-        wait_until(lambda: process.poll() is not None or health_status(address, SERVICE_NAME) == SERVING, 60,
-                   what="embedder subprocess SERVING")
+        wait_until(
+            lambda: process.poll() is not None or health_status(address, SERVICE_NAME) == SERVING,
+            60,
+            what="embedder subprocess SERVING",
+        )
         with BlockingEmbedderClient(address, timeout_s=10) as client:
             assert client.embed([jpeg(textured_image(12))]).descriptors.shape == (1, 1280)
         process.terminate()

@@ -30,8 +30,9 @@ THESIS = "/api/v1/searchengine/search/uploadAndProcessSet"
 
 def history(gw, user) -> list[SearchRecord]:
     with gw.gateway.database.session() as db:
-        return list(db.scalars(sa.select(SearchRecord).where(SearchRecord.user_id == user.id)
-                               .order_by(SearchRecord.id)))
+        return list(
+            db.scalars(sa.select(SearchRecord).where(SearchRecord.user_id == user.id).order_by(SearchRecord.id))
+        )
 
 
 def multipart(fields: list[tuple[str, str, bytes]], disposition: str = "form-data") -> tuple[bytes, str]:
@@ -39,8 +40,12 @@ def multipart(fields: list[tuple[str, str, bytes]], disposition: str = "form-dat
     boundary = "------------------------6bebaf3738e25513"
     parts = []
     for name, filename, data in fields:
-        parts.append(f"--{boundary}\r\nContent-Disposition: {disposition}; name=\"{name}\"; filename=\"{filename}\"\r\n"
-                     "Content-Type: image/jpeg\r\n\r\n".encode() + data + b"\r\n")
+        parts.append(
+            f'--{boundary}\r\nContent-Disposition: {disposition}; name="{name}"; filename="{filename}"\r\n'
+            "Content-Type: image/jpeg\r\n\r\n".encode()
+            + data
+            + b"\r\n"
+        )
     return b"".join(parts) + f"--{boundary}--\r\n".encode(), boundary
 
 
@@ -76,8 +81,9 @@ def test_a_circle_and_cities_restrict_the_search(gw):
     body = gw.search(user, [data], num_preds_per_query=20, center_lat=lat, center_lng=lng, radius=300).json()
     [entry] = body["results"]
     assert entry["coverage"]["asked"] == ["milan"]
-    assert entry["predictions"] and all(haversine_m(lat, lng, p["lat"], p["lng"]) <= 300.01
-                                        for p in entry["predictions"])
+    assert entry["predictions"] and all(
+        haversine_m(lat, lng, p["lat"], p["lng"]) <= 300.01 for p in entry["predictions"]
+    )
     only = gw.search(user, [data], num_preds_per_query=20, cities="milan").json()["results"][0]
     assert {p["city"] for p in only["predictions"]} == {"milan"} and len(only["predictions"]) == ITEMS_PER_CITY
     # Empty coordinates count as absent; a radius alone filters nothing.
@@ -85,15 +91,18 @@ def test_a_circle_and_cities_restrict_the_search(gw):
     assert len(loose["results"][0]["predictions"]) == 2 * ITEMS_PER_CITY
 
 
-@pytest.mark.parametrize("params, field, allowed", [
-    ({"precision": 9}, "precision", "0 to 5"),
-    ({"num_preds_per_query": 0}, "num_preds_per_query", "1 to 100"),
-    ({"num_preds_per_query": "ten"}, "num_preds_per_query", "not an integer"),
-    ({"center_lat": 91, "center_lng": 7}, "center_lat", "-90 to 90"),
-    ({"radius": -5}, "radius", "more than 0"),
-    ({"cities": "Not A City"}, "cities", "lowercase"),
-    ({"rerank": "maybe"}, "rerank", "on, off"),
-])
+@pytest.mark.parametrize(
+    "params, field, allowed",
+    [
+        ({"precision": 9}, "precision", "0 to 5"),
+        ({"num_preds_per_query": 0}, "num_preds_per_query", "1 to 100"),
+        ({"num_preds_per_query": "ten"}, "num_preds_per_query", "not an integer"),
+        ({"center_lat": 91, "center_lng": 7}, "center_lat", "-90 to 90"),
+        ({"radius": -5}, "radius", "more than 0"),
+        ({"cities": "Not A City"}, "cities", "lowercase"),
+        ({"rerank": "maybe"}, "rerank", "on, off"),
+    ],
+)
 def test_bad_parameters_name_the_field_and_what_is_allowed(gw, params, field, allowed):
     user = gw.user()
     data, _ = gw.query_image()
@@ -107,20 +116,33 @@ def test_search_parameters_are_the_library_options_and_its_refusals_name_the_htt
     """The ranges are vpr.search.SearchOptions' to check: what it accepts is what the router is sent, and what it
     refuses comes back naming the field the client used, in that field's terms (the gateway's own max_k)."""
     settings = load_settings(GatewaySettings, max_k=50, rerank_candidates=30)
-    params = parse_search_params({"num_predictions": ["7"], "precision": ["2"], "center_lat": ["45"],
-                                  "center_lng": ["7.5"], "radius": ["300"], "cities": ["milan,turin,milan"],
-                                  "rerank": ["on"], "num_preds_to_save": ["9"]}, settings)
-    assert params.options == SearchOptions(k=7, center=(45.0, 7.5), radius_m=300.0, cities=("milan", "turin"),
-                                           precision=2, rerank_k=30)
+    params = parse_search_params(
+        {
+            "num_predictions": ["7"],
+            "precision": ["2"],
+            "center_lat": ["45"],
+            "center_lng": ["7.5"],
+            "radius": ["300"],
+            "cities": ["milan,turin,milan"],
+            "rerank": ["on"],
+            "num_preds_to_save": ["9"],
+        },
+        settings,
+    )
+    assert params.options == SearchOptions(
+        k=7, center=(45.0, 7.5), radius_m=300.0, cities=("milan", "turin"), precision=2, rerank_k=30
+    )
     assert params.save == 7 and params.rerank and params.circle == (45.0, 7.5, 300.0)
     assert parse_search_params({"rerank": ["off"]}, settings).options == SearchOptions(k=settings.default_k)
-    for values, field, allowed in [({"num_predictions": ["0"]}, "num_predictions", "1 to 50"),
-                                   ({"num_preds_per_query": ["51"]}, "num_preds_per_query", "1 to 50"),
-                                   ({"precision": ["-1"]}, "precision", "0 to 5"),
-                                   ({"center_lat": ["45"], "center_lng": ["-181"]}, "center_lng", "-180 to 180"),
-                                   ({"center_lat": ["nan"]}, "center_lat", "-90 to 90"),  # alone, still checked
-                                   ({"radius": ["-inf"]}, "radius", "more than 0"),
-                                   ({"radius": ["nan"]}, "radius", "more than 0")]:
+    for values, field, allowed in [
+        ({"num_predictions": ["0"]}, "num_predictions", "1 to 50"),
+        ({"num_preds_per_query": ["51"]}, "num_preds_per_query", "1 to 50"),
+        ({"precision": ["-1"]}, "precision", "0 to 5"),
+        ({"center_lat": ["45"], "center_lng": ["-181"]}, "center_lng", "-180 to 180"),
+        ({"center_lat": ["nan"]}, "center_lat", "-90 to 90"),  # alone, still checked
+        ({"radius": ["-inf"]}, "radius", "more than 0"),
+        ({"radius": ["nan"]}, "radius", "more than 0"),
+    ]:
         with pytest.raises(ApiError) as refused:
             parse_search_params(values, settings)
         assert (refused.value.status, refused.value.field) == (400, field) and allowed in refused.value.message
@@ -137,15 +159,22 @@ def test_limits_files_bytes_and_pixels(gw):
     data, _ = gw.query_image()
     too_many = gw.search(user, [data] * (gw.settings.max_files_per_request + 1))
     assert too_many.status_code == 400 and too_many.json()["error"]["field"] == "files"
-    big_file = gw.client.post("/api/v1/search", headers=user.headers,
-                              files=[("files", ("big.jpg", data + b"\0" * gw.settings.max_file_bytes, "image/jpeg"))])
+    big_file = gw.client.post(
+        "/api/v1/search",
+        headers=user.headers,
+        files=[("files", ("big.jpg", data + b"\0" * gw.settings.max_file_bytes, "image/jpeg"))],
+    )
     assert big_file.status_code == 413 and big_file.json()["error"]["field"] == "files[0]"
-    oversized = gw.client.post("/api/v1/search", headers={**user.headers, "Content-Type": "multipart/form-data; b=x"},
-                               content=b"x" * (gw.settings.max_request_bytes + 1))
+    oversized = gw.client.post(
+        "/api/v1/search",
+        headers={**user.headers, "Content-Type": "multipart/form-data; b=x"},
+        content=b"x" * (gw.settings.max_request_bytes + 1),
+    )
     assert oversized.status_code == 413 and oversized.json()["error"]["code"] == "too_large"
     chunks = (b"x" * 100_000 for _ in range(gw.settings.max_request_bytes // 100_000 + 1))  # no Content-Length
-    streamed = gw.client.post("/api/v1/search", content=chunks,
-                              headers={**user.headers, "Content-Type": "multipart/form-data; boundary=b"})
+    streamed = gw.client.post(
+        "/api/v1/search", content=chunks, headers={**user.headers, "Content-Type": "multipart/form-data; boundary=b"}
+    )
     assert streamed.status_code == 413 and streamed.json()["error"]["code"] == "too_large"
     buffer = io.BytesIO()
     Image.new("RGB", (1200, 1000), (90, 120, 30)).save(buffer, "PNG")  # 1.2 MP, over the 1 MP limit
@@ -161,13 +190,19 @@ def test_a_history_row_for_each_search(gw):
     user = gw.user()
     data, item = gw.query_image("milan", 2)
     gw.search(user, [data, data], num_preds_per_query=4, precision=3, cities="milan,turin")
-    gw.client.post(f"{THESIS}?uid={user.id}&num_predictions=2", headers=user.headers,
-                   files=[("file[]", ("m.jpg", data, "image/jpeg"))])
+    gw.client.post(
+        f"{THESIS}?uid={user.id}&num_predictions=2",
+        headers=user.headers,
+        files=[("file[]", ("m.jpg", data, "image/jpeg"))],
+    )
     gw.search(user, [b"broken"])  # refused before the cluster: not a search
     gw.search(user, [data], cities="paris")  # refused by the router: a failed search, logged
     rows = history(gw, user)
-    assert [(r.endpoint, r.status, r.num_queries) for r in rows] == [("v1", "ok", 2), ("thesis", "ok", 1),
-                                                                      ("v1", "error", 1)]
+    assert [(r.endpoint, r.status, r.num_queries) for r in rows] == [
+        ("v1", "ok", 2),
+        ("thesis", "ok", 1),
+        ("v1", "error", 1),
+    ]
     first = rows[0]
     assert first.parameters["k"] == 4 and first.parameters["precision"] == 3
     assert first.parameters["cities"] == ["milan", "turin"] and first.parameters["files"] == ["q0.jpg", "q1.jpg"]
@@ -217,17 +252,31 @@ def test_thesis_request_shape_with_the_glued_api_key(gw):
     data, item = gw.query_image("turin", 1)
     body, boundary = multipart([("file[]", "moleq.jpg", data)], disposition="attachment")
     # The appendix's query string, verbatim but for uid and key: note `num_predictions=10?apiKey=`.
-    url = (f"{THESIS}?center_lat=&center_lng=&radius=50000&precision=0&uid={user.id}&tot_q=7"
-           f"&num_predictions=10?apiKey={user.key}")
-    response = gw.client.post(url, content=body, headers={
-        "Content-Type": f"application/x-www-form-urlencoded; boundary={boundary}"})
+    url = (
+        f"{THESIS}?center_lat=&center_lng=&radius=50000&precision=0&uid={user.id}&tot_q=7"
+        f"&num_predictions=10?apiKey={user.key}"
+    )
+    response = gw.client.post(
+        url, content=body, headers={"Content-Type": f"application/x-www-form-urlencoded; boundary={boundary}"}
+    )
     assert response.status_code == 200, response.text
     [entry] = response.json()
     assert entry["query"] == {"url": "", "id": 0}
     assert len(entry["predictions"]) == 10
     top = entry["predictions"][0]
-    assert set(top) >= {"pano_path", "cropped_index", "url", "lat", "lng", "pano_id", "year", "date", "knn_d",
-                        "confidence", "metro"}
+    assert set(top) >= {
+        "pano_path",
+        "cropped_index",
+        "url",
+        "lat",
+        "lng",
+        "pano_id",
+        "year",
+        "date",
+        "knn_d",
+        "confidence",
+        "metro",
+    }
     assert top["pano_id"] == item["pano_id"] and isinstance(top["confidence"], int)
     assert isinstance(top["cropped_index"], int)
     assert top["lat"] == f"{item['lat']:08.5f}" and top["lng"] == f"{item['lng']:08.5f}"
@@ -238,8 +287,14 @@ def test_thesis_request_shape_with_the_glued_api_key(gw):
 def test_thesis_parameters_in_the_form_files_synonyms_and_uid(gw):
     user, other = gw.user(), gw.user()
     data, _ = gw.query_image("milan", 4)
-    form = {"APIKey": user.key, "uid": str(user.id), "num_preds_per_query": "3", "num_predictions": "7",
-            "num_preds_to_save": "1", "tot_q": "99"}
+    form = {
+        "APIKey": user.key,
+        "uid": str(user.id),
+        "num_preds_per_query": "3",
+        "num_predictions": "7",
+        "num_preds_to_save": "1",
+        "tot_q": "99",
+    }
     files = [("files[]", ("a.jpg", data, "image/jpeg")), ("files[]", ("b.jpg", data, "image/jpeg"))]
     response = gw.client.post(THESIS, data=form, files=files)
     assert response.status_code == 200, response.text
@@ -264,11 +319,17 @@ def test_an_async_batch_reports_progress_and_results(gw):
     assert started.status_code == 202, started.text
     job = started.json()
     assert job["total"] == 2 and started.headers["location"] == job["poll"]
-    done = wait_until(lambda: (lambda s: s if s["status"] in ("done", "failed") else None)(
-        gw.client.get(job["poll"], headers=user.headers).json()), 30, what="job to finish")
+    done = wait_until(
+        lambda: (lambda s: s if s["status"] in ("done", "failed") else None)(
+            gw.client.get(job["poll"], headers=user.headers).json()
+        ),
+        30,
+        what="job to finish",
+    )
     assert done["status"] == "done" and done["done"] == 2 and done["progress"] == 1.0
-    assert [r["predictions"][0]["item_key"] for r in done["results"]] == [gw.cluster.items["turin"][i][0]["key"]
-                                                                          for i in (0, 6)]
+    assert [r["predictions"][0]["item_key"] for r in done["results"]] == [
+        gw.cluster.items["turin"][i][0]["key"] for i in (0, 6)
+    ]
     assert [r["query"]["id"] for r in done["results"]] == [0, 1]
     assert done["results"][1]["query"]["url"].endswith("/q1_q1.jpg")
     assert gw.client.get(job["poll"], headers=stranger.headers).status_code == 404
@@ -281,8 +342,18 @@ def test_a_job_whose_replica_stopped_is_reported_lost(gw):
 
     user = gw.user()
     with gw.gateway.database.session() as db:
-        db.add(SearchJob(id="f" * 32, user_id=user.id, created_at=gw.clock(), updated_at=gw.clock(),
-                         status="running", total=3, done=1, results=[]))
+        db.add(
+            SearchJob(
+                id="f" * 32,
+                user_id=user.id,
+                created_at=gw.clock(),
+                updated_at=gw.clock(),
+                status="running",
+                total=3,
+                done=1,
+                results=[],
+            )
+        )
     assert gw.client.get("/api/v1/search/jobs/" + "f" * 32, headers=user.headers).json()["status"] == "running"
     gw.clock.advance(gw.settings.job_stale_s + 1)
     lost = gw.client.get("/api/v1/search/jobs/" + "f" * 32, headers=user.headers).json()
@@ -297,9 +368,10 @@ def test_the_sdk_returns_the_same_predictions_as_the_raw_call(gw):
     client = Client("http://testserver", user.key, http_client=gw.client)
     [result] = client.search([data], k=6, precision=4, cities=["milan", "turin"])
     expected = raw["results"][0]["predictions"]
-    assert [(p.rank, p.city, p.item_key, p.knn_d, p.confidence, p.lat, p.lng, p.metro) for p in result.predictions] \
-        == [(p["rank"], p["city"], p["item_key"], p["knn_d"], p["confidence"], p["lat"], p["lng"], p["metro"])
-            for p in expected]
+    assert [(p.rank, p.city, p.item_key, p.knn_d, p.confidence, p.lat, p.lng, p.metro) for p in result.predictions] == [
+        (p["rank"], p["city"], p["item_key"], p["knn_d"], p["confidence"], p["lat"], p["lng"], p["metro"])
+        for p in expected
+    ]
     assert result.coverage.complete and result.gallery_versions == raw["results"][0]["gallery_versions"]
     lat, lng = CITY_CENTRES["turin"]
     [circle] = client.search(data, k=3, center=(lat, lng), radius_m=250)
@@ -326,23 +398,35 @@ def test_cities_items_points_and_embed(gw):
 
     item, path = gw.cluster.items["turin"][2]
     image = gw.client.get("/api/v1/gallery/turin/items/image", params={"key": item["key"]}, headers=user.headers)
-    assert image.status_code == 200 and image.content == path.read_bytes() and image.headers["content-type"] == "image/jpeg"
-    thumb = gw.client.get("/api/v1/gallery/turin/items/thumbnail", params={"key": item["key"], "size": 32},
-                          headers=user.headers)
+    assert (
+        image.status_code == 200
+        and image.content == path.read_bytes()
+        and image.headers["content-type"] == "image/jpeg"
+    )
+    thumb = gw.client.get(
+        "/api/v1/gallery/turin/items/thumbnail", params={"key": item["key"], "size": 32}, headers=user.headers
+    )
     assert max(Image.open(io.BytesIO(thumb.content)).size) == 32
     missing = gw.client.get("/api/v1/gallery/turin/items/image", params={"key": "nope"}, headers=user.headers)
     assert missing.status_code == 404 and missing.json()["error"]["field"] == "key"
 
     lat, lng = CITY_CENTRES["turin"]
-    points = gw.client.get("/api/v1/gallery/points", headers=user.headers, params={
-        "min_lat": lat - 0.01, "min_lng": lng - 0.01, "max_lat": lat + 0.01, "max_lng": lng + 0.02}).json()
+    points = gw.client.get(
+        "/api/v1/gallery/points",
+        headers=user.headers,
+        params={"min_lat": lat - 0.01, "min_lng": lng - 0.01, "max_lat": lat + 0.01, "max_lng": lng + 0.02},
+    ).json()
     assert points["count"] == ITEMS_PER_CITY and {p["city"] for p in points["points"]} == {"turin"}
-    upside_down = gw.client.get("/api/v1/gallery/points", headers=user.headers, params={
-        "min_lat": 46, "min_lng": 7, "max_lat": 45, "max_lng": 8})
+    upside_down = gw.client.get(
+        "/api/v1/gallery/points",
+        headers=user.headers,
+        params={"min_lat": 46, "min_lng": 7, "max_lat": 45, "max_lng": 8},
+    )
     assert upside_down.status_code == 400 and upside_down.json()["error"]["field"] == "min_lat"
 
-    embedded = gw.client.post("/api/v1/embed", headers=user.headers,
-                              files=[("files", ("a.jpg", path.read_bytes(), "image/jpeg"))]).json()
+    embedded = gw.client.post(
+        "/api/v1/embed", headers=user.headers, files=[("files", ("a.jpg", path.read_bytes(), "image/jpeg"))]
+    ).json()
     assert embedded["model_id"] == gw.cluster.model_id and embedded["descriptor_dim"] == gw.cluster.descriptor_dim
     vector = np.asarray(embedded["descriptors"][0])
     assert math.isclose(float(np.linalg.norm(vector)), 1.0, rel_tol=1e-4)
@@ -356,13 +440,18 @@ def test_request_ids_travel_to_the_tiers_and_come_back(gw, monkeypatch):
         def wrapper(request, **kwargs):
             sent.append((tier, dict(kwargs.get("metadata") or ())))
             return call(request, **kwargs)
+
         return wrapper
+
     engine = gw.gateway.engine
     monkeypatch.setattr(engine.embedder.stub, "Embed", recording("embedder", engine.embedder.stub.Embed))
     monkeypatch.setattr(engine.router.stub, "Search", recording("router", engine.router.stub.Search))
     user = gw.user()
-    response = gw.client.post("/api/v1/search", headers={**user.headers, "X-Request-ID": "trace-42"},
-                              files=[("files", ("q.jpg", gw.query_image()[0], "image/jpeg"))])
+    response = gw.client.post(
+        "/api/v1/search",
+        headers={**user.headers, "X-Request-ID": "trace-42"},
+        files=[("files", ("q.jpg", gw.query_image()[0], "image/jpeg"))],
+    )
     assert response.status_code == 200 and response.headers["x-request-id"] == "trace-42"
     assert {tier for tier, _ in sent} == {"embedder", "router"}
     assert all(metadata.get("x-request-id") == "trace-42" for _, metadata in sent)
@@ -393,7 +482,9 @@ def test_health_readiness_metrics_and_docs(gw):
     metrics = gw.client.get("/metrics").text
     assert 'vpr_gateway_requests_total{method="POST",route="/api/v1/search",status="200"}' in metrics
     assert "vpr_gateway_request_latency_seconds_bucket" in metrics and "vpr_gateway_upload_bytes_total" in metrics
-    assert "vpr_gateway_active_sessions" in metrics and 'vpr_gateway_tier_latency_seconds_count{tier="router"}' in metrics
+    assert (
+        "vpr_gateway_active_sessions" in metrics and 'vpr_gateway_tier_latency_seconds_count{tier="router"}' in metrics
+    )
     assert gw.client.get("/docs").status_code == 200
     assert "/api/v1/searchengine/search/uploadAndProcessSet" in gw.client.get("/openapi.json").json()["paths"]
     unknown = gw.client.get("/no/such/route")

@@ -9,8 +9,14 @@ import pytest
 
 from services.gateway.app import ADMIN_PREFIX, PUBLIC_ROUTES
 
-PATH_PARAMETERS = {"job_id": "0" * 32, "folder": "1_2024-03-01_12-00-00", "name": "q0_x.jpg", "key_id": "999999",
-                   "user_id": "999999", "city": "turin"}
+PATH_PARAMETERS = {
+    "job_id": "0" * 32,
+    "folder": "1_2024-03-01_12-00-00",
+    "name": "q0_x.jpg",
+    "key_id": "999999",
+    "user_id": "999999",
+    "city": "turin",
+}
 WRONG_KEY = "vpr_00000000_" + "A" * 43
 
 
@@ -39,10 +45,15 @@ def test_every_protected_route_refuses_missing_wrong_and_revoked_keys(gw):
     protected = [(m, p, c) for m, p, c in every_route(gw) if (m, p) not in PUBLIC_ROUTES]
     assert len(protected) >= 20
     for method, template, path in protected:
-        for label, headers in (("no key", {}), ("wrong key", {"X-API-Key": WRONG_KEY}),
-                               ("malformed key", {"X-API-Key": "hello"}), ("revoked key", revoked.headers),
-                               ("disabled user", disabled.headers), ("bad bearer", {"Authorization": "Bearer x"}),
-                               ("unknown session", {"Cookie": f"{gw.settings.session_cookie}=forged"})):
+        for label, headers in (
+            ("no key", {}),
+            ("wrong key", {"X-API-Key": WRONG_KEY}),
+            ("malformed key", {"X-API-Key": "hello"}),
+            ("revoked key", revoked.headers),
+            ("disabled user", disabled.headers),
+            ("bad bearer", {"Authorization": "Bearer x"}),
+            ("unknown session", {"Cookie": f"{gw.settings.session_cookie}=forged"}),
+        ):
             response = call(gw, method, path, headers)
             assert response.status_code == 401, (method, template, label, response.text)
             assert response.json()["error"]["code"] == "unauthenticated"
@@ -111,11 +122,15 @@ def test_the_n_plus_first_login_in_a_window_is_rate_limited(gw):
     retry_after = int(limited.headers["retry-after"])
     assert 1 <= retry_after <= gw.settings.login_rate_window_s
     other = gw.user()  # per login: another username is not affected
-    assert gw.client.post("/api/v1/auth/login", json={"username": other.username,
-                                                      "password": other.password}).status_code == 200
+    assert (
+        gw.client.post("/api/v1/auth/login", json={"username": other.username, "password": other.password}).status_code
+        == 200
+    )
     gw.clock.advance(retry_after)
-    assert gw.client.post("/api/v1/auth/login", json={"username": user.username,
-                                                      "password": user.password}).status_code == 200
+    assert (
+        gw.client.post("/api/v1/auth/login", json={"username": user.username, "password": user.password}).status_code
+        == 200
+    )
     gw.client.cookies.clear()
 
 
@@ -153,38 +168,61 @@ def test_an_admin_creates_a_key_for_a_user_shown_once(gw):
 
 def test_admins_manage_users_and_users_change_their_password(gw):
     admin = gw.user("admin")
-    created = gw.client.post("/api/v1/admin/users", headers=admin.headers,
-                             json={"username": "carla.r", "password": "a long password", "role": "user"})
+    created = gw.client.post(
+        "/api/v1/admin/users",
+        headers=admin.headers,
+        json={"username": "carla.r", "password": "a long password", "role": "user"},
+    )
     if created.status_code == 409:  # a rerun on the same database
         pytest.skip("user exists from an earlier run")
     assert created.status_code == 201, created.text
     carla = created.json()
-    duplicate = gw.client.post("/api/v1/admin/users", headers=admin.headers,
-                               json={"username": "carla.r", "password": "a long password"})
+    duplicate = gw.client.post(
+        "/api/v1/admin/users", headers=admin.headers, json={"username": "carla.r", "password": "a long password"}
+    )
     assert duplicate.status_code == 409 and duplicate.json()["error"]["field"] == "username"
     short = gw.client.post("/api/v1/admin/users", headers=admin.headers, json={"username": "dan", "password": "x"})
     assert short.status_code == 400 and short.json()["error"]["field"] == "password"
-    bad_role = gw.client.post("/api/v1/admin/users", headers=admin.headers,
-                              json={"username": "erin", "password": "a long password", "role": "root"})
+    bad_role = gw.client.post(
+        "/api/v1/admin/users",
+        headers=admin.headers,
+        json={"username": "erin", "password": "a long password", "role": "root"},
+    )
     assert bad_role.status_code == 400 and "admin, user" in bad_role.json()["error"]["message"]
 
     from tests.support.gateway import GatewayUser
+
     session = gw.login(GatewayUser(carla["id"], "carla.r", "a long password", "", 0, "user"))
-    changed = gw.client.post("/api/v1/me/password", headers=session,
-                             json={"current_password": "wrong one!", "new_password": "another long one"})
+    changed = gw.client.post(
+        "/api/v1/me/password",
+        headers=session,
+        json={"current_password": "wrong one!", "new_password": "another long one"},
+    )
     assert changed.status_code == 403 and changed.json()["error"]["field"] == "current_password"
-    assert gw.client.post("/api/v1/me/password", headers=session, json={
-        "current_password": "a long password", "new_password": "another long one"}).status_code == 200
+    assert (
+        gw.client.post(
+            "/api/v1/me/password",
+            headers=session,
+            json={"current_password": "a long password", "new_password": "another long one"},
+        ).status_code
+        == 200
+    )
     assert call(gw, "GET", "/api/v1/me", session).status_code == 401  # a new password ends old sessions
     session = gw.login(GatewayUser(carla["id"], "carla.r", "another long one", "", 0, "user"))
-    assert gw.client.post(f"/api/v1/admin/users/{carla['id']}/password", headers=admin.headers,
-                          json={"password": "reset by admin"}).status_code == 200
+    assert (
+        gw.client.post(
+            f"/api/v1/admin/users/{carla['id']}/password", headers=admin.headers, json={"password": "reset by admin"}
+        ).status_code
+        == 200
+    )
     assert call(gw, "GET", "/api/v1/me", session).status_code == 401
     searches = call(gw, "GET", f"/api/v1/admin/users/{carla['id']}/searches", admin.headers).json()
     assert searches == {"searches": []}
     assert call(gw, "DELETE", f"/api/v1/admin/users/{carla['id']}", admin.headers).status_code == 200
-    assert gw.client.post("/api/v1/auth/login", json={"username": "carla.r",
-                                                      "password": "reset by admin"}).status_code == 401
+    assert (
+        gw.client.post("/api/v1/auth/login", json={"username": "carla.r", "password": "reset by admin"}).status_code
+        == 401
+    )
     assert call(gw, "DELETE", f"/api/v1/admin/users/{carla['id']}", admin.headers).status_code == 404
 
 

@@ -23,8 +23,9 @@ def served(gateway_cluster, tmp_path):
 
     from services.gateway.app import create_app
 
-    settings = gateway_settings(gateway_cluster, f"sqlite:///{tmp_path / 'curl.db'}", tmp_path,
-                                max_request_bytes=20_000_000)
+    settings = gateway_settings(
+        gateway_cluster, f"sqlite:///{tmp_path / 'curl.db'}", tmp_path, max_request_bytes=20_000_000
+    )
     app = create_app(settings, clock=FakeClock())
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False))
@@ -44,11 +45,17 @@ def served(gateway_cluster, tmp_path):
 def test_the_thesis_curl_command_works_verbatim(served, gateway_cluster):
     base, uid, key = served
     _, path = gateway_cluster.items["turin"][4]
-    command = (f"curl --location --request POST '{base}/api/v1/searchengine/search/uploadAndProcessSet?center_lat=&"
-               f"center_lng=&radius=50000&precision=0&uid={uid}&tot_q=7&num_predictions=10?apiKey={key}' "
-               f"--header 'Content-Type: application/x-www-form-urlencoded' --form 'file[]=@{path}'")
-    result = subprocess.run(["bash", "-c", command + " --silent --show-error --write-out '\\n%{http_code}'"],
-                            capture_output=True, text=True, timeout=60)
+    command = (
+        f"curl --location --request POST '{base}/api/v1/searchengine/search/uploadAndProcessSet?center_lat=&"
+        f"center_lng=&radius=50000&precision=0&uid={uid}&tot_q=7&num_predictions=10?apiKey={key}' "
+        f"--header 'Content-Type: application/x-www-form-urlencoded' --form 'file[]=@{path}'"
+    )
+    result = subprocess.run(
+        ["bash", "-c", command + " --silent --show-error --write-out '\\n%{http_code}'"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     body, status = result.stdout.rsplit("\n", 1)
     assert status == "200", body
     [entry] = json.loads(body)
@@ -59,8 +66,10 @@ def test_the_thesis_curl_command_works_verbatim(served, gateway_cluster):
 def test_the_v1_curl_example_works(served, gateway_cluster):
     base, _, key = served
     _, path = gateway_cluster.items["milan"][1]
-    command = (f"curl -s -H 'X-API-Key: {key}' -F 'files=@{path}' -F num_preds_per_query=3 -F precision=5 "
-               f"-F center_lat=45.46 -F center_lng=9.19 -F radius=2000 {base}/api/v1/search")
+    command = (
+        f"curl -s -H 'X-API-Key: {key}' -F 'files=@{path}' -F num_preds_per_query=3 -F precision=5 "
+        f"-F center_lat=45.46 -F center_lng=9.19 -F radius=2000 {base}/api/v1/search"
+    )
     body = json.loads(subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=60).stdout)
     [entry] = body["results"]
     assert [p["rank"] for p in entry["predictions"]] == [1, 2, 3] and entry["coverage"]["asked"] == ["milan"]

@@ -31,8 +31,9 @@ def test_migrations_from_an_empty_database_to_head_and_back(gateway_databases):
         assert current_revision(engine) == head_revision()
         assert TABLES <= set(sa.inspect(engine).get_table_names())
         with engine.connect() as connection:  # the migrations build exactly what the models describe
-            context = MigrationContext.configure(connection, opts={
-                "include_name": lambda name, kind, _: not (kind == "table" and name == VERSION_TABLE)})
+            context = MigrationContext.configure(
+                connection, opts={"include_name": lambda name, kind, _: not (kind == "table" and name == VERSION_TABLE)}
+            )
             differences = compare_metadata(context, Base.metadata)
         assert differences == []
         migrate(engine)  # at head already: nothing to do
@@ -53,21 +54,29 @@ def test_the_first_admin_comes_from_the_environment_once(gateway_cluster, tmp_pa
     plain = gateway_settings(gateway_cluster, url, tmp_path)
     with TestClient(create_app(plain, clock=FakeClock())) as client:  # no variables: no user, no default password
         assert client.post("/api/v1/auth/login", json={"username": "admin", "password": "admin"}).status_code == 401
-    settings = gateway_settings(gateway_cluster, url, tmp_path, admin_username="chief",
-                                admin_password="first-start password")
+    settings = gateway_settings(
+        gateway_cluster, url, tmp_path, admin_username="chief", admin_password="first-start password"
+    )
     with TestClient(create_app(settings, clock=FakeClock())) as client:
         login = client.post("/api/v1/auth/login", json={"username": "chief", "password": "first-start password"})
         assert login.status_code == 200 and login.json()["user"]["role"] == "admin"
     again = gateway_settings(gateway_cluster, url, tmp_path, admin_username="chief", admin_password="a changed one!")
     with TestClient(create_app(again, clock=FakeClock())) as client:  # an admin exists: nothing is overwritten
-        assert client.post("/api/v1/auth/login", json={"username": "chief",
-                                                       "password": "a changed one!"}).status_code == 401
+        assert (
+            client.post("/api/v1/auth/login", json={"username": "chief", "password": "a changed one!"}).status_code
+            == 401
+        )
 
 
 def test_create_admin_cli_prints_a_generated_password_to_the_terminal(tmp_path):
     url = f"sqlite:///{tmp_path / 'cli.db'}"
-    env = {**os.environ, "VPR_GATEWAY_DATABASE_URL": url, "VPR_GATEWAY_STORAGE_DIR": str(tmp_path),
-           "VPR_GATEWAY_ARGON2_MEMORY_KIB": "64", "VPR_GATEWAY_ARGON2_TIME_COST": "1"}
+    env = {
+        **os.environ,
+        "VPR_GATEWAY_DATABASE_URL": url,
+        "VPR_GATEWAY_STORAGE_DIR": str(tmp_path),
+        "VPR_GATEWAY_ARGON2_MEMORY_KIB": "64",
+        "VPR_GATEWAY_ARGON2_TIME_COST": "1",
+    }
     command = [sys.executable, "-m", "services.gateway", "create-admin", "--username", "boss"]
     created = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert created.returncode == 0, created.stderr
@@ -75,28 +84,47 @@ def test_create_admin_cli_prints_a_generated_password_to_the_terminal(tmp_path):
     assert len(password) >= 20 and password not in created.stderr  # stdout only, never the (stderr) log
     from services.gateway.auth import Authenticator, Passwords
     from services.gateway.db import Database
-    settings = load_settings(GatewaySettings, database_url=url, argon2_memory_kib=64, argon2_time_cost=1, redis_url=None)
+
+    settings = load_settings(
+        GatewaySettings, database_url=url, argon2_memory_kib=64, argon2_time_cost=1, redis_url=None
+    )
     database = Database.connect(url)
     try:
         _, user = Authenticator(database, settings, FakeClock(), Passwords(settings)).login("boss", password)
         assert user.role == "admin"
     finally:
         database.dispose()
-    again = subprocess.run([*command[:-1], "boss", "--password-stdin"], cwd=ROOT, env=env, capture_output=True,
-                           text=True, timeout=60, input="another password\n")
+    again = subprocess.run(
+        [*command[:-1], "boss", "--password-stdin"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        input="another password\n",
+    )
     assert again.returncode == 1 and "exists already" in again.stderr
-    broken = subprocess.run(command, cwd=ROOT, env={**env, "VPR_GATEWAY_MAX_FILES_PER_REQUEST": "0"},
-                            capture_output=True, text=True, timeout=60)
+    broken = subprocess.run(
+        command,
+        cwd=ROOT,
+        env={**env, "VPR_GATEWAY_MAX_FILES_PER_REQUEST": "0"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert broken.returncode == 2 and "VPR_GATEWAY_MAX_FILES_PER_REQUEST" in broken.stderr
 
 
-@pytest.mark.parametrize("fields, variable", [
-    ({"database_url": "oracle://x/y"}, "VPR_GATEWAY_DATABASE_URL"),
-    ({"admin_username": "chief"}, "admin_password"),
-    ({"admin_username": "chief", "admin_password": "tiny-pw"}, "min_password_length"),
-    ({"max_file_bytes": 10, "max_request_bytes": 5}, "max_file_bytes"),
-    ({"admin_username": "x y", "admin_password": "long enough pw"}, "VPR_GATEWAY_ADMIN_USERNAME"),
-])
+@pytest.mark.parametrize(
+    "fields, variable",
+    [
+        ({"database_url": "oracle://x/y"}, "VPR_GATEWAY_DATABASE_URL"),
+        ({"admin_username": "chief"}, "admin_password"),
+        ({"admin_username": "chief", "admin_password": "tiny-pw"}, "min_password_length"),
+        ({"max_file_bytes": 10, "max_request_bytes": 5}, "max_file_bytes"),
+        ({"admin_username": "x y", "admin_password": "long enough pw"}, "VPR_GATEWAY_ADMIN_USERNAME"),
+    ],
+)
 def test_settings_errors_name_the_variable(fields, variable):
     with pytest.raises(SettingsError) as error:
         load_settings(GatewaySettings, **fields)

@@ -27,8 +27,11 @@ def apis(gateway_cluster):
 
     remote = RemoteEmbedder(gateway_cluster.embedder_addr)
     cluster = VPR(gateway_cluster.store_root, embedder=remote, router=gateway_cluster.router_addr, progress=False)
-    local = VPR(gateway_cluster.store_root, embedder=Embedder(load_model(input_long_side=64), CLUSTER_LONG_SIDES),
-                progress=False)
+    local = VPR(
+        gateway_cluster.store_root,
+        embedder=Embedder(load_model(input_long_side=64), CLUSTER_LONG_SIDES),
+        progress=False,
+    )
     yield cluster, local
     remote.close()
 
@@ -65,12 +68,14 @@ def test_many_reranked_queries_go_to_the_shards_in_slices_and_come_back_in_order
     from services.router.fanout import RERANK_QUERIES_PER_CALL, query_slices
     from vpr.cluster.requests import search_request
     from vpr.search import SearchOptions
+
     cluster, local = apis
     places = [("turin", i) for i in range(5)] + [("milan", i) for i in range(4)]
     queries = [_query(gateway_cluster, city, index) for city, index in places]
     descriptors, features = cluster.embedder.embed_with_local_features(queries)
     request = search_request(descriptors, cluster.embedder.model_id, SearchOptions(k=3, rerank_k=6), features)
     from vpr.v1 import shard_pb2
+
     parts = query_slices(shard_pb2.ShardSearchRequest(queries=request.queries, k=3, rerank=request.rerank))
     assert [p.queries.count for p in parts] == [4, 4, 1] == [len(p.rerank.queries.features) for p in parts]
     assert RERANK_QUERIES_PER_CALL == 4 and b"".join(p.queries.data for p in parts) == request.queries.data
@@ -100,6 +105,7 @@ def test_shards_report_their_prepared_local_features_and_evaluations_wait_for_th
     """Info (through the router's ListShards) says how many of the served items have local features cached;
     `vpr eval --rerank` through a cluster waits until every preparing replica has all of them."""
     from vpr.cluster.remote import _city_shards, wait_for_local_features
+
     seen = []
     assert wait_for_local_features(gateway_cluster.router_addr, "turin", timeout_s=60, progress=seen.append)
     [status] = _city_shards(gateway_cluster.router_addr, "turin")
@@ -120,6 +126,7 @@ def test_shard_refuses_local_features_of_other_settings(gateway_cluster, apis):
     async def call():
         async with RouterClient(gateway_cluster.router_addr, timeout_s=10) as router:
             return await router.search(request)
+
     with pytest.raises(grpc.RpcError) as raised:
         gateway_cluster.loop.run(call())
     assert raised.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -163,8 +170,9 @@ def test_eval_through_the_gateway_matches_the_cluster_path(gateway_cluster, apis
         records.append(ImageRecord(path=str(path), lat=item["lat"], lng=item["lng"], city="turin"))
     user = gw.user()
     with Client("http://testserver", user.key, http_client=gw.client) as client:
-        through_gateway = cluster.evaluate(records, city="turin", k=5, rerank=True, gateway=client,
-                                           out_dir=tmp_path / "report")
+        through_gateway = cluster.evaluate(
+            records, city="turin", k=5, rerank=True, gateway=client, out_dir=tmp_path / "report"
+        )
     direct = cluster.evaluate(records, city="turin", k=5, rerank=True)
     assert through_gateway["settings"]["through"] == "gateway" and direct["settings"]["through"] == "cluster"
     assert [q["first_positive_rank"] for q in through_gateway["per_query"]] == [1, 1, 1]

@@ -21,6 +21,7 @@ def shared_data() -> Path:
 def embedder(model):
     """A fresh counter over the session's model: tests read `images_embedded`."""
     from vpr.embedding import Embedder
+
     return Embedder(model)
 
 
@@ -40,7 +41,17 @@ def image_records(tmp_path):
             path = out / f"img{seed:04d}.jpg"
             Image.fromarray(textured_image(seed)).save(path, quality=92)
             lat, lng = offset_to_lat_lng(45.07, 7.68, (seed % 10) * 100.0, (seed // 10) * 100.0)
-            records.append(ImageRecord(path=str(path), lat=float(lat), lng=float(lng), city="turin",
-                                       date="2020-01", pano_id=f"p{seed}", crop_index=0))
+            records.append(
+                ImageRecord(
+                    path=str(path),
+                    lat=float(lat),
+                    lng=float(lng),
+                    city="turin",
+                    date="2020-01",
+                    pano_id=f"p{seed}",
+                    crop_index=0,
+                )
+            )
         return records
+
     return make

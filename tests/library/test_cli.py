@@ -54,8 +54,9 @@ def test_build_info_search_json_and_table(built, tmp_path, capsys):
     [result] = json.loads(out)
     top = result["predictions"][0]
     assert top["lat"] == pytest.approx(45.072) and top["rank"] == 1 and top["gallery_version"] == "v000001"
-    code, out, _ = run(capsys, "--store", str(built), "search", str(query), "--center", "45.075,7.68",
-                       "--radius-m", "150")
+    code, out, _ = run(
+        capsys, "--store", str(built), "search", str(query), "--center", "45.075,7.68", "--radius-m", "150"
+    )
     assert code == 0 and "turin" in out
     lats = [float(line.split()[2]) for line in out.splitlines()[2:]]
     assert lats and all(abs(lat - 45.075) <= 0.0014 for lat in lats), report
@@ -92,13 +93,16 @@ def test_error_coordinates_out_of_range(tmp_path, manifest, capsys):
     manifest.write_text(manifest.read_text().replace("7.68", "187.68", 1))
     code, _, err = run(capsys, "--store", str(tmp_path / "s"), "gallery", "build", "turin", str(manifest))
     assert code == 2 and "gallery.csv:2: field 'lng': 187.68 is out of range [-180, 180]" in err
-    code, _, err = run(capsys, "--store", str(tmp_path / "s"), "search", str(manifest), "--center", "95,7",
-                       "--radius-m", "10")
+    code, _, err = run(
+        capsys, "--store", str(tmp_path / "s"), "search", str(manifest), "--center", "95,7", "--radius-m", "10"
+    )
     assert code == 2 and "field 'lat'" in err
 
 
 def test_error_model_mismatch(built, tmp_path, capsys):
-    code, _, err = run(capsys, "--store", str(built), "--model", "lite0-cmap", "search", str(tmp_path / "imgs" / "g0.jpg"))
+    code, _, err = run(
+        capsys, "--store", str(built), "--model", "lite0-cmap", "search", str(tmp_path / "imgs" / "g0.jpg")
+    )
     assert code == 2 and "field 'model_id'" in err and "was built with lite0-gem" in err
 
 
@@ -110,7 +114,9 @@ def test_error_corrupt_index(built, tmp_path, capsys):
 
 
 def test_bad_long_sides_name_the_option(built, tmp_path, capsys):
-    code, _, err = run(capsys, "--store", str(built), "--long-sides", "320,x", "search", str(tmp_path / "imgs" / "g0.jpg"))
+    code, _, err = run(
+        capsys, "--store", str(built), "--long-sides", "320,x", "search", str(tmp_path / "imgs" / "g0.jpg")
+    )
     assert code == 2 and "--long-sides" in err and "'320,x'" in err
 
 

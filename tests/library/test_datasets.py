@@ -32,14 +32,17 @@ def test_gardens_point_manifest_parses(shared_data):
     assert records[0].path.endswith("night_right/Image000.jpg")
 
 
-@pytest.mark.parametrize("text, match", [
-    ("path,lat\na.jpg,45\n", r"m.csv:1: field 'lng': missing column\(s\) lng"),
-    ("path,lat,lng\na.jpg,95,7\n", r"m.csv:2: field 'lat': 95.0 is out of range"),
-    ("path,lat,lng\na.jpg,45,seven\n", r"m.csv:2: field 'lng': 'seven' is not a number"),
-    ("path,lat,lng\na.jpg,45,7\nb.jpg,45\n", r"m.csv:3: has 2 values, the header has 3"),
-    ("path,lat,lng\n,45,7\n", r"m.csv:2: field 'path': empty path"),
-    ("", r"empty CSV"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("path,lat\na.jpg,45\n", r"m.csv:1: field 'lng': missing column\(s\) lng"),
+        ("path,lat,lng\na.jpg,95,7\n", r"m.csv:2: field 'lat': 95.0 is out of range"),
+        ("path,lat,lng\na.jpg,45,seven\n", r"m.csv:2: field 'lng': 'seven' is not a number"),
+        ("path,lat,lng\na.jpg,45,7\nb.jpg,45\n", r"m.csv:3: has 2 values, the header has 3"),
+        ("path,lat,lng\n,45,7\n", r"m.csv:2: field 'path': empty path"),
+        ("", r"empty CSV"),
+    ],
+)
 def test_bad_manifest_rows_name_file_line_and_field(tmp_path, text, match):
     with pytest.raises(InputError, match=match):
         read_manifest(write(tmp_path / "m.csv", text))
@@ -85,5 +88,9 @@ def test_panorama_metadata_errors(tmp_path):
     with pytest.raises(InputError, match="not valid JSON"):
         read_panorama_metadata(write(tmp_path / "meta.json", "[{"))
     with pytest.raises(InputError, match=r"meta2.json:2: field 'lng'"):
-        read_panorama_metadata(write(tmp_path / "meta2.json", json.dumps(
-            [{"pano_id": "a", "lat": 1, "lng": 2}, {"pano_id": "b", "lat": 1, "lng": 500}])))
+        read_panorama_metadata(
+            write(
+                tmp_path / "meta2.json",
+                json.dumps([{"pano_id": "a", "lat": 1, "lng": 2}, {"pano_id": "b", "lat": 1, "lng": 500}]),
+            )
+        )

@@ -16,6 +16,7 @@ from vpr.rerank import MULTI_SCALE_SETTINGS, LocalFeatureExtractor, mutual_match
 @pytest.fixture(scope="module")
 def lite0():
     from vpr.models import load_model
+
     return load_model()
 
 
@@ -74,7 +75,7 @@ def test_mutual_matches_agree_with_brute_force():
     valid[1, 25:] = False  # a candidate with fewer cells (padding)
     to_q, sim, mutual = mutual_matches(query, cand, valid)
     for k in range(K):
-        S = (cand[k][valid[k]] @ query.T).numpy()        # m_k, n
+        S = (cand[k][valid[k]] @ query.T).numpy()  # m_k, n
         for j in range(n):
             i = int(S[:, j].argmax())
             assert to_q[k, j] == i and np.isclose(sim[k, j], S[i, j])
@@ -84,6 +85,7 @@ def test_mutual_matches_agree_with_brute_force():
 def test_settings_for_another_block_fall_back_to_their_own_pass(lite0, onnx):
     """The export outputs block 10 only: local features of block 8 take a partial torch pass, not an error."""
     from vpr.rerank import RerankSettings
+
     images = [scene(5)]
     settings = RerankSettings(block=8)
     results = []
@@ -100,6 +102,7 @@ def test_concurrent_exports_of_one_model_both_succeed(lite0, tmp_path):
     """torch.onnx.export refuses to run twice at once in a process (several shards in one process load their
     models together): the exports queue, and the second caller reads the file the first wrote."""
     from concurrent.futures import ThreadPoolExecutor
+
     with ThreadPoolExecutor(2) as pool:
         first, second = pool.map(lambda _: OnnxForward.from_model(lite0, tmp_path, threads=1), range(2))
     assert sorted([first.exported, second.exported]) == [False, True] and first.path == second.path

@@ -51,6 +51,7 @@ def test_remove_and_replace_need_no_model(store, embedder, image_records):
 def test_model_change_means_full_reembed(store, embedder, image_records, model):
     from vpr.embedding import Embedder
     from vpr.models import load_model
+
     records = image_records(6)
     store.build("turin", records, embedder)
     other = Embedder(load_model(input_long_side=224))
@@ -80,8 +81,11 @@ def test_a_failed_build_leaves_the_published_version_intact(store, embedder, ima
     broken = tmp_path / "images" / "img0003.jpg"
     broken.write_bytes(b"truncated")
     with pytest.raises(InputError, match="img0003.jpg: not a readable image"):
-        store.build("turin", image_records(0) + [records[0].__class__(path=str(broken), lat=45.0, lng=7.0,
-                                                                      pano_id="new", crop_index=0)], embedder)
+        store.build(
+            "turin",
+            image_records(0) + [records[0].__class__(path=str(broken), lat=45.0, lng=7.0, pano_id="new", crop_index=0)],
+            embedder,
+        )
     # A build killed while publishing leaves a staging folder; it is never served and gc removes it.
     staging = store.city_dir("turin") / "versions" / ".build-v000002-999"
     staging.mkdir()

@@ -78,8 +78,10 @@ def test_exif_gps_is_read():
     assert decode_image(encode(Image.new("RGB", (8, 8)), "JPEG")).exif_gps is None
 
 
-@pytest.mark.parametrize("size, expected", [((960, 540), (320, 180)), ((512, 512), (320, 320)),
-                                            ((640, 480), (320, 240)), ((480, 640), (240, 320))])
+@pytest.mark.parametrize(
+    "size, expected",
+    [((960, 540), (320, 180)), ((512, 512), (320, 320)), ((640, 480), (320, 240)), ((480, 640), (240, 320))],
+)
 def test_long_side_policy_keeps_aspect(size, expected):
     assert target_size(*size) == expected
     assert resize_long_side(np.zeros((size[1], size[0], 3), np.uint8)).shape[:2] == (expected[1], expected[0])

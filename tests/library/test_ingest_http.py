@@ -153,8 +153,16 @@ def urls(server):
 def test_flaky_server_every_panorama_exactly_once(tmp_path):
     panos = make_panos(40)
     with FlakyServer(panos, fail_rate=0.4, seed=1) as server:
-        summary = fetch_http_panoramas(list(panos), *urls(server), tmp_path, city="fallback-city", workers=4,
-                                       max_requests_per_s=500, timeout_s=0.5, progress=True)
+        summary = fetch_http_panoramas(
+            list(panos),
+            *urls(server),
+            tmp_path,
+            city="fallback-city",
+            workers=4,
+            max_requests_per_s=500,
+            timeout_s=0.5,
+            progress=True,
+        )
     assert summary.failed == {} and summary.fetched == 40 and summary.skipped_already_done == 0
     assert set(server.injected) == set(FAILURE_MODES), server.injected  # every failure kind really happened
     rows = assert_complete(tmp_path, panos)
@@ -171,8 +179,23 @@ def test_sigkill_then_resume(tmp_path):
         meta_url, image_url = urls(server)
 
         def cli(rate):
-            cmd = [sys.executable, "-m", "vpr.ingest.http_source", "--ids-file", str(ids_file), "--metadata-url",
-                   meta_url, "--image-url", image_url, "--out", str(out), "--rate", str(rate), "--timeout", "0.5"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "vpr.ingest.http_source",
+                "--ids-file",
+                str(ids_file),
+                "--metadata-url",
+                meta_url,
+                "--image-url",
+                image_url,
+                "--out",
+                str(out),
+                "--rate",
+                str(rate),
+                "--timeout",
+                "0.5",
+            ]
             env = {**os.environ, "PYTHONPATH": str(REPO)}
             return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
@@ -280,8 +303,7 @@ def test_templates_and_settings_are_checked(tmp_path):
     with pytest.raises(InputError, match="placeholder"):
         fetch_http_panoramas(["a"], "http://127.0.0.1:1/meta.json", "http://127.0.0.1:1/{pano_id}", tmp_path)
     with pytest.raises(InputError, match="workers"):
-        fetch_http_panoramas(["a"], "http://127.0.0.1:1/{pano_id}", "http://127.0.0.1:1/{pano_id}", tmp_path,
-                             workers=0)
+        fetch_http_panoramas(["a"], "http://127.0.0.1:1/{pano_id}", "http://127.0.0.1:1/{pano_id}", tmp_path, workers=0)
 
 
 def test_a_second_concurrent_run_into_the_same_folder_is_refused(tmp_path):

@@ -19,7 +19,7 @@ def marker_panorama(directions, height=1792):
     pano = np.zeros((height, 2 * height, 3), np.uint8)
     for azimuth, elevation in directions:
         row, col = equirect_pixel(azimuth, elevation, height)
-        pano[row - 2:row + 3, col - 2:col + 3] = 255
+        pano[row - 2 : row + 3, col - 2 : col + 3] = 255
     return pano
 
 
@@ -47,8 +47,9 @@ def test_known_direction_lands_on_predicted_pixel(delta, elevation):
     assert config.crop_azimuths()[crop_index] == pytest.approx(0.0)
     crops = crop_panorama(marker_panorama([(delta, elevation)]), 0.0, config)
     ys, xs = np.nonzero(crops[crop_index].pixels[..., 0] > 100)
-    expected_y, expected_x = gnomonic_prediction(delta, elevation, config.crop_fov_deg, config.band_fov_deg,
-                                                 config.crop_size)
+    expected_y, expected_x = gnomonic_prediction(
+        delta, elevation, config.crop_fov_deg, config.band_fov_deg, config.crop_size
+    )
     assert xs.mean() == pytest.approx(expected_x, abs=1.5)
     assert ys.mean() == pytest.approx(expected_y, abs=1.5)
 

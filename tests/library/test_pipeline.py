@@ -15,6 +15,7 @@ CITY = {"turin": (45.0703, 7.6869)}
 @pytest.fixture(scope="module")
 def tiny_demo(tmp_path_factory, model):
     from vpr.embedding import Embedder
+
     root = tmp_path_factory.mktemp("demo")
     api = VPR(root / "store", progress=False, embedder=Embedder(model))
     build_demo(api, root / "data", panoramas=6, queries=4, cities=CITY)

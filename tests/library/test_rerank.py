@@ -50,6 +50,7 @@ def warp(image: np.ndarray, seed: int = 0) -> np.ndarray:
 @pytest.fixture(scope="module")
 def lite0():
     from vpr.models import load_model
+
     return load_model()  # 320 px: local features come from the global pass
 
 
@@ -77,6 +78,7 @@ def test_one_pass_matches_two_passes(lite0):
     come from its 512 pass)."""
     from vpr.embedding import Embedder
     from vpr.multiscale import DEFAULT_LONG_SIDES
+
     images = [scene(11), scene(12, 240, 320)]
     at_320 = RerankSettings(long_side=320)
     for embedder, settings in ((Embedder(lite0), at_320), (Embedder(lite0, DEFAULT_LONG_SIDES), SETTINGS)):
@@ -104,13 +106,14 @@ def test_batched_ransac_counts_inliers_of_a_known_homography():
     p = rng.uniform(0, 20, (K, n, 2))
     ph = np.concatenate([p, np.ones((K, n, 1))], -1) @ H.T
     q = ph[..., :2] / ph[..., 2:]
-    q[:, inl:] = rng.uniform(0, 20, (K, n - inl, 2))      # 40 % outliers
-    q[2] = rng.uniform(0, 20, (n, 2))                     # candidate 2: no geometry at all
+    q[:, inl:] = rng.uniform(0, 20, (K, n - inl, 2))  # 40 % outliers
+    q[2] = rng.uniform(0, 20, (n, 2))  # candidate 2: no geometry at all
     mask = torch.ones(K, n, dtype=torch.bool)
     for geometry in ("homography", "fundamental"):
         s = RerankSettings(geometry=geometry, threshold=0.3)
-        counts = ransac(torch.tensor(p, dtype=torch.float32), torch.tensor(q, dtype=torch.float32), mask,
-                        torch.ones(K, n), s).numpy()
+        counts = ransac(
+            torch.tensor(p, dtype=torch.float32), torch.tensor(q, dtype=torch.float32), mask, torch.ones(K, n), s
+        ).numpy()
         slack = 6 if geometry == "homography" else 12  # an epipolar line also passes near some outliers
         assert inl <= counts[0] <= inl + slack and inl <= counts[1] <= inl + slack, (geometry, counts)
         assert counts[2] < counts[0] / 2, (geometry, counts)
@@ -158,6 +161,7 @@ def test_cache_round_trip_and_keys(lite0, tmp_path):
 
 def test_levels_round_trip_and_add_inliers():
     import dataclasses
+
     rng = torch.Generator().manual_seed(0)
     main, extra = torch.randn(112, 6, 10, generator=rng), torch.randn(112, 4, 6, generator=rng)
     f = dataclasses.replace(features_from_map(main, 16), levels=(features_from_map(extra, 16),))
@@ -211,13 +215,15 @@ def _gallery(tmp_path, count=6):
 def test_evaluate_with_rerank_writes_reports(lite0, tmp_path):
     from vpr.api import VPR
     from vpr.embedding import Embedder
+
     db, queries, truth = _gallery(tmp_path)
     api = VPR(tmp_path / "store", progress=False, embedder=Embedder(lite0))
     api.build("synth", db)
     prepared = api.prepare_rerank("synth")
     assert prepared["files"] == 6 and prepared["bytes_per_image"] > 0
-    report = api.evaluate(queries, city="synth", k=5, rerank=True, rerank_k=5, out_dir=tmp_path / "out",
-                          name="synthetic")
+    report = api.evaluate(
+        queries, city="synth", k=5, rerank=True, rerank_k=5, out_dir=tmp_path / "out", name="synthetic"
+    )
     assert report["recall"]["R@1"] == 1.0
     assert set(report["files"]) == {"json", "markdown", "plot", "failures_png", "failures_html"}
     saved = json.loads((tmp_path / "out" / "report.json").read_text())
@@ -238,6 +244,7 @@ def test_evaluate_with_rerank_writes_reports(lite0, tmp_path):
 
 def test_failure_report_rows(tmp_path):
     from vpr.evaluation import failure_grid, first_positive_ranks_by_path, precision_recall
+
     Image.fromarray(scene(1)).save(tmp_path / "a.jpg")
     rows = [{"query": str(tmp_path / "a.jpg"), "top1": str(tmp_path / "a.jpg"), "truth": None}]
     assert failure_grid(rows, tmp_path / "f.png") == 1 and (tmp_path / "f.png").exists()
@@ -250,13 +257,29 @@ def test_failure_report_rows(tmp_path):
 
 def test_cli_eval_rerank(lite0, tmp_path, capsys, monkeypatch):
     from vpr.cli import main
+
     db, queries, _ = _gallery(tmp_path, count=4)
     store = str(tmp_path / "store")
     monkeypatch.setenv("VPR_STORE", store)
     main(["--quiet", "gallery", "build", "synth", str(db)])
     capsys.readouterr()
-    main(["--quiet", "eval", "--queries", str(queries), "--city", "synth", "--rerank", "--rerank-k", "4",
-          "-k", "4", "--out", str(tmp_path / "out")])
+    main(
+        [
+            "--quiet",
+            "eval",
+            "--queries",
+            str(queries),
+            "--city",
+            "synth",
+            "--rerank",
+            "--rerank-k",
+            "4",
+            "-k",
+            "4",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     out = capsys.readouterr().out
     assert "re-ranking top 4" in out and "R@1 1.000" in out
     assert (tmp_path / "out" / "report.json").exists() and (tmp_path / "out" / "recall.png").exists()

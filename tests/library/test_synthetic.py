@@ -28,8 +28,9 @@ def test_same_seed_same_bytes_other_city_differs(turin):
     again = SyntheticCity.demo("turin")
     a = turin.render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120)
     assert np.array_equal(a, again.render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120))
-    assert np.array_equal(turin.render_panorama(0, 20, 5.0, True, 128, 256),
-                          again.render_panorama(0, 20, 5.0, True, 128, 256))
+    assert np.array_equal(
+        turin.render_panorama(0, 20, 5.0, True, 128, 256), again.render_panorama(0, 20, 5.0, True, 128, 256)
+    )
     other = SyntheticCity.demo("milan").render_perspective(10.0, 3.0, 40.0, 70.0, 160, 120)
     assert np.abs(a.astype(int) - other).mean() > 10
     assert a.dtype == np.uint8 and a.shape == (120, 160, 3)
@@ -45,14 +46,18 @@ def test_facade_hits_follow_compass(turin):
 def test_north_facade_is_at_azimuth_zero():
     # Two seeds share the ground but not the buildings: where the two panoramas agree is ground.
     east, north, h, w = PITCH_M / 2, -3.0, 720, 1440
-    a, b = (SyntheticCity("turin", *DEMO_CITIES["turin"], seed=s).render_panorama(east, north, 0.0, False, h, w)
-            for s in (0, 1))
+    a, b = (
+        SyntheticCity("turin", *DEMO_CITIES["turin"], seed=s).render_panorama(east, north, 0.0, False, h, w)
+        for s in (0, 1)
+    )
     boundary = {0.0: -math.degrees(math.atan(2.5 / 10.0)), 180.0: -math.degrees(math.atan(2.5 / 4.0))}
     for azimuth, edge in boundary.items():
         for elev in np.arange(edge - 8, edge - 1, 0.5):  # below the facade's foot: ground in both
             assert np.array_equal(pano_pixel(a, azimuth, elev), pano_pixel(b, azimuth, elev))
-        differs = [np.abs(pano_pixel(a, azimuth, e) - pano_pixel(b, azimuth, e)).max() > 4
-                   for e in np.arange(edge + 1, edge + 8, 0.5)]
+        differs = [
+            np.abs(pano_pixel(a, azimuth, e) - pano_pixel(b, azimuth, e)).max() > 4
+            for e in np.arange(edge + 1, edge + 8, 0.5)
+        ]
         assert np.mean(differs) > 0.5
 
 
@@ -69,8 +74,10 @@ def test_perspective_agrees_with_panorama(turin):
     ph, pw = 1024, 2048
     pano = turin.render_panorama(east, north, heading - 0.5 / pw * 360.0, False, ph, pw)  # column pw/2 faces 37°
     tf = math.tan(math.radians(fov) / 2)
-    assert np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2, pw // 2]).max() <= 12 or \
-        np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2 - 1, pw // 2]).max() <= 12
+    assert (
+        np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2, pw // 2]).max() <= 12
+        or np.abs(photo[h // 2, w // 2].astype(int) - pano[ph // 2 - 1, pw // 2]).max() <= 12
+    )
     close = []
     for v in range(5, h, 15):
         for u in range(5, w, 15):
@@ -104,8 +111,10 @@ def test_piazzas_are_open_and_not_buildings(turin):
 def test_pano_positions_on_streets_and_spaced(turin):
     pts = turin.pano_positions(60)
     assert np.array_equal(pts, turin.pano_positions(60)) and pts.shape == (60, 2)
-    on_line = np.minimum(np.abs(pts[:, 0] / PITCH_M - np.round(pts[:, 0] / PITCH_M)),
-                         np.abs(pts[:, 1] / PITCH_M - np.round(pts[:, 1] / PITCH_M)))
+    on_line = np.minimum(
+        np.abs(pts[:, 0] / PITCH_M - np.round(pts[:, 0] / PITCH_M)),
+        np.abs(pts[:, 1] / PITCH_M - np.round(pts[:, 1] / PITCH_M)),
+    )
     assert np.allclose(on_line, 0)
     dist = np.hypot(*(pts[:, None] - pts[None]).transpose(2, 0, 1))
     np.fill_diagonal(dist, np.inf)
@@ -137,8 +146,16 @@ def test_pois(turin):
 
 def test_write_city_tiny(tmp_path):
     seen = []
-    paths = write_city("rome", tmp_path, n_panoramas=4, n_queries=3, seed=2, pano_height=64,
-                       query_defaults=QueryDefaults(width=96, height=72), progress=lambda d, t: seen.append((d, t)))
+    paths = write_city(
+        "rome",
+        tmp_path,
+        n_panoramas=4,
+        n_queries=3,
+        seed=2,
+        pano_height=64,
+        query_defaults=QueryDefaults(width=96, height=72),
+        progress=lambda d, t: seen.append((d, t)),
+    )
     assert seen[-1] == (7, 7)
     with open(paths["panoramas_csv"]) as f:
         panos = list(csv.DictReader(f))

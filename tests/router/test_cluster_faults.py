@@ -27,8 +27,14 @@ from tests.support.cluster import (
 from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 
-FAST_REFRESH = {"info_refresh_s": 0.1, "registry_refresh_s": 0.1, "reconnect_backoff_max_s": 0.2,
-                "shard_deadline_s": 1.0, "request_deadline_s": 2.0, "grace_s": 0}
+FAST_REFRESH = {
+    "info_refresh_s": 0.1,
+    "registry_refresh_s": 0.1,
+    "reconnect_backoff_max_s": 0.2,
+    "shard_deadline_s": 1.0,
+    "request_deadline_s": 2.0,
+    "grace_s": 0,
+}
 
 
 @pytest.fixture
@@ -70,8 +76,9 @@ def _full(response) -> bool:
 
 
 def test_a_killed_shard_shows_in_coverage_and_returns_after_restart(loop, store, start_router):
-    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0,
-                                                          grace_s=0))
+    turin, turin_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0, grace_s=0)
+    )
     milan = ShardProcess(store.root, "milan", watch_interval_s=0).start()
     try:
         _, client = start_router({"turin": [turin_address], "milan": [milan.address]}, cache_memory_entries=0)
@@ -97,19 +104,24 @@ def test_a_killed_shard_shows_in_coverage_and_returns_after_restart(loop, store,
 
 def test_redis_cache_outage_never_fails_a_query_and_hits_resume(loop, store, start_router, tmp_path):
     private = PrivateRedis(tmp_path).start()
-    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0,
-                                                          grace_s=0))
+    turin, turin_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0, grace_s=0)
+    )
     try:
-        _, client = start_router({"turin": [turin_address]}, cache_redis_url=private.url, cache_retry_s=0.1,
-                                 cache_timeout_s=0.2)
+        _, client = start_router(
+            {"turin": [turin_address]}, cache_redis_url=private.url, cache_retry_s=0.1, cache_timeout_s=0.2
+        )
         requests = [router_request(unit_rows(np.random.default_rng(seed), 1), 3) for seed in range(2)]
         errors_before = REGISTRY.get_sample_value("vpr_router_cache_errors_total") or 0.0
         with QueryStream(loop, client, requests) as stream:
             stream.wait_for(lambda r: r.cached, what="a cache hit")
             private.stop()
             down_at = time.monotonic()
-            wait_until(lambda: (REGISTRY.get_sample_value("vpr_router_cache_errors_total") or 0) > errors_before, 5,
-                       what="cache errors counted")
+            wait_until(
+                lambda: (REGISTRY.get_sample_value("vpr_router_cache_errors_total") or 0) > errors_before,
+                5,
+                what="cache errors counted",
+            )
             stream.wait_for(lambda r: not r.cached and _full(r), what="uncached answers while Redis is down")
             assert all(not r.cached for r in stream.since(down_at + 0.05))
             private.start()  # same port, empty
@@ -121,8 +133,9 @@ def test_redis_cache_outage_never_fails_a_query_and_hits_resume(loop, store, sta
 
 
 def test_publishing_while_querying_fails_nothing_and_never_serves_the_old_version(loop, store, start_router):
-    turin, turin_address = loop.start_shard(ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0.05,
-                                                          grace_s=0))
+    turin, turin_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0.05, grace_s=0)
+    )
     try:
         _, client = start_router({"turin": [turin_address]})  # in-process LRU cache
         old = store.current_version("turin")
@@ -132,8 +145,11 @@ def test_publishing_while_querying_fails_nothing_and_never_serves_the_old_versio
         with QueryStream(loop, client, requests) as stream:
             stream.wait_for(lambda r: r.cached, what="cached answers of the old version")
             new = publish(store, "turin", *random_city(rng, "turin", 150), tag="b")
-            wait_until(lambda: {s.gallery_version for s in loop.run(client.list_shards()).shards} == {new}, 10,
-                       what="the router seeing the new version")
+            wait_until(
+                lambda: {s.gallery_version for s in loop.run(client.list_shards()).shards} == {new},
+                10,
+                what="the router seeing the new version",
+            )
             seen_at = time.monotonic()
             stream.wait_for(lambda r: r.cached, what="cached answers of the new version")
             wait_until(lambda: len(stream.since(seen_at)) >= 12, 10, what="a dozen answers after the publish")

@@ -46,9 +46,18 @@ def cluster(loop, tmp_path_factory):
         union["names"] += [(city, f"a{i}_0") for i in range(count)]
     shards = {}
     for city in CITIES:
-        shards[city] = loop.start_shard(ShardSettings(verify_model=False, store_root=root, city=city, watch_interval_s=0, grace_s=0))
-    yield {"root": root, "store": store, "shards": shards, "descriptors": np.concatenate(union["descriptors"]),
-           "lat": np.concatenate(union["lat"]), "lng": np.concatenate(union["lng"]), "names": union["names"]}
+        shards[city] = loop.start_shard(
+            ShardSettings(verify_model=False, store_root=root, city=city, watch_interval_s=0, grace_s=0)
+        )
+    yield {
+        "root": root,
+        "store": store,
+        "shards": shards,
+        "descriptors": np.concatenate(union["descriptors"]),
+        "lat": np.concatenate(union["lat"]),
+        "lng": np.concatenate(union["lng"]),
+        "names": union["names"],
+    }
     for shard, _ in shards.values():
         loop.run(shard.stop(0))
 
@@ -98,13 +107,21 @@ def exact_union_search(cluster, queries, k, circle):
         params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed.astype(np.int64)))
         k = min(k, len(allowed))
     distances, positions = index.search(queries, k, params=params)
-    return [[(float(d), cluster["names"][p]) for d, p in zip(row_d, row_p) if p >= 0]
-            for row_d, row_p in zip(distances, positions)]
+    return [
+        [(float(d), cluster["names"][p]) for d, p in zip(row_d, row_p) if p >= 0]
+        for row_d, row_p in zip(distances, positions)
+    ]
 
 
-circles = st.one_of(st.none(), st.tuples(
-    st.sampled_from(sorted(CENTRES)), st.floats(-0.05, 0.05), st.floats(-0.05, 0.05),
-    st.sampled_from([50.0, 300.0, 1500.0, 5000.0, 150_000.0, 700_000.0])))
+circles = st.one_of(
+    st.none(),
+    st.tuples(
+        st.sampled_from(sorted(CENTRES)),
+        st.floats(-0.05, 0.05),
+        st.floats(-0.05, 0.05),
+        st.sampled_from([50.0, 300.0, 1500.0, 5000.0, 150_000.0, 700_000.0]),
+    ),
+)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -123,8 +140,11 @@ def test_router_top_k_equals_one_exact_search_over_the_union(loop, cluster, rout
         assert [h.distance for h in got.hits] == pytest.approx([d for d, _ in want], abs=1e-5)
     if circle is not None:  # only cities whose box the circle reaches are asked
         boxes = {city: cluster["store"].open(city).bounding_box() for city in CITIES}
-        reached = sorted(c for c, b in boxes.items()
-                         if distance_to_bbox_m(circle[0], circle[1], common_pb2.BoundingBox(**b)) <= circle[2] + 0.01)
+        reached = sorted(
+            c
+            for c, b in boxes.items()
+            if distance_to_bbox_m(circle[0], circle[1], common_pb2.BoundingBox(**b)) <= circle[2] + 0.01
+        )
         assert sorted(response.coverage.asked) == reached
 
 
@@ -155,8 +175,9 @@ def test_named_cities_and_unknown_city(loop, router):
 
 
 def test_a_circle_far_from_every_city_asks_nobody(loop, router):
-    response = loop.run(router[1].search(router_request(unit_rows(np.random.default_rng(6), 1), 5,
-                                                        circle=(60.0, 25.0, 1000.0))))
+    response = loop.run(
+        router[1].search(router_request(unit_rows(np.random.default_rng(6), 1), 5, circle=(60.0, 25.0, 1000.0)))
+    )
     assert list(response.coverage.asked) == [] and len(response.results) == 1 and not response.results[0].hits
 
 
@@ -171,8 +192,9 @@ def test_model_id_mismatch_is_refused(loop, cluster, router, make_router):
     descriptors, lat, lng = random_city(np.random.default_rng(9), "turin", 10)
     other_root = cluster["root"].parent / "other-model-store"
     publish(GalleryStore(other_root), "naples", descriptors, lat, lng, model_id="other-model")
-    naples, naples_address = loop.start_shard(ShardSettings(verify_model=False, store_root=other_root, city="naples", watch_interval_s=0,
-                                                            grace_s=0))
+    naples, naples_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=other_root, city="naples", watch_interval_s=0, grace_s=0)
+    )
     try:
         _, mixed = make_router({"turin": [cluster["shards"]["turin"][1]], "naples": [naples_address]})
         with pytest.raises(grpc.aio.AioRpcError) as refused:
@@ -180,8 +202,10 @@ def test_model_id_mismatch_is_refused(loop, cluster, router, make_router):
         assert refused.value.code() == grpc.StatusCode.FAILED_PRECONDITION
         assert "other-model" in refused.value.details() and MODEL_ID in refused.value.details()
         shards = loop.run(mixed.list_shards()).shards
-        assert {(s.city, s.model_id, s.healthy) for s in shards} == {("turin", MODEL_ID, True),
-                                                                     ("naples", "other-model", True)}
+        assert {(s.city, s.model_id, s.healthy) for s in shards} == {
+            ("turin", MODEL_ID, True),
+            ("naples", "other-model", True),
+        }
     finally:
         loop.run(naples.stop(0))
 
@@ -218,9 +242,11 @@ def _place_hit(distance, pano_id, city="turin"):
 
 
 def test_vote_ranks_places_by_crop_votes_then_distance():
-    crops = [[_place_hit(0.10, "x"), _place_hit(0.30, "y")],
-             [_place_hit(0.20, "y"), _place_hit(0.25, "z")],
-             [_place_hit(0.05, "w"), _place_hit(0.40, "y"), _place_hit(0.41, "y")]]
+    crops = [
+        [_place_hit(0.10, "x"), _place_hit(0.30, "y")],
+        [_place_hit(0.20, "y"), _place_hit(0.25, "z")],
+        [_place_hit(0.05, "w"), _place_hit(0.40, "y"), _place_hit(0.41, "y")],
+    ]
     ranked = vote(crops, 3)
     assert [h.item.pano_id for h in ranked] == ["y", "w", "x"]  # y: 3 votes; w beats x on distance
     assert ranked[0].distance == pytest.approx(0.20)
@@ -248,12 +274,19 @@ def test_a_slow_replica_triggers_a_hedge_to_the_second(loop, cluster, make_route
         if slow["on"]:
             await asyncio.sleep(1.5)
 
-    settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="turin", watch_interval_s=0, grace_s=0)
+    settings = ShardSettings(
+        verify_model=False, store_root=cluster["root"], city="turin", watch_interval_s=0, grace_s=0
+    )
     replica, replica_address = loop.start_shard(settings, before_search=maybe_slow)
     try:
-        _, client = make_router({"turin": [cluster["shards"]["turin"][1], replica_address]},
-                                cache_memory_entries=0, hedge_min_samples=8, hedge_min_delay_s=0.05,
-                                shard_deadline_s=3, request_deadline_s=3)
+        _, client = make_router(
+            {"turin": [cluster["shards"]["turin"][1], replica_address]},
+            cache_memory_entries=0,
+            hedge_min_samples=8,
+            hedge_min_delay_s=0.05,
+            shard_deadline_s=3,
+            request_deadline_s=3,
+        )
         queries = unit_rows(np.random.default_rng(11), 1)
         for _ in range(12):  # both replicas fast: the window learns the city's latency
             assert not loop.run(client.search(router_request(queries, 3))).coverage.failed
@@ -275,8 +308,9 @@ def test_a_slow_replica_triggers_a_hedge_to_the_second(loop, cluster, make_route
 def test_failover_to_the_next_replica_when_one_is_gone(loop, cluster, make_router):
     settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="rome", watch_interval_s=0, grace_s=0)
     replica, replica_address = loop.start_shard(settings)
-    router, client = make_router({"rome": [replica_address, cluster["shards"]["rome"][1]]},
-                                 cache_memory_entries=0, hedge_enabled=False)
+    router, client = make_router(
+        {"rome": [replica_address, cluster["shards"]["rome"][1]]}, cache_memory_entries=0, hedge_enabled=False
+    )
     loop.run(replica.stop(0))
     queries = unit_rows(np.random.default_rng(12), 1)
     for _ in range(4):
@@ -289,14 +323,24 @@ def test_failover_to_the_next_replica_when_one_is_gone(loop, cluster, make_route
 def test_shards_registered_in_redis_are_discovered(loop, cluster, make_router):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
     url = "redis://127.0.0.1:6379/0"
-    settings = ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0, grace_s=0,
-                             registry_redis_url=url, registry_prefix=prefix, registry_ttl_s=5)
+    settings = ShardSettings(
+        verify_model=False,
+        store_root=cluster["root"],
+        city="milan",
+        watch_interval_s=0,
+        grace_s=0,
+        registry_redis_url=url,
+        registry_prefix=prefix,
+        registry_ttl_s=5,
+    )
     shard, shard_address = loop.start_shard(settings)
     try:
         _, client = make_router(None, registry_redis_url=url, registry_prefix=prefix)
         # The shard announces itself and the router reads the registry in the background: wait for both.
-        shards = wait_until(lambda: [s for s in loop.run(client.list_shards()).shards if s.healthy],
-                            what="the registered shard to be discovered")
+        shards = wait_until(
+            lambda: [s for s in loop.run(client.list_shards()).shards if s.healthy],
+            what="the registered shard to be discovered",
+        )
         assert [(s.city, s.address, s.healthy) for s in shards] == [("milan", shard_address, True)]
         assert shards[0].bbox.min_lat < CENTRES["milan"][0] < shards[0].bbox.max_lat
         response = loop.run(client.search(router_request(unit_rows(np.random.default_rng(13), 1), 2)))
@@ -309,12 +353,19 @@ def test_a_late_shard_is_reported_within_the_request_deadline(loop, cluster, mak
     async def stall(request):
         await asyncio.sleep(3)
 
-    late, late_address = loop.start_shard(ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0,
-                                                        grace_s=0), before_search=stall)
+    late, late_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0, grace_s=0),
+        before_search=stall,
+    )
     try:
-        router, client = make_router({"milan": [late_address], "turin": [cluster["shards"]["turin"][1]]},
-                                     cache_memory_entries=0, request_deadline_s=0.4, shard_deadline_s=0.3)
+        router, client = make_router(
+            {"milan": [late_address], "turin": [cluster["shards"]["turin"][1]]},
+            cache_memory_entries=0,
+            request_deadline_s=0.4,
+            shard_deadline_s=0.3,
+        )
         from tests.support.cluster import health_status
+
         assert health_status(f"127.0.0.1:{router.port}") == 1
         partial_before = _metric("vpr_router_partial_results_total")
         started = time.perf_counter()
@@ -343,11 +394,14 @@ def test_cluster_searcher_batches_and_retries_what_a_late_shard_missed(loop, clu
         if len(calls) <= 2:
             await asyncio.sleep(0.6)
 
-    late, late_address = loop.start_shard(ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0,
-                                                        grace_s=0), before_search=late_twice)
+    late, late_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=cluster["root"], city="milan", watch_interval_s=0, grace_s=0),
+        before_search=late_twice,
+    )
     try:
-        router, _ = make_router({"milan": [late_address]}, cache_memory_entries=0, request_deadline_s=0.5,
-                                shard_deadline_s=0.4)
+        router, _ = make_router(
+            {"milan": [late_address]}, cache_memory_entries=0, request_deadline_s=0.5, shard_deadline_s=0.4
+        )
         address = f"127.0.0.1:{router.port}"
         queries = unit_rows(np.random.default_rng(15), ROUTER_BATCH + 4)
         embedder = SimpleNamespace(model_id=MODEL_ID)  # descriptors are given: only their model id is needed

@@ -96,6 +96,7 @@ def test_circle_limits_hits_to_the_radius(loop, turin, start_shard):
     descriptors, lat, lng, _ = turin
     _, client = start_shard()
     from vpr.geo import haversine_m
+
     centre = (float(lat[0]), float(lng[0]))
     response = loop.run(client.search(search_request(descriptors[:2], k=50, circle=(*centre, 600.0))))
     inside = haversine_m(*centre, lat, lng) <= 600.0
@@ -112,9 +113,11 @@ def test_refusals_name_the_field(loop, turin, start_shard):
     assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "model_id" in refused.value.details()
     assert "other-model" in refused.value.details() and MODEL_ID in refused.value.details()
-    for request, field in ((search_request(descriptors[:1], k=0), "'k'"),
-                           (search_request(descriptors[:1], precision=9), "precision"),
-                           (search_request(descriptors[:1, :8]), "dim")):
+    for request, field in (
+        (search_request(descriptors[:1], k=0), "'k'"),
+        (search_request(descriptors[:1], precision=9), "precision"),
+        (search_request(descriptors[:1, :8]), "dim"),
+    ):
         with pytest.raises(grpc.aio.AioRpcError) as refused:
             loop.run(client.search(request))
         assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -164,8 +167,9 @@ def test_reload_swaps_versions_without_failing_a_search_in_flight(loop, store, t
         try:
             held = asyncio.ensure_future(client.search(search_request(descriptors[:2], k=7)))
             await entered.wait()
-            second = await asyncio.to_thread(publish, store, "turin", descriptors[::-1].copy(), lat[::-1], lng[::-1],
-                                             tag="b")
+            second = await asyncio.to_thread(
+                publish, store, "turin", descriptors[::-1].copy(), lat[::-1], lng[::-1], tag="b"
+            )
             assert (await client.info()).gallery_version == first  # no watcher: still the old version
             info = await client.reload()
             assert (info.gallery_version, info.loaded) == (second, True)
@@ -202,8 +206,9 @@ def test_watcher_follows_the_current_pointer(loop, store, turin, start_shard):
 
 def test_health_waits_for_a_gallery_then_drains(loop, store, start_shard):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
-    shard, client = start_shard(city="milan", watch_interval_s=0.02, registry_redis_url="redis://127.0.0.1:6379/0",
-                                registry_prefix=prefix)
+    shard, client = start_shard(
+        city="milan", watch_interval_s=0.02, registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix
+    )
     address = f"127.0.0.1:{shard.port}"
     registry = redis.Redis.from_url("redis://127.0.0.1:6379/0")
     assert health_status(address) == NOT_SERVING
@@ -226,8 +231,7 @@ def test_health_waits_for_a_gallery_then_drains(loop, store, start_shard):
 
 def test_registers_in_redis_with_a_ttl_and_deregisters_on_stop(loop, turin, start_shard):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
-    shard, _ = start_shard(registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix,
-                           registry_ttl_s=5)
+    shard, _ = start_shard(registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix, registry_ttl_s=5)
     client = redis.Redis.from_url("redis://127.0.0.1:6379/0")
     key = f"{prefix}turin:127.0.0.1:{shard.port}"
     wait_until(lambda: client.exists(key), 5, what="registration")
@@ -249,8 +253,15 @@ def test_a_failed_preparation_stops_saying_preparing(loop, turin, start_shard):
 
 def test_a_shard_whose_descriptor_spec_makes_another_model_id_refuses_to_start(loop, store, turin):
     """The gallery holds synthetic descriptors; a shard whose spec is Lite0 at 64 px names both ids and stops."""
-    settings = ShardSettings(store_root=store.root, city="turin", watch_interval_s=0, grace_s=0, input_long_side=64,
-                             long_sides="", engine="torch")
+    settings = ShardSettings(
+        store_root=store.root,
+        city="turin",
+        watch_interval_s=0,
+        grace_s=0,
+        input_long_side=64,
+        long_sides="",
+        engine="torch",
+    )
 
     async def start():
         shard = create_server(settings)
@@ -258,6 +269,7 @@ def test_a_shard_whose_descriptor_spec_makes_another_model_id_refuses_to_start(l
             await shard.start()
         finally:
             await shard.stop(0)
+
     with pytest.raises(ModelMismatchError) as refused:
         loop.run(start(), timeout=120)
     message = str(refused.value)

@@ -38,15 +38,29 @@ def unit_rows(rng: np.random.Generator, count: int, dim: int = DIM) -> np.ndarra
     return rows / np.linalg.norm(rows, axis=1, keepdims=True)
 
 
-def publish(store: GalleryStore, city: str, descriptors: np.ndarray, lat, lng, *, model_id: str = MODEL_ID,
-            tag: str = "a") -> str:
+def publish(
+    store: GalleryStore, city: str, descriptors: np.ndarray, lat, lng, *, model_id: str = MODEL_ID, tag: str = "a"
+) -> str:
     """Publish a version of `city` holding exactly these items; `tag` makes the item keys distinct per version."""
-    items = [item_from_record(ImageRecord(path=f"/synthetic/{city}/{tag}/{i:05d}.jpg", lat=float(item_lat),
-                                          lng=float(item_lng), city=city, date="2024-01", pano_id=f"{tag}{i}",
-                                          crop_index=0, heading=0.0), city)
-             for i, (item_lat, item_lng) in enumerate(zip(lat, lng))]
-    return store.publish(city, items, np.asarray(descriptors, np.float32), model_id, "flat",
-                         parent=store.current_version(city))
+    items = [
+        item_from_record(
+            ImageRecord(
+                path=f"/synthetic/{city}/{tag}/{i:05d}.jpg",
+                lat=float(item_lat),
+                lng=float(item_lng),
+                city=city,
+                date="2024-01",
+                pano_id=f"{tag}{i}",
+                crop_index=0,
+                heading=0.0,
+            ),
+            city,
+        )
+        for i, (item_lat, item_lng) in enumerate(zip(lat, lng))
+    ]
+    return store.publish(
+        city, items, np.asarray(descriptors, np.float32), model_id, "flat", parent=store.current_version(city)
+    )
 
 
 def random_city(rng: np.random.Generator, city: str, count: int, spread_m: float = 2000.0):
@@ -56,11 +70,13 @@ def random_city(rng: np.random.Generator, city: str, count: int, spread_m: float
     return unit_rows(rng, count), np.asarray(lat), np.asarray(lng)
 
 
-def router_request(queries: np.ndarray, k: int = 5, *, model_id: str = MODEL_ID, circle=None, cities=(),
-                   **fields) -> router_pb2.RouterSearchRequest:
+def router_request(
+    queries: np.ndarray, k: int = 5, *, model_id: str = MODEL_ID, circle=None, cities=(), **fields
+) -> router_pb2.RouterSearchRequest:
     """The product's own request (vpr.cluster.requests), plus raw fields such as vote_groups or bypass_cache."""
-    options = SearchOptions(k=k, center=circle[:2] if circle else None, radius_m=circle[2] if circle else None,
-                            cities=tuple(cities))
+    options = SearchOptions(
+        k=k, center=circle[:2] if circle else None, radius_m=circle[2] if circle else None, cities=tuple(cities)
+    )
     request = search_request(queries, model_id, options)
     for name, value in fields.items():
         setattr(request, name, value)
@@ -87,6 +103,7 @@ class LoopThread:
             port = shard.port
             await shard.start()
             return shard, f"127.0.0.1:{port}"
+
         return self.run(start())
 
     def close(self) -> None:
@@ -95,6 +112,7 @@ class LoopThread:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+
         self.run(cancel_rest())
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(5)
@@ -122,8 +140,11 @@ def wait_until(condition, timeout_s: float = 10.0, interval_s: float = 0.02, wha
 def health_status(address: str, service: str = "") -> int | None:
     try:
         with grpc.insecure_channel(address) as channel:
-            return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service),
-                                                            timeout=0.5).status
+            return (
+                health_pb2_grpc.HealthStub(channel)
+                .Check(health_pb2.HealthCheckRequest(service=service), timeout=0.5)
+                .status
+            )
     except grpc.RpcError:
         return None
 
@@ -134,17 +155,31 @@ class ShardProcess:
     def __init__(self, store_root: Path, city: str, port: int | None = None, **settings):
         self.port = port or free_port()
         self.address = f"127.0.0.1:{self.port}"
-        self.env = {**os.environ, "VPR_SHARD_STORE_ROOT": str(store_root), "VPR_SHARD_CITY": city,
-                    "VPR_SHARD_PORT": str(self.port), "VPR_SHARD_LOG_LEVEL": "WARNING", "VPR_SHARD_GRACE_S": "0.5",
-                    "VPR_SHARD_VERIFY_MODEL": "0",  # synthetic descriptors: no vpr model made them
-                    **{f"VPR_SHARD_{key.upper()}": str(value) for key, value in settings.items()}}
+        self.env = {
+            **os.environ,
+            "VPR_SHARD_STORE_ROOT": str(store_root),
+            "VPR_SHARD_CITY": city,
+            "VPR_SHARD_PORT": str(self.port),
+            "VPR_SHARD_LOG_LEVEL": "WARNING",
+            "VPR_SHARD_GRACE_S": "0.5",
+            "VPR_SHARD_VERIFY_MODEL": "0",  # synthetic descriptors: no vpr model made them
+            **{f"VPR_SHARD_{key.upper()}": str(value) for key, value in settings.items()},
+        }
         self.process: subprocess.Popen | None = None
 
     def start(self) -> ShardProcess:
-        self.process = subprocess.Popen([sys.executable, "-m", "services.shard"], cwd=ROOT, env=self.env,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        wait_until(lambda: self.process.poll() is not None or health_status(self.address) == 1, 30,
-                   what=f"shard on {self.address}")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "services.shard"],
+            cwd=ROOT,
+            env=self.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        wait_until(
+            lambda: self.process.poll() is not None or health_status(self.address) == 1,
+            30,
+            what=f"shard on {self.address}",
+        )
         if self.process.poll() is not None:
             raise RuntimeError(f"shard exited: {self.process.stderr.read().decode()[-2000:]}")
         return self
@@ -176,8 +211,22 @@ class PrivateRedis:
 
     def start(self) -> PrivateRedis:
         self.process = subprocess.Popen(
-            [self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
-             "--dir", str(self.folder)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                self.binary,
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+                "--dir",
+                str(self.folder),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         wait_until(self.ping, 10, what=f"private redis on {self.port}")
         return self
 
@@ -228,8 +277,11 @@ class QueryStream:
     def wait_for(self, predicate, timeout_s: float = 15.0, what: str = "answers"):
         """Wait until `predicate(response)` holds for an answer sent after this call; returns that answer."""
         since = time.monotonic()
-        found = wait_until(lambda: next((r for sent, r in list(self.answers) if sent >= since and predicate(r)),
-                                        None) or self.errors, timeout_s, what=what)
+        found = wait_until(
+            lambda: next((r for sent, r in list(self.answers) if sent >= since and predicate(r)), None) or self.errors,
+            timeout_s,
+            what=what,
+        )
         assert not self.errors, self.errors[:3]
         return found
 

@@ -49,6 +49,7 @@ class FakeClock:
 
 def jpeg_bytes(pixels) -> bytes:
     from PIL import Image
+
     buffer = io.BytesIO()
     Image.fromarray(pixels).save(buffer, "JPEG", quality=92)
     return buffer.getvalue()
@@ -65,6 +66,7 @@ class FreshDatabase:
         self.admin = None
         if kind != "sqlite":
             import sqlalchemy as sa
+
             self.admin = sa.create_engine(ADMIN_URLS[kind], isolation_level="AUTOCOMMIT")
             try:
                 with self.admin.connect() as connection:
@@ -79,6 +81,7 @@ class FreshDatabase:
     def new(self) -> str:
         import sqlalchemy as sa
         from sqlalchemy.engine import make_url
+
         name = f"vpr_gw_{uuid.uuid4().hex[:10]}"
         if self.kind == "sqlite":
             return f"sqlite:///{self.tmp.mktemp('sqlite') / 'gateway.db'}"
@@ -99,13 +102,16 @@ class FreshDatabase:
         if self.admin is None:
             return
         import sqlalchemy as sa
+
         with self.admin.connect() as connection:
             for name in self.created:
-                statement = f"DROP DATABASE IF EXISTS {name}" if self.kind == "mariadb" else \
-                    f"DROP SCHEMA IF EXISTS {name} CASCADE"
+                statement = (
+                    f"DROP DATABASE IF EXISTS {name}"
+                    if self.kind == "mariadb"
+                    else f"DROP SCHEMA IF EXISTS {name} CASCADE"
+                )
                 connection.execute(sa.text(statement))
         self.admin.dispose()
-
 
 
 # -- the cluster ---------------------------------------------------------------------------------------------
@@ -165,19 +171,34 @@ class GatewayHarness:
 
     def search(self, user: GatewayUser, images: list[bytes], **params):
         files = [("files", (f"q{i}.jpg", data, "image/jpeg")) for i, data in enumerate(images)]
-        return self.client.post("/api/v1/search", headers=user.headers,
-                                data={k: str(v) for k, v in params.items()}, files=files)
+        return self.client.post(
+            "/api/v1/search", headers=user.headers, data={k: str(v) for k, v in params.items()}, files=files
+        )
 
 
 def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overrides):
     from services.gateway.config import GatewaySettings
     from services.settings import load_settings
-    fields = dict(database_url=database_url, storage_dir=storage, store_root=cluster.store_root,
-                  embedder_addr=cluster.embedder_addr, router_addr=cluster.router_addr,
-                  redis_prefix=f"vpr:gateway:test:{uuid.uuid4().hex[:8]}:",
-                  argon2_time_cost=1, argon2_memory_kib=64, argon2_parallelism=1,  # cheap hashes: CPU is shared
-                  login_rate_limit=5, login_rate_window_s=60, key_rate_limit=100_000,
-                  max_files_per_request=4, max_file_bytes=1_000_000, max_request_bytes=2_000_000,
-                  max_pixels=1_000_000, prediction_retention_days=7, retention_interval_s=3600)
+
+    fields = dict(
+        database_url=database_url,
+        storage_dir=storage,
+        store_root=cluster.store_root,
+        embedder_addr=cluster.embedder_addr,
+        router_addr=cluster.router_addr,
+        redis_prefix=f"vpr:gateway:test:{uuid.uuid4().hex[:8]}:",
+        argon2_time_cost=1,
+        argon2_memory_kib=64,
+        argon2_parallelism=1,  # cheap hashes: CPU is shared
+        login_rate_limit=5,
+        login_rate_window_s=60,
+        key_rate_limit=100_000,
+        max_files_per_request=4,
+        max_file_bytes=1_000_000,
+        max_request_bytes=2_000_000,
+        max_pixels=1_000_000,
+        prediction_retention_days=7,
+        retention_interval_s=3600,
+    )
     fields.update(overrides)
     return load_settings(GatewaySettings, **fields)

@@ -44,6 +44,7 @@ def _requirements() -> str | None:
     except ImportError:
         return "playwright is not installed (pip install playwright; never `playwright install`)"
     from services.gateway.web import missing_vendor_files
+
     missing = missing_vendor_files()
     if missing or not AXE.exists():
         return f"vendored web assets missing ({', '.join(missing) or AXE.name}): run scripts/install-web-assets.sh"
@@ -76,6 +77,7 @@ class WebGateway:
     def queries(self, city: str):
         """The demo's query photos of `city` with their true positions (ImageRecords, absolute paths)."""
         from vpr.datasets import read_manifest
+
         return read_manifest(self.demo_data / city / "queries.csv", city)
 
     def pois(self, city: str) -> list[dict]:
@@ -103,10 +105,20 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     cities = api.store.cities()
     # input_long_side as the embedder's: re-ranking shards load the gallery's own model, and extract the
     # gallery's local features before the tests start (as `make demo` has its shards do)
-    shards = {city: loop.start_shard(ShardSettings(store_root=api.store.root, city=city, watch_interval_s=0,
-                                                   grace_s=0, input_long_side=64,
-                                                   long_sides=CLUSTER_LONG_SIDES, rerank_prepare=True))
-              for city in cities}
+    shards = {
+        city: loop.start_shard(
+            ShardSettings(
+                store_root=api.store.root,
+                city=city,
+                watch_interval_s=0,
+                grace_s=0,
+                input_long_side=64,
+                long_sides=CLUSTER_LONG_SIDES,
+                rerank_prepare=True,
+            )
+        )
+        for city in cities
+    }
     for shard, _ in shards.values():
         shard.servicer.wait_local_features(timeout_s=120)
     shards_file = root / "shards.json"
@@ -117,10 +129,13 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
         port = router.port
         await router.start()
         return router, port
+
     router, router_port = loop.run(start_router())
     items = {city: [(item, Path(item["path"])) for item in api.store.open(city).items] for city in cities}
-    yield Cluster(loop, gateway_cluster.embedder_addr, f"127.0.0.1:{router_port}", api.store.root, model_id, dim,
-                  items), root / "data"
+    yield (
+        Cluster(loop, gateway_cluster.embedder_addr, f"127.0.0.1:{router_port}", api.store.root, model_id, dim, items),
+        root / "data",
+    )
     loop.run(router.stop(0))
     for shard, _ in shards.values():
         loop.run(shard.stop(0))
@@ -135,13 +150,22 @@ def web(demo_cluster, tmp_path_factory):
     cluster, demo_data = demo_cluster
     clock = FakeClock()
     url = f"sqlite:///{tmp_path_factory.mktemp('web-sqlite') / 'gateway.db'}"
-    settings = gateway_settings(cluster, url, tmp_path_factory.mktemp("web-storage"),
-                                admin_username=ADMIN[0], admin_password=ADMIN[1], demo_data_dir=demo_data,
-                                login_rate_limit=1000, map_tile_url="", redis_url=None)
+    settings = gateway_settings(
+        cluster,
+        url,
+        tmp_path_factory.mktemp("web-storage"),
+        admin_username=ADMIN[0],
+        admin_password=ADMIN[1],
+        demo_data_dir=demo_data,
+        login_rate_limit=1000,
+        map_tile_url="",
+        redis_url=None,
+    )
     app = create_app(settings, clock=clock)
     port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           access_log=False, log_config=None))
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False, log_config=None)
+    )
     thread = threading.Thread(target=server.run, name="web-gateway", daemon=True)
     thread.start()
     deadline = time.monotonic() + 60
@@ -156,6 +180,7 @@ def web(demo_cluster, tmp_path_factory):
 @pytest.fixture(scope="module")
 def browser():
     from playwright.sync_api import sync_playwright
+
     with sync_playwright() as playwright:
         chromium = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
         yield chromium
@@ -173,6 +198,7 @@ def context(browser, web):
         else:  # nothing may leave the machine: tiles, CDNs, fonts
             external.append(route.request.url)
             route.abort()
+
     context.route("**/*", guard)
     context.set_default_timeout(20_000)
     yield context
@@ -213,19 +239,23 @@ def screenshot(page, name: str) -> None:
 
 def drop_file(page, selector: str, path: Path) -> None:
     """A real drop event carrying a File, as a drag from the desktop delivers it."""
-    page.evaluate("""([selector, name, data]) => {
+    page.evaluate(
+        """([selector, name, data]) => {
         const bytes = Uint8Array.from(atob(data), c => c.charCodeAt(0));
         const transfer = new DataTransfer();
         transfer.items.add(new File([bytes], name, {type: 'image/jpeg'}));
         const target = document.querySelector(selector);
         for (const type of ['dragenter', 'dragover', 'drop'])
             target.dispatchEvent(new DragEvent(type, {dataTransfer: transfer, bubbles: true, cancelable: true}));
-    }""", [selector, path.name, base64.b64encode(path.read_bytes()).decode()])
+    }""",
+        [selector, path.name, base64.b64encode(path.read_bytes()).decode()],
+    )
 
 
 # -- tests ---------------------------------------------------------------------------------------------------
 def test_pages_are_public_shells_and_login_is_accessible(context, web):
     import httpx
+
     for path in ("/login", "/", "/search", "/results", "/account", "/admin"):
         response = httpx.get(web.url + path)
         assert response.status_code == 200 and "<main" in response.text, path
@@ -243,6 +273,7 @@ def test_pages_are_public_shells_and_login_is_accessible(context, web):
 
 def test_search_two_demo_queries_with_a_radius_shows_tables_markers_and_true_positions(context, web):
     from vpr.geo import haversine_m
+
     username, password = web.user()
     page = context.new_page()
     login(page, username, password)
@@ -292,7 +323,8 @@ def test_search_two_demo_queries_with_a_radius_shows_tables_markers_and_true_pos
         assert set(rows.locator("td:nth-child(3)").all_inner_texts()) == {"turin"}  # the circle keeps milan, rome out
     # each query's true position, from the demo's queries.csv, is shown and the distances are measured from it
     assert page.locator("#results figure.query-image figcaption").all_inner_texts() == [
-        f"True position: {q.lat:.5f}, {q.lng:.5f} (turin)" for q in queries]
+        f"True position: {q.lat:.5f}, {q.lng:.5f} (turin)" for q in queries
+    ]
     assert "Distance to true position" in tables.nth(0).locator("thead").inner_text()
     markers = page.locator("#results .result-map .num-marker:not(.truth)")
     assert markers.count() == 10
@@ -342,8 +374,10 @@ def test_a_re_ranked_search_shows_verified_inliers(context, web):
     assert len(inliers) == 3 and inliers[0] > 0
     page.get_by_label("Re-rank").uncheck()  # and off again: no such column
     page.get_by_role("button", name="Search", exact=True).click()
-    page.wait_for_function("() => { const head = document.querySelector('#results table.predictions thead');"
-                           " return head !== null && !head.innerText.includes('inliers'); }")
+    page.wait_for_function(
+        "() => { const head = document.querySelector('#results table.predictions thead');"
+        " return head !== null && !head.innerText.includes('inliers'); }"
+    )
 
 
 def test_dragging_the_radius_handle_sets_the_radius(context, web):
@@ -364,6 +398,7 @@ def test_dragging_the_radius_handle_sets_the_radius(context, web):
     def point(locator, anchor_x: float, anchor_y: float) -> tuple[float, float]:
         box = locator.bounding_box()
         return box["x"] + box["width"] * anchor_x, box["y"] + box["height"] * anchor_y
+
     centre = point(page.locator('#search-map .leaflet-marker-icon[title^="Search centre"]'), 0.5, 1.0)  # pin tip
     handle = point(page.locator("#search-map .radius-handle"), 0.5, 0.5)
     assert handle[0] - centre[0] > 20  # the handle sits on the circle's east edge
@@ -382,6 +417,7 @@ def test_dragging_the_radius_handle_sets_the_radius(context, web):
 
 def test_an_admin_creates_a_user_who_then_logs_in(context, web):
     import httpx
+
     page = context.new_page()
     login(page, *ADMIN)
     page.get_by_role("link", name="Admin").click()
@@ -424,6 +460,7 @@ def test_an_admin_creates_a_user_who_then_logs_in(context, web):
 
 def test_a_revoked_key_stops_working(context, web):
     import httpx
+
     username, password = web.user()
     page = context.new_page()
     login(page, username, password)
@@ -444,6 +481,7 @@ def test_a_revoked_key_stops_working(context, web):
 
 def test_an_idle_session_is_warned_then_logged_out(browser, web):
     import httpx
+
     username, password = web.user()
     context = browser.new_context(base_url=web.url, viewport=DESKTOP)
     try:

@@ -64,12 +64,16 @@ def channel_target(addresses: str | Sequence[str]) -> str:
 
 def balanced_channel_options(service_name: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple]:
     """round_robin over the target's addresses, skipping replicas not SERVING `service_name`."""
-    service_config = {"loadBalancingConfig": [{"round_robin": {}}],
-                      # route only to replicas whose grpc.health.v1 status for the service is SERVING
-                      "healthCheckConfig": {"serviceName": service_name}}
-    return [("grpc.service_config", json.dumps(service_config)),
-            ("grpc.max_send_message_length", max_message_bytes),
-            ("grpc.max_receive_message_length", max_message_bytes)]
+    service_config = {
+        "loadBalancingConfig": [{"round_robin": {}}],
+        # route only to replicas whose grpc.health.v1 status for the service is SERVING
+        "healthCheckConfig": {"serviceName": service_name},
+    }
+    return [
+        ("grpc.service_config", json.dumps(service_config)),
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.max_receive_message_length", max_message_bytes),
+    ]
 
 
 def retry_after_s(error: grpc.RpcError) -> float | None:
@@ -88,9 +92,11 @@ def retry_after_s(error: grpc.RpcError) -> float | None:
 def reconnect_options(max_reconnect_backoff_s: float) -> list[tuple[str, int]]:
     """A short redial backoff: gRPC's default grows to 120 s, far too long for a router waiting on a restarted shard."""
     backoff_ms = max(1, int(max_reconnect_backoff_s * 1000))
-    return [("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
-            ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
-            ("grpc.max_reconnect_backoff_ms", backoff_ms)]
+    return [
+        ("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
+        ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
+        ("grpc.max_reconnect_backoff_ms", backoff_ms),
+    ]
 
 
 def error_field(error: grpc.RpcError) -> str | None:

@@ -43,14 +43,18 @@ EMBEDDER_SERVICE = "vpr.v1.Embedder"
 
 # -- embedder -----------------------------------------------------------------------------------------
 class Embedding(NamedTuple):
-    descriptors: np.ndarray                        # (N, D) float32, L2-normalised, in request order
+    descriptors: np.ndarray  # (N, D) float32, L2-normalised, in request order
     model_id: str
-    exif_gps: list[tuple[float, float] | None]     # (lat, lng) from each file's EXIF, when present
-    local: QueryLocalFeatures | None = None        # when asked for (local_features=True), for re-ranking
+    exif_gps: list[tuple[float, float] | None]  # (lat, lng) from each file's EXIF, when present
+    local: QueryLocalFeatures | None = None  # when asked for (local_features=True), for re-ranking
 
 
-def embed_request(images: Sequence[bytes | np.ndarray], names: Sequence[str] | None,
-                  expected_model_id: str | None, local_features: bool = False) -> embedder_pb2.EmbedRequest:
+def embed_request(
+    images: Sequence[bytes | np.ndarray],
+    names: Sequence[str] | None,
+    expected_model_id: str | None,
+    local_features: bool = False,
+) -> embedder_pb2.EmbedRequest:
     if names is not None and len(names) != len(images):
         raise ValueError(f"{len(names)} names for {len(images)} images")
     inputs = []
@@ -60,20 +64,28 @@ def embed_request(images: Sequence[bytes | np.ndarray], names: Sequence[str] | N
             inputs.append(embedder_pb2.ImageInput(encoded=bytes(image), name=name))
         elif isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
             pixels = np.ascontiguousarray(image)
-            inputs.append(embedder_pb2.ImageInput(name=name, pixels=embedder_pb2.PixelTensor(
-                data=pixels.tobytes(), height=pixels.shape[0], width=pixels.shape[1])))
+            inputs.append(
+                embedder_pb2.ImageInput(
+                    name=name,
+                    pixels=embedder_pb2.PixelTensor(
+                        data=pixels.tobytes(), height=pixels.shape[0], width=pixels.shape[1]
+                    ),
+                )
+            )
         else:
             got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
             raise ValueError(f"images[{index}]: expected encoded bytes or an H×W×3 uint8 array, got {got}")
-    return embedder_pb2.EmbedRequest(images=inputs, expected_model_id=expected_model_id or "",
-                                     local_features=local_features)
+    return embedder_pb2.EmbedRequest(
+        images=inputs, expected_model_id=expected_model_id or "", local_features=local_features
+    )
 
 
 def embedding_from_response(response: embedder_pb2.EmbedResponse, expected_model_id: str | None) -> Embedding:
     batch = response.descriptors
     if expected_model_id and batch.model_id != expected_model_id:
-        raise ModelMismatchError(f"embedder answered with model {batch.model_id}, expected {expected_model_id}",
-                                 field="model_id")
+        raise ModelMismatchError(
+            f"embedder answered with model {batch.model_id}, expected {expected_model_id}", field="model_id"
+        )
     gps = [(e.lat, e.lng) if e.present else None for e in response.exif_gps]
     local = local_features_from_proto(response.local_features) if response.HasField("local_features") else None
     return Embedding(descriptors_from_proto(batch), batch.model_id, gps, local)
@@ -82,17 +94,29 @@ def embedding_from_response(response: embedder_pb2.EmbedResponse, expected_model
 class BlockingEmbedderClient:
     """Blocking client (gallery builds, CLI). Thread-safe: one channel, many threads may call it."""
 
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        max_retries: int = DEFAULT_MAX_RETRIES,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ):
         self.target = channel_target(addresses)
         self.timeout_s, self.max_retries = timeout_s, max_retries
         options = balanced_channel_options(EMBEDDER_SERVICE, max_message_bytes)
         self.channel = grpc.insecure_channel(self.target, options=options)
         self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
-    def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
-              expected_model_id: str | None = None, *, timeout_s: float | None = None,
-              local_features: bool = False) -> Embedding:
+    def embed(
+        self,
+        images: Sequence[bytes | np.ndarray],
+        names: Sequence[str] | None = None,
+        expected_model_id: str | None = None,
+        *,
+        timeout_s: float | None = None,
+        local_features: bool = False,
+    ) -> Embedding:
         request = embed_request(images, names, expected_model_id, local_features)
         response = self._call(self.stub.Embed, request, timeout_s)
         return embedding_from_response(response, expected_model_id)
@@ -132,8 +156,14 @@ class _AsyncClient:
 
     service_name = ""
 
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        timeout_s: float,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_reconnect_backoff_s: float | None = None,
+    ):
         self.address = addresses if isinstance(addresses, str) else ",".join(addresses)
         self.target = channel_target(addresses)
         self.timeout_s = timeout_s
@@ -161,15 +191,27 @@ class EmbedderClient(_AsyncClient):
 
     service_name = EMBEDDER_SERVICE
 
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 max_retries: int = DEFAULT_MAX_RETRIES, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        max_retries: int = DEFAULT_MAX_RETRIES,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ):
         super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
         self.max_retries = max_retries
         self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
-    async def embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str] | None = None,
-                    expected_model_id: str | None = None, *, timeout_s: float | None = None,
-                    local_features: bool = False) -> Embedding:
+    async def embed(
+        self,
+        images: Sequence[bytes | np.ndarray],
+        names: Sequence[str] | None = None,
+        expected_model_id: str | None = None,
+        *,
+        timeout_s: float | None = None,
+        local_features: bool = False,
+    ) -> Embedding:
         request = embed_request(images, names, expected_model_id, local_features)
         response = await self._call(self.stub.Embed, request, timeout_s)
         return embedding_from_response(response, expected_model_id)
@@ -195,24 +237,37 @@ class ShardClient(_AsyncClient):
 
     service_name = SHARD_SERVICE
 
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = 2.0,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
-        super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes,
-                         max_reconnect_backoff_s=max_reconnect_backoff_s)
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        timeout_s: float = 2.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_reconnect_backoff_s: float | None = None,
+    ):
+        super().__init__(
+            addresses,
+            timeout_s=timeout_s,
+            max_message_bytes=max_message_bytes,
+            max_reconnect_backoff_s=max_reconnect_backoff_s,
+        )
         self.stub = shard_pb2_grpc.ShardStub(self.channel)
 
-    async def search(self, request: shard_pb2.ShardSearchRequest, *,
-                     timeout_s: float | None = None) -> shard_pb2.ShardSearchResponse:
+    async def search(
+        self, request: shard_pb2.ShardSearchRequest, *, timeout_s: float | None = None
+    ) -> shard_pb2.ShardSearchResponse:
         return await self.stub.Search(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
 
     async def info(self, *, timeout_s: float | None = None) -> shard_pb2.ShardInfo:
-        return await self.stub.Info(shard_pb2.ShardInfoRequest(), timeout=self._timeout(timeout_s),
-                                    metadata=outgoing_metadata())
+        return await self.stub.Info(
+            shard_pb2.ShardInfoRequest(), timeout=self._timeout(timeout_s), metadata=outgoing_metadata()
+        )
 
     async def reload(self, version: str = "", *, timeout_s: float | None = None) -> shard_pb2.ShardInfo:
         """Load `version` (the published one when empty) and swap it in; a large index takes a while to load."""
-        return await self.stub.Reload(shard_pb2.ReloadRequest(version=version), timeout=self._timeout(timeout_s),
-                                      metadata=outgoing_metadata())
+        return await self.stub.Reload(
+            shard_pb2.ReloadRequest(version=version), timeout=self._timeout(timeout_s), metadata=outgoing_metadata()
+        )
 
 
 class RouterClient(_AsyncClient):
@@ -220,17 +275,29 @@ class RouterClient(_AsyncClient):
 
     service_name = ROUTER_SERVICE
 
-    def __init__(self, addresses: str | Sequence[str], *, timeout_s: float = 3.0,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_reconnect_backoff_s: float | None = None):
-        super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes,
-                         max_reconnect_backoff_s=max_reconnect_backoff_s)
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        timeout_s: float = 3.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_reconnect_backoff_s: float | None = None,
+    ):
+        super().__init__(
+            addresses,
+            timeout_s=timeout_s,
+            max_message_bytes=max_message_bytes,
+            max_reconnect_backoff_s=max_reconnect_backoff_s,
+        )
         self.stub = router_pb2_grpc.RouterStub(self.channel)
 
-    async def search(self, request: router_pb2.RouterSearchRequest, *,
-                     timeout_s: float | None = None) -> router_pb2.RouterSearchResponse:
+    async def search(
+        self, request: router_pb2.RouterSearchRequest, *, timeout_s: float | None = None
+    ) -> router_pb2.RouterSearchResponse:
         """The router spends at most this deadline on the shards (less a margin), then answers with coverage."""
         return await self.stub.Search(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
 
     async def list_shards(self, *, timeout_s: float | None = None) -> router_pb2.ListShardsResponse:
-        return await self.stub.ListShards(router_pb2.ListShardsRequest(), timeout=self._timeout(timeout_s),
-                                          metadata=outgoing_metadata())
+        return await self.stub.ListShards(
+            router_pb2.ListShardsRequest(), timeout=self._timeout(timeout_s), metadata=outgoing_metadata()
+        )

@@ -22,8 +22,13 @@ log = logging.getLogger(__name__)
 
 def connect_redis(url: str, timeout_s: float = 0.5) -> aioredis.Redis:
     """A client that fails fast: no hidden retries, short timeouts (callers decide what a failure means)."""
-    return aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
-                                   retry=Retry(NoBackoff(), 0), retry_on_timeout=False)
+    return aioredis.Redis.from_url(
+        url,
+        socket_timeout=timeout_s,
+        socket_connect_timeout=timeout_s,
+        retry=Retry(NoBackoff(), 0),
+        retry_on_timeout=False,
+    )
 
 
 class RateLimitedLog:

@@ -55,6 +55,7 @@ class RemoteEmbedder:
 
         async def connect() -> EmbedderClient:  # a grpc.aio channel belongs to the loop it is created in
             return EmbedderClient(addresses, timeout_s=timeout_s)
+
         try:
             self.client = self._loop.run(connect())
             info = self._loop.run(self.client.info())
@@ -64,14 +65,27 @@ class RemoteEmbedder:
         self.model_id, self.descriptor_dim = info.model_id, info.descriptor_dim
         self.long_sides = tuple(info.long_sides) or (info.input_long_side,)  # the replicas' scales
 
-    def _embed(self, images: Sequence[bytes | np.ndarray], names: Sequence[str], progress=None,
-               local_features: bool = False) -> Embedding:
+    def _embed(
+        self, images: Sequence[bytes | np.ndarray], names: Sequence[str], progress=None, local_features: bool = False
+    ) -> Embedding:
         if not images:
-            return Embedding(np.zeros((0, self.descriptor_dim), np.float32), self.model_id, [],
-                             QueryLocalFeatures([], "") if local_features else None)
-        result = self._loop.run(embed_in_chunks(self.client, images, names, expected_model_id=self.model_id,
-                                                local_features=local_features, in_flight=self.in_flight,
-                                                progress=progress))
+            return Embedding(
+                np.zeros((0, self.descriptor_dim), np.float32),
+                self.model_id,
+                [],
+                QueryLocalFeatures([], "") if local_features else None,
+            )
+        result = self._loop.run(
+            embed_in_chunks(
+                self.client,
+                images,
+                names,
+                expected_model_id=self.model_id,
+                local_features=local_features,
+                in_flight=self.in_flight,
+                progress=progress,
+            )
+        )
         self.images_embedded += len(images)
         return result
 
@@ -110,23 +124,32 @@ class ClusterSearcher:
     `retry_delays_s` (evaluations) asks again for a batch some city did not answer; `incomplete_queries`
     counts the queries still without every city's answer after that. `last_coverage`: the last batch's."""
 
-    def __init__(self, router_address: str, embedder: RemoteEmbedder, timeout_s: float = 5.0,
-                 retry_delays_s: tuple[float, ...] = ()):
+    def __init__(
+        self,
+        router_address: str,
+        embedder: RemoteEmbedder,
+        timeout_s: float = 5.0,
+        retry_delays_s: tuple[float, ...] = (),
+    ):
         self.router_address, self.embedder, self.timeout_s = router_address, embedder, timeout_s
         self.retry_delays_s = retry_delays_s
         self.last_coverage: router_pb2.Coverage | None = None
         self.incomplete_queries = 0
 
-    def search_descriptors(self, descriptors: np.ndarray, options: SearchOptions,
-                           local: QueryLocalFeatures | None = None) -> list[list[Prediction]]:
+    def search_descriptors(
+        self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
+    ) -> list[list[Prediction]]:
         needs_local_features(options, local, len(descriptors))
         results = []
         for start in range(0, len(descriptors), ROUTER_BATCH):
             end = min(start + ROUTER_BATCH, len(descriptors))
             part = QueryLocalFeatures(local.features[start:end], local.settings_id) if local else None
             request = search_request(descriptors[start:end], self.embedder.model_id, options, part)
-            response, complete = until_complete(lambda: asyncio.run(self._search(request)),
-                                                lambda answer: not answer.coverage.failed, self.retry_delays_s)
+            response, complete = until_complete(
+                lambda: asyncio.run(self._search(request)),
+                lambda answer: not answer.coverage.failed,
+                self.retry_delays_s,
+            )
             self.last_coverage = response.coverage
             self.incomplete_queries += 0 if complete else end - start
             results.extend(predictions_from_hits(list(result.hits)) for result in response.results)
@@ -141,6 +164,7 @@ def _city_shards(router_address: str, city: str) -> list[router_pb2.ShardStatus]
     async def replicas() -> list[router_pb2.ShardStatus]:
         async with RouterClient(router_address, timeout_s=5.0) as router:
             return [s for s in (await router.list_shards()).shards if s.city == city]
+
     return asyncio.run(replicas())
 
 
@@ -162,8 +186,10 @@ def wait_for_local_features(router_address: str, city: str, timeout_s: float = 3
         if all(s.local_features_ready >= s.count for s in preparing):
             return True
         if time.monotonic() > deadline:
-            raise TimeoutError(f"{city}: gallery local features still being extracted after {timeout_s:.0f}s "
-                               f"({ready} of {preparing[0].count} items)")
+            raise TimeoutError(
+                f"{city}: gallery local features still being extracted after {timeout_s:.0f}s "
+                f"({ready} of {preparing[0].count} items)"
+            )
         time.sleep(1.0)
 
 
@@ -174,13 +200,18 @@ def wait_for_version(router_address: str, city: str, version: str, timeout_s: fl
         shards = _city_shards(router_address, city)
         if not shards:  # a new city: its shard may still be starting or registering
             if time.monotonic() > deadline:
-                raise NotFoundError(f"the router knows no shard of city {city!r} after {timeout_s:.0f}s: start one "
-                                    f"(python -m services.shard with VPR_SHARD_CITY={city})", field="city")
+                raise NotFoundError(
+                    f"the router knows no shard of city {city!r} after {timeout_s:.0f}s: start one "
+                    f"(python -m services.shard with VPR_SHARD_CITY={city})",
+                    field="city",
+                )
             time.sleep(0.5)
             continue
         if all(s.gallery_version == version for s in shards):
             return [s.address for s in shards]
         if time.monotonic() > deadline:
-            behind = ", ".join(f"{s.address}={s.gallery_version or '?'}" for s in shards if s.gallery_version != version)
+            behind = ", ".join(
+                f"{s.address}={s.gallery_version or '?'}" for s in shards if s.gallery_version != version
+            )
             raise TimeoutError(f"{city} replicas still not on {version} after {timeout_s:.0f}s: {behind}")
         time.sleep(0.5)

@@ -22,12 +22,17 @@ from vpr.wire import descriptors_to_proto, rerank_to_proto
 RERANK_SECONDS_PER_QUERY = 0.5
 
 
-def search_request(descriptors: np.ndarray, model_id: str, options: SearchOptions,
-                   local: QueryLocalFeatures | None = None) -> router_pb2.RouterSearchRequest:
+def search_request(
+    descriptors: np.ndarray, model_id: str, options: SearchOptions, local: QueryLocalFeatures | None = None
+) -> router_pb2.RouterSearchRequest:
     """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
     query's local features (`local`, one set per query, checked here)."""
-    request = router_pb2.RouterSearchRequest(queries=descriptors_to_proto(descriptors, model_id), k=options.k,
-                                             cities=list(options.cities), precision=options.precision)
+    request = router_pb2.RouterSearchRequest(
+        queries=descriptors_to_proto(descriptors, model_id),
+        k=options.k,
+        cities=list(options.cities),
+        precision=options.precision,
+    )
     if needs_local_features(options, local, len(descriptors)):
         request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
     if options.geo_filter:

@@ -49,8 +49,9 @@ def build_index(descriptors: np.ndarray, index_type: str = "flat") -> faiss.Inde
 
 def search_params(index: faiss.Index, precision: int, selector: faiss.IDSelector | None):
     if not 0 <= precision <= 5:
-        raise InputError(f"{precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)",
-                         field="precision")
+        raise InputError(
+            f"{precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)", field="precision"
+        )
     ivf = _ivf(index)
     if ivf is not None:
         return faiss.SearchParametersIVF(sel=selector, nprobe=min(ivf.nlist, NPROBE_BY_PRECISION[precision]))
@@ -66,8 +67,9 @@ def _ivf(index: faiss.Index):
         return None
 
 
-def search(index: faiss.Index, queries: np.ndarray, k: int, precision: int = 5,
-           allowed_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def search(
+    index: faiss.Index, queries: np.ndarray, k: int, precision: int = 5, allowed_ids: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(distances, positions) each (Q, k'); k' = k capped by the searchable count, -1 padded.
 
     With `allowed_ids`, faiss only ever visits those items (an ID selector), never the

@@ -39,8 +39,10 @@ DEFAULT_KEEP = 3
 
 def check_city(city: str) -> str:
     if not CITY_NAME.match(city or ""):
-        raise InputError(f"{city!r} is not a valid city name (lowercase letters, digits, '-' or '_', "
-                         "at most 64 characters)", field="city")
+        raise InputError(
+            f"{city!r} is not a valid city name (lowercase letters, digits, '-' or '_', at most 64 characters)",
+            field="city",
+        )
     return city
 
 
@@ -122,11 +124,15 @@ class GalleryVersion:
         try:
             index = faiss.read_index(str(path))
         except RuntimeError as error:
-            raise CorruptFileError(f"faiss cannot read the index ({str(error).splitlines()[0]})",
-                                   source=str(path)) from None
+            raise CorruptFileError(
+                f"faiss cannot read the index ({str(error).splitlines()[0]})", source=str(path)
+            ) from None
         if index.ntotal != len(self.items) or index.d != self.manifest["descriptor_dim"]:
-            raise CorruptFileError(f"index holds {index.ntotal}×{index.d}, manifest says "
-                                   f"{len(self.items)}×{self.manifest['descriptor_dim']}", source=str(path))
+            raise CorruptFileError(
+                f"index holds {index.ntotal}×{index.d}, manifest says "
+                f"{len(self.items)}×{self.manifest['descriptor_dim']}",
+                source=str(path),
+            )
         return index
 
     def descriptors(self) -> np.ndarray:
@@ -146,23 +152,36 @@ class GalleryVersion:
 
     def check_model(self, model_id: str) -> None:
         if model_id != self.model_id:
-            raise ModelMismatchError(f"descriptors come from model {model_id}, the {self.city} gallery "
-                                     f"{self.version} was built with {self.model_id}", field="model_id")
+            raise ModelMismatchError(
+                f"descriptors come from model {model_id}, the {self.city} gallery "
+                f"{self.version} was built with {self.model_id}",
+                field="model_id",
+            )
 
-    def search(self, queries: np.ndarray, k: int, model_id: str, *, center: tuple[float, float] | None = None,
-               radius_m: float | None = None, precision: int = 5) -> list[list[tuple[float, int]]]:
+    def search(
+        self,
+        queries: np.ndarray,
+        k: int,
+        model_id: str,
+        *,
+        center: tuple[float, float] | None = None,
+        radius_m: float | None = None,
+        precision: int = 5,
+    ) -> list[list[tuple[float, int]]]:
         """Per query, [(distance, position), ...] ascending. Refuses descriptors of another model."""
         self.check_model(model_id)
         queries = np.atleast_2d(np.asarray(queries, np.float32))
         if queries.shape[1] != self.index.d:
-            raise InputError(f"descriptor dim {queries.shape[1]}, the gallery holds {self.index.d}",
-                             field="descriptors")
+            raise InputError(
+                f"descriptor dim {queries.shape[1]}, the gallery holds {self.index.d}", field="descriptors"
+            )
         allowed = None
         if center is not None and radius_m is not None:
             allowed = self.cells.within(center[0], center[1], radius_m)
         distances, positions = search(self.index, queries, k, precision, allowed)
-        return [[(float(d), int(p)) for d, p in zip(row_d, row_p) if p >= 0]
-                for row_d, row_p in zip(distances, positions)]
+        return [
+            [(float(d), int(p)) for d, p in zip(row_d, row_p) if p >= 0] for row_d, row_p in zip(distances, positions)
+        ]
 
 
 class GalleryStore:
@@ -195,8 +214,9 @@ class GalleryStore:
             raise NotFoundError(f"no gallery for city {city!r}; cities: {known}", field="city")
         folder = self.city_dir(city) / "versions" / version
         if not folder.is_dir():
-            raise NotFoundError(f"city {city!r} has no version {version!r}; versions: "
-                                f"{', '.join(self.versions(city))}", field="version")
+            raise NotFoundError(
+                f"city {city!r} has no version {version!r}; versions: {', '.join(self.versions(city))}", field="version"
+            )
         return folder
 
     def open(self, city: str, version: str | None = None) -> GalleryVersion:
@@ -206,8 +226,17 @@ class GalleryStore:
         """The (current) version's checked manifest, without loading its items or index."""
         return read_manifest(self._version_folder(city, version))
 
-    def build(self, city: str, records: list[ImageRecord], embedder, *, index_type: str = "flat",
-              pois: PoiTable | None = None, add_to_current: bool = False, progress=None) -> BuildReport:
+    def build(
+        self,
+        city: str,
+        records: list[ImageRecord],
+        embedder,
+        *,
+        index_type: str = "flat",
+        pois: PoiTable | None = None,
+        add_to_current: bool = False,
+        progress=None,
+    ) -> BuildReport:
         """Publish a version holding `records` (plus the current items when `add_to_current`).
 
         Only items not in the current version with the same model id go through `embedder`;
@@ -237,27 +266,45 @@ class GalleryStore:
             descriptors[i] = reusable[key] if key in reusable else fresh_by_key[key]
         if pois is None and previous is not None:
             pois = previous.pois
-        version = self.publish(city, [items[k] for k in keys], descriptors, embedder.model_id, index_type, pois,
-                                previous.version if previous else None)
+        version = self.publish(
+            city,
+            [items[k] for k in keys],
+            descriptors,
+            embedder.model_id,
+            index_type,
+            pois,
+            previous.version if previous else None,
+        )
         removed = len({item["key"] for item in previous.items} - set(keys)) if previous else 0
-        return BuildReport(city, version, len(keys), len(missing), len(keys) - len(missing), removed,
-                           time.monotonic() - started)
+        return BuildReport(
+            city, version, len(keys), len(missing), len(keys) - len(missing), removed, time.monotonic() - started
+        )
 
     def remove(self, city: str, keys_or_pano_ids: list[str]) -> BuildReport:
         """Publish a version without the named items (item keys or whole panoramas); nothing is re-embedded."""
         started = time.monotonic()
         previous = self.open(city)
         doomed = set(keys_or_pano_ids)
-        keep = [i for i, item in enumerate(previous.items) if item["key"] not in doomed and item["pano_id"] not in doomed]
+        keep = [
+            i for i, item in enumerate(previous.items) if item["key"] not in doomed and item["pano_id"] not in doomed
+        ]
         if len(keep) == len(previous.items):
             raise NotFoundError(f"none of {sorted(doomed)[:5]} is in {city} {previous.version}", field="items")
         if not keep:
             raise InputError("removing every item would leave an empty gallery", field="items")
         descriptors = previous.descriptors()[keep]
-        version = self.publish(city, [previous.items[i] for i in keep], descriptors, previous.model_id,
-                                previous.manifest.get("index_type", "flat"), previous.pois, previous.version)
-        return BuildReport(city, version, len(keep), 0, len(keep), len(previous.items) - len(keep),
-                           time.monotonic() - started)
+        version = self.publish(
+            city,
+            [previous.items[i] for i in keep],
+            descriptors,
+            previous.model_id,
+            previous.manifest.get("index_type", "flat"),
+            previous.pois,
+            previous.version,
+        )
+        return BuildReport(
+            city, version, len(keep), 0, len(keep), len(previous.items) - len(keep), time.monotonic() - started
+        )
 
     def rollback(self, city: str, version: str) -> None:
         """Publish an earlier version again; it must still exist (not garbage-collected)."""
@@ -272,13 +319,21 @@ class GalleryStore:
         for stale in folder.glob(".build-*"):
             shutil.rmtree(stale, ignore_errors=True)
         versions = self.versions(city)
-        doomed = [v for v in versions[:max(0, len(versions) - keep)] if v != current]
+        doomed = [v for v in versions[: max(0, len(versions) - keep)] if v != current]
         for version in doomed:
             shutil.rmtree(folder / version)
         return doomed
 
-    def publish(self, city: str, items: list[dict], descriptors: np.ndarray, model_id: str, index_type: str,
-                 pois: PoiTable | None = None, parent: str | None = None) -> str:
+    def publish(
+        self,
+        city: str,
+        items: list[dict],
+        descriptors: np.ndarray,
+        model_id: str,
+        index_type: str,
+        pois: PoiTable | None = None,
+        parent: str | None = None,
+    ) -> str:
         """Write `items` (dicts with the item fields) and their descriptors as a new version, publish it.
 
         `build` and `remove` end here; it is public for callers that computed descriptors
@@ -304,9 +359,15 @@ class GalleryStore:
         lat = [item["lat"] for item in items]
         lng = [item["lng"] for item in items]
         manifest = {
-            "city": city, "version": version, "parent_version": parent, "model_id": model_id,
-            "descriptor_dim": int(descriptors.shape[1]), "metric": "l2", "index_type": index_type,
-            "count": len(items), "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "city": city,
+            "version": version,
+            "parent_version": parent,
+            "model_id": model_id,
+            "descriptor_dim": int(descriptors.shape[1]),
+            "metric": "l2",
+            "index_type": index_type,
+            "count": len(items),
+            "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "bbox": {"min_lat": min(lat), "min_lng": min(lng), "max_lat": max(lat), "max_lng": max(lng)},
             "files": {name: _sha256(staging / name) for name in ("items.jsonl", "descriptors.npy", "index.faiss")},
         }
@@ -327,6 +388,15 @@ class GalleryStore:
 
 
 def item_from_record(record: ImageRecord, city: str) -> dict:
-    return {"key": record.item_key, "path": record.path, "lat": record.lat, "lng": record.lng, "city": city,
-            "date": record.date, "heading": record.heading, "pano_id": record.pano_id,
-            "crop_index": record.crop_index, "pano_path": record.pano_path}
+    return {
+        "key": record.item_key,
+        "path": record.path,
+        "lat": record.lat,
+        "lng": record.lng,
+        "city": city,
+        "date": record.date,
+        "heading": record.heading,
+        "pano_id": record.pano_id,
+        "crop_index": record.crop_index,
+        "pano_path": record.pano_path,
+    }

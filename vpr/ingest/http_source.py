@@ -153,10 +153,10 @@ def _parse_metadata(pano_id: str, body: bytes, default_city: str | None) -> list
 def _fetch_one(pano_id, meta_tpl, image_tpl, pano_dir: Path, city, client, limiter, max_attempts) -> list[str]:
     """Fetch, validate and atomically store one panorama; return its CSV row (not yet written)."""
     if not _PANO_ID.fullmatch(pano_id):
-        raise InputError("not a safe id (letters, digits, _ - . and no leading dot)", source=repr(pano_id),
-                         field="pano_id")
-    row = _parse_metadata(pano_id, _get(client, meta_tpl.replace("{pano_id}", pano_id), limiter, max_attempts),
-                          city)
+        raise InputError(
+            "not a safe id (letters, digits, _ - . and no leading dot)", source=repr(pano_id), field="pano_id"
+        )
+    row = _parse_metadata(pano_id, _get(client, meta_tpl.replace("{pano_id}", pano_id), limiter, max_attempts), city)
     image = _get(client, image_tpl.replace("{pano_id}", pano_id), limiter, max_attempts)
     if not image.startswith(b"\xff\xd8\xff"):  # JPEG magic; the folder format promises .jpg files
         raise InputError("image is not a JPEG", source=f"pano {pano_id}", field="image")
@@ -205,15 +205,29 @@ def _append(f, row: list[str]) -> None:
     os.fsync(f.fileno())
 
 
-def fetch_http_panoramas(pano_ids, metadata_url_template: str, image_url_template: str, out_dir, *,
-                         city: str | None = None, workers: int = 4, max_requests_per_s: float = 20.0,
-                         max_attempts: int = 6, timeout_s: float = 10.0, progress: bool = False) -> IngestSummary:
+def fetch_http_panoramas(
+    pano_ids,
+    metadata_url_template: str,
+    image_url_template: str,
+    out_dir,
+    *,
+    city: str | None = None,
+    workers: int = 4,
+    max_requests_per_s: float = 20.0,
+    max_attempts: int = 6,
+    timeout_s: float = 10.0,
+    progress: bool = False,
+) -> IngestSummary:
     """Fetch every id not already in out_dir/panoramas.csv. Bad records and failed ids end up in .failed."""
     for name, tpl in (("metadata_url_template", metadata_url_template), ("image_url_template", image_url_template)):
         if "{pano_id}" not in tpl:
             raise InputError(f"{tpl!r} has no {{pano_id}} placeholder", field=name)
-    for name, value in (("workers", workers), ("max_requests_per_s", max_requests_per_s),
-                        ("max_attempts", max_attempts), ("timeout_s", timeout_s)):
+    for name, value in (
+        ("workers", workers),
+        ("max_requests_per_s", max_requests_per_s),
+        ("max_attempts", max_attempts),
+        ("timeout_s", timeout_s),
+    ):
         if not value > 0:
             raise InputError(f"{value!r} must be positive", field=name)
     out_dir = Path(out_dir)
@@ -225,9 +239,12 @@ def fetch_http_panoramas(pano_ids, metadata_url_template: str, image_url_templat
     todo = iter([i for i in ids if i not in done])
     limiter = _RateLimiter(max_requests_per_s)
     limits = httpx.Limits(max_connections=workers, max_keepalive_connections=workers)
-    with csv_file, httpx.Client(timeout=timeout_s, limits=limits, follow_redirects=True) as client, \
-            tqdm(total=len(ids), initial=summary.skipped_already_done, disable=not progress, unit="pano") as bar, \
-            ThreadPoolExecutor(max_workers=workers, thread_name_prefix="http-ingest") as pool:
+    with (
+        csv_file,
+        httpx.Client(timeout=timeout_s, limits=limits, follow_redirects=True) as client,
+        tqdm(total=len(ids), initial=summary.skipped_already_done, disable=not progress, unit="pano") as bar,
+        ThreadPoolExecutor(max_workers=workers, thread_name_prefix="http-ingest") as pool,
+    ):
         for stray in pano_dir.glob(".*.tmp"):  # temp images of a killed run; the lock says no one else owns them
             stray.unlink()
         pending: dict = {}
@@ -235,8 +252,19 @@ def fetch_http_panoramas(pano_ids, metadata_url_template: str, image_url_templat
             while True:
                 # A bounded window of futures, so a million-id list doesn't become a million futures up front.
                 for pid in itertools.islice(todo, 4 * workers - len(pending)):
-                    pending[pool.submit(_fetch_one, pid, metadata_url_template, image_url_template, pano_dir,
-                                        city, client, limiter, max_attempts)] = pid
+                    pending[
+                        pool.submit(
+                            _fetch_one,
+                            pid,
+                            metadata_url_template,
+                            image_url_template,
+                            pano_dir,
+                            city,
+                            client,
+                            limiter,
+                            max_attempts,
+                        )
+                    ] = pid
                 if not pending:
                     break
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -273,10 +301,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         lines = Path(args.ids_file).read_text(encoding="utf-8").splitlines()
         ids = [s for s in (line.split("#", 1)[0].strip() for line in lines) if s]
-        summary = fetch_http_panoramas(ids, args.metadata_url, args.image_url, args.out, city=args.city,
-                                       workers=args.workers, max_requests_per_s=args.rate,
-                                       max_attempts=args.max_attempts, timeout_s=args.timeout,
-                                       progress=args.progress)
+        summary = fetch_http_panoramas(
+            ids,
+            args.metadata_url,
+            args.image_url,
+            args.out,
+            city=args.city,
+            workers=args.workers,
+            max_requests_per_s=args.rate,
+            max_attempts=args.max_attempts,
+            timeout_s=args.timeout,
+            progress=args.progress,
+        )
     except (OSError, InputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

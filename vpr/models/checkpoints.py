@@ -48,23 +48,33 @@ def _backbone_rule(m: re.Match) -> str | None:
 Rule = tuple[re.Pattern, Callable[[re.Match], str | None] | str | None]  # target None: drop the key
 _BACKBONE_N = (re.compile(r"^backbone\.(\d+)\.(.+)$"), _backbone_rule)
 _RULES: dict[str, list[Rule]] = {
-    "cosplace": [_BACKBONE_N,
-                 (re.compile(r"^aggregation\.1\.p$"), "pool.p"),
-                 (re.compile(r"^aggregation\.3\.(weight|bias)$"), r"fc.\1")],
-    "deepvg": [_BACKBONE_N,
-               (re.compile(r"^aggregation(?:\.\d+)*\.p$"), "pool.p"),
-               (re.compile(r"^aggregation(?:\.\d+)*\.conv\.weight$"), "pool.conv.weight"),
-               (re.compile(r"^aggregation(?:\.\d+)*\.centroids$"), "pool.centroids"),
-               (re.compile(r"^aggregation(?:\.\d+)+\.(weight|bias)$"), r"fc.\1")],
-    "torchvision": [(re.compile(r"^(conv1|bn1|layer[1-4])\.(.+)$"), r"backbone.\1.\2"),
-                    (re.compile(r"^fc\.(weight|bias)$"), None)],
-    "efficientnet": [(re.compile(r"^(_conv_stem|_bn0|_blocks\.\d+|_conv_head|_bn1)\.(.+)$"), r"backbone.\1.\2"),
-                     (re.compile(r"^_fc\.(weight|bias)$"), None)],
+    "cosplace": [
+        _BACKBONE_N,
+        (re.compile(r"^aggregation\.1\.p$"), "pool.p"),
+        (re.compile(r"^aggregation\.3\.(weight|bias)$"), r"fc.\1"),
+    ],
+    "deepvg": [
+        _BACKBONE_N,
+        (re.compile(r"^aggregation(?:\.\d+)*\.p$"), "pool.p"),
+        (re.compile(r"^aggregation(?:\.\d+)*\.conv\.weight$"), "pool.conv.weight"),
+        (re.compile(r"^aggregation(?:\.\d+)*\.centroids$"), "pool.centroids"),
+        (re.compile(r"^aggregation(?:\.\d+)+\.(weight|bias)$"), r"fc.\1"),
+    ],
+    "torchvision": [
+        (re.compile(r"^(conv1|bn1|layer[1-4])\.(.+)$"), r"backbone.\1.\2"),
+        (re.compile(r"^fc\.(weight|bias)$"), None),
+    ],
+    "efficientnet": [
+        (re.compile(r"^(_conv_stem|_bn0|_blocks\.\d+|_conv_head|_bn1)\.(.+)$"), r"backbone.\1.\2"),
+        (re.compile(r"^_fc\.(weight|bias)$"), None),
+    ],
     "vpr": [(re.compile(r"^(.+)$"), r"\1")],
 }
 _RULES["eigenplaces"] = _RULES["cosplace"]  # EigenPlaces reuses CosPlace's network code verbatim
 _SIGNATURE = {  # a key that must be present for auto-detection to pick the layout
-    "cosplace": "aggregation.3.weight", "deepvg": None, "torchvision": "conv1.weight",
+    "cosplace": "aggregation.3.weight",
+    "deepvg": None,
+    "torchvision": "conv1.weight",
     "efficientnet": "_conv_stem.weight",
 }
 
@@ -130,7 +140,7 @@ def _unwrap(obj: object) -> tuple[dict, dict]:
         raise CorruptFileError(f"not a state dict (found {type(obj).__name__})")
     for prefix in _PREFIXES:
         if all(k.startswith(prefix) for k in obj):
-            obj = {k[len(prefix):]: v for k, v in obj.items()}
+            obj = {k[len(prefix) :]: v for k, v in obj.items()}
     bad = [k for k, v in obj.items() if not isinstance(v, torch.Tensor)]
     if bad:
         raise CorruptFileError(f"state dict entries are not tensors: {bad[:5]}")
@@ -145,8 +155,9 @@ def _torch_load(path: Path) -> object:
     try:  # weights_only: never execute pickled code from a downloaded file
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # zip/pickle errors, or objects weights_only refuses (e.g. argparse.Namespace)
-        raise CorruptFileError(f"cannot read checkpoint ({type(exc).__name__}: {str(exc)[:200]})",
-                               source=str(path)) from exc
+        raise CorruptFileError(
+            f"cannot read checkpoint ({type(exc).__name__}: {str(exc)[:200]})", source=str(path)
+        ) from exc
 
 
 def read_checkpoint(path: str | Path, family: str | None = None) -> Checkpoint:
@@ -160,13 +171,23 @@ def read_checkpoint(path: str | Path, family: str | None = None) -> Checkpoint:
             raise CorruptFileError(f"this is a vpr checkpoint, not {family!r}", source=str(path))
         version = obj.get("version")
         if not isinstance(version, int) or version > VERSION:
-            raise CorruptFileError(f"unsupported vpr checkpoint version {version!r} (this code reads <= {VERSION})",
-                                   source=str(path), field="version")
+            raise CorruptFileError(
+                f"unsupported vpr checkpoint version {version!r} (this code reads <= {VERSION})",
+                source=str(path),
+                field="version",
+            )
         if not isinstance(obj.get("config"), dict) or not isinstance(obj.get("state_dict"), dict):
             raise CorruptFileError("vpr checkpoint lacks 'config' or 'state_dict'", source=str(path))
         sd, _ = _unwrap(obj["state_dict"])
-        return Checkpoint(str(path), "vpr", sd, obj.get("name"), obj["config"], obj.get("model_id"),
-                          extra={"model_code_version": obj.get("model_code_version")})
+        return Checkpoint(
+            str(path),
+            "vpr",
+            sd,
+            obj.get("name"),
+            obj["config"],
+            obj.get("model_id"),
+            extra={"model_code_version": obj.get("model_code_version")},
+        )
     if family == "vpr":
         raise CorruptFileError("not a vpr checkpoint (no 'format': 'vpr-checkpoint')", source=str(path))
     try:
@@ -178,13 +199,14 @@ def read_checkpoint(path: str | Path, family: str | None = None) -> Checkpoint:
         if family is None:
             best = min(_SIGNATURE, key=lambda f: len(map_state_dict(sd, f)[1]))
             unexpected = map_state_dict(sd, best)[1][:5]
-            raise CorruptFileError(f"unknown checkpoint layout (known: {', '.join(FAMILIES)}); "
-                                   f"unexpected keys: {unexpected}", source=str(path))
+            raise CorruptFileError(
+                f"unknown checkpoint layout (known: {', '.join(FAMILIES)}); unexpected keys: {unexpected}",
+                source=str(path),
+            )
     else:
         unexpected = map_state_dict(sd, family)[1]
         if unexpected:
-            raise CorruptFileError(f"not a {family!r} checkpoint; unexpected keys: {unexpected[:5]}",
-                                   source=str(path))
+            raise CorruptFileError(f"not a {family!r} checkpoint; unexpected keys: {unexpected[:5]}", source=str(path))
     return Checkpoint(str(path), family, sd, extra=extra)
 
 
@@ -198,14 +220,17 @@ def guess_backbone(keys: Sequence[str]) -> str:
         return "unknown backbone"
     bottleneck = any(".conv3." in k for k in keys)
     counts = tuple(len(b) for b in blocks)
-    depth = next((d for d, (kind, c) in RESNET_SPECS.items()
-                  if (kind == "bottleneck") == bottleneck and c[:3] == counts[:3]), None)
+    depth = next(
+        (d for d, (kind, c) in RESNET_SPECS.items() if (kind == "bottleneck") == bottleneck and c[:3] == counts[:3]),
+        None,
+    )
     name = f"resnet{depth}" if depth else f"resnet ({'bottleneck' if bottleneck else 'basic'} {counts})"
     return name + (" cut after layer3" if not blocks[3] else "")
 
 
-def apply_checkpoint(model: torch.nn.Module, ckpt: Checkpoint, *, model_name: str = "model",
-                     suggest: Sequence[str] = ()) -> None:
+def apply_checkpoint(
+    model: torch.nn.Module, ckpt: Checkpoint, *, model_name: str = "model", suggest: Sequence[str] = ()
+) -> None:
     """Copy the checkpoint's tensors into `model` (strictly: every model tensor must be provided, except
     BatchNorm num_batches_tracked and, for backbone-only layouts, everything outside the backbone)."""
     target = model.state_dict()
@@ -217,23 +242,35 @@ def apply_checkpoint(model: torch.nn.Module, ckpt: Checkpoint, *, model_name: st
     backbone_only = ckpt.family in BACKBONE_ONLY
     unexpected = [f for k, (f, _) in mapped.items() if k not in target]
     if unexpected and not backbone_only:
-        raise CorruptFileError(f"{ckpt.family} checkpoint does not fit model '{model_name}': unexpected keys "
-                               f"{unexpected[:5]}{hint}", source=src)
+        raise CorruptFileError(
+            f"{ckpt.family} checkpoint does not fit model '{model_name}': unexpected keys {unexpected[:5]}{hint}",
+            source=src,
+        )
     mapped = {k: v for k, v in mapped.items() if k in target}  # backbone-only: drop layers cut away here
-    missing = [k for k in target if k not in mapped and not k.endswith("num_batches_tracked")
-               and not (backbone_only and not k.startswith("backbone."))]
+    missing = [
+        k
+        for k in target
+        if k not in mapped
+        and not k.endswith("num_batches_tracked")
+        and not (backbone_only and not k.startswith("backbone."))
+    ]
     if missing:
-        raise CorruptFileError(f"{ckpt.family} checkpoint does not fit model '{model_name}': missing keys "
-                               f"{missing[:5]}{hint}", source=src)
+        raise CorruptFileError(
+            f"{ckpt.family} checkpoint does not fit model '{model_name}': missing keys {missing[:5]}{hint}", source=src
+        )
     new_state = dict(target)
     for key, (file_key, tensor) in mapped.items():
         if tuple(tensor.shape) != tuple(target[key].shape):
-            fix = {"fc.weight": f" (pass fc_dim={tensor.shape[0]})" if tensor.ndim == 2 else "",
-                   "pool.centroids": f" (pass netvlad_clusters={tensor.shape[0]})" if tensor.ndim == 2 else "",
-                   }.get(key, "")
-            raise CorruptFileError(f"shape mismatch for '{file_key}': file has {tuple(tensor.shape)}, model "
-                                   f"'{model_name}' expects {tuple(target[key].shape)} at '{key}'{fix}",
-                                   source=src, field=file_key)
+            fix = {
+                "fc.weight": f" (pass fc_dim={tensor.shape[0]})" if tensor.ndim == 2 else "",
+                "pool.centroids": f" (pass netvlad_clusters={tensor.shape[0]})" if tensor.ndim == 2 else "",
+            }.get(key, "")
+            raise CorruptFileError(
+                f"shape mismatch for '{file_key}': file has {tuple(tensor.shape)}, model "
+                f"'{model_name}' expects {tuple(target[key].shape)} at '{key}'{fix}",
+                source=src,
+                field=file_key,
+            )
         new_state[key] = tensor.to(target[key].dtype)
     model.load_state_dict(new_state, strict=True)
 
@@ -244,10 +281,15 @@ def save_checkpoint(model, path: str | Path) -> Path:
     (temp file + rename), so a reader never sees half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": FORMAT, "version": VERSION, "name": model.name,
-               "config": dataclasses.asdict(model.config), "model_id": model.model_id,
-               "model_code_version": getattr(model, "code_version", None),
-               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "name": model.name,
+        "config": dataclasses.asdict(model.config),
+        "model_id": model.model_id,
+        "model_code_version": getattr(model, "code_version", None),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:

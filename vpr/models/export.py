@@ -38,7 +38,8 @@ class _WithLocalMap(nn.Module):
     def forward(self, images: torch.Tensor):
         captured = []
         hook = self.model.backbone._blocks[self.block].register_forward_hook(
-            lambda _m, _i, output: captured.append(output))
+            lambda _m, _i, output: captured.append(output)
+        )
         try:
             descriptors = self.net(images)
         finally:
@@ -46,8 +47,15 @@ class _WithLocalMap(nn.Module):
         return descriptors, captured[-1]
 
 
-def export_onnx(model: VPRModel, path: str | Path, *, sample_size: tuple[int, int] | None = None,
-                include_preprocess: bool = False, opset: int = 17, local_block: int | None = None) -> Path:
+def export_onnx(
+    model: VPRModel,
+    path: str | Path,
+    *,
+    sample_size: tuple[int, int] | None = None,
+    include_preprocess: bool = False,
+    opset: int = 17,
+    local_block: int | None = None,
+) -> Path:
     """Write `model` to `path` as ONNX. Input "images": normalised float32 (N, 3, H, W), or uint8 0-255
     with include_preprocess=True; output "descriptors" (N, D). model_id, name, descriptor_dim,
     input_long_side, normalization and the input convention are stored as ONNX metadata. With
@@ -72,14 +80,27 @@ def export_onnx(model: VPRModel, path: str | Path, *, sample_size: tuple[int, in
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")  # legacy-exporter deprecation and tracer notices
-            torch.onnx.export(net, (sample,), str(path), dynamo=False, opset_version=opset,
-                              input_names=["images"], output_names=outputs, dynamic_axes=axes)
+            torch.onnx.export(
+                net,
+                (sample,),
+                str(path),
+                dynamo=False,
+                opset_version=opset,
+                input_names=["images"],
+                output_names=outputs,
+                dynamic_axes=axes,
+            )
     finally:
         model.train(was_training)
     proto = onnx.load(str(path))
-    meta = {"model_id": model.model_id, "name": model.name, "descriptor_dim": str(model.descriptor_dim),
-            "input_long_side": str(model.input_long_side), "normalization": model.config.normalization,
-            "input": "uint8 RGB 0-255 (N,3,H,W)" if include_preprocess else "normalised float32 (N,3,H,W)"}
+    meta = {
+        "model_id": model.model_id,
+        "name": model.name,
+        "descriptor_dim": str(model.descriptor_dim),
+        "input_long_side": str(model.input_long_side),
+        "normalization": model.config.normalization,
+        "input": "uint8 RGB 0-255 (N,3,H,W)" if include_preprocess else "normalised float32 (N,3,H,W)",
+    }
     if local_block is not None:
         meta["local_block"] = str(local_block)
     for k, v in meta.items():

@@ -35,23 +35,25 @@ IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 class ModelConfig:
     """Architecture + input convention. Canonicalised on construction (e.g. truncate "conv4" ->
     "layer3", normalization None -> the backbone's own), so equal models have equal configs and ids."""
-    backbone: str                      # "lite0" | "resnet18" | "resnet34" | "resnet50" | "resnet101" | "resnet152"
-    pooling: str = "gem"               # "gem" | "netvlad" | "cmap"
+
+    backbone: str  # "lite0" | "resnet18" | "resnet34" | "resnet50" | "resnet101" | "resnet152"
+    pooling: str = "gem"  # "gem" | "netvlad" | "cmap"
     truncate: str | int | None = None  # resnet: "layer4" (default) | "layer3" (= "conv4"); lite0: None | block 0..15
-    l2_before: bool = False            # L2-normalise each location's feature before pooling
-    l2_after: bool = True              # L2-normalise the final descriptor (also re-applied after projection)
-    dropout: float = 0.0               # after pooling, training only
+    l2_before: bool = False  # L2-normalise each location's feature before pooling
+    l2_after: bool = True  # L2-normalise the final descriptor (also re-applied after projection)
+    dropout: float = 0.0  # after pooling, training only
     projection_dim: int | None = None  # fitted PCA / whitening output dim (see fit_projection)
     whiten: bool = False
-    input_long_side: int = 320         # images are resized so their long side is this (see target_size)
-    normalization: str | None = None   # "lite": (x-127)/128 on 0-255; "imagenet": mean/std on 0-1
+    input_long_side: int = 320  # images are resized so their long side is this (see target_size)
+    normalization: str | None = None  # "lite": (x-127)/128 on 0-255; "imagenet": mean/std on 0-1
     netvlad_clusters: int = 64
-    fc_dim: int | None = None          # CosPlace-style Linear after pooling
-    cmap_kernel: int = 3               # local max-pool size for CMAP
+    fc_dim: int | None = None  # CosPlace-style Linear after pooling
+    cmap_kernel: int = 3  # local max-pool size for CMAP
 
     def __post_init__(self):
         def bad(field, msg):
             raise InputError(msg, field=field)
+
         if self.backbone not in BACKBONES:
             bad("backbone", f"unknown backbone {self.backbone!r}; allowed: {', '.join(BACKBONES)}")
         if self.pooling not in POOLINGS:
@@ -106,8 +108,11 @@ MODEL_CONFIGS: dict[str, ModelConfig] = {
     "resnet101-gem": _C("resnet101", "gem"),
     # CosPlace / EigenPlaces: [L2, GeM, Linear, L2] on layer4; published at 512 px. fc_dim = the released
     # descriptor size (override fc_dim= for the other released sizes).
-    **{f"{fam}-resnet{d}": _C(f"resnet{d}", "gem", fc_dim=fc, input_long_side=512, **_GEM_L2)
-       for fam in ("cosplace", "eigenplaces") for d, fc in ((18, 512), (50, 2048), (101, 2048))},
+    **{
+        f"{fam}-resnet{d}": _C(f"resnet{d}", "gem", fc_dim=fc, input_long_side=512, **_GEM_L2)
+        for fam in ("cosplace", "eigenplaces")
+        for d, fc in ((18, 512), (50, 2048), (101, 2048))
+    },
     # deep-visual-geo-localization-benchmark, ResNet "conv4" cut (layer3), trained on 640x480 images.
     # Upstream GeM leaves the output unnormalised; we L2 it (same ranking under cosine search).
     "deepvg-resnet18-gem": _C("resnet18", "gem", truncate="layer3", input_long_side=640, **_GEM_L2),
@@ -138,18 +143,28 @@ class VPRModel(nn.Module):
         with torch.random.fork_rng(devices=[]):  # seeded init, without touching the caller's RNG
             torch.manual_seed(INIT_SEED)
             self.backbone = build_backbone(config.backbone, config.truncate, pretrained=pretrained)
-            self.pool, pool_dim = build_pooling(config.pooling, self.backbone.out_channels,
-                                                clusters=config.netvlad_clusters, cmap_kernel=config.cmap_kernel)
+            self.pool, pool_dim = build_pooling(
+                config.pooling,
+                self.backbone.out_channels,
+                clusters=config.netvlad_clusters,
+                cmap_kernel=config.cmap_kernel,
+            )
             self.dropout = nn.Dropout(config.dropout) if config.dropout else nn.Identity()
             self.fc = nn.Linear(pool_dim, config.fc_dim) if config.fc_dim else None
             self.pre_projection_dim = config.fc_dim or pool_dim
             if config.projection_dim and config.projection_dim > self.pre_projection_dim:
-                raise InputError(f"projection_dim {config.projection_dim} exceeds the descriptor dim "
-                                 f"{self.pre_projection_dim}", field="projection_dim")
-            self.projection = (make_projection(self.pre_projection_dim, config.projection_dim)
-                               if config.projection_dim else None)
-        self.weights_source = ("imagenet (efficientnet-lite0 package)" if pretrained and config.backbone == "lite0"
-                               else f"random init (seed {INIT_SEED})")
+                raise InputError(
+                    f"projection_dim {config.projection_dim} exceeds the descriptor dim {self.pre_projection_dim}",
+                    field="projection_dim",
+                )
+            self.projection = (
+                make_projection(self.pre_projection_dim, config.projection_dim) if config.projection_dim else None
+            )
+        self.weights_source = (
+            "imagenet (efficientnet-lite0 package)"
+            if pretrained and config.backbone == "lite0"
+            else f"random init (seed {INIT_SEED})"
+        )
         self._id_cache: tuple | None = None
 
     # -- shapes and ids ---------------------------------------------------------------------------
@@ -183,16 +198,19 @@ class VPRModel(nn.Module):
         (x - 127) / 128; "imagenet": (x/255 - mean) / std). resize=True first scales to target_size."""
         if isinstance(images, np.ndarray):
             images = torch.from_numpy(images)
-        if not isinstance(images, torch.Tensor) or images.dtype != torch.uint8 or images.ndim != 4 \
-                or images.shape[1] != 3:
-            got = (f"{images.dtype} {tuple(images.shape)}" if isinstance(images, torch.Tensor)
-                   else type(images).__name__)
-            raise InputError(f"preprocess expects a uint8 RGB tensor of shape (N, 3, H, W), got {got}",
-                             field="images")
+        if (
+            not isinstance(images, torch.Tensor)
+            or images.dtype != torch.uint8
+            or images.ndim != 4
+            or images.shape[1] != 3
+        ):
+            got = f"{images.dtype} {tuple(images.shape)}" if isinstance(images, torch.Tensor) else type(images).__name__
+            raise InputError(f"preprocess expects a uint8 RGB tensor of shape (N, 3, H, W), got {got}", field="images")
         x = images.float()
         if resize:
-            x = F.interpolate(x, size=self.target_size(*x.shape[-2:]), mode="bilinear", align_corners=False,
-                              antialias=True)
+            x = F.interpolate(
+                x, size=self.target_size(*x.shape[-2:]), mode="bilinear", align_corners=False, antialias=True
+            )
         return normalize_images(x, self.config.normalization)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
@@ -222,8 +240,9 @@ class VPRModel(nn.Module):
     def _check_input(self, x) -> None:
         # dtype/rank are static under tracing; shape values are skipped there so export stays dynamic
         if not isinstance(x, torch.Tensor) or not x.is_floating_point() or x.ndim != 4:
-            raise InputError("model input must be a float tensor (N, 3, H, W); use preprocess() on uint8 images",
-                             field="images")
+            raise InputError(
+                "model input must be a float tensor (N, 3, H, W); use preprocess() on uint8 images", field="images"
+            )
         if not torch.jit.is_tracing() and x.shape[1] != 3:
             raise InputError(f"model input must have 3 channels, got {x.shape[1]}", field="images")
 
@@ -246,13 +265,19 @@ def compute_model_id(model: VPRModel) -> str:
 
 
 def _suggest(family: str) -> list[str]:
-    stem = {"cosplace": ("cosplace-", "eigenplaces-"), "eigenplaces": ("eigenplaces-", "cosplace-"),
-            "deepvg": ("deepvg-",), "torchvision": ("resnet",), "efficientnet": ("lite0-",)}.get(family, ())
+    stem = {
+        "cosplace": ("cosplace-", "eigenplaces-"),
+        "eigenplaces": ("eigenplaces-", "cosplace-"),
+        "deepvg": ("deepvg-",),
+        "torchvision": ("resnet",),
+        "efficientnet": ("lite0-",),
+    }.get(family, ())
     return [n for n in MODEL_CONFIGS if n.startswith(stem)]
 
 
-def load_model(name: str = DEFAULT_MODEL, checkpoint: str | Path | None = None, *, family: str | None = None,
-               **overrides) -> VPRModel:
+def load_model(
+    name: str = DEFAULT_MODEL, checkpoint: str | Path | None = None, *, family: str | None = None, **overrides
+) -> VPRModel:
     """Build a named model (MODEL_CONFIGS) in eval mode. checkpoint: a file in any layout of
     vpr.models.checkpoints (auto-detected, or family=...); for our own "vpr" checkpoints the file's
     name and config are used and `name` is ignored. overrides: ModelConfig fields (e.g. fc_dim=512)."""
@@ -277,11 +302,18 @@ def load_model(name: str = DEFAULT_MODEL, checkpoint: str | Path | None = None, 
     if ckpt is not None:
         apply_checkpoint(model, ckpt, model_name=name, suggest=_suggest(ckpt.family))
         model.weights_source = f"checkpoint {ckpt.path} ({ckpt.family})"
-        if ckpt.family == "vpr" and not overrides and ckpt.model_id and \
-                ckpt.extra.get("model_code_version") == MODEL_CODE_VERSION and \
-                model.model_id != ckpt.model_id:
-            raise CorruptFileError(f"weights do not reproduce the stored model id {ckpt.model_id} "
-                                   f"(got {model.model_id})", source=ckpt.path, field="model_id")
+        if (
+            ckpt.family == "vpr"
+            and not overrides
+            and ckpt.model_id
+            and ckpt.extra.get("model_code_version") == MODEL_CODE_VERSION
+            and model.model_id != ckpt.model_id
+        ):
+            raise CorruptFileError(
+                f"weights do not reproduce the stored model id {ckpt.model_id} (got {model.model_id})",
+                source=ckpt.path,
+                field="model_id",
+            )
     return model.eval()
 
 
@@ -291,8 +323,11 @@ def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: b
     the new model has a new config and id; `model` is unchanged."""
     d = np.asarray(descriptors.detach().cpu() if isinstance(descriptors, torch.Tensor) else descriptors)
     if d.ndim != 2 or d.shape[1] != model.pre_projection_dim:
-        raise InputError(f"fit_projection needs (n, {model.pre_projection_dim}) descriptors from "
-                         f"forward_unprojected(), got shape {d.shape}", field="descriptors")
+        raise InputError(
+            f"fit_projection needs (n, {model.pre_projection_dim}) descriptors from "
+            f"forward_unprojected(), got shape {d.shape}",
+            field="descriptors",
+        )
     a, b = fit_pca(d, dim, whiten)
     new = copy.deepcopy(model)
     new.config = dataclasses.replace(model.config, projection_dim=dim, whiten=whiten)
@@ -305,8 +340,9 @@ def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: b
     return new
 
 
-def fit_netvlad(model: VPRModel, features: np.ndarray | torch.Tensor, *, max_descriptors: int = 50_000,
-                seed: int = 1234) -> VPRModel:
+def fit_netvlad(
+    model: VPRModel, features: np.ndarray | torch.Tensor, *, max_descriptors: int = 50_000, seed: int = 1234
+) -> VPRModel:
     """New model with NetVLAD centroids/assignment initialised by k-means on backbone features, i.e.
     model.features(...) outputs (N, C, h, w) or local descriptors (M, C). The same L2 normalisation as
     forward() is applied first; at most max_descriptors (random, seeded) are clustered."""

@@ -81,16 +81,17 @@ class NetVLAD(nn.Module):
         self.alpha = 0.0  # set by init_from_features; informational
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        assign = F.softmax(self.conv(x).flatten(2), dim=1)            # N, K, hw
-        feats = x.flatten(2)                                         # N, C, hw
+        assign = F.softmax(self.conv(x).flatten(2), dim=1)  # N, K, hw
+        feats = x.flatten(2)  # N, C, hw
         # sum_i a_ki (x_i - c_k) = (A X^T)_k - (sum_i a_ki) c_k ; one bmm instead of a K-loop
         vlad = torch.bmm(assign, feats.transpose(1, 2)) - assign.sum(-1, keepdim=True) * self.centroids
-        vlad = F.normalize(vlad, p=2.0, dim=2)                       # intra-normalisation
+        vlad = F.normalize(vlad, p=2.0, dim=2)  # intra-normalisation
         return F.normalize(vlad.flatten(1), p=2.0, dim=1)
 
     @torch.no_grad()
-    def init_from_features(self, features: np.ndarray, *, normalize: bool = False, niter: int = 100,
-                           seed: int = 1234) -> None:
+    def init_from_features(
+        self, features: np.ndarray, *, normalize: bool = False, niter: int = 100, seed: int = 1234
+    ) -> None:
         """Original NetVLAD init: k-means (faiss) on local descriptors -> centroids; the assignment conv
         gets alpha * normalised centroids, alpha = -log(0.01) / mean(top1 - top2 dot products), i.e. an
         average descriptor is 100x more assigned to its nearest centroid than to the second nearest.
@@ -100,11 +101,15 @@ class NetVLAD(nn.Module):
         if x.ndim == 4:
             x = x.transpose(0, 2, 3, 1).reshape(-1, x.shape[1])
         if x.ndim != 2 or x.shape[1] != self.dim:
-            raise InputError(f"NetVLAD init needs features of shape (M, {self.dim}) or (N, {self.dim}, h, w), "
-                             f"got {tuple(np.shape(features))}", field="features")
+            raise InputError(
+                f"NetVLAD init needs features of shape (M, {self.dim}) or (N, {self.dim}, h, w), "
+                f"got {tuple(np.shape(features))}",
+                field="features",
+            )
         if x.shape[0] < self.clusters or not np.isfinite(x).all():
-            raise InputError(f"NetVLAD init needs at least {self.clusters} finite descriptors, got {x.shape[0]}",
-                             field="features")
+            raise InputError(
+                f"NetVLAD init needs at least {self.clusters} finite descriptors, got {x.shape[0]}", field="features"
+            )
         if normalize:
             x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
         x = np.ascontiguousarray(x)
@@ -112,13 +117,14 @@ class NetVLAD(nn.Module):
         kmeans.train(x)
         centroids = kmeans.centroids.astype(np.float32)
         unit = centroids / np.maximum(np.linalg.norm(centroids, axis=1, keepdims=True), 1e-12)
-        dots = unit @ x.T                                            # K, M
+        dots = unit @ x.T  # K, M
         # K=1 has no second-nearest centroid: use a unit gap (alpha = log 100, a soft assignment anyway)
         top2 = -np.partition(-dots, 1, axis=0)[:2] if self.clusters > 1 else np.stack([dots[0], dots[0] - 1])
         gap = float(np.mean(top2[0] - top2[1]))
         if not np.isfinite(gap) or gap <= 0:
-            raise InputError("NetVLAD init: descriptors do not separate into clusters (zero top-2 gap)",
-                             field="features")
+            raise InputError(
+                "NetVLAD init: descriptors do not separate into clusters (zero top-2 gap)", field="features"
+            )
         self.alpha = float(-np.log(0.01) / gap)
         # copy_ in place: keeps optimiser references valid and bumps the version counters the model id watches
         self.centroids.copy_(torch.from_numpy(centroids))

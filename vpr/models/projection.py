@@ -36,8 +36,9 @@ def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool) -> tuple[np.ndarray
     if not 0 < dim <= d_in:
         raise InputError(f"projection dim must be in 1..{d_in}, got {dim}", field="dim")
     if n <= dim:
-        raise InputError(f"fitting a {dim}-d projection needs more than {dim} descriptors, got {n}",
-                         field="descriptors")
+        raise InputError(
+            f"fitting a {dim}-d projection needs more than {dim} descriptors, got {n}", field="descriptors"
+        )
     if not np.isfinite(x).all():
         raise InputError("descriptors contain NaN or infinity", field="descriptors")
     pca = faiss.PCAMatrix(d_in, dim, -0.5 if whiten else 0.0)

@@ -37,19 +37,23 @@ class LocalFeatureExtractor:
         if not hasattr(backbone, "_blocks"):
             raise InputError("local features need a Lite0 backbone (its MBConv blocks)", field="model")
         if not 0 <= settings.block < len(backbone._blocks):
-            raise InputError(f"block {settings.block} is not in the model's {len(backbone._blocks)} blocks",
-                             field="block")
+            raise InputError(
+                f"block {settings.block} is not in the model's {len(backbone._blocks)} blocks", field="block"
+            )
         self.model, self.settings = model, settings
         self.stride = 2
-        for b in list(backbone._blocks)[:settings.block + 1]:
+        for b in list(backbone._blocks)[: settings.block + 1]:
             s = b._block_args.stride
             self.stride *= s[0] if isinstance(s, (list, tuple)) else s
         self.channels = backbone._blocks[settings.block]._block_args.output_filters
         self.levels = [LocalFeatureExtractor(self.embedder, level) for level in settings.levels()[1:]]
-        payload = json.dumps({"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()},
-                             sort_keys=True)
-        self.settings_id = (f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
-                            f"{settings.storage}-{hashlib.sha256(payload.encode()).hexdigest()[:12]}")
+        payload = json.dumps(
+            {"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()}, sort_keys=True
+        )
+        self.settings_id = (
+            f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
+            f"{settings.storage}-{hashlib.sha256(payload.encode()).hexdigest()[:12]}"
+        )
         self.images_extracted = 0
 
     @property
@@ -83,7 +87,7 @@ class LocalFeatureExtractor:
         bb = self.model.backbone
         x = self.model.preprocess(torch.from_numpy(np.array(batch, copy=True)).permute(0, 3, 1, 2).contiguous())
         x = bb._swish(bb._bn0(bb._conv_stem(x)))
-        for block in list(bb._blocks)[:self.settings.block + 1]:
+        for block in list(bb._blocks)[: self.settings.block + 1]:
             x = block(x)
         return x
 
@@ -108,7 +112,7 @@ class LocalFeatureExtractor:
             groups.setdefault(image.shape, []).append(i)
         for indices in groups.values():
             for start in range(0, len(indices), 8):
-                chunk = indices[start:start + 8]
+                chunk = indices[start : start + 8]
                 maps = self.feature_maps(np.stack([prepared[i] for i in chunk]))
                 for i, fmap in zip(chunk, maps):
                     out[i] = self.from_map(fmap)

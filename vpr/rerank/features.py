@@ -18,11 +18,12 @@ from vpr.errors import CorruptFileError, InputError
 @dataclass
 class LocalFeatures:
     """One image's local features: unit descriptors (n, C) and cell centres (n, 2) as (x, y) in cells."""
-    descriptors: np.ndarray   # int8 (×127) or float16
-    xy: np.ndarray            # uint16 cell indices (x, y); centres are +0.5
-    grid: tuple[int, int]     # feature map (h, w)
-    stride: int               # input pixels per cell at the extraction size
-    levels: tuple = ()        # LocalFeatures at the settings' extra_scales, in their order
+
+    descriptors: np.ndarray  # int8 (×127) or float16
+    xy: np.ndarray  # uint16 cell indices (x, y); centres are +0.5
+    grid: tuple[int, int]  # feature map (h, w)
+    stride: int  # input pixels per cell at the extraction size
+    levels: tuple = ()  # LocalFeatures at the settings' extra_scales, in their order
 
     @property
     def count(self) -> int:
@@ -41,11 +42,19 @@ class LocalFeatures:
 
     def to_bytes(self) -> bytes:
         buffer = io.BytesIO()
-        arrays = {"descriptors": self.descriptors, "xy": self.xy,
-                  "meta": np.array([self.grid[0], self.grid[1], self.stride], np.int32)}
+        arrays = {
+            "descriptors": self.descriptors,
+            "xy": self.xy,
+            "meta": np.array([self.grid[0], self.grid[1], self.stride], np.int32),
+        }
         for i, level in enumerate(self.levels, start=1):
-            arrays.update({f"descriptors{i}": level.descriptors, f"xy{i}": level.xy,
-                           f"meta{i}": np.array([level.grid[0], level.grid[1], level.stride], np.int32)})
+            arrays.update(
+                {
+                    f"descriptors{i}": level.descriptors,
+                    f"xy{i}": level.xy,
+                    f"meta{i}": np.array([level.grid[0], level.grid[1], level.stride], np.int32),
+                }
+            )
         np.savez_compressed(buffer, **arrays)
         return buffer.getvalue()
 
@@ -53,17 +62,24 @@ class LocalFeatures:
     def from_bytes(cls, data: bytes, source: str = "<bytes>") -> LocalFeatures:
         try:
             with np.load(io.BytesIO(data)) as z:
+
                 def one(suffix=""):
                     meta = z[f"meta{suffix}"]
                     return cls(z[f"descriptors{suffix}"], z[f"xy{suffix}"], (int(meta[0]), int(meta[1])), int(meta[2]))
+
                 count = sum(1 for name in z.files if name.startswith("meta")) - 1
                 return dataclasses.replace(one(), levels=tuple(one(str(i)) for i in range(1, count + 1)))
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as error:
             raise CorruptFileError(f"cannot read local features ({error})", source=source) from None
 
 
-def features_from_map(fmap: torch.Tensor, stride: int, max_keypoints: int | None = None,
-                      storage: str = "int8", transform: str | None = None) -> LocalFeatures:
+def features_from_map(
+    fmap: torch.Tensor,
+    stride: int,
+    max_keypoints: int | None = None,
+    storage: str = "int8",
+    transform: str | None = None,
+) -> LocalFeatures:
     """(C, h, w) activations -> LocalFeatures (strongest cells by norm, L2-normalised, quantised)."""
     C, h, w = fmap.shape
     flat = fmap.reshape(C, h * w).T.float()

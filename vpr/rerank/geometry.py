@@ -13,7 +13,7 @@ def _normaliser(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     count = w.sum(1).clamp(min=1)
     centre = (points * w).sum(1) / count
     spread = (((points - centre[:, None]) ** 2).sum(-1, keepdim=True).sqrt() * w).sum(1) / count
-    scale = (2 ** 0.5) / spread.clamp(min=1e-6)
+    scale = (2**0.5) / spread.clamp(min=1e-6)
     T = torch.zeros(points.shape[0], 3, 3)
     T[:, 0, 0] = T[:, 1, 1] = scale[:, 0]
     T[:, 0, 2] = -scale[:, 0] * centre[:, 0]
@@ -34,11 +34,11 @@ def _design(model: str, p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor,
     """Linear rows A, b with A·h = b for correspondences p -> q (..., s, 2); rows stacked on dim -2."""
     x, y, u, v = p[..., 0], p[..., 1], q[..., 0], q[..., 1]
     one, zero = torch.ones_like(x), torch.zeros_like(x)
-    if model == "homography":   # h33 = 1, h = (h11 h12 h13 h21 h22 h23 h31 h32)
+    if model == "homography":  # h33 = 1, h = (h11 h12 h13 h21 h22 h23 h31 h32)
         r1 = torch.stack([x, y, one, zero, zero, zero, -x * u, -y * u], -1)
         r2 = torch.stack([zero, zero, zero, x, y, one, -x * v, -y * v], -1)
         return torch.cat([r1, r2], -2), torch.cat([u, v], -1)
-    if model == "affine":       # h = (a11 a12 a13 a21 a22 a23)
+    if model == "affine":  # h = (a11 a12 a13 a21 a22 a23)
         r1 = torch.stack([x, y, one, zero, zero, zero], -1)
         r2 = torch.stack([zero, zero, zero, x, y, one], -1)
         return torch.cat([r1, r2], -2), torch.cat([u, v], -1)
@@ -59,10 +59,10 @@ def _errors(model: str, M: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> to
     """Squared errors of correspondences p -> q (K, n, 2) under models M (K, T, 3, 3) -> (K, T, n):
     transfer error for homography / affine, Sampson distance for fundamental."""
     K, T = M.shape[:2]
-    ph = torch.cat([p, torch.ones_like(p[..., :1])], -1).transpose(1, 2)           # K, 3, n
-    mp = torch.bmm(M.reshape(K, T * 3, 3), ph).reshape(K, T, 3, -1)                 # one bmm per candidate
+    ph = torch.cat([p, torch.ones_like(p[..., :1])], -1).transpose(1, 2)  # K, 3, n
+    mp = torch.bmm(M.reshape(K, T * 3, 3), ph).reshape(K, T, 3, -1)  # one bmm per candidate
     a, b, c = mp[:, :, 0], mp[:, :, 1], mp[:, :, 2]
-    u, v = q[:, None, :, 0], q[:, None, :, 1]                                       # K, 1, n
+    u, v = q[:, None, :, 0], q[:, None, :, 1]  # K, 1, n
     if model == "fundamental":
         qh = torch.cat([q, torch.ones_like(q[..., :1])], -1).transpose(1, 2)
         mtq = torch.bmm(M.transpose(-1, -2)[..., :2, :].reshape(K, T * 2, 3), qh).reshape(K, T, 2, -1)
@@ -75,8 +75,14 @@ def _errors(model: str, M: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> to
 SAMPLE_SIZE = {"homography": 4, "affine": 3, "fundamental": 8}
 
 
-def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor,
-           settings: RerankSettings, return_mask: bool = False):
+def ransac(
+    p: torch.Tensor,
+    q: torch.Tensor,
+    mask: torch.Tensor,
+    weight: torch.Tensor,
+    settings: RerankSettings,
+    return_mask: bool = False,
+):
     """Batched RANSAC + least-squares refinement. p, q (K, n, 2), mask (K, n) -> inlier counts (K,)."""
     model, s, T = settings.geometry, SAMPLE_SIZE[settings.geometry], settings.hypotheses
     K, n = mask.shape
@@ -84,7 +90,7 @@ def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.T
     Tp, Tq = _normaliser(p, mask), _normaliser(q, mask)
     pn, qn = _apply(Tp, p), _apply(Tq, q)
     w = (mask.float() * weight.clamp(min=1e-3)).clone()
-    w[w.sum(1) == 0] = 1.0                                          # rows without matches: any sample
+    w[w.sum(1) == 0] = 1.0  # rows without matches: any sample
     generator = torch.Generator().manual_seed(settings.seed)
     # Draws with replacement in proportion to w, by inverting the cumulative weights: the same distribution
     # as torch.multinomial(w, T * s, replacement=True), in less time.
@@ -96,9 +102,9 @@ def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.T
     A, b = _design(model, sp, sq)
     h, info = torch.linalg.solve_ex(A, b[..., None])
     h = h[..., 0]
-    M = _to_matrix(model, h)                                       # K, T, 3, 3 in normalised coords
+    M = _to_matrix(model, h)  # K, T, 3, 3 in normalised coords
     M = _denormalise(model, M, Tp, Tq)
-    thr2 = settings.threshold ** 2
+    thr2 = settings.threshold**2
     ok = (info == 0) & torch.isfinite(M).flatten(2).all(-1)
     if settings.preemptive and n > 2 * settings.preemptive and T > settings.preemptive:
         # Preemptive scoring (Nistér 2003): rank all samples on an evenly spaced subset of the matches
@@ -110,11 +116,11 @@ def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.T
         top = torch.topk(score_sub, settings.preemptive, dim=1).indices
         M = M.gather(1, top[..., None, None].expand(-1, -1, 3, 3))
         ok = ok.gather(1, top)
-    err = _errors(model, M, p, q)                                  # K, T', n
+    err = _errors(model, M, p, q)  # K, T', n
     inl = (err < thr2) & mask[:, None] & ok[..., None]
-    counts = inl.sum(-1)                                           # K, T
+    counts = inl.sum(-1)  # K, T
     best = counts.argmax(1)
-    best_inliers = inl[torch.arange(K), best]                      # K, n
+    best_inliers = inl[torch.arange(K), best]  # K, n
     best_count = counts[torch.arange(K), best]
     Mb = M[torch.arange(K), best]
     for _ in range(settings.refine_steps):
@@ -133,14 +139,14 @@ def ransac(p: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, weight: torch.T
 
 def _denormalise(model: str, M: torch.Tensor, Tp: torch.Tensor, Tq: torch.Tensor) -> torch.Tensor:
     """Model in normalised coordinates -> pixel (cell) coordinates, M (K, T, 3, 3)."""
-    if model == "fundamental":                                     # F = Tq^T Fn Tp
+    if model == "fundamental":  # F = Tq^T Fn Tp
         return Tq.transpose(1, 2)[:, None] @ M @ Tp[:, None]
-    return torch.linalg.inv(Tq)[:, None] @ M @ Tp[:, None]         # H = Tq^-1 Hn Tp
+    return torch.linalg.inv(Tq)[:, None] @ M @ Tp[:, None]  # H = Tq^-1 Hn Tp
 
 
 def _least_squares(model: str, pn: torch.Tensor, qn: torch.Tensor, w: torch.Tensor, s: int) -> torch.Tensor | None:
     """Weighted linear least squares on all correspondences with weights w (K, n) -> (K, 3, 3)."""
-    A, b = _design(model, pn, qn)                                  # K, r*n, d ; K, r*n
+    A, b = _design(model, pn, qn)  # K, r*n, d ; K, r*n
     rows = A.shape[1] // pn.shape[1]
     ww = w.repeat(1, rows)
     At = (A * ww[..., None]).transpose(1, 2)

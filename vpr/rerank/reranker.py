@@ -18,10 +18,10 @@ from vpr.rerank.verification import verify
 
 @dataclass
 class RerankResult:
-    order: np.ndarray      # candidate positions (into the input list), best first
-    scores: np.ndarray     # fused score per input candidate
-    inliers: np.ndarray    # verified inliers per input candidate
-    matches: np.ndarray    # mutual nearest-neighbour matches per input candidate
+    order: np.ndarray  # candidate positions (into the input list), best first
+    scores: np.ndarray  # fused score per input candidate
+    inliers: np.ndarray  # verified inliers per input candidate
+    matches: np.ndarray  # mutual nearest-neighbour matches per input candidate
 
 
 def global_similarity(distances: np.ndarray) -> np.ndarray:
@@ -29,14 +29,19 @@ def global_similarity(distances: np.ndarray) -> np.ndarray:
     return 1.0 - np.asarray(distances, np.float64) / 2.0
 
 
-def rerank(query_features: LocalFeatures, candidate_features: Sequence[LocalFeatures],
-           global_distances: Sequence[float], settings: RerankSettings = MULTI_SCALE_SETTINGS) -> RerankResult:
+def rerank(
+    query_features: LocalFeatures,
+    candidate_features: Sequence[LocalFeatures],
+    global_distances: Sequence[float],
+    settings: RerankSettings = MULTI_SCALE_SETTINGS,
+) -> RerankResult:
     """Re-order candidates (in global order) by inliers + fusion_weight × global similarity.
     Ties keep the global order (stable sort)."""
     distances = np.asarray(global_distances, np.float64)
     if len(distances) != len(candidate_features):
-        raise InputError(f"{len(candidate_features)} candidates but {len(distances)} distances",
-                         field="global_distances")
+        raise InputError(
+            f"{len(candidate_features)} candidates but {len(distances)} distances", field="global_distances"
+        )
     inliers, matches = verify(query_features, candidate_features, settings)
     scores = inliers + settings.fusion_weight * global_similarity(distances)
     order = np.argsort(-scores, kind="stable")
@@ -81,8 +86,14 @@ class GalleryReranker:
             if progress:
                 progress(1)
         files, size = cache.disk_bytes()
-        return {"city": gallery.city, "settings_id": self.extractor.settings_id, "extracted": extracted,
-                "files": files, "bytes": size, "bytes_per_image": size / max(files, 1)}
+        return {
+            "city": gallery.city,
+            "settings_id": self.extractor.settings_id,
+            "extracted": extracted,
+            "files": files,
+            "bytes": size,
+            "bytes_per_image": size / max(files, 1),
+        }
 
     def query_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
         """Global descriptors and local features of query images (one pass when they share it)."""

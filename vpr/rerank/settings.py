@@ -18,27 +18,28 @@ LOCAL_CODE_VERSION = 1  # hashed into settings ids: bump when extraction semanti
 @dataclass(frozen=True)
 class RerankSettings:
     """Everything that changes local features (first block) or scores (second block)."""
+
     # extraction (part of the cache key)
-    block: int = 10                    # Lite0 MBConv block whose output is used (10: 112 ch, stride 16)
-    long_side: int = 512               # input long side for local features (512: the second pass of the
-                                       # multi-scale 320+512 global descriptor, vpr.multiscale; with a
-                                       # single-scale 320 model it takes a second, partial pass)
-    max_keypoints: int | None = None   # keep the N cells with the largest activation norm (None: all)
-    storage: str = "int8"              # "int8" (unit vectors × 127) or "float16"
-    transform: str | None = "center"   # before L2: None | "center" (minus the image's mean cell) | "sqrt"
-                                       # (signed square root) | "center_sqrt"
-    illumination: str | None = None    # query-side only: None | "clahe" | "gamma" (not in the cache key)
+    block: int = 10  # Lite0 MBConv block whose output is used (10: 112 ch, stride 16)
+    long_side: int = 512  # input long side for local features (512: the second pass of the
+    # multi-scale 320+512 global descriptor, vpr.multiscale; with a
+    # single-scale 320 model it takes a second, partial pass)
+    max_keypoints: int | None = None  # keep the N cells with the largest activation norm (None: all)
+    storage: str = "int8"  # "int8" (unit vectors × 127) or "float16"
+    transform: str | None = "center"  # before L2: None | "center" (minus the image's mean cell) | "sqrt"
+    # (signed square root) | "center_sqrt"
+    illumination: str | None = None  # query-side only: None | "clahe" | "gamma" (not in the cache key)
     # verification and scoring
     geometry: str = "fundamental"
-    threshold: float = 0.7             # inlier threshold in feature-map cells (Sampson for F)
-    hypotheses: int = 512              # RANSAC samples per candidate
-    refine_steps: int = 2              # least-squares refits on the inliers of the best sample
-    min_matches: int = 8               # fewer mutual matches than this: 0 inliers
-    min_similarity: float = 0.0        # mutual matches below this cosine are dropped
-    max_matches: int = 128             # at most this many (most similar) mutual matches per candidate
-    preemptive: int = 32               # samples pre-scored on this many matches; the best this many kept (0: off)
-    fusion_weight: float = 1.0         # score = inliers + fusion_weight * global cosine similarity
-    seed: int = 0                      # RANSAC sampling seed (deterministic results)
+    threshold: float = 0.7  # inlier threshold in feature-map cells (Sampson for F)
+    hypotheses: int = 512  # RANSAC samples per candidate
+    refine_steps: int = 2  # least-squares refits on the inliers of the best sample
+    min_matches: int = 8  # fewer mutual matches than this: 0 inliers
+    min_similarity: float = 0.0  # mutual matches below this cosine are dropped
+    max_matches: int = 128  # at most this many (most similar) mutual matches per candidate
+    preemptive: int = 32  # samples pre-scored on this many matches; the best this many kept (0: off)
+    fusion_weight: float = 1.0  # score = inliers + fusion_weight * global cosine similarity
+    seed: int = 0  # RANSAC sampling seed (deterministic results)
     # further scales (part of the cache key): local features also at these long sides, verified on their
     # own (same block, transform, geometry; threshold `extra_threshold` cells) and their inliers added.
     # (320,): the 320 pass of the global descriptor; two scales are steadier than one.
@@ -49,8 +50,9 @@ class RerankSettings:
         if self.geometry not in GEOMETRIES:
             raise InputError(f"geometry must be one of {GEOMETRIES}, got {self.geometry!r}", field="geometry")
         if self.illumination not in ILLUMINATIONS:
-            raise InputError(f"illumination must be one of {ILLUMINATIONS}, got {self.illumination!r}",
-                             field="illumination")
+            raise InputError(
+                f"illumination must be one of {ILLUMINATIONS}, got {self.illumination!r}", field="illumination"
+            )
         if self.transform not in TRANSFORMS:
             raise InputError(f"transform must be one of {TRANSFORMS}, got {self.transform!r}", field="transform")
         if self.storage not in STORAGE_DTYPES:
@@ -64,18 +66,26 @@ class RerankSettings:
         extra = tuple(dict.fromkeys(int(x) for x in self.extra_scales if int(x) != self.long_side))
         object.__setattr__(self, "extra_scales", extra)  # the main scale and repeats dropped
         if any(x < 32 for x in extra) or self.extra_threshold <= 0:
-            raise InputError(f"extra_scales must be long sides >= 32 and extra_threshold > 0, got {extra}, "
-                             f"{self.extra_threshold}", field="extra_scales")
+            raise InputError(
+                f"extra_scales must be long sides >= 32 and extra_threshold > 0, got {extra}, {self.extra_threshold}",
+                field="extra_scales",
+            )
 
     def levels(self) -> list[RerankSettings]:
         """One single-scale settings per scale: these, then one per extra scale."""
         return [dataclasses.replace(self, extra_scales=())] + [
             dataclasses.replace(self, long_side=side, threshold=self.extra_threshold, extra_scales=())
-            for side in self.extra_scales]
+            for side in self.extra_scales
+        ]
 
     def extraction_dict(self) -> dict:
-        out = {"block": self.block, "long_side": self.long_side, "max_keypoints": self.max_keypoints,
-               "storage": self.storage, "transform": self.transform}
+        out = {
+            "block": self.block,
+            "long_side": self.long_side,
+            "max_keypoints": self.max_keypoints,
+            "storage": self.storage,
+            "transform": self.transform,
+        }
         if self.extra_scales:
             out["extra_scales"] = list(self.extra_scales)
         return out

@@ -7,7 +7,11 @@ from services.gateway.db import VERSION_TABLE
 from services.gateway.models import Base
 
 connection = context.config.attributes["connection"]
-context.configure(connection=connection, target_metadata=Base.metadata, version_table=VERSION_TABLE,
-                  render_as_batch=connection.dialect.name == "sqlite")  # SQLite can only ALTER by copying
+context.configure(
+    connection=connection,
+    target_metadata=Base.metadata,
+    version_table=VERSION_TABLE,
+    render_as_batch=connection.dialect.name == "sqlite",
+)  # SQLite can only ALTER by copying
 with context.begin_transaction():
     context.run_migrations()
