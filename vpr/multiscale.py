@@ -13,9 +13,10 @@ import numpy as np
 
 from vpr.errors import InputError
 
-# The scales chosen on Gardens Point day_left → night_right only (global R@20 0.990 vs 0.985 at 320 alone,
-# R@1 0.565 vs 0.505; 320+448: 0.975, 320+640: 0.985), frozen for every other benchmark. The re-ranker's
-# local features (vpr.rerank.MULTI_SCALE_SETTINGS, 512 and 320 px) come from these two passes.
+# The scales chosen on Gardens Point day_left → night_right only, against 320 alone, 320+448 and 320+640
+# (bench/bench_gardens_point.py --ablation prints the rows; the README has the dated table), then frozen
+# for every other benchmark. The re-ranker's local features (vpr.rerank.MULTI_SCALE_SETTINGS, 512 and
+# 320 px) come from these two passes.
 DEFAULT_LONG_SIDES = (320, 512)
 
 

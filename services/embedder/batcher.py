@@ -12,25 +12,12 @@ executor (the backend's own intra-op threads do the parallel work), so the event
 health checks and admitting requests. Images that arrive during a forward pass form the next batch,
 which is where most batching comes from under load.
 
-Does batching pay on this CPU? bench/bench_embedder.py --sweep on the 2-core dev box (Intel Xeon,
-shared with other engineers' jobs: load average 2-4 throughout, so figures move ±30% between runs),
-lite0-gem at 320×180, images/s, best (median) of 6 interleaved rounds:
-
-    threads  batch   torch         onnxruntime
-       1       1     23.9 (22.3)   74.2 (65.5)
-       1       4     23.3 (21.6)   74.1 (67.5)
-       1       8     16.1 (15.8)   76.1 (71.2)
-       2       1      6.1 ( 1.1)   56.1 (48.5)
-       2       4     11.9 ( 7.0)   78.0 (59.8)
-       2       8      9.0 ( 7.1)   51.4 (41.5)
-
-At one thread, batches of 4 cost nothing and gain nothing for ONNX Runtime (8 hurts torch by 30%).
-At two threads every figure falls apart as soon as a neighbour holds one of the cores: intra-op
-threads wait for the slowest one (torch's median fell to ~1 img/s). On a quiet moment ONNX Runtime at
-two threads went from ~85 (batch 1) to ~110-120 img/s (batch 4-8), the only place batching paid.
-Hence the defaults: threads=1 (scale with replicas, one per core), max_batch=4 (free now, pays when
-threads are raised on dedicated cores), max_wait_ms=0: under load the images that queue during the
-forward pass in flight (15-60 ms) fill the next batch, and waiting longer only adds latency.
+Why the defaults (`bench/bench_embedder.py --sweep` measures them on the machine at hand; its output,
+not this docstring, carries the figures): on a shared CPU a second intra-op thread makes every pass wait
+for the slowest core, so a replica runs one thread and scales out by replicas, one per core; at one
+thread batches of a few images cost nothing and pay once threads are raised on dedicated cores, so
+max_batch=4; and waiting to fill a batch only adds latency, since under load the images that queue
+during the forward pass in flight fill the next batch, so max_wait_ms=0.
 """
 
 from __future__ import annotations

@@ -19,11 +19,8 @@ ENV_PREFIX = "VPR_EMBEDDER_"
 
 
 class EmbedderSettings(ServiceSettings, DescriptorSettings):
-    # threads / max_batch / max_wait_ms defaults are measured (bench/bench_embedder.py; the figures are in
-    # services/embedder/batcher.py): one intra-op thread per replica, scaled out by replicas, because a
-    # second thread collapses whenever the core it needs is busy (torch fell to 1-3 img/s from 17 on the
-    # shared 2-core box); at one thread batches of 4 cost nothing and pay 1.3-1.5x once threads are raised
-    # on dedicated cores; waiting to fill a batch never paid: the forward pass in flight is the window.
+    # threads / max_batch / max_wait_ms defaults: services/embedder/batcher.py says why, and
+    # bench/bench_embedder.py --sweep measures them.
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
     threads: int = Field(

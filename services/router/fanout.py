@@ -113,10 +113,10 @@ async def ask_city(
             task.cancel()
 
 
-# A shard verifies a re-ranked request's queries one after another (about 60 ms each at the served
-# settings on 2 cores), and every call must fit the per-shard deadline (1 s): 24 re-ranked uploads in one
-# call missed it every time. So re-ranked requests reach the shards in slices of this many queries, asked
-# concurrently (each shard runs them on its search threads; the slices rotate over the city's replicas).
+# A shard verifies a re-ranked request's queries one after another, and every call must fit the
+# per-shard deadline: a whole batch of re-ranked uploads in one call missed it. So re-ranked requests
+# reach the shards in slices of this many queries, asked concurrently (each shard runs them on its
+# search threads; the slices rotate over the city's replicas).
 RERANK_QUERIES_PER_CALL = 4
 
 
