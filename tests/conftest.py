@@ -38,7 +38,6 @@ def gateway_cluster(tmp_path_factory):
     from services.embedder.config import EmbedderSettings
     from services.embedder.server import create_server as create_embedder
     from services.router.config import RouterSettings
-    from services.router.server import create_server as create_router
     from services.settings import load_settings
     from services.shard.config import ShardSettings
     from tests.support.cluster import LoopThread
@@ -130,14 +129,8 @@ def gateway_cluster(tmp_path_factory):
         json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in zip(CITY_CENTRES, shards)]})
     )
 
-    async def start_router():
-        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
-        port = router.port
-        await router.start()
-        return router, port
-
-    router, router_port = loop.run(start_router())
-    yield Cluster(loop, embedder_addr, f"127.0.0.1:{router_port}", store.root, model_id, dim, items)
+    router, router_addr = loop.start_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+    yield Cluster(loop, embedder_addr, router_addr, store.root, model_id, dim, items)
     loop.run(router.stop(0))
     for shard, _ in shards:
         loop.run(shard.stop(0))

@@ -106,6 +106,17 @@ class LoopThread:
 
         return self.run(start())
 
+    def start_router(self, settings):
+        """create_server + start inside the loop, as start_shard; returns (router, address)."""
+        from services.router.server import create_server
+
+        async def start():
+            router = create_server(settings)
+            await router.start()
+            return router, f"127.0.0.1:{router.port}"
+
+        return self.run(start())
+
     def close(self) -> None:
         async def cancel_rest():
             tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]

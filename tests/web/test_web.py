@@ -91,7 +91,6 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     it: vpr.demo.build_demo through the cluster's embedder. The session's embedder (the gateway tests' one) does
     the build and the gateway's queries alike, so both share one model and no second model is loaded."""
     from services.router.config import RouterSettings
-    from services.router.server import create_server as create_router
     from services.shard.config import ShardSettings
     from vpr.api import VPR
     from vpr.cluster.remote import RemoteEmbedder
@@ -124,16 +123,10 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     shards_file = root / "shards.json"
     shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in shards.items()]}))
 
-    async def start_router():
-        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
-        port = router.port
-        await router.start()
-        return router, port
-
-    router, router_port = loop.run(start_router())
+    router, router_addr = loop.start_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
     items = {city: [(item, Path(item["path"])) for item in api.store.open(city).items] for city in cities}
     yield (
-        Cluster(loop, gateway_cluster.embedder_addr, f"127.0.0.1:{router_port}", api.store.root, model_id, dim, items),
+        Cluster(loop, gateway_cluster.embedder_addr, router_addr, api.store.root, model_id, dim, items),
         root / "data",
     )
     loop.run(router.stop(0))
