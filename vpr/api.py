@@ -301,8 +301,12 @@ class VPR:
         report: RecallReport = recall_report(ranks, radius_m)
         versions = sorted({p.gallery_version for preds in results for p in preds})
         # top-1 score for the PR curve: the fused re-rank score, or minus the global distance
+        # (an unverified top-1, answered while a shard was still preparing, ranks below every verified one)
         top_scores = np.array(
-            [-np.inf if not preds else preds[0].rerank_score if rerank else -preds[0].distance for preds in results],
+            [
+                -np.inf if not preds else preds[0].rerank_score if preds[0].verified else -preds[0].distance
+                for preds in results
+            ],
             np.float64,
         )
         _, _, ap = precision_recall(top_scores, np.array([r == 1 for r in ranks]))
@@ -316,6 +320,8 @@ class VPR:
             "git_commit": git_commit(),
             "ap": ap,
             "incomplete_queries": incomplete,  # some city did not answer them, even after retries
+            # re-ranked: queries with a prediction answered unverified, so a fallback never passes for re-ranking
+            "unverified_queries": sum(any(p.verified is False for p in preds) for preds in results) if rerank else None,
             "positives": "explicit list" if positives is not None else f"within {radius_m:g} m",
             "settings": {
                 "k": k,
@@ -424,6 +430,7 @@ class VPR:
                                 gallery_version=p.gallery_version,
                                 rerank_score=p.rerank_score,
                                 inliers=p.inliers,
+                                verified=p.verified,
                             )
                             for p in answer.predictions
                         ]

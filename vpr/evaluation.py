@@ -153,6 +153,10 @@ def markdown_table(report: dict) -> str:
         f"- commit: `{report.get('git_commit')}`",
         f"- queries: {report['count']}, positives: {positives}",
         f"- re-ranking: {'top ' + str(report['settings']['rerank_k']) if report['settings'].get('rerank') else 'off'}",
+    ]
+    if report.get("unverified_queries"):
+        lines.append(f"- unverified (a shard still preparing its features): {report['unverified_queries']} queries")
+    lines += [
         "",
         "| " + " | ".join(list(recall) + (["AP"] if "ap" in report else [])) + " |",
         "|" + "---|" * (len(recall) + ("ap" in report)),

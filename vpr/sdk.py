@@ -50,6 +50,7 @@ class RemotePrediction:
     poi_distance_m: float | None = None
     rerank_score: float | None = None  # with rerank=True: predictions are in descending fused score
     inliers: int | None = None
+    verified: bool | None = None  # with rerank=True: False where a shard answered in global order
 
     @classmethod
     def from_json(cls, data: dict) -> RemotePrediction:
@@ -74,6 +75,7 @@ class RemotePrediction:
             poi_distance_m=poi.get("distance_m"),
             rerank_score=data.get("rerank_score"),
             inliers=data.get("inliers"),
+            verified=data.get("verified"),
         )
 
 

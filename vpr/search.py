@@ -98,6 +98,7 @@ class Prediction:
     gallery_version: str
     rerank_score: float | None = None  # set when re-ranked: predictions are then in descending score
     inliers: int | None = None
+    verified: bool | None = None  # re-ranking asked: whether spatial verification scored this one
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -121,29 +122,49 @@ def confidences(distances: list[float], scores: list[float] | None = None) -> li
     return [int(round(x)) for x in 100 * weights / weights.sum()]
 
 
-def rerank_hits(reranker, query, hits: list[Hit], k: int) -> list[Hit]:
+def rerank_hits(reranker, query, hits: list[Hit], k: int, extract_missing: bool = True) -> list[Hit]:
     """One city's hits (ascending distance) -> the first `k` re-ranked by spatial verification, best
     first, with score and inliers. `reranker` is a vpr.rerank.GalleryReranker (the gallery's cached
-    local features); `query` the query's LocalFeatures. The shard and the local searcher both call this."""
+    local features); `query` the query's LocalFeatures. The shard and the local searcher both call this.
+
+    Without `extract_missing`, candidates whose features are not cached yet are not extracted here:
+    the first `k` come back in global order, unverified (no score), rather than late."""
     top = hits[:k]
     if not top:
         return []
     items = [hit.gallery.items[hit.position] for hit in top]
     features = reranker.cache(top[0].gallery.city).get_many(
-        [item["key"] for item in items], [item["path"] for item in items]
+        [item["key"] for item in items], [item["path"] for item in items], extract=extract_missing
     )
+    if features is None:
+        return top
     result = rerank(query, features, [hit.distance for hit in top], reranker.settings)
     return [top[i]._replace(score=float(result.scores[i]), inliers=int(result.inliers[i])) for i in result.order]
 
 
+def verified_lists(per_city: list[list], is_verified=lambda hit: hit.score is not None) -> bool:
+    """Whether every city's (re-ranked) list was verified. A city whose gallery features were not ready
+    answers unverified, in distance order; fused scores and bare distances do not compare, so the merged
+    answer is then the global ranking, each hit keeping its verified flag. The router merges the same way."""
+    return all(not row or is_verified(row[0]) for row in per_city)
+
+
 def merge_hits(per_city: list[list[Hit]], k: int, reranked: bool) -> list[Hit]:
-    """Exact top-k over the cities: by distance, or by descending score when re-ranked."""
-    return merge_top_k(per_city, k, (lambda hit: -hit.score) if reranked else (lambda hit: hit.distance))
+    """Exact top-k over the cities: by descending score when re-ranked and verified, else by distance."""
+    if reranked and verified_lists(per_city):
+        return merge_top_k(per_city, k, lambda hit: -hit.score)
+    return merge_top_k(by_distance(per_city, reranked), k, lambda hit: hit.distance)
 
 
-def predictions_for(hits: list[Hit]) -> list[Prediction]:
-    """Turn merged hits into predictions with metadata and nearest POI."""
-    reranked = bool(hits) and hits[0].score is not None
+def by_distance(per_city: list[list], reranked: bool) -> list[list]:
+    """Each city's list in distance order: a re-ranked list comes in score order."""
+    return [sorted(row, key=lambda hit: hit.distance) for row in per_city] if reranked else per_city
+
+
+def predictions_for(hits: list[Hit], rerank: bool = False) -> list[Prediction]:
+    """Turn merged hits into predictions with metadata and nearest POI; `rerank`: re-ranking was asked
+    for, so each prediction says whether it was verified."""
+    reranked = bool(hits) and all(hit.score is not None for hit in hits)
     scores = confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
     predictions = []
     for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
@@ -170,6 +191,7 @@ def predictions_for(hits: list[Hit]) -> list[Prediction]:
                 gallery_version=gallery.version,
                 rerank_score=None if score is None else round(score, 4),
                 inliers=inliers,
+                verified=(score is not None) if rerank else None,
             )
         )
     return predictions
@@ -207,12 +229,13 @@ class LocalSearcher:
         self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
     ) -> list[list[Prediction]]:
         reranker = checked_reranker(options, local, len(descriptors), self.reranker)
+        rerank = reranker is not None
         per_city = [
             search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
             for city in self.cities(options.cities)
         ]
         return [
-            predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None))
+            predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None), rerank)
             for q in range(len(descriptors))
         ]
 
@@ -227,9 +250,11 @@ def search_city(
     options: SearchOptions,
     reranker=None,
     local: QueryLocalFeatures | None = None,
+    extract_missing: bool = True,
 ) -> list[list[Hit]]:
     """One city's top-k per query: faiss over `options.candidates`, then (with a reranker) spatial
-    verification of those, best first. The shard's Search and LocalSearcher both run exactly this."""
+    verification of those, best first (rerank_hits says what `extract_missing` does). The shard's
+    Search and LocalSearcher both run exactly this."""
     geo = options.geo_filter
     found = gallery.search(
         descriptors,
@@ -242,7 +267,10 @@ def search_city(
     rows = [[Hit(d, gallery, p) for d, p in row] for row in found]
     if reranker is None:
         return [row[: options.k] for row in rows]
-    return [rerank_hits(reranker, q, row, options.candidates)[: options.k] for q, row in zip(local.features, rows)]
+    return [
+        rerank_hits(reranker, q, row, options.candidates, extract_missing)[: options.k]
+        for q, row in zip(local.features, rows)
+    ]
 
 
 def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, queries: int, reranker_factory):

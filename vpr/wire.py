@@ -63,13 +63,14 @@ def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
 
 
 def hit_confidences(hits) -> list[int]:
-    """The library's confidence formula over wire hits: by score when re-ranked, else by distance."""
-    reranked = bool(hits) and hits[0].reranked
+    """The library's confidence formula over wire hits: by score when all were verified, else by distance."""
+    reranked = bool(hits) and all(hit.reranked for hit in hits)
     return confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
 
 
-def predictions_from_hits(hits) -> list[Prediction]:
-    """Router/shard hits (in rank order) → the library's Predictions, with the same confidence formula."""
+def predictions_from_hits(hits, rerank: bool = False) -> list[Prediction]:
+    """Router/shard hits (in rank order) → the library's Predictions, with the same confidence formula;
+    `rerank`: re-ranking was asked for, so each prediction says whether it was verified."""
     scores = hit_confidences(hits)
     predictions = []
     for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
@@ -96,6 +97,7 @@ def predictions_from_hits(hits) -> list[Prediction]:
                 gallery_version=hit.gallery_version,
                 rerank_score=round(float(hit.score), 4) if hit.reranked else None,
                 inliers=int(hit.inliers) if hit.reranked else None,
+                verified=hit.reranked if rerank else None,
             )
         )
     return predictions

@@ -251,6 +251,7 @@ class SearchOutcome:
     coverage: dict
     gallery_versions: dict[str, str]
     latency_ms: dict[str, float] = field(default_factory=dict)
+    rerank: bool = False  # re-ranking was asked for: predictions say whether they were verified
 
 
 def coverage_dict(coverage: router_pb2.Coverage) -> dict:
@@ -321,6 +322,7 @@ class SearchEngine:
             coverage=coverage_dict(response.coverage),
             gallery_versions=dict(response.gallery_versions),
             latency_ms=latency,
+            rerank=params.rerank,
         )
 
 
@@ -358,7 +360,9 @@ def item_image_url(city: str, key: str) -> str:
     return f"/api/v1/gallery/{city}/items/image?key={quote(key, safe='')}"
 
 
-def prediction_dict(rank: int, hit: common_pb2.Hit, confidence: int, saved_url: str | None) -> dict:
+def prediction_dict(
+    rank: int, hit: common_pb2.Hit, confidence: int, saved_url: str | None, rerank: bool = False
+) -> dict:
     item = hit.item
     poi = None
     metro = ""
@@ -386,11 +390,14 @@ def prediction_dict(rank: int, hit: common_pb2.Hit, confidence: int, saved_url: 
         "gallery_version": hit.gallery_version,
         "rerank_score": round(float(hit.score), 4) if hit.reranked else None,
         "inliers": int(hit.inliers) if hit.reranked else None,
+        # re-ranking asked: False where the city's gallery features were still being prepared (global order)
+        "verified": hit.reranked if rerank else None,
     }
 
 
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
-    """One entry per query: {"query", "predictions", "coverage", "gallery_versions"}."""
+    """One entry per query: {"query", "predictions", "coverage", "gallery_versions", "verification"}
+    (verification: counts of verified and unverified predictions when re-ranking was asked, else None)."""
     entries = []
     for index, hits in enumerate(outcome.results):
         scores = hit_confidences(hits)
@@ -399,15 +406,19 @@ def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], sav
         if gps:
             query["exif_gps"] = {"lat": gps[0], "lng": gps[1]}
         predictions = [
-            prediction_dict(rank, hit, score, saved.get((index, rank)))
+            prediction_dict(rank, hit, score, saved.get((index, rank)), outcome.rerank)
             for rank, (hit, score) in enumerate(zip(hits, scores), start=1)
         ]
+        verified = sum(1 for p in predictions if p["verified"])
         entries.append(
             {
                 "query": query,
                 "predictions": predictions,
                 "coverage": outcome.coverage,
                 "gallery_versions": outcome.gallery_versions,
+                "verification": (
+                    {"verified": verified, "unverified": len(predictions) - verified} if outcome.rerank else None
+                ),
             }
         )
     return entries

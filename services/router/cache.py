@@ -1,7 +1,11 @@
 """Caches of recent router answers: Redis (shared by router replicas) or an in-process LRU.
 
-The key hashes everything that decides an answer, including the gallery version of every
-shard selected, so a published version changes the key and an old answer is never served.
+The key hashes everything in the request that decides an answer. The gallery versions are not in
+the key: a router's own view of them lags a publish by up to its Info refresh, and a router
+replica that has not refreshed yet would find the old version's answer under the old key. The
+cached answer names the versions it came from instead, and it is served only while the shards
+confirm those versions (services.router.servicer), so once every replica serves a new version,
+as `gallery update` waits for, no router answers from the old one.
 A cache never fails a search: a Redis error counts in vpr_router_cache_errors_total, is
 logged (rate-limited), and Redis is skipped for `retry_s` before the next try, so a dead
 Redis costs one failed attempt per interval instead of a timeout per query, and the cache
@@ -29,17 +33,13 @@ CACHE_MISSES = Counter("vpr_router_cache_misses_total", "router cache lookups th
 CACHE_ERRORS = Counter("vpr_router_cache_errors_total", "cache operations that failed (Redis down or slow)")
 
 
-def cache_key(request: router_pb2.RouterSearchRequest, versions: dict[str, str]) -> str:
-    """sha256 of descriptors + model id + k + circle + cities + precision + voting + re-ranking + city versions."""
+def cache_key(request: router_pb2.RouterSearchRequest) -> str:
+    """sha256 of descriptors + model id + k + circle + cities + precision + voting + re-ranking."""
     digest = hashlib.sha256()
     queries = request.queries
     digest.update(struct.pack("<II", queries.count, queries.dim))
     digest.update(queries.data)
-    for text in (
-        queries.model_id,
-        ",".join(sorted(set(request.cities))),
-        ";".join(f"{city}={version}" for city, version in sorted(versions.items())),
-    ):
+    for text in (queries.model_id, ",".join(sorted(set(request.cities)))):
         digest.update(b"\x00" + text.encode())
     digest.update(struct.pack("<III", request.k, request.precision, request.vote_groups))
     if request.HasField("circle"):

@@ -25,6 +25,7 @@ from vpr.v1 import shard_pb2
 
 log = logging.getLogger(__name__)
 INFO_TIMEOUT_S = 1.0
+CONFIRM_TIMEOUT_S = 0.25  # a cache hit's version check: slower than that, searching is the better bet
 
 
 def read_shards_file(path: Path) -> list[tuple[str, str]]:
@@ -126,6 +127,16 @@ class ShardRegistry:
             endpoint.healthy, endpoint.last_error = True, ""
         except grpc.aio.AioRpcError as error:
             self.mark_failed(endpoint, f"{error.code().name}: {error.details()}")
+
+    async def confirm_version(self, endpoint: ShardEndpoint) -> str | None:
+        """The version `endpoint` serves now (its Info, which also refreshes what we know of it), or None when
+        it does not answer within CONFIRM_TIMEOUT_S. A slow answer here is no verdict on the shard's health:
+        the search that follows finds out."""
+        try:
+            endpoint.info = await endpoint.client.info(timeout_s=CONFIRM_TIMEOUT_S)
+        except grpc.aio.AioRpcError:
+            return None
+        return endpoint.info.gallery_version
 
     async def refresh_info(self) -> None:
         await asyncio.gather(*(self.refresh_endpoint(e) for e in self.endpoints()))

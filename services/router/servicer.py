@@ -19,7 +19,7 @@ from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
-from vpr.search import SearchOptions
+from vpr.search import SearchOptions, by_distance, verified_lists
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
 from vpr.wire import descriptors_from_proto
 
@@ -113,17 +113,11 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         selected = self._select(request)
         FANOUT_WIDTH.observe(len(selected))
         plan = {city: self.registry.replicas(city) for city in selected}
-        expected_versions = {city: replicas[0].gallery_version for city, replicas in plan.items()}
 
-        if self.cache.enabled and not request.bypass_cache and selected and all(expected_versions.values()):
-            stored = await self.cache.get(cache_key(request, expected_versions))
-            if stored is not None:
-                CACHE_HITS.inc()
-                response = router_pb2.RouterSearchResponse.FromString(stored)
-                response.cached = True
-                response.coverage.hedged = 0
-                return response
-            CACHE_MISSES.inc()
+        if self.cache.enabled and not request.bypass_cache and selected:
+            cached = await self._cached(request, plan)
+            if cached is not None:
+                return cached
 
         loop = asyncio.get_running_loop()
         budget_s = deadline_s(self.settings.request_deadline_s, request)
@@ -170,12 +164,17 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         if len(answered) == 1 and not request.vote_groups:
             results = answered[0].response.results  # one city's top-k is the merged top-k: no copying hit by hit
         else:
-            # Re-ranked shard lists come best score first, so they merge by descending score.
-            key = (lambda hit: -hit.score) if request.HasField("rerank") else (lambda hit: hit.distance)
-            per_query = [
-                merge_top_k([list(o.response.results[q].hits) for o in answered], request.k, distance=key)
-                for q in range(request.queries.count)
-            ]
+            # Re-ranked shard lists come best score first; a shard whose features were not ready answers
+            # unverified, and that query's answer is then the global ranking (vpr.search.verified_lists).
+            rerank = request.HasField("rerank")
+            per_query = []
+            for q in range(request.queries.count):
+                lists = [list(o.response.results[q].hits) for o in answered]
+                if rerank and verified_lists(lists, lambda hit: hit.reranked):
+                    per_query.append(merge_top_k(lists, request.k, distance=lambda hit: -hit.score))
+                else:
+                    merged = merge_top_k(by_distance(lists, rerank), request.k, distance=lambda hit: hit.distance)
+                    per_query.append(merged)
             if request.vote_groups:
                 per_query = [vote(group, request.k) for group in group_crops(per_query, request.vote_groups)]
             results = [common_pb2.HitList(hits=hits) for hits in per_query]
@@ -202,8 +201,28 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             log.info("partial answer: %s", "; ".join(f"{f.city}@{f.address} {f.reason}" for f in coverage.failed))
         elif selected and self.cache.enabled:
             # Keyed by the versions that actually answered, so an entry's key always matches its content.
-            await self.cache.set(cache_key(request, versions), response.SerializeToString())
+            await self.cache.set(cache_key(request), response.SerializeToString())
         return response
+
+    async def _cached(self, request, plan: dict[str, list]) -> router_pb2.RouterSearchResponse | None:
+        """The cached answer, if the versions it came from are those the replicas to be asked serve now.
+
+        The replicas' Info runs beside the cache read: a hit costs one Info round trip per city
+        instead of a search, and never trusts this router's view of the versions, which lags.
+        """
+        stored, *versions = await asyncio.gather(
+            self.cache.get(cache_key(request)),
+            *(self.registry.confirm_version(replicas[0]) for replicas in plan.values()),
+        )
+        if stored is not None:
+            response = router_pb2.RouterSearchResponse.FromString(stored)
+            if dict(response.gallery_versions) == dict(zip(plan, versions)):
+                CACHE_HITS.inc()
+                response.cached = True
+                response.coverage.hedged = 0
+                return response
+        CACHE_MISSES.inc()
+        return None
 
     async def ListShards(self, request, context) -> router_pb2.ListShardsResponse:
         shards = []

@@ -24,7 +24,7 @@ from vpr.errors import ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.multiscale import descriptor_model_id
 from vpr.rerank import GalleryReranker
-from vpr.search import SearchOptions, checked_reranker, search_city
+from vpr.search import SearchOptions, checked_reranker, needs_local_features, search_city
 from vpr.v1 import common_pb2, shard_pb2, shard_pb2_grpc
 from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto, local_features_from_proto
 
@@ -43,12 +43,18 @@ SEARCH_LATENCY = Histogram(
 
 
 def _search_batch(
-    gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, reranker=None, local=None
+    gallery: GalleryVersion,
+    queries,
+    model_id: str,
+    options: SearchOptions,
+    reranker=None,
+    local=None,
+    extract_missing: bool = True,
 ) -> list:
     """The CPU part of a search (faiss, re-ranking, then metadata): runs in the search thread pool."""
     return [
         common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
-        for row in search_city(gallery, queries, model_id, options, reranker, local)
+        for row in search_city(gallery, queries, model_id, options, reranker, local, extract_missing)
     ]
 
 
@@ -76,6 +82,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self._reranker = None  # vpr.rerank.GalleryReranker, made on the first re-ranked search (or preparation)
         self._local_ready: dict[str, int] = {}  # version -> items whose local features the preparation has seen cached
         self._local_failed: set[str] = set()  # versions whose preparation raised
+        self._local_done: set[str] = set()  # versions whose preparation finished
         self._reranker_lock = threading.Lock()
         self._model = None  # the descriptor spec's VPRModel, loaded by the first check or re-ranked search
         self._model_lock = threading.Lock()
@@ -225,6 +232,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 self._local_ready[gallery.version] += count
 
             report = self.reranker(gallery).prepare(gallery, progress=one_more)
+            self._local_done.add(gallery.version)
             log.info(
                 "%s: local features of %s ready: %d extracted, %d cached (%.1f KB each) in %.1fs",
                 self.city,
@@ -237,6 +245,12 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         except Exception:  # noqa: BLE001 - searches still extract what they need
             self._local_failed.add(gallery.version)  # Info stops saying "preparing": nobody waits for it
             log.exception("%s: preparing local features of %s failed", self.city, gallery.version)
+
+    def preparing(self, version: str) -> bool:
+        """True while the background preparation of `version`'s local features is still to finish. Searches
+        then verify only candidates already cached and answer the others unverified at once: extracting them
+        on the search path, beside the preparation, would take longer than any deadline."""
+        return self.settings.rerank_prepare and version not in self._local_done and version not in self._local_failed
 
     def reranker(self, gallery: GalleryVersion):
         """Re-ranking happens here rather than in the router: verifying in the router would pull K gallery
@@ -299,8 +313,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
     def _search(self, gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, local) -> list:
         gallery.check_model(model_id)  # before the re-ranking model loads: the descriptors' error comes first
+        preparing = self.preparing(gallery.version)
+        if preparing and self._reranker is None:
+            # the preparation loads the re-ranking model; waiting here for it would outlast the deadline
+            needs_local_features(options, local, len(queries))
+            return _search_batch(gallery, queries, model_id, options)
         reranker = checked_reranker(options, local, len(queries), lambda: self.reranker(gallery))
-        return _search_batch(gallery, queries, model_id, options, reranker, local)
+        return _search_batch(gallery, queries, model_id, options, reranker, local, not preparing)
 
     async def Info(self, request, context) -> shard_pb2.ShardInfo:
         manifest = self.manifest

@@ -150,10 +150,12 @@ def test_gateway_rerank_on(gw):
     [entry] = response.json()["results"]
     predictions = entry["predictions"]
     assert predictions[0]["item_key"] == item["key"]
-    assert all(p["inliers"] is not None and p["rerank_score"] is not None for p in predictions)
+    assert all(p["inliers"] is not None and p["rerank_score"] is not None and p["verified"] for p in predictions)
+    assert entry["verification"] == {"verified": 3, "unverified": 0}
     assert [p["rerank_score"] for p in predictions] == sorted((p["rerank_score"] for p in predictions), reverse=True)
     [entry_off] = gw.search(user, [buffer.getvalue()], num_predictions=3, rerank="off").json()["results"]
-    assert all(p["inliers"] is None for p in entry_off["predictions"])
+    assert all(p["inliers"] is None and p["verified"] is None for p in entry_off["predictions"])
+    assert entry_off["verification"] is None
 
 
 def test_eval_through_the_gateway_matches_the_cluster_path(gateway_cluster, apis, gw, tmp_path):
@@ -179,3 +181,77 @@ def test_eval_through_the_gateway_matches_the_cluster_path(gateway_cluster, apis
     assert [q["ranked"] for q in through_gateway["per_query"]] == [q["ranked"] for q in direct["per_query"]]
     assert through_gateway["model_id"] == gateway_cluster.model_id
     assert (tmp_path / "report" / "report.json").is_file() and (tmp_path / "report" / "recall.png").is_file()
+
+
+def test_a_shard_still_preparing_answers_at_once_unverified_and_those_follow_the_verified(
+    gateway_cluster, apis, tmp_path
+):
+    """A fresh turin shard whose gallery features are not prepared yet (its preparation waits behind other
+    work) answers a re-ranked search at once in global order, each hit unverified, instead of extracting on
+    the search path past the deadline. Beside milan's verified hits, the query's answer is then the global ranking, each prediction saying whether it was verified;
+    once prepared, the same search is verified and ordered by score."""
+    import json
+    import shutil
+    import threading
+
+    from services.router.config import RouterSettings
+    from services.shard.config import ShardSettings
+
+    cluster, _ = apis
+    fresh = tmp_path / "store"
+    shutil.copytree(gateway_cluster.store_root / "turin", fresh / "turin", ignore=shutil.ignore_patterns("local-*"))
+    loop = gateway_cluster.loop
+    turin, turin_address = loop.start_shard(
+        ShardSettings(
+            store_root=fresh,
+            city="turin",
+            watch_interval_s=0,
+            grace_s=0,
+            input_long_side=64,
+            long_sides=CLUSTER_LONG_SIDES,
+            rerank_prepare=True,
+            eager_load=False,
+        )
+    )
+    gate = threading.Event()
+    turin.servicer._prepare_pool.submit(gate.wait, 60)  # the one preparation thread is busy elsewhere
+    loop.run(turin.servicer.ensure_loaded(), timeout=120)  # loaded (its preparation queued), as after a start
+    milan_address = next(s.address for s in loop.run(_list_shards(gateway_cluster.router_addr)) if s.city == "milan")
+    shards_file = tmp_path / "shards.json"
+    layout = {"turin": [turin_address], "milan": [milan_address]}
+    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": a} for c, a in layout.items()]}))
+    router, router_address = loop.start_router(
+        RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0)
+    )
+    try:
+        from vpr.api import VPR
+
+        mixed = VPR(fresh, embedder=cluster.embedder, router=router_address, progress=False)
+        query = [_query(gateway_cluster, "turin", 5)]
+        [predictions] = mixed.search(query, k=10, rerank=True, rerank_k=6)
+        assert not list((fresh / "turin" / "local-features").rglob("*.npz"))  # nothing extracted on the way
+        assert {p.city for p in predictions} == {"turin", "milan"}
+        assert [p.distance for p in predictions] == sorted(p.distance for p in predictions)
+        assert all(p.verified is False and p.inliers is None for p in predictions if p.city == "turin")
+        assert all(p.verified and p.inliers is not None for p in predictions if p.city == "milan")
+        assert predictions[0].item_key == gateway_cluster.items["turin"][5][0]["key"]
+
+        gate.set()
+        turin.servicer.wait_local_features(timeout_s=120)
+        [prepared] = mixed.search(query, k=10, rerank=True, rerank_k=6)
+        assert all(p.verified for p in prepared)
+        assert [p.rerank_score for p in prepared] == sorted((p.rerank_score for p in prepared), reverse=True)
+        assert prepared[0].item_key == gateway_cluster.items["turin"][5][0]["key"]
+        [plain] = mixed.search(query, k=3)
+        assert all(p.verified is None for p in plain)
+    finally:
+        gate.set()
+        loop.run(router.stop(0))
+        loop.run(turin.stop(0))
+
+
+async def _list_shards(router_address: str):
+    from vpr.cluster.clients import RouterClient
+
+    async with RouterClient(router_address, timeout_s=10) as router:
+        return (await router.list_shards()).shards

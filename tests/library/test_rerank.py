@@ -147,6 +147,9 @@ def test_cache_round_trip_and_keys(lite0, tmp_path):
     files, size = fresh.disk_bytes()
     assert files == 1 and 0 < size < 120_000  # int8, 576 + 240 cells (512 and 320 px) x 112 channels, compressed
     assert [level.grid for level in again.levels] == [level.grid for level in first.levels] == [(11, 20)]
+    # a caller on a deadline does not extract: one missing item and it gets None, nothing extracted
+    assert fresh.get_many(["item-a", "item-b"], [path, path], extract=False) is None
+    assert extractor.images_extracted == 1 and not fresh.path("item-b").exists()
     # other settings -> another folder, never mixed
     other = LocalFeatureExtractor(lite0, RerankSettings(max_keypoints=100))
     assert other.settings_id != extractor.settings_id
@@ -224,7 +227,7 @@ def test_evaluate_with_rerank_writes_reports(lite0, tmp_path):
     report = api.evaluate(
         queries, city="synth", k=5, rerank=True, rerank_k=5, out_dir=tmp_path / "out", name="synthetic"
     )
-    assert report["recall"]["R@1"] == 1.0
+    assert report["recall"]["R@1"] == 1.0 and report["unverified_queries"] == 0
     assert set(report["files"]) == {"json", "markdown", "plot", "failures_png", "failures_html"}
     saved = json.loads((tmp_path / "out" / "report.json").read_text())
     assert saved["model_id"] == lite0.model_id and saved["gallery_versions"] == ["v000001"]
@@ -237,9 +240,11 @@ def test_evaluate_with_rerank_writes_reports(lite0, tmp_path):
     # explicit ground truth, no re-ranking: same outputs, ranks by listed positive
     plain = api.evaluate(queries, city="synth", k=5, positives=truth, out_dir=tmp_path / "plain")
     assert plain["positives"] == "explicit list" and len(plain["first_positive_rank"]) == 6
+    assert plain["unverified_queries"] is None
     # search with re-ranking returns k predictions with ranks 1..k
     [predictions] = api.search([str(tmp_path / "q" / "q2.jpg")], k=3, rerank=True, rerank_k=5)
     assert [p.rank for p in predictions] == [1, 2, 3] and predictions[0].image_path.endswith("g2.jpg")
+    assert all(p.verified for p in predictions)
 
 
 def test_failure_report_rows(tmp_path):
@@ -283,3 +288,16 @@ def test_cli_eval_rerank(lite0, tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "re-ranking top 4" in out and "R@1 1.000" in out
     assert (tmp_path / "out" / "report.json").exists() and (tmp_path / "out" / "recall.png").exists()
+
+
+def test_a_merge_with_an_unverified_city_is_the_global_ranking():
+    """Verified cities merge by fused score; once one city answered unverified (its features were not ready),
+    the query's merged answer is by distance over all cities, re-ranked lists included."""
+    from vpr.search import Hit, merge_hits
+
+    verified = [Hit(0.5, None, 1, score=30.0, inliers=30), Hit(0.2, None, 2, score=10.0, inliers=10)]
+    other = [Hit(0.4, None, 3, score=20.0, inliers=20)]
+    unverified = [Hit(0.1, None, 4), Hit(0.45, None, 5)]
+    assert [h.position for h in merge_hits([verified, other], 3, True)] == [1, 3, 2]
+    assert [h.position for h in merge_hits([verified, unverified], 4, True)] == [4, 2, 5, 1]
+    assert [h.position for h in merge_hits([[], unverified], 1, True)] == [4]

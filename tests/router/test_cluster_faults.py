@@ -163,6 +163,41 @@ def test_publishing_while_querying_fails_nothing_and_never_serves_the_old_versio
         loop.run(turin.stop(0))
 
 
+def test_once_every_replica_serves_a_new_version_no_router_answers_from_the_old_one(
+    loop, store, start_router, tmp_path
+):
+    """Two routers share a Redis cache; B still believes the old version (its Info refresh is far off). Once
+    the shard serves the new version, as `gallery update` waits for, no answer of B comes from the old one,
+    though the cache holds the old answer: a hit counts only for the versions the shards confirm now."""
+    private = PrivateRedis(tmp_path).start()
+    turin, turin_address = loop.start_shard(
+        ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0.05, grace_s=0)
+    )
+    try:
+        shared = {"cache_redis_url": private.url, "cache_prefix": f"vpr:test:{uuid.uuid4().hex[:8]}:"}
+        _, client_a = start_router({"turin": [turin_address]}, **shared)
+        _, client_b = start_router({"turin": [turin_address]}, **shared, info_refresh_s=3600)
+        request = router_request(unit_rows(np.random.default_rng(21), 2), 4)
+        old = store.current_version("turin")
+        loop.run(client_b.search(request))
+        assert loop.run(client_b.search(request)).cached and loop.run(client_a.search(request)).cached
+        new = publish(store, "turin", *random_city(np.random.default_rng(22), "turin", 120), tag="c")
+        wait_until(
+            lambda: {s.gallery_version for s in loop.run(client_a.list_shards()).shards} == {new},
+            10,
+            what="router A seeing the new version",
+        )
+        assert {s.gallery_version for s in loop.run(client_b.list_shards()).shards} == {old}  # B is behind
+        for client in (client_b, client_a, client_b):
+            response = loop.run(client.search(request))
+            assert dict(response.gallery_versions) == {"turin": new}
+            assert {hit.gallery_version for hits in response.results for hit in hits.hits} == {new}
+        assert loop.run(client_b.search(request)).cached  # the new answer is cached in turn
+    finally:
+        private.stop()
+        loop.run(turin.stop(0))
+
+
 def test_sigterm_drains_and_deregisters(store):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
     shard = ShardProcess(store.root, "turin", registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix)

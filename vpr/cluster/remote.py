@@ -152,7 +152,7 @@ class ClusterSearcher:
             )
             self.last_coverage = response.coverage
             self.incomplete_queries += 0 if complete else end - start
-            results.extend(predictions_from_hits(list(result.hits)) for result in response.results)
+            results.extend(predictions_from_hits(list(r.hits), options.rerank_k > 0) for r in response.results)
         return results
 
     async def _search(self, request: router_pb2.RouterSearchRequest) -> router_pb2.RouterSearchResponse:

@@ -72,13 +72,18 @@ class LocalFeatureCache:
         self._remember(key, features)
         return len(data)
 
-    def get_many(self, keys: Sequence[str], paths: Sequence[str | Path]) -> list[LocalFeatures]:
-        """Cached features for each (key, image path), extracting and storing the missing ones."""
+    def get_many(
+        self, keys: Sequence[str], paths: Sequence[str | Path], *, extract: bool = True
+    ) -> list[LocalFeatures] | None:
+        """Cached features for each (key, image path), extracting and storing the missing ones; without
+        `extract`, None as soon as one is missing (a caller on a deadline answers without them)."""
         out = []
         for key, path in zip(keys, paths):
             features = self.load(key)
             if features is None:
                 self.misses += 1
+                if not extract:
+                    return None
                 features = self.extractor.extract_files([path])[0]
                 self.store(key, features)
             else:

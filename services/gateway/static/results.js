@@ -70,8 +70,10 @@
         el("figcaption", {text: truth ? "True position: " + truth.lat.toFixed(5) + ", " + truth.lng.toFixed(5) + " (" + truth.city + ")"
                                        : "Not a demo query: true position unknown"})])
         : el("p", {class: "hint", text: "The query image was not saved (number to save was 0)."});
-      // re-ranked searches also show how many local matches each candidate's geometry verified
-      const reranked = entry.predictions.some(function (p) { return p.inliers !== null && p.inliers !== undefined; });
+      // re-ranked searches also show how many local matches each candidate's geometry verified; a city whose
+      // gallery features were still being prepared answers in global order, and says so
+      const reranked = entry.predictions.some(function (p) { return p.verified !== null && p.verified !== undefined; });
+      const unverified = entry.verification ? entry.verification.unverified : 0;
       const rows = entry.predictions.map(function (p, pi) {
         const d = distances[qi][pi];
         return el("tr", {}, [
@@ -85,7 +87,7 @@
           el("td", {text: p.confidence + "%"}),
           el("td", {text: p.date || "—"}),
           el("td", {text: stop(p) || "—"}),
-          reranked ? el("td", {text: p.inliers}) : ""]);
+          reranked ? el("td", {text: p.verified ? p.inliers : "not verified"}) : ""]);
       });
       if (!rows.length) rows.push(el("tr", {}, [el("td", {colspan: 8, text: "No prediction inside the area."})]));
       const table = el("div", {class: "table-wrap", tabindex: 0, role: "region", "aria-label": "Predictions table for " + name}, [el("table", {class: "predictions"}, [
@@ -99,7 +101,11 @@
       const failed = (entry.coverage && entry.coverage.failed || []);
       const section = el("section", {class: "card query-result", "aria-labelledby": headingId}, [
         el("h3", {id: headingId, text: "Query " + (qi + 1) + ": " + name}),
-        failed.length ? el("p", {class: "error", text: "Not answered: " + failed.join(", ")}) : "",
+        failed.length ? el("p", {class: "error", text: "Not answered: " + failed.map(function (f) {
+          return f.city + " (" + f.reason + ")"; }).join(", ")}) : "",
+        unverified ? el("p", {class: "hint unverified", text: unverified + " of " + entry.predictions.length +
+          " predictions are not re-ranked: the gallery's local features are still being prepared, so they " +
+          "keep the global order"}) : "",
         el("div", {class: "result-grid"}, [figure, mapNode]),
         // the circle in words too: the map is a canvas, and not everyone sees it
         circle ? el("p", {class: "search-area", text: "Search area: within " + (circle.radius >= 1000 ?
