@@ -6,11 +6,10 @@ tests/gateway/conftest.py (the databases and the `gw` app). Plain helpers are in
 """
 
 import json
-from pathlib import Path
 
 import pytest
 
-from tests.support.gateway import CITY_CENTRES, CLUSTER_LONG_SIDES, ITEMS_PER_CITY, Cluster, jpeg_bytes
+from tests.support.gateway import CITY_CENTRES, CLUSTER_LONG_SIDES, Cluster
 
 
 @pytest.fixture(scope="session")
@@ -33,20 +32,15 @@ def loop():
 
 @pytest.fixture(scope="session")
 def gateway_cluster(tmp_path_factory):
-    import numpy as np
-
     from services.embedder.config import EmbedderSettings
     from services.embedder.server import create_server as create_embedder
     from services.router.config import RouterSettings
     from services.settings import load_settings
     from services.shard.config import ShardSettings
     from tests.support.cluster import LoopThread
-    from tests.support.factories import textured_image
+    from tests.support.gateway import publish_tiny_gallery
     from vpr.cluster.clients import BlockingEmbedderClient
-    from vpr.datasets import ImageRecord
-    from vpr.gallery.store import GalleryStore, item_from_record
-    from vpr.geo import offset_to_lat_lng
-    from vpr.poi import PoiTable
+    from vpr.gallery.store import GalleryStore
 
     loop = LoopThread()
     root = tmp_path_factory.mktemp("gateway-cluster")
@@ -71,40 +65,8 @@ def gateway_cluster(tmp_path_factory):
     embedder_addr = f"127.0.0.1:{embedder.port}"
 
     store = GalleryStore(root / "gallery")
-    items = {}
     with BlockingEmbedderClient(embedder_addr, timeout_s=60) as client:
-        for city_index, (city, (lat0, lng0)) in enumerate(CITY_CENTRES.items()):
-            folder = root / "images" / city
-            folder.mkdir(parents=True)
-            records = []
-            for i in range(ITEMS_PER_CITY):
-                path = folder / f"{city}_{i:02d}.jpg"
-                path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
-                lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
-                records.append(
-                    ImageRecord(
-                        path=str(path),
-                        lat=float(lat),
-                        lng=float(lng),
-                        city=city,
-                        date="2016-09",
-                        pano_id=f"{city[0]}{i}",
-                        crop_index=i % 7,
-                        heading=45.0 * (i % 8),
-                        pano_path=str(folder / f"pano{i}.jpg"),
-                    )
-                )
-            embedding = client.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
-            pois = PoiTable(
-                [f"{city.title()} Centrale", f"{city.title()} Porta"],
-                ["metro", "metro"],
-                np.array([lat0, lat0 + 0.002]),
-                np.array([lng0, lng0 + 0.002]),
-            )
-            city_items = [item_from_record(r, city) for r in records]
-            store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
-            items[city] = [(item, Path(item["path"])) for item in city_items]
-        model_id, dim = embedding.model_id, int(embedding.descriptors.shape[1])
+        items, model_id, dim = publish_tiny_gallery(store, root / "images", client)
 
     # input_long_side and long sides as the embedder has them: a re-ranking shard loads the same model
     # (same model id).
@@ -136,3 +98,10 @@ def gateway_cluster(tmp_path_factory):
         loop.run(shard.stop(0))
     loop.run(embedder.stop(0))
     loop.close()
+
+
+def pytest_terminal_summary(terminalreporter):
+    from tests.support.report import tables
+
+    for table in tables():
+        terminalreporter.write_line(table)

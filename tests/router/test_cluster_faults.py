@@ -17,10 +17,10 @@ from services.shard.config import ShardSettings
 from tests.support.cluster import (
     PrivateRedis,
     QueryStream,
-    ShardProcess,
     publish,
     random_city,
     router_request,
+    shard_process,
     unit_rows,
     wait_until,
 )
@@ -79,7 +79,7 @@ def test_a_killed_shard_shows_in_coverage_and_returns_after_restart(loop, store,
     turin, turin_address = loop.start_shard(
         ShardSettings(verify_model=False, store_root=store.root, city="turin", watch_interval_s=0, grace_s=0)
     )
-    milan = ShardProcess(store.root, "milan", watch_interval_s=0).start()
+    milan = shard_process(store.root, "milan", watch_interval_s=0).start()
     try:
         _, client = start_router({"turin": [turin_address], "milan": [milan.address]}, cache_memory_entries=0)
         requests = [router_request(unit_rows(np.random.default_rng(seed), 2), 5) for seed in range(3)]
@@ -200,7 +200,7 @@ def test_once_every_replica_serves_a_new_version_no_router_answers_from_the_old_
 
 def test_sigterm_drains_and_deregisters(store):
     prefix = f"vpr:test:{uuid.uuid4().hex[:8]}:"
-    shard = ShardProcess(store.root, "turin", registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix)
+    shard = shard_process(store.root, "turin", registry_redis_url="redis://127.0.0.1:6379/0", registry_prefix=prefix)
     shard.start()
     client = redis.Redis.from_url("redis://127.0.0.1:6379/0")
     try:

@@ -9,11 +9,13 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import grpc
@@ -160,44 +162,71 @@ def health_status(address: str, service: str = "") -> int | None:
         return None
 
 
-class ShardProcess:
-    """`python -m services.shard` on a fixed port: killable with SIGKILL and restartable on the same port."""
+class TierProcess:
+    """`python -m services.<tier>` on a fixed port, its output in `log_path`: killable (SIGKILL), pausable
+    (SIGSTOP/SIGCONT) and restartable on the same port. Settings go in as VPR_<TIER>_<NAME> variables."""
 
-    def __init__(self, store_root: Path, city: str, port: int | None = None, **settings):
+    def __init__(self, tier: str, log_path: Path, port: int | None = None, ready_timeout_s: float = 60.0, **settings):
+        prefix = f"VPR_{tier.upper()}_"
+        self.tier, self.log_path, self.ready_timeout_s = tier, Path(log_path), ready_timeout_s
         self.port = port or free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.env = {
             **os.environ,
-            "VPR_SHARD_STORE_ROOT": str(store_root),
-            "VPR_SHARD_CITY": city,
-            "VPR_SHARD_PORT": str(self.port),
-            "VPR_SHARD_LOG_LEVEL": "WARNING",
-            "VPR_SHARD_GRACE_S": "0.5",
-            "VPR_SHARD_VERIFY_MODEL": "0",  # synthetic descriptors: no vpr model made them
-            **{f"VPR_SHARD_{key.upper()}": str(value) for key, value in settings.items()},
+            f"{prefix}PORT": str(self.port),
+            f"{prefix}LOG_LEVEL": "WARNING",
+            **{f"{prefix}{key.upper()}": str(value) for key, value in settings.items()},
         }
         self.process: subprocess.Popen | None = None
+        self.starts = 0
 
-    def start(self) -> ShardProcess:
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "services.shard"],
-            cwd=ROOT,
-            env=self.env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
+    def ready(self) -> bool:
+        if self.tier == "gateway":
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as connection:
+                    connection.sendall(b"GET /readyz HTTP/1.0\r\n\r\n")
+                    return connection.recv(32).split(b" ")[1:2] == [b"200"]
+            except (OSError, IndexError):
+                return False
+        return health_status(self.address) == 1
+
+    def start(self) -> TierProcess:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", f"services.{self.tier}"], cwd=ROOT, env=self.env, stdout=log, stderr=log
+            )
+        self.starts += 1
         wait_until(
-            lambda: self.process.poll() is not None or health_status(self.address) == 1,
-            30,
-            what=f"shard on {self.address}",
+            lambda: self.process.poll() is not None or self.ready(),
+            self.ready_timeout_s,
+            interval_s=0.1,
+            what=f"{self.tier} on {self.address}",
         )
         if self.process.poll() is not None:
-            raise RuntimeError(f"shard exited: {self.process.stderr.read().decode()[-2000:]}")
+            raise RuntimeError(f"{self.tier} exited: {self.log_path.read_text()[-2000:]}")
         return self
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def rss_bytes(self) -> int:
+        """Resident memory now (VmRSS), for the load tests' growth check."""
+        for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+        raise RuntimeError(f"no VmRSS for {self.tier} pid {self.pid}")
 
     def kill(self) -> None:
         self.process.kill()
         self.process.wait(10)
+
+    def pause(self) -> None:
+        self.process.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        self.process.send_signal(signal.SIGCONT)
 
     def terminate(self) -> int:
         self.process.terminate()
@@ -205,9 +234,24 @@ class ShardProcess:
 
     def stop(self) -> None:
         if self.process and self.process.poll() is None:
+            self.resume()
             self.kill()
-        if self.process and self.process.stderr:
-            self.process.stderr.close()
+
+
+def shard_process(store_root: Path, city: str, port: int | None = None, **settings) -> TierProcess:
+    """A shard over synthetic descriptors (no vpr model made them), its log beside the store."""
+    log = Path(store_root).parent / "logs" / f"shard-{city}-{port or 'any'}-{uuid.uuid4().hex[:6]}.log"
+    return TierProcess(
+        "shard",
+        log,
+        port,
+        ready_timeout_s=30,
+        store_root=store_root,
+        city=city,
+        grace_s=0.5,
+        verify_model=0,
+        **settings,
+    )
 
 
 class PrivateRedis:

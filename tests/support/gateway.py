@@ -55,6 +55,53 @@ def jpeg_bytes(pixels) -> bytes:
     return buffer.getvalue()
 
 
+def publish_tiny_gallery(store, images_root: Path, embedder) -> tuple[dict, str, int]:
+    """ITEMS_PER_CITY textured images per city of CITY_CENTRES, embedded by `embedder` (a blocking
+    embedder client: real descriptors, so a gallery image searched as a query finds itself), published
+    with two POIs each. Returns ({city: [(item, path)]}, model id, descriptor dim)."""
+    import numpy as np
+
+    from tests.support.factories import textured_image
+    from vpr.datasets import ImageRecord
+    from vpr.gallery.store import item_from_record
+    from vpr.geo import offset_to_lat_lng
+    from vpr.poi import PoiTable
+
+    items = {}
+    for city_index, (city, (lat0, lng0)) in enumerate(CITY_CENTRES.items()):
+        folder = images_root / city
+        folder.mkdir(parents=True)
+        records = []
+        for i in range(ITEMS_PER_CITY):
+            path = folder / f"{city}_{i:02d}.jpg"
+            path.write_bytes(jpeg_bytes(textured_image(100 * city_index + i, 96, 128)))
+            lat, lng = offset_to_lat_lng(lat0, lng0, (i % 4) * 150.0, (i // 4) * 150.0)
+            records.append(
+                ImageRecord(
+                    path=str(path),
+                    lat=float(lat),
+                    lng=float(lng),
+                    city=city,
+                    date="2016-09",
+                    pano_id=f"{city[0]}{i}",
+                    crop_index=i % 7,
+                    heading=45.0 * (i % 8),
+                    pano_path=str(folder / f"pano{i}.jpg"),
+                )
+            )
+        embedding = embedder.embed([Path(r.path).read_bytes() for r in records], names=[r.path for r in records])
+        pois = PoiTable(
+            [f"{city.title()} Centrale", f"{city.title()} Porta"],
+            ["metro", "metro"],
+            np.array([lat0, lat0 + 0.002]),
+            np.array([lng0, lng0 + 0.002]),
+        )
+        city_items = [item_from_record(r, city) for r in records]
+        store.publish(city, city_items, embedding.descriptors, embedding.model_id, "flat", pois)
+        items[city] = [(item, Path(item["path"])) for item in city_items]
+    return items, embedding.model_id, int(embedding.descriptors.shape[1])
+
+
 # -- databases ----------------------------------------------------------------------------------------------
 class FreshDatabase:
     """Creates and drops private databases (schemas) on one server kind."""

@@ -62,12 +62,26 @@ def channel_target(addresses: str | Sequence[str]) -> str:
     raise ValueError(f"cannot balance over a mix of IPv4 and IPv6 addresses: {', '.join(parts)}")
 
 
+# Every rpc behind a balanced channel is idempotent (embed, search, info), so a call that a replica could
+# not answer (UNAVAILABLE: it died mid-call, or was gone before the balancer knew) is retried by gRPC
+# itself, on the next replica round_robin picks, within the caller's deadline.
+RETRY_POLICY = {
+    "maxAttempts": 3,
+    "initialBackoff": "0.05s",
+    "maxBackoff": "0.5s",
+    "backoffMultiplier": 2,
+    "retryableStatusCodes": ["UNAVAILABLE"],
+}
+
+
 def balanced_channel_options(service_name: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple]:
-    """round_robin over the target's addresses, skipping replicas not SERVING `service_name`."""
+    """round_robin over the target's addresses, skipping replicas not SERVING `service_name`, retrying
+    UNAVAILABLE on another replica (RETRY_POLICY)."""
     service_config = {
         "loadBalancingConfig": [{"round_robin": {}}],
         # route only to replicas whose grpc.health.v1 status for the service is SERVING
         "healthCheckConfig": {"serviceName": service_name},
+        "methodConfig": [{"name": [{}], "retryPolicy": RETRY_POLICY}],
     }
     return [
         ("grpc.service_config", json.dumps(service_config)),
