@@ -2,8 +2,8 @@
 
 It starts embedder ×N, builds the demo gallery through them if it is missing (a later start
 reuses it), starts one shard per city, the router and the HTTP gateway, waits until every tier
-is ready, prints where to connect (with a fresh demo login and API key), and stops everything
-cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
+is ready, prints where to connect (with a fresh demo login and API key), restarts a tier that
+crashes (with backoff, saying so), and stops everything cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
 used for the router's cache when it answers; otherwise the router caches in process.
 """
 
@@ -31,6 +31,8 @@ from vpr.cluster.remote import RemoteEmbedder
 from vpr.demo import build_demo
 
 ROOT = Path(__file__).resolve().parents[1]
+RESTART_BACKOFF_S = (1.0, 30.0)  # first wait before restarting a crashed tier, and the longest
+RESTART_RESET_S = 60.0  # a tier up this long is healthy again: its next crash waits the first backoff
 
 
 def free_port() -> int:
@@ -90,23 +92,70 @@ def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: 
 
 
 @dataclass
+class Tier:
+    """One started process of the cluster and how to start it again."""
+
+    name: str
+    module: str
+    env: dict[str, str]
+    process: subprocess.Popen
+    started_at: float = field(default_factory=time.monotonic)
+    backoff_s: float = RESTART_BACKOFF_S[0]
+    restart_at: float | None = None  # when a crashed process is due to start again
+
+
+@dataclass
 class Cluster:
     logs: Path
-    processes: list[tuple[str, subprocess.Popen]] = field(default_factory=list)
+    tiers: list[Tier] = field(default_factory=list)
+
+    @property
+    def processes(self) -> list[tuple[str, subprocess.Popen]]:
+        return [(tier.name, tier.process) for tier in self.tiers]
+
+    def _spawn(self, module: str, env: dict[str, str], name: str) -> subprocess.Popen:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        with open(self.logs / f"{name}.log", "ab") as log:
+            return subprocess.Popen(
+                [sys.executable, "-m", module],
+                env={**os.environ, **env},
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
 
     def start(self, name: str, module: str, env: dict[str, str]) -> subprocess.Popen:
-        self.logs.mkdir(parents=True, exist_ok=True)
-        log = open(self.logs / f"{name}.log", "ab")
-        process = subprocess.Popen(
-            [sys.executable, "-m", module],
-            env={**os.environ, **env},
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        self.processes.append((name, process))
-        return process
+        tier = Tier(name, module, env, self._spawn(module, env, name))
+        self.tiers.append(tier)
+        return tier.process
+
+    def supervise(self, now: float | None = None) -> None:
+        """Start again, on the same port, a tier whose process exited, after a backoff that doubles per crash
+        (RESTART_BACKOFF_S) and resets once the tier has run RESTART_RESET_S; says so on stderr. The other
+        tiers keep running: replicas and retries cover the gap (the router redials a shard by itself)."""
+        now = time.monotonic() if now is None else now
+        for tier in self.tiers:
+            if tier.process.poll() is None:
+                if now - tier.started_at >= RESTART_RESET_S:
+                    tier.backoff_s = RESTART_BACKOFF_S[0]
+                continue
+            if tier.restart_at is None:
+                tier.restart_at = now + tier.backoff_s
+                print(
+                    f"{tier.name} exited with code {tier.process.returncode}; restarting it in {tier.backoff_s:g}s "
+                    f"(see {self.logs / (tier.name + '.log')})",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            elif now >= tier.restart_at:
+                tier.process, tier.started_at, tier.restart_at = (
+                    self._spawn(tier.module, tier.env, tier.name),
+                    now,
+                    None,
+                )
+                tier.backoff_s = min(tier.backoff_s * 2, RESTART_BACKOFF_S[1])
+                print(f"{tier.name} restarted (pid {tier.process.pid})", file=sys.stderr, flush=True)
 
     def stop(self, grace_s: float = 10.0) -> None:
         for _, process in self.processes:
@@ -235,14 +284,13 @@ def launch(args) -> None:
         if args.exit_when_ready:
             return
         served = set(cities)
-        while all(process.poll() is None for _, process in cluster.processes):
+        while True:
             time.sleep(0.5)
+            cluster.supervise()
             for city in sorted(set(api.store.cities()) - served) if registry else ():
                 served.add(city)
                 _, address, _ = start_shard(city)
                 print(f"new city {city} in the store: shard at {address}", flush=True)
-        dead = [name for name, process in cluster.processes if process.poll() is not None]
-        print(f"{', '.join(dead)} stopped unexpectedly; see {logs}", file=sys.stderr)
     except KeyboardInterrupt:
         print("\nstopping the cluster", file=sys.stderr)
     finally:

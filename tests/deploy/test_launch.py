@@ -55,6 +55,19 @@ def read_until(process, marker: str, timeout_s: float) -> str:
     pytest.fail(f"no {marker!r} within {timeout_s}s; output:\n{''.join(seen)}")
 
 
+def child_pid(parent: int, module: str) -> int:
+    """The pid of `parent`'s child running `python -m module` (from /proc: no process library needed)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            arguments = (stat.parent / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and module.encode() in arguments:
+            return int(stat.parent.name)
+    raise AssertionError(f"no child of {parent} runs {module}")
+
+
 def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
     first = run_launcher(tmp_path, "--exit-when-ready")
     assert "gallery: built turin, milan, rome" in read_until(first, "cluster up", 240)
@@ -194,6 +207,21 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         assert "1 queries, positives within 25 m: R@1 1.000" in evaluated.stdout
         report = json.loads((tmp_path / "eval" / "report.json").read_text())
         assert report["settings"]["through"] == "gateway" and report["gallery_versions"] == ["v000001"]
+        # A crashed tier is started again, on its port, by the launcher alone: the same search answers.
+        os.kill(child_pid(process.pid, "services.router"), signal.SIGKILL)
+        restarted = read_until(process, "router restarted", 60)
+        assert "router exited with code -9; restarting it in 1s" in restarted
+        deadline, again = time.monotonic() + 60, None
+        while time.monotonic() < deadline and (again is None or again.returncode != 0):
+            again = subprocess.run(
+                [sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        assert again.returncode == 0, again.stderr
+        assert json.loads(again.stdout)[0]["predictions"]
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=30) == 0
     finally:
