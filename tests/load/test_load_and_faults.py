@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.support.cluster import PrivateRedis, TierProcess, wait_until
+from tests.support.cluster import NetworkNamespace, PrivateRedis, TierProcess, wait_until
 from tests.support.gateway import CLUSTER_LONG_SIDES, PASSWORD, publish_tiny_gallery
 from tests.support.report import record
 
@@ -58,6 +58,7 @@ class Answer:
 class Cluster:
     root: Path
     redis: PrivateRedis
+    milan_link: NetworkNamespace
     embedders: list[TierProcess]
     shards: dict[str, list[TierProcess]]
     routers: list[TierProcess]
@@ -96,6 +97,8 @@ def cluster(tmp_path_factory):
     root = tmp_path_factory.mktemp("load")
     logs = root / "logs"
     redis = PrivateRedis(root).start()
+    # milan's one shard lives in a network namespace of its own, so that a test can cut its link
+    milan_link = NetworkNamespace(1).create()
     started: list[TierProcess] = []
 
     def start(process: TierProcess) -> TierProcess:
@@ -112,11 +115,15 @@ def cluster(tmp_path_factory):
             items, _, _ = publish_tiny_gallery(store, root / "images", client)
         shard_settings = {"store_root": store.root, "watch_interval_s": 0.2, "grace_s": 0.5, **MODEL}
         shards = {
-            city: [
-                start(TierProcess("shard", logs / f"shard-{city}-{i}.log", city=city, **shard_settings))
-                for i in range(replicas)
-            ]
-            for city, replicas in (("turin", 2), ("milan", 1))
+            "turin": [
+                start(TierProcess("shard", logs / f"shard-turin-{i}.log", city="turin", **shard_settings))
+                for i in range(2)
+            ],
+            "milan": [
+                start(
+                    TierProcess("shard", logs / "shard-milan.log", city="milan", namespace=milan_link, **shard_settings)
+                )
+            ],
         }
         shards_file = root / "shards.json"
         shards_file.write_text(
@@ -167,11 +174,12 @@ def cluster(tmp_path_factory):
         with httpx.Client(base_url=base, timeout=10) as client:
             client.post("/api/v1/auth/login", json={"username": "admin", "password": PASSWORD}).raise_for_status()
             key = client.post("/api/v1/me/keys", json={"name": "load"}).raise_for_status().json()["key"]
-        yield Cluster(root, redis, embedders, shards, routers, gateway, key, _query_images(items))
+        yield Cluster(root, redis, milan_link, embedders, shards, routers, gateway, key, _query_images(items))
     finally:
         for process in reversed(started):
             process.stop()
         redis.stop()
+        milan_link.delete()
 
 
 def search(client: httpx.Client, cluster: Cluster, query: int) -> Answer:
@@ -356,6 +364,16 @@ def test_a_hung_shard_is_answered_around_within_the_deadline(cluster, baseline):
     within the router's deadline plus 1 s."""
     [milan] = cluster.shards["milan"]
     row, during = _fault(cluster, "SIGSTOP the milan shard", milan.pause, milan.resume, allow_partial=True)
+    assert row["partial"] > 0
+    slowest = max(a.seconds for a in during)
+    assert slowest <= ROUTER_DEADLINE_S + 1.0, f"an answer took {slowest:.2f}s"
+
+
+def test_a_shard_whose_link_is_cut_is_answered_around_within_the_deadline(cluster, baseline):
+    """The same, with milan running but unreachable: its veth link goes down (no reset, packets stop)."""
+    row, during = _fault(
+        cluster, "cut the milan shard's link", cluster.milan_link.cut, cluster.milan_link.mend, allow_partial=True
+    )
     assert row["partial"] > 0
     slowest = max(a.seconds for a in during)
     assert slowest <= ROUTER_DEADLINE_S + 1.0, f"an answer took {slowest:.2f}s"

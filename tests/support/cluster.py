@@ -166,11 +166,24 @@ class TierProcess:
     """`python -m services.<tier>` on a fixed port, its output in `log_path`: killable (SIGKILL), pausable
     (SIGSTOP/SIGCONT) and restartable on the same port. Settings go in as VPR_<TIER>_<NAME> variables."""
 
-    def __init__(self, tier: str, log_path: Path, port: int | None = None, ready_timeout_s: float = 60.0, **settings):
+    def __init__(
+        self,
+        tier: str,
+        log_path: Path,
+        port: int | None = None,
+        ready_timeout_s: float = 60.0,
+        namespace: NetworkNamespace | None = None,
+        **settings,
+    ):
+        """`namespace`: run inside that network namespace, listening on its address."""
         prefix = f"VPR_{tier.upper()}_"
         self.tier, self.log_path, self.ready_timeout_s = tier, Path(log_path), ready_timeout_s
+        self.command = [*(namespace.exec_prefix if namespace else ()), sys.executable, "-m", f"services.{tier}"]
         self.port = port or free_port()
-        self.address = f"127.0.0.1:{self.port}"
+        host = namespace.inner_ip if namespace else "127.0.0.1"
+        self.address = f"{host}:{self.port}"
+        if namespace:
+            settings["host"] = host
         self.env = {
             **os.environ,
             f"{prefix}PORT": str(self.port),
@@ -193,9 +206,7 @@ class TierProcess:
     def start(self) -> TierProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
-            self.process = subprocess.Popen(
-                [sys.executable, "-m", f"services.{self.tier}"], cwd=ROOT, env=self.env, stdout=log, stderr=log
-            )
+            self.process = subprocess.Popen(self.command, cwd=ROOT, env=self.env, stdout=log, stderr=log)
         self.starts += 1
         wait_until(
             lambda: self.process.poll() is not None or self.ready(),
@@ -252,6 +263,44 @@ def shard_process(store_root: Path, city: str, port: int | None = None, **settin
         verify_model=0,
         **settings,
     )
+
+
+class NetworkNamespace:
+    """A network namespace joined to this one by a veth pair (10.213.<n>.1 here, .2 inside), so a test can
+    cut a process's link (`ip link set down`) as a dead switch would: no reset, packets just stop. Needs
+    root; traffic stays between the two ends."""
+
+    def __init__(self, number: int):
+        self.name = f"vprt{os.getpid() % 10000}n{number}"
+        self.outer, self.inner = f"{self.name}a", f"{self.name}b"
+        self.outer_ip, self.inner_ip = f"10.213.{number}.1", f"10.213.{number}.2"
+        self.exec_prefix = ("ip", "netns", "exec", self.name)
+
+    def _ip(self, *arguments: str, inside: bool = False) -> None:
+        command = [*(self.exec_prefix if inside else ()), "ip", *arguments]
+        subprocess.run(command, check=True, capture_output=True)
+
+    def create(self) -> NetworkNamespace:
+        self.delete()
+        self._ip("netns", "add", self.name)
+        self._ip("link", "add", self.outer, "type", "veth", "peer", "name", self.inner)
+        self._ip("link", "set", self.inner, "netns", self.name)
+        self._ip("addr", "add", f"{self.outer_ip}/24", "dev", self.outer)
+        self._ip("link", "set", self.outer, "up")
+        self._ip("addr", "add", f"{self.inner_ip}/24", "dev", self.inner, inside=True)
+        self._ip("link", "set", self.inner, "up", inside=True)
+        self._ip("link", "set", "lo", "up", inside=True)
+        return self
+
+    def cut(self) -> None:
+        self._ip("link", "set", self.outer, "down")
+
+    def mend(self) -> None:
+        self._ip("link", "set", self.outer, "up")
+
+    def delete(self) -> None:
+        subprocess.run(["ip", "link", "del", self.outer], capture_output=True)
+        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
 
 
 class PrivateRedis:
