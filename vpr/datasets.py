@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,7 +92,8 @@ def read_panorama_metadata(path: str | Path, city: str | None = None) -> list[Im
         seen[pano_id] = line
         if not row.get("path"):
             candidates = [base / "panoramas" / f"{pano_id}.jpg", base / f"{pano_id}.jpg"]
-            row["path"] = str(next((c for c in candidates if c.exists()), candidates[0]))
+            # os.path.exists: False for a name no file system takes (too long, NUL), where Path.exists raises
+            row["path"] = str(next((c for c in candidates if os.path.exists(c)), candidates[0]))
         records.append(_record(row, line, str(path), base, city))
     return records
 
@@ -101,27 +104,31 @@ def read_vpr_folder(root: str | Path, split: str) -> list[ImageRecord]:
     folder = Path(root) / split
     if not folder.is_dir():
         raise NotFoundError(f"no '{split}' folder", source=str(root))
-    records = []
-    for image in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES):
-        fields = image.name.split("@")
-        if len(fields) < 7:
-            raise InputError(
-                "name must be @utm_east@utm_north@zone@letter@lat@lon@pano_id@...@", source=str(image), field="filename"
-            )
-        lat, lng = check_lat_lng(fields[5], fields[6], source=str(image))
-        pano_id = fields[7] if len(fields) > 8 else ""
-        records.append(
-            ImageRecord(
-                path=str(image.resolve()),
-                lat=lat,
-                lng=lng,
-                pano_id=pano_id,
-                extra={"utm_east": fields[1], "utm_north": fields[2]},
-            )
-        )
+    records = [
+        vpr_name_record(image.name, str(image.resolve()))
+        for image in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    ]
     if not records:
         raise InputError("holds no images", source=str(folder))
     return records
+
+
+def vpr_name_record(name: str, path: str) -> ImageRecord:
+    """The record a VPR-style file name describes (`@utm_east@utm_north@zone@letter@lat@lon@pano_id@...@`);
+    `path` is where the file is. Kept apart from the folder walk so the name alone can be checked."""
+    fields = name.split("@")
+    if len(fields) < 7:
+        raise InputError(
+            "name must be @utm_east@utm_north@zone@letter@lat@lon@pano_id@...@", source=path, field="filename"
+        )
+    lat, lng = check_lat_lng(fields[5], fields[6], source=path)
+    return ImageRecord(
+        path=path,
+        lat=lat,
+        lng=lng,
+        pano_id=fields[7] if len(fields) > 8 else "",
+        extra={"utm_east": fields[1], "utm_north": fields[2]},
+    )
 
 
 def read_images(spec: str | Path, city: str | None = None, split: str = "database") -> list[ImageRecord]:
@@ -166,6 +173,8 @@ def _read_csv(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict]]:
         raise NotFoundError("no such file", source=str(path)) from None
     except UnicodeDecodeError:
         raise InputError("not a UTF-8 text file", source=str(path)) from None
+    except csv.Error as error:  # a field past the csv module's size limit, a NUL in some Python versions
+        raise InputError(f"not a readable CSV ({error})", source=str(path), line=reader.line_num) from None
 
 
 def _read_json_rows(path: Path) -> list[tuple[int, dict]]:
@@ -187,11 +196,20 @@ def _record(row: dict, line: int, source: str, base: Path, city: str | None) -> 
     path = str(row.get("path", "")).strip()
     if not path:
         raise InputError("empty path", source=source, line=line, field="path")
+    if "\x00" in path:  # no file system has such a name; pathlib would raise ValueError on it
+        raise InputError(f"{path!r} holds a NUL character", source=source, line=line, field="path")
     lat, lng = check_lat_lng(row.get("lat"), row.get("lng"), source=source, line=line)
     heading = _optional_number(row.get("heading"), "heading", source, line)
     crop_index = _optional_number(row.get("crop_index"), "crop_index", source, line)
     if heading is not None and not -360.0 <= heading <= 360.0:
         raise InputError(f"{heading} is out of range [-360, 360]", source=source, line=line, field="heading")
+    if crop_index is not None and not (crop_index >= 0 and math.isfinite(crop_index) and crop_index.is_integer()):
+        raise InputError(
+            f"{crop_index:g} is not allowed; a crop index is an integer from 0",
+            source=source,
+            line=line,
+            field="crop_index",
+        )
     return ImageRecord(
         path=str((base / path).resolve()),
         lat=lat,
@@ -211,5 +229,5 @@ def _optional_number(value, name: str, source: str, line: int) -> float | None:
         return None
     try:
         return float(value)
-    except ValueError:
+    except (TypeError, ValueError, OverflowError):  # JSON gives lists, objects and integers past float's range
         raise InputError(f"{value!r} is not a number", source=source, line=line, field=name) from None

@@ -25,7 +25,7 @@ def check_lat_lng(lat: float, lng: float, *, source: str | None = None, line: in
     for name, value, limit in (("lat", lat, 90.0), ("lng", lng, 180.0)):
         try:
             number = float(value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: a JSON integer past float's range
             raise InputError(f"{value!r} is not a number", source=source, line=line, field=name) from None
         if not np.isfinite(number) or abs(number) > limit:
             raise InputError(f"{number} is out of range [-{limit:g}, {limit:g}]", source=source, line=line, field=name)

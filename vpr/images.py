@@ -69,7 +69,11 @@ def decode_image(
         raise
     except UnidentifiedImageError:
         raise InputError("not a readable image (unknown or corrupt format)", source=source) from None
-    except (OSError, ValueError, Image.DecompressionBombError) as error:
+    except Image.DecompressionBombError as error:
+        # Pillow's own bomb check, at twice its MAX_IMAGE_PIXELS, can fire inside Image.open, before our limit
+        # above is asked; it too reads only the header, so nothing was allocated. Said in our words.
+        raise InputError(f"the image exceeds the limit of {max_pixels} pixels ({error})", source=source) from None
+    except (OSError, ValueError) as error:
         raise InputError(f"not a readable image ({error})", source=source) from None
     return DecodedImage(pixels=pixels, source=source, exif_gps=exif_gps)
 

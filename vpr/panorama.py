@@ -35,7 +35,7 @@ class PanoramaConfig:
             raise InputError("must be in [0, 1)", field="overlap")
         if not 0 < self.band_height <= self.width // 2:
             raise InputError(f"must be in (0, {self.width // 2}]", field="band_height")
-        if abs(self.band_center_deg) + self.band_fov_deg / 2 > 90:
+        if not math.isfinite(self.band_center_deg) or abs(self.band_center_deg) + self.band_fov_deg / 2 > 90:
             raise InputError("band leaves the sphere", field="band_center_deg")
 
     @property

@@ -54,24 +54,32 @@ def read_pois(path: str | Path) -> PoiTable:
     if not path.exists():
         raise NotFoundError("no such POI file", source=str(path))
     names, kinds, lats, lngs = [], [], [], []
-    with path.open(newline="", encoding="utf-8-sig") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in ("name", "lat", "lng") if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(
-                f"missing column(s) {', '.join(missing)}; expected {','.join(POI_COLUMNS)}",
-                source=str(path),
-                line=1,
-                field=missing[0],
-            )
-        for line, row in enumerate(reader, start=2):
-            if not (row.get("name") or "").strip():
-                raise InputError("empty name", source=str(path), line=line, field="name")
-            lat, lng = check_lat_lng(row["lat"], row["lng"], source=str(path), line=line)
-            names.append(row["name"].strip())
-            kinds.append((row.get("kind") or "").strip())
-            lats.append(lat)
-            lngs.append(lng)
+    reader = None
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.DictReader(handle)
+            missing = [c for c in ("name", "lat", "lng") if c not in (reader.fieldnames or [])]
+            if missing:
+                raise InputError(
+                    f"missing column(s) {', '.join(missing)}; expected {','.join(POI_COLUMNS)}",
+                    source=str(path),
+                    line=1,
+                    field=missing[0],
+                )
+            for line, row in enumerate(reader, start=2):
+                if not (row.get("name") or "").strip():
+                    raise InputError("empty name", source=str(path), line=line, field="name")
+                lat, lng = check_lat_lng(row["lat"], row["lng"], source=str(path), line=line)
+                names.append(row["name"].strip())
+                kinds.append((row.get("kind") or "").strip())
+                lats.append(lat)
+                lngs.append(lng)
+    except UnicodeDecodeError:
+        raise InputError("not a UTF-8 text file", source=str(path)) from None
+    except csv.Error as error:  # e.g. a field past the csv module's size limit
+        raise InputError(
+            f"not a readable CSV ({error})", source=str(path), line=reader.line_num if reader else 1
+        ) from None
     return PoiTable(names, kinds, np.array(lats), np.array(lngs))
 
 

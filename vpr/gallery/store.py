@@ -38,7 +38,8 @@ DEFAULT_KEEP = 3
 
 
 def check_city(city: str) -> str:
-    if not CITY_NAME.match(city or ""):
+    # fullmatch: `$` in match() also accepts a trailing newline, and "turin\n" would name another folder
+    if not isinstance(city, str) or not CITY_NAME.fullmatch(city):
         raise InputError(
             f"{city!r} is not a valid city name (lowercase letters, digits, '-' or '_', at most 64 characters)",
             field="city",
@@ -81,6 +82,8 @@ def read_manifest(folder: Path) -> dict:
         raise NotFoundError("gallery version has no manifest", source=str(path)) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CorruptFileError(f"manifest is not valid JSON ({error})", source=str(path)) from None
+    if not isinstance(manifest, dict):
+        raise CorruptFileError(f"manifest is a JSON {type(manifest).__name__}, not an object", source=str(path))
     for key in ("city", "version", "model_id", "descriptor_dim", "count", "files"):
         if key not in manifest:
             raise CorruptFileError("manifest lacks this key", source=str(path), field=key)
