@@ -211,10 +211,16 @@ class GalleryStore:
         return pointer.read_text().strip() if pointer.exists() else None
 
     def _version_folder(self, city: str, version: str | None) -> Path:
+        asked = version
         version = version or self.current_version(city)
         if version is None:
             known = ", ".join(self.cities()) or "none"
             raise NotFoundError(f"no gallery for city {city!r}; cities: {known}", field="city")
+        if not VERSION_NAME.fullmatch(version):
+            # A name from a client (the shard's Reload) must never walk out of the city's versions folder.
+            if asked:
+                raise InputError(f"{version!r} is not a version name (v and 6 digits, e.g. v000001)", field="version")
+            raise CorruptFileError(f"names {version!r}, not a version", source=str(self.city_dir(city) / "CURRENT"))
         folder = self.city_dir(city) / "versions" / version
         if not folder.is_dir():
             raise NotFoundError(
