@@ -25,6 +25,7 @@ from collections.abc import Awaitable, Callable
 
 import grpc
 from google.protobuf import any_pb2
+from google.protobuf.message import DecodeError
 from google.rpc import code_pb2, error_details_pb2, status_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
@@ -68,8 +69,30 @@ def configure_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=level, handlers=[handler], force=True)
 
 
+class _Undecodable:
+    """A request whose bytes its message type could not parse. grpc answers a deserializer's exception with
+    UNKNOWN, which reads as a crash of ours; the interceptor refuses this stand-in as INVALID_ARGUMENT instead."""
+
+    def __init__(self, error: DecodeError):
+        self.error = error
+
+
+def _tolerant(deserializer):
+    if deserializer is None:
+        return None
+
+    def parse(data: bytes):
+        try:
+            return deserializer(data)
+        except DecodeError as error:
+            return _Undecodable(error)
+
+    return parse
+
+
 class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
-    """Request id from metadata (or a new one), request count and latency per rpc and status."""
+    """Request id from metadata (or a new one), request count and latency per rpc and status; a request that is
+    not a valid protobuf of the method's type is refused here, before any handler sees it."""
 
     def __init__(self, tier: str):
         self.tier = tier
@@ -88,6 +111,12 @@ class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
             started = time.perf_counter()
             code = "OK"
             try:
+                if isinstance(request, _Undecodable):
+                    await abort(
+                        context,
+                        grpc.StatusCode.INVALID_ARGUMENT,
+                        f"{method}: the request is not a valid protobuf message ({request.error})",
+                    )
                 return await inner(request, context)
             except asyncio.CancelledError:
                 code = "CANCELLED"
@@ -102,7 +131,9 @@ class ObservabilityInterceptor(grpc.aio.ServerInterceptor):
                 RPC_LATENCY.labels(tier, method).observe(time.perf_counter() - started)
 
         return grpc.unary_unary_rpc_method_handler(
-            observed, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer
+            observed,
+            request_deserializer=_tolerant(handler.request_deserializer),
+            response_serializer=handler.response_serializer,
         )
 
 
@@ -252,6 +283,7 @@ def start_metrics(settings: ServiceSettings) -> int | None:
 # -- errors on the wire ------------------------------------------------------------------------------------
 # Domain errors -> gRPC codes, first match wins. The field travels in google.rpc.BadRequest details, so a
 # client (the gateway) reads it instead of parsing the message.
+MAX_STATUS_MESSAGE = 2000  # characters of a status message; see abort
 STATUS_BY_ERROR = (
     (NotFoundError, grpc.StatusCode.NOT_FOUND),
     (CorruptFileError, grpc.StatusCode.DATA_LOSS),
@@ -282,6 +314,11 @@ async def abort(
     trailing_metadata: tuple = (),
 ) -> None:
     """End the rpc with `code` and `message`, the field in the rich details when known."""
+    if len(message) > MAX_STATUS_MESSAGE:
+        # The message travels twice in the trailers (grpc-message and the rich details), and trailers over
+        # grpc's 16 KiB limit reach the client as a RESOURCE_EXHAUSTED of their own: echoing a 10 kB city name
+        # back would hide the refusal it explains.
+        message = f"{message[:MAX_STATUS_MESSAGE]}... ({len(message) - MAX_STATUS_MESSAGE} more characters)"
     status = error_status(code, message, field)
     await context.abort(code, message, trailing_metadata=tuple(trailing_metadata) + tuple(status.trailing_metadata))
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from vpr.errors import InputError
+from vpr.errors import CorruptFileError, InputError
 from vpr.poi import NearestPoi
 from vpr.rerank import LocalFeatures
 from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences
@@ -21,15 +21,25 @@ def descriptors_to_proto(descriptors: np.ndarray, model_id: str) -> common_pb2.D
 
 
 def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
-    """(count, dim) float32; refuses a batch whose byte length does not match its shape."""
+    """(count, dim) float32; refuses a batch without queries, whose byte length does not match its shape, or
+    holding NaN or infinity (faiss would rank those as distances, and every confidence after them is NaN)."""
     if not batch.model_id:
         raise InputError("descriptor batch carries no model id", field="model_id")
+    if batch.count == 0:
+        raise InputError("descriptor batch holds no query; send at least one", field="descriptors")
     expected = batch.count * batch.dim * 4
     if batch.dim == 0 or len(batch.data) != expected:
         raise InputError(
             f"{len(batch.data)} bytes for {batch.count}×{batch.dim} float32 (needs {expected})", field="descriptors"
         )
-    return np.frombuffer(batch.data, dtype="<f4").reshape(batch.count, batch.dim).astype(np.float32)
+    matrix = np.frombuffer(batch.data, dtype="<f4").reshape(batch.count, batch.dim).astype(np.float32)
+    finite = np.isfinite(matrix).all(axis=1)
+    if not finite.all():
+        raise InputError(
+            f"descriptor {int(np.flatnonzero(~finite)[0])} holds NaN or infinity; descriptors must be finite",
+            field="descriptors",
+        )
+    return matrix
 
 
 def hit_to_proto(hit: Hit) -> common_pb2.Hit:
@@ -106,13 +116,15 @@ def local_features_to_proto(local: QueryLocalFeatures) -> common_pb2.LocalFeatur
 
 
 def local_features_from_proto(batch: common_pb2.LocalFeatureBatch) -> QueryLocalFeatures:
-    """Refuses a batch without settings id; CorruptFileError names the unreadable entry."""
+    """Refuses a batch without settings id, or with an unreadable entry (named): the bytes are the caller's,
+    so that is bad input (INVALID_ARGUMENT), not a corrupt file of ours (DATA_LOSS)."""
     if not batch.settings_id:
         raise InputError("local feature batch carries no settings id", field="local_features")
-    return QueryLocalFeatures(
-        [LocalFeatures.from_bytes(data, f"local_features[{i}]") for i, data in enumerate(batch.features)],
-        batch.settings_id,
-    )
+    try:
+        features = [LocalFeatures.from_bytes(data, f"local_features[{i}]") for i, data in enumerate(batch.features)]
+    except CorruptFileError as error:
+        raise InputError(error.message, source=error.source, field="local_features") from None
+    return QueryLocalFeatures(features, batch.settings_id)
 
 
 def rerank_to_proto(local: QueryLocalFeatures, k: int) -> common_pb2.RerankRequest:

@@ -69,7 +69,8 @@ class LocalFeatures:
 
                 count = sum(1 for name in z.files if name.startswith("meta")) - 1
                 return dataclasses.replace(one(), levels=tuple(one(str(i)) for i in range(1, count + 1)))
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as error:
+        # IndexError, TypeError: a readable archive whose arrays have the wrong shape or kind
+        except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as error:
             raise CorruptFileError(f"cannot read local features ({error})", source=source) from None
 
 
