@@ -8,12 +8,15 @@ spellings: `file[]` or `files`, and any parameter in the query string or the for
 from __future__ import annotations
 
 from fastapi import Request
+from starlette.exceptions import HTTPException
 
 from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError
 from services.gateway.querystring import lenient_query
 
 FORM_TYPES = ("multipart/form-data", "application/x-www-form-urlencoded")
+MAX_FORM_FIELDS = 200
+MAX_PART_BYTES = 64 * 1024  # a form value (not a file): parameters are short
 
 
 def is_form(request: Request) -> bool:
@@ -21,8 +24,35 @@ def is_form(request: Request) -> bool:
 
 
 async def read_form(request: Request, settings: GatewaySettings):
-    """The request's form, parsed once (Starlette caches it) under the upload limits."""
-    return await request.form(max_files=settings.max_files_per_request + 1, max_fields=200, max_part_size=64 * 1024)
+    """The request's form, parsed once (Starlette caches it) under the upload limits.
+
+    Starlette refuses a form past its own limits (files, fields, part size) or one it cannot parse (a part header
+    line over python-multipart's 4 KiB, such as a very long file name) with a bare 400; it is said again here
+    with the field it concerns, in the same words as our own limits."""
+    try:
+        return await request.form(
+            max_files=settings.max_files_per_request + 1, max_fields=MAX_FORM_FIELDS, max_part_size=MAX_PART_BYTES
+        )
+    except HTTPException as error:
+        if error.status_code != 400:  # 413 from the size limit passes through as it is
+            raise
+        detail = str(error.detail)
+        if detail.startswith("Too many files"):
+            raise ApiError(
+                400, f"more files than the limit of {settings.max_files_per_request} per request", field="files"
+            ) from None
+        if detail.startswith("Too many fields"):
+            raise ApiError(400, f"more than {MAX_FORM_FIELDS} form fields", field="form") from None
+        if "maximum size" in detail:
+            raise ApiError(
+                400, f"a form field (not a file) is larger than {MAX_PART_BYTES} bytes", field="form"
+            ) from None
+        raise ApiError(
+            400,
+            f"the multipart form cannot be read ({detail}): malformed, or a part header such as a file name "
+            "longer than 4 KiB",
+            field="form",
+        ) from None
 
 
 async def values_and_files(
