@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import re
 import time
 import uuid
 from datetime import timedelta
@@ -26,6 +27,8 @@ if TYPE_CHECKING:  # state.Gateway holds a JobRunner: imported at run time it wo
     from services.gateway.state import Gateway
 
 log = logging.getLogger(__name__)
+
+JOB_ID = re.compile(r"[0-9a-f]{32}")  # uuid4().hex, as start() names a job
 
 
 class JobRunner:
@@ -118,7 +121,9 @@ class JobRunner:
 
     def status(self, job_id: str, principal) -> dict:
         with self.gateway.database.session() as db:
-            job = db.get(SearchJob, job_id) if len(job_id) <= 32 else None
+            # Only a name start() could have made reaches the database: PostgreSQL refuses a NUL in text
+            # with an error of its own, which would be a 500 rather than this 404.
+            job = db.get(SearchJob, job_id) if JOB_ID.fullmatch(job_id) else None
             if job is None or (job.user_id != principal.user_id and not principal.is_admin):
                 raise ApiError(404, "no such job", field="job_id")
             status = job.status

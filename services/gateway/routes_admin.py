@@ -23,7 +23,9 @@ admin_router = APIRouter(prefix="/api/v1/admin", dependencies=[Depends(admin_pri
 
 
 class NewKey(BaseModel):
-    name: str = Field("key", max_length=100)
+    # No control characters: a NUL is refused by PostgreSQL with an error of its own (a 500 rather than this
+    # 422), and CR/LF or escapes in a label shown in listings and pages serve no one.
+    name: str = Field("key", max_length=100, pattern=r"^[^\x00-\x1f\x7f]*$")
 
 
 class PasswordChange(BaseModel):
