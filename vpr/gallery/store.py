@@ -38,7 +38,8 @@ DEFAULT_KEEP = 3
 
 
 def check_city(city: str) -> str:
-    if not CITY_NAME.match(city or ""):
+    # fullmatch: `$` in match() also accepts a trailing newline, and "turin\n" would name another folder
+    if not isinstance(city, str) or not CITY_NAME.fullmatch(city):
         raise InputError(
             f"{city!r} is not a valid city name (lowercase letters, digits, '-' or '_', at most 64 characters)",
             field="city",
@@ -81,6 +82,8 @@ def read_manifest(folder: Path) -> dict:
         raise NotFoundError("gallery version has no manifest", source=str(path)) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CorruptFileError(f"manifest is not valid JSON ({error})", source=str(path)) from None
+    if not isinstance(manifest, dict):
+        raise CorruptFileError(f"manifest is a JSON {type(manifest).__name__}, not an object", source=str(path))
     for key in ("city", "version", "model_id", "descriptor_dim", "count", "files"):
         if key not in manifest:
             raise CorruptFileError("manifest lacks this key", source=str(path), field=key)
@@ -208,10 +211,16 @@ class GalleryStore:
         return pointer.read_text().strip() if pointer.exists() else None
 
     def _version_folder(self, city: str, version: str | None) -> Path:
+        asked = version
         version = version or self.current_version(city)
         if version is None:
             known = ", ".join(self.cities()) or "none"
             raise NotFoundError(f"no gallery for city {city!r}; cities: {known}", field="city")
+        if not VERSION_NAME.fullmatch(version):
+            # A name from a client (the shard's Reload) must never walk out of the city's versions folder.
+            if asked:
+                raise InputError(f"{version!r} is not a version name (v and 6 digits, e.g. v000001)", field="version")
+            raise CorruptFileError(f"names {version!r}, not a version", source=str(self.city_dir(city) / "CURRENT"))
         folder = self.city_dir(city) / "versions" / version
         if not folder.is_dir():
             raise NotFoundError(
