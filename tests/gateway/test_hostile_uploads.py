@@ -109,6 +109,11 @@ def jpeg_declaring(width: int, height: int, small_jpeg: bytes) -> bytes:
     return bytes(data)
 
 
+# Files and parameters are refused before any database work: one database shows it. Names reach the
+# database, so their tests run on all three.
+SQLITE_ONLY = pytest.mark.parametrize("gateway_databases", ["sqlite"], indirect=True)
+
+
 @pytest.fixture(scope="module")
 def picture(gateway_cluster):
     """A gallery image of the session cluster (turin item 3) and a second one (milan item 5) as PIL images."""
@@ -204,6 +209,7 @@ def assert_refused(response, status: int, field: str | None, *words: str) -> dic
     return error
 
 
+@SQLITE_ONLY
 # -- accepted formats -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("endpoint", ["v1", "thesis"])
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -253,6 +259,7 @@ REFUSED_CASES = [
 ]
 
 
+@SQLITE_ONLY
 @pytest.mark.parametrize("endpoint", ["v1", "thesis"])
 @pytest.mark.parametrize("case", REFUSED_CASES)
 def test_bad_files_are_refused_naming_the_file_and_the_problem(gw, picture, disk_before, case, endpoint):
@@ -279,6 +286,7 @@ def test_a_declared_30000_squared_image_is_refused_without_allocating_it(picture
     assert peak < 5_000_000, f"{peak} bytes allocated while refusing a header"
 
 
+@SQLITE_ONLY
 def test_bodies_and_files_over_the_limits_are_refused(gw, disk_before):
     user = gw.user()
     settings = gw.settings
@@ -293,6 +301,7 @@ def test_bodies_and_files_over_the_limits_are_refused(gw, disk_before):
         assert_refused(response, 413, None, str(settings.max_request_bytes))
 
 
+@SQLITE_ONLY
 @pytest.mark.parametrize("endpoint", ["v1", "thesis"])
 @pytest.mark.parametrize("extra", [1, 2, 20])
 def test_too_many_files_are_refused_naming_the_files_field(gw, picture, disk_before, endpoint, extra):
@@ -334,6 +343,7 @@ PARAMETER_CASES = [
 ]
 
 
+@SQLITE_ONLY
 @pytest.mark.parametrize("endpoint", ["v1", "thesis"])
 @pytest.mark.parametrize("params, field, words", PARAMETER_CASES, ids=[str(case[0])[:60] for case in PARAMETER_CASES])
 def test_bad_search_parameters_are_refused_naming_the_field(gw, picture, disk_before, endpoint, params, field, words):
@@ -342,6 +352,7 @@ def test_bad_search_parameters_are_refused_naming_the_field(gw, picture, disk_be
     assert_refused(search(gw, user, [("q.jpg", ok)], endpoint, **params), 400, field, words)
 
 
+@SQLITE_ONLY
 def test_bad_parameters_in_the_thesis_query_string_are_refused_too(gw, picture, disk_before):
     """The thesis's clients put everything in the query string (with '?' for '&'); the same rules apply there."""
     user = gw.user()
@@ -361,12 +372,14 @@ def test_bad_parameters_in_the_thesis_query_string_are_refused_too(gw, picture, 
     assert_refused(other, 403, "uid")
 
 
+@SQLITE_ONLY
 def test_async_must_be_a_yes_or_no(gw, picture, disk_before):
     user = gw.user()
     ok = encode(picture[1], "JPEG", quality=90)
     assert_refused(search(gw, user, [("q.jpg", ok)], **{"async": "<script>"}), 400, "async", "allowed: true, false")
 
 
+@SQLITE_ONLY
 def test_an_unexpected_file_field_is_refused_by_name(gw, picture, disk_before):
     user = gw.user()
     ok = encode(picture[1], "JPEG", quality=90)
