@@ -168,6 +168,7 @@ def cluster(tmp_path_factory):
                 argon2_memory_kib=8,
                 argon2_parallelism=1,
                 router_timeout_s=ROUTER_DEADLINE_S + 3,
+                log_level="INFO",  # the access log too: the secrets test reads it
             )
         )
         base = f"http://{gateway.address}"
@@ -438,3 +439,18 @@ def test_a_gallery_build_killed_midway_leaves_the_previous_version_serving(clust
         },
     )
     assert not failed(during) and not wrong(cluster, during)
+
+
+def test_no_log_of_the_run_holds_a_secret_it_used(cluster, baseline):
+    """Every process's log of the whole run, access logs included: the admin password and the API key the
+    load sent in every request appear in none (last in this module, so it sees every test's traffic)."""
+    with httpx.Client(base_url=f"http://{cluster.gateway.address}", timeout=30) as client:
+        for name in ("apiKey", "APIKey", "apikey"):  # keys in the query string too, as the thesis sends them
+            response = client.get(f"/api/v1/me?{name}={cluster.key}")
+            assert response.status_code == 200, (name, response.text)
+    logs = sorted((cluster.root / "logs").glob("*.log"))
+    assert any(log.name == "gateway.log" and log.stat().st_size for log in logs)
+    for log in logs:
+        text = log.read_text(errors="replace")
+        for secret in (PASSWORD, cluster.key, cluster.key.split("_")[-1]):
+            assert secret not in text, f"{log.name} holds a secret"
