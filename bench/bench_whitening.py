@@ -65,7 +65,7 @@ def main() -> None:
     cities = [city for city in demo_cities() if city in store.cities()]
     if not cities:
         raise SystemExit(f"no demo galleries in {args.learn_store}: run `make demo` once first")
-    paths = [item["path"] for city in cities for item in store.open(city).items][:: args.every]
+    paths = [path for city in cities for path in store.open(city).items.column("path").to_pylist()][:: args.every]
     print(f"learning on {len(paths)} synthetic crops of {', '.join(cities)} at {DEFAULT_LONG_SIDES}", flush=True)
     learned = np.stack([d for path in paths for d in unprojected(model, path)])
     walks = {}

@@ -164,8 +164,11 @@ class VPR:
         out = []
         for name in cities:
             gallery = self.store.open(name)
-            manifest = {k: v for k, v in gallery.manifest.items() if k != "files"}
-            out.append({**manifest, "versions": self.store.versions(name), "pois": len(gallery.pois)})
+            manifest = {k: v for k, v in gallery.manifest.items() if k not in ("files", "segments")}
+            segments = len(gallery.manifest.get("segments", ()))
+            out.append(
+                {**manifest, "versions": self.store.versions(name), "pois": len(gallery.pois), "segments": segments}
+            )
         return out
 
     # ---- search ----------------------------------------------------------------------------
@@ -352,7 +355,7 @@ class VPR:
     def _wait_for_local_features(self, city: str) -> None:
         """Through a cluster, a re-ranked evaluation starts once the city's shards have extracted the
         gallery's local features (until then a search may do it itself and miss the router's deadline)."""
-        count = max(1, len(self.store.open(city).items))
+        count = max(1, self.store.manifest(city)["count"])
         with _Bar(self.progress, count, f"shards' local features {city}") as bar:
             wait_for_local_features(self.router, city, progress=bar)
 
@@ -391,7 +394,7 @@ class VPR:
         """Predictions of each query through the gateway (vpr.sdk.Client), a few images per request, and
         the count of queries still incomplete after retries; item keys map back to image paths through
         the (shared) gallery store."""
-        paths = {item["key"]: item["path"] for item in self.store.open(city).items}
+        items = self.store.open(city).items
         results, incomplete = [], 0
         with _Bar(self.progress, len(records), "searching through the gateway") as bar:
             for start in range(0, len(records), GATEWAY_BATCH):
@@ -402,6 +405,8 @@ class VPR:
                 )
                 incomplete += 0 if complete else len(batch)
                 for answer in answers:
+                    found = items.items_at(items.positions_where("key", [p.item_key for p in answer.predictions]))
+                    paths = {item["key"]: item["path"] for item in found}
                     results.append(
                         [
                             Prediction(
@@ -434,9 +439,9 @@ class VPR:
     def _failures(self, records, ranks, results, positives, city, radius_m) -> list[dict]:
         """Rows for the failure report: each query whose top-1 is wrong, its top-1, and its true match
         (the first listed positive, or the gallery item nearest to the query's position)."""
-        items = [item for name in ([city] if city else self.store.cities()) for item in self.store.open(name).items]
-        lat = np.array([item["lat"] for item in items])
-        lng = np.array([item["lng"] for item in items])
+        galleries = [self.store.open(name).items for name in ([city] if city else self.store.cities())]
+        lat = np.concatenate([items.lat for items in galleries])
+        lng = np.concatenate([items.lng for items in galleries])
         rows = []
         for r, rank, preds in zip(records, ranks, results):
             if rank == 1:
@@ -446,8 +451,8 @@ class VPR:
                 truth, caption = (listed[0] if listed else None), "listed positive"
             else:
                 d = haversine_m(r.lat, r.lng, lat, lng)
-                j = int(np.argmin(d)) if len(items) else -1
-                truth = items[j]["path"] if j >= 0 else None
+                j = int(np.argmin(d)) if len(lat) else -1
+                truth = _nth_item(galleries, j)["path"] if j >= 0 else None
                 caption = f"true: {Path(truth).name} ({d[j]:.0f} m)" if j >= 0 else "no gallery item"
             top = preds[0] if preds else None
             off = haversine_m(r.lat, r.lng, top.lat, top.lng) if top else float("nan")
@@ -468,11 +473,22 @@ class VPR:
     ) -> float:
         """Top-1 rate of a random prediction: one gallery item drawn uniformly per query."""
         rng = random.Random(seed)
-        items = [item for name in (cities or self.store.cities()) for item in self.store.open(name).items]
-        picks = [rng.choice(items) for _ in records]
+        galleries = [self.store.open(name).items for name in (cities or self.store.cities())]
+        lat = np.concatenate([items.lat for items in galleries])
+        lng = np.concatenate([items.lng for items in galleries])
+        picks = [rng.randrange(len(lat)) for _ in records]
         truth = np.array([[r.lat, r.lng] for r in records])
-        ranks = first_positive_ranks(truth, [[(p["lat"], p["lng"])] for p in picks], radius_m)
+        ranks = first_positive_ranks(truth, [[(lat[p], lng[p])] for p in picks], radius_m)
         return recall_report(ranks, radius_m, at=(1,)).recall[1]
+
+
+def _nth_item(galleries: list, n: int) -> dict:
+    """Item `n` of the galleries' item tables taken one after the other."""
+    for items in galleries:
+        if n < len(items):
+            return items.item(n)
+        n -= len(items)
+    raise IndexError(n)
 
 
 def dump_json(data) -> str:

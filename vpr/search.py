@@ -128,7 +128,7 @@ def rerank_hits(reranker, query, hits: list[Hit], k: int) -> list[Hit]:
     top = hits[:k]
     if not top:
         return []
-    items = [hit.gallery.items[hit.position] for hit in top]
+    items = top[0].gallery.items.items_at([hit.position for hit in top])
     features = reranker.cache(top[0].gallery.city).get_many(
         [item["key"] for item in items], [item["path"] for item in items]
     )
@@ -147,7 +147,7 @@ def predictions_for(hits: list[Hit]) -> list[Prediction]:
     scores = confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
     predictions = []
     for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
-        item = gallery.items[position]
+        item = gallery.items.item(position)
         poi = gallery.pois.nearest(item["lat"], item["lng"])
         predictions.append(
             Prediction(

@@ -33,7 +33,7 @@ def descriptors_from_proto(batch: common_pb2.DescriptorBatch) -> np.ndarray:
 
 
 def hit_to_proto(hit: Hit) -> common_pb2.Hit:
-    gallery, item = hit.gallery, hit.gallery.items[hit.position]
+    gallery, item = hit.gallery, hit.gallery.items.item(hit.position)
     poi = gallery.pois.nearest(item["lat"], item["lng"])
     rerank = {} if hit.score is None else {"reranked": True, "score": hit.score, "inliers": hit.inliers}
     return common_pb2.Hit(

@@ -2,7 +2,8 @@
 
 The router's ListShards says what is served (versions, boxes, health); the store adds what only it
 holds: item counts, the list of versions, POIs, item images. Opened versions are cached per city until
-CURRENT moves, as vpr.search.LocalSearcher does. Blocking (file reads): call from a thread.
+CURRENT moves, as vpr.search.LocalSearcher does; items are looked up in the version's columns (no
+per-item dict is built). Blocking (file reads): call from a thread.
 """
 
 from __future__ import annotations
@@ -29,19 +30,20 @@ MEDIA_TYPES = {
     ".tif": "image/tiff",
     ".tiff": "image/tiff",
 }
+POINT_FIELDS = ("key", "lat", "lng", "pano_id", "crop_index", "date")
 
 
 class GalleryCatalog:
     def __init__(self, root: Path, max_pixels: int):
         self.store = GalleryStore(root)
         self.max_pixels = max_pixels
-        self._open: dict[str, tuple[GalleryVersion, dict[str, int]]] = {}
+        self._open: dict[str, GalleryVersion] = {}
         self._lock = threading.Lock()
 
     def cities(self) -> list[str]:
         return self.store.cities()
 
-    def gallery(self, city: str) -> tuple[GalleryVersion, dict[str, int]]:
+    def gallery(self, city: str) -> GalleryVersion:
         try:
             check_city(city)
         except InputError as error:
@@ -53,13 +55,12 @@ class GalleryCatalog:
             )
         with self._lock:
             cached = self._open.get(city)
-            if cached is None or cached[0].version != current:
-                gallery = self.store.open(city, current)
-                cached = self._open[city] = (gallery, {item["key"]: i for i, item in enumerate(gallery.items)})
+            if cached is None or cached.version != current:
+                cached = self._open[city] = self.store.open(city, current)
             return cached
 
     def describe(self, city: str, with_pois: bool) -> dict:
-        gallery, _ = self.gallery(city)
+        gallery = self.gallery(city)
         entry = {
             "city": city,
             "count": len(gallery.items),
@@ -76,10 +77,11 @@ class GalleryCatalog:
         return entry
 
     def item(self, city: str, key: str) -> dict:
-        gallery, positions = self.gallery(city)
-        if key not in positions:
+        gallery = self.gallery(city)
+        position = gallery.items.position_of(key)
+        if position is None:
             raise ApiError(404, f"no item {key!r} in {city} {gallery.version}", field="key")
-        return gallery.items[positions[key]]
+        return gallery.items.item(position)
 
     def image(self, city: str, key: str) -> tuple[bytes, str]:
         path = Path(self.item(city, key)["path"])
@@ -103,27 +105,19 @@ class GalleryCatalog:
         points: list[dict] = []
         truncated = False
         for city in cities:
-            gallery, _ = self.gallery(city)
+            gallery = self.gallery(city)
             inside = np.flatnonzero(
                 (gallery.lat >= min_lat)
                 & (gallery.lat <= max_lat)
                 & (gallery.lng >= min_lng)
                 & (gallery.lng <= max_lng)
             )
-            for position in inside:
-                if len(points) >= limit:
-                    truncated = True
-                    break
-                item = gallery.items[int(position)]
-                points.append(
-                    {
-                        "city": city,
-                        "key": item["key"],
-                        "lat": item["lat"],
-                        "lng": item["lng"],
-                        "pano_id": item["pano_id"],
-                        "crop_index": item["crop_index"],
-                        "date": item["date"],
-                    }
-                )
+            if len(points) + len(inside) > limit:
+                truncated = True
+                inside = inside[: limit - len(points)]
+            points.extend(
+                {"city": city, **{name: item[name] for name in POINT_FIELDS}} for item in gallery.items.items_at(inside)
+            )
+            if truncated:
+                break
         return points, truncated

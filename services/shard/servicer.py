@@ -2,7 +2,9 @@
 
 The servicer holds a reference to an immutable GalleryVersion. A reload opens the new version
 completely (items, checksums, faiss index) and only then replaces the reference; a search in
-flight keeps the object it started with, so nothing is ever mutated under a reader.
+flight keeps the object it started with, so nothing is ever mutated under a reader. Holding both
+during the swap does not double the index memory: descriptors and items are memory-mapped from
+segment files the versions share (vpr.gallery.store), so the new version costs only its new rows.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ log = logging.getLogger(__name__)
 
 INDEX_ITEMS = Gauge("vpr_shard_index_items", "items in the served gallery version", ["city"])
 INDEX_LOADED = Gauge("vpr_shard_index_loaded", "1 while the index is in memory", ["city"])
-INDEX_MEMORY = Gauge("vpr_shard_index_memory_bytes", "memory of the loaded index", ["city"])
+INDEX_MEMORY = Gauge("vpr_shard_index_memory_bytes", "bytes the loaded version maps for search", ["city"])
 GALLERY = Info("vpr_shard_gallery", "the gallery version and model id served", ["city"])
 SEARCH_LATENCY = Histogram(
     "vpr_shard_search_seconds",

@@ -107,10 +107,12 @@ def test_error_model_mismatch(built, tmp_path, capsys):
 
 
 def test_error_corrupt_index(built, tmp_path, capsys):
-    index = built / "turin" / "versions" / "v000001" / "index.faiss"
-    index.write_bytes(b"garbage")
+    """A flat gallery searches its descriptor segments: a damaged one is named, and the CLI exits 2."""
+    manifest = json.loads((built / "turin" / "versions" / "v000001" / "manifest.json").read_text())
+    segment = built / "turin" / "segments" / manifest["segments"][0]["descriptors"]["file"]
+    segment.write_bytes(b"garbage")
     code, _, err = run(capsys, "--store", str(built), "search", str(tmp_path / "imgs" / "g0.jpg"))
-    assert code == 2 and "index.faiss: checksum does not match" in err
+    assert code == 2 and f"{segment.name}: segment holds 7 bytes" in err
 
 
 def test_bad_long_sides_name_the_option(built, tmp_path, capsys):

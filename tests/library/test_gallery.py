@@ -42,7 +42,7 @@ def test_remove_and_replace_need_no_model(store, embedder, image_records):
     before = embedder.images_embedded
     report = store.remove("turin", ["p3", records[4].item_key])
     assert (report.count, report.removed) == (8, 2) and embedder.images_embedded == before
-    keys = [item["key"] for item in store.open("turin").items]
+    keys = store.open("turin").items.column("key").to_pylist()
     assert "p3_0" not in keys and "p4_0" not in keys
     with pytest.raises(NotFoundError, match="none of"):
         store.remove("turin", ["nope"])
@@ -101,7 +101,7 @@ def test_mismatched_model_id_is_refused(store, embedder, image_records):
 
 
 def test_corrupt_files_are_named(store, embedder, image_records):
-    store.build("turin", image_records(3), embedder)
+    store.build("turin", image_records(3), embedder, index_type="ivf-flat")  # flat has no index file
     folder = store.city_dir("turin") / "versions" / "v000001"
     index = folder / "index.faiss"
     index.write_bytes(index.read_bytes()[:100])

@@ -27,7 +27,7 @@ def test_panoramas_become_seven_crops_each_with_bands_and_pois(tiny_demo):
     gallery = api.store.open("turin")
     assert gallery.manifest["count"] == 42 and len(gallery.pois) > 0
     by_pano = {}
-    for item in gallery.items:
+    for item in gallery.items.iter_items():
         by_pano.setdefault(item["pano_id"], []).append(item)
         assert Path(item["path"]).exists() and Path(item["pano_path"]).exists()
     assert len(by_pano) == 6 and all(sorted(i["crop_index"] for i in v) == list(range(7)) for v in by_pano.values())
@@ -53,7 +53,8 @@ def test_search_returns_positions_and_nearest_metro(tiny_demo):
     assert sum(p.confidence for p in predictions) == pytest.approx(100, abs=3)
     assert predictions[0].distance <= predictions[-1].distance
     # A radius filter around a far corner of the city only returns items inside it.
-    far = api.store.open("turin").items[-1]
+    items = api.store.open("turin").items
+    far = items.item(len(items) - 1)
     [inside] = api.search([query.path], k=5, center=(far["lat"], far["lng"]), radius_m=30)
     assert inside and all(haversine_m(far["lat"], far["lng"], p.lat, p.lng) <= 30 for p in inside)
 

@@ -124,7 +124,7 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
     shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, (_, a) in shards.items()]}))
 
     router, router_addr = loop.start_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
-    items = {city: [(item, Path(item["path"])) for item in api.store.open(city).items] for city in cities}
+    items = {city: [(item, Path(item["path"])) for item in api.store.open(city).items.iter_items()] for city in cities}
     yield (
         Cluster(loop, gateway_cluster.embedder_addr, router_addr, api.store.root, model_id, dim, items),
         root / "data",

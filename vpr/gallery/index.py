@@ -1,5 +1,8 @@
 """faiss indexes for one city: exact by default, IVF-Flat / IVF-PQ / HNSW for large cities.
 
+Exact search runs over the store's memory-mapped descriptor segments (ExactSegments), with no
+index of its own; the approximate types are faiss indexes trained on a sample and filled chunk by chunk.
+
 Distances are squared L2 between L2-normalised descriptors (0 = identical, 4 = opposite),
 comparable across cities because nothing here is fitted on a city's descriptors except
 the coarse quantiser / PQ codebooks of the approximate types.
@@ -8,6 +11,7 @@ the coarse quantiser / PQ codebooks of the approximate types.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable
 
 import faiss
 import numpy as np
@@ -18,40 +22,123 @@ INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 # precision 0 (fastest) .. 5 (most accurate)
 NPROBE_BY_PRECISION = (1, 2, 4, 8, 16, 64)
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
+TRAINING_POINTS_PER_LIST = 64
+MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
+SCAN_ROWS = 1 << 16  # rows per faiss.knn call in an exact scan: bounds the gathered copy of a filtered scan
 
 
-def build_index(descriptors: np.ndarray, index_type: str = "flat") -> faiss.Index:
+def check_index_type(index_type: str) -> str:
     if index_type not in INDEX_TYPES:
         raise InputError(f"unknown index type {index_type!r}; allowed: {', '.join(INDEX_TYPES)}", field="index_type")
-    descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
-    count, dim = descriptors.shape
+    return index_type
+
+
+def new_index(index_type: str, count: int, dim: int) -> faiss.Index:
+    """An empty faiss index of `index_type` sized for `count` rows (not yet trained)."""
+    check_index_type(index_type)
     if index_type == "flat":
-        index = faiss.IndexFlatL2(dim)
-    elif index_type == "hnsw":
+        return faiss.IndexFlatL2(dim)
+    if index_type == "hnsw":
         index = faiss.IndexHNSWFlat(dim, 32)
         index.hnsw.efConstruction = 80
-    else:
-        # ~4·sqrt(N) lists, with at least 39 training points per list as faiss recommends.
-        nlist = max(1, min(int(4 * math.sqrt(count)), count // 39))
-        quantizer = faiss.IndexFlatL2(dim)
-        if index_type == "ivf-flat":
-            index = faiss.IndexIVFFlat(quantizer, dim, nlist)
-        else:
-            sub = next(m for m in (64, 32, 16, 8, 4, 2, 1) if dim % m == 0 and m <= dim)
-            # PQ codebooks are k-means with 2^nbits centroids: keep ≥ 39 training points per centroid.
-            nbits = max(1, min(8, int(math.log2(max(2, count // 39)))))
-            index = faiss.IndexIVFPQ(quantizer, dim, nlist, sub, nbits)
-        index.train(descriptors)
-    if count:
-        index.add(descriptors)
+        return index
+    # ~4·sqrt(N) lists, with at least 39 training points per list as faiss recommends.
+    nlist = max(1, min(int(4 * math.sqrt(count)), count // 39))
+    quantizer = faiss.IndexFlatL2(dim)
+    if index_type == "ivf-flat":
+        return faiss.IndexIVFFlat(quantizer, dim, nlist)
+    sub = next(m for m in (64, 32, 16, 8, 4, 2, 1) if dim % m == 0 and m <= dim)
+    # PQ codebooks are k-means with 2^nbits centroids: keep ≥ 39 training points per centroid.
+    nbits = max(1, min(8, int(math.log2(max(2, count // 39)))))
+    return faiss.IndexIVFPQ(quantizer, dim, nlist, sub, nbits)
+
+
+def training_rows(index: faiss.Index, count: int) -> int:
+    """How many rows to train `index` on: a sample, since k-means gains little past a few dozen points
+    per centroid and the sample must fit in memory while the city need not."""
+    if index.is_trained:
+        return 0
+    ivf = _ivf(index)
+    return min(count, max(TRAINING_POINTS_PER_LIST * ivf.nlist, MIN_TRAINING_ROWS))
+
+
+def fill_index(
+    index_type: str, count: int, dim: int, sample: Callable[[int], np.ndarray], chunks: Iterable[np.ndarray]
+) -> faiss.Index:
+    """An index of `index_type` over `count` rows: trained on `sample(n)` (n rows drawn from them),
+    then filled chunk by chunk, so that only one chunk is in memory besides the index itself."""
+    index = new_index(index_type, count, dim)
+    wanted = training_rows(index, count)
+    if wanted:
+        index.train(np.ascontiguousarray(sample(wanted), dtype=np.float32))
+    for chunk in chunks:
+        if len(chunk):
+            index.add(np.ascontiguousarray(chunk, dtype=np.float32))
     return index
 
 
-def search_params(index: faiss.Index, precision: int, selector: faiss.IDSelector | None):
+class ExactSegments:
+    """Exact (flat) search straight over memory-mapped descriptor blocks, without an index copy.
+
+    faiss.knn scans each block (BLAS, as IndexFlatL2 does) and faiss.ResultHeap keeps the top k; the
+    blocks stay file-backed pages that every version sharing them (and the page cache) share, so a
+    process holding two versions during a hot swap pays for the vectors once. Removed rows are never
+    returned: a block with r removed rows is asked for k + r neighbours, and those rows dropped.
+    """
+
+    def __init__(self, blocks: list[np.ndarray], offsets: np.ndarray, rows):
+        self.blocks = blocks
+        self.offsets = offsets
+        self.rows = rows  # vpr.gallery.segments.RowMap
+        self.d = int(blocks[0].shape[1])
+
+    @property
+    def ntotal(self) -> int:
+        return self.rows.count
+
+    def search(
+        self, queries: np.ndarray, k: int, allowed_ids: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        heap = faiss.ResultHeap(len(queries), k)
+        for block, descriptors in enumerate(self.blocks):
+            first = int(self.offsets[block])
+            if allowed_ids is None:
+                for start in range(0, len(descriptors), SCAN_ROWS):
+                    end = min(start + SCAN_ROWS, len(descriptors))
+                    removed = self.rows.removed_between(first + start, first + end)
+                    if end - start > len(removed):
+                        self._scan(heap, queries, descriptors[start:end], first + start, k, removed)
+            else:
+                rows = allowed_ids[(allowed_ids >= first) & (allowed_ids < first + len(descriptors))]
+                for start in range(0, len(rows), SCAN_ROWS):
+                    chosen = rows[start : start + SCAN_ROWS]
+                    distances, found = faiss.knn(queries, np.asarray(descriptors[chosen - first]), min(k, len(chosen)))
+                    heap.add_result(distances, chosen[found])
+        heap.finalize()
+        found = heap.I >= 0
+        positions = np.full(heap.I.shape, -1, np.int64)
+        positions[found] = self.rows.positions(heap.I[found])
+        return heap.D, positions
+
+    @staticmethod
+    def _scan(heap, queries, descriptors, first_row: int, k: int, removed: np.ndarray) -> None:
+        distances, found = faiss.knn(queries, descriptors, min(len(descriptors), k + len(removed)))
+        found += first_row
+        if len(removed):
+            dead = np.isin(found, removed)
+            distances[dead], found[dead] = np.inf, -1
+        heap.add_result(distances, found)
+
+
+def check_precision(precision: int) -> None:
     if not 0 <= precision <= 5:
         raise InputError(
             f"{precision} is not allowed; precision is 0 (fastest) to 5 (most accurate)", field="precision"
         )
+
+
+def search_params(index: faiss.Index, precision: int, selector: faiss.IDSelector | None):
+    check_precision(precision)
     ivf = _ivf(index)
     if ivf is not None:
         return faiss.SearchParametersIVF(sel=selector, nprobe=min(ivf.nlist, NPROBE_BY_PRECISION[precision]))
@@ -76,14 +163,20 @@ def search(
     whole city followed by a post-filter.
     """
     queries = np.ascontiguousarray(queries, dtype=np.float32)
+    empty = np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
+    if isinstance(index, ExactSegments):
+        check_precision(precision)
+        physical = None if allowed_ids is None else index.rows.physical(np.asarray(allowed_ids, np.int64))
+        k = min(k, index.ntotal if allowed_ids is None else len(allowed_ids))
+        return index.search(queries, k, physical) if k > 0 else empty
     selector = None
     if allowed_ids is not None:
         allowed_ids = np.ascontiguousarray(allowed_ids, dtype=np.int64)
         if len(allowed_ids) == 0 or index.ntotal == 0:
-            return np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
+            return empty
         selector = faiss.IDSelectorBatch(allowed_ids)
     k = min(k, index.ntotal if allowed_ids is None else len(allowed_ids))
     if k <= 0:
-        return np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
+        return empty
     distances, positions = index.search(queries, k, params=search_params(index, precision, selector))
     return distances, positions

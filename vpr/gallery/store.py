@@ -1,33 +1,59 @@
-"""The gallery store: one folder per city, one immutable folder per version, published atomically.
+"""The gallery store: one folder per city, one immutable manifest per version, published atomically.
 
     <root>/<city>/CURRENT                 the published version's name (replaced atomically)
-    <root>/<city>/versions/v000003/       manifest.json, items.jsonl, descriptors.npy, index.faiss[, pois.csv]
+    <root>/<city>/segments/               content-addressed descriptor and item files (vpr.gallery.segments)
+    <root>/<city>/versions/v000003/       manifest.json[, removed.npy][, index.faiss][, pois.csv]
 
-A build writes a new version into a temporary folder, renames it into place, then swaps
-CURRENT: a build killed at any point leaves the last good version published. Builds are
-incremental: descriptors of items already in the published version (same model id) are
-reused, so only new items go through the model.
+A version is a list of segments plus the rows of them it removed. What is shared: a new version
+lists its parent's segments again and writes only its new rows, so the 3 kept versions cost one
+gallery plus their changes; a segment most of whose rows a version removed is copied (its live
+rows rewritten) instead, which bounds the dead rows any version keeps alive. What is not shared:
+removed.npy, pois.csv and, for the approximate index types, index.faiss, which is built per version
+(trained on a sample, filled chunk by chunk) since faiss renumbers its inverted lists on every
+change; an IVF-PQ index is a few dozen bytes per row, IVF-Flat and HNSW copy the vectors and cost a
+full gallery per version. Exact (flat) search needs no index file: it scans the memory-mapped
+segments (vpr.gallery.index.ExactSegments), so versions share the vectors in RAM too, and a hot
+swap maps the new version beside the old at the cost of its new rows only. IVF indexes are read
+with faiss.IO_FLAG_MMAP (inverted lists stay on disk), HNSW with IO_FLAG_MMAP_IFC.
+
+Publishing writes new segments first, then the version's files into a staging folder, renames the
+folder into place, and swaps CURRENT: a build killed at any point leaves the last good version
+published and its segments in place; gc deletes the versions past `keep` (never the published one)
+and then the segments no remaining version lists. Checks on open: the manifest, the size of every
+segment and the SHA-256 of each (once per process and file, see vpr.gallery.segments), and the
+SHA-256 of the version's own files every time.
+
+Builds are incremental: items already in the published version (same model id) keep their
+descriptors and, when their metadata is unchanged, their place in a shared segment; only new items
+go through the model. Descriptors stream: `publish` takes chunks, a build embeds a chunk at a time.
+
+Versions written before segments (items.jsonl, descriptors.npy, index.faiss in the version folder)
+still open and serve; the next build copies their rows into segments.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
 import re
 import shutil
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from vpr.datasets import ImageRecord
-from vpr.errors import CorruptFileError, InputError, ModelMismatchError, NotFoundError
+from vpr.errors import CorruptFileError, InputError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.cells import GeoCells
-from vpr.gallery.index import build_index, search
+from vpr.gallery.index import ExactSegments, check_index_type, fill_index, search
+from vpr.gallery.items import item_from_record, item_table, null_safe_equal
+from vpr.gallery.segments import SegmentSet, SegmentWriter, default_segment_rows, sha256_file
 from vpr.poi import PoiTable, read_pois, write_pois
 
 log = logging.getLogger(__name__)
@@ -35,6 +61,11 @@ log = logging.getLogger(__name__)
 CITY_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 VERSION_NAME = re.compile(r"^v\d{6}$")
 DEFAULT_KEEP = 3
+FORMAT = 2  # manifests with segments; format 1 (no "format" key) kept everything in the version folder
+EMBED_CHUNK = 4096  # items embedded (and written) per step of a build
+COPY_CHUNK = 1 << 16  # rows per step when copying or indexing rows that already sit in segments
+
+__all__ = ["BuildReport", "GalleryStore", "GalleryVersion", "check_city", "item_from_record", "read_manifest"]
 
 
 def check_city(city: str) -> str:
@@ -51,14 +82,6 @@ def _fsync_write(path: Path, data: bytes) -> None:
         handle.write(data)
         handle.flush()
         os.fsync(handle.fileno())
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -84,11 +107,19 @@ def read_manifest(folder: Path) -> dict:
     for key in ("city", "version", "model_id", "descriptor_dim", "count", "files"):
         if key not in manifest:
             raise CorruptFileError("manifest lacks this key", source=str(path), field=key)
+    if manifest.get("format", 1) not in (1, FORMAT):
+        raise CorruptFileError(
+            f"store format {manifest['format']} is newer than this code reads ({FORMAT}): upgrade vpr",
+            source=str(path),
+        )
     return manifest
 
 
 class GalleryVersion:
-    """A published, immutable version of one city's gallery, loaded for search."""
+    """A published, immutable version of one city's gallery, opened for search.
+
+    `items` is a vpr.gallery.items.ItemTable (vectorised columns; `items.item(position)` for one hit).
+    """
 
     def __init__(self, folder: Path):
         self.folder = folder
@@ -96,56 +127,91 @@ class GalleryVersion:
         self.city: str = self.manifest["city"]
         self.version: str = self.manifest["version"]
         self.model_id: str = self.manifest["model_id"]
-        self.items = self._read_items()
-        self.lat = np.array([item["lat"] for item in self.items], np.float64)
-        self.lng = np.array([item["lng"] for item in self.items], np.float64)
+        self.dim = int(self.manifest["descriptor_dim"])
+        self.index_type: str = self.manifest.get("index_type", "flat")
+        self.segments = self._open_segments() if "segments" in self.manifest else self._open_old_format()
+        self.items = self.segments.items
+        if len(self.items) != self.manifest["count"]:
+            raise CorruptFileError(
+                f"{len(self.items)} items, manifest says {self.manifest['count']}", source=str(folder / "manifest.json")
+            )
+        self.lat, self.lng = self.items.lat, self.items.lng
         self.cells = GeoCells(self.lat, self.lng)
         self.index = self._read_index()
         pois = folder / "pois.csv"
-        self.pois = read_pois(pois) if pois.exists() else PoiTable([], [], np.zeros(0), np.zeros(0))
+        self.pois = (
+            read_pois(self._checked("pois.csv")) if pois.exists() else PoiTable([], [], np.zeros(0), np.zeros(0))
+        )
 
     def _checked(self, name: str) -> Path:
         path = self.folder / name
+        if name not in self.manifest["files"]:
+            raise CorruptFileError("file is not listed in the manifest", source=str(path))
         if not path.exists():
             raise CorruptFileError("file is missing from the gallery version", source=str(path))
-        if _sha256(path) != self.manifest["files"][name]:
+        if sha256_file(path) != self.manifest["files"][name]:
             raise CorruptFileError("checksum does not match the manifest (corrupt or truncated)", source=str(path))
         return path
 
-    def _read_items(self) -> list[dict]:
-        path = self._checked("items.jsonl")
-        items = [json.loads(line) for line in path.read_text().splitlines() if line]
-        if len(items) != self.manifest["count"]:
-            raise CorruptFileError(f"{len(items)} items, manifest says {self.manifest['count']}", source=str(path))
-        return items
-
-    def _read_index(self) -> faiss.Index:
-        path = self._checked("index.faiss")
+    def _open_segments(self) -> SegmentSet:
+        removed = np.zeros(0, np.int64)
+        if "removed.npy" in self.manifest["files"]:
+            path = self._checked("removed.npy")
+            try:
+                removed = np.load(path).astype(np.int64)
+            except ValueError as error:
+                raise CorruptFileError(f"cannot read the removed rows ({error})", source=str(path)) from None
         try:
-            index = faiss.read_index(str(path))
+            return SegmentSet.open(self.folder.parent.parent / "segments", self.manifest["segments"], removed, self.dim)
+        except CorruptFileError as error:
+            if error.source is None:
+                raise CorruptFileError(error.message, source=str(self.folder / "manifest.json")) from None
+            raise
+
+    def _open_old_format(self) -> SegmentSet:
+        """A version written before segments: items.jsonl and descriptors.npy in its folder."""
+        path = self._checked("items.jsonl")
+        lines = path.read_text().splitlines()
+        table = item_table([json.loads(line) for line in lines if line])
+        path = self._checked("descriptors.npy")
+        try:
+            descriptors = np.load(path, mmap_mode="r")
+        except ValueError as error:
+            raise CorruptFileError(f"cannot read descriptors ({error})", source=str(path)) from None
+        if descriptors.shape != (len(table), self.dim):
+            raise CorruptFileError(f"descriptors of shape {descriptors.shape} for {len(table)} items", source=str(path))
+        return SegmentSet([descriptors], [table], [None], np.zeros(0, np.int64))
+
+    def _read_index(self):
+        if self.index_type == "flat":
+            return ExactSegments(self.segments.blocks, self.segments.offsets, self.segments.rows)
+        path = self._checked("index.faiss")
+        # Approximate indexes stay on disk where faiss allows it: a swap maps the new one beside the old.
+        flags = 0 if "segments" not in self.manifest else faiss.IO_FLAG_MMAP
+        if self.index_type == "hnsw" and flags:
+            flags = faiss.IO_FLAG_MMAP_IFC
+        try:
+            index = faiss.read_index(str(path), flags)
         except RuntimeError as error:
             raise CorruptFileError(
                 f"faiss cannot read the index ({str(error).splitlines()[0]})", source=str(path)
             ) from None
-        if index.ntotal != len(self.items) or index.d != self.manifest["descriptor_dim"]:
+        if index.ntotal != len(self.items) or index.d != self.dim:
             raise CorruptFileError(
-                f"index holds {index.ntotal}×{index.d}, manifest says "
-                f"{len(self.items)}×{self.manifest['descriptor_dim']}",
-                source=str(path),
+                f"index holds {index.ntotal}×{index.d}, manifest says {len(self.items)}×{self.dim}", source=str(path)
             )
         return index
 
-    def descriptors(self) -> np.ndarray:
-        """Stored descriptors (N, D); read only when a rebuild reuses them."""
-        path = self._checked("descriptors.npy")
-        try:
-            return np.load(path)
-        except ValueError as error:
-            raise CorruptFileError(f"cannot read descriptors ({error})", source=str(path)) from None
+    def descriptors(self, positions) -> np.ndarray:
+        """Stored descriptors of these positions (len, D); a rebuild reuses them."""
+        return self.segments.descriptors(np.asarray(positions, np.int64))
 
     @property
     def memory_bytes(self) -> int:
-        return int(faiss.serialize_index(self.index).nbytes) if self.index.ntotal < 2_000_000 else -1
+        """Bytes that search maps: the descriptor segments (flat) or the index file (file-backed pages)."""
+        if isinstance(self.index, ExactSegments):
+            return int(sum(block.nbytes for block in self.segments.blocks))
+        return (self.folder / "index.faiss").stat().st_size
 
     def bounding_box(self) -> dict:
         return self.manifest["bbox"]
@@ -184,15 +250,36 @@ class GalleryVersion:
         ]
 
 
-class GalleryStore:
-    """All cities' galleries under one root. One writer per city at a time; any number of readers."""
+def _chunks(items, descriptors) -> Iterator[tuple[object, np.ndarray]]:
+    """(items, descriptors) pairs from one chunk each or two iterables of chunks of equal lengths."""
+    if isinstance(descriptors, np.ndarray):
+        yield items, descriptors
+        return
+    ended = object()
+    item_chunks, descriptor_chunks = iter(items), iter(descriptors)
+    while True:
+        chunk_items, chunk = next(item_chunks, ended), next(descriptor_chunks, ended)
+        if chunk_items is ended and chunk is ended:
+            return
+        if chunk_items is ended or chunk is ended:
+            raise InputError("items and descriptors come in different numbers of chunks", field="descriptors")
+        yield chunk_items, chunk
 
-    def __init__(self, root: str | Path, keep: int = DEFAULT_KEEP):
+
+class GalleryStore:
+    """All cities' galleries under one root. One writer per city at a time (a build, remove, rollback
+    or gc); any number of readers. `segment_rows` overrides the rows per segment (tests use small ones)."""
+
+    def __init__(self, root: str | Path, keep: int = DEFAULT_KEEP, segment_rows: int | None = None):
         self.root = Path(root)
         self.keep = keep
+        self.segment_rows = segment_rows
 
     def city_dir(self, city: str) -> Path:
         return self.root / check_city(city)
+
+    def segments_dir(self, city: str) -> Path:
+        return self.city_dir(city) / "segments"
 
     def cities(self) -> list[str]:
         if not self.root.is_dir():
@@ -244,66 +331,101 @@ class GalleryStore:
         """
         started = time.monotonic()
         check_city(city)
+        check_index_type(index_type)
         previous = self.open(city) if self.current_version(city) else None
-        items = {item["key"]: item for item in previous.items} if previous and add_to_current else {}
-        for record in records:
-            items[record.item_key] = item_from_record(record, city)
-        if not items:
-            raise InputError("a gallery needs at least one item", field="records")
-        keys = list(items)
-        reusable: dict[str, np.ndarray] = {}
-        if previous and previous.model_id == embedder.model_id:
-            old = previous.descriptors()
-            reusable = {item["key"]: old[i] for i, item in enumerate(previous.items)}
-        elif previous:
+        wanted = item_table(list({record.item_key: item_from_record(record, city) for record in records}.values()))
+        absent = np.zeros(0, np.int64)  # positions of the previous version that this build drops
+        if previous is not None and not add_to_current:
+            absent = np.setdiff1d(np.arange(len(previous.items)), previous.items.positions_where("key", wanted["key"]))
+        base = previous if previous is not None and previous.model_id == embedder.model_id else None
+        if previous is not None and base is None:
             log.info("model changed from %s to %s: re-embedding all of %s", previous.model_id, embedder.model_id, city)
-        missing = [key for key in keys if key not in reusable]
-        descriptors = np.zeros((len(keys), embedder.descriptor_dim), np.float32)
-        if missing:
-            fresh = embedder.embed_files([items[key]["path"] for key in missing], progress=progress)
-            fresh_by_key = dict(zip(missing, fresh))
-        for i, key in enumerate(keys):
-            descriptors[i] = reusable[key] if key in reusable else fresh_by_key[key]
+            if add_to_current:
+                kept = np.setdiff1d(
+                    np.arange(len(previous.items)), previous.items.positions_where("key", wanted["key"])
+                )
+                old = pa.Table.from_pylist(previous.items.items_at(kept), schema=wanted.schema) if len(kept) else None
+                wanted = pa.concat_tables([old, wanted]) if old is not None else wanted
+        if len(wanted) == 0 and (base is None or len(absent) == len(previous.items)):
+            raise InputError("a gallery needs at least one item", field="records")
+        at = np.full(len(wanted), -1, np.int64)  # each wanted item's position in `base`, -1 when new
+        if base is not None:
+            keys = base.items.column("key").combine_chunks()
+            at = pc.fill_null(pc.index_in(wanted["key"], value_set=keys), -1).to_numpy().astype(np.int64)
+        known = at >= 0
+        same = np.zeros(len(wanted), bool)
+        if known.any():
+            rows = base.segments.rows.physical(at[known])
+            same[known] = null_safe_equal(wanted.filter(pa.array(known)), base.items.table.take(pa.array(rows)))
+        changed = known & ~same  # metadata changed: a new row, with the stored descriptor
+        missing = wanted.filter(pa.array(~known))
+
+        def fresh() -> Iterator[tuple[pa.Table, np.ndarray]]:
+            if changed.any():
+                yield wanted.filter(pa.array(changed)), base.descriptors(at[changed])
+            for start in range(0, len(missing), EMBED_CHUNK):
+                chunk = missing.slice(start, EMBED_CHUNK)
+                yield chunk, embedder.embed_files(chunk["path"].to_pylist(), progress=progress)
+
         if pois is None and previous is not None:
             pois = previous.pois
-        version = self.publish(
+        version = self._publish(
             city,
-            [items[k] for k in keys],
-            descriptors,
-            embedder.model_id,
-            index_type,
-            pois,
-            previous.version if previous else None,
+            model_id=embedder.model_id,
+            dim=embedder.descriptor_dim,
+            index_type=index_type,
+            pois=pois,
+            parent=previous.version if previous else None,
+            base=base,
+            drop=np.concatenate([absent, at[changed]]) if base is not None else np.zeros(0, np.int64),
+            fresh=fresh(),
         )
-        removed = len({item["key"] for item in previous.items} - set(keys)) if previous else 0
+        count = self.manifest(city, version)["count"]
         return BuildReport(
-            city, version, len(keys), len(missing), len(keys) - len(missing), removed, time.monotonic() - started
+            city, version, count, len(missing), count - len(missing), len(absent), time.monotonic() - started
         )
 
     def remove(self, city: str, keys_or_pano_ids: list[str]) -> BuildReport:
         """Publish a version without the named items (item keys or whole panoramas); nothing is re-embedded."""
         started = time.monotonic()
         previous = self.open(city)
-        doomed = set(keys_or_pano_ids)
-        keep = [
-            i for i, item in enumerate(previous.items) if item["key"] not in doomed and item["pano_id"] not in doomed
-        ]
-        if len(keep) == len(previous.items):
-            raise NotFoundError(f"none of {sorted(doomed)[:5]} is in {city} {previous.version}", field="items")
-        if not keep:
-            raise InputError("removing every item would leave an empty gallery", field="items")
-        descriptors = previous.descriptors()[keep]
-        version = self.publish(
-            city,
-            [previous.items[i] for i in keep],
-            descriptors,
-            previous.model_id,
-            previous.manifest.get("index_type", "flat"),
-            previous.pois,
-            previous.version,
+        doomed = sorted(set(keys_or_pano_ids))
+        drop = np.union1d(
+            previous.items.positions_where("key", doomed), previous.items.positions_where("pano_id", doomed)
         )
-        return BuildReport(
-            city, version, len(keep), 0, len(keep), len(previous.items) - len(keep), time.monotonic() - started
+        if not len(drop):
+            raise NotFoundError(f"none of {doomed[:5]} is in {city} {previous.version}", field="items")
+        if len(drop) == len(previous.items):
+            raise InputError("removing every item would leave an empty gallery", field="items")
+        version = self._revise(previous, drop=drop, fresh=())
+        count = len(previous.items) - len(drop)
+        return BuildReport(city, version, count, 0, count, len(drop), time.monotonic() - started)
+
+    def revise(
+        self, city: str, items=(), descriptors=(), *, remove: Iterable[str] = (), index_type: str | None = None
+    ) -> str:
+        """Publish the current version changed: without the `remove`d items (keys or panorama ids), with
+        `items` and their `descriptors` added (one chunk each, or iterables of chunks as in `publish`),
+        replacing any item of the same key. Unchanged segments are shared; nothing is re-embedded."""
+        previous = self.open(city)
+        doomed = sorted(set(remove))
+        drop = np.union1d(
+            previous.items.positions_where("key", doomed), previous.items.positions_where("pano_id", doomed)
+        )
+        return self._revise(previous, drop=drop, fresh=_chunks(items, descriptors), index_type=index_type)
+
+    def _revise(self, previous: GalleryVersion, *, drop, fresh, index_type: str | None = None) -> str:
+        return self._publish(
+            previous.city,
+            model_id=previous.model_id,
+            dim=previous.dim,
+            index_type=index_type or previous.index_type,
+            pois=previous.pois,
+            parent=previous.version,
+            base=previous,
+            drop=drop,
+            fresh=fresh,
+            replace_keys=True,
         )
 
     def rollback(self, city: str, version: str) -> None:
@@ -312,7 +434,8 @@ class GalleryStore:
         self._point_current(city, version)
 
     def gc(self, city: str, keep: int | None = None) -> list[str]:
-        """Delete all but the newest `keep` versions (never the published one) and abandoned builds."""
+        """Delete all but the newest `keep` versions (never the published one), abandoned builds, and
+        the segments no remaining version lists. Returns the versions deleted."""
         keep = self.keep if keep is None else keep
         folder = self.city_dir(city) / "versions"
         current = self.current_version(city)
@@ -321,26 +444,92 @@ class GalleryStore:
         versions = self.versions(city)
         doomed = [v for v in versions[: max(0, len(versions) - keep)] if v != current]
         for version in doomed:
+            (folder / version / "manifest.json").unlink()  # first: a half-deleted folder lists nothing
             shutil.rmtree(folder / version)
+        self._collect_segments(city)
         return doomed
+
+    def _collect_segments(self, city: str) -> None:
+        """Delete segment files that no version lists (a killed build's leftovers, collected versions')."""
+        segments = self.segments_dir(city)
+        if not segments.is_dir():
+            return
+        listed: set[str] = set()
+        for version in self.versions(city):
+            try:
+                manifest = read_manifest(self.city_dir(city) / "versions" / version)
+            except NotFoundError:
+                continue  # a folder whose deletion was interrupted: it lists nothing any more
+            except VPRError as error:
+                log.warning("%s: not collecting segments, %s is unreadable: %s", city, version, error)
+                return
+            for entry in manifest.get("segments", ()):
+                listed.update((entry["descriptors"]["file"], entry["items"]["file"]))
+        freed = [path for path in segments.iterdir() if path.name not in listed]
+        for path in freed:
+            path.unlink(missing_ok=True)
+        if freed:
+            log.info("%s: deleted %d segment files no version lists", city, len(freed))
 
     def publish(
         self,
         city: str,
-        items: list[dict],
-        descriptors: np.ndarray,
+        items,
+        descriptors,
         model_id: str,
         index_type: str,
         pois: PoiTable | None = None,
         parent: str | None = None,
     ) -> str:
-        """Write `items` (dicts with the item fields) and their descriptors as a new version, publish it.
+        """Write items and their descriptors as a new version, publish it; returns its name.
 
-        `build` and `remove` end here; it is public for callers that computed descriptors
-        elsewhere (tests, tools). Returns the new version's name.
+        `items` (item dicts or a table of the item columns, vpr.gallery.items) and `descriptors`
+        ((N, D) float32) are one chunk each, or two iterables yielding chunks of matching lengths:
+        a caller can publish 10^7 rows without holding them, since each chunk is written to segment
+        files before the next is asked for. For callers that computed descriptors elsewhere (tests,
+        tools, bulk imports); `build`, `remove` and `revise` share the previous version's segments.
         """
-        if len(items) != len(descriptors) or not items:
-            raise InputError(f"{len(items)} items for {len(descriptors)} descriptors", field="descriptors")
+        chunks = _chunks(items, descriptors)
+        first = next(chunks, None)
+        if first is None or len(first[1]) == 0:
+            raise InputError("a gallery needs at least one item", field="descriptors")
+        dim = int(np.shape(first[1])[1]) if np.ndim(first[1]) == 2 else 0
+        if not dim:
+            raise InputError(f"descriptors of shape {np.shape(first[1])}, need (N, D)", field="descriptors")
+
+        def all_chunks():
+            yield first
+            yield from chunks
+
+        return self._publish(
+            city,
+            model_id=model_id,
+            dim=dim,
+            index_type=index_type,
+            pois=pois,
+            parent=parent,
+            base=None,
+            drop=np.zeros(0, np.int64),
+            fresh=all_chunks(),
+        )
+
+    def _publish(
+        self,
+        city: str,
+        *,
+        model_id: str,
+        dim: int,
+        index_type: str,
+        pois: PoiTable | None,
+        parent: str | None,
+        base: GalleryVersion | None,
+        drop: np.ndarray,
+        fresh: Iterable,
+        replace_keys: bool = False,
+    ) -> str:
+        """The one way a version is written: `base`'s rows minus the `drop`ped positions (its segments
+        listed again, or copied when mostly dropped), then the `fresh` (items, descriptors) chunks."""
+        check_index_type(index_type)
         folder = self.city_dir(city) / "versions"
         folder.mkdir(parents=True, exist_ok=True)
         existing = self.versions(city)
@@ -348,55 +537,112 @@ class GalleryStore:
         staging = folder / f".build-{version}-{os.getpid()}"
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
-        _fsync_write(staging / "items.jsonl", "".join(json.dumps(item) + "\n" for item in items).encode())
-        with open(staging / "descriptors.npy", "wb") as handle:
-            np.save(handle, descriptors)
-            handle.flush()
-            os.fsync(handle.fileno())
-        _fsync_write(staging / "index.faiss", faiss.serialize_index(build_index(descriptors, index_type)).tobytes())
-        if pois is not None and len(pois):
-            write_pois(pois, staging / "pois.csv")
-        lat = [item["lat"] for item in items]
-        lng = [item["lng"] for item in items]
+        writer = SegmentWriter(self.segments_dir(city), dim, self.segment_rows or default_segment_rows(dim))
+        try:
+            dropped = [np.asarray(drop, np.int64)]
+            for chunk_items, chunk in fresh:
+                table = item_table(chunk_items)
+                if base is not None and replace_keys:
+                    dropped.append(base.items.positions_where("key", table["key"]))
+                writer.add(table, chunk)
+            entries, removed = [], []
+            if base is not None:
+                entries, removed = self._keep_from(base, np.unique(np.concatenate(dropped)), writer)
+            entries += writer.close()
+            removed = np.concatenate(removed) if removed else np.zeros(0, np.int64)
+            rows = SegmentSet.open(self.segments_dir(city), entries, removed, dim)
+            manifest = self._write_version_files(staging, rows, index_type, pois)
+        except BaseException:
+            writer.abort()
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        lat, lng = rows.items.lat, rows.items.lng
         manifest = {
+            "format": FORMAT,
             "city": city,
             "version": version,
             "parent_version": parent,
             "model_id": model_id,
-            "descriptor_dim": int(descriptors.shape[1]),
+            "descriptor_dim": dim,
             "metric": "l2",
             "index_type": index_type,
-            "count": len(items),
+            "count": len(rows.items),
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "bbox": {"min_lat": min(lat), "min_lng": min(lng), "max_lat": max(lat), "max_lng": max(lng)},
-            "files": {name: _sha256(staging / name) for name in ("items.jsonl", "descriptors.npy", "index.faiss")},
+            "bbox": {
+                "min_lat": float(lat.min()),
+                "min_lng": float(lng.min()),
+                "max_lat": float(lat.max()),
+                "max_lng": float(lng.max()),
+            },
+            "segments": entries,
+            "files": manifest,
         }
-        if (staging / "pois.csv").exists():
-            manifest["files"]["pois.csv"] = _sha256(staging / "pois.csv")
         _fsync_write(staging / "manifest.json", json.dumps(manifest, indent=2).encode())
         os.replace(staging, folder / version)
         self._point_current(city, version)
         self.gc(city)
-        log.info("published %s %s: %d items, model %s", city, version, len(items), model_id)
+        log.info(
+            "published %s %s: %d items in %d segments (%d rows removed), model %s",
+            city,
+            version,
+            len(rows.items),
+            len(entries),
+            len(removed),
+            model_id,
+        )
         return version
+
+    @staticmethod
+    def _keep_from(base: GalleryVersion, dropped: np.ndarray, writer: SegmentWriter) -> tuple[list, list]:
+        """`base`'s segments for the new version, minus `dropped` positions: the segment entries listed
+        again and their removed rows (numbered in the new version), after copying the live rows of
+        segments that cannot be shared (old format) or would be mostly dead into `writer`."""
+        segments = base.segments
+        gone = np.union1d(segments.rows.removed, segments.rows.physical(dropped))
+        entries, removed, first_row = [], [], 0
+        for block, entry in enumerate(segments.entries):
+            start, end = int(segments.offsets[block]), int(segments.offsets[block + 1])
+            dead = gone[(gone >= start) & (gone < end)] - start
+            live = (end - start) - len(dead)
+            if live == 0:
+                continue
+            if entry is None or 2 * live < end - start:
+                for table, descriptors in segments.block_chunks(block, dead, COPY_CHUNK):
+                    writer.add(table, descriptors)
+                continue
+            entries.append(entry)
+            removed.append(dead + first_row)
+            first_row += end - start
+        return entries, removed
+
+    @staticmethod
+    def _write_version_files(staging: Path, rows: SegmentSet, index_type: str, pois: PoiTable | None) -> dict:
+        """removed.npy, index.faiss (approximate types) and pois.csv into `staging`; their checksums."""
+        if not len(rows.items):
+            raise InputError("a gallery needs at least one item", field="items")
+        if len(rows.rows.removed):
+            with open(staging / "removed.npy", "wb") as handle:
+                np.save(handle, rows.rows.removed)
+                handle.flush()
+                os.fsync(handle.fileno())
+        if index_type != "flat":
+            count, rng = len(rows.items), np.random.default_rng(0)
+            index = fill_index(
+                index_type,
+                count,
+                rows.dim,
+                lambda n: rows.descriptors(np.sort(rng.choice(count, n, replace=False))),
+                rows.live_chunks(COPY_CHUNK),
+            )
+            faiss.write_index(index, str(staging / "index.faiss"))
+            with open(staging / "index.faiss", "rb") as handle:
+                os.fsync(handle.fileno())
+        if pois is not None and len(pois):
+            write_pois(pois, staging / "pois.csv")
+        return {path.name: sha256_file(path) for path in sorted(staging.iterdir())}
 
     def _point_current(self, city: str, version: str) -> None:
         pointer = self.city_dir(city) / "CURRENT"
         temporary = pointer.with_name(f".CURRENT-{os.getpid()}")
         _fsync_write(temporary, version.encode())
         os.replace(temporary, pointer)
-
-
-def item_from_record(record: ImageRecord, city: str) -> dict:
-    return {
-        "key": record.item_key,
-        "path": record.path,
-        "lat": record.lat,
-        "lng": record.lng,
-        "city": city,
-        "date": record.date,
-        "heading": record.heading,
-        "pano_id": record.pano_id,
-        "crop_index": record.crop_index,
-        "pano_path": record.pano_path,
-    }

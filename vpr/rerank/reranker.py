@@ -79,7 +79,7 @@ class GalleryReranker:
         """Extract and cache the local features of every item of a GalleryVersion that lacks them."""
         cache = self.cache(gallery.city)
         extracted = 0
-        for item in gallery.items:
+        for item in gallery.items.iter_items():
             if not cache.path(item["key"]).exists():
                 cache.store(item["key"], self.extractor.extract_files([item["path"]])[0])
                 extracted += 1
