@@ -28,6 +28,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from vpr.api import VPR
 from vpr.cluster.remote import RemoteEmbedder
+from vpr.cluster.tls import blocking_channel
 from vpr.demo import build_demo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +75,7 @@ def demo_api_key(base_url: str, username: str, password: str) -> tuple[int, str]
 def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: float) -> None:
     """Poll grpc.health.v1 until SERVING; fail fast if the process died."""
     deadline = time.monotonic() + timeout_s
-    with grpc.insecure_channel(address) as channel:
+    with blocking_channel(address, []) as channel:  # mutual TLS too, when VPR_TLS_* name the files
         stub = health_pb2_grpc.HealthStub(channel)
         while time.monotonic() < deadline:
             if process.poll() is not None:

@@ -19,9 +19,18 @@ import warnings
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar
 
-from pydantic import AliasChoices, BeforeValidator, Field, ValidationError, field_validator
+from pydantic import (
+    AliasChoices,
+    BeforeValidator,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from vpr.cluster.tls import MutualTls
 from vpr.descriptor import ENGINES, DescriptorSpec
 from vpr.errors import InputError
 from vpr.models import DEFAULT_MODEL, MODEL_CONFIGS
@@ -43,7 +52,31 @@ def _long_sides(value) -> tuple[int, ...]:
 LongSides = Annotated[tuple[int, ...], NoDecode, BeforeValidator(_long_sides)]
 
 
-class ServiceSettings(BaseSettings):
+class MutualTlsSettings(BaseSettings):
+    """Mutual TLS between the tiers (vpr.cluster.tls), under the same names in every tier and the gateway,
+    whose clients read them too; checked at start, so a missing or unreadable file stops the process."""
+
+    model_config = SettingsConfigDict(populate_by_name=True)
+
+    tls_ca_file: Path | None = Field(None, validation_alias="VPR_TLS_CA_FILE", description="CA of every tier's cert")
+    tls_cert_file: Path | None = Field(None, validation_alias="VPR_TLS_CERT_FILE", description="this process's cert")
+    tls_key_file: Path | None = Field(None, validation_alias="VPR_TLS_KEY_FILE", description="this process's key")
+    _tls: MutualTls | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _tls_files_read(self):
+        try:
+            self._tls = MutualTls.from_files(self.tls_ca_file, self.tls_cert_file, self.tls_key_file)
+        except InputError as error:
+            raise ValueError(f"{error.field}: {error.message}") from None
+        return self
+
+    @property
+    def tls(self) -> MutualTls | None:
+        return self._tls
+
+
+class ServiceSettings(MutualTlsSettings):
     """Fields every gRPC tier has; each tier subclasses with its own env prefix (VPR_SHARD_, ...)."""
 
     host: str = "127.0.0.1"

@@ -11,6 +11,7 @@ spec:
   parallelism: 3
   backoffLimit: 2
   template:
+    metadata: {labels: {app.kubernetes.io/name: gallery-build}}  # the embedders' NetworkPolicy admits it
     spec:
       restartPolicy: Never
       containers:

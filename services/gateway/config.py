@@ -9,10 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 from sqlalchemy.engine import make_url
 
 from services.gateway.auth import check_username
+from services.settings import MutualTlsSettings
 from vpr.images import DEFAULT_MAX_PIXELS
 from vpr.search import MAX_K
 
@@ -20,7 +21,7 @@ ENV_PREFIX = "VPR_GATEWAY_"
 MIB = 1024 * 1024
 
 
-class GatewaySettings(BaseSettings):
+class GatewaySettings(MutualTlsSettings):
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
     host: str = "127.0.0.1"

@@ -159,3 +159,37 @@ def test_grafana_dashboard_queries_metrics_the_code_exports():
         for name in re.findall(r"\b(vpr_[a-z_]+)", target["expr"])
     }
     assert queried and not (queried - exported), f"unknown metrics: {sorted(queried - exported)}"
+
+
+def _admitted(policies, pod: str, port: int) -> set[str]:
+    """The pod names (app.kubernetes.io/name) that the policies let reach `pod` on `port`; "*" for anyone."""
+    allowed = set()
+    for policy in policies:
+        if policy["spec"]["podSelector"].get("matchLabels", {}).get("app.kubernetes.io/name") != pod:
+            continue
+        for rule in policy["spec"].get("ingress", []):
+            if not any(p["port"] == port for p in rule.get("ports", [])):
+                continue
+            sources = rule.get("from")
+            if sources is None:
+                allowed.add("*")
+            for source in sources or ():
+                allowed.add(source["podSelector"]["matchLabels"]["app.kubernetes.io/name"])
+    return allowed
+
+
+def test_network_policies_let_only_the_gateway_reach_routers_and_embedders():
+    policies = [doc for _, doc in k8s_documents() if doc["kind"] == "NetworkPolicy"]
+    assert any(p["spec"]["podSelector"] == {} and "ingress" not in p["spec"] for p in policies)  # deny by default
+    assert _admitted(policies, "router", 50053) == {"gateway"}
+    assert _admitted(policies, "embedder", 50051) == {"gateway", "gallery-build"}
+    assert _admitted(policies, "shard", 50052) == {"router"}
+    assert _admitted(policies, "gateway", 8080) == {"*"}
+    # every pod the policies name exists, under that name, in some manifest's pod template
+    named = {
+        doc["spec"]["template"]["metadata"]["labels"]["app.kubernetes.io/name"]
+        for _, doc in k8s_documents()
+        if doc["kind"] in ("Deployment", "StatefulSet", "Job")
+    }
+    for pod in ("router", "embedder", "shard", "gateway", "gallery-build", "redis"):
+        assert pod in named

@@ -31,6 +31,7 @@ from vpr.cluster.channels import (
     retry_after_s,
 )
 from vpr.cluster.request_id import outgoing_metadata
+from vpr.cluster.tls import aio_channel, blocking_channel
 from vpr.errors import ModelMismatchError
 from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc, router_pb2, router_pb2_grpc, shard_pb2, shard_pb2_grpc
@@ -105,7 +106,7 @@ class BlockingEmbedderClient:
         self.target = channel_target(addresses)
         self.timeout_s, self.max_retries = timeout_s, max_retries
         options = balanced_channel_options(EMBEDDER_SERVICE, max_message_bytes)
-        self.channel = grpc.insecure_channel(self.target, options=options)
+        self.channel = blocking_channel(self.target, options)
         self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
     def embed(
@@ -170,7 +171,7 @@ class _AsyncClient:
         options = balanced_channel_options(self.service_name, max_message_bytes)
         if max_reconnect_backoff_s is not None:
             options += reconnect_options(max_reconnect_backoff_s)
-        self.channel = grpc.aio.insecure_channel(self.target, options=options)
+        self.channel = aio_channel(self.target, options)
 
     def _timeout(self, timeout_s: float | None) -> float:
         return self.timeout_s if timeout_s is None else timeout_s
