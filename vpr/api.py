@@ -122,7 +122,7 @@ class VPR:
         *,
         panoramas: str | Path | None = None,
         pois: str | Path | None = None,
-        index_type: str = "flat",
+        index_type: str = "auto",
         add: bool = False,
         config: PanoramaConfig = PanoramaConfig(),
     ) -> BuildReport:

@@ -13,7 +13,7 @@ from vpr.api import VPR, dump_json
 from vpr.cluster.remote import RemoteEmbedder
 from vpr.demo import build_demo, check_demo, serve_prompt
 from vpr.errors import InputError, VPRError
-from vpr.gallery.index import INDEX_TYPES
+from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
 from vpr.ingest.http_source import fetch_http_panoramas
 from vpr.sdk import Client, GatewayError
 
@@ -140,15 +140,31 @@ def _build_options(command):
             click.option(
                 "--pois", type=click.Path(), default=None, help="name,lat,lng,kind CSV of points of interest."
             ),
-            click.option("--index", "index_type", type=click.Choice(INDEX_TYPES), default="flat", show_default=True),
+            click.option(
+                "--index",
+                "index_type",
+                type=click.Choice((*INDEX_TYPES, AUTO)),
+                default=AUTO,
+                show_default=True,
+                help="auto: exact search up to --approximate-from crops, IVF-PQ from there.",
+            ),
+            click.option(
+                "--approximate-from",
+                type=click.IntRange(min=1),
+                default=APPROXIMATE_FROM,
+                envvar="VPR_APPROXIMATE_FROM",
+                show_default=True,
+                help="Crops from which --index auto uses IVF-PQ.",
+            ),
         ]
     ):
         command = option(command)
     return command
 
 
-def _build(api: VPR, city, source, as_panoramas, pois, index_type, add):
+def _build(api: VPR, city, source, as_panoramas, pois, index_type, approximate_from, add):
     kwargs = {"panoramas": source} if as_panoramas else {"images": source}
+    api.store.approximate_from = approximate_from
     report = api.build(city, pois=pois, index_type=index_type, add=add, **kwargs)
     click.echo(dump_json(dataclasses.asdict(report)))
 
@@ -156,17 +172,17 @@ def _build(api: VPR, city, source, as_panoramas, pois, index_type, add):
 @gallery.command("build")
 @_build_options
 @click.pass_obj
-def gallery_build(api, city, source, as_panoramas, pois, index_type):
+def gallery_build(api, city, source, as_panoramas, pois, index_type, approximate_from):
     """Publish a version of CITY holding exactly SOURCE's items (unchanged ones are not re-embedded)."""
-    _build(api, city, source, as_panoramas, pois, index_type, add=False)
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, add=False)
 
 
 @gallery.command("update")
 @_build_options
 @click.pass_obj
-def gallery_update(api, city, source, as_panoramas, pois, index_type):
+def gallery_update(api, city, source, as_panoramas, pois, index_type, approximate_from):
     """Publish a version of CITY with SOURCE's items added to the current ones."""
-    _build(api, city, source, as_panoramas, pois, index_type, add=True)
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, add=True)
 
 
 @gallery.command("remove")

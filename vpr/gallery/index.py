@@ -19,6 +19,11 @@ import numpy as np
 from vpr.errors import InputError
 
 INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
+AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
+# From this many crops a city is searched through IVF-PQ, below it exactly (GalleryStore's approximate_from).
+APPROXIMATE_FROM = 1_000_000
+# IVF-PQ distances are of the compressed codes: fetch this many times k, re-score them exactly, keep k.
+RESCORE_FACTOR = 4
 # precision 0 (fastest) .. 5 (most accurate)
 NPROBE_BY_PRECISION = (1, 2, 4, 8, 16, 64)
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
@@ -28,9 +33,31 @@ SCAN_ROWS = 1 << 16  # rows per faiss.knn call in an exact scan: bounds the gath
 
 
 def check_index_type(index_type: str) -> str:
-    if index_type not in INDEX_TYPES:
-        raise InputError(f"unknown index type {index_type!r}; allowed: {', '.join(INDEX_TYPES)}", field="index_type")
+    if index_type not in (*INDEX_TYPES, AUTO):
+        allowed = ", ".join((*INDEX_TYPES, AUTO))
+        raise InputError(f"unknown index type {index_type!r}; allowed: {allowed}", field="index_type")
     return index_type
+
+
+def index_type_for(choice: str, count: int, approximate_from: int = APPROXIMATE_FROM) -> str:
+    """The index a city of `count` crops gets: the builder's named type, or with AUTO exact search up to
+    `approximate_from` crops and IVF-PQ from there (exact search is linear in the city)."""
+    check_index_type(choice)
+    if choice != AUTO:
+        return choice
+    return "ivf-pq" if count >= approximate_from else "flat"
+
+
+def exact_distances(queries: np.ndarray, positions: np.ndarray, descriptors) -> np.ndarray:
+    """Squared L2 between each query and its candidates' stored descriptors (-1 positions give inf);
+    `descriptors(positions)` reads them from the store."""
+    distances = np.full(positions.shape, np.inf, np.float32)
+    found = positions >= 0
+    if found.any():
+        rows = np.asarray(descriptors(positions[found]), np.float32)
+        owners = np.nonzero(found)[0]
+        distances[found] = ((rows - queries[owners]) ** 2).sum(axis=1)
+    return distances
 
 
 def new_index(index_type: str, count: int, dim: int) -> faiss.Index:
@@ -155,12 +182,19 @@ def _ivf(index: faiss.Index):
 
 
 def search(
-    index: faiss.Index, queries: np.ndarray, k: int, precision: int = 5, allowed_ids: np.ndarray | None = None
+    index: faiss.Index,
+    queries: np.ndarray,
+    k: int,
+    precision: int = 5,
+    allowed_ids: np.ndarray | None = None,
+    descriptors: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(distances, positions) each (Q, k'); k' = k capped by the searchable count, -1 padded.
 
     With `allowed_ids`, faiss only ever visits those items (an ID selector), never the
-    whole city followed by a post-filter.
+    whole city followed by a post-filter. With `descriptors` (the stored vectors by position), an IVF-PQ
+    index's RESCORE_FACTOR·k candidates are re-scored exactly: every distance returned is then exact, so
+    cities of any index type merge by the same distance.
     """
     queries = np.ascontiguousarray(queries, dtype=np.float32)
     empty = np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
@@ -178,5 +212,14 @@ def search(
     k = min(k, index.ntotal if allowed_ids is None else len(allowed_ids))
     if k <= 0:
         return empty
-    distances, positions = index.search(queries, k, params=search_params(index, precision, selector))
+    params = search_params(index, precision, selector)
+    if descriptors is None or not isinstance(faiss.downcast_index(_ivf(index)), faiss.IndexIVFPQ):
+        return index.search(queries, k, params=params)
+    fetched = min(k * RESCORE_FACTOR, index.ntotal if allowed_ids is None else len(allowed_ids))
+    _, positions = index.search(queries, fetched, params=params)
+    distances = exact_distances(queries, positions, descriptors)
+    order = np.argsort(distances, axis=1, kind="stable")[:, :k]
+    positions = np.take_along_axis(positions, order, axis=1)
+    distances = np.take_along_axis(distances, order, axis=1)
+    positions[~np.isfinite(distances)] = -1
     return distances, positions

@@ -51,7 +51,14 @@ import pyarrow.compute as pc
 from vpr.datasets import ImageRecord
 from vpr.errors import CorruptFileError, InputError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.cells import GeoCells
-from vpr.gallery.index import ExactSegments, check_index_type, fill_index, search
+from vpr.gallery.index import (
+    APPROXIMATE_FROM,
+    ExactSegments,
+    check_index_type,
+    fill_index,
+    index_type_for,
+    search,
+)
 from vpr.gallery.items import item_from_record, item_table, null_safe_equal
 from vpr.gallery.segments import SegmentSet, SegmentWriter, default_segment_rows, sha256_file
 from vpr.poi import PoiTable, read_pois, write_pois
@@ -247,7 +254,7 @@ class GalleryVersion:
         allowed = None
         if center is not None and radius_m is not None:
             allowed = self.cells.within(center[0], center[1], radius_m)
-        distances, positions = search(self.index, queries, k, precision, allowed)
+        distances, positions = search(self.index, queries, k, precision, allowed, self.descriptors)
         return [
             [(float(d), int(p)) for d, p in zip(row_d, row_p) if p >= 0] for row_d, row_p in zip(distances, positions)
         ]
@@ -273,10 +280,18 @@ class GalleryStore:
     """All cities' galleries under one root. One writer per city at a time (a build, remove, rollback
     or gc); any number of readers. `segment_rows` overrides the rows per segment (tests use small ones)."""
 
-    def __init__(self, root: str | Path, keep: int = DEFAULT_KEEP, segment_rows: int | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        keep: int = DEFAULT_KEEP,
+        segment_rows: int | None = None,
+        approximate_from: int = APPROXIMATE_FROM,
+    ):
+        """`approximate_from`: the size from which a build whose index type is "auto" uses IVF-PQ."""
         self.root = Path(root)
         self.keep = keep
         self.segment_rows = segment_rows
+        self.approximate_from = approximate_from
 
     def city_dir(self, city: str) -> Path:
         return self.root / check_city(city)
@@ -328,7 +343,7 @@ class GalleryStore:
         records: list[ImageRecord],
         embedder,
         *,
-        index_type: str = "flat",
+        index_type: str = "auto",
         pois: PoiTable | None = None,
         add_to_current: bool = False,
         progress=None,
@@ -428,7 +443,7 @@ class GalleryStore:
             previous.city,
             model_id=previous.model_id,
             dim=previous.dim,
-            index_type=index_type or previous.index_type,
+            index_type=index_type or previous.manifest.get("index_choice", previous.index_type),
             pois=previous.pois,
             parent=previous.version,
             base=previous,
@@ -560,6 +575,7 @@ class GalleryStore:
             entries += writer.close()
             removed = np.concatenate(removed) if removed else np.zeros(0, np.int64)
             rows = SegmentSet.open(self.segments_dir(city), entries, removed, dim)
+            choice, index_type = index_type, index_type_for(index_type, len(rows.items), self.approximate_from)
             manifest = self._write_version_files(staging, rows, index_type, pois)
         except BaseException:
             writer.abort()
@@ -575,6 +591,7 @@ class GalleryStore:
             "descriptor_dim": dim,
             "metric": "l2",
             "index_type": index_type,
+            "index_choice": choice,  # what the builder asked for: "auto" follows the size at each revision
             "count": len(rows.items),
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "bbox": {

@@ -1,0 +1,67 @@
+"""A city's index follows its size unless the builder names one, and every distance a search returns is
+exact, IVF-PQ included (re-scored from the stored vectors), so cities of any index type merge correctly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.library.test_store_segments import MODEL, item_columns, unit_rows
+from vpr.gallery.index import index_type_for
+from vpr.gallery.store import GalleryStore
+from vpr.search import SearchOptions, merge_hits, search_city
+
+DIM = 32
+
+
+def clustered_rows(rng: np.random.Generator, count: int) -> np.ndarray:
+    """Unit vectors around 200 centres: a structure PQ compresses, unlike uniform noise."""
+    centres = unit_rows(rng, 200, DIM)
+    rows = centres[rng.integers(0, 200, count)] + 0.25 * rng.standard_normal((count, DIM)).astype(np.float32)
+    return rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+def test_auto_is_exact_below_the_threshold_and_ivf_pq_from_it_and_a_named_type_wins(tmp_path):
+    rng = np.random.default_rng(1)
+    store = GalleryStore(tmp_path, approximate_from=12_000)
+    store.publish("turin", item_columns(0, 11_000), clustered_rows(rng, 11_000), MODEL, "auto")
+    assert store.manifest("turin")["index_type"] == "flat"
+    store.revise("turin", item_columns(11_000, 2_000), clustered_rows(rng, 2_000))  # "auto" is remembered
+    assert store.manifest("turin")["index_type"] == "ivf-pq" and store.manifest("turin")["count"] == 13_000
+    store.publish("milan", item_columns(0, 13_000, "milan"), clustered_rows(rng, 13_000), MODEL, "flat")
+    assert store.manifest("milan")["index_type"] == "flat"
+    assert index_type_for("auto", 10**7) == "ivf-pq" and index_type_for("hnsw", 10) == "hnsw"
+    with pytest.raises(Exception, match="allowed: flat, ivf-flat, ivf-pq, hnsw, auto"):
+        index_type_for("annoy", 10)
+
+
+def test_ivf_pq_hits_carry_exact_distances_and_merge_with_a_flat_city(tmp_path):
+    rng = np.random.default_rng(2)
+    store = GalleryStore(tmp_path)
+    pq_rows, flat_rows = clustered_rows(rng, 12_000), clustered_rows(rng, 3_000)
+    store.publish("turin", item_columns(0, 12_000), pq_rows, MODEL, "ivf-pq")
+    store.publish("milan", item_columns(0, 3_000, "milan"), flat_rows, MODEL, "flat")
+    turin, milan = store.open("turin"), store.open("milan")
+    queries = pq_rows[rng.choice(12_000, 40, replace=False)] + 0.05 * rng.standard_normal((40, DIM)).astype(np.float32)
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+
+    found = turin.search(queries, 10, MODEL, precision=3)
+    truth = ((pq_rows[None, :, :] - queries[:, None, :]) ** 2).sum(axis=2)
+    for q, row in enumerate(found):
+        distances = [d for d, _ in row]
+        assert distances == sorted(distances)
+        np.testing.assert_allclose(distances, truth[q, [p for _, p in row]], rtol=1e-4, atol=1e-5)
+    # re-scoring RESCORE_FACTOR·k candidates finds at least as many true neighbours as the codes alone
+    exact_top = np.argsort(truth, axis=1)[:, :10]
+    _, raw = turin.index.search(queries, 10)
+    recall = np.mean([len(set(exact_top[q]) & {p for _, p in row}) / 10 for q, row in enumerate(found)])
+    raw_recall = np.mean([len(set(exact_top[q]) & set(raw[q])) / 10 for q in range(40)])
+    assert recall >= raw_recall and recall > 0.5
+
+    # one query of each city: merged by distance, the city's own item comes first whatever its index
+    options = SearchOptions(k=5, precision=3)
+    both = np.stack([pq_rows[7], flat_rows[11]])
+    per_city = [search_city(g, both, MODEL, options) for g in (turin, milan)]
+    merged = [merge_hits([city[q] for city in per_city], 5, False) for q in range(2)]
+    assert (merged[0][0].gallery.city, merged[0][0].position) == ("turin", 7) and merged[0][0].distance < 1e-5
+    assert (merged[1][0].gallery.city, merged[1][0].position) == ("milan", 11) and merged[1][0].distance < 1e-5
