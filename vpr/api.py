@@ -431,6 +431,7 @@ class VPR:
                                 rerank_score=p.rerank_score,
                                 inliers=p.inliers,
                                 verified=p.verified,
+                                no_match=answer.no_match,
                             )
                             for p in answer.predictions
                         ]

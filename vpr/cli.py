@@ -253,10 +253,23 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
         )
         rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":
-        click.echo(dump_json([{"query": str(image), "predictions": preds} for image, preds in zip(images, rows)]))
+        click.echo(
+            dump_json(
+                [
+                    {"query": str(image), "no_match": _no_match(preds), "predictions": preds}
+                    for image, preds in zip(images, rows)
+                ]
+            )
+        )
         return
     for image, predictions in zip(images, rows):
-        click.echo(f"{image}")
+        flag = _no_match(predictions)
+        note = {
+            True: "  NO MATCH: the best distance lies beyond the model's calibrated no-match distance",
+            False: "",
+            None: "  (confidence uncalibrated for this model: no no-match flag)",
+        }[flag]
+        click.echo(f"{image}{note}")
         click.echo(f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7} {'conf':>4}  {'pano':<14} crop  metro")
         for p in predictions:
             crop = "" if p["crop_index"] is None else p["crop_index"]
@@ -264,6 +277,12 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
                 f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}"
                 f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}"
             )
+
+
+def _no_match(predictions: list[dict]) -> bool | None:
+    """The query's no-match flag, which each of its predictions carries (None: an uncalibrated model, or no
+    prediction to carry it)."""
+    return predictions[0]["no_match"] if predictions else None
 
 
 def _gateway_client(url: str, api_key: str | None):
@@ -286,6 +305,7 @@ def _gateway_rows(url: str, api_key: str | None, images: list[str], **options) -
                 "distance": p.knn_d,
                 "crop_index": p.cropped_index,
                 "label": p.pano_id or p.item_key,
+                "no_match": result.no_match,
             }
             for p in result.predictions
         ]

@@ -3,6 +3,8 @@
     from vpr.sdk import Client
     with Client("http://127.0.0.1:8080", api_key="vpr_...") as client:
         [result] = client.search(["photo.jpg"], k=5, center=(45.0703, 7.6869), radius_m=800)
+        if result.no_match:
+            print("no match among the candidates")
         for p in result.predictions:
             print(p.rank, p.city, p.lat, p.lng, p.confidence, p.metro)
 
@@ -33,7 +35,7 @@ class GatewayError(Exception):
 class RemotePrediction:
     rank: int
     city: str
-    confidence: int  # 0–100, softmax over the candidates' distances (vpr.search.confidences)
+    confidence: int  # 0–100: calibrated probability of being right where the model is calibrated (vpr.calibration)
     lat: float
     lng: float
     knn_d: float  # squared L2 distance between descriptors
@@ -108,6 +110,9 @@ class QueryResult:
     exif_gps: tuple[float, float] | None = None
     saved_url: str | None = None
     latency_ms: dict[str, float] = field(default_factory=dict)  # per tier, for the whole request
+    # True: the best distance lies beyond the model's calibrated no-match distance (the predictions still
+    # come back); None: the served model has no calibration (or an older gateway did not say).
+    no_match: bool | None = None
 
     @classmethod
     def from_json(cls, data: dict, latency_ms: dict | None = None) -> QueryResult:
@@ -127,6 +132,7 @@ class QueryResult:
             exif_gps=(gps["lat"], gps["lng"]) if gps else None,
             saved_url=query.get("url"),
             latency_ms=dict(latency_ms or {}),
+            no_match=data.get("no_match"),
         )
 
 

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vpr.calibration import Calibration, calibration_for
 from vpr.errors import InputError, NotFoundError
 from vpr.gallery.merge import merge_top_k
 from vpr.gallery.store import GalleryStore, GalleryVersion
@@ -89,7 +90,7 @@ class Prediction:
     lng: float
     date: str
     distance: float  # squared L2 between descriptors (the thesis's knn_d)
-    confidence: int  # 0–100, see confidences()
+    confidence: int  # 0–100, see confidences(): calibrated when the model id has a calibration
     metro: str  # nearest POI: "Porta Nuova a 1.25 Km"
     poi_name: str
     poi_distance_m: float | None
@@ -99,27 +100,46 @@ class Prediction:
     rerank_score: float | None = None  # set when re-ranked: predictions are then in descending score
     inliers: int | None = None
     verified: bool | None = None  # re-ranking asked: whether spatial verification scored this one
+    # The query's flag, the same on each of its predictions (a query's result is a plain list): True when
+    # its best distance lies beyond the calibrated no-match distance, None when the model is uncalibrated.
+    no_match: bool | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def confidences(distances: list[float], scores: list[float] | None = None) -> list[int]:
-    """0–100 per candidate: a softmax over the returned candidates' negative distances.
+def confidences(
+    distances: list[float], scores: list[float] | None = None, calibration: Calibration | None = None
+) -> list[int]:
+    """0–100 per candidate.
 
-    100·exp(−dᵢ/T) / Σⱼ exp(−dⱼ/T), T = CONFIDENCE_TEMPERATURE. A clear winner gets most of the
-    mass; near-ties share it. It compares candidates of one query, not queries with each other.
-    Re-ranked candidates (`scores` given) use their fused scores instead: 100·exp(sᵢ/Tₛ)/Σⱼexp(sⱼ/Tₛ),
-    Tₛ = vpr.rerank.RERANK_CONFIDENCE_TEMPERATURE (in inliers).
+    With a `calibration` (vpr.calibration: the descriptor model's fitted T and d₀), the calibrated probability
+    that the candidate is the query's place: 100·exp(−dᵢ/T) / (exp(−d₀/T) + Σⱼ exp(−dⱼ/T)), which is low for
+    every candidate of a query whose best distance is far. Without one (a model id nobody calibrated), the
+    uncalibrated softmax over the returned candidates, 100·exp(−dᵢ/T) / Σⱼ exp(−dⱼ/T) with
+    T = CONFIDENCE_TEMPERATURE: it compares candidates of one query, not queries with each other.
+    Re-ranked candidates (`scores` given) use their fused scores in either case:
+    100·exp(sᵢ/Tₛ)/Σⱼexp(sⱼ/Tₛ), Tₛ = vpr.rerank.RERANK_CONFIDENCE_TEMPERATURE (in inliers), since the
+    calibration was fitted on global distances.
     """
     if not distances:
         return []
+    if scores is None and calibration is not None:
+        probabilities, _ = calibration.probabilities(distances)
+        return [int(round(x)) for x in 100 * probabilities]
     if scores is not None:
         values = np.asarray(scores, np.float64) / RERANK_CONFIDENCE_TEMPERATURE
     else:
         values = -np.asarray(distances, np.float64) / CONFIDENCE_TEMPERATURE
     weights = np.exp(values - values.max())
     return [int(round(x)) for x in 100 * weights / weights.sum()]
+
+
+def no_match(distances: list[float], calibration: Calibration | None) -> bool | None:
+    """Whether a query's candidates hold no match: its best global distance lies beyond the calibration's
+    d₀ (vpr.calibration). None without a calibration. Re-ranked hits still carry their global distances,
+    so a re-ranked query is judged the same way."""
+    return None if calibration is None else calibration.no_match(distances)
 
 
 def rerank_hits(reranker, query, hits: list[Hit], k: int, extract_missing: bool = True) -> list[Hit]:
@@ -161,11 +181,13 @@ def by_distance(per_city: list[list], reranked: bool) -> list[list]:
     return [sorted(row, key=lambda hit: hit.distance) for row in per_city] if reranked else per_city
 
 
-def predictions_for(hits: list[Hit], rerank: bool = False) -> list[Prediction]:
+def predictions_for(hits: list[Hit], rerank: bool = False, calibration: Calibration | None = None) -> list[Prediction]:
     """Turn merged hits into predictions with metadata and nearest POI; `rerank`: re-ranking was asked
-    for, so each prediction says whether it was verified."""
+    for, so each prediction says whether it was verified; `calibration`: the descriptor model's (confidences)."""
     reranked = bool(hits) and all(hit.score is not None for hit in hits)
-    scores = confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
+    distances = [hit.distance for hit in hits]
+    scores = confidences(distances, [hit.score for hit in hits] if reranked else None, calibration)
+    flag = no_match(distances, calibration)
     predictions = []
     for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
         item = gallery.items[position]
@@ -192,6 +214,7 @@ def predictions_for(hits: list[Hit], rerank: bool = False) -> list[Prediction]:
                 rerank_score=None if score is None else round(score, 4),
                 inliers=inliers,
                 verified=(score is not None) if rerank else None,
+                no_match=flag,
             )
         )
     return predictions
@@ -199,12 +222,14 @@ def predictions_for(hits: list[Hit], rerank: bool = False) -> list[Prediction]:
 
 class LocalSearcher:
     """Searches every (or the named) city gallery of a store in this process. `reranker` (a callable
-    returning the vpr.rerank.GalleryReranker, so the model loads only when re-ranking is asked for)."""
+    returning the vpr.rerank.GalleryReranker, so the model loads only when re-ranking is asked for);
+    `calibrations` ({model id: vpr.calibration.Calibration}, default the packaged ones)."""
 
-    def __init__(self, store: GalleryStore, embedder, reranker=None):
+    def __init__(self, store: GalleryStore, embedder, reranker=None, calibrations=None):
         self.store = store
         self.embedder = embedder
         self.reranker = reranker
+        self.calibrations = calibrations
         self._galleries: dict[str, GalleryVersion] = {}
 
     def gallery(self, city: str) -> GalleryVersion:
@@ -234,8 +259,11 @@ class LocalSearcher:
             search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
             for city in self.cities(options.cities)
         ]
+        calibration = calibration_for(self.embedder.model_id, self.calibrations)
         return [
-            predictions_for(merge_hits([city[q] for city in per_city], options.k, reranker is not None), rerank)
+            predictions_for(
+                merge_hits([city[q] for city in per_city], options.k, reranker is not None), rerank, calibration
+            )
             for q in range(len(descriptors))
         ]
 

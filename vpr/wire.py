@@ -6,10 +6,11 @@ import math
 
 import numpy as np
 
+from vpr.calibration import Calibration
 from vpr.errors import InputError
 from vpr.poi import NearestPoi
 from vpr.rerank import LocalFeatures
-from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences
+from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences, no_match
 from vpr.v1 import common_pb2
 
 
@@ -62,16 +63,23 @@ def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
     return common_pb2.BoundingBox(**{k: float(bbox[k]) for k in ("min_lat", "min_lng", "max_lat", "max_lng")})
 
 
-def hit_confidences(hits) -> list[int]:
-    """The library's confidence formula over wire hits: by score when all were verified, else by distance."""
+def hit_confidences(hits, calibration: Calibration | None = None) -> list[int]:
+    """The library's confidence formula over wire hits: by score when all were verified, else by distance
+    (calibrated with the descriptor model's `calibration` when there is one)."""
     reranked = bool(hits) and all(hit.reranked for hit in hits)
-    return confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None)
+    return confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None, calibration)
 
 
-def predictions_from_hits(hits, rerank: bool = False) -> list[Prediction]:
-    """Router/shard hits (in rank order) → the library's Predictions, with the same confidence formula;
-    `rerank`: re-ranking was asked for, so each prediction says whether it was verified."""
-    scores = hit_confidences(hits)
+def hit_no_match(hits, calibration: Calibration | None) -> bool | None:
+    """The library's no-match flag over wire hits (their global distances, re-ranked or not)."""
+    return no_match([hit.distance for hit in hits], calibration)
+
+
+def predictions_from_hits(hits, rerank: bool = False, calibration: Calibration | None = None) -> list[Prediction]:
+    """Router/shard hits (in rank order) → the library's Predictions, with the same confidence formula and
+    no-match flag; `rerank`: re-ranking was asked for, so each prediction says whether it was verified."""
+    scores = hit_confidences(hits, calibration)
+    flag = hit_no_match(hits, calibration)
     predictions = []
     for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
         item = hit.item
@@ -98,6 +106,7 @@ def predictions_from_hits(hits, rerank: bool = False) -> list[Prediction]:
                 rerank_score=round(float(hit.score), 4) if hit.reranked else None,
                 inliers=int(hit.inliers) if hit.reranked else None,
                 verified=hit.reranked if rerank else None,
+                no_match=flag,
             )
         )
     return predictions

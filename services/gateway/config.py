@@ -69,6 +69,11 @@ class GatewaySettings(BaseSettings):
     max_saved_predictions: int = Field(20, ge=0, le=MAX_K)
     # Re-ranking (rerank=on) verifies the top max(k, this) global candidates per city (issue figures: K = 20).
     rerank_candidates: int = Field(20, ge=1, le=MAX_K)
+    calibration_file: Path | None = Field(
+        None,
+        description="JSON of confidence calibrations keyed by model id (vpr/calibration.json's form), added to "
+        "or replacing the packaged ones: for a model the package has no calibration for",
+    )
 
     # Rate limits: fixed windows, in Redis when reachable (shared by replicas), else in process.
     redis_url: str | None = Field("redis://127.0.0.1:6379/0", description="None: in-process limits only")

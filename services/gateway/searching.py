@@ -6,9 +6,12 @@
     saved, queries, folder, ms = await save_predictions(gateway, principal, outcome, params)
     entries = shape_results(outcome, saved, queries)         # then a history row (history.record_search)
 
-Confidence is the library's (vpr.search.confidences): a softmax over the returned candidates' negative
-descriptor distances, 100·exp(−dᵢ/T)/Σⱼexp(−dⱼ/T) with T = 0.1, rounded to an integer 0–100; with
-re-ranking, a softmax over the fused verification scores instead.
+Confidence and the no-match flag are the library's (vpr.search.confidences, vpr.calibration): for a model id
+with a calibration (the packaged ones, plus settings.calibration_file), the calibrated probability that the
+candidate is right, rounded to an integer 0–100, and per query `no_match` (the best distance lies beyond the
+fitted no-match distance); for an uncalibrated model, the softmax over the returned candidates' distances
+with T = 0.1 and `no_match` null. With re-ranking, the confidence is a softmax over the fused verification
+scores; `no_match` still comes from the hits' global distances.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from services.gateway.auth import Principal
 from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError, from_grpc_error
 from services.gateway.metrics import TIER_LATENCY
+from vpr.calibration import Calibration, calibration_for, calibrations_with
 from vpr.cluster.clients import Embedding
 from vpr.cluster.embedding import embed_in_chunks
 from vpr.cluster.requests import deadline_s, search_request
@@ -39,7 +43,7 @@ from vpr.images import decode_image
 from vpr.poi import NearestPoi
 from vpr.search import SearchOptions
 from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import hit_confidences
+from vpr.wire import hit_confidences, hit_no_match
 
 if TYPE_CHECKING:  # state.Gateway holds a SearchEngine: imported at run time it would be a cycle
     from services.gateway.state import Gateway
@@ -252,6 +256,7 @@ class SearchOutcome:
     gallery_versions: dict[str, str]
     latency_ms: dict[str, float] = field(default_factory=dict)
     rerank: bool = False  # re-ranking was asked for: predictions say whether they were verified
+    calibration: Calibration | None = None  # the descriptor model's confidence calibration, when it has one
 
 
 def coverage_dict(coverage: router_pb2.Coverage) -> dict:
@@ -268,6 +273,7 @@ class SearchEngine:
 
     def __init__(self, embedder, router, settings):
         self.embedder, self.router, self.settings = embedder, router, settings
+        self.calibrations = calibrations_with(settings.calibration_file)  # read once: a bad file fails the start
         self._model_id: tuple[float, str | None] = (-math.inf, None)
 
     async def cluster_model_id(self) -> str | None:
@@ -323,6 +329,7 @@ class SearchEngine:
             gallery_versions=dict(response.gallery_versions),
             latency_ms=latency,
             rerank=params.rerank,
+            calibration=calibration_for(embedding.model_id, self.calibrations),
         )
 
 
@@ -396,11 +403,12 @@ def prediction_dict(
 
 
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
-    """One entry per query: {"query", "predictions", "coverage", "gallery_versions", "verification"}
-    (verification: counts of verified and unverified predictions when re-ranking was asked, else None)."""
+    """One entry per query: {"query", "no_match", "predictions", "coverage", "gallery_versions", "verification"}
+    (no_match: None for an uncalibrated model; verification: counts of verified and unverified predictions
+    when re-ranking was asked, else None)."""
     entries = []
     for index, hits in enumerate(outcome.results):
-        scores = hit_confidences(hits)
+        scores = hit_confidences(hits, outcome.calibration)
         query = {"id": index, "name": outcome.queries[index].name, "url": saved_queries.get(index)}
         gps = outcome.exif_gps[index] if index < len(outcome.exif_gps) else None
         if gps:
@@ -413,6 +421,7 @@ def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], sav
         entries.append(
             {
                 "query": query,
+                "no_match": hit_no_match(hits, outcome.calibration),
                 "predictions": predictions,
                 "coverage": outcome.coverage,
                 "gallery_versions": outcome.gallery_versions,

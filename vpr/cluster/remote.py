@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vpr.calibration import calibration_for
 from vpr.cluster.clients import EmbedderClient, Embedding, RouterClient
 from vpr.cluster.embedding import embed_in_chunks
 from vpr.cluster.requests import deadline_s, search_request
@@ -130,8 +131,10 @@ class ClusterSearcher:
         embedder: RemoteEmbedder,
         timeout_s: float = 5.0,
         retry_delays_s: tuple[float, ...] = (),
+        calibrations=None,
     ):
         self.router_address, self.embedder, self.timeout_s = router_address, embedder, timeout_s
+        self.calibrations = calibrations  # {model id: vpr.calibration.Calibration}; None: the packaged ones
         self.retry_delays_s = retry_delays_s
         self.last_coverage: router_pb2.Coverage | None = None
         self.incomplete_queries = 0
@@ -141,6 +144,7 @@ class ClusterSearcher:
     ) -> list[list[Prediction]]:
         needs_local_features(options, local, len(descriptors))
         results = []
+        calibration = calibration_for(self.embedder.model_id, self.calibrations)
         for start in range(0, len(descriptors), ROUTER_BATCH):
             end = min(start + ROUTER_BATCH, len(descriptors))
             part = QueryLocalFeatures(local.features[start:end], local.settings_id) if local else None
@@ -152,7 +156,9 @@ class ClusterSearcher:
             )
             self.last_coverage = response.coverage
             self.incomplete_queries += 0 if complete else end - start
-            results.extend(predictions_from_hits(list(r.hits), options.rerank_k > 0) for r in response.results)
+            results.extend(
+                predictions_from_hits(list(r.hits), options.rerank_k > 0, calibration) for r in response.results
+            )
         return results
 
     async def _search(self, request: router_pb2.RouterSearchRequest) -> router_pb2.RouterSearchResponse:

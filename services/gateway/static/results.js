@@ -22,7 +22,7 @@
     document.body.append(link); link.click(); link.remove();
   }
   const CSV_COLUMNS = ["query", "query_name", "rank", "city", "lat", "lng", "distance_m", "confidence", "knn_d",
-                       "date", "nearest_stop", "pano_id", "cropped_index", "item_key"];
+                       "date", "nearest_stop", "pano_id", "cropped_index", "item_key", "no_match"];
   function csvCell(value) {
     const text = value === null || value === undefined ? "" : String(value);
     return /[",\n]/.test(text) ? '"' + text.replace(/"/g, '""') + '"' : text;
@@ -34,7 +34,7 @@
         const d = distances[qi] ? distances[qi][pi] : null;
         lines.push([entry.query.id, entry.query.name, p.rank, p.city, p.lat, p.lng,
                     d === null ? "" : Math.round(d), p.confidence, p.knn_d, p.date,
-                    stop(p), p.pano_id, p.cropped_index, p.item_key].map(csvCell).join(","));
+                    stop(p), p.pano_id, p.cropped_index, p.item_key, entry.no_match].map(csvCell).join(","));
       });
     });
     return lines.join("\n") + "\n";
@@ -103,6 +103,9 @@
         el("h3", {id: headingId, text: "Query " + (qi + 1) + ": " + name}),
         failed.length ? el("p", {class: "error", text: "Not answered: " + failed.map(function (f) {
           return f.city + " (" + f.reason + ")"; }).join(", ")}) : "",
+        // a calibrated model flags a query whose best candidate is too far to be its place (null: uncalibrated)
+        entry.no_match ? el("p", {class: "no-match", role: "status", text: "No match: no gallery image is close " +
+          "enough to this photo to be its place. The nearest candidates are listed anyway, with low confidence."}) : "",
         unverified ? el("p", {class: "hint unverified", text: unverified + " of " + entry.predictions.length +
           " predictions are not re-ranked: the gallery's local features are still being prepared, so they " +
           "keep the global order"}) : "",
