@@ -8,8 +8,9 @@
   hash buys nothing for 256 bits of randomness, and sha256 lets a request find its key by index).
   Several per user, revocable, with the time of last use.
 
-A key may come as `X-API-Key`, `Authorization: Bearer`, `apiKey`/`APIKey` in the (possibly malformed)
-query string, or an `apiKey`/`APIKey` form field (the thesis's clients); a session as the cookie.
+A key may come as `X-API-Key`, `Authorization: Bearer`, `apiKey`/`APIKey` (any ASCII case) in the (possibly
+malformed) query string, or such a form field (the thesis's clients); a session as the cookie. Names are read
+percent-decoded once (`api%4Bey` is `apiKey`, `api%254Bey` is not).
 """
 
 from __future__ import annotations
@@ -28,10 +29,10 @@ from fastapi import Request
 from services.gateway.errors import ApiError
 from services.gateway.models import ROLES, ApiKey, User, WebSession
 from services.gateway.querystring import lenient_query
+from services.gateway.redaction import KEY_TEXT
 
 USERNAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.@-]{2,63}$")
-KEY_PATTERN = re.compile(r"^vpr_([0-9a-f]{8})_[A-Za-z0-9_-]{43}$")
-KEY_FIELDS = ("apikey",)  # matched case-insensitively: apiKey, APIKey
+KEY_PATTERN = re.compile(rf"^{KEY_TEXT.pattern}$")
 LAST_USED_RESOLUTION = timedelta(seconds=60)  # a key's last_used_at is written at most this often
 # Verifying against this keeps an unknown username as slow as a wrong password (no user enumeration by timing).
 _DUMMY_PASSWORD = "not-a-real-password"
@@ -44,6 +45,12 @@ def check_username(value: str) -> str:
             "starting with a letter or digit"
         )
     return value
+
+
+def is_key_field(name: str) -> bool:
+    """apiKey in any ASCII case (APIKey, apikey). ASCII only: str.lower() folds the Kelvin sign to k, and
+    a name no client means to send must not be read as the key."""
+    return name.isascii() and name.lower() == "apikey"
 
 
 def sha256_hex(value: str) -> str:
@@ -228,11 +235,11 @@ def key_from_request(request: Request, form=None) -> str | None:
     if authorization.lower().startswith("bearer "):
         return authorization[7:].strip()
     for name, values in lenient_query(request).items():
-        if name.lower() in KEY_FIELDS and values and values[-1]:
+        if is_key_field(name) and values and values[-1]:
             return values[-1].strip()
     if form is not None:
         for name in form.keys():
-            if name.lower() in KEY_FIELDS:
+            if is_key_field(name):
                 value = form.get(name)
                 if isinstance(value, str) and value:
                     return value.strip()

@@ -9,7 +9,8 @@
   command sets `Content-Type: application/x-www-form-urlencoded` next to `--form`, and curl then sends
   a multipart body with that type plus `; boundary=...`.
 - Metrics (requests by route and status, latency, upload bytes) and a JSON access log line whose query
-  string has apiKey/APIKey values redacted; cookies and other headers are never logged.
+  string is logged as the gateway reads it, decoded, with every secret redacted (redaction.py); cookies and
+  other headers are never logged.
 """
 
 from __future__ import annotations
@@ -25,16 +26,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.gateway.errors import error_body
 from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
+from services.gateway.querystring import query_text
+from services.gateway.redaction import redact_query
 from vpr.cluster.request_id import REQUEST_ID
 
 access_log = logging.getLogger("services.gateway.access")
 
 REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
-SECRET_QUERY = re.compile(r"(?i)((?:^|[?&])[^=&?]*api_?key=)[^&?#]*")
-
-
-def redact_query(query: str) -> str:
-    return SECRET_QUERY.sub(r"\1[REDACTED]", query)
 
 
 def _header(scope: Scope, name: bytes) -> str | None:
@@ -108,7 +106,7 @@ class GatewayMiddleware:
                     {
                         "method": scope["method"],
                         "path": scope["path"],
-                        "query": redact_query(scope.get("query_string", b"").decode("utf-8", "replace")),
+                        "query": redact_query(query_text(scope)),
                         "status": status,
                         "ms": round(elapsed * 1000, 1),
                         "bytes_in": received,
