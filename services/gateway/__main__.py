@@ -30,16 +30,24 @@ from services.settings import settings_or_exit
 log = logging.getLogger("services.gateway")
 
 
-def serve(settings) -> None:
-    # uvicorn's own access log prints the raw query string (apiKey included): ours redacts it instead.
-    uvicorn.run(
-        create_app(settings),
+def uvicorn_config(app, settings) -> uvicorn.Config:
+    """How the gateway is served (the tests serve it the same way)."""
+    return uvicorn.Config(
+        app,
         host=settings.host,
         port=settings.port,
+        # uvicorn's own access log prints the raw query string (apiKey included): ours redacts it instead.
         access_log=False,
         log_config=None,
+        # uvicorn would believe X-Forwarded-For from 127.0.0.1 and rewrite the client before our middleware
+        # sees the socket peer; VPR_GATEWAY_TRUSTED_PROXIES is the one place that decides (forwarded.py).
+        proxy_headers=False,
         timeout_graceful_shutdown=10,
     )
+
+
+def serve(settings) -> None:
+    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()
 
 
 def create_admin(settings, username: str, password_from_stdin: bool) -> int:

@@ -23,6 +23,7 @@ from services.gateway.catalog import GalleryCatalog
 from services.gateway.config import GatewaySettings
 from services.gateway.db import Database, migrate
 from services.gateway.errors import install_error_handlers
+from services.gateway.forwarded import TrustedProxies, parse_networks
 from services.gateway.jobs import JobRunner
 from services.gateway.middleware import GatewayMiddleware
 from services.gateway.ratelimit import RateLimiter
@@ -107,7 +108,11 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
     )
     app.state.gateway = gateway  # read back through state.gateway_of (deps.GatewayDep in handlers)
     install_error_handlers(app, max_request_bytes=settings.max_request_bytes)
-    app.add_middleware(GatewayMiddleware, max_request_bytes=settings.max_request_bytes)
+    app.add_middleware(
+        GatewayMiddleware,
+        max_request_bytes=settings.max_request_bytes,
+        proxies=TrustedProxies(parse_networks(settings.trusted_proxies)),
+    )
 
     app.include_router(routes_health.router)
     app.include_router(routes_auth.router)

@@ -7,12 +7,14 @@ never read at import.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 
 from services.gateway.auth import check_username
+from services.gateway.forwarded import parse_networks
 from vpr.images import DEFAULT_MAX_PIXELS
 from vpr.search import MAX_K
 
@@ -26,6 +28,12 @@ class GatewaySettings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8080, ge=0, le=65535)
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
+    # The reverse proxies in front of the gateway, whose X-Forwarded-For/-Proto are believed (forwarded.py).
+    # A comma list in the environment: VPR_GATEWAY_TRUSTED_PROXIES=10.0.0.0/8,::1. Empty: the socket peer is
+    # the client, whatever headers it sends.
+    trusted_proxies: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="IP addresses and CIDR networks of trusted reverse proxies"
+    )
 
     # Downstream tiers (comma lists balance over replicas, see vpr/cluster/clients.py).
     embedder_addr: str = Field("127.0.0.1:50051", description="embedder host:port[,host:port...]")
@@ -75,7 +83,7 @@ class GatewaySettings(BaseSettings):
     redis_prefix: str = Field("vpr:gateway:", description="key prefix of the rate-limit counters")
     redis_timeout_s: float = Field(0.2, gt=0)
     redis_retry_s: float = Field(5.0, ge=0, description="after a Redis error, count in process this long")
-    login_rate_limit: int = Field(10, ge=1, description="login attempts per username per window")
+    login_rate_limit: int = Field(10, ge=1, description="login attempts per client address and username per window")
     login_rate_window_s: float = Field(60.0, gt=0)
     key_rate_limit: int = Field(600, ge=1, description="requests per API key (or web session user) per window")
     key_rate_window_s: float = Field(60.0, gt=0)
@@ -88,6 +96,13 @@ class GatewaySettings(BaseSettings):
     map_tile_url: str = Field("", description="e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png; empty: offline map")
     map_tile_attribution: str = Field("", description="shown under the map when map_tile_url is set")
     demo_data_dir: Path | None = Field(None, description="the demo data (<city>/queries.csv): true positions")
+
+    @field_validator("trusted_proxies", mode="before")
+    @classmethod
+    def _proxy_list(cls, value):
+        entries = value.split(",") if isinstance(value, str) else list(value)
+        entries = [entry.strip() for entry in entries if entry.strip()]
+        return tuple(str(network) for network in parse_networks(entries))
 
     @field_validator("admin_username")
     @classmethod

@@ -1,5 +1,6 @@
 """One ASGI middleware for what every request shares (ENGINEERING.md example 5: in one place, not in handlers):
 
+- The origin (forwarded.py): the client's address and HTTPS, believing X-Forwarded-* from trusted proxies only.
 - X-Request-ID: accepted when well-formed, created otherwise, returned, and set in services.runtime's
   REQUEST_ID context variable, which the gRPC clients send to the embedders and the router.
 - A body over the limit gets 413 in the one JSON envelope: at once when its Content-Length says so,
@@ -25,6 +26,7 @@ from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.gateway.errors import error_body
+from services.gateway.forwarded import TrustedProxies, resolve_origin
 from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
 from services.gateway.querystring import query_text
 from services.gateway.redaction import redact_query
@@ -53,9 +55,10 @@ def _repair_multipart(scope: Scope) -> None:
 
 
 class GatewayMiddleware:
-    def __init__(self, app: ASGIApp, max_request_bytes: int):
+    def __init__(self, app: ASGIApp, max_request_bytes: int, proxies: TrustedProxies | None = None):
         self.app = app
         self.max_request_bytes = max_request_bytes
+        self.proxies = proxies or TrustedProxies()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -64,6 +67,7 @@ class GatewayMiddleware:
         incoming = _header(scope, b"x-request-id")
         request_id = incoming if incoming and REQUEST_ID_PATTERN.match(incoming) else uuid.uuid4().hex
         token = REQUEST_ID.set(request_id)
+        origin = resolve_origin(scope, self.proxies)
         started = time.perf_counter()
         status = 500
         received = 0
@@ -100,7 +104,6 @@ class GatewayMiddleware:
             LATENCY.labels(label, scope["method"]).observe(elapsed)
             if received:
                 UPLOAD_BYTES.labels(label).inc(received)
-            client = scope.get("client")
             access_log.info(
                 json.dumps(
                     {
@@ -110,7 +113,8 @@ class GatewayMiddleware:
                         "status": status,
                         "ms": round(elapsed * 1000, 1),
                         "bytes_in": received,
-                        "client": client[0] if client else None,
+                        "client": origin.client,
+                        **({"peer": origin.peer} if origin.peer != origin.client else {}),
                         "user_id": scope.get("state", {}).get("user_id"),
                     }
                 )

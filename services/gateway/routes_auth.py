@@ -1,7 +1,10 @@
 """Web sessions: POST /api/v1/auth/login sets the session cookie, POST /api/v1/auth/logout ends it.
 
 Both are public (app.PUBLIC_ROUTES): logging in is how a browser gets credentials. Login attempts are rate
-limited per username, so guessing one account's password is slow whichever addresses the guesses come from.
+limited per client address and case-folded username together (OWASP: throttle, never lock out because of
+others): guesses from one place at one account slow down, while the owner, logging in from elsewhere, is not
+locked out by them. The client address is the socket peer's, or X-Forwarded-For's from a trusted proxy only
+(forwarded.py), so a client cannot escape its limit by writing that header itself.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from starlette.concurrency import run_in_threadpool
 from services.gateway.deps import GatewayDep
 from services.gateway.errors import ApiError
 from services.gateway.forms import read_form
+from services.gateway.forwarded import origin_of, rate_limit_client
 from services.gateway.state import Gateway
 
 router = APIRouter(prefix="/api/v1/auth", tags=["auth"])
@@ -28,12 +32,9 @@ class LoginRequest(BaseModel):
 async def login(request: Request, gateway: GatewayDep):
     settings = gateway.settings
     credentials = await _login_credentials(request, gateway)
+    identity = f"{rate_limit_client(origin_of(request))}|{credentials.username.casefold()}"
     await run_in_threadpool(
-        gateway.limiter.hit,
-        "logins",
-        credentials.username.lower(),
-        settings.login_rate_limit,
-        settings.login_rate_window_s,
+        gateway.limiter.hit, "logins", identity, settings.login_rate_limit, settings.login_rate_window_s
     )
     token, user = await run_in_threadpool(gateway.auth.login, credentials.username, credentials.password)
     response = JSONResponse(

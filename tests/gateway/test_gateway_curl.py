@@ -7,39 +7,29 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import threading
 
 import pytest
 
-from tests.support.cluster import free_port, wait_until
-from tests.support.gateway import FakeClock, gateway_settings
+from tests.support.gateway import FakeClock, gateway_settings, serve_app
 
 pytestmark = pytest.mark.skipif(shutil.which("curl") is None, reason="needs the curl binary")
 
 
 @pytest.fixture
 def served(gateway_cluster, tmp_path):
-    import uvicorn
-
     from services.gateway.app import create_app
 
     settings = gateway_settings(
         gateway_cluster, f"sqlite:///{tmp_path / 'curl.db'}", tmp_path, max_request_bytes=20_000_000
     )
     app = create_app(settings, clock=FakeClock())
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False))
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    thread.start()
-    wait_until(lambda: server.started or not thread.is_alive(), 30, what="uvicorn to start")
-    gateway = app.state.gateway
-    with gateway.database.session() as db:
-        user = gateway.auth.create_user(db, "thesis-user", "a long password")
-        _, key = gateway.auth.create_key(db, user.id, "curl")
-        uid = user.id
-    yield f"http://127.0.0.1:{port}", uid, key
-    server.should_exit = True
-    thread.join(15)
+    with serve_app(app, settings) as base:
+        gateway = app.state.gateway
+        with gateway.database.session() as db:
+            user = gateway.auth.create_user(db, "thesis-user", "a long password")
+            _, key = gateway.auth.create_key(db, user.id, "curl")
+            uid = user.id
+        yield base, uid, key
 
 
 def test_the_thesis_curl_command_works_verbatim(served, gateway_cluster):

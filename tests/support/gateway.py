@@ -11,13 +11,18 @@ web and re-ranking tests share it), `gateway_databases` and `gw` in tests/gatewa
   parallel runs never meet. A server that does not answer is skipped, unless VPR_TEST_REQUIRE_DATABASES=1
   (CI) makes that a failure.
 - `gw`: the app on that database through FastAPI's TestClient, with a FakeClock and user factories.
+- `serve_app(app, settings)`: the app behind a real uvicorn on 127.0.0.1, configured as `python -m services.gateway`
+  configures it, for tests that need real sockets (client addresses, curl).
 """
 
 from __future__ import annotations
 
 import io
 import os
+import threading
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -202,3 +207,24 @@ def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overr
     )
     fields.update(overrides)
     return load_settings(GatewaySettings, **fields)
+
+
+@contextmanager
+def serve_app(app, settings) -> Iterator[str]:
+    """Serve `app` with uvicorn as the gateway's __main__ does, on 127.0.0.1 and a free port; yields the base URL."""
+    import uvicorn
+
+    from services.gateway.__main__ import uvicorn_config
+    from tests.support.cluster import free_port, wait_until
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn_config(app, settings.model_copy(update={"host": "127.0.0.1", "port": port})))
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread.start()
+    wait_until(lambda: server.started or not thread.is_alive(), 30, what="uvicorn to start")
+    assert server.started, "the gateway did not start"
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(15)
