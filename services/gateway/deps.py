@@ -3,6 +3,7 @@
     gateway: GatewayDep      # the app's Gateway, typed
     principal: CallerDep     # any authenticated caller, or 401; then the per-caller rate limit (429)
     principal: AdminDep      # the same, and 403 unless the caller is an admin
+    user_id: RowId           # a path id: an integer 1..2^31-1, else 422 naming it (never an overflow in the driver)
 
 A router lists `Depends(current_principal)` (or `admin_principal`) among its own dependencies, so a new
 route is protected by default; a handler that needs the caller asks for CallerDep as well, and FastAPI
@@ -13,13 +14,19 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.auth import Principal, key_from_request
 from services.gateway.errors import ApiError
 from services.gateway.forms import is_form, read_form
 from services.gateway.state import Gateway, gateway_of
+
+# The largest id the id columns hold on every database: sa.Integer is a 32-bit INTEGER on PostgreSQL and
+# MySQL/MariaDB (PostgreSQL refuses a larger parameter for it: "integer out of range"), and SQLite's driver
+# raises OverflowError past 2^63. Either would be a 500 for what is the client's mistake.
+MAX_ROW_ID = 2**31 - 1
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="a row id, 1 to 2^31-1")]
 
 
 async def get_gateway(request: Request) -> Gateway:
@@ -75,4 +82,13 @@ async def admin_principal(principal: CallerDep) -> Principal:
 
 AdminDep = Annotated[Principal, Depends(admin_principal)]
 
-__all__ = ["AdminDep", "CallerDep", "GatewayDep", "admin_principal", "current_principal", "get_gateway"]
+__all__ = [
+    "MAX_ROW_ID",
+    "AdminDep",
+    "CallerDep",
+    "GatewayDep",
+    "RowId",
+    "admin_principal",
+    "current_principal",
+    "get_gateway",
+]

@@ -2,7 +2,8 @@
 
 Domain errors (vpr.errors), gRPC statuses from the tiers behind us, FastAPI's validation errors and
 Starlette's HTTP errors (404, 405, 413) all end here, so a client parses one shape. A message names
-the field and says what is allowed.
+the field and says what is allowed. Unexpected exceptions are answered by GatewayMiddleware, which knows
+the request id.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from vpr.cluster.channels import error_field
-from vpr.cluster.request_id import REQUEST_ID
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
 log = logging.getLogger(__name__)
@@ -126,11 +126,6 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
         if error.status_code == 413:
             message = f"the request body is larger than the limit of {max_request_bytes} bytes"
         return error_response(error.status_code, message, headers=getattr(error, "headers", None))
-
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, error: Exception):
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return error_response(500, f"internal error; quote request id {REQUEST_ID.get()} when reporting it")
 
 
 __all__ = ["ApiError", "InputError", "error_response", "from_grpc_error", "from_vpr_error", "install_error_handlers"]

@@ -3,6 +3,9 @@
 - The origin (forwarded.py): the client's address and HTTPS, believing X-Forwarded-* from trusted proxies only.
 - X-Request-ID: accepted when well-formed, created otherwise, returned, and set in services.runtime's
   REQUEST_ID context variable, which the gRPC clients send to the embedders and the router.
+- An unexpected exception is logged once, with its traceback, and answered here as a 500 in the envelope
+  that quotes the request id, with the X-Request-ID header: inside this middleware, not in Starlette's
+  ServerErrorMiddleware outside it, where the id is already gone.
 - A body over the limit gets 413 in the one JSON envelope: at once when its Content-Length says so,
   else when the streamed bytes pass the limit. (FastAPI's own `max_body_size` answers in plain text
   from outside our handlers, so it is not used.)
@@ -32,6 +35,7 @@ from services.gateway.querystring import query_text
 from services.gateway.redaction import redact_query
 from vpr.cluster.request_id import REQUEST_ID
 
+log = logging.getLogger(__name__)
 access_log = logging.getLogger("services.gateway.access")
 
 REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
@@ -71,6 +75,7 @@ class GatewayMiddleware:
         started = time.perf_counter()
         status = 500
         received = 0
+        started_response = False
 
         async def counting_receive() -> Message:
             nonlocal received
@@ -82,9 +87,9 @@ class GatewayMiddleware:
             return message
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started_response
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started_response = message["status"], True
                 message.setdefault("headers", [])
                 message["headers"] = [*message["headers"], (b"x-request-id", request_id.encode())]
             await send(message)
@@ -96,6 +101,12 @@ class GatewayMiddleware:
                 await self._too_large(send_with_id)
             else:
                 await self.app(scope, counting_receive, send_with_id)
+        except Exception:  # noqa: BLE001 - answered here, inside, so the 500 carries the request id
+            log.exception("unhandled error on %s %s", scope["method"], scope["path"])
+            if not started_response:  # else the client sees a cut-off body; nothing more can be sent
+                await self._send_error(
+                    send_with_id, 500, f"internal error; quote request id {request_id} when reporting it"
+                )
         finally:
             elapsed = time.perf_counter() - started
             route = scope.get("route")
@@ -107,6 +118,7 @@ class GatewayMiddleware:
             access_log.info(
                 json.dumps(
                     {
+                        "request_id": request_id,
                         "method": scope["method"],
                         "path": scope["path"],
                         "query": redact_query(query_text(scope)),
@@ -122,17 +134,20 @@ class GatewayMiddleware:
             REQUEST_ID.reset(token)
 
     async def _too_large(self, send: Send) -> None:
-        body = json.dumps(
-            error_body(413, f"the request body is larger than the limit of {self.max_request_bytes} bytes")
-        ).encode()
+        message = f"the request body is larger than the limit of {self.max_request_bytes} bytes"
+        await self._send_error(send, 413, message, [(b"connection", b"close")])
+
+    @staticmethod
+    async def _send_error(send: Send, status: int, message: str, headers: list | None = None) -> None:
+        body = json.dumps(error_body(status, message)).encode()
         await send(
             {
                 "type": "http.response.start",
-                "status": 413,
+                "status": status,
                 "headers": [
                     (b"content-type", b"application/json"),
                     (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
+                    *(headers or []),
                 ],
             }
         )

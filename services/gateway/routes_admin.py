@@ -12,7 +12,7 @@ import sqlalchemy as sa
 from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, Field
 
-from services.gateway.deps import AdminDep, CallerDep, GatewayDep, admin_principal, current_principal
+from services.gateway.deps import AdminDep, CallerDep, GatewayDep, RowId, admin_principal, current_principal
 from services.gateway.errors import ApiError
 from services.gateway.history import search_rows
 from services.gateway.models import ApiKey, User, WebSession
@@ -101,7 +101,7 @@ def create_my_key(principal: CallerDep, gateway: GatewayDep, body: NewKey | None
 
 
 @me_router.delete("/keys/{key_id}", summary="Revoke one of my API keys")
-def revoke_my_key(key_id: int, principal: CallerDep, gateway: GatewayDep):
+def revoke_my_key(key_id: RowId, principal: CallerDep, gateway: GatewayDep):
     return _revoke(gateway, key_id, owner=principal.user_id)
 
 
@@ -174,7 +174,7 @@ def _other_enabled_admins(db, user: User) -> int:
 
 
 @admin_router.post("/users/{user_id}/disable", summary="Disable a user: their sessions end at once, keys stop")
-def disable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
+def disable_user(user_id: RowId, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         if user.role == "admin" and not user.disabled and _other_enabled_admins(db, user) == 0:
@@ -185,7 +185,7 @@ def disable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
 
 
 @admin_router.post("/users/{user_id}/enable", summary="Enable a user again")
-def enable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
+def enable_user(user_id: RowId, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         user.disabled = False
@@ -193,7 +193,7 @@ def enable_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
 
 
 @admin_router.delete("/users/{user_id}", summary="Delete a user with their keys, sessions and history")
-def delete_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
+def delete_user(user_id: RowId, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         user = _user(db, user_id)
         if user.role == "admin" and _other_enabled_admins(db, user) == 0:
@@ -203,14 +203,14 @@ def delete_user(user_id: int, principal: AdminDep, gateway: GatewayDep):
 
 
 @admin_router.post("/users/{user_id}/password", summary="Reset a user's password (ends their web sessions)")
-def reset_password(user_id: int, body: PasswordReset, principal: AdminDep, gateway: GatewayDep):
+def reset_password(user_id: RowId, body: PasswordReset, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         gateway.auth.set_password(db, _user(db, user_id), body.password)
     return {"reset": True}
 
 
 @admin_router.get("/users/{user_id}/keys", summary="A user's API keys")
-def user_keys(user_id: int, principal: AdminDep, gateway: GatewayDep):
+def user_keys(user_id: RowId, principal: AdminDep, gateway: GatewayDep):
     with gateway.database.session() as db:
         _user(db, user_id)
         rows = db.scalars(sa.select(ApiKey).where(ApiKey.user_id == user_id).order_by(ApiKey.id))
@@ -220,18 +220,18 @@ def user_keys(user_id: int, principal: AdminDep, gateway: GatewayDep):
 @admin_router.post(
     "/users/{user_id}/keys", status_code=201, summary="Create an API key for a user: shown once, in this answer only"
 )
-def create_user_key(user_id: int, principal: AdminDep, gateway: GatewayDep, body: NewKey | None = None):
+def create_user_key(user_id: RowId, principal: AdminDep, gateway: GatewayDep, body: NewKey | None = None):
     return _create_key(gateway, user_id, body)
 
 
 @admin_router.delete("/keys/{key_id}", summary="Revoke any API key")
-def revoke_key(key_id: int, principal: AdminDep, gateway: GatewayDep):
+def revoke_key(key_id: RowId, principal: AdminDep, gateway: GatewayDep):
     return _revoke(gateway, key_id, owner=None)
 
 
 @admin_router.get("/users/{user_id}/searches", summary="A user's last searches")
 def user_searches(
-    user_id: int, principal: AdminDep, gateway: GatewayDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50
+    user_id: RowId, principal: AdminDep, gateway: GatewayDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50
 ):
     with gateway.database.session() as db:
         _user(db, user_id)
