@@ -1,7 +1,13 @@
 """Saved predictions: the query image and its top-N gallery images under predictions/<uid>_<timestamp>/.
 
-    <storage_dir>/predictions/3_2021-02-02_11-04-17/q0_moleq.jpg     query 0 as uploaded
+    <storage_dir>/predictions/3_2021-02-02_11-04-17/q0.jpg           query 0 as uploaded
     <storage_dir>/predictions/3_2021-02-02_11-04-17/q0_p1.jpg        its rank-1 gallery image
+
+Names are built from indices only, so they cannot collide whatever a client calls its files: a query is
+`q<index><suffix>` (no underscore), a prediction `q<index>_p<rank><suffix>`, and the two shapes share no name.
+The uploaded name is kept as metadata (the answer's `query.name`, the history's `files`), never in a path;
+only its image suffix is reused. Files are created exclusively: a name that exists already is a bug, refused
+loudly rather than written over.
 
 URLs are the thesis's relative form, `predictions/<folder>/<file>`, served by GET /predictions/... to
 the owner (the uid in the folder name) and admins only. The timestamp in the name (the app's clock)
@@ -26,12 +32,18 @@ FILE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".gif", ".tif", ".tiff")
 
 
-def safe_name(name: str, fallback: str = "image.jpg") -> str:
-    """A client's file name reduced to a harmless basename (no path, no odd characters)."""
-    base = re.sub(r"[^A-Za-z0-9._-]", "_", Path(name or "").name).lstrip("._")[:80]
-    if not base or Path(base).suffix.lower() not in IMAGE_SUFFIXES:
-        base = (base or Path(fallback).stem) + Path(fallback).suffix
-    return base
+def _suffix(name: str) -> str:
+    """The name's image suffix (lower case), else .jpg: the only part of a client's name that reaches a path."""
+    suffix = Path(name or "").suffix.lower()
+    return suffix if suffix in IMAGE_SUFFIXES else ".jpg"
+
+
+def query_file(index: int, uploaded_name: str) -> str:
+    return f"q{index}{_suffix(uploaded_name)}"
+
+
+def prediction_file(index: int, rank: int, gallery_path: str) -> str:
+    return f"q{index}_p{rank}{_suffix(gallery_path)}"
 
 
 class PredictionStore:
@@ -55,17 +67,20 @@ class PredictionStore:
         return f"predictions/{folder}/{name}"
 
     def save_query(self, folder: str, index: int, filename: str, data: bytes) -> str:
-        name = f"q{index}_{safe_name(filename)}"
-        (self.root / folder / name).write_bytes(data)
+        name = query_file(index, filename)
+        with open(self.root / folder / name, "xb") as target:
+            target.write(data)
         return self.url(folder, name)
 
     def save_prediction(self, folder: str, index: int, rank: int, source: str) -> str | None:
         """Copy a gallery image; None when the gallery file is not reachable from this host."""
-        path = Path(source)
-        suffix = path.suffix.lower() if path.suffix.lower() in IMAGE_SUFFIXES else ".jpg"
-        name = f"q{index}_p{rank}{suffix}"
+        name = prediction_file(index, rank, source)
         try:
-            shutil.copyfile(path, self.root / folder / name)
+            with open(source, "rb") as gallery_file:
+                with open(self.root / folder / name, "xb") as target:
+                    shutil.copyfileobj(gallery_file, target)
+        except FileExistsError:  # an OSError too, but a bug here, not a missing gallery file
+            raise
         except OSError as error:
             log.warning("cannot save gallery image %s: %s", source, error.strerror)
             return None

@@ -219,7 +219,7 @@ def test_saved_predictions_are_for_their_owner_and_admins(gw):
     body = gw.search(owner, [data], num_preds_per_query=5, num_preds_to_save=2).json()
     entry = body["results"][0]
     folder_url = entry["query"]["url"]
-    assert folder_url.startswith(f"predictions/{owner.id}_2024-") and folder_url.endswith("_q0.jpg")
+    assert folder_url.startswith(f"predictions/{owner.id}_2024-") and folder_url.endswith("/q0.jpg")
     saved = [p for p in entry["predictions"] if p["saved"]]
     assert [p["rank"] for p in saved] == [1, 2] and saved[0]["url"].endswith("/q0_p1.jpg")
     top = gw.client.get("/" + saved[0]["url"], headers=owner.headers)
@@ -331,7 +331,7 @@ def test_an_async_batch_reports_progress_and_results(gw):
         gw.cluster.items["turin"][i][0]["key"] for i in (0, 6)
     ]
     assert [r["query"]["id"] for r in done["results"]] == [0, 1]
-    assert done["results"][1]["query"]["url"].endswith("/q1_q1.jpg")
+    assert done["results"][1]["query"]["url"].endswith("/q1.jpg")
     assert gw.client.get(job["poll"], headers=stranger.headers).status_code == 404
     rows = history(gw, user)
     assert rows[-1].endpoint == "job" and rows[-1].num_queries == 2 and rows[-1].id == done["search_id"]
