@@ -81,13 +81,20 @@ services:
       VPR_GATEWAY_REDIS_URL: redis://redis:6379/2
       VPR_GATEWAY_ADMIN_USERNAME: admin
       VPR_GATEWAY_ADMIN_PASSWORD: ${VPR_ADMIN_PASSWORD:?set VPR_ADMIN_PASSWORD for the first admin}
+      # Prometheus scrapes from another container, not loopback: /metrics then needs this token.
+      VPR_GATEWAY_METRICS_TOKEN: ${VPR_METRICS_TOKEN:?set VPR_METRICS_TOKEN (16+ characters) for /metrics}
     ports: ["8080:8080"]
     depends_on: [router, embedder]
 
   prometheus:
     image: prom/prometheus:v2.53.0
     volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    configs: [{source: gateway-metrics-token, target: /etc/prometheus/gateway-metrics-token}]
     ports: ["9090:9090"]
+
+configs:
+  gateway-metrics-token:  # the same token, as the file prometheus.yml's gateway job reads
+    content: ${VPR_METRICS_TOKEN:?set VPR_METRICS_TOKEN (16+ characters) for /metrics}
 
 volumes:
   gallery: {}

@@ -27,6 +27,11 @@ spec:
             - {name: VPR_GATEWAY_STORAGE_DIR, value: /data/gallery/.gateway}
             - {name: VPR_GATEWAY_REDIS_URL, value: "redis://redis:6379/2"}
             - {name: VPR_GATEWAY_COOKIE_SECURE, value: "true"}
+            # The Ingress controller's pods, whose X-Forwarded-For/-Proto are believed: the pod network
+            # (adjust to the cluster's pod CIDR). Without it every login would count against the controller.
+            - {name: VPR_GATEWAY_TRUSTED_PROXIES, value: "10.0.0.0/8"}
+            - name: VPR_GATEWAY_METRICS_TOKEN
+              valueFrom: {secretKeyRef: {name: vpr-secrets, key: metrics-token}}
             - name: VPR_GATEWAY_DATABASE_URL
               valueFrom: {secretKeyRef: {name: vpr-secrets, key: database-url}}
             - name: VPR_GATEWAY_ADMIN_USERNAME

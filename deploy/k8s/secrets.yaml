@@ -10,3 +10,4 @@ stringData:
   database-url: "postgresql+psycopg://vpr:REPLACE_ME@postgres:5432/vpr"
   first-admin-username: "admin"
   first-admin-password: "REPLACE_ME"
+  metrics-token: "REPLACE_ME_WITH_16_OR_MORE_CHARACTERS"  # Prometheus's bearer token for the gateway's /metrics

@@ -24,6 +24,7 @@ from services.gateway.config import GatewaySettings
 from services.gateway.db import Database, migrate
 from services.gateway.errors import install_error_handlers
 from services.gateway.forwarded import TrustedProxies, parse_networks
+from services.gateway.headers import SecurityHeaders
 from services.gateway.jobs import JobRunner
 from services.gateway.middleware import GatewayMiddleware
 from services.gateway.ratelimit import RateLimiter
@@ -112,6 +113,7 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
         GatewayMiddleware,
         max_request_bytes=settings.max_request_bytes,
         proxies=TrustedProxies(parse_networks(settings.trusted_proxies)),
+        security_headers=SecurityHeaders(settings.map_tile_url),
     )
 
     app.include_router(routes_health.router)

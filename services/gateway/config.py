@@ -57,7 +57,10 @@ class GatewaySettings(BaseSettings):
     # Users and authentication.
     session_idle_s: float = Field(300.0, gt=0, description="a web session ends after this long without activity")
     session_cookie: str = Field("vpr_session", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    cookie_secure: bool = Field(False, description="set the cookie's Secure flag (behind HTTPS)")
+    # The session cookie is Secure whenever the request came over HTTPS: TLS to the gateway itself, or
+    # X-Forwarded-Proto: https from a trusted proxy. This forces it for every request (an HTTPS-only site
+    # behind a proxy that sends no X-Forwarded-Proto).
+    cookie_secure: bool = Field(False, description="always set the session cookie's Secure flag")
     # argon2id cost: the library's defaults (RFC 9106 low-memory profile); tests lower them to save CPU.
     argon2_time_cost: int = Field(3, ge=1)
     argon2_memory_kib: int = Field(65536, ge=8)
@@ -87,6 +90,10 @@ class GatewaySettings(BaseSettings):
     login_rate_window_s: float = Field(60.0, gt=0)
     key_rate_limit: int = Field(600, ge=1, description="requests per API key (or web session user) per window")
     key_rate_window_s: float = Field(60.0, gt=0)
+
+    # /metrics: with a token, only `Authorization: Bearer <token>` reads it; without one, only a direct
+    # request from a loopback address (no X-Forwarded-For or Forwarded header) does (routes_health.py).
+    metrics_token: SecretStr | None = Field(None, description="bearer token that Prometheus sends to /metrics")
 
     # Async jobs: a running job whose worker has not written progress this long is reported as lost.
     job_stale_s: float = Field(300.0, gt=0)
@@ -126,6 +133,8 @@ class GatewaySettings(BaseSettings):
             raise ValueError("admin_username and admin_password come together (both or neither)")
         if self.admin_password is not None and len(self.admin_password.get_secret_value()) < self.min_password_length:
             raise ValueError(f"admin_password is shorter than min_password_length ({self.min_password_length})")
+        if self.metrics_token is not None and len(self.metrics_token.get_secret_value()) < 16:
+            raise ValueError("metrics_token is shorter than 16 characters")
         if self.max_file_bytes > self.max_request_bytes:
             raise ValueError(
                 f"max_file_bytes ({self.max_file_bytes}) exceeds max_request_bytes "

@@ -1,6 +1,7 @@
 """One ASGI middleware for what every request shares (ENGINEERING.md example 5: in one place, not in handlers):
 
 - The origin (forwarded.py): the client's address and HTTPS, believing X-Forwarded-* from trusted proxies only.
+- The security headers (headers.py): CSP, nosniff, no framing, no Referer.
 - X-Request-ID: accepted when well-formed, created otherwise, returned, and set in services.runtime's
   REQUEST_ID context variable, which the gRPC clients send to the embedders and the router.
 - An unexpected exception is logged once, with its traceback, and answered here as a 500 in the envelope
@@ -30,6 +31,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.gateway.errors import error_body
 from services.gateway.forwarded import TrustedProxies, resolve_origin
+from services.gateway.headers import SecurityHeaders
 from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
 from services.gateway.querystring import query_text
 from services.gateway.redaction import redact_query
@@ -59,10 +61,17 @@ def _repair_multipart(scope: Scope) -> None:
 
 
 class GatewayMiddleware:
-    def __init__(self, app: ASGIApp, max_request_bytes: int, proxies: TrustedProxies | None = None):
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_request_bytes: int,
+        proxies: TrustedProxies | None = None,
+        security_headers: SecurityHeaders | None = None,
+    ):
         self.app = app
         self.max_request_bytes = max_request_bytes
         self.proxies = proxies or TrustedProxies()
+        self.security_headers = security_headers or SecurityHeaders()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -91,7 +100,11 @@ class GatewayMiddleware:
             if message["type"] == "http.response.start":
                 status, started_response = message["status"], True
                 message.setdefault("headers", [])
-                message["headers"] = [*message["headers"], (b"x-request-id", request_id.encode())]
+                message["headers"] = [
+                    *message["headers"],
+                    (b"x-request-id", request_id.encode()),
+                    *self.security_headers.for_path(scope["path"]),
+                ]
             await send(message)
 
         try:

@@ -43,10 +43,10 @@ async def login(request: Request, gateway: GatewayDep):
             "idle_timeout_s": settings.session_idle_s,
         }
     )
-    # No Max-Age: the server decides expiry (sliding); SameSite=Strict keeps other sites' forms out.
-    response.set_cookie(
-        settings.session_cookie, token, httponly=True, samesite="strict", secure=settings.cookie_secure, path="/"
-    )
+    # No Max-Age: the server decides expiry (sliding); SameSite=Strict keeps other sites' forms out; Secure
+    # whenever the browser reached us over HTTPS, so the cookie never travels in clear later.
+    secure = settings.cookie_secure or origin_of(request).https
+    response.set_cookie(settings.session_cookie, token, httponly=True, samesite="strict", secure=secure, path="/")
     return response
 
 

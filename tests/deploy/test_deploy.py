@@ -159,3 +159,28 @@ def test_grafana_dashboard_queries_metrics_the_code_exports():
         for name in re.findall(r"\b(vpr_[a-z_]+)", target["expr"])
     }
     assert queried and not (queried - exported), f"unknown metrics: {sorted(queried - exported)}"
+
+
+def test_prometheus_scrapes_the_gateway_with_the_metrics_token_it_is_given():
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus" / "prometheus.yml").read_text())
+    jobs = {job["job_name"]: job for job in config["scrape_configs"]}
+    gateway_jobs = [
+        job
+        for job in jobs.values()
+        if any("gateway" in t for sc in job.get("static_configs", []) for t in sc["targets"])
+        or any(r.get("regex") == "gateway" and r.get("action") == "keep" for r in job.get("relabel_configs", []))
+    ]
+    assert len(gateway_jobs) == 2  # compose and Kubernetes; the others never see the gateway
+    for job in gateway_jobs:
+        assert job["authorization"]["type"] == "Bearer" and job["authorization"]["credentials_file"], job["job_name"]
+    [pods] = [job for name, job in jobs.items() if name == "vpr-kubernetes-pods"]
+    assert {"action": "drop", "regex": "gateway"}.items() <= next(
+        r for r in pods["relabel_configs"] if r.get("action") == "drop"
+    ).items()
+    gateway = COMPOSE["services"]["gateway"]["environment"]
+    assert "VPR_METRICS_TOKEN" in gateway["VPR_GATEWAY_METRICS_TOKEN"]
+    assert "VPR_METRICS_TOKEN" in COMPOSE["configs"]["gateway-metrics-token"]["content"]
+    mounted = {c["target"] for c in COMPOSE["services"]["prometheus"]["configs"]}
+    assert {job["authorization"]["credentials_file"] for job in gateway_jobs} <= mounted
+    [container] = [c for name, c in containers() if name == "gateway.yaml"]
+    assert "VPR_GATEWAY_METRICS_TOKEN" in env_names(container["env"])

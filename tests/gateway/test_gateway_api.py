@@ -20,7 +20,7 @@ from services.gateway.errors import ApiError
 from services.gateway.models import SearchRecord
 from services.gateway.searching import parse_search_params
 from services.settings import load_settings
-from tests.support.gateway import CITY_CENTRES, ITEMS_PER_CITY
+from tests.support.gateway import CITY_CENTRES, ITEMS_PER_CITY, METRICS_TOKEN
 from vpr.geo import haversine_m
 from vpr.sdk import Client, GatewayError
 from vpr.search import SearchOptions, confidences
@@ -479,7 +479,7 @@ def test_health_readiness_metrics_and_docs(gw):
     user = gw.user()
     gw.login(user)
     gw.search(user, [gw.query_image()[0]], num_preds_per_query=1)
-    metrics = gw.client.get("/metrics").text
+    metrics = gw.client.get("/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"}).text
     assert 'vpr_gateway_requests_total{method="POST",route="/api/v1/search",status="200"}' in metrics
     assert "vpr_gateway_request_latency_seconds_bucket" in metrics and "vpr_gateway_upload_bytes_total" in metrics
     assert (

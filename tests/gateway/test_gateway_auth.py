@@ -8,6 +8,7 @@ import re
 import pytest
 
 from services.gateway.app import ADMIN_PREFIX, PUBLIC_ROUTES
+from tests.support.gateway import METRICS_TOKEN
 
 PATH_PARAMETERS = {
     "job_id": "0" * 32,
@@ -72,7 +73,9 @@ def test_public_routes_answer_without_credentials(gw):
     for method, path in PUBLIC_ROUTES:
         if path == "/api/v1/auth/login":
             continue
-        assert call(gw, method, path).status_code in (200, 204), (method, path)
+        # /metrics needs no user's key, but its own token (tests/gateway/test_gateway_clients.py)
+        headers = {"Authorization": f"Bearer {METRICS_TOKEN}"} if path == "/metrics" else None
+        assert call(gw, method, path, headers).status_code in (200, 204), (method, path)
 
 
 def test_session_slides_and_expires_after_five_idle_minutes(gw):

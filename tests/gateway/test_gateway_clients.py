@@ -1,5 +1,7 @@
 """Client addresses (issue #13): login attempts are limited per client address and username together, so an
-attacker elsewhere cannot lock the owner out, and X-Forwarded-For is believed from trusted proxies only.
+attacker elsewhere cannot lock the owner out, and X-Forwarded-For is believed from trusted proxies only. What
+else depends on where a request came from: the session cookie's Secure flag (HTTPS, directly or as a trusted
+proxy says) and who may read /metrics.
 
 Real sockets: the gateway behind uvicorn on 127.0.0.1, as `python -m services.gateway` serves it, and httpx
 bound to distinct loopback source addresses (all of 127.0.0.0/8 is local on Linux) as distinct clients. SQLite
@@ -13,7 +15,7 @@ import httpx
 import pytest
 
 from services.gateway.forwarded import TrustedProxies, parse_networks
-from tests.support.gateway import PASSWORD, FakeClock, gateway_settings, serve_app
+from tests.support.gateway import METRICS_TOKEN, PASSWORD, FakeClock, gateway_settings, serve_app
 
 OWNER, ATTACKER, OTHER = "127.0.0.1", "127.0.0.7", "127.0.0.9"
 WRONG = "not the password at all"
@@ -54,15 +56,15 @@ def _serve(gateway_cluster, tmp_path_factory, **overrides):
 
 @pytest.fixture(scope="module")
 def direct(gateway_cluster, tmp_path_factory):
-    """A gateway that trusts no proxy: every client is its socket peer."""
-    app, serving = _serve(gateway_cluster, tmp_path_factory)
+    """A gateway that trusts no proxy (every client is its socket peer) and has no metrics token."""
+    app, serving = _serve(gateway_cluster, tmp_path_factory, metrics_token=None)
     with serving as url:
         yield Served(app, url)
 
 
 @pytest.fixture(scope="module")
 def proxied(gateway_cluster, tmp_path_factory):
-    """A gateway behind a trusted reverse proxy at 127.0.0.1 (and one in 10.0.0.0/8)."""
+    """A gateway behind a trusted reverse proxy at 127.0.0.1 (and one in 10.0.0.0/8), with a metrics token."""
     app, serving = _serve(gateway_cluster, tmp_path_factory, trusted_proxies="127.0.0.1, 10.0.0.0/8")
     with serving as url:
         yield Served(app, url)
@@ -184,3 +186,93 @@ def test_trusted_proxies_come_from_the_environment_as_a_comma_list(monkeypatch):
 
     monkeypatch.setenv("VPR_GATEWAY_TRUSTED_PROXIES", "10.1.2.3, 192.168.0.0/16,::1")
     assert load_settings(GatewaySettings).trusted_proxies == ("10.1.2.3/32", "192.168.0.0/16", "::1/128")
+
+
+# -- the session cookie's Secure flag ----------------------------------------------------------------------
+def _cookie(response: httpx.Response, settings) -> str:
+    assert response.status_code == 200, response.text
+    [cookie] = [v for k, v in response.headers.multi_items() if k == "set-cookie"]
+    assert cookie.startswith(settings.session_cookie + "=") and "HttpOnly" in cookie and "SameSite=strict" in cookie
+    return cookie
+
+
+def _secure(cookie: str) -> bool:
+    return "secure" in [part.strip().lower() for part in cookie.split(";")]
+
+
+def test_the_cookie_is_secure_when_a_trusted_proxy_says_https(proxied):
+    username = proxied.user()
+    https = {"X-Forwarded-For": "198.51.100.30", "X-Forwarded-Proto": "https"}
+    assert _secure(_cookie(proxied.login(OWNER, username, PASSWORD, https), proxied.settings))
+    http = {"X-Forwarded-For": "198.51.100.30", "X-Forwarded-Proto": "http"}
+    assert not _secure(_cookie(proxied.login(OWNER, username, PASSWORD, http), proxied.settings))
+    # An untrusted peer saying https is not believed: over plain HTTP the browser would drop a Secure cookie.
+    assert not _secure(_cookie(proxied.login(ATTACKER, username, PASSWORD, https), proxied.settings))
+
+
+def test_the_cookie_is_not_secure_over_plain_http_whatever_the_client_says(direct):
+    username = direct.user()
+    assert not _secure(_cookie(direct.login(OWNER, username, PASSWORD), direct.settings))
+    spoofed = direct.login(OWNER, username, PASSWORD, {"X-Forwarded-Proto": "https"})
+    assert not _secure(_cookie(spoofed, direct.settings))
+
+
+def _app_client(gateway_cluster, tmp_path, client=("testclient", 50000), **overrides):
+    from fastapi.testclient import TestClient
+
+    from services.gateway.app import create_app
+
+    settings = gateway_settings(gateway_cluster, f"sqlite:///{tmp_path / 'gateway.db'}", tmp_path, **overrides)
+    app = create_app(settings, clock=FakeClock())
+    return app, TestClient(app, client=client)
+
+
+def test_the_cookie_is_secure_over_tls_and_when_forced(gateway_cluster, tmp_path):
+    for forced in (False, True):
+        app, client = _app_client(gateway_cluster, tmp_path / str(forced), cookie_secure=forced)
+        with client:
+            username = Served(app, "").user()
+            settings = app.state.gateway.settings
+            credentials = {"username": username, "password": PASSWORD}
+            # TLS to the gateway itself: the ASGI scope's scheme is https (uvicorn with --ssl-*)
+            assert _secure(_cookie(client.post("https://testserver/api/v1/auth/login", json=credentials), settings))
+            client.cookies.clear()
+            plain = _cookie(client.post("http://testserver/api/v1/auth/login", json=credentials), settings)
+            assert _secure(plain) == forced
+
+
+# -- /metrics ------------------------------------------------------------------------------------------------
+def test_without_a_token_metrics_answer_only_direct_loopback_requests(direct, gateway_cluster, tmp_path):
+    with direct.client(OWNER) as client:
+        assert client.get("/metrics").status_code == 200
+        assert "vpr_gateway_requests_total" in client.get("/metrics").text
+        forwarded = client.get("/metrics", headers={"X-Forwarded-For": "203.0.113.9"})
+        assert forwarded.status_code == 403 and "VPR_GATEWAY_METRICS_TOKEN" in forwarded.json()["error"]["message"]
+    _, remote = _app_client(gateway_cluster, tmp_path, client=("192.0.2.1", 40000), metrics_token=None)
+    with remote:
+        assert remote.get("/metrics").status_code == 403
+
+
+def test_with_a_token_metrics_need_it_from_everywhere(proxied):
+    with proxied.client(OWNER) as client:
+        for headers in (
+            {},
+            {"Authorization": "Bearer wrong-token-of-some-length"},
+            {"Authorization": METRICS_TOKEN},
+            {"Authorization": f"Basic {METRICS_TOKEN}"},
+            {"X-API-Key": METRICS_TOKEN},
+        ):
+            refused = client.get("/metrics", headers=headers)
+            assert refused.status_code == 401 and refused.headers["www-authenticate"] == "Bearer", headers
+            assert refused.json()["error"]["code"] == "unauthenticated"
+        scraped = client.get("/metrics", headers={"Authorization": f"bearer {METRICS_TOKEN}"})
+        assert scraped.status_code == 200 and "vpr_gateway_requests_total" in scraped.text
+
+
+def test_a_short_metrics_token_names_the_variable():
+    from services.gateway.config import GatewaySettings
+    from services.settings import SettingsError, load_settings
+
+    with pytest.raises(SettingsError) as error:
+        load_settings(GatewaySettings, metrics_token="short")
+    assert "metrics_token" in str(error.value) and "short'" not in str(error.value)

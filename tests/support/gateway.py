@@ -37,6 +37,7 @@ CITY_CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19)}
 ITEMS_PER_CITY = 8
 CLUSTER_LONG_SIDES = (64, 96)  # the test cluster's multi-scale descriptor (the product serves 320+512)
 PASSWORD = "correct horse battery"
+METRICS_TOKEN = "metrics-token-for-the-tests"
 
 
 class FakeClock:
@@ -204,6 +205,7 @@ def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overr
         max_pixels=1_000_000,
         prediction_retention_days=7,
         retention_interval_s=3600,
+        metrics_token=METRICS_TOKEN,
     )
     fields.update(overrides)
     return load_settings(GatewaySettings, **fields)

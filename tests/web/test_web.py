@@ -14,15 +14,12 @@ import csv
 import io
 import json
 import os
-import socket
-import threading
-import time
 import uuid
 from pathlib import Path
 
 import pytest
 
-from tests.support.gateway import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings
+from tests.support.gateway import CLUSTER_LONG_SIDES, PASSWORD, Cluster, FakeClock, gateway_settings, serve_app
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
@@ -55,12 +52,6 @@ MISSING = _requirements()
 if MISSING and os.environ.get("VPR_TEST_REQUIRE_BROWSER") == "1":
     raise RuntimeError(f"the browser tests must run here (VPR_TEST_REQUIRE_BROWSER=1), but {MISSING}")
 pytestmark = pytest.mark.skipif(MISSING is not None, reason=str(MISSING))
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class WebGateway:
@@ -136,8 +127,6 @@ def demo_cluster(gateway_cluster, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def web(demo_cluster, tmp_path_factory):
-    import uvicorn
-
     from services.gateway.app import create_app
 
     cluster, demo_data = demo_cluster
@@ -155,19 +144,8 @@ def web(demo_cluster, tmp_path_factory):
         redis_url=None,
     )
     app = create_app(settings, clock=clock)
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False, log_config=None)
-    )
-    thread = threading.Thread(target=server.run, name="web-gateway", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the gateway did not start"
-        time.sleep(0.05)
-    yield WebGateway(f"http://127.0.0.1:{port}", clock, app, cluster, demo_data)
-    server.should_exit = True
-    thread.join(30)
+    with serve_app(app, settings) as url:  # as `python -m services.gateway` serves it
+        yield WebGateway(url, clock, app, cluster, demo_data)
 
 
 @pytest.fixture(scope="module")
@@ -194,9 +172,24 @@ def context(browser, web):
 
     context.route("**/*", guard)
     context.set_default_timeout(20_000)
+    violations = watch_csp(context)
     yield context
     context.close()
     assert external == [], f"external requests: {external}"
+    assert violations == [], f"Content-Security-Policy violations: {violations}"
+
+
+def watch_csp(context) -> list[str]:
+    """What the gateway's Content-Security-Policy blocked on any page of `context` (Chromium says so on the
+    console): the pages must work under the policy as served, so a blocked script or style fails the test."""
+    violations: list[str] = []
+
+    def on_console(message):
+        if "Content Security Policy" in message.text:
+            violations.append(message.text)
+
+    context.on("console", on_console)
+    return violations
 
 
 def login(page, username: str, password: str) -> None:
@@ -209,7 +202,8 @@ def login(page, username: str, password: str) -> None:
 
 
 def check_accessibility(page, name: str) -> None:
-    page.add_script_tag(path=str(AXE))
+    # By URL, not inlined: the page's Content-Security-Policy allows its own origin's scripts only.
+    page.add_script_tag(url="/static/vendor/axe-core/axe.min.js")
     result = page.evaluate("""async () => {
         const r = await axe.run(document, {resultTypes: ['violations']});
         return r.violations.map(v => ({id: v.id, impact: v.impact, help: v.help,
@@ -477,6 +471,7 @@ def test_an_idle_session_is_warned_then_logged_out(browser, web):
 
     username, password = web.user()
     context = browser.new_context(base_url=web.url, viewport=DESKTOP)
+    violations = watch_csp(context)
     try:
         context.clock.install()
         page = context.new_page()
@@ -495,3 +490,4 @@ def test_an_idle_session_is_warned_then_logged_out(browser, web):
         assert "inactivity" in page.locator("#login-notice").inner_text()
     finally:
         context.close()
+    assert violations == [], f"Content-Security-Policy violations: {violations}"
