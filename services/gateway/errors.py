@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.gateway.redaction import is_secret_name
 from vpr.cluster.channels import error_field
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
@@ -114,7 +115,15 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
         first = problems[0] if problems else {"loc": (), "msg": "invalid request"}
         field = _validation_field(tuple(first.get("loc", ())))
         message = first.get("msg", "invalid request")
-        if "input" in first and first.get("type") != "missing" and not isinstance(first["input"], (dict, list)):
+        # The value helps a client see its mistake, except where it is a secret (a password, a key, a token):
+        # an error body is logged and shown by clients that would never print the secret itself.
+        echo = field is not None and not any(is_secret_name(str(part)) for part in first.get("loc", ()))
+        if (
+            echo
+            and "input" in first
+            and first.get("type") != "missing"
+            and not isinstance(first["input"], (dict, list))
+        ):
             message = f"{message} (got {first['input']!r})"
         if len(problems) > 1:
             message += f" (and {len(problems) - 1} more problem{'s' if len(problems) > 2 else ''})"

@@ -8,6 +8,7 @@ spellings: `file[]` or `files`, and any parameter in the query string or the for
 from __future__ import annotations
 
 from fastapi import Request
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError
@@ -22,7 +23,18 @@ def is_form(request: Request) -> bool:
 
 async def read_form(request: Request, settings: GatewaySettings):
     """The request's form, parsed once (Starlette caches it) under the upload limits."""
-    return await request.form(max_files=settings.max_files_per_request + 1, max_fields=200, max_part_size=64 * 1024)
+    try:
+        return await request.form(max_files=settings.max_files_per_request, max_fields=200, max_part_size=64 * 1024)
+    except StarletteHTTPException as error:
+        # Starlette words the file limit itself; say it in ours, naming the field (the one limit, one message).
+        if isinstance(error.detail, str) and error.detail.startswith("Too many files"):
+            raise too_many_files(settings) from None
+        raise
+
+
+def too_many_files(settings: GatewaySettings) -> ApiError:
+    limit = settings.max_files_per_request
+    return ApiError(400, f"too many files: at most {limit} per request", field="files")
 
 
 async def values_and_files(

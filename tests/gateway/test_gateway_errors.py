@@ -113,3 +113,40 @@ def test_every_error_response_carries_the_request_id(gw):
     ):
         response = gw.client.request(method, path, headers={**headers, "X-Request-ID": "trace-4xx"})
         assert response.status_code >= 400 and response.headers["x-request-id"] == "trace-4xx", (path, response.text)
+
+
+# -- small findings -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("extra", [1, 2, 5])
+def test_too_many_files_states_the_configured_limit(gw, extra):
+    user = gw.user()
+    limit = gw.settings.max_files_per_request
+    response = gw.search(user, [gw.query_image()[0]] * (limit + extra))
+    assert response.status_code == 400, response.text
+    error = response.json()["error"]
+    assert error["field"] == "files" and f"at most {limit} per request" in error["message"], error
+    assert str(limit + 1) not in error["message"]  # Starlette's own wording named the limit plus one
+
+
+@pytest.mark.parametrize(
+    "path, body, secret",
+    [
+        ("/api/v1/admin/users", {"username": "someone-new", "password": 123456789012345}, "123456789012345"),
+        ("/api/v1/admin/users", {"username": "someone-new", "password": True}, "True"),
+        ("/api/v1/me/password", {"current_password": 98765432109876, "new_password": "x" * 12}, "98765432109876"),
+        ("/api/v1/me/password", {"current_password": "x" * 12, "new_password": 55555555555}, "55555555555"),
+    ],
+)
+def test_a_422_never_echoes_a_secret_field(gw, path, body, secret):
+    admin = gw.user("admin")
+    response = gw.client.post(path, headers=admin.headers, json=body)
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["field"] in body and secret not in response.text
+
+
+def test_a_422_still_echoes_what_is_not_secret(gw):
+    admin = gw.user("admin")
+    response = gw.client.post("/api/v1/admin/users", headers=admin.headers, json={"username": 4242, "password": "x"})
+    assert response.status_code == 422 and response.json()["error"]["field"] == "username"
+    assert "(got 4242)" in response.json()["error"]["message"]
+    limit = gw.client.get("/api/v1/me/searches?limit=lots", headers=admin.headers)
+    assert limit.status_code == 422 and "(got 'lots')" in limit.json()["error"]["message"]
