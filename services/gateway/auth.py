@@ -27,7 +27,7 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Request
 
 from services.gateway.errors import ApiError
-from services.gateway.models import ROLES, ApiKey, User, WebSession
+from services.gateway.models import ROLES, ApiKey, User, WebSession, username_key
 from services.gateway.querystring import lenient_query
 from services.gateway.redaction import KEY_TEXT
 
@@ -121,8 +121,11 @@ class Authenticator:
         if role not in ROLES:
             raise ApiError(400, f"role {role!r} is not allowed; allowed: {', '.join(ROLES)}", field="role")
         self.passwords.check_policy(password)
-        if db.scalar(sa.select(User.id).where(User.username == username)) is not None:
-            raise ApiError(409, f"user {username!r} exists already", field="username")
+        existing = db.scalar(sa.select(User.username).where(User.username_key == username_key(username)))
+        if existing is not None:
+            # Names that differ only in case are one name: `Admin` beside `admin` would let one pass for the other.
+            same = "" if existing == username else f" (as {existing!r}; usernames ignore case)"
+            raise ApiError(409, f"user {username!r} exists already{same}", field="username")
         now = self.clock()
         user = User(
             username=username,
@@ -133,7 +136,10 @@ class Authenticator:
             password_changed_at=now,
         )
         db.add(user)
-        db.flush()
+        try:
+            db.flush()
+        except sa.exc.IntegrityError:  # created by a concurrent request since the check above
+            raise ApiError(409, f"user {username!r} exists already", field="username") from None
         return user
 
     def set_password(self, db, user: User, password: str) -> None:
@@ -150,7 +156,7 @@ class Authenticator:
     def login(self, username: str, password: str) -> tuple[str, User]:
         """A new session token for valid, enabled credentials; one error for every failure (no enumeration)."""
         with self.database.session() as db:
-            user = db.scalar(sa.select(User).where(User.username == username))
+            user = db.scalar(sa.select(User).where(User.username_key == username_key(username)))
             valid = self.passwords.verify(user.password_hash if user else None, password)
             if not valid or user is None or user.disabled:
                 raise ApiError(401, "wrong username or password, or the account is disabled")

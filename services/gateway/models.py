@@ -11,7 +11,7 @@ from datetime import datetime
 
 import sqlalchemy as sa
 from sqlalchemy.dialects import mysql
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, validates
 
 Timestamp = sa.DateTime().with_variant(mysql.DATETIME(fsp=6), "mysql", "mariadb")
 ROLES = ("admin", "user")
@@ -21,12 +21,24 @@ class Base(DeclarativeBase):
     pass
 
 
+def username_key(username: str) -> str:
+    """What makes two usernames the same one: `Admin` is `admin`. Usernames are ASCII (auth.USERNAME), where
+    casefold() is lower(), the SQL the migration that added the column back-filled with."""
+    return username.casefold()
+
+
 class User(Base):
     __tablename__ = "gateway_users"
-    __table_args__ = (sa.UniqueConstraint("username", name="uq_gateway_users_username"),)
+    __table_args__ = (
+        sa.UniqueConstraint("username", name="uq_gateway_users_username"),
+        sa.UniqueConstraint("username_key", name="uq_gateway_users_username_key"),
+    )
 
     id: Mapped[int] = mapped_column(sa.Integer, primary_key=True, autoincrement=True)
-    username: Mapped[str] = mapped_column(sa.String(64))
+    username: Mapped[str] = mapped_column(sa.String(64))  # as its owner wrote it, for display
+    # The username case-folded, unique: the database itself refuses `Admin` beside `admin` on every backend
+    # (a case-insensitive collation would do it on MySQL only). Set with username, never on its own.
+    username_key: Mapped[str] = mapped_column(sa.String(64))
     password_hash: Mapped[str] = mapped_column(sa.String(255))
     role: Mapped[str] = mapped_column(sa.String(16))
     disabled: Mapped[bool] = mapped_column(sa.Boolean, default=False)
@@ -34,6 +46,11 @@ class User(Base):
     password_changed_at: Mapped[datetime] = mapped_column(Timestamp)
 
     keys: Mapped[list[ApiKey]] = relationship(back_populates="user", cascade="all, delete-orphan", passive_deletes=True)
+
+    @validates("username")
+    def _keep_key(self, _name: str, value: str) -> str:
+        self.username_key = username_key(value)
+        return value
 
 
 class ApiKey(Base):

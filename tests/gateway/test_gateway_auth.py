@@ -279,3 +279,31 @@ def test_the_gateway_counts_in_redis_when_it_answers(gw):
     assert gw.gateway.limiter.backend in ("redis", "memory")
     if _redis_answers(gw.gateway.limiter):
         assert gw.gateway.limiter.backend == "redis"
+
+
+def test_usernames_are_one_whatever_their_case(gw):
+    import uuid
+
+    import sqlalchemy as sa
+
+    from services.gateway.models import User
+
+    admin = gw.user("admin")
+    name = f"Carla.Case-{uuid.uuid4().hex[:6]}"
+    body = {"username": name, "password": "a long password"}
+    assert gw.client.post("/api/v1/admin/users", headers=admin.headers, json=body).status_code == 201
+    for twin in (name.lower(), name.upper(), name.swapcase()):
+        duplicate = gw.client.post("/api/v1/admin/users", headers=admin.headers, json={**body, "username": twin})
+        assert duplicate.status_code == 409, (twin, duplicate.text)
+        error = duplicate.json()["error"]
+        assert error["field"] == "username" and "ignore case" in error["message"] and name in error["message"]
+    for spelling in (name, name.lower(), name.upper()):  # and one login, whichever case it is typed in
+        login = gw.client.post("/api/v1/auth/login", json={"username": spelling, "password": "a long password"})
+        assert login.status_code == 200 and login.json()["user"]["username"] == name, spelling
+        gw.client.cookies.clear()
+    # The database itself refuses the pair, whoever writes it.
+    with pytest.raises(sa.exc.IntegrityError), gw.gateway.database.session() as db:
+        now = gw.clock()
+        db.add(User(username=name.upper(), password_hash="x", role="user", disabled=False, created_at=now,
+                    password_changed_at=now))  # fmt: skip
+        db.flush()

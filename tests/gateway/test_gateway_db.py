@@ -45,6 +45,44 @@ def test_migrations_from_an_empty_database_to_head_and_back(gateway_databases):
         engine.dispose()
 
 
+def test_the_username_key_migration_back_fills_and_refuses_case_twins(gateway_databases):
+    from datetime import datetime
+
+    engine = create_db_engine(gateway_databases.new())
+    users = sa.table(
+        "gateway_users",
+        *(sa.column(c) for c in ("username", "password_hash", "role", "disabled", "created_at", "password_changed_at")),
+    )
+
+    def add(username: str) -> None:
+        now = datetime(2024, 1, 1)
+        with engine.begin() as connection:
+            connection.execute(
+                users.insert().values(
+                    username=username, password_hash="x", role="user", disabled=False, created_at=now,
+                    password_changed_at=now,
+                )
+            )  # fmt: skip
+
+    try:
+        migrate(engine, "0001")
+        add("Alice.B")
+        add("bob")
+        migrate(engine)
+        with engine.connect() as connection:
+            keys = connection.execute(sa.text("SELECT username, username_key FROM gateway_users")).all()
+        assert sorted(keys) == [("Alice.B", "alice.b"), ("bob", "bob")]
+        downgrade(engine, "0001")
+        if gateway_databases.kind == "mariadb":
+            return  # its case-insensitive collation never let a pair that differs only in case in
+        add("ALICE.b")
+        with pytest.raises(RuntimeError, match=r"differ only in case exist: ALICE\.b, Alice\.B;"):
+            migrate(engine)
+        assert current_revision(engine) == "0001"
+    finally:
+        engine.dispose()
+
+
 def test_the_first_admin_comes_from_the_environment_once(gateway_cluster, tmp_path):
     from fastapi.testclient import TestClient
 
