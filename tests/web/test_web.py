@@ -14,6 +14,7 @@ import csv
 import io
 import json
 import os
+import re
 import uuid
 from pathlib import Path
 
@@ -254,7 +255,9 @@ def test_pages_are_public_shells_and_login_is_accessible(context, web):
     page.get_by_label("Username").fill(ADMIN[0])
     page.get_by_label("Password").fill("wrong password")
     page.get_by_role("button", name="Log in").click()
-    page.wait_for_function("document.querySelector('#password-error').textContent.trim() !== ''")
+    # Locator waits, not wait_for_function: Playwright builds that predicate with new Function, which the
+    # pages' Content-Security-Policy (no 'unsafe-eval') refuses, as it should.
+    page.locator("#password-error").filter(has_text=re.compile(r"\S")).wait_for()
     assert page.get_by_label("Password").get_attribute("aria-invalid") == "true"
 
 
@@ -361,10 +364,9 @@ def test_a_re_ranked_search_shows_verified_inliers(context, web):
     assert len(inliers) == 3 and inliers[0] > 0
     page.get_by_label("Re-rank").uncheck()  # and off again: no such column
     page.get_by_role("button", name="Search", exact=True).click()
-    page.wait_for_function(
-        "() => { const head = document.querySelector('#results table.predictions thead');"
-        " return head !== null && !head.innerText.includes('inliers'); }"
-    )
+    heads = page.locator("#results table.predictions thead")
+    heads.filter(has_not_text="inliers").first.wait_for()
+    assert "inliers" not in heads.first.inner_text()
 
 
 def test_dragging_the_radius_handle_sets_the_radius(context, web):
