@@ -7,12 +7,14 @@ never read at import.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 
 from services.gateway.auth import check_username
+from services.gateway.forwarded import parse_networks
 from services.settings import MutualTlsSettings
 from vpr.images import DEFAULT_MAX_PIXELS
 from vpr.search import MAX_K
@@ -27,6 +29,12 @@ class GatewaySettings(MutualTlsSettings):
     host: str = "127.0.0.1"
     port: int = Field(8080, ge=0, le=65535)
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
+    # The reverse proxies in front of the gateway, whose X-Forwarded-For/-Proto are believed (forwarded.py).
+    # A comma list in the environment: VPR_GATEWAY_TRUSTED_PROXIES=10.0.0.0/8,::1. Empty: the socket peer is
+    # the client, whatever headers it sends.
+    trusted_proxies: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="IP addresses and CIDR networks of trusted reverse proxies"
+    )
 
     # Downstream tiers (comma lists balance over replicas, see vpr/cluster/clients.py).
     embedder_addr: str = Field("127.0.0.1:50051", description="embedder host:port[,host:port...]")
@@ -50,7 +58,10 @@ class GatewaySettings(MutualTlsSettings):
     # Users and authentication.
     session_idle_s: float = Field(300.0, gt=0, description="a web session ends after this long without activity")
     session_cookie: str = Field("vpr_session", pattern=r"^[A-Za-z0-9_-]{1,64}$")
-    cookie_secure: bool = Field(False, description="set the cookie's Secure flag (behind HTTPS)")
+    # The session cookie is Secure whenever the request came over HTTPS: TLS to the gateway itself, or
+    # X-Forwarded-Proto: https from a trusted proxy. This forces it for every request (an HTTPS-only site
+    # behind a proxy that sends no X-Forwarded-Proto).
+    cookie_secure: bool = Field(False, description="always set the session cookie's Secure flag")
     # argon2id cost: the library's defaults (RFC 9106 low-memory profile); tests lower them to save CPU.
     argon2_time_cost: int = Field(3, ge=1)
     argon2_memory_kib: int = Field(65536, ge=8)
@@ -81,10 +92,14 @@ class GatewaySettings(MutualTlsSettings):
     redis_prefix: str = Field("vpr:gateway:", description="key prefix of the rate-limit counters")
     redis_timeout_s: float = Field(0.2, gt=0)
     redis_retry_s: float = Field(5.0, ge=0, description="after a Redis error, count in process this long")
-    login_rate_limit: int = Field(10, ge=1, description="login attempts per username per window")
+    login_rate_limit: int = Field(10, ge=1, description="login attempts per client address and username per window")
     login_rate_window_s: float = Field(60.0, gt=0)
     key_rate_limit: int = Field(600, ge=1, description="requests per API key (or web session user) per window")
     key_rate_window_s: float = Field(60.0, gt=0)
+
+    # /metrics: with a token, only `Authorization: Bearer <token>` reads it; without one, only a direct
+    # request from a loopback address (no X-Forwarded-For or Forwarded header) does (routes_health.py).
+    metrics_token: SecretStr | None = Field(None, description="bearer token that Prometheus sends to /metrics")
 
     # Async jobs: a running job whose worker has not written progress this long is reported as lost.
     job_stale_s: float = Field(300.0, gt=0)
@@ -94,6 +109,13 @@ class GatewaySettings(MutualTlsSettings):
     map_tile_url: str = Field("", description="e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png; empty: offline map")
     map_tile_attribution: str = Field("", description="shown under the map when map_tile_url is set")
     demo_data_dir: Path | None = Field(None, description="the demo data (<city>/queries.csv): true positions")
+
+    @field_validator("trusted_proxies", mode="before")
+    @classmethod
+    def _proxy_list(cls, value):
+        entries = value.split(",") if isinstance(value, str) else list(value)
+        entries = [entry.strip() for entry in entries if entry.strip()]
+        return tuple(str(network) for network in parse_networks(entries))
 
     @field_validator("admin_username")
     @classmethod
@@ -117,6 +139,8 @@ class GatewaySettings(MutualTlsSettings):
             raise ValueError("admin_username and admin_password come together (both or neither)")
         if self.admin_password is not None and len(self.admin_password.get_secret_value()) < self.min_password_length:
             raise ValueError(f"admin_password is shorter than min_password_length ({self.min_password_length})")
+        if self.metrics_token is not None and len(self.metrics_token.get_secret_value()) < 16:
+            raise ValueError("metrics_token is shorter than 16 characters")
         if self.max_file_bytes > self.max_request_bytes:
             raise ValueError(
                 f"max_file_bytes ({self.max_file_bytes}) exceeds max_request_bytes "

@@ -2,7 +2,8 @@
 
 Domain errors (vpr.errors), gRPC statuses from the tiers behind us, FastAPI's validation errors and
 Starlette's HTTP errors (404, 405, 413) all end here, so a client parses one shape. A message names
-the field and says what is allowed.
+the field and says what is allowed. Unexpected exceptions are answered by GatewayMiddleware, which knows
+the request id.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.gateway.redaction import is_secret_name
 from vpr.cluster.channels import error_field
-from vpr.cluster.request_id import REQUEST_ID
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
 log = logging.getLogger(__name__)
@@ -114,7 +115,15 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
         first = problems[0] if problems else {"loc": (), "msg": "invalid request"}
         field = _validation_field(tuple(first.get("loc", ())))
         message = first.get("msg", "invalid request")
-        if "input" in first and first.get("type") != "missing" and not isinstance(first["input"], (dict, list)):
+        # The value helps a client see its mistake, except where it is a secret (a password, a key, a token):
+        # an error body is logged and shown by clients that would never print the secret itself.
+        echo = field is not None and not any(is_secret_name(str(part)) for part in first.get("loc", ()))
+        if (
+            echo
+            and "input" in first
+            and first.get("type") != "missing"
+            and not isinstance(first["input"], (dict, list))
+        ):
             message = f"{message} (got {first['input']!r})"
         if len(problems) > 1:
             message += f" (and {len(problems) - 1} more problem{'s' if len(problems) > 2 else ''})"
@@ -126,11 +135,6 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
         if error.status_code == 413:
             message = f"the request body is larger than the limit of {max_request_bytes} bytes"
         return error_response(error.status_code, message, headers=getattr(error, "headers", None))
-
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, error: Exception):
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return error_response(500, f"internal error; quote request id {REQUEST_ID.get()} when reporting it")
 
 
 __all__ = ["ApiError", "InputError", "error_response", "from_grpc_error", "from_vpr_error", "install_error_handlers"]

@@ -31,16 +31,14 @@ async def read_form(request: Request, settings: GatewaySettings):
     with the field it concerns, in the same words as our own limits."""
     try:
         return await request.form(
-            max_files=settings.max_files_per_request + 1, max_fields=MAX_FORM_FIELDS, max_part_size=MAX_PART_BYTES
+            max_files=settings.max_files_per_request, max_fields=MAX_FORM_FIELDS, max_part_size=MAX_PART_BYTES
         )
     except HTTPException as error:
         if error.status_code != 400:  # 413 from the size limit passes through as it is
             raise
         detail = str(error.detail)
         if detail.startswith("Too many files"):
-            raise ApiError(
-                400, f"more files than the limit of {settings.max_files_per_request} per request", field="files"
-            ) from None
+            raise too_many_files(settings) from None
         if detail.startswith("Too many fields"):
             raise ApiError(400, f"more than {MAX_FORM_FIELDS} form fields", field="form") from None
         if "maximum size" in detail:
@@ -53,6 +51,11 @@ async def read_form(request: Request, settings: GatewaySettings):
             "longer than 4 KiB",
             field="form",
         ) from None
+
+
+def too_many_files(settings: GatewaySettings) -> ApiError:
+    limit = settings.max_files_per_request
+    return ApiError(400, f"too many files: at most {limit} per request", field="files")
 
 
 async def values_and_files(

@@ -1,7 +1,12 @@
 """One ASGI middleware for what every request shares (ENGINEERING.md example 5: in one place, not in handlers):
 
+- The origin (forwarded.py): the client's address and HTTPS, believing X-Forwarded-* from trusted proxies only.
+- The security headers (headers.py): CSP, nosniff, no framing, no Referer.
 - X-Request-ID: accepted when well-formed, created otherwise, returned, and set in services.runtime's
   REQUEST_ID context variable, which the gRPC clients send to the embedders and the router.
+- An unexpected exception is logged once, with its traceback, and answered here as a 500 in the envelope
+  that quotes the request id, with the X-Request-ID header: inside this middleware, not in Starlette's
+  ServerErrorMiddleware outside it, where the id is already gone.
 - A body over the limit gets 413 in the one JSON envelope: at once when its Content-Length says so,
   else when the streamed bytes pass the limit. (FastAPI's own `max_body_size` answers in plain text
   from outside our handlers, so it is not used.)
@@ -9,7 +14,8 @@
   command sets `Content-Type: application/x-www-form-urlencoded` next to `--form`, and curl then sends
   a multipart body with that type plus `; boundary=...`.
 - Metrics (requests by route and status, latency, upload bytes) and a JSON access log line whose query
-  string has apiKey/APIKey values redacted; cookies and other headers are never logged.
+  string is logged as the gateway reads it, decoded, with every secret redacted (redaction.py); cookies and
+  other headers are never logged.
 """
 
 from __future__ import annotations
@@ -24,17 +30,17 @@ from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.gateway.errors import error_body
+from services.gateway.forwarded import TrustedProxies, resolve_origin
+from services.gateway.headers import SecurityHeaders
 from services.gateway.metrics import LATENCY, REQUESTS, UPLOAD_BYTES
+from services.gateway.querystring import query_text
+from services.gateway.redaction import redact_query
 from vpr.cluster.request_id import REQUEST_ID
 
+log = logging.getLogger(__name__)
 access_log = logging.getLogger("services.gateway.access")
 
 REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
-SECRET_QUERY = re.compile(r"(?i)((?:^|[?&])[^=&?]*api_?key=)[^&?#]*")
-
-
-def redact_query(query: str) -> str:
-    return SECRET_QUERY.sub(r"\1[REDACTED]", query)
 
 
 def _header(scope: Scope, name: bytes) -> str | None:
@@ -55,9 +61,17 @@ def _repair_multipart(scope: Scope) -> None:
 
 
 class GatewayMiddleware:
-    def __init__(self, app: ASGIApp, max_request_bytes: int):
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_request_bytes: int,
+        proxies: TrustedProxies | None = None,
+        security_headers: SecurityHeaders | None = None,
+    ):
         self.app = app
         self.max_request_bytes = max_request_bytes
+        self.proxies = proxies or TrustedProxies()
+        self.security_headers = security_headers or SecurityHeaders()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -66,9 +80,11 @@ class GatewayMiddleware:
         incoming = _header(scope, b"x-request-id")
         request_id = incoming if incoming and REQUEST_ID_PATTERN.match(incoming) else uuid.uuid4().hex
         token = REQUEST_ID.set(request_id)
+        origin = resolve_origin(scope, self.proxies)
         started = time.perf_counter()
         status = 500
         received = 0
+        started_response = False
 
         async def counting_receive() -> Message:
             nonlocal received
@@ -80,11 +96,15 @@ class GatewayMiddleware:
             return message
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, started_response
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started_response = message["status"], True
                 message.setdefault("headers", [])
-                message["headers"] = [*message["headers"], (b"x-request-id", request_id.encode())]
+                message["headers"] = [
+                    *message["headers"],
+                    (b"x-request-id", request_id.encode()),
+                    *self.security_headers.for_path(scope["path"]),
+                ]
             await send(message)
 
         try:
@@ -94,6 +114,12 @@ class GatewayMiddleware:
                 await self._too_large(send_with_id)
             else:
                 await self.app(scope, counting_receive, send_with_id)
+        except Exception:  # noqa: BLE001 - answered here, inside, so the 500 carries the request id
+            log.exception("unhandled error on %s %s", scope["method"], scope["path"])
+            if not started_response:  # else the client sees a cut-off body; nothing more can be sent
+                await self._send_error(
+                    send_with_id, 500, f"internal error; quote request id {request_id} when reporting it"
+                )
         finally:
             elapsed = time.perf_counter() - started
             route = scope.get("route")
@@ -102,17 +128,18 @@ class GatewayMiddleware:
             LATENCY.labels(label, scope["method"]).observe(elapsed)
             if received:
                 UPLOAD_BYTES.labels(label).inc(received)
-            client = scope.get("client")
             access_log.info(
                 json.dumps(
                     {
+                        "request_id": request_id,
                         "method": scope["method"],
                         "path": scope["path"],
-                        "query": redact_query(scope.get("query_string", b"").decode("utf-8", "replace")),
+                        "query": redact_query(query_text(scope)),
                         "status": status,
                         "ms": round(elapsed * 1000, 1),
                         "bytes_in": received,
-                        "client": client[0] if client else None,
+                        "client": origin.client,
+                        **({"peer": origin.peer} if origin.peer != origin.client else {}),
                         "user_id": scope.get("state", {}).get("user_id"),
                     }
                 )
@@ -120,17 +147,20 @@ class GatewayMiddleware:
             REQUEST_ID.reset(token)
 
     async def _too_large(self, send: Send) -> None:
-        body = json.dumps(
-            error_body(413, f"the request body is larger than the limit of {self.max_request_bytes} bytes")
-        ).encode()
+        message = f"the request body is larger than the limit of {self.max_request_bytes} bytes"
+        await self._send_error(send, 413, message, [(b"connection", b"close")])
+
+    @staticmethod
+    async def _send_error(send: Send, status: int, message: str, headers: list | None = None) -> None:
+        body = json.dumps(error_body(status, message)).encode()
         await send(
             {
                 "type": "http.response.start",
-                "status": 413,
+                "status": status,
                 "headers": [
                     (b"content-type", b"application/json"),
                     (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
+                    *(headers or []),
                 ],
             }
         )
