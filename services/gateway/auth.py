@@ -39,7 +39,7 @@ _DUMMY_PASSWORD = "not-a-real-password"
 
 
 def check_username(value: str) -> str:
-    if not USERNAME.match(value or ""):
+    if not USERNAME.fullmatch(value or ""):  # fullmatch: "$" alone would let "admin\n" through
         raise ValueError(
             f"{value!r} is not allowed; a username is 3-64 characters: letters, digits, _ . @ -, "
             "starting with a letter or digit"
@@ -156,7 +156,9 @@ class Authenticator:
     def login(self, username: str, password: str) -> tuple[str, User]:
         """A new session token for valid, enabled credentials; one error for every failure (no enumeration)."""
         with self.database.session() as db:
-            user = db.scalar(sa.select(User).where(User.username_key == username_key(username)))
+            # a name that could never be a username (a NUL, which PostgreSQL refuses in text) is never looked up
+            known = USERNAME.fullmatch(username or "")
+            user = db.scalar(sa.select(User).where(User.username_key == username_key(username))) if known else None
             valid = self.passwords.verify(user.password_hash if user else None, password)
             if not valid or user is None or user.disabled:
                 raise ApiError(401, "wrong username or password, or the account is disabled")

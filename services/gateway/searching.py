@@ -31,6 +31,7 @@ from starlette.concurrency import run_in_threadpool
 from services.gateway.auth import Principal
 from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError, from_grpc_error
+from services.gateway.forms import too_many_files
 from services.gateway.metrics import TIER_LATENCY
 from vpr.calibration import Calibration, calibration_for, calibrations_with
 from vpr.cluster.clients import Embedding
@@ -221,10 +222,8 @@ async def read_uploads(files: list[tuple[str, object]], settings) -> list[Upload
             f"no image uploaded; send 1 to {settings.max_files_per_request} files as multipart form fields",
             field="files",
         )
-    if len(files) > settings.max_files_per_request:
-        raise ApiError(
-            400, f"{len(files)} files exceed the limit of {settings.max_files_per_request} per request", field="files"
-        )
+    if len(files) > settings.max_files_per_request:  # several file fields together (the form counts each)
+        raise too_many_files(settings)
     uploads = []
     for index, (name, upload) in enumerate(files):
         label = f"{name}[{index}]" if not name.endswith("]") else f"{name[:-2]}[{index}]"

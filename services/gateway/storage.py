@@ -88,9 +88,9 @@ class PredictionStore:
 
     def resolve(self, folder: str, name: str, user_id: int, is_admin: bool) -> Path:
         """The file, for its owner or an admin; 404 otherwise (a stranger learns nothing of its existence)."""
-        match = FOLDER.match(folder)
+        match = FOLDER.fullmatch(folder)
         missing = ApiError(404, "no such saved prediction", field="path")
-        if not match or not FILE.match(name):
+        if not match or not FILE.fullmatch(name):
             raise missing
         if not is_admin and int(match.group(1)) != user_id:
             raise missing
@@ -106,7 +106,7 @@ class PredictionStore:
         cutoff = self.clock() - retention
         removed = []
         for folder in self.root.iterdir():
-            match = FOLDER.match(folder.name)
+            match = FOLDER.fullmatch(folder.name)
             if not match or not folder.is_dir():
                 continue
             if datetime.strptime(match.group(2), TIME_FORMAT) < cutoff:

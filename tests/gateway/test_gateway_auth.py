@@ -307,3 +307,11 @@ def test_usernames_are_one_whatever_their_case(gw):
         db.add(User(username=name.upper(), password_hash="x", role="user", disabled=False, created_at=now,
                     password_changed_at=now))  # fmt: skip
         db.flush()
+
+
+def test_a_username_with_a_trailing_newline_is_refused():
+    from services.gateway.auth import check_username
+
+    assert check_username("admin") == "admin"
+    with pytest.raises(ValueError, match="is not allowed"):
+        check_username("admin\n")

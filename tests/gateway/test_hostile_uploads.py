@@ -437,17 +437,7 @@ def test_hostile_names_in_saved_prediction_paths_and_gallery_routes_are_404_or_4
 
 
 @pytest.mark.parametrize("name", HOSTILE_NAMES)
-def test_hostile_usernames_never_log_in_nor_fail_the_server(gw, disk_before, name, request):
-    if "\x00" in name and gw.database_url.startswith("postgresql"):
-        request.applymarker(
-            pytest.mark.xfail(
-                strict=True,
-                reason="login sends the username to the database unchecked and PostgreSQL refuses a NUL in text "
-                "(psycopg DataError -> 500); the fix belongs in services/gateway/auth.py Authenticator.login "
-                "(refuse a name USERNAME does not fullmatch with the same 401 before the query), a file another "
-                "change owns",
-            )
-        )
+def test_hostile_usernames_never_log_in_nor_fail_the_server(gw, disk_before, name):
     response = gw.client.post("/api/v1/auth/login", json={"username": name, "password": "correct horse battery"})
     assert response.status_code in (400, 401, 422), response.text
     assert set(response.json()["error"]) == {"code", "message", "field"}

@@ -445,7 +445,7 @@ def test_no_log_of_the_run_holds_a_secret_it_used(cluster, baseline):
     """Every process's log of the whole run, access logs included: the admin password and the API key the
     load sent in every request appear in none (last in this module, so it sees every test's traffic)."""
     with httpx.Client(base_url=f"http://{cluster.gateway.address}", timeout=30) as client:
-        for name in ("apiKey", "APIKey", "apikey"):  # keys in the query string too, as the thesis sends them
+        for name in ("apiKey", "APIKey", "apikey", "api%4Bey", "%61%70%69%4b%65%79"):  # and percent-encoded names
             response = client.get(f"/api/v1/me?{name}={cluster.key}")
             assert response.status_code == 200, (name, response.text)
     logs = sorted((cluster.root / "logs").glob("*.log"))
