@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import struct
 import tempfile
 import tracemalloc
@@ -408,7 +409,8 @@ def test_hostile_upload_names_are_searched_and_saved_only_under_storage(gw, pict
         saved = (storage / url).resolve()
         assert saved.is_file() and saved.is_relative_to(storage / "predictions"), (name, url)
         assert saved.read_bytes() == data
-        assert ".." not in saved.name.split("_", 1)[1] and "/" not in url.split("/", 2)[2]
+        # saved by position only: nothing of the uploaded name reaches the path
+        assert re.fullmatch(r"q\d+\.(jpg|jpeg|png|webp|gif)", saved.name) and "/" not in url.split("/", 2)[2], url
         # The owner gets it back at that URL; what it is named cannot leave the folder either.
         assert gw.client.get("/" + url, headers=user.headers).content == data
 
