@@ -6,10 +6,18 @@ tests/gateway/conftest.py (the databases and the `gw` app). Plain helpers are in
 """
 
 import json
+import os
 
 import pytest
+from hypothesis import settings
 
 from tests.support.gateway import CITY_CENTRES, CLUSTER_LONG_SIDES, Cluster
+
+# The property tests draw the same examples on every run, so that the suite's verdict depends on the change,
+# not on luck; VPR_TEST_EXPLORE=1 draws fresh ones (and a failure found that way becomes a plain test).
+settings.register_profile("suite", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile("explore" if os.environ.get("VPR_TEST_EXPLORE") == "1" else "suite")
 
 
 @pytest.fixture(scope="session")

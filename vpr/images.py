@@ -73,7 +73,8 @@ def decode_image(
         # Pillow's own bomb check, at twice its MAX_IMAGE_PIXELS, can fire inside Image.open, before our limit
         # above is asked; it too reads only the header, so nothing was allocated. Said in our words.
         raise InputError(f"the image exceeds the limit of {max_pixels} pixels ({error})", source=source) from None
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, SyntaxError, EOFError) as error:
+        # Pillow's plugins raise SyntaxError for a broken chunk (PNG) and EOFError for a cut-off frame
         raise InputError(f"not a readable image ({error})", source=source) from None
     return DecodedImage(pixels=pixels, source=source, exif_gps=exif_gps)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import re
 import secrets
+import time
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -26,6 +27,7 @@ from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import Request
 
+from services.gateway.db import DATABASE_AWAY
 from services.gateway.errors import ApiError
 from services.gateway.models import ROLES, ApiKey, User, WebSession, username_key
 from services.gateway.querystring import lenient_query
@@ -111,6 +113,8 @@ class Authenticator:
     def __init__(self, database, settings, clock, passwords: Passwords):
         self.database, self.settings, self.clock, self.passwords = database, settings, clock, passwords
         self.idle = timedelta(seconds=settings.session_idle_s)
+        # key hash -> (time.monotonic() until which it may stand in, principal): see key_principal
+        self._recent_keys: dict[str, tuple[float, Principal]] = {}
 
     # -- users ------------------------------------------------------------------------------------------
     def create_user(self, db, username: str, password: str, role: str = "user") -> User:
@@ -217,11 +221,30 @@ class Authenticator:
         return row, key
 
     def key_principal(self, key: str) -> Principal:
+        """The key's principal from the database. While the database does not answer, a key that it
+        confirmed within the last `key_cache_s` still authenticates (searches keep working through a
+        restart); any other key gets 503 with Retry-After. A revocation therefore takes effect at once
+        while the database answers, and at most `key_cache_s` late while it does not."""
         if not KEY_PATTERN.match(key):
             raise ApiError(401, "invalid API key")
+        digest = sha256_hex(key)
+        try:
+            principal = self._key_principal_from_database(digest)
+        except DATABASE_AWAY:
+            until, principal = self._recent_keys.get(digest, (0.0, None))
+            if principal is None or time.monotonic() > until:
+                raise
+            return principal
+        self._recent_keys[digest] = (time.monotonic() + self.settings.key_cache_s, principal)
+        if len(self._recent_keys) > 10_000:  # forget the expired rather than grow without bound
+            now = time.monotonic()
+            self._recent_keys = {k: v for k, v in self._recent_keys.items() if v[0] > now}
+        return principal
+
+    def _key_principal_from_database(self, digest: str) -> Principal:
         now = self.clock()
         with self.database.session() as db:
-            row = db.scalar(sa.select(ApiKey).where(ApiKey.key_hash == sha256_hex(key)))
+            row = db.scalar(sa.select(ApiKey).where(ApiKey.key_hash == digest))
             if row is None:
                 raise ApiError(401, "invalid API key")
             if row.revoked_at is not None:

@@ -57,6 +57,9 @@ class GatewaySettings(MutualTlsSettings):
 
     # Users and authentication.
     session_idle_s: float = Field(300.0, gt=0, description="a web session ends after this long without activity")
+    key_cache_s: float = Field(
+        30.0, ge=0, description="while the database does not answer, keys it confirmed this recently still work"
+    )
     session_cookie: str = Field("vpr_session", pattern=r"^[A-Za-z0-9_-]{1,64}$")
     # The session cookie is Secure whenever the request came over HTTPS: TLS to the gateway itself, or
     # X-Forwarded-Proto: https from a trusted proxy. This forces it for every request (an HTTPS-only site

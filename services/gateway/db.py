@@ -27,6 +27,11 @@ MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 VERSION_TABLE = "gateway_alembic_version"
 
 
+# The errors of a database that does not answer (down, restarting, unreachable, locked): worth a retry.
+# Not DBAPIError as a whole, whose IntegrityError and DataError are answers about the request itself.
+DATABASE_AWAY = (sa.exc.OperationalError, sa.exc.InterfaceError)
+
+
 def create_db_engine(url: str) -> Engine:
     parsed = make_url(url)
     kwargs: dict = {"pool_pre_ping": True}

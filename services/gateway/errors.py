@@ -16,11 +16,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.gateway.db import DATABASE_AWAY
 from services.gateway.redaction import is_secret_name
 from vpr.cluster.channels import error_field
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 
 log = logging.getLogger(__name__)
+DATABASE_RETRY_S = 5  # Retry-After while the database is away: about a restart's length
 
 CODES = {
     400: "invalid_argument",
@@ -108,6 +110,17 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
     async def _vpr_error(request: Request, error: VPRError):
         api = from_vpr_error(error)
         return error_response(api.status, api.message, api.field)
+
+    async def _database(request: Request, error: Exception):
+        # A database that restarts or is away is a wait, not our failure: the pool reconnects by itself
+        # (pool_pre_ping), so the client is told to retry, never shown a 500 or left hanging.
+        log.warning("database unavailable on %s %s: %s", request.method, request.url.path, str(error).splitlines()[0])
+        return error_response(
+            503, "the account database is unavailable; retry shortly", headers={"Retry-After": str(DATABASE_RETRY_S)}
+        )
+
+    for away in DATABASE_AWAY:
+        app.add_exception_handler(away, _database)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, error: RequestValidationError):

@@ -85,3 +85,16 @@ def test_exif_gps_is_read():
 def test_long_side_policy_keeps_aspect(size, expected):
     assert target_size(*size) == expected
     assert resize_long_side(np.zeros((size[1], size[0], 3), np.uint8)).shape[:2] == (expected[1], expected[0])
+
+
+def test_a_png_whose_chunk_lengths_lie_is_an_input_error():
+    """Pillow says SyntaxError ("broken PNG file") for it; hypothesis found one in CI."""
+    import struct
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (16, 24, 3), dtype=np.uint8)).save(buffer, "PNG")
+    data = bytearray(buffer.getvalue())
+    at = data.index(b"IDAT") - 4
+    data[at : at + 4] = struct.pack(">I", struct.unpack(">I", data[at : at + 4])[0] // 2)
+    with pytest.raises(InputError, match="not a readable image.*broken PNG"):
+        decode_image(bytes(data), source="lying.png")

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.support.cluster import NetworkNamespace, PrivateRedis, TierProcess, wait_until
+from tests.support.cluster import NetworkNamespace, PrivateMariaDB, PrivateRedis, TierProcess, wait_until
 from tests.support.gateway import CLUSTER_LONG_SIDES, PASSWORD, publish_tiny_gallery
 from tests.support.report import record
 
@@ -58,6 +58,7 @@ class Answer:
 class Cluster:
     root: Path
     redis: PrivateRedis
+    mariadb: PrivateMariaDB
     milan_link: NetworkNamespace
     embedders: list[TierProcess]
     shards: dict[str, list[TierProcess]]
@@ -97,6 +98,7 @@ def cluster(tmp_path_factory):
     root = tmp_path_factory.mktemp("load")
     logs = root / "logs"
     redis = PrivateRedis(root).start()
+    mariadb = PrivateMariaDB(root).start()  # the gateway's accounts, keys and history
     # milan's one shard lives in a network namespace of its own, so that a test can cut its link
     milan_link = NetworkNamespace(1).create()
     started: list[TierProcess] = []
@@ -158,7 +160,7 @@ def cluster(tmp_path_factory):
                 embedder_addr=",".join(e.address for e in embedders),
                 router_addr=",".join(r.address for r in routers),
                 store_root=store.root,
-                database_url=f"sqlite:///{root / 'gateway.db'}",
+                database_url=mariadb.url,
                 storage_dir=root / "storage",
                 redis_url=redis.url,
                 admin_username="admin",
@@ -175,11 +177,12 @@ def cluster(tmp_path_factory):
         with httpx.Client(base_url=base, timeout=10) as client:
             client.post("/api/v1/auth/login", json={"username": "admin", "password": PASSWORD}).raise_for_status()
             key = client.post("/api/v1/me/keys", json={"name": "load"}).raise_for_status().json()["key"]
-        yield Cluster(root, redis, milan_link, embedders, shards, routers, gateway, key, _query_images(items))
+        yield Cluster(root, redis, mariadb, milan_link, embedders, shards, routers, gateway, key, _query_images(items))
     finally:
         for process in reversed(started):
             process.stop()
         redis.stop()
+        mariadb.stop()
         milan_link.delete()
 
 
@@ -358,6 +361,28 @@ def test_redis_killed_and_restarted_fails_nothing(cluster, baseline):
         cluster.redis.process.wait(10)
 
     _fault(cluster, "kill -9 Redis, restart it", kill, cluster.redis.start)
+
+
+def test_a_mariadb_restart_keeps_key_searches_answering_and_the_rest_says_retry(cluster, baseline):
+    """MariaDB killed and started again under load: API-key searches keep answering (keys the database
+    confirmed moments ago stand in), a request that needs the database answers 503 with Retry-After at
+    once, never a 500 or a hang, and once the server is back the gateway reconnects by itself."""
+    base = f"http://{cluster.gateway.address}"
+    headers = {"X-API-Key": cluster.key}
+    refused = []
+
+    def kill():
+        cluster.mariadb.kill()
+        with httpx.Client(base_url=base, timeout=10) as client:
+            started = time.monotonic()
+            response = client.get("/api/v1/me/keys", headers=headers)
+            refused.append((response.status_code, response.headers.get("retry-after"), time.monotonic() - started))
+
+    _fault(cluster, "kill -9 MariaDB, restart it", kill, cluster.mariadb.start)
+    [(status, retry_after, seconds)] = refused
+    assert status == 503 and retry_after and seconds < 5, refused
+    with httpx.Client(base_url=base, timeout=10) as client:
+        wait_until(lambda: client.get("/api/v1/me/keys", headers=headers).status_code == 200, 30, 0.2, "a reconnect")
 
 
 def test_a_hung_shard_is_answered_around_within_the_deadline(cluster, baseline):

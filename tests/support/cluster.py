@@ -348,6 +348,55 @@ class PrivateRedis:
             self.process.wait(10)
 
 
+class PrivateMariaDB:
+    """A throwaway mariadbd on an ephemeral port with its own data folder: the fault tests kill and restart
+    it, never the machine's shared server. Root with an empty password, database `vpr`."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder) / "mariadb"
+        self.port = free_port()
+        self.url = f"mysql+pymysql://root@127.0.0.1:{self.port}/vpr"
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> PrivateMariaDB:
+        data = self.folder / "data"
+        if not data.exists():
+            self.folder.mkdir(parents=True, exist_ok=True)
+            subprocess.run(
+                [shutil.which("mariadb-install-db"), "--no-defaults", f"--datadir={data}", "--user=root",
+                 "--auth-root-authentication-method=normal", "--skip-test-db"],
+                check=True, capture_output=True,
+            )  # fmt: skip
+        self.process = subprocess.Popen(
+            [shutil.which("mariadbd"), "--no-defaults", f"--datadir={data}", f"--port={self.port}",
+             "--bind-address=127.0.0.1", f"--socket={self.folder / 'sock'}", "--user=root", "--skip-name-resolve",
+             f"--pid-file={self.folder / 'pid'}", f"--log-error={self.folder / 'error.log'}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        wait_until(self._create_database, 60, 0.2, f"private mariadb on {self.port}")
+        return self
+
+    def _create_database(self) -> bool:
+        import pymysql
+
+        try:
+            connection = pymysql.connect(host="127.0.0.1", port=self.port, user="root", password="", connect_timeout=1)
+        except pymysql.MySQLError:
+            return False
+        with connection:
+            connection.cursor().execute("CREATE DATABASE IF NOT EXISTS vpr")
+        return True
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.wait(30)
+
+    def stop(self) -> None:
+        if self.process and self.process.poll() is None:
+            self.process.terminate()
+            self.process.wait(30)
+
+
 class QueryStream:
     """Sends router searches back to back inside the loop thread, recording every answer or error."""
 
