@@ -108,6 +108,23 @@ def gateway_cluster(tmp_path_factory):
     loop.close()
 
 
+# The hostile-input suites, counted into the summary table: how many bad inputs were tried, and how many of
+# them the product refused or handled as it should (a test passed).
+HOSTILE_SUITES = {
+    "tests/gateway/test_hostile_uploads.py": "HTTP uploads, parameters and names",
+    "tests/router/test_grpc_malformed.py": "malformed and oversized gRPC messages",
+    "tests/library/test_parsers_properties.py": "parser properties (hypothesis)",
+}
+
+
+def pytest_runtest_logreport(report):
+    suite = HOSTILE_SUITES.get(report.nodeid.split("::")[0])
+    if suite and report.when == "call":
+        from tests.support.report import tally
+
+        tally("bad inputs", suite, report.outcome)
+
+
 def pytest_terminal_summary(terminalreporter):
     from tests.support.report import tables
 

@@ -1,6 +1,6 @@
-"""The suite's summary table: tests record rows (load held, faults survived, bad inputs tried), and
-tests/conftest.py prints them at the end of the run (pytest_terminal_summary), so a CI log shows what the
-proof covered next to the pass count."""
+"""The suite's summary table: tests record rows (load held, faults survived) or tally outcomes (bad inputs
+tried), and tests/conftest.py prints them at the end of the run (pytest_terminal_summary), so a CI log
+shows what the proof covered next to the pass count."""
 
 from __future__ import annotations
 
@@ -9,6 +9,18 @@ ROWS: dict[str, list[dict]] = {}
 
 def record(section: str, row: dict) -> None:
     ROWS.setdefault(section, []).append(row)
+
+
+def tally(section: str, name: str, outcome: str) -> None:
+    """Count one test's outcome into the row `name` of `section` (cases tried, passed, failed)."""
+    rows = ROWS.setdefault(section, [])
+    row = next((r for r in rows if r["suite"] == name), None)
+    if row is None:
+        row = {"suite": name, "tried": 0, "passed": 0, "failed": 0}
+        rows.append(row)
+    row["tried"] += 1
+    if outcome in ("passed", "failed"):
+        row[outcome] += 1
 
 
 def tables() -> list[str]:
