@@ -227,13 +227,21 @@ class GrpcService:
         await self.close()
 
 
+def stop_on_signals(loop: asyncio.AbstractEventLoop, stop: asyncio.Event) -> None:
+    """SIGTERM and SIGINT set `stop`. The loop's own handlers are Unix-only (Windows' loops raise
+    NotImplementedError), so elsewhere a plain signal handler hands the event to the loop's thread."""
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except NotImplementedError:
+            signal.signal(sig, lambda *_: loop.call_soon_threadsafe(stop.set))
+
+
 async def serve(service: GrpcService) -> None:
     """Listen, prepare, and serve until SIGTERM/SIGINT, then drain. Signals count from the start, so a
     SIGTERM during a long load still drains and exits; an error while preparing ends the tier."""
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+    stop_on_signals(asyncio.get_running_loop(), stop)
     await service.listen()
     preparing = asyncio.create_task(service.prepare())
     stopping = asyncio.create_task(stop.wait())

@@ -34,3 +34,33 @@ def test_a_tier_with_bad_settings_names_the_variable_and_exits_2(module, env, ex
     assert done.returncode == 2, done.stderr
     assert expected in done.stderr and "Traceback" not in done.stderr
     assert done.stderr.startswith(f"invalid {module.split('.')[1]} settings:")
+
+
+def test_tiers_stop_on_signals_where_the_loop_has_no_signal_handlers():
+    """Windows' event loops raise NotImplementedError for add_signal_handler: a plain handler stands in."""
+    import asyncio
+    import os
+    import signal
+
+    from services.runtime import stop_on_signals
+
+    class LoopWithoutSignalHandlers(asyncio.SelectorEventLoop):
+        def add_signal_handler(self, sig, callback, *args):
+            raise NotImplementedError
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    loop = LoopWithoutSignalHandlers()
+
+    async def stopped_by_sigterm() -> bool:
+        stop = asyncio.Event()
+        stop_on_signals(asyncio.get_running_loop(), stop)
+        os.kill(os.getpid(), signal.SIGTERM)
+        await asyncio.wait_for(stop.wait(), 5)
+        return stop.is_set()
+
+    try:
+        assert loop.run_until_complete(stopped_by_sigterm())
+    finally:
+        loop.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
