@@ -153,25 +153,29 @@ ROUTER_SERVICE = "vpr.v1.Router"
 
 
 class _AsyncClient:
-    """grpc.aio channel over one address or several replicas (see the module docstring). Create it in its loop."""
+    """grpc.aio channel over one address or several replicas (see the module docstring), and the stub of
+    `stub_class` over it. Create it in its loop. `timeout_s` defaults to the class's `default_timeout_s`."""
 
     service_name = ""
+    stub_class: type = object
+    default_timeout_s = DEFAULT_TIMEOUT_S
 
     def __init__(
         self,
         addresses: str | Sequence[str],
         *,
-        timeout_s: float,
+        timeout_s: float | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         max_reconnect_backoff_s: float | None = None,
     ):
         self.address = addresses if isinstance(addresses, str) else ",".join(addresses)
         self.target = channel_target(addresses)
-        self.timeout_s = timeout_s
+        self.timeout_s = self.default_timeout_s if timeout_s is None else timeout_s
         options = balanced_channel_options(self.service_name, max_message_bytes)
         if max_reconnect_backoff_s is not None:
             options += reconnect_options(max_reconnect_backoff_s)
         self.channel = aio_channel(self.target, options)
+        self.stub = self.stub_class(self.channel)
 
     def _timeout(self, timeout_s: float | None) -> float:
         return self.timeout_s if timeout_s is None else timeout_s
@@ -191,6 +195,7 @@ class EmbedderClient(_AsyncClient):
     """grpc.aio client (the gateway). Create it inside the event loop that will use it."""
 
     service_name = EMBEDDER_SERVICE
+    stub_class = embedder_pb2_grpc.EmbedderStub
 
     def __init__(
         self,
@@ -202,7 +207,6 @@ class EmbedderClient(_AsyncClient):
     ):
         super().__init__(addresses, timeout_s=timeout_s, max_message_bytes=max_message_bytes)
         self.max_retries = max_retries
-        self.stub = embedder_pb2_grpc.EmbedderStub(self.channel)
 
     async def embed(
         self,
@@ -237,22 +241,8 @@ class ShardClient(_AsyncClient):
     """vpr.v1.Shard (grpc.aio). The router keeps one per replica, so that it picks, fails over and hedges itself."""
 
     service_name = SHARD_SERVICE
-
-    def __init__(
-        self,
-        addresses: str | Sequence[str],
-        *,
-        timeout_s: float = 2.0,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        max_reconnect_backoff_s: float | None = None,
-    ):
-        super().__init__(
-            addresses,
-            timeout_s=timeout_s,
-            max_message_bytes=max_message_bytes,
-            max_reconnect_backoff_s=max_reconnect_backoff_s,
-        )
-        self.stub = shard_pb2_grpc.ShardStub(self.channel)
+    stub_class = shard_pb2_grpc.ShardStub
+    default_timeout_s = 2.0
 
     async def search(
         self, request: shard_pb2.ShardSearchRequest, *, timeout_s: float | None = None
@@ -275,22 +265,8 @@ class RouterClient(_AsyncClient):
     """vpr.v1.Router (grpc.aio), for the gateway: router replicas are interchangeable, so a comma list balances."""
 
     service_name = ROUTER_SERVICE
-
-    def __init__(
-        self,
-        addresses: str | Sequence[str],
-        *,
-        timeout_s: float = 3.0,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        max_reconnect_backoff_s: float | None = None,
-    ):
-        super().__init__(
-            addresses,
-            timeout_s=timeout_s,
-            max_message_bytes=max_message_bytes,
-            max_reconnect_backoff_s=max_reconnect_backoff_s,
-        )
-        self.stub = router_pb2_grpc.RouterStub(self.channel)
+    stub_class = router_pb2_grpc.RouterStub
+    default_timeout_s = 3.0
 
     async def search(
         self, request: router_pb2.RouterSearchRequest, *, timeout_s: float | None = None
