@@ -1,14 +1,20 @@
-"""Search history: one row per search (sync, thesis or job), whatever its outcome. Blocking: call from a thread."""
+"""Search history: one row per search (sync, thesis or job), whatever its outcome. `record_search` blocks;
+handlers await `keep_in_history`, which runs it in a thread."""
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 import sqlalchemy as sa
+from starlette.concurrency import run_in_threadpool
 
 from services.gateway.auth import Principal
+from services.gateway.db import DATABASE_AWAY
 from services.gateway.models import SearchRecord
 from services.gateway.searching import SearchParams, Upload, top_predictions
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:  # state.Gateway holds a JobRunner, which records searches: a cycle at run time
     from services.gateway.state import Gateway
@@ -66,3 +72,15 @@ def search_dict(row: SearchRecord) -> dict:
         "top_prediction": row.top_prediction,
         "saved_url": f"predictions/{row.saved_folder}/" if row.saved_folder else None,
     }
+
+
+async def keep_in_history(gateway, principal, endpoint, params, uploads, latency_ms, **outcome) -> int | None:
+    """record_search off the event loop; None when the database is away: the answer (or the error) is ready,
+    and a database restart costs its history line only, not the search."""
+    try:
+        return await run_in_threadpool(
+            record_search, gateway, principal, endpoint, params, uploads, latency_ms, **outcome
+        )
+    except DATABASE_AWAY as error:
+        log.warning("search not kept in the history (database unavailable): %s", str(error).splitlines()[0])
+        return None

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.errors import ApiError
-from services.gateway.history import record_search
+from services.gateway.history import keep_in_history
 from services.gateway.metrics import SEARCHES
 from services.gateway.models import SearchJob, SearchRecord
 from services.gateway.searching import save_predictions, shape_results
@@ -86,8 +86,7 @@ class JobRunner:
                 entry["latency_ms"] = {k: round(v, 2) for k, v in outcome.latency_ms.items()}
                 results.append(entry)
                 await run_in_threadpool(self._update, job_id, done=index + 1, results=list(results))
-            search_id = await run_in_threadpool(
-                record_search,
+            search_id = await keep_in_history(
                 gateway,
                 principal,
                 "job",
@@ -107,15 +106,8 @@ class JobRunner:
             if not isinstance(error, ApiError):
                 log.exception("search job %s failed", job_id)
             SEARCHES.labels("job", "error").inc()
-            await run_in_threadpool(
-                record_search,
-                gateway,
-                principal,
-                "job",
-                params,
-                uploads,
-                (time.perf_counter() - started) * 1000,
-                error=message,
+            await keep_in_history(
+                gateway, principal, "job", params, uploads, (time.perf_counter() - started) * 1000, error=message
             )
             await run_in_threadpool(self._update, job_id, status="failed", error=message[:500])
 

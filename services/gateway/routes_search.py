@@ -15,11 +15,10 @@ from fastapi.responses import FileResponse, JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from services.gateway.auth import Principal
-from services.gateway.db import DATABASE_AWAY
 from services.gateway.deps import CallerDep, GatewayDep, current_principal
 from services.gateway.errors import ApiError
 from services.gateway.forms import multipart_body, values_and_files
-from services.gateway.history import record_search
+from services.gateway.history import keep_in_history
 from services.gateway.metrics import SEARCHES
 from services.gateway.searching import (
     SearchParams,
@@ -54,18 +53,6 @@ def _server_timing(latency: dict[str, float]) -> str:
     return ", ".join(f"{name.removesuffix('_ms')};dur={value:.1f}" for name, value in latency.items())
 
 
-async def _kept_in_history(gateway, principal, endpoint, params, uploads, latency_ms, **outcome) -> int | None:
-    """history.record_search, off the event loop; None when the database is away: the answer (or the error)
-    is ready, and a database restart costs its history line only, not the search."""
-    try:
-        return await run_in_threadpool(
-            record_search, gateway, principal, endpoint, params, uploads, latency_ms, **outcome
-        )
-    except DATABASE_AWAY as error:
-        log.warning("search not kept in the history (database unavailable): %s", str(error).splitlines()[0])
-        return None
-
-
 async def run_search(
     gateway: Gateway, principal: Principal, uploads: list[Upload], params: SearchParams, endpoint: str
 ) -> tuple[list[dict], dict, int]:
@@ -79,13 +66,13 @@ async def run_search(
         entries = shape_results(outcome, saved, saved_queries)
     except ApiError as error:
         SEARCHES.labels(endpoint, "error").inc()
-        await _kept_in_history(
+        await keep_in_history(
             gateway, principal, endpoint, params, uploads, (time.perf_counter() - started) * 1000, error=error.message
         )
         raise
     latency = {**outcome.latency_ms, "total_ms": (time.perf_counter() - started) * 1000}
     latency = {name: round(value, 2) for name, value in latency.items()}
-    search_id = await _kept_in_history(
+    search_id = await keep_in_history(
         gateway, principal, endpoint, params, uploads, latency["total_ms"], entries=entries, folder=folder
     )
     SEARCHES.labels(endpoint, "ok").inc()
