@@ -55,6 +55,13 @@ def read_until(process, marker: str, timeout_s: float) -> str:
     pytest.fail(f"no {marker!r} within {timeout_s}s; output:\n{''.join(seen)}")
 
 
+def vpr_cli(*arguments: str, timeout: float) -> subprocess.CompletedProcess:
+    """`python -m vpr.cli ARGUMENTS` from the repository root, its output captured as text."""
+    return subprocess.run(
+        [sys.executable, "-m", "vpr.cli", *arguments], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
 def child_pid(parent: int, module: str) -> int:
     """The pid of `parent`'s child running `python -m module` (from /proc: no process library needed)."""
     for stat in Path("/proc").glob("[0-9]*/stat"):
@@ -78,13 +85,7 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         output = read_until(process, "Ctrl-C stops everything", 120)
         assert "gallery: reused" in output
         command = next(line for line in output.splitlines() if "search it:" in line).split("search it:")[1].split()
-        searched = subprocess.run(
-            [sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        searched = vpr_cli(*command[1:], "--format", "json", timeout=60)
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000001"' in searched.stdout
         # A build through the cluster embeds on the embedder replicas and returns once the
@@ -92,72 +93,39 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         embedder, router = command[command.index("--embedder") + 1], command[command.index("--router") + 1]
         extra = tmp_path / "extra.csv"
         extra.write_text(f"path,lat,lng\n{command[-1]},45.0703,7.6869\n")
-        built = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "vpr.cli",
-                "--quiet",
-                "--store",
-                str(tmp_path / "store"),
-                "--embedder",
-                embedder,
-                "--router",
-                router,
-                "gallery",
-                "update",
-                "turin",
-                str(extra),
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
+        built = vpr_cli(
+            "--quiet",
+            "--store",
+            str(tmp_path / "store"),
+            "--embedder",
+            embedder,
+            "--router",
+            router,
+            "gallery",
+            "update",
+            "turin",
+            str(extra),
             timeout=120,
         )
         assert built.returncode == 0, built.stderr
         assert '"version": "v000002"' in built.stdout and '"embedded": 1' in built.stdout
-        searched = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "vpr.cli",
-                *command[1:-2],
-                "search",
-                "--city",
-                "turin",
-                command[-1],
-                "--format",
-                "json",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        searched = vpr_cli(*command[1:-2], "search", "--city", "turin", command[-1], "--format", "json", timeout=60)
         assert searched.returncode == 0, searched.stderr
         assert '"gallery_version": "v000002"' in searched.stdout and "v000001" not in searched.stdout
         # The gateway answers the same search over HTTP, with the demo key the launcher printed.
         gateway = re.search(r"gateway at (http://\S+);", output).group(1)
         key = re.search(r"API key \(user id \d+\): (\S+)", output).group(1)
-        remote = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "vpr.cli",
-                "search",
-                "--gateway",
-                gateway,
-                "--api-key",
-                key,
-                "--city",
-                "turin",
-                command[-1],
-                "--format",
-                "json",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
+        remote = vpr_cli(
+            "search",
+            "--gateway",
+            gateway,
+            "--api-key",
+            key,
+            "--city",
+            "turin",
+            command[-1],
+            "--format",
+            "json",
             timeout=60,
         )
         assert remote.returncode == 0, remote.stderr
@@ -169,38 +137,30 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         # `vpr eval` through the cluster: the database is built as a new city through the embedders, the
         # launcher starts its shard (Redis registration), and the queries go through the gateway, re-ranked.
         queries = tmp_path / "data" / "turin" / "queries.csv"
-        evaluated = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "vpr.cli",
-                "--quiet",
-                "--store",
-                str(tmp_path / "store"),
-                "--embedder",
-                embedder,
-                "--router",
-                router,
-                "eval",
-                "--gateway",
-                gateway,
-                "--api-key",
-                key,
-                "--database",
-                str(queries),
-                "--queries",
-                str(queries),
-                "--city",
-                "evaluation",
-                "--rerank",
-                "-k",
-                "1",
-                "--out",
-                str(tmp_path / "eval"),
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
+        evaluated = vpr_cli(
+            "--quiet",
+            "--store",
+            str(tmp_path / "store"),
+            "--embedder",
+            embedder,
+            "--router",
+            router,
+            "eval",
+            "--gateway",
+            gateway,
+            "--api-key",
+            key,
+            "--database",
+            str(queries),
+            "--queries",
+            str(queries),
+            "--city",
+            "evaluation",
+            "--rerank",
+            "-k",
+            "1",
+            "--out",
+            str(tmp_path / "eval"),
             timeout=180,
         )
         assert evaluated.returncode == 0, evaluated.stderr
@@ -213,13 +173,7 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         assert "router exited with code -9; restarting it in 1s" in restarted
         deadline, again = time.monotonic() + 60, None
         while time.monotonic() < deadline and (again is None or again.returncode != 0):
-            again = subprocess.run(
-                [sys.executable, "-m", "vpr.cli", *command[1:], "--format", "json"],
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
+            again = vpr_cli(*command[1:], "--format", "json", timeout=60)
         assert again.returncode == 0, again.stderr
         assert json.loads(again.stdout)[0]["predictions"]
         process.send_signal(signal.SIGINT)
