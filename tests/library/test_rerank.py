@@ -301,3 +301,26 @@ def test_a_merge_with_an_unverified_city_is_the_global_ranking():
     assert [h.position for h in merge_hits([verified, other], 3, True)] == [1, 3, 2]
     assert [h.position for h in merge_hits([verified, unverified], 4, True)] == [4, 2, 5, 1]
     assert [h.position for h in merge_hits([[], unverified], 1, True)] == [4]
+
+
+def test_overtaking_the_global_first_needs_clearly_more_inliers():
+    """With overtake settings, a candidate passes the global first only with more than ratio × its
+    inliers + margin; the other candidates keep their plain fused order among themselves."""
+    from vpr.rerank.reranker import fused_scores
+
+    distances = np.array([0.60, 0.70, 0.80, 0.90])
+    plain = fused_scores([20, 26, 10, 25], distances, RerankSettings())
+    assert np.argmax(plain) == 1  # plain fusion: six more inliers win
+    strict = RerankSettings(overtake_ratio=1.25, overtake_margin=2.0)
+    held = fused_scores([20, 26, 10, 25], distances, strict)
+    assert np.argmax(held) == 0  # 26 < 1.25 × 20 + 2: the global first stays
+    assert list(np.argsort(-held[1:], kind="stable")) == list(np.argsort(-plain[1:], kind="stable"))
+    overtaken = fused_scores([20, 40, 10, 25], distances, strict)
+    assert np.argmax(overtaken) == 1  # 40 > 27: clearly stronger, so it overtakes
+    assert fused_scores([7], [0.5], strict)[0] == pytest.approx(7 + 0.75)
+
+
+@pytest.mark.parametrize("field,value", [("overtake_ratio", 0.9), ("overtake_margin", -1.0)])
+def test_overtake_settings_are_checked(field, value):
+    with pytest.raises(InputError, match="overtake_ratio must be >= 1"):
+        RerankSettings(**{field: value})

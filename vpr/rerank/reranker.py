@@ -29,21 +29,35 @@ def global_similarity(distances: np.ndarray) -> np.ndarray:
     return 1.0 - np.asarray(distances, np.float64) / 2.0
 
 
+def fused_scores(inliers: np.ndarray, distances: np.ndarray, settings: RerankSettings) -> np.ndarray:
+    """Fused scores of candidates in global order: inliers + fusion_weight × global cosine similarity,
+    where every candidate but the global first is handicapped by (overtake_ratio − 1) × the first's
+    inliers + overtake_margin. So a candidate overtakes the global first only when its verification is
+    clearly stronger; where verification does not separate them (repetitive structure, where wrong
+    places share matches), the global first stays first. The handicap is one constant per query, so
+    the order of the other candidates among themselves is the plain fused order."""
+    inliers = np.asarray(inliers, np.float64)
+    scores = inliers + settings.fusion_weight * global_similarity(distances)
+    if len(scores) > 1:
+        scores[1:] -= (settings.overtake_ratio - 1.0) * inliers[0] + settings.overtake_margin
+    return scores
+
+
 def rerank(
     query_features: LocalFeatures,
     candidate_features: Sequence[LocalFeatures],
     global_distances: Sequence[float],
     settings: RerankSettings = MULTI_SCALE_SETTINGS,
 ) -> RerankResult:
-    """Re-order candidates (in global order) by inliers + fusion_weight × global similarity.
-    Ties keep the global order (stable sort)."""
+    """Re-order candidates (in global order) by their fused scores (fused_scores). Ties keep the global
+    order (stable sort)."""
     distances = np.asarray(global_distances, np.float64)
     if len(distances) != len(candidate_features):
         raise InputError(
             f"{len(candidate_features)} candidates but {len(distances)} distances", field="global_distances"
         )
     inliers, matches = verify(query_features, candidate_features, settings)
-    scores = inliers + settings.fusion_weight * global_similarity(distances)
+    scores = fused_scores(inliers, distances, settings)
     order = np.argsort(-scores, kind="stable")
     return RerankResult(order=order, scores=scores, inliers=inliers, matches=matches)
 

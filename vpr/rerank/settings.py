@@ -39,6 +39,10 @@ class RerankSettings:
     max_matches: int = 128  # at most this many (most similar) mutual matches per candidate
     preemptive: int = 32  # samples pre-scored on this many matches; the best this many kept (0: off)
     fusion_weight: float = 1.0  # score = inliers + fusion_weight * global cosine similarity
+    # A candidate overtakes the global first only with more than overtake_ratio × its inliers +
+    # overtake_margin (vpr.rerank.reranker.fused_scores); 1 and 0: plain fused order.
+    overtake_ratio: float = 1.0
+    overtake_margin: float = 0.0
     seed: int = 0  # RANSAC sampling seed (deterministic results)
     # further scales (part of the cache key): local features also at these long sides, verified on their
     # own (same block, transform, geometry; threshold `extra_threshold` cells) and their inliers added.
@@ -61,6 +65,12 @@ class RerankSettings:
             raise InputError(f"long_side must be >= 32, got {self.long_side}", field="long_side")
         if self.max_keypoints is not None and self.max_keypoints < 8:
             raise InputError(f"max_keypoints must be None or >= 8, got {self.max_keypoints}", field="max_keypoints")
+        if self.overtake_ratio < 1 or self.overtake_margin < 0:
+            raise InputError(
+                f"overtake_ratio must be >= 1 and overtake_margin >= 0, got {self.overtake_ratio}, "
+                f"{self.overtake_margin}",
+                field="overtake_ratio",
+            )
         if self.hypotheses < 1 or self.threshold <= 0:
             raise InputError("hypotheses must be >= 1 and threshold > 0", field="hypotheses")
         extra = tuple(dict.fromkeys(int(x) for x in self.extra_scales if int(x) != self.long_side))
