@@ -32,6 +32,8 @@ class ImageRecord:
     pano_id: str = ""
     crop_index: int | None = None
     pano_path: str = ""
+    # Sequence order (vpr.sequence): the manifest's `seq` column, else its `frame` column; None without.
+    seq: int | None = None
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -42,7 +44,10 @@ class ImageRecord:
         return self.path
 
 
-_KNOWN = ("path", "lat", "lng", "city", "date", "heading", "pano_id", "crop_index", "pano_path")
+_KNOWN = ("path", "lat", "lng", "city", "date", "heading", "pano_id", "crop_index", "pano_path", "seq")
+# Columns that give a record its sequence order, first found wins; `frame` also stays among the extras,
+# where readers of the Gardens Point manifests have always found it.
+SEQUENCE_COLUMNS = ("seq", "frame")
 _SYNONYMS = {
     "lon": "lng",
     "long": "lng",
@@ -210,6 +215,8 @@ def _record(row: dict, line: int, source: str, base: Path, city: str | None) -> 
             line=line,
             field="crop_index",
         )
+    seq_column = next((name for name in SEQUENCE_COLUMNS if str(row.get(name) or "").strip()), None)
+    seq = None if seq_column is None else _sequence_number(row[seq_column], seq_column, source, line)
     return ImageRecord(
         path=str((base / path).resolve()),
         lat=lat,
@@ -220,8 +227,17 @@ def _record(row: dict, line: int, source: str, base: Path, city: str | None) -> 
         pano_id=str(row.get("pano_id") or "").strip(),
         crop_index=None if crop_index is None else int(crop_index),
         pano_path=str(row.get("pano_path") or "").strip(),
+        seq=seq,
         extra={k: v for k, v in row.items() if k not in _KNOWN},
     )
+
+
+def _sequence_number(value, name: str, source: str, line: int) -> int:
+    """An integer sequence position (int64, as the item column stores it)."""
+    number = _optional_number(value, name, source, line)
+    if not (math.isfinite(number) and number.is_integer() and abs(number) < 2**53):
+        raise InputError(f"{value!r} is not allowed; {name} is an integer", source=source, line=line, field=name)
+    return int(number)
 
 
 def _optional_number(value, name: str, source: str, line: int) -> float | None:

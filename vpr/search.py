@@ -19,11 +19,16 @@ from vpr.gallery.merge import merge_top_k
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.geo import check_lat_lng
 from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE, rerank
+from vpr.sequence import SequenceOptions
+from vpr.sequence_gallery import sequence_city
 
 MAX_K = 100
 # Confidence temperature in squared-L2 units: a gap of 0.1 between two candidates' distances
 # makes the nearer one e (≈2.7) times as likely.
 CONFIDENCE_TEMPERATURE = 0.1
+# Sequence scores are in local standard deviations (vpr.sequence): a line 0.25 better than another makes
+# its end e times as likely. Uncalibrated.
+SEQUENCE_CONFIDENCE_TEMPERATURE = 0.25
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,7 @@ class Hit(NamedTuple):
     position: int
     score: float | None = None  # re-ranked: verified inliers + fusion weight × global cosine similarity
     inliers: int | None = None
+    sequence_score: float | None = None  # sequence search (vpr.sequence): −mean enhanced difference of the line
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,9 @@ class Prediction:
     # The query's flag, the same on each of its predictions (a query's result is a plain list): True when
     # its best distance lies beyond the calibrated no-match distance, None when the model is uncalibrated.
     no_match: bool | None = None
+    # Sequence search (vpr.sequence): the score of the best line through the frames ending at this one;
+    # predictions are then in descending sequence score.
+    sequence_score: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -131,6 +140,15 @@ def confidences(
         values = np.asarray(scores, np.float64) / RERANK_CONFIDENCE_TEMPERATURE
     else:
         values = -np.asarray(distances, np.float64) / CONFIDENCE_TEMPERATURE
+    weights = np.exp(values - values.max())
+    return [int(round(x)) for x in 100 * weights / weights.sum()]
+
+
+def sequence_confidences(scores: list[float]) -> list[int]:
+    """0–100 per candidate of a sequence search: the softmax of the sequence scores at temperature
+    SEQUENCE_CONFIDENCE_TEMPERATURE. Uncalibrated, like the distance softmax: it compares one frame's
+    candidates, not frames or queries with each other."""
+    values = np.asarray(scores, np.float64) / SEQUENCE_CONFIDENCE_TEMPERATURE
     weights = np.exp(values - values.max())
     return [int(round(x)) for x in 100 * weights / weights.sum()]
 
@@ -186,10 +204,14 @@ def predictions_for(hits: list[Hit], rerank: bool = False, calibration: Calibrat
     for, so each prediction says whether it was verified; `calibration`: the descriptor model's (confidences)."""
     reranked = bool(hits) and all(hit.score is not None for hit in hits)
     distances = [hit.distance for hit in hits]
-    scores = confidences(distances, [hit.score for hit in hits] if reranked else None, calibration)
+    if hits and all(hit.sequence_score is not None for hit in hits):
+        scores = sequence_confidences([hit.sequence_score for hit in hits])
+    else:
+        scores = confidences(distances, [hit.score for hit in hits] if reranked else None, calibration)
     flag = no_match(distances, calibration)
     predictions = []
-    for rank, ((distance, gallery, position, score, inliers), confidence) in enumerate(zip(hits, scores), start=1):
+    for rank, (hit, confidence) in enumerate(zip(hits, scores), start=1):
+        distance, gallery, position, score, inliers = hit.distance, hit.gallery, hit.position, hit.score, hit.inliers
         item = gallery.items.item(position)
         poi = gallery.pois.nearest(item["lat"], item["lng"])
         predictions.append(
@@ -215,6 +237,7 @@ def predictions_for(hits: list[Hit], rerank: bool = False, calibration: Calibrat
                 inliers=inliers,
                 verified=(score is not None) if rerank else None,
                 no_match=flag,
+                sequence_score=None if hit.sequence_score is None else round(hit.sequence_score, 4),
             )
         )
     return predictions
@@ -267,6 +290,21 @@ class LocalSearcher:
             for q in range(len(descriptors))
         ]
 
+    def search_sequence(
+        self, descriptors: np.ndarray, options: SearchOptions, sequence: SequenceOptions
+    ) -> list[list[Prediction]]:
+        """The frames' descriptors, in their order, searched as one sequence (vpr.sequence): per frame, the
+        top-k places by sequence score, merged over the cities by that score."""
+        check_sequence_options(options)
+        per_city = [
+            sequence_search_city(self.gallery(city), descriptors, self.embedder.model_id, options, sequence)
+            for city in self.cities(options.cities)
+        ]
+        return [
+            predictions_for(merge_sequence_hits([city[f] for city in per_city], options.k))
+            for f in range(len(descriptors))
+        ]
+
     def search_images(self, images: list[np.ndarray], options: SearchOptions) -> list[list[Prediction]]:
         return self.search_descriptors(self.embedder.embed_pixels(images), options)
 
@@ -299,6 +337,25 @@ def search_city(
         rerank_hits(reranker, q, row, options.candidates, extract_missing)[: options.k]
         for q, row in zip(local.features, rows)
     ]
+
+
+def sequence_search_city(
+    gallery: GalleryVersion, descriptors: np.ndarray, model_id: str, options: SearchOptions, sequence: SequenceOptions
+) -> list[list[Hit]]:
+    """One city's per-frame top-k by sequence score (vpr.sequence_gallery), as Hits with sequence_score."""
+    rows = sequence_city(gallery, descriptors, model_id, options.k, sequence, options.geo_filter, options.precision)
+    return [[Hit(h.distance, gallery, h.position, sequence_score=h.sequence_score) for h in row] for row in rows]
+
+
+def merge_sequence_hits(per_city: list[list[Hit]], k: int) -> list[Hit]:
+    """One frame's top-k over the cities, by descending sequence score (each city's list comes so)."""
+    return merge_top_k(per_city, k, lambda hit: -hit.sequence_score)
+
+
+def check_sequence_options(options: SearchOptions) -> None:
+    """Sequence search ranks by its own line scores; spatial re-ranking of single frames does not combine."""
+    if options.rerank_k:
+        raise InputError("sequence search does not re-rank; ask for one or the other", field="rerank")
 
 
 def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, queries: int, reranker_factory):

@@ -108,9 +108,9 @@ def test_item_columns_round_trip_with_missing_values(tmp_path, rng):
     store = GalleryStore(tmp_path / "store")
     items = [
         {"key": "a_0", "path": "/a.jpg", "lat": 45.0, "lng": 7.0, "city": "turin", "date": "2016-09",
-         "heading": 90.0, "pano_id": "a", "crop_index": 0, "pano_path": "/pano/a.jpg"},
+         "heading": 90.0, "pano_id": "a", "crop_index": 0, "pano_path": "/pano/a.jpg", "seq": 4},
         {"key": "b", "path": "/b.jpg", "lat": 45.1, "lng": 7.1, "city": "turin", "date": None,
-         "heading": None, "pano_id": None, "crop_index": None, "pano_path": None},
+         "heading": None, "pano_id": None, "crop_index": None, "pano_path": None, "seq": None},
     ]  # fmt: skip
     store.publish("turin", items, unit_rows(rng, 2), MODEL, "flat")
     gallery = store.open("turin")

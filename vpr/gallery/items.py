@@ -28,8 +28,11 @@ ITEM_SCHEMA = pa.schema(
         pa.field("pano_id", pa.string()),
         pa.field("crop_index", pa.int64()),
         pa.field("pano_path", pa.string()),
+        pa.field("seq", pa.int64()),  # sequence order (vpr.sequence_gallery); null: the build order
     ]
 )
+# Segments written before the `seq` column hold every column but it; they read as seq = null.
+SCHEMA_BEFORE_SEQ = pa.schema([f for f in ITEM_SCHEMA if f.name != "seq"])
 REQUIRED = ("key", "path", "lat", "lng")
 
 
@@ -45,6 +48,7 @@ def item_from_record(record: ImageRecord, city: str) -> dict:
         "pano_id": record.pano_id,
         "crop_index": record.crop_index,
         "pano_path": record.pano_path,
+        "seq": record.seq,
     }
 
 

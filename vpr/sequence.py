@@ -1,0 +1,239 @@
+"""Sequence search: SeqSLAM-style temporal consistency over a gallery's order.
+
+A query that is an ordered series of frames (a drive, a walk, a video) is matched as a whole: frame t is
+scored by the best straight line, in (query frame × gallery place) space, through the window of the last
+L frames ending at t. One place per gallery sequence position (a panorama's crops are one place: the
+place's distance to a frame is the minimum over its crops). The steps:
+
+1. The difference matrix D[t, p]: squared-L2 descriptor distance of frame t to place p.
+2. Contrast enhancement (SeqSLAM's normalisation along the gallery axis): each D[t, p] minus the mean
+   of D[t, ·] over the places within `contrast_radius` of p (default: the whole row), divided by their
+   standard deviation. A frame that is far from everything (night, blur) then still has its relative
+   minima, and frames weigh alike in a line.
+3. Line search: for each end place p and speed v (gallery places per query frame) the line visits
+   places p − v·k at frames t − k, k = 0..L'−1 (L' = min(L, t+1): the first L−1 frames use the frames
+   seen so far, the online protocol). Its cost is the mean enhanced difference along it over the cells
+   that lie on the gallery (a line needs half of them there); past the full-matrix cap, a place the index
+   did not return counts MISSING.
+   Speeds are sampled from `min_speed` to `max_speed` so the line's far end moves by at most one place
+   between neighbouring speeds; non-unit speeds (0.5× to 2×) are followed, not only the diagonal.
+4. Each frame's predictions: the end places of its best lines, by sequence score = −cost (higher is
+   better; a score of 1 means the line sits one local standard deviation below the local mean).
+
+Two ways to get D. A small gallery (at most `full_matrix_max_places` places) gets the full matrix, every
+frame against every place (exact, and the contrast enhancement sees true neighbours). Beyond that cap
+only each frame's top `candidates` crops come from the index (faiss, so a 10^7-crop gallery never
+materialises a dense row); they are normalised by the frame's candidate distances (their mean and
+standard deviation, from the farthest candidate), and every other cell is MISSING. The line search then scores only end places
+among the current frame's candidates. vpr.sequence_gallery applies this to a GalleryVersion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vpr.errors import InputError
+
+DEFAULT_LENGTH = 10  # frames per window: SeqSLAM's usual length; GP reaches its goal here (README)
+DEFAULT_MIN_SPEED = 0.5  # gallery places per query frame: a query twice as dense as the gallery ...
+DEFAULT_MAX_SPEED = 2.0  # ... to half as dense (every second gallery place)
+# Places either side in the local normalisation; None: the whole row. SeqSLAM's window (radius 10) was
+# made for pixel differences; on CNN descriptors neighbouring places are near-duplicates, the true
+# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 0.945 (whole row) to 0.560
+# (radius 10) on day_right → night_right (bench/bench_sequence.py prints both), so the default is the row.
+DEFAULT_CONTRAST_RADIUS = None
+DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is past the full-matrix cap
+# Full matrix up to this many places: the line search costs frames × places × speeds × L lookups, about
+# 10^8 at 5,000 places, 100 frames, L = 10 and 15 speeds (a second or two on one core).
+DEFAULT_FULL_MATRIX_MAX_PLACES = 5000
+MAX_LENGTH = 100
+TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
+MAX_SPEED = 10.0
+MAX_FRAMES = 1000
+MISSING = 0.0  # enhanced difference of a place the index did not return: as far as the farthest candidate
+
+
+@dataclass(frozen=True)
+class SequenceOptions:
+    """How a sequence is searched; every field is checked, InputError names the bad one."""
+
+    length: int = DEFAULT_LENGTH
+    min_speed: float = DEFAULT_MIN_SPEED
+    max_speed: float = DEFAULT_MAX_SPEED
+    contrast_radius: int | None = DEFAULT_CONTRAST_RADIUS
+    candidates: int = DEFAULT_CANDIDATES
+    full_matrix_max_places: int = DEFAULT_FULL_MATRIX_MAX_PLACES
+
+    def __post_init__(self):
+        _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
+        for name, value in (("min_speed", self.min_speed), ("max_speed", self.max_speed)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= MAX_SPEED):
+                raise InputError(f"{value!r} is not allowed; a speed is > 0 and ≤ {MAX_SPEED:g}", field=name)
+        if self.min_speed > self.max_speed:
+            raise InputError(f"{self.min_speed:g} is above max_speed {self.max_speed:g}", field="min_speed")
+        if self.contrast_radius is not None:
+            _check_int(self.contrast_radius, "contrast_radius", 1, 10**6)
+        _check_int(self.candidates, "sequence_candidates", 1, 1000)
+        _check_int(self.full_matrix_max_places, "full_matrix_max_places", 0, 10**6)
+
+    @property
+    def speeds(self) -> np.ndarray:
+        """Speeds sampled so that neighbouring lines' far ends (L−1 frames back) lie ≤ 1 place apart."""
+        span = (self.max_speed - self.min_speed) * (self.length - 1)
+        return np.linspace(self.min_speed, self.max_speed, max(1, math.ceil(span) + 1))
+
+
+def _check_int(value, field: str, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise InputError(f"{value!r} is not allowed; {field} is an integer from {low} to {high}", field=field)
+
+
+def check_frames(count: int) -> None:
+    if not 1 <= count <= MAX_FRAMES:
+        raise InputError(f"{count} frames; a sequence holds 1 to {MAX_FRAMES}", field="frames")
+
+
+def contrast_enhance(differences: np.ndarray, radius: int | None) -> np.ndarray:
+    """(frames, places) → the same shape: each cell standardised by the mean and standard deviation of
+    its row over the places within `radius` of it (windows shrink at the gallery's ends), or over the
+    whole row when `radius` is None. Cumulative sums make it O(frames × places) whatever the radius."""
+    d = np.asarray(differences, np.float64)
+    frames, places = d.shape
+    if places == 0:
+        return d.astype(np.float32)
+    radius = places if radius is None else radius
+    zero = np.zeros((frames, 1))
+    s1 = np.concatenate([zero, np.cumsum(d, axis=1)], axis=1)
+    s2 = np.concatenate([zero, np.cumsum(d * d, axis=1)], axis=1)
+    lo = np.maximum(np.arange(places) - radius, 0)
+    hi = np.minimum(np.arange(places) + radius + 1, places)
+    n = (hi - lo).astype(np.float64)
+    mean = (s1[:, hi] - s1[:, lo]) / n
+    var = np.maximum((s2[:, hi] - s2[:, lo]) / n - mean * mean, 0.0)
+    # A flat window (identical distances) carries no contrast: its cells become the mean, not ±inf.
+    std = np.sqrt(var)
+    out = np.where(std > 1e-12, (d - mean) / np.where(std > 1e-12, std, 1.0), 0.0)
+    return out.astype(np.float32)
+
+
+class DenseCosts:
+    """Enhanced differences of every frame against every place (the full matrix). `allowed` (sorted
+    places) limits the end places, i.e. the predictions (a search circle); lines still cross the rest."""
+
+    def __init__(self, enhanced: np.ndarray, allowed: np.ndarray | None = None):
+        self.enhanced = np.asarray(enhanced, np.float32)
+        self.frames, self.places = self.enhanced.shape
+        self.allowed = np.arange(self.places) if allowed is None else np.asarray(allowed, np.int64)
+
+    def at(self, frame: int, places: np.ndarray) -> np.ndarray:
+        """Enhanced differences at these places (any shape); NaN off the gallery."""
+        inside = (places >= 0) & (places < self.places)
+        out = np.full(places.shape, np.nan, np.float32)
+        out[inside] = self.enhanced[frame, places[inside]]
+        return out
+
+    def ends(self, frame: int, previous: FrameResult | None) -> np.ndarray:
+        return self.allowed
+
+
+class SparseCosts:
+    """Each frame's candidate places only (from the index); every other cell is MISSING.
+
+    `places[t]` and `distances[t]` are frame t's candidates (a place may repeat: its crops; the nearest
+    counts). Each frame's distances are measured from its farthest candidate in units of their standard
+    deviation, the closest a top-K list comes to SeqSLAM's local normalisation: every candidate is ≤ 0,
+    so a place the index did not return (MISSING, 0) never beats one it did."""
+
+    def __init__(self, places: list[np.ndarray], distances: list[np.ndarray], total_places: int):
+        self.frames = len(places)
+        self.places = total_places
+        self._places, self._z = [], []
+        for p, d in zip(places, distances):
+            p = np.asarray(p, np.int64)
+            d = np.asarray(d, np.float64)
+            order = np.lexsort((d, p))  # by place, nearest crop first
+            p, d = p[order], d[order]
+            first = np.ones(len(p), bool)
+            first[1:] = p[1:] != p[:-1]
+            p, d = p[first], d[first]
+            std = d.std() if len(d) > 1 else 0.0
+            z = (d - d.max()) / std if std > 1e-12 else np.zeros_like(d)
+            self._places.append(p)
+            self._z.append(z.astype(np.float32))
+
+    def at(self, frame: int, places: np.ndarray) -> np.ndarray:
+        """Enhanced differences at these places (any shape): MISSING for a place the index did not
+        return, NaN off the gallery."""
+        known, z = self._places[frame], self._z[frame]
+        out = np.where((places >= 0) & (places < self.places), np.float32(MISSING), np.float32(np.nan))
+        if not len(known):
+            return out
+        slot = np.clip(np.searchsorted(known, places), 0, len(known) - 1)
+        hit = known[slot] == places
+        out[hit] = z[slot[hit]]
+        return out
+
+    def ends(self, frame: int, previous: FrameResult | None) -> np.ndarray:
+        """The frame's candidates, plus the previous frame's best lines carried one frame on (at their
+        speeds, ±1 place): a place the index missed for this one frame stays reachable while the frames
+        before it hold its line up."""
+        own = self._places[frame]
+        if previous is None or not len(previous.places):
+            return own
+        top = slice(0, TRACKED_LINES)
+        ahead = np.floor(previous.places[top] + previous.speeds[top] + 0.5).astype(np.int64)
+        carried = (ahead[:, None] + np.array([-1, 0, 1])[None, :]).ravel()
+        carried = carried[(carried >= 0) & (carried < self.places)]
+        return np.union1d(own, carried)
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One frame's best end places, best first, with their sequence scores and the speeds of their lines."""
+
+    places: np.ndarray  # int64
+    scores: np.ndarray  # float32, −mean enhanced difference along the line (higher is better)
+    speeds: np.ndarray  # float32, gallery places per query frame
+
+
+def line_costs(costs, frame: int, ends: np.ndarray, options: SequenceOptions) -> tuple[np.ndarray, np.ndarray]:
+    """For each end place, the lowest mean cost over the speeds of a line ending there at `frame`, and
+    that line's speed. The window is the `options.length` frames ending at `frame` (fewer at the start)."""
+    speeds = options.speeds
+    back = np.arange(min(options.length, frame + 1))
+    total = np.zeros((len(ends), len(speeds)), np.float32)
+    inside = np.zeros((len(ends), len(speeds)), np.int32)
+    for k in back:
+        # Place of each (end, speed) line k frames back, the nearest one, halves rounded up (np.rint's
+        # halves-to-even would step a 0.5× line unevenly: 8, 8, 8, 9, 10, 10, 10).
+        places = np.floor(ends[:, None] - speeds[None, :] * k + 0.5).astype(np.int64)
+        cost = costs.at(frame - int(k), places)
+        on = ~np.isnan(cost)
+        total += np.where(on, cost, 0.0)
+        inside += on
+    # The mean over the line's cells on the gallery: a query that began before the gallery's first place
+    # is still followed. A line needs half its window on the gallery, else one frame could carry it.
+    enough = inside >= max(1, math.ceil(len(back) / 2))
+    mean = np.where(enough, total / np.maximum(inside, 1), np.inf)
+    best = np.argmin(mean, axis=1)
+    return mean[np.arange(len(ends)), best], speeds[best].astype(np.float32)
+
+
+def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
+    """Every frame's top-`k` end places by sequence score (online: frame t sees frames ≤ t only; the
+    sparse costs also carry the previous frame's best lines, which saw only earlier frames)."""
+    wanted, k = k, max(k, TRACKED_LINES)  # TRACKED_LINES are carried to the next frame; cut to k below
+    results: list[FrameResult] = []
+    for frame in range(costs.frames):
+        ends = np.asarray(costs.ends(frame, results[-1] if results else None), np.int64)
+        if not len(ends):
+            results.append(FrameResult(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)))
+            continue
+        cost, speed = line_costs(costs, frame, ends, options)
+        top = np.argsort(cost, kind="stable")[:k]
+        top = top[np.isfinite(cost[top])]  # ends with no line on the gallery are no answer
+        results.append(FrameResult(ends[top], (-cost[top]).astype(np.float32), speed[top]))
+    return [FrameResult(r.places[:wanted], r.scores[:wanted], r.speeds[:wanted]) for r in results]
