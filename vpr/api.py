@@ -42,7 +42,16 @@ from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
 from vpr.panorama import PanoramaConfig
 from vpr.poi import read_pois
 from vpr.rerank import GalleryReranker, settings_for
-from vpr.search import EVAL_RETRY_DELAYS_S, LocalSearcher, Prediction, QueryLocalFeatures, SearchOptions, until_complete
+from vpr.search import (
+    EVAL_RETRY_DELAYS_S,
+    LocalSearcher,
+    Prediction,
+    QueryLocalFeatures,
+    SearchOptions,
+    check_sequence_options,
+    until_complete,
+)
+from vpr.sequence import SequenceOptions, check_frames
 
 ImageInput = str | Path | bytes | np.ndarray
 
@@ -182,9 +191,18 @@ class VPR:
         precision: int = 5,
         rerank: bool = False,
         rerank_k: int = 20,
+        sequence: bool | SequenceOptions = False,
     ) -> list[list[Prediction]]:
         """Top-k predictions per image, merged over the cities by descriptor distance. With `rerank`,
-        the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank)."""
+        the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank).
+
+        With `sequence` (True for the defaults, or a vpr.sequence.SequenceOptions: length, speeds), the
+        images are the ordered frames of one drive or video, searched as a sequence: each frame's top-k
+        places by the score of the best line through the frames up to it (vpr.sequence), each prediction
+        with its `sequence_score`. It does not combine with `rerank`."""
+        sequence = SequenceOptions() if sequence is True else sequence or None
+        if sequence is not None and not isinstance(sequence, SequenceOptions):
+            raise InputError("sequence is True, False or a vpr.sequence.SequenceOptions", field="sequence")
         options = SearchOptions(
             k=k,
             center=center,
@@ -194,6 +212,11 @@ class VPR:
             rerank_k=rerank_k if rerank else 0,
         )
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
+        if sequence is not None:
+            check_sequence_options(options)
+            check_frames(len(pixels))
+            descriptors = self._embed_with_bar(pixels, "embedding frames")
+            return self.searcher().search_sequence(descriptors, options, sequence)
         if rerank:
             descriptors, local = self._embed_for_rerank(pixels)
         else:

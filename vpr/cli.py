@@ -16,6 +16,7 @@ from vpr.errors import InputError, VPRError
 from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
 from vpr.ingest.http_source import fetch_http_panoramas
 from vpr.sdk import Client, GatewayError
+from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, MAX_LENGTH, SequenceOptions
 
 
 def _center(value: str | None) -> tuple[float, float] | None:
@@ -242,9 +243,46 @@ def gallery_gc(api: VPR, city, keep):
     show_default=True,
     help="Re-rank the top 20 candidates by spatial verification of local features.",
 )
+@click.option(
+    "--sequence",
+    is_flag=True,
+    default=False,
+    help="IMAGES are the ordered frames of one drive or video: search them as a sequence (vpr.sequence).",
+)
+@click.option(
+    "--sequence-length",
+    type=click.IntRange(1, MAX_LENGTH),
+    default=DEFAULT_LENGTH,
+    show_default=True,
+    help="Frames per window: each frame is scored by the line through it and the frames before it.",
+)
+@click.option(
+    "--speeds",
+    default=f"{DEFAULT_MIN_SPEED:g},{DEFAULT_MAX_SPEED:g}",
+    show_default=True,
+    help="MIN,MAX gallery places per query frame the line search follows.",
+)
 @click.pass_obj
-def search(api: VPR, images, k, center, radius_m, cities, precision, output, gateway, api_key, rerank):
+def search(
+    api: VPR,
+    images,
+    k,
+    center,
+    radius_m,
+    cities,
+    precision,
+    output,
+    gateway,
+    api_key,
+    rerank,
+    sequence,
+    sequence_length,
+    speeds,
+):
     """Where were IMAGES taken? Top-k gallery matches for each."""
+    sequence_options = _sequence_options(sequence_length, speeds) if sequence else False
+    if sequence and gateway:
+        raise click.UsageError("--sequence does not go through --gateway yet; search locally")
     if gateway:
         rows = _gateway_rows(
             gateway,
@@ -266,6 +304,7 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
             cities=cities,
             precision=precision,
             rerank=rerank,
+            sequence=sequence_options,
         )
         rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":
@@ -286,13 +325,25 @@ def search(api: VPR, images, k, center, radius_m, cities, precision, output, gat
             None: "  (confidence uncalibrated for this model: no no-match flag)",
         }[flag]
         click.echo(f"{image}{note}")
-        click.echo(f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7} {'conf':>4}  {'pano':<14} crop  metro")
+        seq = " seq" if sequence else ""  # the sequence score: predictions are in its order
+        click.echo(
+            f"  {'#':>2} {'city':<8} {'lat':>11} {'lng':>11} {'dist':>7}{seq:>7} {'conf':>4}  {'pano':<14} crop  metro"
+        )
         for p in predictions:
             crop = "" if p["crop_index"] is None else p["crop_index"]
+            score = f"{p['sequence_score']:>7.3f}" if sequence else ""
             click.echo(
-                f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}"
+                f"  {p['rank']:>2} {p['city']:<8} {p['lat']:>11.6f} {p['lng']:>11.6f} {p['distance']:>7.4f}{score}"
                 f" {p['confidence']:>4}  {p['label']:<14} {crop:>4}  {p['metro']}"
             )
+
+
+def _sequence_options(length: int, speeds: str) -> SequenceOptions:
+    try:
+        low, high = (float(part) for part in speeds.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{speeds!r} is not MIN,MAX (e.g. 0.5,2)", param_hint="--speeds") from None
+    return SequenceOptions(length=length, min_speed=low, max_speed=high)
 
 
 def _no_match(predictions: list[dict]) -> bool | None:

@@ -139,6 +139,10 @@ class ClusterSearcher:
         self.last_coverage: router_pb2.Coverage | None = None
         self.incomplete_queries = 0
 
+    def search_sequence(self, descriptors: np.ndarray, options: SearchOptions, sequence) -> list[list[Prediction]]:
+        # The shards do not search sequences yet: refused by name rather than answered frame by frame.
+        raise InputError("sequence search through the cluster is not available yet; search locally", field="sequence")
+
     def search_descriptors(
         self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
     ) -> list[list[Prediction]]:
