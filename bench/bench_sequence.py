@@ -1,0 +1,125 @@
+"""Sequence search on Gardens Point Walking: sequence R@1 beside single-frame R@1, lengths 1, 5, 10, 20.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_sequence.py [--data ../shared/data/gardens_point]
+                                                               [--store var/bench/sequence_store]
+
+Each of the three pairs (database → queries) is searched through the product's own path
+(vpr.search.LocalSearcher: search_descriptors for single frames, search_sequence for sequences) with
+the served descriptor (multi-scale 320+512, ONNX Runtime; galleries and query descriptors built and
+cached by bench/gp_walks.py). The query walk is one sequence in frame order, searched online: each
+frame by the window of L frames ending at it, the first L−1 frames by those seen so far. A prediction is
+right within ±2 frames of the query's (the gallery's `frame` column, read into `seq`).
+
+Speeds: the walks were taken at about the same pace (1×); 2× keeps every second query frame, 0.5×
+repeats each frame twice, so the line search must follow a drive at half or double the gallery's
+spacing (the default speed range, 0.5-2 gallery places per frame). A second table compares, at L = 10
+and 1×: the full matrix (the default up to 5,000 places), the top-100 candidates per frame from the
+index (what a city past the cap gets), SeqSLAM's local contrast window (radius 10) instead of the whole
+row, and a narrow speed range (0.8-1.25). ms/frame: the sequence search per frame (embedding excluded),
+median of the lengths' runs. JSON goes to var/bench/sequence.json. The data is read from shared/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from gp_walks import DEFAULT_DATA, city_of, prepare, query_descriptors, walk
+
+from vpr.search import SearchOptions
+from vpr.sequence import SequenceOptions
+
+PAIRS = [("day_right", "night_right"), ("day_left", "night_right"), ("day_left", "day_right")]
+LENGTHS = (1, 5, 10, 20)
+TOLERANCE = 2  # frames
+SPEEDS = {"1x": None, "2x": "every second frame", "0.5x": "each frame twice"}
+
+
+def retimed(descriptors: np.ndarray, frames: np.ndarray, speed: str) -> tuple[np.ndarray, np.ndarray]:
+    """The walk at another pace: 2× keeps every second frame, 0.5× shows each frame twice."""
+    if speed == "2x":
+        return descriptors[::2], frames[::2]
+    if speed == "0.5x":
+        return np.repeat(descriptors, 2, axis=0), np.repeat(frames, 2)
+    return descriptors, frames
+
+
+def recall_at_1(results, truth: np.ndarray, gallery) -> float:
+    """Share of frames whose top-1 lies within TOLERANCE frames of the truth (`seq` = the gallery frame)."""
+    top = [preds[0].item_key for preds in results]
+    seq = {item["key"]: item["seq"] for item in gallery.items.items_at(range(len(gallery.items)))}
+    return float(np.mean([abs(seq[key] - int(t)) <= TOLERANCE for key, t in zip(top, truth)]))
+
+
+def run_sequence(searcher, descriptors, options, sequence) -> tuple[list, float]:
+    started = time.perf_counter()
+    results = searcher.search_sequence(descriptors, options, sequence)
+    return results, 1000 * (time.perf_counter() - started) / len(descriptors)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--store", type=Path, default=Path("var/bench/sequence_store"))
+    parser.add_argument("--out", type=Path, default=Path("var/bench"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    api = prepare(args.store, args.data)
+    searcher = api.searcher()
+    rows, variants, timings = [], [], []
+    for database, queries in PAIRS:
+        city = city_of(database)
+        gallery = api.store.open(city)
+        options = SearchOptions(k=1, cities=(city,))
+        descriptors = query_descriptors(api, args.data, queries)
+        _, frames = walk(args.data, queries)
+        pair = f"{database} → {queries}"
+        for speed in SPEEDS:
+            d, truth = retimed(descriptors, frames, speed)
+            row = {"pair": pair, "speed": speed, "frames": len(d)}
+            row["single"] = recall_at_1(searcher.search_descriptors(d, options), truth, gallery)
+            for length in LENGTHS:
+                results, ms = run_sequence(searcher, d, options, SequenceOptions(length=length))
+                row[f"L{length}"] = recall_at_1(results, truth, gallery)
+                timings.append(ms)
+            rows.append(row)
+            print(
+                f"{pair:<26} {speed:>4} single {row['single']:.3f}  "
+                + "  ".join(f"L={n} {row[f'L{n}']:.3f}" for n in LENGTHS),
+                flush=True,
+            )
+        for label, sequence in (
+            ("full matrix (default)", SequenceOptions(length=10)),
+            ("top-100 candidates", SequenceOptions(length=10, full_matrix_max_places=0, candidates=100)),
+            ("local contrast r=10", SequenceOptions(length=10, contrast_radius=10)),
+            ("speeds 0.8-1.25", SequenceOptions(length=10, min_speed=0.8, max_speed=1.25)),
+        ):
+            results, ms = run_sequence(searcher, descriptors, options, sequence)
+            variants.append({"pair": pair, "variant": label, "L10": recall_at_1(results, frames, gallery), "ms": ms})
+    print()
+    print(f"R@1 within ±{TOLERANCE} frames, online (frame t scored by frames ≤ t), speeds 0.5-2, whole-row contrast")
+    print("| database → queries | speed | frames | single frame | L=1 | L=5 | L=10 | L=20 |")
+    print("|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        cells = " | ".join(f"{row[f'L{n}']:.3f}" for n in LENGTHS)
+        print(f"| {row['pair']} | {row['speed']} | {row['frames']} | {row['single']:.3f} | {cells} |")
+    print()
+    print("L = 10, 1×: variants (ms/frame = sequence search per frame, embedding excluded)")
+    print("| database → queries | variant | R@1 | ms/frame |")
+    print("|---|---|---|---|")
+    for v in variants:
+        print(f"| {v['pair']} | {v['variant']} | {v['L10']:.3f} | {v['ms']:.1f} |")
+    print(f"\nsequence search, default options: median {statistics.median(timings):.1f} ms/frame over all runs")
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / "sequence.json"
+    out.write_text(json.dumps({"rows": rows, "variants": variants, "model_id": api.embedder.model_id}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
