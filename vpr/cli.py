@@ -281,9 +281,11 @@ def search(
 ):
     """Where were IMAGES taken? Top-k gallery matches for each."""
     sequence_options = _sequence_options(sequence_length, speeds) if sequence else False
-    if sequence and gateway:
-        raise click.UsageError("--sequence does not go through --gateway yet; search locally")
     if gateway:
+        along = {}
+        if sequence_options:
+            speed_range = (sequence_options.min_speed, sequence_options.max_speed)
+            along = {"sequence": True, "sequence_length": sequence_options.length, "speeds": speed_range}
         rows = _gateway_rows(
             gateway,
             api_key,
@@ -294,6 +296,7 @@ def search(
             cities=cities,
             precision=precision,
             rerank=rerank,
+            **along,
         )
     else:
         results = api.search(

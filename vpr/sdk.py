@@ -53,6 +53,7 @@ class RemotePrediction:
     rerank_score: float | None = None  # with rerank=True: predictions are in descending fused score
     inliers: int | None = None
     verified: bool | None = None  # with rerank=True: False where a shard answered in global order
+    sequence_score: float | None = None  # with sequence=True: predictions are in descending sequence score
 
     @classmethod
     def from_json(cls, data: dict) -> RemotePrediction:
@@ -78,6 +79,7 @@ class RemotePrediction:
             rerank_score=data.get("rerank_score"),
             inliers=data.get("inliers"),
             verified=data.get("verified"),
+            sequence_score=data.get("sequence_score"),
         )
 
 
@@ -176,9 +178,15 @@ class Client:
         precision: int = 5,
         save: int = 0,
         rerank: bool = False,
+        sequence: bool = False,
+        sequence_length: int | None = None,
+        speeds: tuple[float, float] | None = None,
     ) -> list[QueryResult]:
         """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
-        re-ranks the top candidates by spatial verification (the cluster's shards do it)."""
+        re-ranks the top candidates by spatial verification (the cluster's shards do it). `sequence`: the
+        images are the ordered frames of one drive or video, searched as a sequence (each frame by the best
+        line through the `sequence_length` frames ending at it, at `speeds` (min, max) gallery places per
+        frame; the gateway's defaults when None); each prediction then has a sequence_score."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
         data: dict[str, str | list[str]] = {
             "num_preds_per_query": str(k),
@@ -192,6 +200,12 @@ class Client:
             data["radius"] = str(radius_m)
         if cities:
             data["cities"] = list(cities)
+        if sequence:
+            data["sequence"] = "true"
+            if sequence_length is not None:
+                data["sequence_length"] = str(sequence_length)
+            if speeds is not None:
+                data["min_speed"], data["max_speed"] = str(speeds[0]), str(speeds[1])
         body = self._request("POST", "/api/v1/search", data=data, files=self._files(images)).json()
         return [QueryResult.from_json(entry, body.get("latency_ms")) for entry in body["results"]]
 

@@ -10,7 +10,8 @@ from vpr.calibration import Calibration
 from vpr.errors import CorruptFileError, InputError
 from vpr.poi import NearestPoi
 from vpr.rerank import LocalFeatures
-from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences, no_match
+from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences, no_match, sequence_confidences
+from vpr.sequence import SequenceOptions
 from vpr.v1 import common_pb2
 
 
@@ -47,10 +48,12 @@ def hit_to_proto(hit: Hit) -> common_pb2.Hit:
     gallery, item = hit.gallery, hit.gallery.items.item(hit.position)
     poi = gallery.pois.nearest(item["lat"], item["lng"])
     rerank = {} if hit.score is None else {"reranked": True, "score": hit.score, "inliers": hit.inliers}
+    sequence = {} if hit.sequence_score is None else {"sequenced": True, "sequence_score": hit.sequence_score}
     return common_pb2.Hit(
         distance=hit.distance,
         gallery_version=gallery.version,
         **rerank,
+        **sequence,
         item=common_pb2.GalleryItem(
             key=item["key"],
             city=gallery.city,
@@ -76,6 +79,8 @@ def bbox_to_proto(bbox: dict) -> common_pb2.BoundingBox:
 def hit_confidences(hits, calibration: Calibration | None = None) -> list[int]:
     """The library's confidence formula over wire hits: by score when all were verified, else by distance
     (calibrated with the descriptor model's `calibration` when there is one)."""
+    if hits and all(hit.sequenced for hit in hits):
+        return sequence_confidences([hit.sequence_score for hit in hits])
     reranked = bool(hits) and all(hit.reranked for hit in hits)
     return confidences([hit.distance for hit in hits], [hit.score for hit in hits] if reranked else None, calibration)
 
@@ -117,6 +122,7 @@ def predictions_from_hits(hits, rerank: bool = False, calibration: Calibration |
                 inliers=int(hit.inliers) if hit.reranked else None,
                 verified=hit.reranked if rerank else None,
                 no_match=flag,
+                sequence_score=round(float(hit.sequence_score), 4) if hit.sequenced else None,
             )
         )
     return predictions
@@ -140,3 +146,19 @@ def local_features_from_proto(batch: common_pb2.LocalFeatureBatch) -> QueryLocal
 
 def rerank_to_proto(local: QueryLocalFeatures, k: int) -> common_pb2.RerankRequest:
     return common_pb2.RerankRequest(queries=local_features_to_proto(local), k=k)
+
+
+def sequence_to_proto(sequence: SequenceOptions) -> common_pb2.SequenceRequest:
+    return common_pb2.SequenceRequest(
+        length=sequence.length, min_speed=sequence.min_speed, max_speed=sequence.max_speed
+    )
+
+
+def sequence_from_proto(message: common_pb2.SequenceRequest) -> SequenceOptions:
+    """The library's options, checked there (InputError names the field). Speeds travel as float32, so
+    they are rounded back to the 4 decimals a client can mean (0.5, 2, 1.25 stay exact)."""
+    return SequenceOptions(
+        length=int(message.length),
+        min_speed=round(float(message.min_speed), 4),
+        max_speed=round(float(message.max_speed), 4),
+    )

@@ -30,6 +30,7 @@ from services.gateway.searching import (
     thesis_entry,
 )
 from services.gateway.state import Gateway
+from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, MAX_LENGTH
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,14 @@ PARAMETERS = {
     "radius": ("number", "search circle radius in metres; applies only with both coordinates"),
     "cities": ("string", "restrict to these cities (repeat, or comma-separated)"),
     "rerank": ("string", "on/off: re-rank the top candidates by spatial verification of local features"),
+    "sequence": (
+        "boolean",
+        "true: the files are the ordered frames of one drive or video, searched as a sequence (each frame by "
+        "the best line through it and the frames before it; predictions carry sequence_score); not with rerank",
+    ),
+    "sequence_length": ("integer", f"frames per sequence window, 1 to {MAX_LENGTH} (default {DEFAULT_LENGTH})"),
+    "min_speed": ("number", f"slowest gallery places per frame the sequence follows (default {DEFAULT_MIN_SPEED:g})"),
+    "max_speed": ("number", f"fastest gallery places per frame the sequence follows (default {DEFAULT_MAX_SPEED:g})"),
 }
 
 
@@ -92,6 +101,8 @@ async def search(request: Request, principal: CallerDep, gateway: GatewayDep):
         raise ApiError(400, f"{asynchronous!r} is not allowed; allowed: true, false", field="async")
     uploads = await read_uploads(files, gateway.settings)
     if asynchronous in ("1", "true", "on", "yes"):
+        if params.sequence is not None:  # a job answers image by image; a sequence's frames go together
+            raise ApiError(400, "a sequence search runs synchronously; allowed: async=false", field="async")
         job = await gateway.jobs.start(principal, uploads, params)
         return JSONResponse(job, status_code=202, headers={"Location": job["poll"]})
     entries, latency, search_id = await run_search(gateway, principal, uploads, params, "v1")

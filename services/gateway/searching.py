@@ -42,7 +42,15 @@ from vpr.gallery.store import check_city
 from vpr.geo import check_lat_lng
 from vpr.images import decode_image
 from vpr.poi import NearestPoi
-from vpr.search import SearchOptions
+from vpr.search import SearchOptions, check_sequence_options
+from vpr.sequence import (
+    DEFAULT_LENGTH,
+    DEFAULT_MAX_SPEED,
+    DEFAULT_MIN_SPEED,
+    MAX_LENGTH,
+    MAX_SPEED,
+    SequenceOptions,
+)
 from vpr.v1 import common_pb2, router_pb2
 from vpr.wire import hit_confidences, hit_no_match
 
@@ -63,6 +71,7 @@ class SearchParams:
 
     options: SearchOptions
     save: int
+    sequence: SequenceOptions | None = None  # the files are one sequence's frames, in order (vpr.sequence)
 
     @property
     def k(self) -> int:
@@ -104,6 +113,13 @@ class SearchParams:
             "radius_m": self.radius_m,
             "cities": list(self.cities),
             "rerank": self.rerank,
+            "sequence": None
+            if self.sequence is None
+            else {
+                "length": self.sequence.length,
+                "min_speed": self.sequence.min_speed,
+                "max_speed": self.sequence.max_speed,
+            },
         }
 
 
@@ -158,6 +174,9 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         "radius_m": ("radius", f"more than 0 to {MAX_RADIUS_M:g}"),
         "lat": ("center_lat", "-90 to 90"),
         "lng": ("center_lng", "-180 to 180"),
+        "sequence_length": ("sequence_length", f"1 to {MAX_LENGTH}"),
+        "min_speed": ("min_speed", f"more than 0 to {MAX_SPEED:g}, at most max_speed"),
+        "max_speed": ("max_speed", f"more than 0 to {MAX_SPEED:g}"),
     }
     k = _integer(k_field, one(k_field), settings.default_k, allowed["k"][1])
     if k > settings.max_k:
@@ -184,8 +203,25 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
     rerank_value = (one("rerank") or "").strip().lower()
     if rerank_value not in TRUE + FALSE:
         raise ApiError(400, f"{rerank_value!r} is not allowed; allowed: on, off", field="rerank")
+    sequence_value = (one("sequence") or "").strip().lower()
+    if sequence_value not in TRUE + FALSE:
+        raise ApiError(400, f"{sequence_value!r} is not allowed; allowed: true, false", field="sequence")
+    length = _integer("sequence_length", one("sequence_length"), DEFAULT_LENGTH, allowed["sequence_length"][1])
+    min_speed = _number("min_speed", one("min_speed"))
+    max_speed = _number("max_speed", one("max_speed"))
+    min_speed = DEFAULT_MIN_SPEED if min_speed is None else min_speed
+    max_speed = DEFAULT_MAX_SPEED if max_speed is None else max_speed
     center = (lat, lng) if lat is not None and lng is not None else None
-    sent = {"k": k, "precision": precision, "radius_m": radius, "lat": lat, "lng": lng}
+    sent = {
+        "k": k,
+        "precision": precision,
+        "radius_m": radius,
+        "lat": lat,
+        "lng": lng,
+        "sequence_length": length,
+        "min_speed": min_speed,
+        "max_speed": max_speed,
+    }
     try:
         if center is None and (lat is not None or lng is not None):
             # A lone coordinate filters nothing, yet one out of range is refused as it would be in a pair.
@@ -198,12 +234,16 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
             precision=precision,
             rerank_k=settings.rerank_candidates if rerank_value in TRUE else 0,
         )
+        sequence = None
+        if sequence_value in TRUE:
+            sequence = SequenceOptions(length=length, min_speed=min_speed, max_speed=max_speed)
+            check_sequence_options(options)
     except InputError as error:
         if error.field not in allowed:
             raise ApiError(400, error.message, field=error.field) from None
         name, words = allowed[error.field]
         raise _refused(name, sent[error.field], words) from None
-    return SearchParams(options=options, save=save)
+    return SearchParams(options=options, save=save, sequence=sequence)
 
 
 @dataclass(frozen=True)
@@ -311,7 +351,9 @@ class SearchEngine:
         embedding = await self.embed(uploads, await self.cluster_model_id(), local_features=params.rerank)
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
-        request = search_request(embedding.descriptors, embedding.model_id, params.options, embedding.local)
+        request = search_request(
+            embedding.descriptors, embedding.model_id, params.options, embedding.local, params.sequence
+        )
         routed = time.perf_counter()
         try:
             response = await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
@@ -398,6 +440,8 @@ def prediction_dict(
         "inliers": int(hit.inliers) if hit.reranked else None,
         # re-ranking asked: False where the city's gallery features were still being prepared (global order)
         "verified": hit.reranked if rerank else None,
+        # sequence search: the score of the best line through the frames up to this one (vpr.sequence)
+        "sequence_score": round(float(hit.sequence_score), 4) if hit.sequenced else None,
     }
 
 

@@ -34,7 +34,7 @@ CACHE_ERRORS = Counter("vpr_router_cache_errors_total", "cache operations that f
 
 
 def cache_key(request: router_pb2.RouterSearchRequest) -> str:
-    """sha256 of descriptors + model id + k + circle + cities + precision + voting + re-ranking."""
+    """sha256 of descriptors + model id + k + circle + cities + precision + voting + sequence + re-ranking."""
     digest = hashlib.sha256()
     queries = request.queries
     digest.update(struct.pack("<II", queries.count, queries.dim))
@@ -44,6 +44,9 @@ def cache_key(request: router_pb2.RouterSearchRequest) -> str:
     digest.update(struct.pack("<III", request.k, request.precision, request.vote_groups))
     if request.HasField("circle"):
         digest.update(struct.pack("<?ddd", True, request.circle.lat, request.circle.lng, request.circle.radius_m))
+    if request.HasField("sequence"):
+        sequence = request.sequence
+        digest.update(b"\x00sequence" + struct.pack("<Iff", sequence.length, sequence.min_speed, sequence.max_speed))
     if request.HasField("rerank"):
         digest.update(b"\x00rerank" + struct.pack("<I", request.rerank.k) + request.rerank.queries.settings_id.encode())
         for features in request.rerank.queries.features:

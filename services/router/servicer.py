@@ -19,9 +19,10 @@ from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
-from vpr.search import SearchOptions, by_distance, verified_lists
+from vpr.search import SearchOptions, by_distance, check_sequence_options, verified_lists
+from vpr.sequence import check_frames
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
-from vpr.wire import descriptors_from_proto
+from vpr.wire import descriptors_from_proto, sequence_from_proto
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,13 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 f"{request.queries.count} queries",
                 field="local_features",
             )
+        if request.HasField("sequence"):
+            # Checked here too, so a bad sequence is refused before any shard is asked.
+            sequence_from_proto(request.sequence)
+            check_sequence_options(options)
+            check_frames(request.queries.count)
+            if request.vote_groups:
+                raise InputError("a sequence's frames are not crops of one image to vote over", field="vote_groups")
         if request.vote_groups and request.queries.count % request.vote_groups:
             raise InputError(
                 f"{request.queries.count} queries cannot form {request.vote_groups} equal groups of crops",
@@ -130,6 +138,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             shard_request.circle.CopyFrom(request.circle)
         if request.HasField("rerank"):
             shard_request.rerank.CopyFrom(request.rerank)
+        if request.HasField("sequence"):
+            shard_request.sequence.CopyFrom(request.sequence)
         outcomes = await asyncio.gather(
             *(
                 ask_city_in_slices(
@@ -170,7 +180,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             per_query = []
             for q in range(request.queries.count):
                 lists = [list(o.response.results[q].hits) for o in answered]
-                if rerank and verified_lists(lists, lambda hit: hit.reranked):
+                if request.HasField("sequence"):  # each city's frame list comes best sequence score first
+                    per_query.append(merge_top_k(lists, request.k, distance=lambda hit: -hit.sequence_score))
+                elif rerank and verified_lists(lists, lambda hit: hit.reranked):
                     per_query.append(merge_top_k(lists, request.k, distance=lambda hit: -hit.score))
                 else:
                     merged = merge_top_k(by_distance(lists, rerank), request.k, distance=lambda hit: hit.distance)

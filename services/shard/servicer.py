@@ -26,9 +26,22 @@ from vpr.errors import ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.multiscale import descriptor_model_id
 from vpr.rerank import GalleryReranker
-from vpr.search import SearchOptions, checked_reranker, needs_local_features, search_city
+from vpr.search import (
+    SearchOptions,
+    check_sequence_options,
+    checked_reranker,
+    needs_local_features,
+    search_city,
+    sequence_search_city,
+)
 from vpr.v1 import common_pb2, shard_pb2, shard_pb2_grpc
-from vpr.wire import bbox_to_proto, descriptors_from_proto, hit_to_proto, local_features_from_proto
+from vpr.wire import (
+    bbox_to_proto,
+    descriptors_from_proto,
+    hit_to_proto,
+    local_features_from_proto,
+    sequence_from_proto,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +70,14 @@ def _search_batch(
     return [
         common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
         for row in search_city(gallery, queries, model_id, options, reranker, local, extract_missing)
+    ]
+
+
+def _sequence_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, sequence) -> list:
+    """A sequence's frames over this city's order (vpr.sequence_gallery): one HitList per frame."""
+    return [
+        common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
+        for row in sequence_search_city(gallery, queries, model_id, options, sequence)
     ]
 
 
@@ -293,16 +314,21 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 rerank_k=max(1, rerank.k) if rerank else 0,
             )
             local = local_features_from_proto(rerank.queries) if rerank else None
+            sequence = sequence_from_proto(request.sequence) if request.HasField("sequence") else None
+            if sequence is not None:
+                check_sequence_options(options)
             if self.before_search is not None:
                 await self.before_search(request)
             self.in_flight += 1
             try:
                 gallery = await self.ensure_loaded()
                 started = time.perf_counter()
-                results = await asyncio.get_running_loop().run_in_executor(
-                    self._executor,
-                    functools.partial(self._search, gallery, queries, request.queries.model_id, options, local),
+                search = (
+                    functools.partial(_sequence_batch, gallery, queries, request.queries.model_id, options, sequence)
+                    if sequence is not None
+                    else functools.partial(self._search, gallery, queries, request.queries.model_id, options, local)
                 )
+                results = await asyncio.get_running_loop().run_in_executor(self._executor, search)
                 SEARCH_LATENCY.labels(self.city).observe(time.perf_counter() - started)
             finally:
                 self.in_flight -= 1

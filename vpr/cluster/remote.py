@@ -140,8 +140,15 @@ class ClusterSearcher:
         self.incomplete_queries = 0
 
     def search_sequence(self, descriptors: np.ndarray, options: SearchOptions, sequence) -> list[list[Prediction]]:
-        # The shards do not search sequences yet: refused by name rather than answered frame by frame.
-        raise InputError("sequence search through the cluster is not available yet; search locally", field="sequence")
+        """The frames as one router request (a sequence is not cut into ROUTER_BATCH slices: each frame's
+        answer depends on the frames before it); each shard searches its city's order."""
+        request = search_request(descriptors, self.embedder.model_id, options, sequence=sequence)
+        response, complete = until_complete(
+            lambda: asyncio.run(self._search(request)), lambda answer: not answer.coverage.failed, self.retry_delays_s
+        )
+        self.last_coverage = response.coverage
+        self.incomplete_queries += 0 if complete else len(descriptors)
+        return [predictions_from_hits(list(r.hits)) for r in response.results]
 
     def search_descriptors(
         self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from vpr.search import QueryLocalFeatures, SearchOptions, needs_local_features
+from vpr.search import QueryLocalFeatures, SearchOptions, check_sequence_options, needs_local_features
+from vpr.sequence import SequenceOptions, check_frames
 from vpr.v1 import common_pb2, router_pb2
-from vpr.wire import descriptors_to_proto, rerank_to_proto
+from vpr.wire import descriptors_to_proto, rerank_to_proto, sequence_to_proto
 
 # A shard verifies its re-ranked queries one after another, and on one machine the shards of every city
 # share its cores; so each deadline on a re-ranked request's path grows by this much per query
@@ -23,16 +24,25 @@ RERANK_SECONDS_PER_QUERY = 0.5
 
 
 def search_request(
-    descriptors: np.ndarray, model_id: str, options: SearchOptions, local: QueryLocalFeatures | None = None
+    descriptors: np.ndarray,
+    model_id: str,
+    options: SearchOptions,
+    local: QueryLocalFeatures | None = None,
+    sequence: SequenceOptions | None = None,
 ) -> router_pb2.RouterSearchRequest:
     """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
-    query's local features (`local`, one set per query, checked here)."""
+    query's local features (`local`, one set per query, checked here); with `sequence`, the descriptors
+    are one sequence's frames in order (vpr.sequence), which does not combine with re-ranking."""
     request = router_pb2.RouterSearchRequest(
         queries=descriptors_to_proto(descriptors, model_id),
         k=options.k,
         cities=list(options.cities),
         precision=options.precision,
     )
+    if sequence is not None:
+        check_sequence_options(options)
+        check_frames(len(descriptors))
+        request.sequence.CopyFrom(sequence_to_proto(sequence))
     if needs_local_features(options, local, len(descriptors)):
         request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
     if options.geo_filter:

@@ -71,20 +71,24 @@ class GalleryItem(_message.Message):
     def __init__(self, key: _Optional[str] = ..., city: _Optional[str] = ..., pano_id: _Optional[str] = ..., crop_index: _Optional[int] = ..., heading: _Optional[float] = ..., lat: _Optional[float] = ..., lng: _Optional[float] = ..., date: _Optional[str] = ..., image_path: _Optional[str] = ..., pano_path: _Optional[str] = ..., poi_name: _Optional[str] = ..., poi_distance_m: _Optional[float] = ..., poi_kind: _Optional[str] = ...) -> None: ...
 
 class Hit(_message.Message):
-    __slots__ = ("distance", "item", "gallery_version", "reranked", "score", "inliers")
+    __slots__ = ("distance", "item", "gallery_version", "reranked", "score", "inliers", "sequenced", "sequence_score")
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     ITEM_FIELD_NUMBER: _ClassVar[int]
     GALLERY_VERSION_FIELD_NUMBER: _ClassVar[int]
     RERANKED_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     INLIERS_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCED_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_SCORE_FIELD_NUMBER: _ClassVar[int]
     distance: float
     item: GalleryItem
     gallery_version: str
     reranked: bool
     score: float
     inliers: int
-    def __init__(self, distance: _Optional[float] = ..., item: _Optional[_Union[GalleryItem, _Mapping]] = ..., gallery_version: _Optional[str] = ..., reranked: _Optional[bool] = ..., score: _Optional[float] = ..., inliers: _Optional[int] = ...) -> None: ...
+    sequenced: bool
+    sequence_score: float
+    def __init__(self, distance: _Optional[float] = ..., item: _Optional[_Union[GalleryItem, _Mapping]] = ..., gallery_version: _Optional[str] = ..., reranked: _Optional[bool] = ..., score: _Optional[float] = ..., inliers: _Optional[int] = ..., sequenced: _Optional[bool] = ..., sequence_score: _Optional[float] = ...) -> None: ...
 
 class HitList(_message.Message):
     __slots__ = ("hits",)
@@ -107,3 +111,13 @@ class RerankRequest(_message.Message):
     queries: LocalFeatureBatch
     k: int
     def __init__(self, queries: _Optional[_Union[LocalFeatureBatch, _Mapping]] = ..., k: _Optional[int] = ...) -> None: ...
+
+class SequenceRequest(_message.Message):
+    __slots__ = ("length", "min_speed", "max_speed")
+    LENGTH_FIELD_NUMBER: _ClassVar[int]
+    MIN_SPEED_FIELD_NUMBER: _ClassVar[int]
+    MAX_SPEED_FIELD_NUMBER: _ClassVar[int]
+    length: int
+    min_speed: float
+    max_speed: float
+    def __init__(self, length: _Optional[int] = ..., min_speed: _Optional[float] = ..., max_speed: _Optional[float] = ...) -> None: ...

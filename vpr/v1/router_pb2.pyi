@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class RouterSearchRequest(_message.Message):
-    __slots__ = ("queries", "k", "circle", "cities", "precision", "bypass_cache", "vote_groups", "rerank")
+    __slots__ = ("queries", "k", "circle", "cities", "precision", "bypass_cache", "vote_groups", "rerank", "sequence")
     QUERIES_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     CIRCLE_FIELD_NUMBER: _ClassVar[int]
@@ -17,6 +17,7 @@ class RouterSearchRequest(_message.Message):
     BYPASS_CACHE_FIELD_NUMBER: _ClassVar[int]
     VOTE_GROUPS_FIELD_NUMBER: _ClassVar[int]
     RERANK_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     queries: _common_pb2.DescriptorBatch
     k: int
     circle: _common_pb2.GeoCircle
@@ -25,7 +26,8 @@ class RouterSearchRequest(_message.Message):
     bypass_cache: bool
     vote_groups: int
     rerank: _common_pb2.RerankRequest
-    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., cities: _Optional[_Iterable[str]] = ..., precision: _Optional[int] = ..., bypass_cache: _Optional[bool] = ..., vote_groups: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ...) -> None: ...
+    sequence: _common_pb2.SequenceRequest
+    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., cities: _Optional[_Iterable[str]] = ..., precision: _Optional[int] = ..., bypass_cache: _Optional[bool] = ..., vote_groups: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ..., sequence: _Optional[_Union[_common_pb2.SequenceRequest, _Mapping]] = ...) -> None: ...
 
 class ShardFailure(_message.Message):
     __slots__ = ("city", "address", "reason")

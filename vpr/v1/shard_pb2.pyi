@@ -8,18 +8,20 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class ShardSearchRequest(_message.Message):
-    __slots__ = ("queries", "k", "circle", "precision", "rerank")
+    __slots__ = ("queries", "k", "circle", "precision", "rerank", "sequence")
     QUERIES_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     CIRCLE_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     RERANK_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     queries: _common_pb2.DescriptorBatch
     k: int
     circle: _common_pb2.GeoCircle
     precision: int
     rerank: _common_pb2.RerankRequest
-    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., precision: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ...) -> None: ...
+    sequence: _common_pb2.SequenceRequest
+    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., precision: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ..., sequence: _Optional[_Union[_common_pb2.SequenceRequest, _Mapping]] = ...) -> None: ...
 
 class ShardSearchResponse(_message.Message):
     __slots__ = ("results", "city", "gallery_version", "model_id")

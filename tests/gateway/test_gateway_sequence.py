@@ -1,0 +1,91 @@
+"""Sequence search over HTTP: `sequence=true` on /api/v1/search, through the real embedder, router and shards
+of the test cluster, and the SDK's `sequence=True`.
+
+The tiny galleries keep their build order (no `seq` column), so a drive through Turin's items in that
+order, each frame being the item's own image, must come back item by item.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.support.gateway import CITY_CENTRES
+from vpr.sdk import Client, GatewayError
+from vpr.sequence import DEFAULT_LENGTH
+
+
+def frames(gw, indices):
+    return [gw.query_image("turin", i) for i in indices]
+
+
+def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
+    user = gw.user()
+    shots = frames(gw, [2, 3, 4, 5])
+    response = gw.search(user, [data for data, _ in shots], num_preds_per_query=3, sequence="true", sequence_length=4)
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["parameters"]["sequence"] == {"length": 4, "min_speed": 0.5, "max_speed": 2.0}
+    assert len(body["results"]) == 4
+    for entry, (_, item) in zip(body["results"], shots):
+        assert sorted(entry["coverage"]["answered"]) == sorted(CITY_CENTRES)
+        predictions = entry["predictions"]
+        assert predictions[0]["item_key"] == item["key"]
+        scores = [p["sequence_score"] for p in predictions]
+        assert None not in scores and scores == sorted(scores, reverse=True)
+    # Without sequence=true the same files are single images: no sequence score.
+    single = gw.search(user, [data for data, _ in shots[:1]], num_preds_per_query=3).json()
+    assert single["parameters"]["sequence"] is None
+    assert all(p["sequence_score"] is None for p in single["results"][0]["predictions"])
+
+
+@pytest.mark.parametrize(
+    "params, field",
+    [
+        ({"sequence": "maybe"}, "sequence"),
+        ({"sequence": "true", "sequence_length": "0"}, "sequence_length"),
+        ({"sequence": "true", "sequence_length": "x"}, "sequence_length"),
+        ({"sequence": "true", "min_speed": "3", "max_speed": "2"}, "min_speed"),
+        ({"sequence": "true", "max_speed": "nan"}, "max_speed"),
+        ({"sequence": "true", "rerank": "on"}, "rerank"),
+        ({"sequence": "true", "async": "true"}, "async"),
+    ],
+)
+def test_bad_sequence_parameters_name_the_field(gw, params, field):
+    user = gw.user()
+    response = gw.search(user, [data for data, _ in frames(gw, [1, 2])], **params)
+    assert response.status_code == 400, response.text
+    assert response.json()["error"]["field"] == field
+
+
+def test_the_openapi_schema_documents_the_sequence_parameters(gw):
+    schema = gw.client.get("/openapi.json").json()
+    body = schema["paths"]["/api/v1/search"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+    properties = body["properties"]
+    assert properties["sequence"]["type"] == "boolean"
+    assert str(DEFAULT_LENGTH) in properties["sequence_length"]["description"]
+    assert {"min_speed", "max_speed"} <= set(properties)
+
+
+def test_the_sdk_searches_a_sequence(gw):
+    user = gw.user()
+    shots = frames(gw, [4, 5, 6])
+    client = Client("http://testserver", user.key, http_client=gw.client)
+    results = client.search([data for data, _ in shots], k=2, sequence=True, sequence_length=3, speeds=(0.5, 2))
+    assert [r.predictions[0].item_key for r in results] == [item["key"] for _, item in shots]
+    assert all(p.sequence_score is not None for r in results for p in r.predictions)
+    with pytest.raises(GatewayError) as caught:
+        client.search([data for data, _ in shots], sequence=True, sequence_length=1000)
+    assert caught.value.status == 400 and caught.value.field == "sequence_length"
+
+
+def test_the_python_api_searches_a_sequence_through_the_cluster(gateway_cluster):
+    """VPR(router=...) sends the frames as one router request (ClusterSearcher.search_sequence)."""
+    from vpr.api import VPR
+    from vpr.cluster.remote import RemoteEmbedder
+
+    shots = [gateway_cluster.items["milan"][i] for i in (1, 2, 3, 4, 5)]
+    with RemoteEmbedder(gateway_cluster.embedder_addr) as remote:
+        api = VPR(gateway_cluster.store_root, progress=False, embedder=remote, router=gateway_cluster.router_addr)
+        results = api.search([path for _, path in shots], k=2, sequence=True)
+    assert [r[0].item_key for r in results] == [item["key"] for item, _ in shots]
+    assert all(p.sequence_score is not None and p.city == "milan" for r in results for p in r[:1])
