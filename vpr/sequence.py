@@ -17,8 +17,11 @@ place's distance to a frame is the minimum over its crops). The steps:
    did not return counts MISSING.
    Speeds are sampled from `min_speed` to `max_speed` so the line's far end moves by at most one place
    between neighbouring speeds; non-unit speeds (0.5× to 2×) are followed, not only the diagonal.
-4. Each frame's predictions: the end places of its best lines, by sequence score = −cost (higher is
-   better; a score of 1 means the line sits one local standard deviation below the local mean).
+4. Speed memory: a line whose speed strays from the median speed of the frames before's own best lines
+   (`speed_memory` of them, each found without this prior) pays `speed_prior` × (ln v − ln v̂)²; neighbouring places look alike, so
+   inside one window the speed is poorly pinned, while a drive's speed changes slowly.
+5. Each frame's predictions: the end places of its best lines, by sequence score = −cost (higher is
+   better; a score of 1 means the line sits one standard deviation below the row's mean).
 
 Two ways to get D. A small gallery (at most `full_matrix_max_places` places) gets the full matrix, every
 frame against every place (exact, and the contrast enhancement sees true neighbours). Beyond that cap
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,13 +46,24 @@ DEFAULT_MIN_SPEED = 0.5  # gallery places per query frame: a query twice as dens
 DEFAULT_MAX_SPEED = 2.0  # ... to half as dense (every second gallery place)
 # Places either side in the local normalisation; None: the whole row. SeqSLAM's window (radius 10) was
 # made for pixel differences; on CNN descriptors neighbouring places are near-duplicates, the true
-# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 0.945 (whole row) to 0.560
+# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 1.000 (whole row) to 0.675
 # (radius 10) on day_right → night_right (bench/bench_sequence.py prints both), so the default is the row.
 DEFAULT_CONTRAST_RADIUS = None
 DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is past the full-matrix cap
 # Full matrix up to this many places: the line search costs frames × places × speeds × L lookups, about
 # 10^8 at 5,000 places, 100 frames, L = 10 and 15 speeds (a second or two on one core).
 DEFAULT_FULL_MATRIX_MAX_PLACES = 5000
+# Speed memory: a line's cost gains speed_prior × (ln v − ln v̂)², v̂ the median speed of the best lines
+# (found without the prior) of the last `speed_memory` frames with a whole window (only earlier frames:
+# still online). Inside one
+# window neighbouring places look alike, so lines a little too slow or too fast score nearly as well as
+# the true one and end 3-4 places off; a drive's speed changes slowly, so the frames before pin it.
+# Chosen on Gardens Point (bench/bench_sequence.py, all three pairs at 1×, 2× and 0.5×): R@1 at L = 10,
+# 1×, went from 0.950 / 0.745 / 0.910 without it to 1.000 / 0.750 / 0.980. Keeping the winners' speeds
+# (prior included) instead scored 0.860 on the second pair but locked onto a wrong early speed elsewhere
+# (0.270 at L = 5, 2×), so the memory keeps each window's own. 0 turns it off.
+DEFAULT_SPEED_MEMORY = 40
+DEFAULT_SPEED_PRIOR = 2.0
 MAX_LENGTH = 100
 TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
 MAX_SPEED = 10.0
@@ -66,6 +81,8 @@ class SequenceOptions:
     contrast_radius: int | None = DEFAULT_CONTRAST_RADIUS
     candidates: int = DEFAULT_CANDIDATES
     full_matrix_max_places: int = DEFAULT_FULL_MATRIX_MAX_PLACES
+    speed_memory: int = DEFAULT_SPEED_MEMORY
+    speed_prior: float = DEFAULT_SPEED_PRIOR
 
     def __post_init__(self):
         _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
@@ -78,6 +95,10 @@ class SequenceOptions:
             _check_int(self.contrast_radius, "contrast_radius", 1, 10**6)
         _check_int(self.candidates, "sequence_candidates", 1, 1000)
         _check_int(self.full_matrix_max_places, "full_matrix_max_places", 0, 10**6)
+        _check_int(self.speed_memory, "speed_memory", 0, 10**5)
+        prior = self.speed_prior
+        if not (isinstance(prior, (int, float)) and math.isfinite(prior) and 0 <= prior <= 100):
+            raise InputError(f"{prior!r} is not allowed; speed_prior is 0 to 100", field="speed_prior")
 
     @property
     def speeds(self) -> np.ndarray:
@@ -199,9 +220,19 @@ class FrameResult:
     speeds: np.ndarray  # float32, gallery places per query frame
 
 
-def line_costs(costs, frame: int, ends: np.ndarray, options: SequenceOptions) -> tuple[np.ndarray, np.ndarray]:
-    """For each end place, the lowest mean cost over the speeds of a line ending there at `frame`, and
-    that line's speed. The window is the `options.length` frames ending at `frame` (fewer at the start)."""
+class LineCosts(NamedTuple):
+    costs: np.ndarray  # per end place, the lowest cost over the speeds (prior included)
+    speeds: np.ndarray  # the speed of that line
+    window_speed: float | None  # the speed of the window's best line without the prior
+
+
+def line_costs(
+    costs, frame: int, ends: np.ndarray, options: SequenceOptions, speed_centre: float | None = None
+) -> LineCosts:
+    """For each end place, the lowest cost over the speeds of a line ending there at `frame`, and that
+    line's speed. The window is the `options.length` frames ending at `frame` (fewer at the start); the
+    cost is the mean along the line plus, given `speed_centre` (ln of the remembered speed), the speed
+    prior."""
     speeds = options.speeds
     back = np.arange(min(options.length, frame + 1))
     total = np.zeros((len(ends), len(speeds)), np.float32)
@@ -218,8 +249,13 @@ def line_costs(costs, frame: int, ends: np.ndarray, options: SequenceOptions) ->
     # is still followed. A line needs half its window on the gallery, else one frame could carry it.
     enough = inside >= max(1, math.ceil(len(back) / 2))
     mean = np.where(enough, total / np.maximum(inside, 1), np.inf)
+    # The speed of the window's own best line, before any prior: what the memory keeps, so that a wrong
+    # early estimate cannot feed itself through the prior.
+    own = speeds[np.unravel_index(np.argmin(mean), mean.shape)[1]] if np.isfinite(mean).any() else None
+    if speed_centre is not None and options.speed_prior:
+        mean = mean + np.float32(options.speed_prior) * ((np.log(speeds) - speed_centre) ** 2)[None, :]
     best = np.argmin(mean, axis=1)
-    return mean[np.arange(len(ends)), best], speeds[best].astype(np.float32)
+    return LineCosts(mean[np.arange(len(ends)), best], speeds[best].astype(np.float32), own)
 
 
 def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
@@ -227,13 +263,18 @@ def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
     sparse costs also carry the previous frame's best lines, which saw only earlier frames)."""
     wanted, k = k, max(k, TRACKED_LINES)  # TRACKED_LINES are carried to the next frame; cut to k below
     results: list[FrameResult] = []
+    remembered: list[float] = []  # ln speed of each whole-window frame's best line (the speed memory)
     for frame in range(costs.frames):
         ends = np.asarray(costs.ends(frame, results[-1] if results else None), np.int64)
         if not len(ends):
             results.append(FrameResult(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)))
             continue
-        cost, speed = line_costs(costs, frame, ends, options)
+        recent = remembered[-options.speed_memory :] if options.speed_memory else []
+        centre = float(np.median(recent)) if recent else None
+        cost, speed, window_speed = line_costs(costs, frame, ends, options, centre)
         top = np.argsort(cost, kind="stable")[:k]
         top = top[np.isfinite(cost[top])]  # ends with no line on the gallery are no answer
         results.append(FrameResult(ends[top], (-cost[top]).astype(np.float32), speed[top]))
+        if window_speed is not None and frame >= options.length - 1:
+            remembered.append(float(np.log(window_speed)))
     return [FrameResult(r.places[:wanted], r.scores[:wanted], r.speeds[:wanted]) for r in results]

@@ -71,6 +71,9 @@ def accuracy(results, truth, tolerance: int = 1) -> float:
         ({"contrast_radius": 0}, "contrast_radius"),
         ({"candidates": 0}, "sequence_candidates"),
         ({"full_matrix_max_places": -1}, "full_matrix_max_places"),
+        ({"speed_memory": -1}, "speed_memory"),
+        ({"speed_prior": -0.5}, "speed_prior"),
+        ({"speed_prior": float("inf")}, "speed_prior"),
     ],
 )
 def test_options_name_the_bad_field(kwargs, field):
@@ -135,6 +138,24 @@ def test_the_diagonal_alone_loses_a_double_speed_drive():
     assert accuracy(diagonal[9:], truth[9:]) < accuracy(ranged[9:], truth[9:]) - 0.3
 
 
+def test_the_speed_memory_follows_a_drive_that_speeds_up():
+    """The prior pulls towards the speed of the lines before; a drive going from 1× to 2× is still
+    followed once the memory has seen the new speed, and without memory the options are the prior-free
+    search."""
+    places = route(200)
+    truth = np.concatenate([truth_at(1.0, 50), truth_at(2.0, 50, start=53.0)])
+    enhanced = contrast_enhance(difference_matrix(frames_along(places, truth, noise=0.45), places), None)
+    remembering = search_frames(DenseCosts(enhanced), 1, SequenceOptions(length=10))
+    assert accuracy(remembering[9:50], truth[9:50]) >= 0.95
+    assert accuracy(remembering[75:], truth[75:]) >= 0.95  # 25 frames after the change
+    found = np.array([r.speeds[0] for r in remembering[75:]])
+    assert np.median(found) == pytest.approx(2.0, rel=0.1)
+    forgetting = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_memory=0))
+    priorless = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_prior=0.0))
+    for a, b in zip(forgetting, priorless):
+        assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
+
+
 def test_online_a_frame_sees_only_the_frames_up_to_it():
     places = route(80)
     truth = truth_at(1.0, 40)
@@ -155,7 +176,7 @@ def test_the_first_frame_is_its_own_single_frame_answer_and_early_frames_use_wha
     results = search_frames(DenseCosts(enhanced), 5, options)
     assert list(results[0].places) == list(np.argsort(enhanced[0], kind="stable")[:5])
     # Frame 3's line has 4 cells: its cost is the mean of the enhanced cells along it.
-    cost, speed = line_costs(DenseCosts(enhanced), 3, np.array([truth[3]]), options)
+    cost, speed, _ = line_costs(DenseCosts(enhanced), 3, np.array([truth[3]]), options)
     path = np.floor(truth[3] - speed[0] * np.arange(4) + 0.5).astype(int)
     assert cost[0] == pytest.approx(np.mean([enhanced[3 - k, path[k]] for k in range(4)]), abs=1e-5)
     assert results[3].scores[0] == pytest.approx(
