@@ -14,6 +14,7 @@ from services.router.fanout import ask_city_in_slices
 from services.router.hedging import LatencyTracker
 from services.router.registry import ShardRegistry
 from services.router.selection import touches
+from services.router.sequences import SequenceFrames
 from services.router.voting import group_crops, vote
 from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
@@ -44,6 +45,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         self.registry = registry
         self.cache = cache
         self.tracker = tracker
+        self.sequences = SequenceFrames()  # online sequences' frames (SearchFrame)
 
     def _check(self, request: router_pb2.RouterSearchRequest) -> SearchOptions:
         """Library validation of the request (field names and allowed values in the messages)."""
@@ -235,6 +237,28 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 return response
         CACHE_MISSES.inc()
         return None
+
+    async def SearchFrame(self, request: router_pb2.SequenceFrameRequest, context) -> router_pb2.SequenceFrameResponse:
+        """One frame of an online sequence: a sequence search over the frames of it held here, up to this
+        one (services/router/sequences.py); this frame's answer comes back."""
+        try:
+            rows = self.sequences.add(request)
+        except VPRError as error:
+            await abort_for(context, error)
+        search = router_pb2.RouterSearchRequest()
+        search.CopyFrom(request.search)
+        search.queries.data = b"".join(rows)
+        search.queries.count = len(rows)
+        search.bypass_cache = True  # the held frames change with every frame: an entry would not be asked again
+        response = await self.Search(search, context)
+        return router_pb2.SequenceFrameResponse(
+            hits=response.results[-1],
+            frame=request.frame,
+            frames_used=len(rows),
+            coverage=response.coverage,
+            gallery_versions=dict(response.gallery_versions),
+            model_id=response.model_id,
+        )
 
     async def ListShards(self, request, context) -> router_pb2.ListShardsResponse:
         shards = []

@@ -154,3 +154,84 @@ def test_the_cache_keeps_sequences_apart_from_single_frames_and_each_other():
         cache_key(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions(max_speed=1.5))),
     }
     assert len(keys) == 4
+
+
+# ---- online: SearchFrame, one frame at a time under a sequence id ----------------------------------------
+
+
+def frame_request(sequence_id: str, index: int, row: np.ndarray, sequence=None, k: int = 3):
+    from vpr.v1 import router_pb2
+
+    search = search_request(row[None, :], MODEL_ID, SearchOptions(k=k), sequence=sequence or SequenceOptions())
+    return router_pb2.SequenceFrameRequest(sequence_id=sequence_id, frame=index, search=search)
+
+
+def test_frames_sent_one_at_a_time_get_the_batch_answer(loop, routes):
+    """The router holds L + speed memory frames: in the full-matrix mode all a frame's answer rests on."""
+    frames, _ = drive(routes["vectors"]["turin"], 1.0, 70, seed=8)
+    batch = loop.run(
+        routes["client"].search(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions()))
+    )
+    for index, row in enumerate(frames):
+        answer = loop.run(routes["client"].search_frame(frame_request("drive-a", index, row)))
+        assert answer.frame == index and answer.frames_used == min(index + 1, 10 + 40)
+        assert [h.item.key for h in answer.hits.hits] == [h.item.key for h in batch.results[index].hits]
+        assert [h.sequence_score for h in answer.hits.hits] == pytest.approx(
+            [h.sequence_score for h in batch.results[index].hits], abs=1e-5
+        )
+        assert sorted(answer.coverage.answered) == ["milan", "turin"]
+
+
+def test_sequences_are_kept_apart_and_a_resent_frame_is_idempotent(loop, routes):
+    turin, _ = drive(routes["vectors"]["turin"], 1.0, 12, noise=0.2, seed=9)
+    milan, _ = drive(routes["vectors"]["milan"], 1.0, 12, noise=0.2, seed=10)
+    for index in range(12):
+        a = loop.run(routes["client"].search_frame(frame_request("turin-1", index, turin[index])))
+        b = loop.run(routes["client"].search_frame(frame_request("milan-1", index, milan[index])))
+        assert a.hits.hits[0].item.city == "turin" and b.hits.hits[0].item.city == "milan"
+    again = loop.run(routes["client"].search_frame(frame_request("turin-1", 11, turin[11])))
+    assert again.frames_used == 12 and again.hits.hits[0].item.key == a.hits.hits[0].item.key
+    # A frame whose predecessors this router never saw is answered on what it holds, and says so.
+    late = loop.run(routes["client"].search_frame(frame_request("turin-2", 30, turin[5])))
+    assert late.frames_used == 1
+
+
+@pytest.mark.parametrize(
+    "sequence_id, change, field",
+    [
+        ("has space", None, "sequence_id"),
+        ("", None, "sequence_id"),
+        ("x" * 129, None, "sequence_id"),
+        ("same-id", "length", "sequence_id"),  # options changed mid-sequence
+        ("no-sequence", "drop", "sequence"),
+        ("two-rows", "rows", "queries"),
+    ],
+)
+def test_bad_frames_are_refused_naming_the_field(loop, routes, sequence_id, change, field):
+    frames, _ = drive(routes["vectors"]["turin"], 1.0, 2, seed=12)
+    if change == "length":
+        loop.run(routes["client"].search_frame(frame_request(sequence_id, 0, frames[0])))
+    request = frame_request(sequence_id, 1, frames[1], sequence=SequenceOptions(length=5) if change else None)
+    if change == "drop":
+        request.search.ClearField("sequence")
+    if change == "rows":
+        request.search.CopyFrom(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions()))
+    with pytest.raises(grpc.aio.AioRpcError) as caught:
+        loop.run(routes["client"].search_frame(request))
+    assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert error_field(caught.value) == field
+
+
+def test_the_router_forgets_the_least_recent_and_idle_sequences():
+    from services.router.sequences import SequenceFrames
+
+    now = [0.0]
+    held = SequenceFrames(max_sequences=2, idle_s=10.0, clock=lambda: now[0])
+    rows = unit_rows(np.random.default_rng(1), 3)
+    for name in ("a", "b", "c"):
+        held.add(frame_request(name, 0, rows[0]))
+    assert len(held) == 2  # "a" went first
+    assert len(held.add(frame_request("a", 1, rows[1]))) == 1  # a new sequence: frame 0 is gone
+    now[0] = 11.0
+    held.add(frame_request("d", 0, rows[2]))
+    assert len(held) == 1  # the others idled out

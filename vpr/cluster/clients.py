@@ -274,6 +274,12 @@ class RouterClient(_AsyncClient):
         """The router spends at most this deadline on the shards (less a margin), then answers with coverage."""
         return await self.stub.Search(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
 
+    async def search_frame(
+        self, request: router_pb2.SequenceFrameRequest, *, timeout_s: float | None = None
+    ) -> router_pb2.SequenceFrameResponse:
+        """One frame of an online sequence (the router holds the sequence's frames: send them all to one)."""
+        return await self.stub.SearchFrame(request, timeout=self._timeout(timeout_s), metadata=outgoing_metadata())
+
     async def list_shards(self, *, timeout_s: float | None = None) -> router_pb2.ListShardsResponse:
         return await self.stub.ListShards(
             router_pb2.ListShardsRequest(), timeout=self._timeout(timeout_s), metadata=outgoing_metadata()

@@ -25,31 +25,39 @@ _sym_db = _symbol_database.Default()
 from vpr.v1 import common_pb2 as vpr_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13vpr/v1/router.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\"\x8d\x02\n\x13RouterSearchRequest\x12(\n\x07queries\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12\t\n\x01k\x18\x02 \x01(\r\x12!\n\x06\x63ircle\x18\x03 \x01(\x0b\x32\x11.vpr.v1.GeoCircle\x12\x0e\n\x06\x63ities\x18\x05 \x03(\t\x12\x11\n\tprecision\x18\x06 \x01(\r\x12\x14\n\x0c\x62ypass_cache\x18\x07 \x01(\x08\x12\x13\n\x0bvote_groups\x18\x08 \x01(\r\x12%\n\x06rerank\x18\t \x01(\x0b\x32\x15.vpr.v1.RerankRequest\x12)\n\x08sequence\x18\n \x01(\x0b\x32\x17.vpr.v1.SequenceRequest\"=\n\x0cShardFailure\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x0f\n\x07\x61\x64\x64ress\x18\x02 \x01(\t\x12\x0e\n\x06reason\x18\x03 \x01(\t\"a\n\x08\x43overage\x12\r\n\x05\x61sked\x18\x01 \x03(\t\x12\x10\n\x08\x61nswered\x18\x02 \x03(\t\x12$\n\x06\x66\x61iled\x18\x03 \x03(\x0b\x32\x14.vpr.v1.ShardFailure\x12\x0e\n\x06hedged\x18\x04 \x01(\r\"\x83\x02\n\x14RouterSearchResponse\x12 \n\x07results\x18\x01 \x03(\x0b\x32\x0f.vpr.v1.HitList\x12\"\n\x08\x63overage\x18\x02 \x01(\x0b\x32\x10.vpr.v1.Coverage\x12K\n\x10gallery_versions\x18\x03 \x03(\x0b\x32\x31.vpr.v1.RouterSearchResponse.GalleryVersionsEntry\x12\x10\n\x08model_id\x18\x04 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x05 \x01(\x08\x1a\x36\n\x14GalleryVersionsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x13\n\x11ListShardsRequest\"\xda\x01\n\x0bShardStatus\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x0f\n\x07\x61\x64\x64ress\x18\x02 \x01(\t\x12\x0f\n\x07healthy\x18\x03 \x01(\x08\x12\x17\n\x0fgallery_version\x18\x04 \x01(\t\x12\x10\n\x08model_id\x18\x05 \x01(\t\x12!\n\x04\x62\x62ox\x18\x06 \x01(\x0b\x32\x13.vpr.v1.BoundingBox\x12\r\n\x05\x63ount\x18\x07 \x01(\x04\x12 \n\x18local_features_preparing\x18\x08 \x01(\x08\x12\x1c\n\x14local_features_ready\x18\t \x01(\x04\"9\n\x12ListShardsResponse\x12#\n\x06shards\x18\x01 \x03(\x0b\x32\x13.vpr.v1.ShardStatus2\x92\x01\n\x06Router\x12\x43\n\x06Search\x12\x1b.vpr.v1.RouterSearchRequest\x1a\x1c.vpr.v1.RouterSearchResponse\x12\x43\n\nListShards\x12\x19.vpr.v1.ListShardsRequest\x1a\x1a.vpr.v1.ListShardsResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13vpr/v1/router.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\"g\n\x14SequenceFrameRequest\x12\x13\n\x0bsequence_id\x18\x01 \x01(\t\x12\r\n\x05\x66rame\x18\x02 \x01(\r\x12+\n\x06search\x18\x03 \x01(\x0b\x32\x1b.vpr.v1.RouterSearchRequest\"\x96\x02\n\x15SequenceFrameResponse\x12\x1d\n\x04hits\x18\x01 \x01(\x0b\x32\x0f.vpr.v1.HitList\x12\r\n\x05\x66rame\x18\x02 \x01(\r\x12\x13\n\x0b\x66rames_used\x18\x03 \x01(\r\x12\"\n\x08\x63overage\x18\x04 \x01(\x0b\x32\x10.vpr.v1.Coverage\x12L\n\x10gallery_versions\x18\x05 \x03(\x0b\x32\x32.vpr.v1.SequenceFrameResponse.GalleryVersionsEntry\x12\x10\n\x08model_id\x18\x06 \x01(\t\x1a\x36\n\x14GalleryVersionsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x8d\x02\n\x13RouterSearchRequest\x12(\n\x07queries\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12\t\n\x01k\x18\x02 \x01(\r\x12!\n\x06\x63ircle\x18\x03 \x01(\x0b\x32\x11.vpr.v1.GeoCircle\x12\x0e\n\x06\x63ities\x18\x05 \x03(\t\x12\x11\n\tprecision\x18\x06 \x01(\r\x12\x14\n\x0c\x62ypass_cache\x18\x07 \x01(\x08\x12\x13\n\x0bvote_groups\x18\x08 \x01(\r\x12%\n\x06rerank\x18\t \x01(\x0b\x32\x15.vpr.v1.RerankRequest\x12)\n\x08sequence\x18\n \x01(\x0b\x32\x17.vpr.v1.SequenceRequest\"=\n\x0cShardFailure\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x0f\n\x07\x61\x64\x64ress\x18\x02 \x01(\t\x12\x0e\n\x06reason\x18\x03 \x01(\t\"a\n\x08\x43overage\x12\r\n\x05\x61sked\x18\x01 \x03(\t\x12\x10\n\x08\x61nswered\x18\x02 \x03(\t\x12$\n\x06\x66\x61iled\x18\x03 \x03(\x0b\x32\x14.vpr.v1.ShardFailure\x12\x0e\n\x06hedged\x18\x04 \x01(\r\"\x83\x02\n\x14RouterSearchResponse\x12 \n\x07results\x18\x01 \x03(\x0b\x32\x0f.vpr.v1.HitList\x12\"\n\x08\x63overage\x18\x02 \x01(\x0b\x32\x10.vpr.v1.Coverage\x12K\n\x10gallery_versions\x18\x03 \x03(\x0b\x32\x31.vpr.v1.RouterSearchResponse.GalleryVersionsEntry\x12\x10\n\x08model_id\x18\x04 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x05 \x01(\x08\x1a\x36\n\x14GalleryVersionsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x13\n\x11ListShardsRequest\"\xda\x01\n\x0bShardStatus\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x0f\n\x07\x61\x64\x64ress\x18\x02 \x01(\t\x12\x0f\n\x07healthy\x18\x03 \x01(\x08\x12\x17\n\x0fgallery_version\x18\x04 \x01(\t\x12\x10\n\x08model_id\x18\x05 \x01(\t\x12!\n\x04\x62\x62ox\x18\x06 \x01(\x0b\x32\x13.vpr.v1.BoundingBox\x12\r\n\x05\x63ount\x18\x07 \x01(\x04\x12 \n\x18local_features_preparing\x18\x08 \x01(\x08\x12\x1c\n\x14local_features_ready\x18\t \x01(\x04\"9\n\x12ListShardsResponse\x12#\n\x06shards\x18\x01 \x03(\x0b\x32\x13.vpr.v1.ShardStatus2\xde\x01\n\x06Router\x12\x43\n\x06Search\x12\x1b.vpr.v1.RouterSearchRequest\x1a\x1c.vpr.v1.RouterSearchResponse\x12\x43\n\nListShards\x12\x19.vpr.v1.ListShardsRequest\x1a\x1a.vpr.v1.ListShardsResponse\x12J\n\x0bSearchFrame\x12\x1c.vpr.v1.SequenceFrameRequest\x1a\x1d.vpr.v1.SequenceFrameResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'vpr.v1.router_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_SEQUENCEFRAMERESPONSE_GALLERYVERSIONSENTRY']._loaded_options = None
+  _globals['_SEQUENCEFRAMERESPONSE_GALLERYVERSIONSENTRY']._serialized_options = b'8\001'
   _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._loaded_options = None
   _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._serialized_options = b'8\001'
-  _globals['_ROUTERSEARCHREQUEST']._serialized_start=53
-  _globals['_ROUTERSEARCHREQUEST']._serialized_end=322
-  _globals['_SHARDFAILURE']._serialized_start=324
-  _globals['_SHARDFAILURE']._serialized_end=385
-  _globals['_COVERAGE']._serialized_start=387
-  _globals['_COVERAGE']._serialized_end=484
-  _globals['_ROUTERSEARCHRESPONSE']._serialized_start=487
-  _globals['_ROUTERSEARCHRESPONSE']._serialized_end=746
-  _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._serialized_start=692
-  _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._serialized_end=746
-  _globals['_LISTSHARDSREQUEST']._serialized_start=748
-  _globals['_LISTSHARDSREQUEST']._serialized_end=767
-  _globals['_SHARDSTATUS']._serialized_start=770
-  _globals['_SHARDSTATUS']._serialized_end=988
-  _globals['_LISTSHARDSRESPONSE']._serialized_start=990
-  _globals['_LISTSHARDSRESPONSE']._serialized_end=1047
-  _globals['_ROUTER']._serialized_start=1050
-  _globals['_ROUTER']._serialized_end=1196
+  _globals['_SEQUENCEFRAMEREQUEST']._serialized_start=52
+  _globals['_SEQUENCEFRAMEREQUEST']._serialized_end=155
+  _globals['_SEQUENCEFRAMERESPONSE']._serialized_start=158
+  _globals['_SEQUENCEFRAMERESPONSE']._serialized_end=436
+  _globals['_SEQUENCEFRAMERESPONSE_GALLERYVERSIONSENTRY']._serialized_start=382
+  _globals['_SEQUENCEFRAMERESPONSE_GALLERYVERSIONSENTRY']._serialized_end=436
+  _globals['_ROUTERSEARCHREQUEST']._serialized_start=439
+  _globals['_ROUTERSEARCHREQUEST']._serialized_end=708
+  _globals['_SHARDFAILURE']._serialized_start=710
+  _globals['_SHARDFAILURE']._serialized_end=771
+  _globals['_COVERAGE']._serialized_start=773
+  _globals['_COVERAGE']._serialized_end=870
+  _globals['_ROUTERSEARCHRESPONSE']._serialized_start=873
+  _globals['_ROUTERSEARCHRESPONSE']._serialized_end=1132
+  _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._serialized_start=382
+  _globals['_ROUTERSEARCHRESPONSE_GALLERYVERSIONSENTRY']._serialized_end=436
+  _globals['_LISTSHARDSREQUEST']._serialized_start=1134
+  _globals['_LISTSHARDSREQUEST']._serialized_end=1153
+  _globals['_SHARDSTATUS']._serialized_start=1156
+  _globals['_SHARDSTATUS']._serialized_end=1374
+  _globals['_LISTSHARDSRESPONSE']._serialized_start=1376
+  _globals['_LISTSHARDSRESPONSE']._serialized_end=1433
+  _globals['_ROUTER']._serialized_start=1436
+  _globals['_ROUTER']._serialized_end=1658
 # @@protoc_insertion_point(module_scope)

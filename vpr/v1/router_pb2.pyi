@@ -7,6 +7,39 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
+class SequenceFrameRequest(_message.Message):
+    __slots__ = ("sequence_id", "frame", "search")
+    SEQUENCE_ID_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    SEARCH_FIELD_NUMBER: _ClassVar[int]
+    sequence_id: str
+    frame: int
+    search: RouterSearchRequest
+    def __init__(self, sequence_id: _Optional[str] = ..., frame: _Optional[int] = ..., search: _Optional[_Union[RouterSearchRequest, _Mapping]] = ...) -> None: ...
+
+class SequenceFrameResponse(_message.Message):
+    __slots__ = ("hits", "frame", "frames_used", "coverage", "gallery_versions", "model_id")
+    class GalleryVersionsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_USED_FIELD_NUMBER: _ClassVar[int]
+    COVERAGE_FIELD_NUMBER: _ClassVar[int]
+    GALLERY_VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_ID_FIELD_NUMBER: _ClassVar[int]
+    hits: _common_pb2.HitList
+    frame: int
+    frames_used: int
+    coverage: Coverage
+    gallery_versions: _containers.ScalarMap[str, str]
+    model_id: str
+    def __init__(self, hits: _Optional[_Union[_common_pb2.HitList, _Mapping]] = ..., frame: _Optional[int] = ..., frames_used: _Optional[int] = ..., coverage: _Optional[_Union[Coverage, _Mapping]] = ..., gallery_versions: _Optional[_Mapping[str, str]] = ..., model_id: _Optional[str] = ...) -> None: ...
+
 class RouterSearchRequest(_message.Message):
     __slots__ = ("queries", "k", "circle", "cities", "precision", "bypass_cache", "vote_groups", "rerank", "sequence")
     QUERIES_FIELD_NUMBER: _ClassVar[int]

@@ -46,6 +46,11 @@ class RouterStub:
                 request_serializer=vpr_dot_v1_dot_router__pb2.ListShardsRequest.SerializeToString,
                 response_deserializer=vpr_dot_v1_dot_router__pb2.ListShardsResponse.FromString,
                 _registered_method=True)
+        self.SearchFrame = channel.unary_unary(
+                '/vpr.v1.Router/SearchFrame',
+                request_serializer=vpr_dot_v1_dot_router__pb2.SequenceFrameRequest.SerializeToString,
+                response_deserializer=vpr_dot_v1_dot_router__pb2.SequenceFrameResponse.FromString,
+                _registered_method=True)
 
 
 class RouterServicer:
@@ -67,6 +72,14 @@ class RouterServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SearchFrame(self, request, context):
+        """Online sequence search: one frame of the sequence `sequence_id`, answered at once by the lines through
+        it and the frames of that sequence this router holds before it (services/router/sequences.py).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RouterServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -79,6 +92,11 @@ def add_RouterServicer_to_server(servicer, server):
                     servicer.ListShards,
                     request_deserializer=vpr_dot_v1_dot_router__pb2.ListShardsRequest.FromString,
                     response_serializer=vpr_dot_v1_dot_router__pb2.ListShardsResponse.SerializeToString,
+            ),
+            'SearchFrame': grpc.unary_unary_rpc_method_handler(
+                    servicer.SearchFrame,
+                    request_deserializer=vpr_dot_v1_dot_router__pb2.SequenceFrameRequest.FromString,
+                    response_serializer=vpr_dot_v1_dot_router__pb2.SequenceFrameResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -137,6 +155,33 @@ class Router:
             '/vpr.v1.Router/ListShards',
             vpr_dot_v1_dot_router__pb2.ListShardsRequest.SerializeToString,
             vpr_dot_v1_dot_router__pb2.ListShardsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SearchFrame(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/vpr.v1.Router/SearchFrame',
+            vpr_dot_v1_dot_router__pb2.SequenceFrameRequest.SerializeToString,
+            vpr_dot_v1_dot_router__pb2.SequenceFrameResponse.FromString,
             options,
             channel_credentials,
             insecure,
