@@ -14,7 +14,8 @@ Speeds: the walks were taken at about the same pace (1×); 2× keeps every secon
 repeats each frame twice, so the line search must follow a drive at half or double the gallery's
 spacing (the default speed range, 0.5-2 gallery places per frame). A second table compares, at L = 10
 and 1×: the full matrix (the default up to 5,000 places), the top-100 candidates per frame from the
-index (what a city past the cap gets), no speed memory (vpr.sequence), SeqSLAM's local contrast window
+index (what a city past the cap gets, without the place contrast), no place contrast, no speed memory
+(vpr.sequence), SeqSLAM's local contrast window
 (radius 10) instead of the whole row, and a narrow speed range (0.8-1.25). ms/frame: the sequence search per frame (embedding excluded),
 median of the lengths' runs. JSON goes to var/bench/sequence.json. The data is read from shared/.
 """
@@ -96,6 +97,7 @@ def main() -> None:
         for label, sequence in (
             ("full matrix (default)", SequenceOptions(length=10)),
             ("top-100 candidates", SequenceOptions(length=10, full_matrix_max_places=0, candidates=100)),
+            ("no place contrast", SequenceOptions(length=10, place_contrast=False)),
             ("no speed memory", SequenceOptions(length=10, speed_memory=0)),
             ("local contrast r=10", SequenceOptions(length=10, contrast_radius=10)),
             ("speeds 0.8-1.25", SequenceOptions(length=10, min_speed=0.8, max_speed=1.25)),
@@ -105,7 +107,7 @@ def main() -> None:
     print()
     print(
         f"R@1 within ±{TOLERANCE} frames, online (frame t scored by frames ≤ t), speeds 0.5-2, whole-row contrast, "
-        "speed memory 40 frames"
+        "place contrast, speed memory 40 frames"
     )
     print("| database → queries | speed | frames | single frame | L=1 | L=5 | L=10 | L=20 |")
     print("|---|---|---|---|---|---|---|---|")

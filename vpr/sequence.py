@@ -9,26 +9,31 @@ place's distance to a frame is the minimum over its crops). The steps:
 2. Contrast enhancement (SeqSLAM's normalisation along the gallery axis): each D[t, p] minus the mean
    of D[t, ·] over the places within `contrast_radius` of p (default: the whole row), divided by their
    standard deviation. A frame that is far from everything (night, blur) then still has its relative
-   minima, and frames weigh alike in a line.
+   minima, and frames weigh alike in a line. In the full matrix each cell is also standardised along the
+   query axis, per place over the frames seen so far, and the two are averaged (`place_contrast`): a hub
+   place near every frame loses its pull.
 3. Line search: for each end place p and speed v (gallery places per query frame) the line visits
    places p − v·k at frames t − k, k = 0..L'−1 (L' = min(L, t+1): the first L−1 frames use the frames
    seen so far, the online protocol). Its cost is the mean enhanced difference along it over the cells
    that lie on the gallery (a line needs half of them there); past the full-matrix cap, a place the index
-   did not return counts MISSING.
-   Speeds are sampled from `min_speed` to `max_speed` so the line's far end moves by at most one place
-   between neighbouring speeds; non-unit speeds (0.5× to 2×) are followed, not only the diagonal.
-4. Speed memory: a line whose speed strays from the median speed of the frames before's own best lines
-   (`speed_memory` of them, each found without this prior) pays `speed_prior` × (ln v − ln v̂)²; neighbouring places look alike, so
-   inside one window the speed is poorly pinned, while a drive's speed changes slowly.
+   did not return counts MISSING. Speeds are sampled from `min_speed` to `max_speed` so the line's far
+   end moves by at most one place between neighbouring speeds; non-unit speeds (0.5× to 2×) are
+   followed, not only the diagonal.
+4. Speed memory: a line whose speed strays from the median speed of the earlier frames' own best lines
+   (`speed_memory` of them, each found without this prior) pays `speed_prior` × (ln v − ln v̂)²:
+   neighbouring places look alike, so inside one window the speed is poorly pinned, while a drive's
+   speed changes slowly.
 5. Each frame's predictions: the end places of its best lines, by sequence score = −cost (higher is
    better; a score of 1 means the line sits one standard deviation below the row's mean).
 
 Two ways to get D. A small gallery (at most `full_matrix_max_places` places) gets the full matrix, every
-frame against every place (exact, and the contrast enhancement sees true neighbours). Beyond that cap
-only each frame's top `candidates` crops come from the index (faiss, so a 10^7-crop gallery never
-materialises a dense row); they are normalised by the frame's candidate distances (their mean and
-standard deviation, from the farthest candidate), and every other cell is MISSING. The line search then scores only end places
-among the current frame's candidates. vpr.sequence_gallery applies this to a GalleryVersion.
+frame against every place (exact; the contrast sees true neighbours and every place's column). Beyond
+that cap only each frame's top `candidates` crops come from the index (faiss, so a 10^7-crop gallery
+never materialises a dense row); they are standardised by the frame's candidate distances (from the
+farthest candidate, in units of their standard deviation), every other cell is MISSING, and there is no
+place contrast. The line search then scores only end places among the current frame's candidates and
+the previous frame's best lines carried one frame on. vpr.sequence_gallery applies this to a
+GalleryVersion.
 """
 
 from __future__ import annotations
@@ -59,9 +64,13 @@ DEFAULT_FULL_MATRIX_MAX_PLACES = 5000
 # window neighbouring places look alike, so lines a little too slow or too fast score nearly as well as
 # the true one and end 3-4 places off; a drive's speed changes slowly, so the frames before pin it.
 # Chosen on Gardens Point (bench/bench_sequence.py, all three pairs at 1×, 2× and 0.5×): R@1 at L = 10,
-# 1×, went from 0.950 / 0.745 / 0.910 without it to 1.000 / 0.750 / 0.980. Keeping the winners' speeds
+# 1×, went from 0.950 / 0.745 / 0.910 without it to 1.000 / 0.750 / 0.980 (before the place contrast;
+# with it, 0.970 / 0.835 / 0.920 without the memory, 1.000 / 0.955 / 0.980 with). Keeping the winners' speeds
 # (prior included) instead scored 0.860 on the second pair but locked onto a wrong early speed elsewhere
 # (0.270 at L = 5, 2×), so the memory keeps each window's own. 0 turns it off.
+# Place contrast (PlaceContrastCosts) from this many frames seen: fewer give no column statistics.
+# On Gardens Point at L = 10, 1×, it took day_left → night_right from 0.750 to 0.955 (bench_sequence.py).
+PLACE_CONTRAST_FROM = 5
 DEFAULT_SPEED_MEMORY = 40
 DEFAULT_SPEED_PRIOR = 2.0
 MAX_LENGTH = 100
@@ -83,6 +92,7 @@ class SequenceOptions:
     full_matrix_max_places: int = DEFAULT_FULL_MATRIX_MAX_PLACES
     speed_memory: int = DEFAULT_SPEED_MEMORY
     speed_prior: float = DEFAULT_SPEED_PRIOR
+    place_contrast: bool = True  # the full matrix only (PlaceContrastCosts)
 
     def __post_init__(self):
         _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
@@ -96,6 +106,10 @@ class SequenceOptions:
         _check_int(self.candidates, "sequence_candidates", 1, 1000)
         _check_int(self.full_matrix_max_places, "full_matrix_max_places", 0, 10**6)
         _check_int(self.speed_memory, "speed_memory", 0, 10**5)
+        if not isinstance(self.place_contrast, bool):
+            raise InputError(
+                f"{self.place_contrast!r} is not allowed; place_contrast is true or false", field="place_contrast"
+            )
         prior = self.speed_prior
         if not (isinstance(prior, (int, float)) and math.isfinite(prior) and 0 <= prior <= 100):
             raise InputError(f"{prior!r} is not allowed; speed_prior is 0 to 100", field="speed_prior")
@@ -149,15 +163,67 @@ class DenseCosts:
         self.frames, self.places = self.enhanced.shape
         self.allowed = np.arange(self.places) if allowed is None else np.asarray(allowed, np.int64)
 
+    def advance(self, frame: int) -> None:
+        """The search has reached `frame` (frames come in order from 0): nothing changes here."""
+
+    def row(self, frame: int) -> np.ndarray:
+        return self.enhanced[frame]
+
     def at(self, frame: int, places: np.ndarray) -> np.ndarray:
         """Enhanced differences at these places (any shape); NaN off the gallery."""
         inside = (places >= 0) & (places < self.places)
         out = np.full(places.shape, np.nan, np.float32)
-        out[inside] = self.enhanced[frame, places[inside]]
+        out[inside] = self.row(frame)[places[inside]]
         return out
 
     def ends(self, frame: int, previous: FrameResult | None) -> np.ndarray:
         return self.allowed
+
+
+class PlaceContrastCosts(DenseCosts):
+    """The full matrix with hubs tamed: each cell is the mean of its row-enhanced difference (DenseCosts)
+    and the row-enhanced difference after each place's column was standardised over the frames seen so
+    far (online: at frame t, frames 0..t; from PLACE_CONTRAST_FROM frames on, before that the row's alone).
+    A place near every frame (a hub: bland or dark views pull many night frames) then stands out only
+    where it is nearer than usual. Costs L × places per frame: the window's rows are redone as the
+    column statistics move."""
+
+    def __init__(self, differences: np.ndarray, radius: int | None, length: int, allowed: np.ndarray | None = None):
+        self.differences = np.asarray(differences, np.float64)
+        super().__init__(contrast_enhance(self.differences, radius), allowed)
+        self.radius, self.length = radius, length
+        self._sum = np.zeros(self.places)
+        self._squares = np.zeros(self.places)
+        self._next = 0
+        self._rows: dict[int, np.ndarray] = {}
+
+    def advance(self, frame: int) -> None:
+        if frame != self._next:
+            raise ValueError(f"frames come in order: expected {self._next}, got {frame}")
+        self._next += 1
+        d = self.differences[frame]
+        self._sum += d
+        self._squares += d * d
+        first = max(0, frame - self.length + 1)
+        if self._next < PLACE_CONTRAST_FROM:
+            self._rows = {f: self.enhanced[f] for f in range(first, frame + 1)}
+            return
+        mean = self._sum / self._next
+        std = np.sqrt(np.maximum(self._squares / self._next - mean * mean, 0.0))
+        window = self.differences[first : frame + 1]
+        by_place = np.where(std > 1e-12, (window - mean) / np.where(std > 1e-12, std, 1.0), 0.0)
+        mixed = 0.5 * (self.enhanced[first : frame + 1] + contrast_enhance(by_place, self.radius))
+        self._rows = {f: mixed[i] for i, f in enumerate(range(first, frame + 1))}
+
+    def row(self, frame: int) -> np.ndarray:
+        return self._rows[frame]
+
+
+def dense_costs(differences: np.ndarray, options: SequenceOptions, allowed: np.ndarray | None = None) -> DenseCosts:
+    """The full matrix's costs under `options`: with or without the place contrast."""
+    if options.place_contrast:
+        return PlaceContrastCosts(differences, options.contrast_radius, options.length, allowed)
+    return DenseCosts(contrast_enhance(differences, options.contrast_radius), allowed)
 
 
 class SparseCosts:
@@ -196,6 +262,9 @@ class SparseCosts:
         hit = known[slot] == places
         out[hit] = z[slot[hit]]
         return out
+
+    def advance(self, frame: int) -> None:
+        """The search has reached `frame`: nothing changes here (no column statistics past the cap)."""
 
     def ends(self, frame: int, previous: FrameResult | None) -> np.ndarray:
         """The frame's candidates, plus the previous frame's best lines carried one frame on (at their
@@ -265,6 +334,7 @@ def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
     results: list[FrameResult] = []
     remembered: list[float] = []  # ln speed of each whole-window frame's best line (the speed memory)
     for frame in range(costs.frames):
+        costs.advance(frame)
         ends = np.asarray(costs.ends(frame, results[-1] if results else None), np.int64)
         if not len(ends):
             results.append(FrameResult(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)))

@@ -21,14 +21,7 @@ import pyarrow.compute as pc
 
 from vpr.errors import InputError
 from vpr.gallery.store import GalleryVersion
-from vpr.sequence import (
-    DenseCosts,
-    SequenceOptions,
-    SparseCosts,
-    check_frames,
-    contrast_enhance,
-    search_frames,
-)
+from vpr.sequence import SequenceOptions, SparseCosts, check_frames, dense_costs, search_frames
 
 DISTANCE_CHUNK = 1 << 15  # gallery rows per step of the full matrix (bounded scratch memory)
 
@@ -146,7 +139,7 @@ def _dense(gallery, queries, k, sequence, order, geo) -> list[list[SequenceHit]]
     if geo is not None:
         inside = gallery.cells.within(geo[0][0], geo[0][1], geo[1])
         allowed = np.unique(order.place_of[np.asarray(inside, np.int64)])
-    costs = DenseCosts(contrast_enhance(distances, sequence.contrast_radius), allowed)
+    costs = dense_costs(distances, sequence, allowed)
     inside_positions = None if geo is None else set(np.asarray(inside, np.int64).tolist())
     rows = []
     for frame, result in enumerate(search_frames(costs, k, sequence)):

@@ -1,17 +1,17 @@
 """Online sequence search: the frames each sequence id has sent this router, for the SearchFrame rpc.
 
 A frame is answered at once by a sequence search (the shards' ordinary one, vpr.sequence) over the frames
-of its sequence that this router holds up to it: at most L + speed memory of them, which is all that a
-frame's answer depends on in the full-matrix mode (its window, and the windows whose speeds the memory
-keeps), so there it equals the batch search over the whole sequence (tests/router/test_router_sequence.py);
-past the cap, lines carried from before the held frames are lost. Each frame costs a search of that many
+of its sequence that this router holds up to it: the last HELD_FRAMES. For a sequence of up to that many
+frames the answer equals the batch search over the whole sequence (tests/router/test_router_sequence.py);
+beyond, the place contrast's column statistics and the speed memory come from the held frames only (and,
+past the full-matrix cap, lines carried from before them are lost). Each frame costs a search of the held
 frames: the shards stay stateless, so a frame may go to any replica of a city.
 
 The state lives in this router replica. A client sends a sequence's frames to one router (pin by sequence
 id when balancing); a frame resent (a retry on another channel) replaces itself, and a replica that lacks
 the frames before one answers with the consecutive frames it holds, saying how many (`frames_used`).
 At most MAX_SEQUENCES sequences are held, the least recently used dropped first, and one idle for IDLE_S
-is forgotten: about MAX_SEQUENCES × (L + memory) × 5 KB for 1280-d descriptors (250 MB at L = 10).
+is forgotten: at most MAX_SEQUENCES × HELD_FRAMES × 5 KB for 1280-d descriptors (200 MB).
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from vpr.errors import InputError
-from vpr.sequence import DEFAULT_SPEED_MEMORY
 from vpr.v1 import router_pb2
 
-MAX_SEQUENCES = 1000
+MAX_SEQUENCES = 200
+HELD_FRAMES = 200
 IDLE_S = 300.0
 SEQUENCE_ID = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
 
@@ -55,7 +55,7 @@ class SequenceFrames:
 
     def add(self, request: router_pb2.SequenceFrameRequest) -> list[bytes]:
         """Keep this frame; the descriptor rows of the consecutive frames held up to it, oldest first (at
-        most L + speed memory). InputError names a bad sequence id, or options that changed mid-sequence."""
+        most HELD_FRAMES). InputError names a bad sequence id, or options that changed mid-sequence."""
         if not SEQUENCE_ID.match(request.sequence_id):
             raise InputError("a sequence id is 1 to 128 printable ASCII characters, no spaces", field="sequence_id")
         search = request.search
@@ -80,7 +80,7 @@ class SequenceFrames:
         self._held.move_to_end(request.sequence_id)
         held.last_used = now
         held.frames[request.frame] = bytes(search.queries.data)
-        keep = search.sequence.length + DEFAULT_SPEED_MEMORY
+        keep = HELD_FRAMES
         for old in [f for f in held.frames if f + keep <= max(held.frames)]:
             del held.frames[old]
         rows = []

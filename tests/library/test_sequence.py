@@ -21,6 +21,7 @@ from vpr.sequence import (
     SequenceOptions,
     SparseCosts,
     contrast_enhance,
+    dense_costs,
     line_costs,
     search_frames,
 )
@@ -74,6 +75,7 @@ def accuracy(results, truth, tolerance: int = 1) -> float:
         ({"speed_memory": -1}, "speed_memory"),
         ({"speed_prior": -0.5}, "speed_prior"),
         ({"speed_prior": float("inf")}, "speed_prior"),
+        ({"place_contrast": 1}, "place_contrast"),
     ],
 )
 def test_options_name_the_bad_field(kwargs, field):
@@ -154,6 +156,37 @@ def test_the_speed_memory_follows_a_drive_that_speeds_up():
     priorless = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_prior=0.0))
     for a, b in zip(forgetting, priorless):
         assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
+
+
+def test_the_place_contrast_tames_hubs_that_are_near_every_frame():
+    """A stretch of places near every frame (views alike and bland, as dark ones are to night frames)
+    takes frames from the route without the place contrast, and loses them with it."""
+    places = route(120)
+    hub = unit(places.mean(axis=0, keepdims=True))
+    rng = np.random.default_rng(9)
+    gallery = places.copy()
+    gallery[40:48] = unit(hub + 0.25 * rng.normal(size=(8, DIM)))  # the hubs: places 40-47
+    truth = truth_at(1.0, 100, start=10.0)
+    frames = unit(frames_along(places, truth, noise=0.5) + 0.5 * hub)
+    d = difference_matrix(frames, gallery)
+    plain = search_frames(dense_costs(d, SequenceOptions(place_contrast=False)), 1, SequenceOptions())
+    tamed = search_frames(dense_costs(d, SequenceOptions()), 1, SequenceOptions())
+    away = [t for t in range(9, 100) if not 36 <= truth[t] <= 52]  # frames whose place is no hub
+    in_hubs = [sum(40 <= int(results[t].places[0]) < 48 for t in away) for results in (plain, tamed)]
+    assert in_hubs[0] >= 10 and in_hubs[1] <= in_hubs[0] // 4, in_hubs
+    right = [np.mean([abs(int(results[t].places[0]) - truth[t]) <= 1 for t in away]) for results in (plain, tamed)]
+    assert right[1] >= right[0] + 0.15, right
+
+
+def test_the_place_contrast_is_online_too():
+    places = route(60)
+    frames = frames_along(places, truth_at(1.0, 30), noise=0.5)
+    d = difference_matrix(frames, places)
+    whole = search_frames(dense_costs(d, SequenceOptions()), 3, SequenceOptions())
+    for cut in (3, 8, 20):
+        prefix = search_frames(dense_costs(d[:cut], SequenceOptions()), 3, SequenceOptions())
+        for a, b in zip(prefix, whole[:cut]):
+            assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
 
 
 def test_online_a_frame_sees_only_the_frames_up_to_it():

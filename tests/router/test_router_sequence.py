@@ -167,14 +167,14 @@ def frame_request(sequence_id: str, index: int, row: np.ndarray, sequence=None, 
 
 
 def test_frames_sent_one_at_a_time_get_the_batch_answer(loop, routes):
-    """The router holds L + speed memory frames: in the full-matrix mode all a frame's answer rests on."""
+    """The router holds the last HELD_FRAMES frames: for a shorter sequence, all its answers rest on."""
     frames, _ = drive(routes["vectors"]["turin"], 1.0, 70, seed=8)
     batch = loop.run(
         routes["client"].search(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions()))
     )
     for index, row in enumerate(frames):
         answer = loop.run(routes["client"].search_frame(frame_request("drive-a", index, row)))
-        assert answer.frame == index and answer.frames_used == min(index + 1, 10 + 40)
+        assert answer.frame == index and answer.frames_used == index + 1
         assert [h.item.key for h in answer.hits.hits] == [h.item.key for h in batch.results[index].hits]
         assert [h.sequence_score for h in answer.hits.hits] == pytest.approx(
             [h.sequence_score for h in batch.results[index].hits], abs=1e-5
