@@ -89,3 +89,29 @@ def test_the_python_api_searches_a_sequence_through_the_cluster(gateway_cluster)
         results = api.search([path for _, path in shots], k=2, sequence=True)
     assert [r[0].item_key for r in results] == [item["key"] for item, _ in shots]
     assert all(p.sequence_score is not None and p.city == "milan" for r in results for p in r[:1])
+
+
+def test_the_cli_searches_a_sequence_through_a_served_gateway(gateway_cluster, tmp_path, capsys):
+    """`vpr search --sequence --gateway URL`: the SDK over real HTTP (uvicorn), as a user runs it."""
+    import json
+
+    from services.gateway.app import create_app
+    from tests.library.test_cli import run
+    from tests.support.gateway import FakeClock, gateway_settings, serve_app
+
+    settings = gateway_settings(gateway_cluster, f"sqlite:///{tmp_path / 'cli.db'}", tmp_path / "storage")
+    app = create_app(settings, clock=FakeClock())
+    shots = [gateway_cluster.items["turin"][i] for i in (3, 4, 5)]
+    with serve_app(app, settings) as base:
+        gateway = app.state.gateway
+        with gateway.database.session() as db:
+            user = gateway.auth.create_user(db, "cli-user", "a long password")
+            _, key = gateway.auth.create_key(db, user.id, "cli")
+        code, out, err = run(
+            capsys, "search", *[str(path) for _, path in shots], "--gateway", base, "--api-key", key,
+            "--sequence", "--sequence-length", "3", "--speeds", "0.5,2", "-k", "2", "--format", "json",
+        )  # fmt: skip
+    assert code == 0, err
+    results = json.loads(out)
+    assert [r["predictions"][0]["item_key"] for r in results] == [item["key"] for item, _ in shots]
+    assert all(r["predictions"][0]["sequence_score"] is not None for r in results)
