@@ -23,7 +23,9 @@ from vpr.errors import InputError
 from vpr.gallery.store import GalleryVersion
 from vpr.sequence import SequenceOptions, SparseCosts, check_frames, dense_costs, search_frames
 
-DISTANCE_CHUNK = 1 << 15  # gallery rows per step of the full matrix (bounded scratch memory)
+# Cells (frames × gallery rows) per step of the full matrix: the scratch distances stay near 16 MB.
+DISTANCE_CELLS = 1 << 22
+MIN_CHUNK_ROWS = 1024
 
 
 class SequenceHit(NamedTuple):
@@ -96,7 +98,7 @@ def place_distances(gallery: GalleryVersion, queries: np.ndarray, order: Gallery
     q = queries.astype(np.float32)
     q_norms = (q * q).sum(axis=1)[:, None]
     start = 0
-    for chunk in gallery.segments.live_chunks(DISTANCE_CHUNK):
+    for chunk in gallery.segments.live_chunks(max(MIN_CHUNK_ROWS, DISTANCE_CELLS // max(1, len(q)))):
         rows = np.asarray(chunk, np.float32)
         d = np.maximum(q_norms + (rows * rows).sum(axis=1)[None, :] - 2.0 * q @ rows.T, 0.0)
         # Each place's minimum over its crops in this chunk: columns grouped by place, one reduceat.

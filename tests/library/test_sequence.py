@@ -290,6 +290,22 @@ def test_panorama_places_in_seq_order_are_the_min_over_their_crops(tmp_path):
         assert np.allclose(distances[:, place], everything[:, members].min(axis=1), atol=1e-5)
 
 
+def test_place_distances_take_the_minimum_across_chunk_boundaries(tmp_path, monkeypatch):
+    """A panorama's crops split over two scan chunks still give the place its nearest crop."""
+    import vpr.sequence_gallery as sequence_gallery
+
+    monkeypatch.setattr(sequence_gallery, "MIN_CHUNK_ROWS", 7)
+    monkeypatch.setattr(sequence_gallery, "DISTANCE_CELLS", 7)
+    vectors = route(30)
+    gallery = publish_route(GalleryStore(tmp_path), "turin", vectors, 3, np.arange(30), with_seq=True)
+    order = gallery_order(gallery)
+    queries = frames_along(vectors, np.array([2, 9, 25]), noise=0.3)
+    distances = place_distances(gallery, queries, order)
+    everything = difference_matrix(queries, gallery.descriptors(np.arange(len(gallery.items))))
+    expected = np.stack([everything[:, order.place_of == p].min(axis=1) for p in range(30)], axis=1)
+    assert np.allclose(distances, expected, atol=1e-5)
+
+
 def test_without_seq_the_build_order_is_the_sequence(tmp_path):
     vectors = route(20)
     gallery = publish_route(GalleryStore(tmp_path), "turin", vectors, 2, np.arange(20)[::-1], with_seq=False)
