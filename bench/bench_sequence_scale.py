@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -80,8 +81,12 @@ def main() -> None:
         store.publish("big", items, descriptors, MODEL_ID, "flat")
         publish_s = time.perf_counter() - started
         gallery = store.open("big")
+        pa.default_memory_pool().release_unused()  # the publish's cached scratch, so the next delta is the order's
         before_order = status_kb("RssAnon") * 1024
         places = gallery_order(gallery).places  # the order (an int32 per crop), kept with the version
+        # Arrow's allocator keeps the order's freed scratch (string columns) cached; handed back, what is
+        # left is what the order holds.
+        pa.default_memory_pool().release_unused()
         order_mb = (status_kb("RssAnon") * 1024 - before_order) / 2**20
         # The drive: crop 0 of panoramas 1000, 1001, ... (1×), each a noisy copy.
         truth = 1000 + np.arange(args.frames)
