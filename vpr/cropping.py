@@ -14,7 +14,9 @@ from vpr.datasets import ImageRecord
 from vpr.images import decode_image
 from vpr.panorama import PanoramaConfig, crop_panorama, cut_band, to_equirectangular
 
-CROP_COLUMNS = ("path", "lat", "lng", "city", "date", "heading", "pano_id", "crop_index", "pano_path")
+# `seq`: the panorama's sequence position (vpr.sequence), empty when it has none, so that a gallery built
+# from crops.csv keeps the panoramas' order.
+CROP_COLUMNS = ("path", "lat", "lng", "city", "date", "heading", "pano_id", "crop_index", "pano_path", "seq")
 
 
 def _save_jpeg(pixels: np.ndarray, path: Path, quality: int = 90) -> None:
@@ -80,6 +82,7 @@ def write_crop_manifest(records: list[ImageRecord], path: Path) -> None:
                     r.pano_id,
                     r.crop_index,
                     os.path.relpath(r.pano_path, base),
+                    "" if r.seq is None else r.seq,
                 ]
             )
     os.replace(temporary, path)

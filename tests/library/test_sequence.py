@@ -425,3 +425,25 @@ def test_a_bad_sequence_number_names_file_line_and_field(tmp_path, value):
     with pytest.raises(InputError) as caught:
         read_manifest(tmp_path / "m.csv")
     assert (caught.value.line, caught.value.field) == (3, "seq")
+
+
+def test_crops_keep_their_panoramas_sequence_order_through_crops_csv(tmp_path):
+    """`vpr crop` then a build from crops.csv: the panoramas' `seq` travels with each crop."""
+    from PIL import Image
+
+    from tests.support.factories import textured_image
+    from vpr.cropping import crop_records
+    from vpr.datasets import read_manifest, read_panorama_metadata
+    from vpr.panorama import PanoramaConfig
+
+    (tmp_path / "panoramas").mkdir()
+    for name in ("a", "b"):
+        Image.fromarray(textured_image(ord(name), 112, 224)).save(tmp_path / "panoramas" / f"{name}.jpg")
+    (tmp_path / "panoramas.csv").write_text("pano_id,lat,lng,heading,seq\na,45,7,0,7\nb,45,7.001,0,\n")
+    panoramas = read_panorama_metadata(tmp_path / "panoramas.csv", "turin")
+    config = PanoramaConfig(width=224, band_height=32, crop_count=3)
+    crops = crop_records(panoramas, tmp_path / "out", config)
+    assert [c.seq for c in crops] == [7, 7, 7, None, None, None]
+    again = read_manifest(tmp_path / "out" / "crops.csv")
+    assert [c.seq for c in again] == [7, 7, 7, None, None, None]
+    assert [c.crop_index for c in again] == [0, 1, 2, 0, 1, 2]
