@@ -148,7 +148,8 @@ class ClusterSearcher:
         )
         self.last_coverage = response.coverage
         self.incomplete_queries += 0 if complete else len(descriptors)
-        return [predictions_from_hits(list(r.hits)) for r in response.results]
+        calibration = calibration_for(self.embedder.model_id, self.calibrations)  # for the no-match flag
+        return [predictions_from_hits(list(r.hits), calibration=calibration) for r in response.results]
 
     def search_descriptors(
         self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
