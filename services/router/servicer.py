@@ -14,14 +14,16 @@ from services.router.fanout import ask_city_in_slices
 from services.router.hedging import LatencyTracker
 from services.router.registry import ShardRegistry
 from services.router.selection import touches
+from services.router.sequences import SequenceFrames
 from services.router.voting import group_crops, vote
 from services.runtime import abort, abort_for
 from vpr.cluster.requests import deadline_s
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
-from vpr.search import SearchOptions, by_distance, verified_lists
+from vpr.search import SearchOptions, by_distance, check_sequence_options, verified_lists
+from vpr.sequence import check_frames
 from vpr.v1 import common_pb2, router_pb2, router_pb2_grpc, shard_pb2
-from vpr.wire import descriptors_from_proto
+from vpr.wire import descriptors_from_proto, sequence_from_proto
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +45,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         self.registry = registry
         self.cache = cache
         self.tracker = tracker
+        self.sequences = SequenceFrames()  # online sequences' frames (SearchFrame)
 
     def _check(self, request: router_pb2.RouterSearchRequest) -> SearchOptions:
         """Library validation of the request (field names and allowed values in the messages)."""
@@ -62,6 +65,13 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 f"{request.queries.count} queries",
                 field="local_features",
             )
+        if request.HasField("sequence"):
+            # Checked here too, so a bad sequence is refused before any shard is asked.
+            sequence_from_proto(request.sequence)
+            check_sequence_options(options)
+            check_frames(request.queries.count)
+            if request.vote_groups:
+                raise InputError("a sequence's frames are not crops of one image to vote over", field="vote_groups")
         if request.vote_groups and request.queries.count % request.vote_groups:
             raise InputError(
                 f"{request.queries.count} queries cannot form {request.vote_groups} equal groups of crops",
@@ -130,6 +140,8 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             shard_request.circle.CopyFrom(request.circle)
         if request.HasField("rerank"):
             shard_request.rerank.CopyFrom(request.rerank)
+        if request.HasField("sequence"):
+            shard_request.sequence.CopyFrom(request.sequence)
         outcomes = await asyncio.gather(
             *(
                 ask_city_in_slices(
@@ -170,7 +182,9 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             per_query = []
             for q in range(request.queries.count):
                 lists = [list(o.response.results[q].hits) for o in answered]
-                if rerank and verified_lists(lists, lambda hit: hit.reranked):
+                if request.HasField("sequence"):  # each city's frame list comes best sequence score first
+                    per_query.append(merge_top_k(lists, request.k, distance=lambda hit: -hit.sequence_score))
+                elif rerank and verified_lists(lists, lambda hit: hit.reranked):
                     per_query.append(merge_top_k(lists, request.k, distance=lambda hit: -hit.score))
                 else:
                     merged = merge_top_k(by_distance(lists, rerank), request.k, distance=lambda hit: hit.distance)
@@ -223,6 +237,28 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 return response
         CACHE_MISSES.inc()
         return None
+
+    async def SearchFrame(self, request: router_pb2.SequenceFrameRequest, context) -> router_pb2.SequenceFrameResponse:
+        """One frame of an online sequence: a sequence search over the frames of it held here, up to this
+        one (services/router/sequences.py); this frame's answer comes back."""
+        try:
+            rows = self.sequences.add(request)
+        except VPRError as error:
+            await abort_for(context, error)
+        search = router_pb2.RouterSearchRequest()
+        search.CopyFrom(request.search)
+        search.queries.data = b"".join(rows)
+        search.queries.count = len(rows)
+        search.bypass_cache = True  # the held frames change with every frame: an entry would not be asked again
+        response = await self.Search(search, context)
+        return router_pb2.SequenceFrameResponse(
+            hits=response.results[-1],
+            frame=request.frame,
+            frames_used=len(rows),
+            coverage=response.coverage,
+            gallery_versions=dict(response.gallery_versions),
+            model_id=response.model_id,
+        )
 
     async def ListShards(self, request, context) -> router_pb2.ListShardsResponse:
         shards = []

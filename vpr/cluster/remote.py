@@ -139,6 +139,18 @@ class ClusterSearcher:
         self.last_coverage: router_pb2.Coverage | None = None
         self.incomplete_queries = 0
 
+    def search_sequence(self, descriptors: np.ndarray, options: SearchOptions, sequence) -> list[list[Prediction]]:
+        """The frames as one router request (a sequence is not cut into ROUTER_BATCH slices: each frame's
+        answer depends on the frames before it); each shard searches its city's order."""
+        request = search_request(descriptors, self.embedder.model_id, options, sequence=sequence)
+        response, complete = until_complete(
+            lambda: asyncio.run(self._search(request)), lambda answer: not answer.coverage.failed, self.retry_delays_s
+        )
+        self.last_coverage = response.coverage
+        self.incomplete_queries += 0 if complete else len(descriptors)
+        calibration = calibration_for(self.embedder.model_id, self.calibrations)  # for the no-match flag
+        return [predictions_from_hits(list(r.hits), calibration=calibration) for r in response.results]
+
     def search_descriptors(
         self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
     ) -> list[list[Prediction]]:

@@ -7,8 +7,41 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
+class SequenceFrameRequest(_message.Message):
+    __slots__ = ("sequence_id", "frame", "search")
+    SEQUENCE_ID_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    SEARCH_FIELD_NUMBER: _ClassVar[int]
+    sequence_id: str
+    frame: int
+    search: RouterSearchRequest
+    def __init__(self, sequence_id: _Optional[str] = ..., frame: _Optional[int] = ..., search: _Optional[_Union[RouterSearchRequest, _Mapping]] = ...) -> None: ...
+
+class SequenceFrameResponse(_message.Message):
+    __slots__ = ("hits", "frame", "frames_used", "coverage", "gallery_versions", "model_id")
+    class GalleryVersionsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_USED_FIELD_NUMBER: _ClassVar[int]
+    COVERAGE_FIELD_NUMBER: _ClassVar[int]
+    GALLERY_VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_ID_FIELD_NUMBER: _ClassVar[int]
+    hits: _common_pb2.HitList
+    frame: int
+    frames_used: int
+    coverage: Coverage
+    gallery_versions: _containers.ScalarMap[str, str]
+    model_id: str
+    def __init__(self, hits: _Optional[_Union[_common_pb2.HitList, _Mapping]] = ..., frame: _Optional[int] = ..., frames_used: _Optional[int] = ..., coverage: _Optional[_Union[Coverage, _Mapping]] = ..., gallery_versions: _Optional[_Mapping[str, str]] = ..., model_id: _Optional[str] = ...) -> None: ...
+
 class RouterSearchRequest(_message.Message):
-    __slots__ = ("queries", "k", "circle", "cities", "precision", "bypass_cache", "vote_groups", "rerank")
+    __slots__ = ("queries", "k", "circle", "cities", "precision", "bypass_cache", "vote_groups", "rerank", "sequence")
     QUERIES_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     CIRCLE_FIELD_NUMBER: _ClassVar[int]
@@ -17,6 +50,7 @@ class RouterSearchRequest(_message.Message):
     BYPASS_CACHE_FIELD_NUMBER: _ClassVar[int]
     VOTE_GROUPS_FIELD_NUMBER: _ClassVar[int]
     RERANK_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     queries: _common_pb2.DescriptorBatch
     k: int
     circle: _common_pb2.GeoCircle
@@ -25,7 +59,8 @@ class RouterSearchRequest(_message.Message):
     bypass_cache: bool
     vote_groups: int
     rerank: _common_pb2.RerankRequest
-    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., cities: _Optional[_Iterable[str]] = ..., precision: _Optional[int] = ..., bypass_cache: _Optional[bool] = ..., vote_groups: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ...) -> None: ...
+    sequence: _common_pb2.SequenceRequest
+    def __init__(self, queries: _Optional[_Union[_common_pb2.DescriptorBatch, _Mapping]] = ..., k: _Optional[int] = ..., circle: _Optional[_Union[_common_pb2.GeoCircle, _Mapping]] = ..., cities: _Optional[_Iterable[str]] = ..., precision: _Optional[int] = ..., bypass_cache: _Optional[bool] = ..., vote_groups: _Optional[int] = ..., rerank: _Optional[_Union[_common_pb2.RerankRequest, _Mapping]] = ..., sequence: _Optional[_Union[_common_pb2.SequenceRequest, _Mapping]] = ...) -> None: ...
 
 class ShardFailure(_message.Message):
     __slots__ = ("city", "address", "reason")
