@@ -3,8 +3,10 @@
 The world is a grid of square blocks (some left open as piazzas) in a local metric frame (x east, y north,
 z up) around a real lat/lng, with street centre lines at multiples of PITCH_M. Every block face is split into
 buildings whose look is drawn from an RNG keyed by (city, seed, block, face, segment), so the world never
-depends on what was rendered before. Panoramas and perspective photos share one column ray caster: with pitch
-0, each image column is a horizontal ray and a pixel's height on the facade it hits is
+depends on what was rendered before. With style="repetitive", every block face is instead a row of equal
+buildings drawn from the same two facade modules city-wide, only the wall paint varying per block (REPEAT_*):
+the hard case, where wrong places share many local matches. Panoramas and perspective photos share one column
+ray caster: with pitch 0, each image column is a horizontal ray and a pixel's height on the facade it hits is
 `camera height + T(row) * D(column)` for both cameras, which keeps the two physically consistent.
 
 Conventions (shared with vpr.panorama): heading h looks along (sin h, cos h) in (east, north); panorama column x
@@ -46,6 +48,14 @@ Z_RES, Z_MAX_M = 16, 56  # vertical profile samples per metre, tallest building
 _QN = Z_RES * Z_MAX_M + 1
 _KSEG = 5  # most buildings on one block face
 _ROWS_PER_CHUNK = 48  # keeps the per-pixel temporaries in cache
+STYLES = ("default", "repetitive")
+# The repetitive style: every block face is REPEAT_SEGMENTS equal buildings alternating between REPEAT_MODULES
+# facade modules, the same ones all over the city (window grids, shops, signs, heights; lamps are regular anyway),
+# so wrong places share many local matches and only large-scale cues tell places apart: each block's wall paint
+# (every RGB channel scaled by 1 ± REPEAT_BLOCK_TINT), piazzas, the sun's side. Without the tint, the global
+# descriptor is as lost as the local matches (bench/suite_synthetic.py measured both at about 0.1-0.15 R@1), and
+# re-ranking could not be shown overriding a right global answer.
+REPEAT_SEGMENTS, REPEAT_MODULES, REPEAT_BLOCK_TINT = 4, 2, 0.3
 
 # Vertical zones of a facade (a function of height only); the column class (window, shutter, shop...) then
 # decides each zone's material, so a pixel costs one profile lookup and one colour lookup.
@@ -176,8 +186,10 @@ class QueryDefaults:
 class SyntheticCity:
     """The block grid and every building's parameters; renders panoramas and perspective photos."""
 
-    def __init__(self, name: str, lat: float, lng: float, seed: int = 0):
-        self.name, self.lat, self.lng, self.seed = name, float(lat), float(lng), int(seed)
+    def __init__(self, name: str, lat: float, lng: float, seed: int = 0, style: str = "default"):
+        if style not in STYLES:
+            raise InputError(f"unknown style {style!r}; known: {', '.join(STYLES)}", field="style")
+        self.name, self.lat, self.lng, self.seed, self.style = name, float(lat), float(lng), int(seed), style
         self._key = [zlib.crc32(name.encode()), self.seed]
         rng = np.random.default_rng(self._key)
         sun = rng.uniform(0, 2 * math.pi)
@@ -204,15 +216,26 @@ class SyntheticCity:
         nb = len(self._blk_ij) * 4 * _KSEG
         cuts = np.full((len(self._blk_ij), 4, _KSEG + 1), np.inf)
         draws = np.zeros((nb + 1, 80))
+        # What hashed details (sign letters, lit windows) are keyed by: the building, or its module when repetitive.
+        self._look = np.arange(nb + 1)
+        repetitive = self.style == "repetitive"
+        modules = np.random.default_rng([*self._key, 21]).random((REPEAT_MODULES, 80))
         for blk, (i, j) in enumerate(self._blk_ij):
             for face in range(4):
                 base = [*self._key, int(i) + 1000, int(j) + 1000, face]
-                n = int(np.random.default_rng(base).integers(2, _KSEG + 1))
-                widths = 6.0 + (BLOCK_M - 6.0 * n) * np.random.default_rng(base + [99]).dirichlet(np.ones(n))
+                if repetitive:
+                    n, widths = REPEAT_SEGMENTS, np.full(REPEAT_SEGMENTS, BLOCK_M / REPEAT_SEGMENTS)
+                else:
+                    n = int(np.random.default_rng(base).integers(2, _KSEG + 1))
+                    widths = 6.0 + (BLOCK_M - 6.0 * n) * np.random.default_rng(base + [99]).dirichlet(np.ones(n))
                 cuts[blk, face, : n + 1] = np.concatenate([[0.0], np.cumsum(widths)])
                 cuts[blk, face, n] = BLOCK_M
                 for seg in range(n):
-                    draws[(blk * 4 + face) * _KSEG + seg] = np.random.default_rng(base + [seg]).random(80)
+                    k = (blk * 4 + face) * _KSEG + seg
+                    if repetitive:
+                        draws[k], self._look[k] = modules[seg % REPEAT_MODULES], seg % REPEAT_MODULES
+                    else:
+                        draws[k] = np.random.default_rng(base + [seg]).random(80)
         self._cuts = cuts
         r = iter(draws.T)
         u = lambda lo=0.0, hi=1.0: lo + (hi - lo) * next(r)  # noqa: E731  (one fresh uniform per building)
@@ -220,6 +243,7 @@ class SyntheticCity:
             "start": np.append(cuts[:, :, :_KSEG].ravel(), 0.0),
             "width": np.append(np.diff(np.where(np.isinf(cuts), BLOCK_M, cuts), axis=2).ravel(), 1.0),
         }
+
         # A skyline of low, middling and tall buildings: the sky line is a strong cue for a global descriptor.
         b["floors"] = np.choose(
             np.searchsorted([0.2, 0.8], u()), [np.floor(u(1, 3)), np.floor(u(3, 8)), np.floor(u(8, 12))]
@@ -279,6 +303,12 @@ class SyntheticCity:
         pal = np.zeros((nb + 1, _NMAT, 3))
         for mat, rgb in colours.items():
             pal[:, mat] = rgb
+        if repetitive:  # each block's walls painted their own tint: a large-scale cue, the shapes stay the same
+            tint = 1 + REPEAT_BLOCK_TINT * np.random.default_rng([*self._key, 23]).uniform(
+                -1, 1, (len(self._blk_ij), 3)
+            )
+            walls = [M_WALL, M_WALL_ALT, M_CORNICE, M_EDGE, M_GF_WALL, M_GF_MORTAR, M_PLINTH, M_PILASTER, M_SURROUND]
+            pal[:-1, walls] = np.minimum(pal[:-1, walls] * np.repeat(tint, 4 * _KSEG, axis=0)[:, None], 1)
         self._pal = pal.astype(np.float32)
         self._build_profiles()
 
@@ -435,7 +465,7 @@ class SyntheticCity:
         gcls[np.abs(ul / su - np.floor(ul / su) - b["door_at"][bid]) * su < 0.55] = G_DOOR
         # Sign lettering: 0.1 m stroke columns, three per letter then a gap, over the middle of each shop unit.
         slot = np.floor(ul / 0.1).astype(np.int64)
-        glyph = (bid * 7919 + slot * 104729) % 9973 % (len(_GLYPHS) - 1) + 1
+        glyph = (self._look[bid] * 7919 + slot * 104729) % 9973 % (len(_GLYPHS) - 1) + 1
         glyph[(slot % 4 == 0) & (glyph > 3)] = 1  # most letters start with a full stroke
         glyph[(slot % 4 == 3) | (fs > 0.3)] = 0
         mats = _MAT[ucls, gcls, glyph]
@@ -538,7 +568,8 @@ class SyntheticCity:
         q0 = np.float32(cam_h * Z_RES + 1)
         pbase = (bid * _QN).astype(np.int32)
         cbase = (np.arange(ncol) * _NCODE).astype(np.int32)
-        colkey = ((bid.astype(np.uint64) * 7919 + (ix + 1000).astype(np.uint64) * 104729) % 2**32).astype(np.uint32)
+        look = self._look[bid].astype(np.uint64)  # lit windows: per building, or per module when repetitive
+        colkey = ((look * 7919 + (ix + 1000).astype(np.uint64) * 104729) % 2**32).astype(np.uint32)
         lit_thr = (self._b["lit_frac"][bid] * 256).astype(np.uint32)
         pole_cols = np.flatnonzero(np.isfinite(tp))
         tpl = (tp[pole_cols] / L[pole_cols]).astype(np.float32)
@@ -749,52 +780,24 @@ class SyntheticCity:
         return out
 
 
-def write_city(
-    name: str,
+def write_queries(
+    city: SyntheticCity,
     out_dir,
-    n_panoramas: int = 100,
-    n_queries: int = 60,
-    seed: int = 0,
+    panos: np.ndarray,
+    n_queries: int,
     query_defaults: QueryDefaults = QueryDefaults(),
+    stem: str = "queries",
     progress: Callable[[int, int], None] | None = None,
-    pano_height: int = 1792,
-    center: tuple[float, float] | None = None,
-) -> dict:
-    """Generate a city's panoramas, POIs and ground-truth queries under out_dir; returns the paths written."""
-    if center is None and name not in DEMO_CITIES:
-        raise NotFoundError(
-            f"unknown demo city {name!r}; known: {', '.join(DEMO_CITIES)} (or pass center)", field="city"
-        )
-    city = SyntheticCity(name, *(center or DEMO_CITIES[name]), seed=seed)
+) -> str:
+    """Ground-truth query photos near the panoramas at `panos` (east/north) into out_dir/<stem>/ and <stem>.csv
+    (so one gallery can get several query sets); returns the CSV's path."""
     out = Path(out_dir)
-    (out / "panoramas").mkdir(parents=True, exist_ok=True)
-    (out / "queries").mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng([*city._key, 11])
-    panos = city.pano_positions(n_panoramas)
-    total, done = n_panoramas + n_queries, 0
-    pano_ll = []
-    with open(out / "panoramas.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["pano_id", "path", "lat", "lng", "date", "city", "heading"])
-        for k, (east, north) in enumerate(panos):
-            heading = round(float(rng.uniform(0, 360)), 2)
-            date = f"{rng.integers(2008, 2025)}-{rng.integers(1, 13):02d}"
-            lat, lng = (round(float(v), 7) for v in offset_to_lat_lng(city.lat, city.lng, east, north))
-            pano_id = f"{name}_p{k:05d}"
-            image = city.render_panorama(east, north, heading, height=pano_height, width=2 * pano_height)
-            Image.fromarray(image).save(out / "panoramas" / f"{pano_id}.jpg", quality=90)
-            w.writerow([pano_id, f"panoramas/{pano_id}.jpg", f"{lat:.7f}", f"{lng:.7f}", date, name, heading])
-            pano_ll.append((lat, lng))
-            done += 1
-            if progress:
-                progress(done, total)
-    with open(out / "pois.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["name", "lat", "lng", "kind"])
-        for poi in city.pois():
-            w.writerow([poi["name"], f"{poi['lat']:.7f}", f"{poi['lng']:.7f}", poi["kind"]])
-    pano_ll = np.array(pano_ll)
-    with open(out / "queries.csv", "w", newline="") as f:
+    (out / stem).mkdir(parents=True, exist_ok=True)
+    # The panoramas' positions as written (rounded to 7 decimals), so offset_m agrees with the CSVs.
+    pano_ll = np.array(
+        [[round(float(v), 7) for v in offset_to_lat_lng(city.lat, city.lng, east, north)] for east, north in panos]
+    ).reshape(-1, 2)
+    with open(out / f"{stem}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["path", "lat", "lng", "city", "heading", "fov_deg", "night", "offset_m"])
         for k, q in enumerate(city.sample_queries(panos, n_queries, query_defaults)):
@@ -809,14 +812,75 @@ def write_city(
                 query_defaults.height,
                 night=q["night"],
             )
-            path = f"queries/{name}_q{k:04d}.jpg"
+            path = f"{stem}/{city.name}_q{k:04d}.jpg"
             Image.fromarray(image).save(out / path, quality=90)
             w.writerow(
-                [path, f"{lat:.7f}", f"{lng:.7f}", name, q["heading"], q["fov_deg"], int(q["night"]), f"{offset:.2f}"]
+                [
+                    path,
+                    f"{lat:.7f}",
+                    f"{lng:.7f}",
+                    city.name,
+                    q["heading"],
+                    q["fov_deg"],
+                    int(q["night"]),
+                    f"{offset:.2f}",
+                ]
             )
+            if progress:
+                progress(k + 1, n_queries)
+    return str(out / f"{stem}.csv")
+
+
+def write_city(
+    name: str,
+    out_dir,
+    n_panoramas: int = 100,
+    n_queries: int = 60,
+    seed: int = 0,
+    query_defaults: QueryDefaults = QueryDefaults(),
+    progress: Callable[[int, int], None] | None = None,
+    pano_height: int = 1792,
+    center: tuple[float, float] | None = None,
+    style: str = "default",
+) -> dict:
+    """Generate a city's panoramas, POIs and ground-truth queries under out_dir; returns the paths written."""
+    if center is None and name not in DEMO_CITIES:
+        raise NotFoundError(
+            f"unknown demo city {name!r}; known: {', '.join(DEMO_CITIES)} (or pass center)", field="city"
+        )
+    city = SyntheticCity(name, *(center or DEMO_CITIES[name]), seed=seed, style=style)
+    out = Path(out_dir)
+    (out / "panoramas").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([*city._key, 11])
+    panos = city.pano_positions(n_panoramas)
+    total, done = n_panoramas + n_queries, 0
+    with open(out / "panoramas.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["pano_id", "path", "lat", "lng", "date", "city", "heading"])
+        for k, (east, north) in enumerate(panos):
+            heading = round(float(rng.uniform(0, 360)), 2)
+            date = f"{rng.integers(2008, 2025)}-{rng.integers(1, 13):02d}"
+            lat, lng = (round(float(v), 7) for v in offset_to_lat_lng(city.lat, city.lng, east, north))
+            pano_id = f"{name}_p{k:05d}"
+            image = city.render_panorama(east, north, heading, height=pano_height, width=2 * pano_height)
+            Image.fromarray(image).save(out / "panoramas" / f"{pano_id}.jpg", quality=90)
+            w.writerow([pano_id, f"panoramas/{pano_id}.jpg", f"{lat:.7f}", f"{lng:.7f}", date, name, heading])
             done += 1
             if progress:
                 progress(done, total)
+    with open(out / "pois.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "lat", "lng", "kind"])
+        for poi in city.pois():
+            w.writerow([poi["name"], f"{poi['lat']:.7f}", f"{poi['lng']:.7f}", poi["kind"]])
+    write_queries(
+        city,
+        out,
+        panos,
+        n_queries,
+        query_defaults,
+        progress=(lambda d, _: progress(n_panoramas + d, total)) if progress else None,
+    )
     return {
         "root": str(out),
         "panoramas_csv": str(out / "panoramas.csv"),

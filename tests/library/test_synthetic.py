@@ -1,14 +1,25 @@
 """The synthetic city: determinism, camera conventions, query placement, files written."""
 
 import csv
+import hashlib
 import math
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from vpr.errors import InputError
 from vpr.geo import haversine_m, lat_lng_to_offset
-from vpr.synthetic import DEMO_CITIES, PANO_SPACING_M, PITCH_M, STREET_M, QueryDefaults, SyntheticCity, write_city
+from vpr.synthetic import (
+    DEMO_CITIES,
+    PANO_SPACING_M,
+    PITCH_M,
+    STREET_M,
+    QueryDefaults,
+    SyntheticCity,
+    write_city,
+    write_queries,
+)
 
 
 @pytest.fixture(scope="module")
@@ -172,3 +183,69 @@ def test_write_city_tiny(tmp_path):
         assert 3.0 <= d <= 15.0 and float(q["offset_m"]) == pytest.approx(d, abs=0.01)
     with open(paths["pois_csv"]) as f:
         assert next(csv.reader(f)) == ["name", "lat", "lng", "kind"]
+
+
+def test_default_style_renders_as_before(turin):
+    # SHA-256 of these renders at main 3085bc2, before the repetitive style: the demo cities' images (and so
+    # their galleries and every figure measured on them) must not change when the renderer gains options.
+    digest = hashlib.sha256()
+    for night in (False, True):
+        digest.update(turin.render_panorama(13.5, 0.0, 33.0, night, 128, 256).tobytes())
+        digest.update(turin.render_perspective(30.0, 2.0, 120.0, 70.0, 160, 120, night=night).tobytes())
+    assert digest.hexdigest() == "f015896f504fae7b6f534118f3c834d7b8432b0813468d6d969deac978ee593f"
+
+
+def facade_view(city, east, north):
+    """A narrow day photo of the facade north of an east-west street, so nothing far away is in view."""
+    return city.render_perspective(east, north, 0.0, 50.0, 160, 120).astype(int)
+
+
+def shapes(photo):
+    """Where a pixel has the colour of the one above it: the outline of the materials, blind to the wall paint
+    (a flat-shaded facade pixel and its neighbour in the same column share fog and light)."""
+    return np.all(photo[1:] == photo[:-1], axis=2)
+
+
+def test_repetitive_style_repeats_facades_across_blocks():
+    # Same spot within a block, two blocks east and two blocks north: in the repetitive style the facades have
+    # exactly the same shapes and differ only in each block's paint; in the default style the shapes differ.
+    spots = [(PITCH_M / 2 + 3.0, 1.0), (PITCH_M / 2 + 3.0 + 2 * PITCH_M, 1.0), (PITCH_M / 2 + 3.0, 1.0 + 2 * PITCH_M)]
+    for style in ("repetitive", "default"):
+        city = SyntheticCity("suite-repetitive", 44.4949, 11.3426, seed=23, style=style)
+        assert city.inside_building(*np.array([(e, n + STREET_M) for e, n in spots]).T).all()  # no piazza in view
+        first, *others = (facade_view(city, e, n) for e, n in spots)
+        for other in others:
+            agree = np.mean(shapes(first) == shapes(other))
+            if style == "repetitive":
+                assert agree == 1.0 and np.abs(first - other).mean() > 2.0  # same outlines, another tint
+            else:
+                assert agree < 0.97
+    # Within a block the two modules alternate: 10 m further along, the facade is the other module.
+    repetitive = SyntheticCity("suite-repetitive", 44.4949, 11.3426, seed=23, style="repetitive")
+    east, north = spots[0]
+    a, b = facade_view(repetitive, east, north), facade_view(repetitive, east + 10.0, north)
+    assert np.mean(shapes(a) == shapes(b)) < 0.97 and np.abs(a - b).mean() > 10.0
+
+
+def test_unknown_style_is_refused():
+    with pytest.raises(InputError, match="style"):
+        SyntheticCity("x", 45.0, 7.0, style="gothic")
+
+
+def test_several_query_sets_for_one_gallery(tmp_path):
+    city = SyntheticCity("suite-synthetic", 44.4949, 11.3426, seed=23)
+    panos = city.pano_positions(5)
+    day = write_queries(city, tmp_path, panos, 3, QueryDefaults(night_fraction=0.0, width=64, height=48), stem="day")
+    night = write_queries(
+        city, tmp_path, panos, 3, QueryDefaults(night_fraction=1.0, width=64, height=48), stem="night"
+    )
+    rows = {}
+    for name, path in (("day", day), ("night", night)):
+        with open(path) as f:
+            rows[name] = list(csv.DictReader(f))
+        assert all((tmp_path / r["path"]).exists() and r["path"].startswith(f"{name}/") for r in rows[name])
+    assert [r["night"] for r in rows["day"]] == ["0"] * 3 and [r["night"] for r in rows["night"]] == ["1"] * 3
+    # The sampler is keyed by the city: the night set stands where the day set stands (a paired comparison).
+    assert [(r["lat"], r["lng"], r["heading"]) for r in rows["day"]] == [
+        (r["lat"], r["lng"], r["heading"]) for r in rows["night"]
+    ]
