@@ -41,6 +41,11 @@ Measured 2026-12-16 at the defaults (80 panoramas, 60 queries each; 520 s from s
     repetitive-day        60     0.217 [0.12, 0.33]         0.133 [0.05, 0.22] 0.850         0.85     4     9
     repetitive-night      60     0.133 [0.05, 0.22]         0.083 [0.02, 0.15] 0.767         0.90     3     6
 
+A random panorama lies within 25 m of a query for 0.06 of them (0.02 for viewpoint). With --queries 200 (the
+first 60 are the same queries), the repetitive drop holds by day and all but vanishes at night, where the
+global ranking is near chance too: repetitive-day 0.205 -> 0.135 (14 fixed, 28 broke), repetitive-night
+0.125 -> 0.115 (16, 18), synthetic-day 0.450 -> 0.665 (57, 14).
+
 The repetitive style was shaped by this bench so that it shows re-ranking overriding right global answers:
 identical modules without the block tint left both rankings near chance (day 0.100 global, 0.083 re-ranked;
 night 0.150, 0.100), and giving each building its own height made re-ranking win (0.133 -> 0.183). Its
