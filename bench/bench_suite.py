@@ -27,6 +27,7 @@ from PIL import Image, ImageFilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import suite_synthetic  # noqa: E402
 from bench_gardens_point import DEFAULT_DATA, PAIRS  # noqa: E402
 from rerank_rules import choose_overtake, load, sweep  # noqa: E402
 
@@ -76,7 +77,9 @@ class Condition:
     database_csv: Path
     queries_csv: Path
     city: str
-    degrade: str | None = None
+    degrade: str | None = None  # a key of DEGRADATIONS, applied to every query
+    panoramas: bool = False  # the database is panorama metadata, cut into crops by the build
+    pois_csv: Path | None = None
 
 
 def gp_conditions(data: Path, degraded: bool) -> list[Condition]:
@@ -87,6 +90,14 @@ def gp_conditions(data: Path, degraded: bool) -> list[Condition]:
             label = f"gp {db}→{q}" + (f" {d}" if d else "")
             out.append(Condition(label, data / f"{db}.csv", data / f"{q}.csv", db.replace("_", "-"), d))
     return out
+
+
+def synthetic_conditions(out_dir: Path, queries: int) -> list[Condition]:
+    """The synthetic city (day, night, viewpoint) and its repetitive style (bench/suite_synthetic.py)."""
+    return [
+        Condition(f"synthetic {c.name}", c.database_csv, c.queries_csv, c.city, panoramas=True, pois_csv=c.pois_csv)
+        for c in suite_synthetic.conditions(out_dir, n_queries=queries)
+    ]
 
 
 def read_queries(csv_path: Path) -> list[tuple[str, float, float]]:
@@ -104,15 +115,19 @@ def query_pixels(path: str, degrade: str | None) -> np.ndarray:
 GEOMETRIES = {
     "F": {},  # the served settings
     "H": {"geometry": "homography", "threshold": 1.0, "extra_threshold": 0.6},
+    # stricter variants (--geometries F,F03,F015,H2): the served threshold accepts most mutual matches
+    "F03": {"threshold": 0.3, "extra_threshold": 0.2},
+    "F015": {"threshold": 0.15, "extra_threshold": 0.1},
+    "H2": {"geometry": "homography", "threshold": 2.0, "extra_threshold": 1.25},
 }
 
 
-def dump_condition(api: VPR, cond: Condition, out: Path, batch: int = 8) -> Path:
+def dump_condition(api: VPR, cond: Condition, out: Path, batch: int = 8, geometries=("F", "H")) -> Path:
     path = out / f"{cond.name.replace(' ', '_').replace('→', '-')}.npz"
     if path.exists():
         return path
-    if cond.database_csv.suffix == ".csv" and "panoramas" in cond.database_csv.name:
-        api.build(cond.city, panoramas=cond.database_csv)
+    if cond.panoramas:
+        api.build(cond.city, panoramas=cond.database_csv, pois=cond.pois_csv)
     else:
         api.build(cond.city, cond.database_csv)
     api.prepare_rerank(cond.city)
@@ -120,10 +135,10 @@ def dump_condition(api: VPR, cond: Condition, out: Path, batch: int = 8) -> Path
     reranker = api.reranker()
     cache = reranker.cache(cond.city)
     served = reranker.settings
-    levels = {g: dataclasses.replace(served, **kw).levels() for g, kw in GEOMETRIES.items()}
+    levels = {g: dataclasses.replace(served, **GEOMETRIES[g]).levels() for g in geometries}
     queries = read_queries(cond.queries_csv)
     rec: dict[str, list] = {"dist": [], "cand_ll": [], "truth": [], "qcells": [], "ccells": [], "matches": []}
-    for g in GEOMETRIES:
+    for g in geometries:
         rec[f"inl_{g}"] = []
     t0 = time.time()
     for start in range(0, len(queries), batch):
@@ -159,13 +174,6 @@ def dump_condition(api: VPR, cond: Condition, out: Path, batch: int = 8) -> Path
     return path
 
 
-def bootstrap_interval(hits: np.ndarray, rounds: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95 % percentile interval of the mean of 0/1 outcomes, by resampling the queries."""
-    rng = np.random.default_rng(seed)
-    means = rng.choice(hits.astype(np.float64), size=(rounds, len(hits))).mean(1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
-
-
 def table(paths: list[Path], settings: RerankSettings) -> list[dict]:
     """One row per condition: global and re-ranked R@1 with bootstrap intervals, the share of queries
     whose first answer re-ranking changed, and the share where the best-verified candidate was held
@@ -187,9 +195,9 @@ def table(paths: list[Path], settings: RerankSettings) -> list[dict]:
             "condition": d["name"],
             "queries": len(q),
             "global_r1": float(g_hits.mean()),
-            "global_ci": bootstrap_interval(g_hits),
+            "global_ci": suite_synthetic.bootstrap_ci(g_hits),
             "reranked_r1": float(r_hits.mean()),
-            "reranked_ci": bootstrap_interval(r_hits),
+            "reranked_ci": suite_synthetic.bootstrap_ci(r_hits),
             "changed": float((top != 0).mean()),
             "held": float(((unhandicapped != 0) & (top == 0)).mean()),
         }
@@ -204,14 +212,34 @@ def table(paths: list[Path], settings: RerankSettings) -> list[dict]:
     return rows
 
 
+def seeds(api: VPR, data: Path, settings: RerankSettings, count: int = 5) -> None:
+    """Gardens Point R@1 through the product's own evaluation (VPR.evaluate, re-ranked) at `count` RANSAC
+    seeds, per pair: the seed spread, and a check that the dump's replay agrees with the served path."""
+    print(f"\n{'pair':<26} " + " ".join(f"{'seed ' + str(s):>7}" for s in range(count)) + f" {'mean':>7}")
+    for db, q in PAIRS:
+        city = db.replace("_", "-")
+        api.build(city, data / f"{db}.csv")
+        r1 = []
+        for seed in range(count):
+            api.rerank_settings = dataclasses.replace(settings, seed=seed)
+            report = api.evaluate(data / f"{q}.csv", city=city, radius_m=RADIUS_M, k=K, rerank=True, rerank_k=K)
+            r1.append(report["recall"]["R@1"])
+        print(f"{db + ' → ' + q:<26} " + " ".join(f"{x:7.3f}" for x in r1) + f" {np.mean(r1):7.3f}", flush=True)
+    api.rerank_settings = None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("mode", choices=("dump", "sweep", "choose", "table"))
-    parser.add_argument("--conditions", default="gp,gp-degraded")
+    parser.add_argument("mode", choices=("dump", "sweep", "choose", "table", "seeds"))
+    parser.add_argument("--conditions", default="gp,gp-degraded,synthetic")
+    parser.add_argument("--synthetic", type=Path, default=Path("var/bench/suite_synthetic"), help="Rendered here.")
+    parser.add_argument("--synthetic-queries", type=int, default=200, help="Queries per synthetic condition.")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--out", type=Path, default=Path("var/bench/suite"))
     parser.add_argument("--store", type=Path, default=Path("var/bench/suite_store"))
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--geometries", default="F,H", help="Verification variants dumped (keys of GEOMETRIES).")
+    parser.add_argument("--only", default="", help="Dump only the conditions of these names (,).")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.mode == "dump":
@@ -220,12 +248,19 @@ def main() -> None:
         if "gp" in wanted:
             conds += gp_conditions(args.data, degraded=False)
         if "gp-degraded" in wanted:
-            conds += [c for c in gp_conditions(args.data, degraded=True)]
+            conds += gp_conditions(args.data, degraded=True)
+        if "synthetic" in wanted:
+            conds += synthetic_conditions(args.synthetic, args.synthetic_queries)
         api = VPR(args.store, progress=False, engine="onnxruntime")
+        if args.only:
+            conds = [c for c in conds if c.name in args.only.split(",")]
         for cond in conds:
-            print(f"dump {cond.name} -> {dump_condition(api, cond, args.out)}", flush=True)
+            path = dump_condition(api, cond, args.out, geometries=tuple(args.geometries.split(",")))
+            print(f"dump {cond.name} -> {path}", flush=True)
     elif args.mode == "sweep":
         sweep(sorted(args.out.glob("*.npz")))
+    elif args.mode == "seeds":
+        seeds(VPR(args.store, progress=False, engine="onnxruntime"), args.data, MULTI_SCALE_SETTINGS)
     elif args.mode == "choose":
         choose_overtake(sorted(args.out.glob("*.npz")))
     else:

@@ -124,9 +124,14 @@ def target_size(width: int, height: int, long_side: int = DEFAULT_LONG_SIDE) -> 
 
 
 def resize_long_side(pixels: np.ndarray, long_side: int = DEFAULT_LONG_SIDE) -> np.ndarray:
-    """Resize H×W×3 uint8 so the long side is `long_side` (960×540 → 320×180, 512² → 320²)."""
+    """Resize H×W×3 uint8 so the long side is `long_side` (960×540 → 320×180, 512² → 320²).
+
+    Shrinking is bilinear; enlarging a small frame is bicubic, which bench/bench_small_frames.py chose on
+    Gardens Point queries shrunk to 64-160 px (a sharper upscale keeps more of a tiny frame's edges)."""
     height, width = pixels.shape[:2]
     size = target_size(width, height, long_side)
     if size == (width, height):
         return pixels
+    if size[0] > width:
+        return np.asarray(Image.fromarray(pixels).resize(size, Image.Resampling.BICUBIC))
     return np.asarray(Image.fromarray(pixels).resize(size, Image.Resampling.BILINEAR, reducing_gap=2.0))

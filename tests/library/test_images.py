@@ -98,3 +98,21 @@ def test_a_png_whose_chunk_lengths_lie_is_an_input_error():
     data[at : at + 4] = struct.pack(">I", struct.unpack(">I", data[at : at + 4])[0] // 2)
     with pytest.raises(InputError, match="not a readable image.*broken PNG"):
         decode_image(bytes(data), source="lying.png")
+
+
+def test_small_frames_are_enlarged_bicubic_and_large_ones_shrunk_bilinear():
+    """The input policy: a tiny frame's upscale is bicubic (sharper edges than bilinear, which
+    bench/bench_small_frames.py measured to help), a large image's downscale stays bilinear."""
+    from PIL import Image
+
+    board = (np.indices((8, 16)).sum(0) % 2 * 255).astype(np.uint8)
+    tiny = np.repeat(board[..., None], 3, axis=2)
+    big = resize_long_side(tiny, 128)
+    assert big.shape == (64, 128, 3)
+    bilinear = np.asarray(Image.fromarray(tiny).resize((128, 64), Image.Resampling.BILINEAR))
+    edges = lambda image: np.abs(np.diff(image[..., 0].astype(np.int32), axis=1)).sum()  # noqa: E731
+    assert edges(big) > 1.05 * edges(bilinear)
+    photo = np.random.default_rng(0).integers(0, 256, (360, 640, 3), dtype=np.uint8)
+    shrunk = resize_long_side(photo, 320)
+    expected = np.asarray(Image.fromarray(photo).resize((320, 180), Image.Resampling.BILINEAR, reducing_gap=2.0))
+    assert np.array_equal(shrunk, expected)
