@@ -18,6 +18,12 @@ index (what a city past the cap gets, without the place contrast), no place cont
 (vpr.sequence), SeqSLAM's local contrast window
 (radius 10) instead of the whole row, and a narrow speed range (0.8-1.25). ms/frame: the sequence search per frame (embedding excluded),
 median of the lengths' runs. JSON goes to var/bench/sequence.json. The data is read from shared/.
+
+Synthetic drives (`--parts drives`, bench/drive_walks.py): city seed 31's route, its 61 panoramas (7
+crops each) ordered along the streets by `seq`, and dash-cam drives along it at 0.5×, 1× and 2× the
+gallery's spacing (120, 60 and 30 frames, vpr.synthetic_drives), each one sequence searched online as
+above. A frame is right when its top-1 crop's panorama lies within ±2 places (27 m) of the panorama
+nearest the frame. The issue's goal: at L = 10, 0.5× and 2× at least the 1× figure minus 0.05.
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from gp_walks import DEFAULT_DATA, city_of, prepare, query_descriptors, walk
+from drive_walks import GALLERY, drive, drive_descriptors, prepare_drives
+from gp_walks import DEFAULT_DATA, api_for, city_of, prepare, query_descriptors, walk
 
 from vpr.search import SearchOptions
 from vpr.sequence import SequenceOptions
@@ -63,13 +70,56 @@ def run_sequence(searcher, descriptors, options, sequence) -> tuple[list, float]
     return results, 1000 * (time.perf_counter() - started) / len(descriptors)
 
 
+def bench_drives(api, root: Path) -> list[dict]:
+    """Sequence R@1 beside single frames on the synthetic drives, per speed and length."""
+    files = prepare_drives(api, root)
+    searcher = api.searcher()
+    gallery = api.store.open(GALLERY)
+    options = SearchOptions(k=1, cities=(GALLERY,))
+    rows = []
+    for speed, csv_path in files["drives"].items():
+        descriptors, truth = drive_descriptors(api, csv_path), drive(csv_path)[1]
+        row = {"speed": speed, "frames": len(descriptors)}
+        row["single"] = recall_at_1(searcher.search_descriptors(descriptors, options), truth, gallery)
+        for length in LENGTHS:
+            results, row[f"ms{length}"] = run_sequence(searcher, descriptors, options, SequenceOptions(length=length))
+            row[f"L{length}"] = recall_at_1(results, truth, gallery)
+        rows.append(row)
+        print(
+            f"drives {speed:>4} frames {len(descriptors):>3} single {row['single']:.3f}  "
+            + "  ".join(f"L={n} {row[f'L{n}']:.3f}" for n in LENGTHS),
+            flush=True,
+        )
+    print("\nSynthetic drives (seed 31), R@1 within ±2 places, online, default options")
+    print("| speed | frames | single frame | L=1 | L=5 | L=10 | L=20 |")
+    print("|---|---|---|---|---|---|---|")
+    for row in rows:
+        cells = " | ".join(f"{row[f'L{n}']:.3f}" for n in LENGTHS)
+        print(f"| {row['speed']} | {row['frames']} | {row['single']:.3f} | {cells} |")
+    at = {row["speed"]: row["L10"] for row in rows}
+    worst = min(at["0.5x"], at["2x"])
+    print(
+        f"goal L=10: min(0.5×, 2×) {worst:.3f} ≥ 1× {at['1x']:.3f} − 0.05: {'met' if worst >= at['1x'] - 0.05 else 'NOT met'}"
+    )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--store", type=Path, default=Path("var/bench/sequence_store"))
     parser.add_argument("--out", type=Path, default=Path("var/bench"))
+    parser.add_argument("--drives", type=Path, default=Path("var/bench/drives"), help="where drives are rendered")
+    parser.add_argument("--parts", default="gp,drives", help="gp (Gardens Point), drives (synthetic), or both")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    parts = set(args.parts.split(","))
+    if "drives" in parts:
+        drives = bench_drives(api_for(args.store), args.drives)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "sequence_drives.json").write_text(json.dumps(drives, indent=2))
+    if "gp" not in parts:
+        return
     api = prepare(args.store, args.data)
     searcher = api.searcher()
     rows, variants, timings = [], [], []

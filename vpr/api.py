@@ -40,6 +40,7 @@ from vpr.images import decode_image
 from vpr.models import DEFAULT_MODEL
 from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
 from vpr.panorama import PanoramaConfig
+from vpr.pixels import query_thumbnails
 from vpr.poi import read_pois
 from vpr.rerank import GalleryReranker, settings_for
 from vpr.search import (
@@ -199,7 +200,8 @@ class VPR:
         With `sequence` (True for the defaults, or a vpr.sequence.SequenceOptions: length, speeds), the
         images are the ordered frames of one drive or video, searched as a sequence: each frame's top-k
         places by the score of the best line through the frames up to it (vpr.sequence), each prediction
-        with its `sequence_score`. It does not combine with `rerank`."""
+        with its `sequence_score`. It does not combine with `rerank`. Tiny frames (long side ≤ 128 px)
+        also compare by raw pixels against a gallery of tiny images (vpr.pixels; `pixels` in the options)."""
         sequence = SequenceOptions() if sequence is True else sequence or None
         if sequence is not None and not isinstance(sequence, SequenceOptions):
             raise InputError("sequence is True, False or a vpr.sequence.SequenceOptions", field="sequence")
@@ -216,7 +218,8 @@ class VPR:
             check_sequence_options(options)
             check_frames(len(pixels))
             descriptors = self._embed_with_bar(pixels, "embedding frames")
-            return self.searcher().search_sequence(descriptors, options, sequence)
+            thumbs = query_thumbnails(pixels, sequence.pixels)
+            return self.searcher().search_sequence(descriptors, options, sequence, thumbs)
         if rerank:
             descriptors, local = self._embed_for_rerank(pixels)
         else:

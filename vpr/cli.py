@@ -15,8 +15,16 @@ from vpr.demo import build_demo, check_demo, serve_prompt
 from vpr.errors import InputError, VPRError
 from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
 from vpr.ingest.http_source import fetch_http_panoramas
+from vpr.pixels import PIXEL_MODES
 from vpr.sdk import Client, GatewayError
-from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, MAX_LENGTH, SequenceOptions
+from vpr.sequence import (
+    DEFAULT_LENGTH,
+    DEFAULT_MAX_SPEED,
+    DEFAULT_MIN_SPEED,
+    DEFAULT_PIXELS,
+    MAX_LENGTH,
+    SequenceOptions,
+)
 
 
 def _center(value: str | None) -> tuple[float, float] | None:
@@ -262,6 +270,13 @@ def gallery_gc(api: VPR, city, keep):
     show_default=True,
     help="MIN,MAX gallery places per query frame the line search follows.",
 )
+@click.option(
+    "--pixels",
+    type=click.Choice(PIXEL_MODES),
+    default=DEFAULT_PIXELS,
+    show_default=True,
+    help="Raw-pixel differences for tiny frames (long side ≤ 128 px) against a gallery of tiny images (auto).",
+)
 @click.pass_obj
 def search(
     api: VPR,
@@ -278,14 +293,20 @@ def search(
     sequence,
     sequence_length,
     speeds,
+    pixels,
 ):
     """Where were IMAGES taken? Top-k gallery matches for each."""
-    sequence_options = _sequence_options(sequence_length, speeds) if sequence else False
+    sequence_options = _sequence_options(sequence_length, speeds, pixels) if sequence else False
     if gateway:
         along = {}
         if sequence_options:
             speed_range = (sequence_options.min_speed, sequence_options.max_speed)
-            along = {"sequence": True, "sequence_length": sequence_options.length, "speeds": speed_range}
+            along = {
+                "sequence": True,
+                "sequence_length": sequence_options.length,
+                "speeds": speed_range,
+                "pixels": sequence_options.pixels,
+            }
         rows = _gateway_rows(
             gateway,
             api_key,
@@ -341,12 +362,12 @@ def search(
             )
 
 
-def _sequence_options(length: int, speeds: str) -> SequenceOptions:
+def _sequence_options(length: int, speeds: str, pixels: str) -> SequenceOptions:
     try:
         low, high = (float(part) for part in speeds.split(","))
     except ValueError:
         raise click.BadParameter(f"{speeds!r} is not MIN,MAX (e.g. 0.5,2)", param_hint="--speeds") from None
-    return SequenceOptions(length=length, min_speed=low, max_speed=high)
+    return SequenceOptions(length=length, min_speed=low, max_speed=high, pixels=pixels)
 
 
 def _no_match(predictions: list[dict]) -> bool | None:

@@ -181,12 +181,14 @@ class Client:
         sequence: bool = False,
         sequence_length: int | None = None,
         speeds: tuple[float, float] | None = None,
+        pixels: str | None = None,
     ) -> list[QueryResult]:
         """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
         re-ranks the top candidates by spatial verification (the cluster's shards do it). `sequence`: the
         images are the ordered frames of one drive or video, searched as a sequence (each frame by the best
         line through the `sequence_length` frames ending at it, at `speeds` (min, max) gallery places per
-        frame; the gateway's defaults when None); each prediction then has a sequence_score."""
+        frame; the gateway's defaults when None); each prediction then has a sequence_score. `pixels`
+        (auto, on, off; the gateway's auto when None): raw-pixel differences for tiny frames (vpr.pixels)."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
         data: dict[str, str | list[str]] = {
             "num_preds_per_query": str(k),
@@ -206,6 +208,8 @@ class Client:
                 data["sequence_length"] = str(sequence_length)
             if speeds is not None:
                 data["min_speed"], data["max_speed"] = str(speeds[0]), str(speeds[1])
+            if pixels is not None:
+                data["pixels"] = pixels
         body = self._request("POST", "/api/v1/search", data=data, files=self._files(images)).json()
         return [QueryResult.from_json(entry, body.get("latency_ms")) for entry in body["results"]]
 

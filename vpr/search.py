@@ -291,13 +291,14 @@ class LocalSearcher:
         ]
 
     def search_sequence(
-        self, descriptors: np.ndarray, options: SearchOptions, sequence: SequenceOptions
+        self, descriptors: np.ndarray, options: SearchOptions, sequence: SequenceOptions, thumbs=None
     ) -> list[list[Prediction]]:
         """The frames' descriptors, in their order, searched as one sequence (vpr.sequence): per frame, the
-        top-k places by sequence score, merged over the cities by that score."""
+        top-k places by sequence score, merged over the cities by that score. `thumbs` (vpr.pixels, one per
+        frame) adds raw-pixel differences where the city holds thumbnails (sequence.pixels says when)."""
         check_sequence_options(options)
         per_city = [
-            sequence_search_city(self.gallery(city), descriptors, self.embedder.model_id, options, sequence)
+            sequence_search_city(self.gallery(city), descriptors, self.embedder.model_id, options, sequence, thumbs)
             for city in self.cities(options.cities)
         ]
         return [
@@ -340,10 +341,17 @@ def search_city(
 
 
 def sequence_search_city(
-    gallery: GalleryVersion, descriptors: np.ndarray, model_id: str, options: SearchOptions, sequence: SequenceOptions
+    gallery: GalleryVersion,
+    descriptors: np.ndarray,
+    model_id: str,
+    options: SearchOptions,
+    sequence: SequenceOptions,
+    thumbs=None,
 ) -> list[list[Hit]]:
     """One city's per-frame top-k by sequence score (vpr.sequence_gallery), as Hits with sequence_score."""
-    rows = sequence_city(gallery, descriptors, model_id, options.k, sequence, options.geo_filter, options.precision)
+    rows = sequence_city(
+        gallery, descriptors, model_id, options.k, sequence, options.geo_filter, options.precision, thumbs
+    )
     return [[Hit(h.distance, gallery, h.position, sequence_score=h.sequence_score) for h in row] for row in rows]
 
 

@@ -71,6 +71,12 @@ PLACE_CONTRAST_FROM = 5
 # on day_left → night_right), so the memory keeps each window's own. 0 turns it off.
 DEFAULT_SPEED_MEMORY = 40
 DEFAULT_SPEED_PRIOR = 2.0
+# Raw pixels for tiny frames (vpr.pixels): "auto" uses them when every frame is tiny and every gallery
+# item has a thumbnail, "on" insists (InputError when the gallery has none), "off" never. The weight of
+# the pixel differences in the mix with the descriptor's (each row-standardised): chosen on Gardens
+# Point shrunk to 64×32 and 64×36 (bench/bench_sequence_pixels.py).
+DEFAULT_PIXELS = "auto"
+DEFAULT_PIXEL_WEIGHT = 0.25
 MAX_LENGTH = 100
 TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
 MAX_SPEED = 10.0
@@ -91,6 +97,11 @@ class SequenceOptions:
     speed_memory: int = DEFAULT_SPEED_MEMORY
     speed_prior: float = DEFAULT_SPEED_PRIOR
     place_contrast: bool = True  # the full matrix only (PlaceContrastCosts)
+    # A drive slower than the gallery (remembered speed v̂ < 1 place per frame) gets a window of
+    # ceil(length / v̂) frames, at most length / min_speed: L counts gallery places crossed, not frames.
+    slow_window: bool = True
+    pixels: str = DEFAULT_PIXELS  # raw-pixel differences for tiny frames (vpr.pixels): auto, on, off
+    pixel_weight: float = DEFAULT_PIXEL_WEIGHT
 
     def __post_init__(self):
         _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
@@ -108,14 +119,35 @@ class SequenceOptions:
             raise InputError(
                 f"{self.place_contrast!r} is not allowed; place_contrast is true or false", field="place_contrast"
             )
+        if not isinstance(self.slow_window, bool):
+            raise InputError(f"{self.slow_window!r} is not allowed; slow_window is true or false", field="slow_window")
+        if self.pixels not in ("auto", "on", "off"):
+            raise InputError(f"{self.pixels!r} is not allowed; pixels is auto, on or off", field="pixels")
+        weight = self.pixel_weight
+        if not (isinstance(weight, (int, float)) and not isinstance(weight, bool) and 0 < weight <= 1):
+            raise InputError(f"{weight!r} is not allowed; pixel_weight is above 0 and at most 1", field="pixel_weight")
         prior = self.speed_prior
         if not (isinstance(prior, (int, float)) and math.isfinite(prior) and 0 <= prior <= 100):
             raise InputError(f"{prior!r} is not allowed; speed_prior is 0 to 100", field="speed_prior")
 
     @property
+    def max_window(self) -> int:
+        """The most frames a window spans: `length`, or with `slow_window` length / min_speed (a length
+        of 1 stays one frame: a single frame's answer)."""
+        if not self.slow_window or self.min_speed >= 1 or self.length == 1:
+            return self.length
+        return math.ceil(self.length / self.min_speed - 1e-9)
+
+    def window(self, speed_centre: float | None) -> int:
+        """Frames in a window given the remembered speed (ln v̂; None: not known yet, `length`)."""
+        if speed_centre is None or self.max_window == self.length:
+            return self.length
+        return int(min(self.max_window, max(self.length, math.ceil(self.length / math.exp(speed_centre) - 1e-6))))
+
+    @property
     def speeds(self) -> np.ndarray:
-        """Speeds sampled so that neighbouring lines' far ends (L−1 frames back) lie ≤ 1 place apart."""
-        span = (self.max_speed - self.min_speed) * (self.length - 1)
+        """Speeds sampled so that neighbouring lines' far ends (the longest window back) lie ≤ 1 place apart."""
+        span = (self.max_speed - self.min_speed) * (self.max_window - 1)
         return np.linspace(self.min_speed, self.max_speed, max(1, math.ceil(span) + 1))
 
 
@@ -220,7 +252,7 @@ class PlaceContrastCosts(DenseCosts):
 def dense_costs(differences: np.ndarray, options: SequenceOptions, allowed: np.ndarray | None = None) -> DenseCosts:
     """The full matrix's costs under `options`: with or without the place contrast."""
     if options.place_contrast:
-        return PlaceContrastCosts(differences, options.contrast_radius, options.length, allowed)
+        return PlaceContrastCosts(differences, options.contrast_radius, options.max_window, allowed)
     return DenseCosts(contrast_enhance(differences, options.contrast_radius), allowed)
 
 
@@ -294,14 +326,19 @@ class LineCosts(NamedTuple):
 
 
 def line_costs(
-    costs, frame: int, ends: np.ndarray, options: SequenceOptions, speed_centre: float | None = None
+    costs,
+    frame: int,
+    ends: np.ndarray,
+    options: SequenceOptions,
+    speed_centre: float | None = None,
+    window: int | None = None,
 ) -> LineCosts:
     """For each end place, the lowest cost over the speeds of a line ending there at `frame`, and that
     line's speed. The window is the `options.length` frames ending at `frame` (fewer at the start); the
     cost is the mean along the line plus, given `speed_centre` (ln of the remembered speed), the speed
     prior."""
     speeds = options.speeds
-    back = np.arange(min(options.length, frame + 1))
+    back = np.arange(min(window or options.length, frame + 1))
     total = np.zeros((len(ends), len(speeds)), np.float32)
     inside = np.zeros((len(ends), len(speeds)), np.int32)
     for k in back:
@@ -339,7 +376,7 @@ def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
             continue
         recent = remembered[-options.speed_memory :] if options.speed_memory else []
         centre = float(np.median(recent)) if recent else None
-        cost, speed, window_speed = line_costs(costs, frame, ends, options, centre)
+        cost, speed, window_speed = line_costs(costs, frame, ends, options, centre, options.window(centre))
         top = np.argsort(cost, kind="stable")[:k]
         top = top[np.isfinite(cost[top])]  # ends with no line on the gallery are no answer
         results.append(FrameResult(ends[top], (-cost[top]).astype(np.float32), speed[top]))

@@ -21,11 +21,14 @@ import pyarrow.compute as pc
 
 from vpr.errors import InputError
 from vpr.gallery.store import GalleryVersion
+from vpr.pixels import THUMB_BYTES, mix_differences, pixel_differences, thumbs_from_bytes
 from vpr.sequence import SequenceOptions, SparseCosts, check_frames, dense_costs, search_frames
 
 # Cells (frames × gallery rows) per step of the full matrix: the scratch distances stay near 16 MB.
 DISTANCE_CELLS = 1 << 22
 MIN_CHUNK_ROWS = 1024
+# Gallery thumbnails per step of the pixel differences: 4,096 × 2 KB, int16 scratch of 16 MB per frame.
+THUMB_CHUNK_ROWS = 4096
 
 
 class SequenceHit(NamedTuple):
@@ -112,6 +115,43 @@ def place_distances(gallery: GalleryVersion, queries: np.ndarray, order: Gallery
     return out
 
 
+def has_thumbnails(gallery: GalleryVersion) -> bool:
+    """Every item holds a thumbnail (vpr.pixels): the gallery can be compared by pixels."""
+    return gallery.items.column("thumb").null_count == 0
+
+
+def place_pixel_distances(gallery: GalleryVersion, thumbs: np.ndarray, order: GalleryOrder) -> np.ndarray:
+    """(frames, places): each frame's pixel difference to each place's nearest crop (vpr.pixels), the
+    gallery's thumbnails read a chunk at a time."""
+    out = np.full((len(thumbs), order.places), np.inf, np.float32)
+    total = len(gallery.items)
+    for start in range(0, total, THUMB_CHUNK_ROWS):
+        positions = np.arange(start, min(start + THUMB_CHUNK_ROWS, total))
+        d = pixel_differences(thumbs, thumbs_from_bytes(gallery.items.thumbnails(positions)))
+        np.minimum.at(out.T, order.place_of[positions], d.T)  # a place's crops may straddle chunks
+    return out
+
+
+def query_thumbs(gallery: GalleryVersion, thumbs, sequence: SequenceOptions, frames: int) -> np.ndarray | None:
+    """The frames' thumbnails when this search uses pixels, else None. Pixels apply when the caller sent
+    thumbnails (it does under "auto" only for tiny frames, vpr.pixels.tiny_frames) and every gallery
+    item has one; "on" without gallery thumbnails is an InputError, never a silent descriptor search."""
+    if thumbs is None or sequence.pixels == "off":
+        if sequence.pixels == "on":
+            raise InputError("pixels=on needs the frames' thumbnails", field="pixels")
+        return None
+    thumbs = np.asarray(thumbs, np.uint8).reshape(len(thumbs), -1)
+    if thumbs.shape != (frames, THUMB_BYTES):
+        raise InputError(f"{thumbs.shape} thumbnails for {frames} frames of {THUMB_BYTES} bytes", field="thumbnails")
+    if not has_thumbnails(gallery):
+        if sequence.pixels == "on":
+            raise InputError(
+                "pixels=on, but this gallery's images were not tiny: it holds no thumbnails", field="pixels"
+            )
+        return None
+    return thumbs
+
+
 def sequence_city(
     gallery: GalleryVersion,
     descriptors: np.ndarray,
@@ -120,23 +160,30 @@ def sequence_city(
     sequence: SequenceOptions,
     geo: tuple[tuple[float, float], float] | None = None,
     precision: int = 5,
+    thumbs: np.ndarray | None = None,
 ) -> list[list[SequenceHit]]:
     """Per frame (in query order), the top `k` places of this city by sequence score, each as its crop
     nearest to that frame. `geo` ((lat, lng), radius m) limits the predictions to the circle; `precision`
-    is the index's (past the full-matrix cap only)."""
+    is the index's (past the full-matrix cap only). `thumbs` (frames × 2,048 uint8, vpr.pixels) adds raw
+    pixel differences to the difference matrix (query_thumbs says when): over the full matrix below the
+    cap, over each frame's candidates above it."""
     gallery.check_model(model_id)
     queries = np.atleast_2d(np.asarray(descriptors, np.float32))
     check_frames(len(queries))
     if queries.shape[1] != gallery.dim:
         raise InputError(f"descriptor dim {queries.shape[1]}, the gallery holds {gallery.dim}", field="descriptors")
+    thumbs = query_thumbs(gallery, thumbs, sequence, len(queries))
     order = gallery_order(gallery)
     if order.places <= sequence.full_matrix_max_places:
-        return _dense(gallery, queries, k, sequence, order, geo)
-    return _sparse(gallery, queries, model_id, k, sequence, order, geo, precision)
+        return _dense(gallery, queries, k, sequence, order, geo, thumbs)
+    return _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs)
 
 
-def _dense(gallery, queries, k, sequence, order, geo) -> list[list[SequenceHit]]:
+def _dense(gallery, queries, k, sequence, order, geo, thumbs) -> list[list[SequenceHit]]:
     distances = place_distances(gallery, queries, order)
+    if thumbs is not None:
+        pixels = place_pixel_distances(gallery, thumbs, order)
+        distances = mix_differences(distances, pixels, sequence.pixel_weight)
     allowed = None
     if geo is not None:
         inside = gallery.cells.within(geo[0][0], geo[0][1], geo[1])
@@ -162,7 +209,7 @@ def _crop_distances(gallery, query, members) -> np.ndarray:
     return ((rows - query[None, :]) ** 2).sum(axis=1)
 
 
-def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision) -> list[list[SequenceHit]]:
+def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs) -> list[list[SequenceHit]]:
     found = gallery.search(
         queries,
         max(k, sequence.candidates),
@@ -177,7 +224,14 @@ def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision) -> l
         d = np.array([d for d, _ in row], np.float64)
         p = order.place_of[positions].astype(np.int64) if len(positions) else np.zeros(0, np.int64)
         places.append(p)
-        distances.append(d)
+        if thumbs is not None and len(positions):
+            # Above the cap pixels only for the candidates: 2 KB each, never the whole gallery.
+            pixels = pixel_differences(
+                thumbs[len(distances)][None], thumbs_from_bytes(gallery.items.thumbnails(positions))
+            )
+            distances.append(mix_differences(d[None], pixels, sequence.pixel_weight)[0].astype(np.float64))
+        else:
+            distances.append(d)
         # Each candidate place's nearest crop to this frame (rows come nearest first).
         best: dict[int, tuple[float, int]] = {}
         for place, distance, position in zip(p.tolist(), d.tolist(), positions.tolist()):

@@ -8,10 +8,11 @@ import numpy as np
 
 from vpr.calibration import Calibration
 from vpr.errors import CorruptFileError, InputError
+from vpr.pixels import THUMB_BYTES
 from vpr.poi import NearestPoi
 from vpr.rerank import LocalFeatures
 from vpr.search import Hit, Prediction, QueryLocalFeatures, confidences, no_match, sequence_confidences
-from vpr.sequence import SequenceOptions
+from vpr.sequence import DEFAULT_PIXEL_WEIGHT, DEFAULT_PIXELS, SequenceOptions
 from vpr.v1 import common_pb2
 
 
@@ -148,9 +149,14 @@ def rerank_to_proto(local: QueryLocalFeatures, k: int) -> common_pb2.RerankReque
     return common_pb2.RerankRequest(queries=local_features_to_proto(local), k=k)
 
 
-def sequence_to_proto(sequence: SequenceOptions) -> common_pb2.SequenceRequest:
+def sequence_to_proto(sequence: SequenceOptions, thumbs: np.ndarray | None = None) -> common_pb2.SequenceRequest:
     return common_pb2.SequenceRequest(
-        length=sequence.length, min_speed=sequence.min_speed, max_speed=sequence.max_speed
+        length=sequence.length,
+        min_speed=sequence.min_speed,
+        max_speed=sequence.max_speed,
+        pixels=sequence.pixels,
+        pixel_weight=sequence.pixel_weight,
+        thumbnails=b"" if thumbs is None else np.ascontiguousarray(thumbs, np.uint8).tobytes(),
     )
 
 
@@ -161,4 +167,16 @@ def sequence_from_proto(message: common_pb2.SequenceRequest) -> SequenceOptions:
         length=int(message.length),
         min_speed=round(float(message.min_speed), 4),
         max_speed=round(float(message.max_speed), 4),
+        pixels=message.pixels or DEFAULT_PIXELS,
+        pixel_weight=round(float(message.pixel_weight), 4) or DEFAULT_PIXEL_WEIGHT,
     )
+
+
+def thumbs_from_proto(message: common_pb2.SequenceRequest) -> np.ndarray | None:
+    """The frames' thumbnails (frames × THUMB_BYTES uint8), or None when none were sent; InputError when
+    the bytes are not whole thumbnails (the count against the frames is checked by the search)."""
+    if not message.thumbnails:
+        return None
+    if len(message.thumbnails) % THUMB_BYTES:
+        raise InputError(f"thumbnails are {THUMB_BYTES} bytes each", field="thumbnails")
+    return np.frombuffer(message.thumbnails, np.uint8).reshape(-1, THUMB_BYTES)

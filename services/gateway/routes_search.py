@@ -30,6 +30,7 @@ from services.gateway.searching import (
     thesis_entry,
 )
 from services.gateway.state import Gateway
+from vpr.pixels import TINY_LONG_SIDE
 from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, MAX_LENGTH
 
 log = logging.getLogger(__name__)
@@ -55,6 +56,11 @@ PARAMETERS = {
     "sequence_length": ("integer", f"frames per sequence window, 1 to {MAX_LENGTH} (default {DEFAULT_LENGTH})"),
     "min_speed": ("number", f"slowest gallery places per frame the sequence follows (default {DEFAULT_MIN_SPEED:g})"),
     "max_speed": ("number", f"fastest gallery places per frame the sequence follows (default {DEFAULT_MAX_SPEED:g})"),
+    "pixels": (
+        "string",
+        "auto (default), on, off: with sequence, also compare raw pixels (patch-normalised 64×32 grey) against a "
+        f"gallery built from tiny images; auto does when every frame's long side is at most {TINY_LONG_SIDE} px",
+    ),
 }
 
 

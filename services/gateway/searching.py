@@ -41,12 +41,14 @@ from vpr.errors import InputError
 from vpr.gallery.store import check_city
 from vpr.geo import check_lat_lng
 from vpr.images import decode_image
+from vpr.pixels import PIXEL_MODES, upload_thumbnails
 from vpr.poi import NearestPoi
 from vpr.search import SearchOptions, check_sequence_options
 from vpr.sequence import (
     DEFAULT_LENGTH,
     DEFAULT_MAX_SPEED,
     DEFAULT_MIN_SPEED,
+    DEFAULT_PIXELS,
     MAX_LENGTH,
     MAX_SPEED,
     SequenceOptions,
@@ -119,6 +121,7 @@ class SearchParams:
                 "length": self.sequence.length,
                 "min_speed": self.sequence.min_speed,
                 "max_speed": self.sequence.max_speed,
+                "pixels": self.sequence.pixels,
             },
         }
 
@@ -206,6 +209,10 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
     sequence_value = (one("sequence") or "").strip().lower()
     if sequence_value not in TRUE + FALSE:
         raise ApiError(400, f"{sequence_value!r} is not allowed; allowed: true, false", field="sequence")
+    pixels = (one("pixels") or DEFAULT_PIXELS).strip().lower()
+    if pixels not in PIXEL_MODES:
+        # At most 20 characters echoed: the value is the client's, of any length.
+        raise ApiError(400, f"{pixels[:20]!r} is not allowed; allowed: {', '.join(PIXEL_MODES)}", field="pixels")
     length = _integer("sequence_length", one("sequence_length"), DEFAULT_LENGTH, allowed["sequence_length"][1])
     min_speed = _number("min_speed", one("min_speed"))
     max_speed = _number("max_speed", one("max_speed"))
@@ -236,7 +243,7 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         )
         sequence = None
         if sequence_value in TRUE:
-            sequence = SequenceOptions(length=length, min_speed=min_speed, max_speed=max_speed)
+            sequence = SequenceOptions(length=length, min_speed=min_speed, max_speed=max_speed, pixels=pixels)
             check_sequence_options(options)
     except InputError as error:
         if error.field not in allowed:
@@ -351,8 +358,12 @@ class SearchEngine:
         embedding = await self.embed(uploads, await self.cluster_model_id(), local_features=params.rerank)
         latency["embed_ms"] = (time.perf_counter() - started) * 1000
         TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
+        # Tiny frames also travel as thumbnails (vpr.pixels), for the shards' raw-pixel differences.
+        thumbs = (
+            None if params.sequence is None else upload_thumbnails([u.data for u in uploads], params.sequence.pixels)
+        )
         request = search_request(
-            embedding.descriptors, embedding.model_id, params.options, embedding.local, params.sequence
+            embedding.descriptors, embedding.model_id, params.options, embedding.local, params.sequence, thumbs
         )
         routed = time.perf_counter()
         try:

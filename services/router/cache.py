@@ -34,7 +34,8 @@ CACHE_ERRORS = Counter("vpr_router_cache_errors_total", "cache operations that f
 
 
 def cache_key(request: router_pb2.RouterSearchRequest) -> str:
-    """sha256 of descriptors + model id + k + circle + cities + precision + voting + sequence + re-ranking."""
+    """sha256 of descriptors + model id + k + circle + cities + precision + voting + sequence (with its
+    thumbnails) + re-ranking."""
     digest = hashlib.sha256()
     queries = request.queries
     digest.update(struct.pack("<II", queries.count, queries.dim))
@@ -47,6 +48,9 @@ def cache_key(request: router_pb2.RouterSearchRequest) -> str:
     if request.HasField("sequence"):
         sequence = request.sequence
         digest.update(b"\x00sequence" + struct.pack("<Iff", sequence.length, sequence.min_speed, sequence.max_speed))
+        # Raw pixels change the answer: their mode, weight and the frames' thumbnails (vpr.pixels).
+        digest.update(b"\x00pixels" + sequence.pixels.encode() + struct.pack("<f", sequence.pixel_weight))
+        digest.update(hashlib.sha256(sequence.thumbnails).digest())
     if request.HasField("rerank"):
         digest.update(b"\x00rerank" + struct.pack("<I", request.rerank.k) + request.rerank.queries.settings_id.encode())
         for features in request.rerank.queries.features:

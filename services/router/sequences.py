@@ -34,14 +34,17 @@ SEQUENCE_ID = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
 class _Held:
     options: bytes  # the frame request without its descriptor: the same for every frame of the sequence
     frames: dict[int, bytes] = field(default_factory=dict)  # frame index -> descriptor row (little-endian f4)
+    # frame index -> its thumbnail (vpr.pixels), b"" when the frame came without one
+    thumbnails: dict[int, bytes] = field(default_factory=dict)
     last_used: float = 0.0
 
 
 def options_of(search: router_pb2.RouterSearchRequest) -> bytes:
-    """The request's options, its descriptor left out, as comparable bytes."""
+    """The request's options, its descriptor and thumbnail left out, as comparable bytes."""
     copy = router_pb2.RouterSearchRequest()
     copy.CopyFrom(search)
     copy.queries.data = b""
+    copy.sequence.thumbnails = b""
     return copy.SerializeToString(deterministic=True)
 
 
@@ -80,15 +83,24 @@ class SequenceFrames:
         self._held.move_to_end(request.sequence_id)
         held.last_used = now
         held.frames[request.frame] = bytes(search.queries.data)
+        held.thumbnails[request.frame] = bytes(search.sequence.thumbnails)
         keep = HELD_FRAMES
         for old in [f for f in held.frames if f + keep <= max(held.frames)]:
             del held.frames[old]
+            del held.thumbnails[old]
         rows = []
         for frame in range(request.frame, max(-1, request.frame - keep), -1):
             if frame not in held.frames:
                 break
             rows.append(held.frames[frame])
         return rows[::-1]
+
+    def thumbnails(self, request: router_pb2.SequenceFrameRequest, count: int) -> bytes:
+        """The thumbnails of the `count` frames up to this one (the rows `add` returned), joined in frame
+        order; b"" unless every one of them came with one (the search then compares descriptors only)."""
+        held = self._held[request.sequence_id]
+        parts = [held.thumbnails[frame] for frame in range(request.frame - count + 1, request.frame + 1)]
+        return b"".join(parts) if all(parts) else b""
 
     def _forget_idle(self, now: float) -> None:
         while self._held:

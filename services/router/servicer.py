@@ -249,6 +249,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         search.CopyFrom(request.search)
         search.queries.data = b"".join(rows)
         search.queries.count = len(rows)
+        search.sequence.thumbnails = self.sequences.thumbnails(request, len(rows))
         search.bypass_cache = True  # the held frames change with every frame: an entry would not be asked again
         response = await self.Search(search, context)
         return router_pb2.SequenceFrameResponse(

@@ -41,6 +41,7 @@ from vpr.wire import (
     hit_to_proto,
     local_features_from_proto,
     sequence_from_proto,
+    thumbs_from_proto,
 )
 
 log = logging.getLogger(__name__)
@@ -73,11 +74,14 @@ def _search_batch(
     ]
 
 
-def _sequence_batch(gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, sequence) -> list:
-    """A sequence's frames over this city's order (vpr.sequence_gallery): one HitList per frame."""
+def _sequence_batch(
+    gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, sequence, thumbs=None
+) -> list:
+    """A sequence's frames over this city's order (vpr.sequence_gallery), with their thumbnails where the
+    request carried them (vpr.pixels): one HitList per frame."""
     return [
         common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
-        for row in sequence_search_city(gallery, queries, model_id, options, sequence)
+        for row in sequence_search_city(gallery, queries, model_id, options, sequence, thumbs)
     ]
 
 
@@ -324,7 +328,15 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 gallery = await self.ensure_loaded()
                 started = time.perf_counter()
                 search = (
-                    functools.partial(_sequence_batch, gallery, queries, request.queries.model_id, options, sequence)
+                    functools.partial(
+                        _sequence_batch,
+                        gallery,
+                        queries,
+                        request.queries.model_id,
+                        options,
+                        sequence,
+                        thumbs_from_proto(request.sequence),
+                    )
                     if sequence is not None
                     else functools.partial(self._search, gallery, queries, request.queries.model_id, options, local)
                 )

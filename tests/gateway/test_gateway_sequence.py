@@ -24,7 +24,7 @@ def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
     response = gw.search(user, [data for data, _ in shots], num_preds_per_query=3, sequence="true", sequence_length=4)
     assert response.status_code == 200, response.text
     body = response.json()
-    assert body["parameters"]["sequence"] == {"length": 4, "min_speed": 0.5, "max_speed": 2.0}
+    assert body["parameters"]["sequence"] == {"length": 4, "min_speed": 0.5, "max_speed": 2.0, "pixels": "auto"}
     assert len(body["results"]) == 4
     for entry, (_, item) in zip(body["results"], shots):
         assert sorted(entry["coverage"]["answered"]) == sorted(CITY_CENTRES)
@@ -48,6 +48,10 @@ def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
         ({"sequence": "true", "max_speed": "nan"}, "max_speed"),
         ({"sequence": "true", "rerank": "on"}, "rerank"),
         ({"sequence": "true", "async": "true"}, "async"),
+        ({"sequence": "true", "pixels": "maybe"}, "pixels"),
+        # The test galleries were published without thumbnails: "on" is refused by the shards, which
+        # shows the option reaches them through the router.
+        ({"sequence": "true", "pixels": "on"}, "pixels"),
     ],
 )
 def test_bad_sequence_parameters_name_the_field(gw, params, field):
@@ -63,7 +67,7 @@ def test_the_openapi_schema_documents_the_sequence_parameters(gw):
     properties = body["properties"]
     assert properties["sequence"]["type"] == "boolean"
     assert str(DEFAULT_LENGTH) in properties["sequence_length"]["description"]
-    assert {"min_speed", "max_speed"} <= set(properties)
+    assert {"min_speed", "max_speed", "pixels"} <= set(properties)
 
 
 def test_the_sdk_searches_a_sequence(gw):

@@ -88,7 +88,8 @@ def test_speeds_span_the_range_with_far_ends_at_most_one_place_apart():
     options = SequenceOptions(length=10, min_speed=0.5, max_speed=2.0)
     speeds = options.speeds
     assert speeds[0] == 0.5 and speeds[-1] == 2.0
-    assert np.diff(speeds).max() * (options.length - 1) <= 1.0 + 1e-9
+    # The longest window (20 frames: the slow window at 0.5×) sets the sampling.
+    assert options.max_window == 20 and np.diff(speeds).max() * (options.max_window - 1) <= 1.0 + 1e-9
     assert list(SequenceOptions(length=1).speeds) == [0.5]  # one frame: speed is moot
 
 
@@ -140,6 +141,24 @@ def test_the_diagonal_alone_loses_a_double_speed_drive():
     assert accuracy(diagonal[9:], truth[9:]) < accuracy(ranged[9:], truth[9:]) - 0.3
 
 
+def test_a_slow_drive_gets_a_window_of_as_many_places_as_a_unit_speed_one():
+    """At 0.5× a window of 10 frames crosses only 5 places; the slow window crosses 10 (20 frames) once the
+    speed memory knows the drive is slow, so it sees as much of the street as the 1× search does."""
+    options = SequenceOptions(length=10)
+    assert options.max_window == 20 and options.window(None) == 10
+    assert options.window(np.log(0.5)) == 20 and options.window(np.log(0.8)) == 13
+    assert options.window(np.log(1.5)) == 10 and options.window(np.log(0.2)) == 20  # never past length / min_speed
+    assert SequenceOptions(length=10, slow_window=False).window(np.log(0.5)) == 10
+    places = route(140)
+    truth = truth_at(0.5, 120)
+    enhanced = contrast_enhance(difference_matrix(frames_along(places, truth, noise=0.65), places), None)
+    slow = search_frames(DenseCosts(enhanced), 1, options)
+    frames = search_frames(DenseCosts(enhanced), 1, SequenceOptions(length=10, slow_window=False))
+    later = slice(19, None)
+    assert accuracy(slow[later], truth[later]) >= 0.98
+    assert accuracy(frames[later], truth[later]) <= accuracy(slow[later], truth[later]) - 0.05
+
+
 def test_the_speed_memory_follows_a_drive_that_speeds_up():
     """The prior pulls towards the speed of the lines before; a drive going from 1× to 2× is still
     followed once the memory has seen the new speed, and without memory the options are the prior-free
@@ -152,8 +171,9 @@ def test_the_speed_memory_follows_a_drive_that_speeds_up():
     assert accuracy(remembering[75:], truth[75:]) >= 0.95  # 25 frames after the change
     found = np.array([r.speeds[0] for r in remembering[75:]])
     assert np.median(found) == pytest.approx(2.0, rel=0.1)
-    forgetting = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_memory=0))
-    priorless = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_prior=0.0))
+    # The memory also sizes a slow drive's window (slow_window), which no prior weight turns off.
+    forgetting = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_memory=0, slow_window=False))
+    priorless = search_frames(DenseCosts(enhanced), 3, SequenceOptions(length=10, speed_prior=0.0, slow_window=False))
     for a, b in zip(forgetting, priorless):
         assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
 
@@ -173,7 +193,7 @@ def test_the_place_contrast_tames_hubs_that_are_near_every_frame():
     tamed = search_frames(dense_costs(d, SequenceOptions()), 1, SequenceOptions())
     away = [t for t in range(9, 100) if not 36 <= truth[t] <= 52]  # frames whose place is no hub
     in_hubs = [sum(40 <= int(results[t].places[0]) < 48 for t in away) for results in (plain, tamed)]
-    assert in_hubs[0] >= 10 and in_hubs[1] <= in_hubs[0] // 4, in_hubs
+    assert in_hubs[0] >= 8 and in_hubs[1] <= in_hubs[0] // 4, in_hubs  # 9 here since the slow window (10 before)
     right = [np.mean([abs(int(results[t].places[0]) - truth[t]) <= 1 for t in away]) for results in (plain, tamed)]
     assert right[1] >= right[0] + 0.15, right
 

@@ -250,7 +250,8 @@ def write_old_format_version(store: GalleryStore, city: str, items: list[dict], 
 def test_an_old_format_version_still_serves_and_the_next_build_moves_it_into_segments(tmp_path, rng):
     store = GalleryStore(tmp_path / "store")
     descriptors = unit_rows(rng, 40)
-    items = item_table(item_columns(0, 40)).to_pylist()
+    # As answers see items: without the derived `thumb` column (old versions have none anyway).
+    items = item_table(item_columns(0, 40)).drop_columns(["thumb"]).to_pylist()
     write_old_format_version(store, "turin", items, descriptors)
     old = store.open("turin")
     assert old.items.item(7) == items[7] and len(old.items) == 40

@@ -235,3 +235,21 @@ def test_the_router_forgets_the_least_recent_and_idle_sequences():
     now[0] = 11.0
     held.add(frame_request("d", 0, rows[2]))
     assert len(held) == 1  # the others idled out
+
+
+def test_online_frames_keep_their_thumbnails_and_the_window_gets_them_in_order():
+    """Raw pixels online (vpr.pixels): each frame's thumbnail is held beside its descriptor and the
+    window's are joined in frame order; one frame without a thumbnail leaves the window without pixels.
+    Thumbnails differ per frame, so they are not part of the options every frame must repeat."""
+    from services.router.sequences import SequenceFrames
+
+    held = SequenceFrames()
+    rows = unit_rows(np.random.default_rng(2), 4)
+    thumbs = [bytes([frame]) * 2048 for frame in range(4)]
+    for frame in range(3):
+        request = frame_request("cam", frame, rows[frame])
+        request.search.sequence.thumbnails = thumbs[frame]
+        count = len(held.add(request))
+        assert held.thumbnails(request, count) == b"".join(thumbs[: frame + 1])
+    bare = frame_request("cam", 3, rows[3])  # same options, no thumbnail
+    assert held.thumbnails(bare, len(held.add(bare))) == b""

@@ -139,10 +139,13 @@ class ClusterSearcher:
         self.last_coverage: router_pb2.Coverage | None = None
         self.incomplete_queries = 0
 
-    def search_sequence(self, descriptors: np.ndarray, options: SearchOptions, sequence) -> list[list[Prediction]]:
+    def search_sequence(
+        self, descriptors: np.ndarray, options: SearchOptions, sequence, thumbs=None
+    ) -> list[list[Prediction]]:
         """The frames as one router request (a sequence is not cut into ROUTER_BATCH slices: each frame's
-        answer depends on the frames before it); each shard searches its city's order."""
-        request = search_request(descriptors, self.embedder.model_id, options, sequence=sequence)
+        answer depends on the frames before it); each shard searches its city's order, with the frames'
+        thumbnails (vpr.pixels) where they were sent."""
+        request = search_request(descriptors, self.embedder.model_id, options, sequence=sequence, thumbs=thumbs)
         response, complete = until_complete(
             lambda: asyncio.run(self._search(request)), lambda answer: not answer.coverage.failed, self.retry_delays_s
         )

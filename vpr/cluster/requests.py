@@ -29,10 +29,12 @@ def search_request(
     options: SearchOptions,
     local: QueryLocalFeatures | None = None,
     sequence: SequenceOptions | None = None,
+    thumbs: np.ndarray | None = None,
 ) -> router_pb2.RouterSearchRequest:
     """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
     query's local features (`local`, one set per query, checked here); with `sequence`, the descriptors
-    are one sequence's frames in order (vpr.sequence), which does not combine with re-ranking."""
+    are one sequence's frames in order (vpr.sequence), which does not combine with re-ranking, and
+    `thumbs` their thumbnails (vpr.pixels) when the search may use raw pixels."""
     request = router_pb2.RouterSearchRequest(
         queries=descriptors_to_proto(descriptors, model_id),
         k=options.k,
@@ -42,7 +44,7 @@ def search_request(
     if sequence is not None:
         check_sequence_options(options)
         check_frames(len(descriptors))
-        request.sequence.CopyFrom(sequence_to_proto(sequence))
+        request.sequence.CopyFrom(sequence_to_proto(sequence, thumbs))
     if needs_local_features(options, local, len(descriptors)):
         request.rerank.CopyFrom(rerank_to_proto(local, options.rerank_k))
     if options.geo_filter:

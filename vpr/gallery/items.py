@@ -29,10 +29,16 @@ ITEM_SCHEMA = pa.schema(
         pa.field("crop_index", pa.int64()),
         pa.field("pano_path", pa.string()),
         pa.field("seq", pa.int64()),  # sequence order (vpr.sequence_gallery); null: the build order
+        # Tiny images only: the patch-normalised grey thumbnail (vpr.pixels, 2 KB) for raw-pixel sequence
+        # search; null for a bigger image. Derived from the image, like the descriptor: not metadata.
+        pa.field("thumb", pa.binary()),
     ]
 )
-# Segments written before the `seq` column hold every column but it; they read as seq = null.
-SCHEMA_BEFORE_SEQ = pa.schema([f for f in ITEM_SCHEMA if f.name != "seq"])
+DERIVED = ("thumb",)  # columns a build computes from the image; compared items match without them
+# Segments written before the `seq` column hold every column but it and `thumb`; before `thumb`, all
+# but it. They read as null there.
+SCHEMA_BEFORE_THUMB = pa.schema([f for f in ITEM_SCHEMA if f.name != "thumb"])
+SCHEMA_BEFORE_SEQ = pa.schema([f for f in SCHEMA_BEFORE_THUMB if f.name != "seq"])
 REQUIRED = ("key", "path", "lat", "lng")
 
 
@@ -49,6 +55,7 @@ def item_from_record(record: ImageRecord, city: str) -> dict:
         "crop_index": record.crop_index,
         "pano_path": record.pano_path,
         "seq": record.seq,
+        "thumb": None,  # filled by the build from the image (vpr.pixels.file_thumbnail)
     }
 
 
@@ -79,6 +86,8 @@ def null_safe_equal(left: pa.Table, right: pa.Table) -> np.ndarray:
     """Per row, True where every item column of `left` equals `right`'s (two nulls are equal)."""
     same = np.ones(len(left), bool)
     for name in ITEM_SCHEMA.names:
+        if name in DERIVED:
+            continue
         a, b = left[name], right[name]
         equal = pc.fill_null(pc.equal(a, b), False)
         both_null = pc.and_(pc.is_null(a), pc.is_null(b))
@@ -126,13 +135,23 @@ class ItemTable:
     def item(self, position: int) -> dict:
         if not 0 <= position < len(self):
             raise IndexError(f"position {position} is outside the gallery's {len(self)} items")
-        return self.table.slice(int(self.rows.physical(np.array([position]))[0]), 1).to_pylist()[0]
+        return self._metadata(self.table.slice(int(self.rows.physical(np.array([position]))[0]), 1)).to_pylist()[0]
 
     def items_at(self, positions) -> list[dict]:
         positions = np.asarray(positions, np.int64)
         if len(positions) and (positions.min() < 0 or positions.max() >= len(self)):
             raise IndexError(f"positions outside the gallery's {len(self)} items")
-        return self.table.take(pa.array(self.rows.physical(positions))).to_pylist()
+        return self._metadata(self.table.take(pa.array(self.rows.physical(positions)))).to_pylist()
+
+    @staticmethod
+    def _metadata(table: pa.Table) -> pa.Table:
+        """Rows as answers see them: the derived columns (2 KB thumbnails) stay in the store."""
+        return table.drop_columns([name for name in DERIVED if name in table.column_names])
+
+    def thumbnails(self, positions) -> list[bytes | None]:
+        """The stored thumbnails (vpr.pixels) of these positions; None where an item has none."""
+        positions = np.asarray(positions, np.int64)
+        return self.table["thumb"].take(pa.array(self.rows.physical(positions))).to_pylist()
 
     def iter_items(self, batch: int = 4096) -> Iterator[dict]:
         """Every item in position order, `batch` dicts at a time (for jobs that visit each one)."""

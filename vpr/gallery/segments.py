@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 
 from vpr.errors import CorruptFileError, InputError
-from vpr.gallery.items import ITEM_SCHEMA, SCHEMA_BEFORE_SEQ, ItemTable
+from vpr.gallery.items import ITEM_SCHEMA, SCHEMA_BEFORE_SEQ, SCHEMA_BEFORE_THUMB, ItemTable
 
 DESCRIPTORS_SUFFIX = ".f32"
 ITEMS_SUFFIX = ".arrow"
@@ -176,6 +176,8 @@ def read_item_segment(path: Path, expected_bytes: int, rows: int) -> pa.Table:
         raise CorruptFileError(f"not a readable Arrow item segment ({error})", source=str(path)) from None
     if table.schema.equals(SCHEMA_BEFORE_SEQ):
         table = table.append_column(ITEM_SCHEMA.field("seq"), pa.nulls(len(table), pa.int64()))
+    if table.schema.equals(SCHEMA_BEFORE_THUMB):
+        table = table.append_column(ITEM_SCHEMA.field("thumb"), pa.nulls(len(table), pa.binary()))
     if not table.schema.equals(ITEM_SCHEMA) or len(table) != rows:
         raise CorruptFileError(
             f"item segment holds {len(table)} rows of another schema or count (manifest: {rows})", source=str(path)

@@ -61,6 +61,7 @@ from vpr.gallery.index import (
 )
 from vpr.gallery.items import item_from_record, item_table, null_safe_equal
 from vpr.gallery.segments import SegmentSet, SegmentWriter, default_segment_rows, sha256_file
+from vpr.pixels import file_thumbnails
 from vpr.poi import PoiTable, read_pois, write_pois
 
 log = logging.getLogger(__name__)
@@ -260,6 +261,12 @@ class GalleryVersion:
         ]
 
 
+def with_thumbs(items: pa.Table, thumbs: list[bytes | None]) -> pa.Table:
+    """The item rows with their thumbnails (vpr.pixels; None for an image that is not tiny)."""
+    at = items.schema.get_field_index("thumb")
+    return items.set_column(at, items.schema.field("thumb"), pa.array(thumbs, pa.binary()))
+
+
 def _chunks(items, descriptors) -> Iterator[tuple[object, np.ndarray]]:
     """(items, descriptors) pairs from one chunk each or two iterables of chunks of equal lengths."""
     if isinstance(descriptors, np.ndarray):
@@ -386,10 +393,15 @@ class GalleryStore:
 
         def fresh() -> Iterator[tuple[pa.Table, np.ndarray]]:
             if changed.any():
-                yield wanted.filter(pa.array(changed)), base.descriptors(at[changed])
+                # New metadata, same image: the stored descriptor and thumbnail carry over.
+                rows = wanted.filter(pa.array(changed))
+                yield with_thumbs(rows, base.items.thumbnails(at[changed])), base.descriptors(at[changed])
             for start in range(0, len(missing), EMBED_CHUNK):
                 chunk = missing.slice(start, EMBED_CHUNK)
-                yield chunk, embedder.embed_files(chunk["path"].to_pylist(), progress=progress)
+                paths = chunk["path"].to_pylist()
+                # The embedder first: it reads every file under the product's image rules and names a bad one.
+                descriptors = embedder.embed_files(paths, progress=progress)
+                yield with_thumbs(chunk, file_thumbnails(paths)), descriptors
 
         if pois is None and previous is not None:
             pois = previous.pois

@@ -113,11 +113,17 @@ class RerankRequest(_message.Message):
     def __init__(self, queries: _Optional[_Union[LocalFeatureBatch, _Mapping]] = ..., k: _Optional[int] = ...) -> None: ...
 
 class SequenceRequest(_message.Message):
-    __slots__ = ("length", "min_speed", "max_speed")
+    __slots__ = ("length", "min_speed", "max_speed", "pixels", "pixel_weight", "thumbnails")
     LENGTH_FIELD_NUMBER: _ClassVar[int]
     MIN_SPEED_FIELD_NUMBER: _ClassVar[int]
     MAX_SPEED_FIELD_NUMBER: _ClassVar[int]
+    PIXELS_FIELD_NUMBER: _ClassVar[int]
+    PIXEL_WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    THUMBNAILS_FIELD_NUMBER: _ClassVar[int]
     length: int
     min_speed: float
     max_speed: float
-    def __init__(self, length: _Optional[int] = ..., min_speed: _Optional[float] = ..., max_speed: _Optional[float] = ...) -> None: ...
+    pixels: str
+    pixel_weight: float
+    thumbnails: bytes
+    def __init__(self, length: _Optional[int] = ..., min_speed: _Optional[float] = ..., max_speed: _Optional[float] = ..., pixels: _Optional[str] = ..., pixel_weight: _Optional[float] = ..., thumbnails: _Optional[bytes] = ...) -> None: ...
