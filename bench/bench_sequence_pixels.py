@@ -4,11 +4,11 @@
 
 Conditions made in code from Gardens Point (bench/gp_tiny.py): every walk shrunk to 64×32 (squashed, as
 the railway benchmark) and 64×36 (its own aspect) grey frames; the three pairs day_right → night_right,
-day_left → night_right, day_left → day_right; the query walk one sequence at 1× (and 2×, 0.5× as
-bench_sequence.py makes them). For each condition the difference matrix is the descriptor's (the served
+day_left → night_right, day_left → day_right; the query walk one sequence at 1× (`--speeds 1x,2x,0.5x`
+adds bench_sequence.py's retimed walks). For each condition the difference matrix is the descriptor's (the served
 320+512 descriptor of the tiny frame, what a search without pixels uses), the pixels' (vpr.pixels
-thumbnails at patch sizes 4, 8, 16, horizontal offsets 0 and ±4 px) or their mix at pixel weight 0.25 and 0.5 (vpr.pixels.mix_differences),
-then searched by vpr.sequence with the product's defaults (full matrix, place contrast, speed memory).
+thumbnails at patch sizes 4, 8, 16, horizontal offsets 0 and ±4 px) or their mix at pixel weights 0.15,
+0.25 and 0.5 (vpr.pixels.mix_differences), then searched by vpr.sequence with the product's defaults (full matrix, place contrast, speed memory).
 R@1 within ±2 frames, online. Prints one table; the chosen row is what vpr.pixels' PATCH and
 vpr.sequence's DEFAULT_PIXEL_WEIGHT hold. The data is read from shared/, never copied.
 """
@@ -32,7 +32,7 @@ PAIRS = [("day_right", "night_right"), ("day_left", "night_right"), ("day_left",
 LENGTHS = (1, 5, 10, 20)
 TOLERANCE = 2
 PATCHES = (4, 8, 16)
-WEIGHTS = (0.25, 0.5, 1.0)
+WEIGHTS = (0.15, 0.25, 0.5, 1.0)
 SHIFTS = (0, 4)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 
+import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
@@ -29,9 +30,11 @@ THUMB_BYTES = THUMB_WIDTH * THUMB_HEIGHT
 TINY_LONG_SIDE = 128
 # Patch normalisation (SeqSLAM): each PATCH × PATCH block standardised on its own, so a lit and a dark
 # frame of one place compare by their local structure. Chosen on Gardens Point shrunk to 64×32 and
-# 64×36 (bench/bench_sequence_pixels.py, all three pairs); see the README's Sequence search paragraph.
+# 64×36 (bench/bench_sequence_pixels.py, all three pairs at 1×, mixed at weight 0.25 with ±4 px): mean
+# R@1 at L = 10 0.957 at patch 4, 0.924 at 8, 0.926 at 16; the README's Sequence search paragraph has more.
 PATCH = 4
-# Horizontal offsets (pixels of the thumbnail) tried per comparison, the least difference kept.
+# Horizontal offsets (pixels of the thumbnail) tried per comparison, the least difference kept: the same
+# sweep gave 0.957 at ±4 against 0.936 without (day_left's camera stands a metre to the side).
 SHIFT = 4
 Z_SCALE = 40.0  # uint8 steps per standard deviation: ±3.2 σ fit in 0..255
 PIXEL_MODES = ("auto", "on", "off")
@@ -95,14 +98,20 @@ def pixel_differences(queries: np.ndarray, gallery: np.ndarray, shift: int = SHI
     difference per pixel (SeqSLAM's sum of absolute differences over the pixel count), the least over
     horizontal offsets of up to `shift` pixels (over the columns the two images share): a camera a little
     to one side sees the same scene shifted."""
-    q = np.asarray(queries, np.int16).reshape(len(queries), THUMB_HEIGHT, THUMB_WIDTH)
-    g = np.asarray(gallery, np.int16).reshape(len(gallery), THUMB_HEIGHT, THUMB_WIDTH)
+    q = np.asarray(queries, np.uint8).reshape(len(queries), THUMB_HEIGHT, THUMB_WIDTH)
+    g = np.asarray(gallery, np.uint8).reshape(len(gallery), THUMB_HEIGHT, THUMB_WIDTH)
     out = np.full((len(q), len(g)), np.inf, np.float32)
-    for i, frame in enumerate(q):  # one frame at a time: scratch of items × THUMB_BYTES, not frames × that
-        for dx in range(-shift, shift + 1):
-            a = frame[:, max(dx, 0) : THUMB_WIDTH + min(dx, 0)]
-            b = g[:, :, max(-dx, 0) : THUMB_WIDTH + min(-dx, 0)]
-            out[i] = np.minimum(out[i], np.abs(b - a[None]).mean(axis=(1, 2)))
+    if not len(q) or not len(g):
+        return out
+    for dx in range(-shift, shift + 1):
+        # OpenCV's absdiff and row sums on contiguous uint8 (exact integer sums): 31 ms a frame against
+        # 5,000 thumbnails here, numpy's int16 path 231. The gallery's shifted window is copied once per
+        # offset, the frame's row tiled (cv2.repeat) once per frame and offset.
+        window = np.ascontiguousarray(g[:, :, max(-dx, 0) : THUMB_WIDTH + min(-dx, 0)]).reshape(len(g), -1)
+        for i, frame in enumerate(q):
+            row = np.ascontiguousarray(frame[:, max(dx, 0) : THUMB_WIDTH + min(dx, 0)]).reshape(1, -1)
+            sums = cv2.reduce(cv2.absdiff(window, cv2.repeat(row, len(g), 1)), 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)
+            np.minimum(out[i], sums[:, 0] / np.float32(window.shape[1]), out=out[i])
     return out
 
 

@@ -51,7 +51,7 @@ DEFAULT_MIN_SPEED = 0.5  # gallery places per query frame: a query twice as dens
 DEFAULT_MAX_SPEED = 2.0  # ... to half as dense (every second gallery place)
 # Places either side in the local normalisation; None: the whole row. SeqSLAM's window (radius 10) was
 # made for pixel differences; on CNN descriptors neighbouring places are near-duplicates, the true
-# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 1.000 (whole row) to 0.750
+# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 1.000 (whole row) to 0.865
 # (radius 10) on day_right → night_right (bench/bench_sequence.py prints both), so the default is the row.
 DEFAULT_CONTRAST_RADIUS = None
 DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is past the full-matrix cap
@@ -59,14 +59,14 @@ DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is p
 # 10^8 at 5,000 places, 100 frames, L = 10 and 15 speeds (19 ms per frame here, bench_sequence_scale.py).
 DEFAULT_FULL_MATRIX_MAX_PLACES = 5000
 # Place contrast (PlaceContrastCosts) from this many frames seen: fewer give no column statistics. On
-# Gardens Point at L = 10, 1×, it took day_left → night_right from 0.750 to 0.955 (bench_sequence.py).
+# Gardens Point at L = 10, 1×, it took day_left → night_right from 0.825 to 0.955 (bench_sequence.py).
 PLACE_CONTRAST_FROM = 5
 # Speed memory: a line's cost gains speed_prior × (ln v − ln v̂)², v̂ the median speed of the best lines
 # (found without the prior) of the last `speed_memory` frames with a whole window: only earlier frames,
 # so still online. Inside one window neighbouring places look alike, so lines a little too slow or too
 # fast score nearly as well as the true one and end 3-4 places off; a drive's speed changes slowly, so
 # the frames before pin it. Chosen on Gardens Point (bench_sequence.py, all three pairs at 1×, 2× and
-# 0.5×): R@1 at L = 10, 1×, is 1.000 / 0.955 / 0.980 with it and 0.970 / 0.835 / 0.920 without. Keeping
+# 0.5×): R@1 at L = 10, 1×, is 1.000 / 0.955 / 0.980 with it and 0.980 / 0.830 / 0.925 without. Keeping
 # the winners' speeds (prior included) instead locked onto a wrong early speed (0.270 at L = 5, 2×,
 # on day_left → night_right), so the memory keeps each window's own. 0 turns it off.
 DEFAULT_SPEED_MEMORY = 40
@@ -74,7 +74,8 @@ DEFAULT_SPEED_PRIOR = 2.0
 # Raw pixels for tiny frames (vpr.pixels): "auto" uses them when every frame is tiny and every gallery
 # item has a thumbnail, "on" insists (InputError when the gallery has none), "off" never. The weight of
 # the pixel differences in the mix with the descriptor's (each row-standardised): chosen on Gardens
-# Point shrunk to 64×32 and 64×36 (bench/bench_sequence_pixels.py).
+# Point shrunk to 64×32 and 64×36 (bench/bench_sequence_pixels.py, the three pairs at 1×): mean R@1 at
+# L = 10 0.957 at 0.25 against 0.885 at 0.5, 0.533 for pixels alone and 0.899 for the descriptor alone.
 DEFAULT_PIXELS = "auto"
 DEFAULT_PIXEL_WEIGHT = 0.25
 MAX_LENGTH = 100

@@ -27,7 +27,8 @@ from vpr.sequence import SequenceOptions, SparseCosts, check_frames, dense_costs
 # Cells (frames × gallery rows) per step of the full matrix: the scratch distances stay near 16 MB.
 DISTANCE_CELLS = 1 << 22
 MIN_CHUNK_ROWS = 1024
-# Gallery thumbnails per step of the pixel differences: 4,096 × 2 KB, int16 scratch of 16 MB per frame.
+# Gallery thumbnails per step of the pixel differences: 4,096 × 2 KB; the scratch (a shifted copy, the
+# tiled frame, their difference) stays near 24 MB.
 THUMB_CHUNK_ROWS = 4096
 
 

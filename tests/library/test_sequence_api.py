@@ -128,3 +128,11 @@ def test_cli_search_sequence_json_and_table(drive, tmp_path, capsys):
     assert code == 2 and "min_speed" in err
     code, _, err = run(capsys, "--store", store, "search", *paths[:3], "--sequence", "--speeds", "fast")
     assert code == 2 and "--speeds" in err
+    # The windows are 128 px wide, tiny by the rule: the gallery holds thumbnails, so "on" is served.
+    for mode in ("on", "off"):
+        code, _, err = run(
+            capsys, "--store", store, "--long-sides", "", "search", *paths[:3], "--sequence", "--pixels", mode
+        )
+        assert code == 0, err
+    code, _, err = run(capsys, "--store", store, "search", *paths[:3], "--sequence", "--pixels", "maybe")
+    assert code == 2 and "--pixels" in err
