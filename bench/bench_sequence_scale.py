@@ -10,6 +10,10 @@ city is far past vpr.sequence.DEFAULT_FULL_MATRIX_MAX_PLACES. Reports anonymous 
 RssAnon) after opening, what the gallery order adds, its peak during the sequence search, the same for a single-frame search of the
 frames for comparison, what the full difference matrix would have taken, ms per frame, and R@1 (the
 right panorama). Writes var/bench/bench_sequence_scale.json.
+
+With --thumbs every crop also stores a thumbnail (2,048 random bytes, vpr.pixels) and the drive's frames
+a noisy copy of their crop's: the sequence search then runs a third time with raw pixels, whose memory and
+time are reported beside (the full matrix over every thumbnail below the cap, the candidates' above it).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_store import PeakAnon, status_kb  # noqa: E402
 
 from vpr.gallery.store import GalleryStore  # noqa: E402
+from vpr.pixels import THUMB_BYTES  # noqa: E402
 from vpr.search import SearchOptions, sequence_search_city  # noqa: E402
 from vpr.sequence import SequenceOptions  # noqa: E402
 from vpr.sequence_gallery import gallery_order  # noqa: E402
@@ -39,10 +44,11 @@ MODEL_ID = "bench-model"
 CHUNK = 1 << 16
 
 
-def chunks(items: int, dim: int, crops: int):
+def chunks(items: int, dim: int, crops: int, thumbs: bool = False):
     for start in range(0, items, CHUNK):
         count = min(CHUNK, items - start)
         positions = np.arange(start, start + count)
+        pixels = thumb_rows(start, count) if thumbs else None
         table = [
             {
                 "key": f"p{p // crops}_{p % crops}",
@@ -52,10 +58,15 @@ def chunks(items: int, dim: int, crops: int):
                 "pano_id": f"p{p // crops}",
                 "crop_index": int(p % crops),
                 "seq": int(p // crops),
+                "thumb": None if pixels is None else pixels[p - start].tobytes(),
             }
             for p in positions
         ]
         yield table, rng_rows(start, count, dim)
+
+
+def thumb_rows(start: int, count: int) -> np.ndarray:
+    return np.random.default_rng([start, 2]).integers(0, 256, (count, THUMB_BYTES), dtype=np.uint8)
 
 
 def rng_rows(start: int, count: int, dim: int) -> np.ndarray:
@@ -72,11 +83,12 @@ def main() -> None:
     parser.add_argument("--crops", type=int, default=7)
     parser.add_argument("--noise", type=float, default=3.5)
     parser.add_argument("--out", type=Path, default=Path("var/bench"))
+    parser.add_argument("--thumbs", action="store_true", help="also thumbnails, and a search with raw pixels")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(dir="var") as folder:
         store = GalleryStore(Path(folder))
         started = time.perf_counter()
-        items = (table for table, _ in chunks(args.items, args.dim, args.crops))
+        items = (table for table, _ in chunks(args.items, args.dim, args.crops, args.thumbs))
         descriptors = (block for _, block in chunks(args.items, args.dim, args.crops))
         store.publish("big", items, descriptors, MODEL_ID, "flat")
         publish_s = time.perf_counter() - started
@@ -107,6 +119,15 @@ def main() -> None:
             t = time.perf_counter()
             result = sequence_search_city(gallery, frames, MODEL_ID, options, SequenceOptions())
             sequence_ms = 1000 * (time.perf_counter() - t) / args.frames
+        if args.thumbs:
+            # Each frame's thumbnail: its crop's, each pixel moved by up to ±40 grey levels.
+            stored = np.frombuffer(b"".join(gallery.items.thumbnails(positions)), np.uint8).reshape(-1, THUMB_BYTES)
+            jitter = np.random.default_rng(3).integers(-40, 41, stored.shape)
+            thumbs = np.clip(stored.astype(np.int16) + jitter, 0, 255).astype(np.uint8)
+            with PeakAnon() as pixels_peak:
+                t = time.perf_counter()
+                with_pixels = sequence_search_city(gallery, frames, MODEL_ID, options, SequenceOptions(), thumbs)
+                pixels_ms = 1000 * (time.perf_counter() - t) / args.frames
         pano = gallery.items.column("pano_id")
         single_r1 = np.mean([int(pano[row[0][1]].as_py()[1:]) == t for row, t in zip(single, truth)])
         sequence_r1 = np.mean([int(pano[row[0].position].as_py()[1:]) == t for row, t in zip(result, truth)])
@@ -126,6 +147,12 @@ def main() -> None:
             "single_r1": float(single_r1),
             "sequence_r1_L10": float(sequence_r1),
         }
+        if args.thumbs:
+            report["pixels_sequence_peak_added_mb"] = round((pixels_peak.peak - after_open) / 2**20, 1)
+            report["pixels_sequence_ms_per_frame"] = round(pixels_ms, 1)
+            report["pixels_sequence_r1_L10"] = float(
+                np.mean([int(pano[row[0].position].as_py()[1:]) == t for row, t in zip(with_pixels, truth)])
+            )
     for name, value in report.items():
         print(f"{name:>26}: {value}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,8 @@ scored by the best straight line, in (query frame × gallery place) space, throu
 L frames ending at t. One place per gallery sequence position (a panorama's crops are one place: the
 place's distance to a frame is the minimum over its crops). The steps:
 
-1. The difference matrix D[t, p]: squared-L2 descriptor distance of frame t to place p.
+1. The difference matrix D[t, p]: squared-L2 descriptor distance of frame t to place p (for tiny frames
+   mixed with raw-pixel differences, vpr.pixels).
 2. Contrast enhancement (SeqSLAM's normalisation along the gallery axis): each D[t, p] minus the mean
    of D[t, ·] over the places within `contrast_radius` of p (default: the whole row), divided by their
    standard deviation. A frame that is far from everything (night, blur) then still has its relative
@@ -14,9 +15,10 @@ place's distance to a frame is the minimum over its crops). The steps:
    place near every frame loses its pull.
 3. Line search: for each end place p and speed v (gallery places per query frame) the line visits
    places p − v·k at frames t − k, k = 0..L'−1 (L' = min(L, t+1): the first L−1 frames use the frames
-   seen so far, the online protocol). Its cost is the mean enhanced difference along it over the cells
-   that lie on the gallery (a line needs half of them there); past the full-matrix cap, a place the index
-   did not return counts MISSING. Speeds are sampled from `min_speed` to `max_speed` so the line's far
+   seen so far, the online protocol; a drive slower than the gallery gets ⌈L / v̂⌉ frames, v̂ the speed
+   memory's, at most L / min_speed: `slow_window`). Its cost is the mean enhanced difference along it
+   over the cells that lie on the gallery (a line needs half of them there); past the full-matrix cap, a
+   place the index did not return counts MISSING. Speeds are sampled from `min_speed` to `max_speed` so the line's far
    end moves by at most one place between neighbouring speeds; non-unit speeds (0.5× to 2×) are
    followed, not only the diagonal.
 4. Speed memory: a line whose speed strays from the median speed of the earlier frames' own best lines
