@@ -18,9 +18,10 @@ import io
 
 import cv2
 import numpy as np
-from PIL import Image, ImageOps
+from PIL import Image
 
 from vpr.errors import InputError
+from vpr.images import decode_image
 from vpr.sequence import contrast_enhance
 
 THUMB_WIDTH, THUMB_HEIGHT = 64, 32  # the railway benchmark's frame size; 2 KB of uint8
@@ -61,13 +62,21 @@ def patch_normalise(grey: np.ndarray, patch: int = PATCH) -> np.ndarray:
     return np.clip(np.rint(128.0 + Z_SCALE * out), 0, 255).astype(np.uint8)
 
 
-def file_thumbnail(path: str) -> bytes | None:
-    """The stored thumbnail of a gallery image, or None when the image is not tiny (its long side above
-    TINY_LONG_SIDE): only tiny galleries pay the 2 KB an item. The header alone decides (PIL opens lazily)."""
-    with Image.open(path) as image:
+def _tiny_pixels(data: bytes | str, source: str) -> np.ndarray | None:
+    """A tiny image's pixels through the product's one decoder (vpr.images: EXIF, CMYK, 16-bit and alpha
+    as every tier sees them), or None for a bigger one: the header alone decides (PIL opens lazily), so
+    a big image is never decoded here."""
+    with Image.open(io.BytesIO(data) if isinstance(data, bytes) else data) as image:
         if max(image.size) > TINY_LONG_SIDE:
             return None
-        return thumbnail(ImageOps.exif_transpose(image)).tobytes()
+    return decode_image(data, source=source).pixels
+
+
+def file_thumbnail(path: str) -> bytes | None:
+    """The stored thumbnail of a gallery image, or None when the image is not tiny (its long side above
+    TINY_LONG_SIDE): only tiny galleries pay the 2 KB an item."""
+    pixels = _tiny_pixels(path, path)
+    return None if pixels is None else thumbnail(pixels).tobytes()
 
 
 def file_thumbnails(paths) -> list[bytes | None]:
@@ -128,10 +137,12 @@ def upload_thumbnails(datas: list[bytes], mode: str) -> np.ndarray | None:
     under "auto" the headers decide before anything is decoded."""
     if mode == "off":
         return None
-    images = [Image.open(io.BytesIO(data)) for data in datas]
-    if mode == "auto" and not tiny_frames(image.size for image in images):
+    if mode == "on":
+        return np.stack([thumbnail(decode_image(data, source="upload").pixels).ravel() for data in datas])
+    frames = [_tiny_pixels(data, "upload") for data in datas]
+    if any(frame is None for frame in frames):
         return None
-    return np.stack([thumbnail(ImageOps.exif_transpose(image)).ravel() for image in images])
+    return np.stack([thumbnail(frame).ravel() for frame in frames])
 
 
 def check_pixels(mode) -> str:

@@ -279,3 +279,16 @@ def test_vpr_search_compares_pixels_for_tiny_frames_only(tmp_path, model):
     assert answers(frames, "auto") != answers(frames, "off")
     enlarged = [np.asarray(Image.fromarray(f).resize((256, 128))) for f in frames]
     assert answers(enlarged, "auto") == answers(enlarged, "off")
+
+
+def test_thumbnails_decode_as_every_tier_does_a_16_bit_grey_frame_is_its_8_bit_self(tmp_path):
+    """Through vpr.images' one decoder: a 16-bit grey PNG scales to 8 bits, where PIL's own convert("L")
+    would clip it to white, and its thumbnail is the 8-bit frame's."""
+    grey = scene(7).mean(axis=2).astype(np.uint8)
+    eight, sixteen = tmp_path / "g8.png", tmp_path / "g16.png"
+    Image.fromarray(grey).save(eight)
+    Image.fromarray(grey.astype(np.uint16) * 257).save(sixteen)  # 0-255 → 0-65535
+    a = np.frombuffer(file_thumbnail(str(eight)), np.uint8).astype(int)
+    b = np.frombuffer(file_thumbnail(str(sixteen)), np.uint8).astype(int)
+    assert np.abs(a - b).mean() < 1.0
+    assert np.array_equal(upload_thumbnails([sixteen.read_bytes()], "auto")[0], b)
