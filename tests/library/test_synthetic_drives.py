@@ -65,3 +65,20 @@ def test_drives_run_along_the_route_at_their_speed(drives, speed, frames):
     first = pano[int(drive[0]["place"])]
     offset = haversine_m(float(first["lat"]), float(first["lng"]), float(drive[0]["lat"]), float(drive[0]["lng"]))
     assert LANE_M - 0.2 <= offset <= np.hypot(LANE_M, PANO_SPACING_M / 2) + 0.2  # in its lane, near its place
+
+
+def test_a_gallery_built_from_the_route_is_ordered_along_it(drives, tmp_path, model):
+    """The panoramas' `seq` survives cropping and the build: the sequence search's places are the route's."""
+    from vpr.api import VPR
+    from vpr.embedding import Embedder
+    from vpr.panorama import PanoramaConfig
+    from vpr.sequence_gallery import gallery_order
+
+    api = VPR(tmp_path / "store", progress=False, embedder=Embedder(model))
+    api.build("route", panoramas=drives["panoramas_csv"], config=PanoramaConfig(width=64, band_height=16, crop_count=4))
+    gallery = api.store.open("route")
+    order = gallery_order(gallery)
+    assert order.ordered_by == "seq" and order.places == 13
+    pano_seq = {r["pano_id"]: int(r["seq"]) for r in rows(drives["panoramas_csv"])}
+    crops = gallery.items.column("pano_id").to_pylist()
+    assert [pano_seq[p] for p in crops] == order.place_of.tolist()
