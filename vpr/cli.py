@@ -21,6 +21,7 @@ from vpr.sequence import (
     DEFAULT_LENGTH,
     DEFAULT_MAX_SPEED,
     DEFAULT_MIN_SPEED,
+    DEFAULT_PIXEL_WEIGHT,
     DEFAULT_PIXELS,
     MAX_LENGTH,
     SequenceOptions,
@@ -277,6 +278,13 @@ def gallery_gc(api: VPR, city, keep):
     show_default=True,
     help="Raw-pixel differences for tiny frames (long side ≤ 128 px) against a gallery of tiny images (auto).",
 )
+@click.option(
+    "--pixel-weight",
+    type=float,
+    default=DEFAULT_PIXEL_WEIGHT,
+    show_default=True,
+    help="The pixels' share of the difference matrix, above 0 to 1 (1: pixels alone).",
+)
 @click.pass_obj
 def search(
     api: VPR,
@@ -294,9 +302,10 @@ def search(
     sequence_length,
     speeds,
     pixels,
+    pixel_weight,
 ):
     """Where were IMAGES taken? Top-k gallery matches for each."""
-    sequence_options = _sequence_options(sequence_length, speeds, pixels) if sequence else False
+    sequence_options = _sequence_options(sequence_length, speeds, pixels, pixel_weight) if sequence else False
     if gateway:
         along = {}
         if sequence_options:
@@ -306,6 +315,7 @@ def search(
                 "sequence_length": sequence_options.length,
                 "speeds": speed_range,
                 "pixels": sequence_options.pixels,
+                "pixel_weight": sequence_options.pixel_weight,
             }
         rows = _gateway_rows(
             gateway,
@@ -362,12 +372,12 @@ def search(
             )
 
 
-def _sequence_options(length: int, speeds: str, pixels: str) -> SequenceOptions:
+def _sequence_options(length: int, speeds: str, pixels: str, pixel_weight: float) -> SequenceOptions:
     try:
         low, high = (float(part) for part in speeds.split(","))
     except ValueError:
         raise click.BadParameter(f"{speeds!r} is not MIN,MAX (e.g. 0.5,2)", param_hint="--speeds") from None
-    return SequenceOptions(length=length, min_speed=low, max_speed=high, pixels=pixels)
+    return SequenceOptions(length=length, min_speed=low, max_speed=high, pixels=pixels, pixel_weight=pixel_weight)
 
 
 def _no_match(predictions: list[dict]) -> bool | None:

@@ -182,13 +182,15 @@ class Client:
         sequence_length: int | None = None,
         speeds: tuple[float, float] | None = None,
         pixels: str | None = None,
+        pixel_weight: float | None = None,
     ) -> list[QueryResult]:
         """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
         re-ranks the top candidates by spatial verification (the cluster's shards do it). `sequence`: the
         images are the ordered frames of one drive or video, searched as a sequence (each frame by the best
         line through the `sequence_length` frames ending at it, at `speeds` (min, max) gallery places per
         frame; the gateway's defaults when None); each prediction then has a sequence_score. `pixels`
-        (auto, on, off; the gateway's auto when None): raw-pixel differences for tiny frames (vpr.pixels)."""
+        (auto, on, off; the gateway's auto when None): raw-pixel differences for tiny frames (vpr.pixels),
+        `pixel_weight` their share of the difference matrix (1: pixels alone)."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
         data: dict[str, str | list[str]] = {
             "num_preds_per_query": str(k),
@@ -210,6 +212,8 @@ class Client:
                 data["min_speed"], data["max_speed"] = str(speeds[0]), str(speeds[1])
             if pixels is not None:
                 data["pixels"] = pixels
+            if pixel_weight is not None:
+                data["pixel_weight"] = str(pixel_weight)
         body = self._request("POST", "/api/v1/search", data=data, files=self._files(images)).json()
         return [QueryResult.from_json(entry, body.get("latency_ms")) for entry in body["results"]]
 

@@ -31,7 +31,7 @@ from services.gateway.searching import (
 )
 from services.gateway.state import Gateway
 from vpr.pixels import TINY_LONG_SIDE
-from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, MAX_LENGTH
+from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, DEFAULT_PIXEL_WEIGHT, MAX_LENGTH
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,11 @@ PARAMETERS = {
         "string",
         "auto (default), on, off: with sequence, also compare raw pixels (patch-normalised 64×32 grey) against a "
         f"gallery built from tiny images; auto does when every frame's long side is at most {TINY_LONG_SIDE} px",
+    ),
+    "pixel_weight": (
+        "number",
+        f"the pixels' share of the difference matrix, more than 0 to 1 (1: pixels alone; default "
+        f"{DEFAULT_PIXEL_WEIGHT:g}, chosen on Gardens Point)",
     ),
 }
 

@@ -48,6 +48,7 @@ from vpr.sequence import (
     DEFAULT_LENGTH,
     DEFAULT_MAX_SPEED,
     DEFAULT_MIN_SPEED,
+    DEFAULT_PIXEL_WEIGHT,
     DEFAULT_PIXELS,
     MAX_LENGTH,
     MAX_SPEED,
@@ -122,6 +123,7 @@ class SearchParams:
                 "min_speed": self.sequence.min_speed,
                 "max_speed": self.sequence.max_speed,
                 "pixels": self.sequence.pixels,
+                "pixel_weight": self.sequence.pixel_weight,
             },
         }
 
@@ -180,6 +182,7 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         "sequence_length": ("sequence_length", f"1 to {MAX_LENGTH}"),
         "min_speed": ("min_speed", f"more than 0 to {MAX_SPEED:g}, at most max_speed"),
         "max_speed": ("max_speed", f"more than 0 to {MAX_SPEED:g}"),
+        "pixel_weight": ("pixel_weight", "more than 0 to 1"),
     }
     k = _integer(k_field, one(k_field), settings.default_k, allowed["k"][1])
     if k > settings.max_k:
@@ -215,6 +218,8 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         raise ApiError(400, f"{pixels[:20]!r} is not allowed; allowed: {', '.join(PIXEL_MODES)}", field="pixels")
     length = _integer("sequence_length", one("sequence_length"), DEFAULT_LENGTH, allowed["sequence_length"][1])
     min_speed = _number("min_speed", one("min_speed"))
+    pixel_weight = _number("pixel_weight", one("pixel_weight"))
+    pixel_weight = DEFAULT_PIXEL_WEIGHT if pixel_weight is None else pixel_weight
     max_speed = _number("max_speed", one("max_speed"))
     min_speed = DEFAULT_MIN_SPEED if min_speed is None else min_speed
     max_speed = DEFAULT_MAX_SPEED if max_speed is None else max_speed
@@ -227,6 +232,7 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         "lng": lng,
         "sequence_length": length,
         "min_speed": min_speed,
+        "pixel_weight": pixel_weight,
         "max_speed": max_speed,
     }
     try:
@@ -243,7 +249,13 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         )
         sequence = None
         if sequence_value in TRUE:
-            sequence = SequenceOptions(length=length, min_speed=min_speed, max_speed=max_speed, pixels=pixels)
+            sequence = SequenceOptions(
+                length=length,
+                min_speed=min_speed,
+                max_speed=max_speed,
+                pixels=pixels,
+                pixel_weight=pixel_weight,
+            )
             check_sequence_options(options)
     except InputError as error:
         if error.field not in allowed:

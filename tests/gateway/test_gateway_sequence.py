@@ -24,7 +24,13 @@ def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
     response = gw.search(user, [data for data, _ in shots], num_preds_per_query=3, sequence="true", sequence_length=4)
     assert response.status_code == 200, response.text
     body = response.json()
-    assert body["parameters"]["sequence"] == {"length": 4, "min_speed": 0.5, "max_speed": 2.0, "pixels": "auto"}
+    assert body["parameters"]["sequence"] == {
+        "length": 4,
+        "min_speed": 0.5,
+        "max_speed": 2.0,
+        "pixels": "auto",
+        "pixel_weight": 0.25,
+    }
     assert len(body["results"]) == 4
     for entry, (_, item) in zip(body["results"], shots):
         assert sorted(entry["coverage"]["answered"]) == sorted(CITY_CENTRES)
@@ -49,6 +55,9 @@ def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
         ({"sequence": "true", "rerank": "on"}, "rerank"),
         ({"sequence": "true", "async": "true"}, "async"),
         ({"sequence": "true", "pixels": "maybe"}, "pixels"),
+        ({"sequence": "true", "pixel_weight": "0"}, "pixel_weight"),
+        ({"sequence": "true", "pixel_weight": "1.5"}, "pixel_weight"),
+        ({"sequence": "true", "pixel_weight": "half"}, "pixel_weight"),
         # The test galleries were published without thumbnails: "on" is refused by the shards, which
         # shows the option reaches them through the router.
         ({"sequence": "true", "pixels": "on"}, "pixels"),
@@ -67,7 +76,7 @@ def test_the_openapi_schema_documents_the_sequence_parameters(gw):
     properties = body["properties"]
     assert properties["sequence"]["type"] == "boolean"
     assert str(DEFAULT_LENGTH) in properties["sequence_length"]["description"]
-    assert {"min_speed", "max_speed", "pixels"} <= set(properties)
+    assert {"min_speed", "max_speed", "pixels", "pixel_weight"} <= set(properties)
 
 
 def test_the_sdk_searches_a_sequence(gw):

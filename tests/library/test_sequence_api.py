@@ -136,3 +136,9 @@ def test_cli_search_sequence_json_and_table(drive, tmp_path, capsys):
         assert code == 0, err
     code, _, err = run(capsys, "--store", store, "search", *paths[:3], "--sequence", "--pixels", "maybe")
     assert code == 2 and "--pixels" in err
+    code, _, err = run(
+        capsys, "--store", store, "--long-sides", "", "search", *paths[:3], "--sequence", "--pixel-weight", "1"
+    )
+    assert code == 0, err
+    code, _, err = run(capsys, "--store", store, "search", *paths[:3], "--sequence", "--pixel-weight", "0")
+    assert code != 0 and "pixel_weight" in err
