@@ -117,8 +117,9 @@ def place_distances(gallery: GalleryVersion, queries: np.ndarray, order: Gallery
 
 
 def has_thumbnails(gallery: GalleryVersion) -> bool:
-    """Every item holds a thumbnail (vpr.pixels): the gallery can be compared by pixels."""
-    return gallery.items.column("thumb").null_count == 0
+    """Every item holds a thumbnail (vpr.pixels): the gallery can be compared by pixels. Counted over the
+    Arrow validity bitmaps, never by reading 2 KB an item."""
+    return gallery.items.missing("thumb") == 0
 
 
 def place_pixel_distances(gallery: GalleryVersion, thumbs: np.ndarray, order: GalleryOrder) -> np.ndarray:

@@ -292,3 +292,22 @@ def test_thumbnails_decode_as_every_tier_does_a_16_bit_grey_frame_is_its_8_bit_s
     b = np.frombuffer(file_thumbnail(str(sixteen)), np.uint8).astype(int)
     assert np.abs(a - b).mean() < 1.0
     assert np.array_equal(upload_thumbnails([sixteen.read_bytes()], "auto")[0], b)
+
+
+def test_a_gallery_missing_only_removed_thumbnails_still_compares_pixels(tmp_path):
+    """The count of items without a thumbnail ignores rows a version removed (they stay in the shared
+    segment), and counts live ones."""
+    from vpr.sequence_gallery import has_thumbnails
+
+    store = GalleryStore(tmp_path)
+    gallery = publish_tiny_route(store, "rail")
+    items = gallery.items.items_at(np.arange(PLACES))
+    for item, position in zip(items, range(PLACES)):
+        item["thumb"] = None if item["key"] in ("p0", "p1") else gallery.items.thumbnails([position])[0]
+    store.publish("rail", items, gallery.descriptors(np.arange(PLACES)), MODEL, "flat")
+    mixed = store.open("rail")
+    assert not has_thumbnails(mixed) and mixed.items.missing("thumb") == 2
+    store.remove("rail", ["p0", "p1"])
+    cleaned = store.open("rail")
+    assert len(cleaned.items.rows.removed) == 2  # the segment is shared, its two rows marked removed
+    assert has_thumbnails(cleaned) and cleaned.items.missing("thumb") == 0

@@ -148,6 +148,15 @@ class ItemTable:
         """Rows as answers see them: the derived columns (2 KB thumbnails) stay in the store."""
         return table.drop_columns([name for name in DERIVED if name in table.column_names])
 
+    def missing(self, name: str) -> int:
+        """How many positions have no value in column `name`: the table's nulls less the removed rows'
+        (no copy of the column, which a version with removed rows would otherwise take in full)."""
+        column = self.table[name]
+        if not column.null_count or not len(self.rows.removed):
+            return column.null_count
+        removed = column.take(pa.array(self.rows.removed))
+        return column.null_count - removed.null_count
+
     def thumbnails(self, positions) -> list[bytes | None]:
         """The stored thumbnails (vpr.pixels) of these positions; None where an item has none."""
         positions = np.asarray(positions, np.int64)
