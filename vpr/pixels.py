@@ -113,7 +113,7 @@ def pixel_differences(queries: np.ndarray, gallery: np.ndarray, shift: int = SHI
     if not len(q) or not len(g):
         return out
     for dx in range(-shift, shift + 1):
-        # OpenCV's absdiff and row sums on contiguous uint8 (exact integer sums): 31 ms a frame against
+        # OpenCV's absdiff and row sums on contiguous uint8 (exact integer sums): 20-40 ms a frame against
         # 5,000 thumbnails here, numpy's int16 path 231. The gallery's shifted window is copied once per
         # offset, the frame's row tiled (cv2.repeat) once per frame and offset.
         window = np.ascontiguousarray(g[:, :, max(-dx, 0) : THUMB_WIDTH + min(-dx, 0)]).reshape(len(g), -1)
