@@ -5,7 +5,8 @@ scored by the best straight line, in (query frame × gallery place) space, throu
 L frames ending at t. One place per gallery sequence position (a panorama's crops are one place: the
 place's distance to a frame is the minimum over its crops). The steps:
 
-1. The difference matrix D[t, p]: squared-L2 descriptor distance of frame t to place p.
+1. The difference matrix D[t, p]: squared-L2 descriptor distance of frame t to place p (for tiny frames
+   mixed with raw-pixel differences, vpr.pixels).
 2. Contrast enhancement (SeqSLAM's normalisation along the gallery axis): each D[t, p] minus the mean
    of D[t, ·] over the places within `contrast_radius` of p (default: the whole row), divided by their
    standard deviation. A frame that is far from everything (night, blur) then still has its relative
@@ -14,9 +15,10 @@ place's distance to a frame is the minimum over its crops). The steps:
    place near every frame loses its pull.
 3. Line search: for each end place p and speed v (gallery places per query frame) the line visits
    places p − v·k at frames t − k, k = 0..L'−1 (L' = min(L, t+1): the first L−1 frames use the frames
-   seen so far, the online protocol). Its cost is the mean enhanced difference along it over the cells
-   that lie on the gallery (a line needs half of them there); past the full-matrix cap, a place the index
-   did not return counts MISSING. Speeds are sampled from `min_speed` to `max_speed` so the line's far
+   seen so far, the online protocol; a drive slower than the gallery gets ⌈L / v̂⌉ frames, v̂ the speed
+   memory's, at most L / min_speed: `slow_window`). Its cost is the mean enhanced difference along it
+   over the cells that lie on the gallery (a line needs half of them there); past the full-matrix cap, a
+   place the index did not return counts MISSING. Speeds are sampled from `min_speed` to `max_speed` so the line's far
    end moves by at most one place between neighbouring speeds; non-unit speeds (0.5× to 2×) are
    followed, not only the diagonal.
 4. Speed memory: a line whose speed strays from the median speed of the earlier frames' own best lines
@@ -51,7 +53,7 @@ DEFAULT_MIN_SPEED = 0.5  # gallery places per query frame: a query twice as dens
 DEFAULT_MAX_SPEED = 2.0  # ... to half as dense (every second gallery place)
 # Places either side in the local normalisation; None: the whole row. SeqSLAM's window (radius 10) was
 # made for pixel differences; on CNN descriptors neighbouring places are near-duplicates, the true
-# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 1.000 (whole row) to 0.750
+# match's valley fills its window, and Gardens Point R@1 at L = 10 fell from 1.000 (whole row) to 0.865
 # (radius 10) on day_right → night_right (bench/bench_sequence.py prints both), so the default is the row.
 DEFAULT_CONTRAST_RADIUS = None
 DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is past the full-matrix cap
@@ -59,18 +61,25 @@ DEFAULT_CANDIDATES = 100  # crops per frame from the index when the gallery is p
 # 10^8 at 5,000 places, 100 frames, L = 10 and 15 speeds (19 ms per frame here, bench_sequence_scale.py).
 DEFAULT_FULL_MATRIX_MAX_PLACES = 5000
 # Place contrast (PlaceContrastCosts) from this many frames seen: fewer give no column statistics. On
-# Gardens Point at L = 10, 1×, it took day_left → night_right from 0.750 to 0.955 (bench_sequence.py).
+# Gardens Point at L = 10, 1×, it took day_left → night_right from 0.825 to 0.955 (bench_sequence.py).
 PLACE_CONTRAST_FROM = 5
 # Speed memory: a line's cost gains speed_prior × (ln v − ln v̂)², v̂ the median speed of the best lines
 # (found without the prior) of the last `speed_memory` frames with a whole window: only earlier frames,
 # so still online. Inside one window neighbouring places look alike, so lines a little too slow or too
 # fast score nearly as well as the true one and end 3-4 places off; a drive's speed changes slowly, so
 # the frames before pin it. Chosen on Gardens Point (bench_sequence.py, all three pairs at 1×, 2× and
-# 0.5×): R@1 at L = 10, 1×, is 1.000 / 0.955 / 0.980 with it and 0.970 / 0.835 / 0.920 without. Keeping
+# 0.5×): R@1 at L = 10, 1×, is 1.000 / 0.955 / 0.980 with it and 0.980 / 0.830 / 0.925 without. Keeping
 # the winners' speeds (prior included) instead locked onto a wrong early speed (0.270 at L = 5, 2×,
 # on day_left → night_right), so the memory keeps each window's own. 0 turns it off.
 DEFAULT_SPEED_MEMORY = 40
 DEFAULT_SPEED_PRIOR = 2.0
+# Raw pixels for tiny frames (vpr.pixels): "auto" uses them when every frame is tiny and every gallery
+# item has a thumbnail, "on" insists (InputError when the gallery has none), "off" never. The weight of
+# the pixel differences in the mix with the descriptor's (each row-standardised): chosen on Gardens
+# Point shrunk to 64×32 and 64×36 (bench/bench_sequence_pixels.py, the three pairs at 1×): mean R@1 at
+# L = 10 0.957 at 0.25 against 0.885 at 0.5, 0.533 for pixels alone and 0.899 for the descriptor alone.
+DEFAULT_PIXELS = "auto"
+DEFAULT_PIXEL_WEIGHT = 0.25
 MAX_LENGTH = 100
 TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
 MAX_SPEED = 10.0
@@ -91,6 +100,11 @@ class SequenceOptions:
     speed_memory: int = DEFAULT_SPEED_MEMORY
     speed_prior: float = DEFAULT_SPEED_PRIOR
     place_contrast: bool = True  # the full matrix only (PlaceContrastCosts)
+    # A drive slower than the gallery (remembered speed v̂ < 1 place per frame) gets a window of
+    # ceil(length / v̂) frames, at most length / min_speed: L counts gallery places crossed, not frames.
+    slow_window: bool = True
+    pixels: str = DEFAULT_PIXELS  # raw-pixel differences for tiny frames (vpr.pixels): auto, on, off
+    pixel_weight: float = DEFAULT_PIXEL_WEIGHT
 
     def __post_init__(self):
         _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
@@ -108,14 +122,35 @@ class SequenceOptions:
             raise InputError(
                 f"{self.place_contrast!r} is not allowed; place_contrast is true or false", field="place_contrast"
             )
+        if not isinstance(self.slow_window, bool):
+            raise InputError(f"{self.slow_window!r} is not allowed; slow_window is true or false", field="slow_window")
+        if self.pixels not in ("auto", "on", "off"):
+            raise InputError(f"{self.pixels!r} is not allowed; pixels is auto, on or off", field="pixels")
+        weight = self.pixel_weight
+        if not (isinstance(weight, (int, float)) and not isinstance(weight, bool) and 0 < weight <= 1):
+            raise InputError(f"{weight!r} is not allowed; pixel_weight is above 0 and at most 1", field="pixel_weight")
         prior = self.speed_prior
         if not (isinstance(prior, (int, float)) and math.isfinite(prior) and 0 <= prior <= 100):
             raise InputError(f"{prior!r} is not allowed; speed_prior is 0 to 100", field="speed_prior")
 
     @property
+    def max_window(self) -> int:
+        """The most frames a window spans: `length`, or with `slow_window` length / min_speed (a length
+        of 1 stays one frame: a single frame's answer)."""
+        if not self.slow_window or self.min_speed >= 1 or self.length == 1:
+            return self.length
+        return math.ceil(self.length / self.min_speed - 1e-9)
+
+    def window(self, speed_centre: float | None) -> int:
+        """Frames in a window given the remembered speed (ln v̂; None: not known yet, `length`)."""
+        if speed_centre is None or self.max_window == self.length:
+            return self.length
+        return int(min(self.max_window, max(self.length, math.ceil(self.length / math.exp(speed_centre) - 1e-6))))
+
+    @property
     def speeds(self) -> np.ndarray:
-        """Speeds sampled so that neighbouring lines' far ends (L−1 frames back) lie ≤ 1 place apart."""
-        span = (self.max_speed - self.min_speed) * (self.length - 1)
+        """Speeds sampled so that neighbouring lines' far ends (the longest window back) lie ≤ 1 place apart."""
+        span = (self.max_speed - self.min_speed) * (self.max_window - 1)
         return np.linspace(self.min_speed, self.max_speed, max(1, math.ceil(span) + 1))
 
 
@@ -220,7 +255,7 @@ class PlaceContrastCosts(DenseCosts):
 def dense_costs(differences: np.ndarray, options: SequenceOptions, allowed: np.ndarray | None = None) -> DenseCosts:
     """The full matrix's costs under `options`: with or without the place contrast."""
     if options.place_contrast:
-        return PlaceContrastCosts(differences, options.contrast_radius, options.length, allowed)
+        return PlaceContrastCosts(differences, options.contrast_radius, options.max_window, allowed)
     return DenseCosts(contrast_enhance(differences, options.contrast_radius), allowed)
 
 
@@ -294,14 +329,19 @@ class LineCosts(NamedTuple):
 
 
 def line_costs(
-    costs, frame: int, ends: np.ndarray, options: SequenceOptions, speed_centre: float | None = None
+    costs,
+    frame: int,
+    ends: np.ndarray,
+    options: SequenceOptions,
+    speed_centre: float | None = None,
+    window: int | None = None,
 ) -> LineCosts:
     """For each end place, the lowest cost over the speeds of a line ending there at `frame`, and that
     line's speed. The window is the `options.length` frames ending at `frame` (fewer at the start); the
     cost is the mean along the line plus, given `speed_centre` (ln of the remembered speed), the speed
     prior."""
     speeds = options.speeds
-    back = np.arange(min(options.length, frame + 1))
+    back = np.arange(min(window or options.length, frame + 1))
     total = np.zeros((len(ends), len(speeds)), np.float32)
     inside = np.zeros((len(ends), len(speeds)), np.int32)
     for k in back:
@@ -339,7 +379,7 @@ def search_frames(costs, k: int, options: SequenceOptions) -> list[FrameResult]:
             continue
         recent = remembered[-options.speed_memory :] if options.speed_memory else []
         centre = float(np.median(recent)) if recent else None
-        cost, speed, window_speed = line_costs(costs, frame, ends, options, centre)
+        cost, speed, window_speed = line_costs(costs, frame, ends, options, centre, options.window(centre))
         top = np.argsort(cost, kind="stable")[:k]
         top = top[np.isfinite(cost[top])]  # ends with no line on the gallery are no answer
         results.append(FrameResult(ends[top], (-cost[top]).astype(np.float32), speed[top]))
