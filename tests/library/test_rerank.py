@@ -309,7 +309,7 @@ def test_overtaking_the_global_first_needs_clearly_more_inliers():
     from vpr.rerank.reranker import fused_scores
 
     distances = np.array([0.60, 0.70, 0.80, 0.90])
-    plain = fused_scores([20, 26, 10, 25], distances, RerankSettings())
+    plain = fused_scores([20, 26, 10, 25], distances, RerankSettings(overtake_ratio=1.0, overtake_margin=0.0))
     assert np.argmax(plain) == 1  # plain fusion: six more inliers win
     strict = RerankSettings(overtake_ratio=1.25, overtake_margin=2.0)
     held = fused_scores([20, 26, 10, 25], distances, strict)

@@ -40,9 +40,10 @@ class RerankSettings:
     preemptive: int = 32  # samples pre-scored on this many matches; the best this many kept (0: off)
     fusion_weight: float = 1.0  # score = inliers + fusion_weight * global cosine similarity
     # A candidate overtakes the global first only with more than overtake_ratio × its inliers +
-    # overtake_margin (vpr.rerank.reranker.fused_scores); 1 and 0: plain fused order.
-    overtake_ratio: float = 1.0
-    overtake_margin: float = 0.0
+    # overtake_margin (vpr.rerank.reranker.fused_scores); 1 and 0: plain fused order. Chosen on the
+    # whole validation suite (bench/bench_suite.py choose), not on one pair.
+    overtake_ratio: float = 1.1
+    overtake_margin: float = 6.0
     seed: int = 0  # RANSAC sampling seed (deterministic results)
     # further scales (part of the cache key): local features also at these long sides, verified on their
     # own (same block, transform, geometry; threshold `extra_threshold` cells) and their inliers added.
@@ -104,18 +105,24 @@ class RerankSettings:
         return dataclasses.asdict(self)
 
 
-# Frozen, chosen on Gardens Point day_left → night_right ONLY; the same settings are then used for every
-# other pair and benchmark, and nothing is trained.
+# Frozen. Extraction and verification (first block, and the geometry and thresholds) were chosen on
+# Gardens Point day_left → night_right ONLY; the overtake rule on the whole validation suite
+# (bench/bench_suite.py: Gardens Point's three pairs, 27 degraded variants of them, and the synthetic city
+# by day, by night, from far and in its repetitive style), as the best mean R@1 among the settings whose
+# re-ranked R@1 is nowhere below the global R@1. Nothing is trained.
 # - MULTI_SCALE_SETTINGS (the class defaults), what the cluster serves: chosen with bench/tune_rerank_gp.py
 #   sweeps for the multi-scale 320+512 global descriptor (vpr.multiscale.DEFAULT_LONG_SIDES) on that pair.
 # - SINGLE_SCALE_SETTINGS, for a single-scale 320 descriptor: on that same pair the bench's ablation gave
 #   these (local features at 512 px, 0.7 cells) the same R@1 as MULTI_SCALE_SETTINGS in less time per
-#   query, since centring and the 320 level added nothing there.
+#   query, since centring and the 320 level added nothing there. The suite measured only the multi-scale
+#   settings; these inherit its overtake rule.
 MULTI_SCALE_SETTINGS = RerankSettings()
 SINGLE_SCALE_SETTINGS = RerankSettings(transform=None, extra_scales=())
 # The settings before that choice (local features from the 320 global pass, no centring, 0.4 cells):
 # the ablation's re-ranking baseline.
-PREVIOUS_SETTINGS = RerankSettings(long_side=320, transform=None, threshold=0.4, extra_scales=())
+PREVIOUS_SETTINGS = RerankSettings(
+    long_side=320, transform=None, threshold=0.4, extra_scales=(), overtake_ratio=1.0, overtake_margin=0.0
+)
 
 
 def settings_for(long_sides: Sequence[int]) -> RerankSettings:
