@@ -1,14 +1,22 @@
-"""Dumps what spatial verification measures on every condition of the validation suite, so that re-ranking
-rules are compared on the whole suite at once (offline, in numpy) instead of on one pair.
+"""The validation suite: what spatial verification measures on every condition, dumped once, so that
+re-ranking rules are compared on the whole suite at once (offline, in numpy) instead of on one pair.
 
     .venv/bin/python bench/bench_suite.py dump [--conditions gp,gp-degraded,synthetic] [--out var/bench/suite]
-    .venv/bin/python bench/bench_suite.py sweep [--out var/bench/suite]
+                                               [--only NAME,...] [--geometries F,H]
+    .venv/bin/python bench/bench_suite.py sweep|choose|table [--out var/bench/suite]
+    .venv/bin/python bench/bench_suite.py seeds
 
 `dump` searches each condition's queries through the served descriptor (multi-scale 320+512, the top 20
 global candidates) and, for each candidate, records its global distance, position, the mutual matches
-and the RANSAC inliers at each scale under the fundamental matrix (served) and a homography, and the cell
-counts. `sweep` replays re-ranking rules over the dumps and prints R@1 per condition: global, the served
-fused score, and each rule.
+and the RANSAC inliers at each scale under the served fundamental matrix and the variants named (a
+homography; stricter thresholds), and the cell counts. `sweep` replays exploratory rules over the dumps
+(bench/rerank_rules.py); `choose` walks the overtake rule's grid and names the frozen choice (the best mean
+R@1 among settings never below the global R@1 on any condition); `table` prints every condition with the
+served settings, global beside re-ranked with bootstrap 95 % intervals and the shares of changed and held
+first answers; `seeds` checks Gardens Point through VPR.evaluate itself at five RANSAC seeds.
+
+Conditions: Gardens Point's three pairs (read from ../shared/data/gardens_point), each also with its
+queries degraded in code (DEGRADATIONS), and the synthetic conditions of bench/suite_synthetic.py.
 """
 
 from __future__ import annotations

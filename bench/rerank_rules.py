@@ -24,12 +24,6 @@ def load(path: Path) -> dict:
     return d
 
 
-def top1_served(d, geometry="F", weight=1.0):
-    inl = d[f"inl_{geometry}"].sum(1)  # Q, K
-    score = inl + weight * (1 - d["dist"] / 2)
-    return np.argmax(score, 1)  # ties: first (global order), as the stable sort
-
-
 def top1_overtake(d, geometry="F", ratio=1.5, margin=0.0):
     """The library's fused score (vpr.rerank.reranker.fused_scores) with these overtake settings."""
     settings = dataclasses.replace(MULTI_SCALE_SETTINGS, overtake_ratio=ratio, overtake_margin=margin)
@@ -69,8 +63,7 @@ def evaluate(d, top1) -> dict:
 
 
 def rules() -> dict:
-    out = {"global": lambda d: np.zeros(len(d["dist"]), int), "served F": top1_served}
-    out["served H"] = lambda d: top1_served(d, "H")
+    out = {"global": lambda d: np.zeros(len(d["dist"]), int)}
     for g in ("F", "H"):
         for ratio in (1.0, 1.25, 1.5, 2.0):
             for plus in (0, 3, 6, 10):
