@@ -79,7 +79,7 @@ class Hit(NamedTuple):
     distance: float
     gallery: GalleryVersion
     position: int
-    score: float | None = None  # re-ranked: verified inliers + fusion weight × global cosine similarity
+    score: float | None = None  # re-ranked: the fused score (vpr.rerank.reranker.fused_scores)
     inliers: int | None = None
     sequence_score: float | None = None  # sequence search (vpr.sequence): −mean enhanced difference of the line
 
