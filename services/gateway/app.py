@@ -27,6 +27,7 @@ from services.gateway.forwarded import TrustedProxies, parse_networks
 from services.gateway.headers import SecurityHeaders
 from services.gateway.jobs import JobRunner
 from services.gateway.middleware import GatewayMiddleware
+from services.gateway.openapi import install_openapi
 from services.gateway.ratelimit import RateLimiter
 from services.gateway.searching import SearchEngine
 from services.gateway.state import Clock, Gateway, utc_now
@@ -123,6 +124,7 @@ def create_app(settings: GatewaySettings, clock: Clock = utc_now) -> FastAPI:
     app.include_router(routes_admin.me_router)
     app.include_router(routes_admin.admin_router)
     install_web(app, settings)  # the web pages (public shells, web.WEB_PAGES), /static and the demo lookup
+    install_openapi(app, PUBLIC_ROUTES, settings)  # the schema as the gateway really answers (errors, content types)
     return app
 
 

@@ -15,6 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from services.gateway.db import DATABASE_AWAY
 from services.gateway.redaction import is_secret_name
@@ -145,9 +146,23 @@ def install_error_handlers(app: FastAPI, *, max_request_bytes: int) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, error: StarletteHTTPException):
         message = error.detail if isinstance(error.detail, str) else str(error.detail)
+        headers = getattr(error, "headers", None)
         if error.status_code == 413:
             message = f"the request body is larger than the limit of {max_request_bytes} bytes"
-        return error_response(error.status_code, message, headers=getattr(error, "headers", None))
+        if error.status_code == 405:
+            headers = {**(headers or {}), "Allow": allowed_methods(request)}
+        return error_response(error.status_code, message, headers=headers)
+
+
+def allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path. Starlette's 405 names only the first route that matched the
+    path, so `OPTIONS /api/v1/me/keys` said `Allow: GET` though POST is served there too."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "NO-SUCH-METHOD"})  # so a path match is PARTIAL
+        if match is Match.PARTIAL and getattr(route, "methods", None):
+            methods |= route.methods
+    return ", ".join(sorted(methods))
 
 
 __all__ = ["ApiError", "InputError", "error_response", "from_grpc_error", "from_vpr_error", "install_error_handlers"]

@@ -50,7 +50,7 @@ async def login(request: Request, gateway: GatewayDep):
     return response
 
 
-@router.post("/logout", summary="Log out: ends the session")
+@router.post("/logout", status_code=204, response_class=Response, summary="Log out: ends the session")
 async def logout(request: Request, gateway: GatewayDep):
     settings = gateway.settings
     token = request.cookies.get(settings.session_cookie)

@@ -74,7 +74,8 @@ def test_the_openapi_schema_documents_the_sequence_parameters(gw):
     schema = gw.client.get("/openapi.json").json()
     body = schema["paths"]["/api/v1/search"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     properties = body["properties"]
-    assert properties["sequence"]["type"] == "boolean"
+    # a boolean, or empty (absent), or repeated (the last counts): services/gateway/openapi.py
+    assert properties["sequence"]["anyOf"][0] == {"type": "boolean"}
     assert str(DEFAULT_LENGTH) in properties["sequence_length"]["description"]
     assert {"min_speed", "max_speed", "pixels", "pixel_weight"} <= set(properties)
 
