@@ -25,7 +25,7 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA, PAIRS  # noqa: E402
-from bench_suite import _resize_long, read_queries  # noqa: E402
+from bench_suite import read_queries, resize_long  # noqa: E402
 
 from vpr.api import VPR  # noqa: E402
 from vpr.geo import haversine_m  # noqa: E402
@@ -34,9 +34,7 @@ from vpr.multiscale import combine_scales  # noqa: E402
 
 
 def resized(image: np.ndarray, side: int, resample) -> np.ndarray:
-    h, w = image.shape[:2]
-    scale = side / max(h, w)
-    return np.asarray(Image.fromarray(image).resize((round(w * scale), round(h * scale)), resample))
+    return np.asarray(resize_long(Image.fromarray(image), side, resample))
 
 
 def embed(embedder, image: np.ndarray, policy: str) -> np.ndarray:
@@ -78,7 +76,7 @@ def main() -> None:
         full = [decode_image(path).pixels for path, _, _ in queries]
         truth = np.array([(lat, lng) for _, lat, lng in queries])
         for side in sides:
-            small = [np.asarray(_resize_long(Image.fromarray(im), side)) for im in full]
+            small = [np.asarray(resize_long(Image.fromarray(im), side)) for im in full]
             row = []
             for policy in POLICIES:
                 descriptors = np.stack([embed(embedder, im, policy) for im in small]).astype(np.float32)

@@ -49,10 +49,11 @@ K = 20
 RADIUS_M = 25.0
 
 
-def _resize_long(image: Image.Image, side: int) -> Image.Image:
+def resize_long(image: Image.Image, side: int, resample=Image.Resampling.BOX) -> Image.Image:
+    """The image with its long side at `side`, aspect kept (a box filter: the degradations shrink)."""
     w, h = image.size
     scale = side / max(w, h)
-    return image.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.Resampling.BOX)
+    return image.resize((max(1, round(w * scale)), max(1, round(h * scale))), resample)
 
 
 def _jpeg(image: Image.Image, quality: int) -> Image.Image:
@@ -67,10 +68,10 @@ def _half(image: Image.Image, keep: str) -> Image.Image:
 
 
 DEGRADATIONS = {
-    "long64": lambda im: _resize_long(im, 64),
-    "long96": lambda im: _resize_long(im, 96),
-    "long128": lambda im: _resize_long(im, 128),
-    "long160": lambda im: _resize_long(im, 160),
+    "long64": lambda im: resize_long(im, 64),
+    "long96": lambda im: resize_long(im, 96),
+    "long128": lambda im: resize_long(im, 128),
+    "long160": lambda im: resize_long(im, 160),
     "grey": lambda im: im.convert("L").convert("RGB"),
     "blur2": lambda im: im.filter(ImageFilter.GaussianBlur(2)),
     "jpeg20": lambda im: _jpeg(im, 20),
