@@ -198,27 +198,30 @@ def test_the_place_contrast_tames_hubs_that_are_near_every_frame():
     assert right[1] >= right[0] + 0.15, right
 
 
+def assert_prefixes_answer_alike(costs_of, frames: int, cuts, options=SequenceOptions()):
+    """Online: the answers to the first `cut` frames are the same whether or not later frames exist.
+    `costs_of(rows)` gives the costs of the first `rows` frames."""
+    whole = search_frames(costs_of(frames), 3, options)
+    for cut in cuts:
+        prefix = search_frames(costs_of(cut), 3, options)
+        for a, b in zip(prefix, whole[:cut]):
+            assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
+
+
 def test_the_place_contrast_is_online_too():
     places = route(60)
     frames = frames_along(places, truth_at(1.0, 30), noise=0.5)
     d = difference_matrix(frames, places)
-    whole = search_frames(dense_costs(d, SequenceOptions()), 3, SequenceOptions())
-    for cut in (3, 8, 20):
-        prefix = search_frames(dense_costs(d[:cut], SequenceOptions()), 3, SequenceOptions())
-        for a, b in zip(prefix, whole[:cut]):
-            assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
+    assert_prefixes_answer_alike(lambda rows: dense_costs(d[:rows], SequenceOptions()), len(d), (3, 8, 20))
 
 
 def test_online_a_frame_sees_only_the_frames_up_to_it():
     places = route(80)
     truth = truth_at(1.0, 40)
     enhanced = contrast_enhance(difference_matrix(frames_along(places, truth, noise=0.5), places), None)
-    options = SequenceOptions(length=10)
-    whole = search_frames(DenseCosts(enhanced), 3, options)
-    for cut in (1, 5, 12, 25):
-        prefix = search_frames(DenseCosts(enhanced[:cut]), 3, options)
-        for a, b in zip(prefix, whole[:cut]):
-            assert np.array_equal(a.places, b.places) and np.allclose(a.scores, b.scores)
+    assert_prefixes_answer_alike(
+        lambda rows: DenseCosts(enhanced[:rows]), len(enhanced), (1, 5, 12, 25), SequenceOptions(length=10)
+    )
 
 
 def test_the_first_frame_is_its_own_single_frame_answer_and_early_frames_use_what_was_seen():
