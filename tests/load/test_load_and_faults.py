@@ -477,5 +477,6 @@ def test_no_log_of_the_run_holds_a_secret_it_used(cluster, baseline):
     assert any(log.name == "gateway.log" and log.stat().st_size for log in logs)
     for log in logs:
         text = log.read_text(errors="replace")
-        for secret in (PASSWORD, cluster.key, cluster.key.split("_")[-1]):
+        # A key is vpr_<prefix>_<secret>, and the secret may itself hold "_".
+        for secret in (PASSWORD, cluster.key, cluster.key.split("_", 2)[2]):
             assert secret not in text, f"{log.name} holds a secret"

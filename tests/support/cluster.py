@@ -22,6 +22,7 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from services.settings import DescriptorSettings
 from vpr.cluster.requests import search_request
 from vpr.datasets import ImageRecord
 from vpr.gallery.store import GalleryStore, item_from_record
@@ -32,6 +33,8 @@ from vpr.v1 import router_pb2
 ROOT = Path(__file__).resolve().parents[2]  # the repository root (this file is tests/support/cluster.py)
 MODEL_ID = "test-model-d16"
 DIM = 16
+# A descriptor field -> the variable every tier reads it from (VPR_ENGINE, VPR_LONG_SIDES, ...).
+SHARED_NAMES = {name: field.validation_alias.choices[0] for name, field in DescriptorSettings.model_fields.items()}
 CENTRES = {"turin": (45.07, 7.68), "milan": (45.46, 9.19), "rome": (41.90, 12.50)}
 
 
@@ -164,7 +167,8 @@ def health_status(address: str, service: str = "") -> int | None:
 
 class TierProcess:
     """`python -m services.<tier>` on a fixed port, its output in `log_path`: killable (SIGKILL), pausable
-    (SIGSTOP/SIGCONT) and restartable on the same port. Settings go in as VPR_<TIER>_<NAME> variables."""
+    (SIGSTOP/SIGCONT) and restartable on the same port. Settings go in as VPR_<TIER>_<NAME> variables, the
+    descriptor's (services.settings.DescriptorSettings) under the names every tier shares."""
 
     def __init__(
         self,
@@ -188,7 +192,7 @@ class TierProcess:
             **os.environ,
             f"{prefix}PORT": str(self.port),
             f"{prefix}LOG_LEVEL": "WARNING",
-            **{f"{prefix}{key.upper()}": str(value) for key, value in settings.items()},
+            **{SHARED_NAMES.get(key, f"{prefix}{key.upper()}"): str(value) for key, value in settings.items()},
         }
         self.process: subprocess.Popen | None = None
         self.starts = 0
