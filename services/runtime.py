@@ -156,6 +156,19 @@ def create_grpc_server(settings: ServiceSettings, tier: str, register: Callable[
     return server, port, health
 
 
+def create_health_server(settings: ServiceSettings, health) -> tuple[grpc.aio.Server | None, int | None]:
+    """The plaintext probe port (settings.health_port), serving the main server's `health` servicer and
+    nothing else, so it says what the tier's own port says; (None, None) when not configured."""
+    if settings.health_port is None:
+        return None, None
+    server = grpc.aio.server()
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
+    port = server.add_insecure_port(f"{settings.host}:{settings.health_port}")
+    if port == 0:
+        raise OSError(f"cannot bind the health port {settings.host}:{settings.health_port}")
+    return server, port
+
+
 class GrpcService:
     """One tier's server and its lifecycle. Subclasses set `tier` and `service_names`, register their
     servicers in `register`, load in `prepare` (then `await self.set_serving(True)`), run background work
@@ -167,6 +180,7 @@ class GrpcService:
     def __init__(self, settings: ServiceSettings):
         self.settings = settings
         self.server, self.port, self.health = create_grpc_server(settings, self.tier, self.register)
+        self.health_server, self.health_port = create_health_server(settings, self.health)
         reflection.enable_server_reflection(
             [*self.service_names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME],
             self.server,
@@ -193,6 +207,9 @@ class GrpcService:
         await self.set_serving(False)
         await self.server.start()
         log.info("%s listening on %s:%d (NOT_SERVING until ready)", self.tier, self.settings.host, self.port)
+        if self.health_server is not None:
+            await self.health_server.start()
+            log.info("%s health (plaintext, probes only) on %s:%d", self.tier, self.settings.host, self.health_port)
 
     async def start(self) -> None:
         await self.listen()
@@ -224,6 +241,8 @@ class GrpcService:
         """NOT_SERVING (health-checked channels stop sending), finish in-flight rpcs within grace, close."""
         await self.set_serving(False)
         await self.server.stop(self.settings.grace_s if grace_s is None else grace_s)
+        if self.health_server is not None:
+            await self.health_server.stop(0)
         await self.close()
 
 

@@ -82,6 +82,11 @@ class ServiceSettings(MutualTlsSettings):
     host: str = "127.0.0.1"
     port: int = Field(0, ge=0, le=65535, description="gRPC port; 0 picks a free one")
     metrics_port: int | None = Field(None, ge=0, le=65535, description="Prometheus /metrics; None disables")
+    # Under mutual TLS a kubelet's gRPC probe holds no client certificate, so the probes need a port of
+    # their own: plaintext, serving grpc.health.v1 and nothing else.
+    health_port: int | None = Field(
+        None, ge=0, le=65535, description="plaintext port serving only grpc.health.v1 (probes); None disables"
+    )
     log_level: str = Field("INFO", pattern="^(DEBUG|INFO|WARNING|ERROR)$")
     # gRPC's default is 4 MB; batches of panoramas or descriptors can be larger, so set it on purpose.
     max_message_bytes: int = Field(64 * 1024 * 1024, ge=1024)

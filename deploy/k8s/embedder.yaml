@@ -18,18 +18,20 @@ spec:
           ports:
             - {containerPort: 50051, name: grpc}
             - {containerPort: 9100, name: metrics}
+            - {containerPort: 8086, name: health}
           env:
             - {name: VPR_EMBEDDER_HOST, value: "0.0.0.0"}
             - {name: VPR_EMBEDDER_PORT, value: "50051"}
             - {name: VPR_EMBEDDER_METRICS_PORT, value: "9100"}
+            - {name: VPR_EMBEDDER_HEALTH_PORT, value: "8086"}
             - {name: VPR_ENGINE, value: onnxruntime}
             - {name: VPR_EMBEDDER_THREADS, value: "2"}
             - {name: VPR_EMBEDDER_ONNX_CACHE_DIR, value: /data/gallery/.onnx-cache}
           volumeMounts: [{name: gallery, mountPath: /data/gallery}]
           # The probe batch against eager torch runs before SERVING; give it time.
-          startupProbe: {grpc: {port: 50051}, periodSeconds: 5, failureThreshold: 60}
-          readinessProbe: {grpc: {port: 50051}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50051}, periodSeconds: 10, failureThreshold: 3}
+          startupProbe: {grpc: {port: 8086}, periodSeconds: 5, failureThreshold: 60}
+          readinessProbe: {grpc: {port: 8086}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 8086}, periodSeconds: 10, failureThreshold: 3}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {cpu: "2", memory: 4Gi}

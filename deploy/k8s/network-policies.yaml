@@ -2,6 +2,8 @@
 # gateway (and the gallery build) reaches the embedders and the routers, only the routers reach the
 # shards, and Prometheus reaches every tier's metrics port. With VPR_TLS_* set (vpr/cluster/tls.py), the
 # tiers also authenticate each other by certificate, so a pod that slips past a policy is still refused.
+# The probes use each tier's plaintext health port (8086, grpc.health.v1 alone), which no policy opens to
+# any pod: the kubelet probes from the pod's own node, whose traffic network policies do not restrict.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:

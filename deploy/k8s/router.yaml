@@ -18,14 +18,16 @@ spec:
           ports:
             - {containerPort: 50053, name: grpc}
             - {containerPort: 9100, name: metrics}
+            - {containerPort: 8086, name: health}
           env:
             - {name: VPR_ROUTER_HOST, value: "0.0.0.0"}
             - {name: VPR_ROUTER_PORT, value: "50053"}
             - {name: VPR_ROUTER_METRICS_PORT, value: "9100"}
+            - {name: VPR_ROUTER_HEALTH_PORT, value: "8086"}
             - {name: VPR_ROUTER_REGISTRY_REDIS_URL, value: "redis://redis:6379/0"}
             - {name: VPR_ROUTER_CACHE_REDIS_URL, value: "redis://redis:6379/1"}
-          readinessProbe: {grpc: {port: 50053}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50053}, periodSeconds: 10, failureThreshold: 3}
+          readinessProbe: {grpc: {port: 8086}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 8086}, periodSeconds: 10, failureThreshold: 3}
           resources:
             requests: {cpu: 500m, memory: 512Mi}
             limits: {memory: 2Gi}

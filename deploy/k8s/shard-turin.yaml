@@ -19,10 +19,12 @@ spec:
           ports:
             - {containerPort: 50052, name: grpc}
             - {containerPort: 9100, name: metrics}
+            - {containerPort: 8086, name: health}
           env:
             - {name: VPR_SHARD_HOST, value: "0.0.0.0"}
             - {name: VPR_SHARD_PORT, value: "50052"}
             - {name: VPR_SHARD_METRICS_PORT, value: "9100"}
+            - {name: VPR_SHARD_HEALTH_PORT, value: "8086"}
             - {name: VPR_SHARD_STORE_ROOT, value: /data/gallery}
             - {name: VPR_SHARD_CITY, value: turin}
             - {name: VPR_SHARD_RERANK_PREPARE, value: "1"}
@@ -33,9 +35,9 @@ spec:
             - {name: VPR_SHARD_ADVERTISE_ADDRESS, value: "$(POD_IP):50052"}
           volumeMounts: [{name: gallery, mountPath: /data/gallery, readOnly: true}]
           # Loading a large city's index takes a while: the startup probe covers it.
-          startupProbe: {grpc: {port: 50052}, periodSeconds: 5, failureThreshold: 120}
-          readinessProbe: {grpc: {port: 50052}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50052}, periodSeconds: 10, failureThreshold: 3}
+          startupProbe: {grpc: {port: 8086}, periodSeconds: 5, failureThreshold: 120}
+          readinessProbe: {grpc: {port: 8086}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 8086}, periodSeconds: 10, failureThreshold: 3}
           resources:
             requests: {cpu: 500m, memory: 1Gi}
             limits: {memory: 8Gi}

@@ -104,8 +104,12 @@ def test_ports_agree_between_compose_manifests_and_probes():
         grpc_port = int(port_vars[0])
         declared = {p["name"]: p["containerPort"] for p in container["ports"]}
         assert declared["grpc"] == grpc_port, name
-        for probe in ("readinessProbe", "livenessProbe"):
-            assert container[probe]["grpc"]["port"] == grpc_port, f"{name} {probe}"
+        # Probes go to the plaintext health port: under mutual TLS the kubelet's probe has no certificate.
+        health_port = int(next(v for k, v in env.items() if k.endswith("_HEALTH_PORT")))
+        assert declared["health"] == health_port != grpc_port, name
+        for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+            if probe in container or probe != "startupProbe":
+                assert container[probe]["grpc"]["port"] == health_port, f"{name} {probe}"
         metrics = [v for k, v in env.items() if k.endswith("_METRICS_PORT")]
         assert metrics and declared["metrics"] == int(metrics[0]), name
     for name, service in compose_services():

@@ -9,6 +9,7 @@ import subprocess
 import grpc
 import numpy as np
 import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from services.router.config import RouterSettings
 from services.settings import SettingsError, load_settings
@@ -106,3 +107,36 @@ def test_a_partial_tls_setting_stops_the_tier_naming_the_variable(tmp_path, monk
     use(monkeypatch, certificates["ca"], (tmp_path / "missing.key", certificates["tier"][1]))
     with pytest.raises(SettingsError, match="VPR_TLS_KEY_FILE.*missing.key"):
         load_settings(RouterSettings, shards_file=tmp_path / "none.json")
+
+
+def test_probes_reach_a_plaintext_health_port_that_serves_health_alone(loop, tmp_path, monkeypatch, certificates):
+    """A kubelet's gRPC probe presents no client certificate: under mutual TLS it reaches the tier through
+    VPR_<TIER>_HEALTH_PORT, which answers grpc.health.v1 in plaintext, states what the tier's own port
+    states, and serves no other service."""
+    use(monkeypatch, certificates["ca"], certificates["tier"])
+    shards_file = tmp_path / "shards.json"
+    shards_file.write_text(json.dumps({"shards": []}))
+    router, _ = loop.start_router(load_settings(RouterSettings, shards_file=shards_file, grace_s=0, health_port=0))
+    probe_address = f"127.0.0.1:{router.health_port}"
+
+    async def probe(service: str = ""):
+        async with grpc.aio.insecure_channel(probe_address) as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            return (await stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5)).status
+
+    async def search_in_plaintext():
+        async with RouterClient(probe_address, timeout_s=5) as client:
+            return await client.search(router_request(unit_rows(np.random.default_rng(4), 1), 3))
+
+    try:
+        assert loop.run(probe()) == health_pb2.HealthCheckResponse.SERVING
+        assert loop.run(probe("vpr.v1.Router")) == health_pb2.HealthCheckResponse.SERVING
+        for variable in ("VPR_TLS_CA_FILE", "VPR_TLS_CERT_FILE", "VPR_TLS_KEY_FILE"):
+            monkeypatch.delenv(variable)
+        with pytest.raises(grpc.aio.AioRpcError) as searched:
+            loop.run(search_in_plaintext())
+        assert searched.value.code() == grpc.StatusCode.UNIMPLEMENTED
+        loop.run(router.set_serving(False))
+        assert loop.run(probe()) == health_pb2.HealthCheckResponse.NOT_SERVING
+    finally:
+        loop.run(router.stop(0))
