@@ -88,7 +88,9 @@ services:
 
   prometheus:
     image: prom/prometheus:v2.53.0
-    volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
+    volumes:  # alerts.yml beside prometheus.yml, which names it in rule_files
+      - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro
     configs: [{source: gateway-metrics-token, target: /etc/prometheus/gateway-metrics-token}]
     ports: ["9090:9090"]
 

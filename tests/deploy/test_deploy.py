@@ -140,17 +140,41 @@ def test_prometheus_scrapes_every_compose_tier():
     assert tiers <= targets
 
 
-def test_grafana_dashboard_queries_metrics_the_code_exports():
-    import json
+def test_prometheus_loads_the_alerting_rules_wherever_it_runs():
+    """rule_files names alerts.yml beside prometheus.yml, and compose mounts it there (promtool checks the rules
+    themselves: tests/deploy/test_prometheus.py)."""
+    folder = ROOT / "deploy" / "prometheus"
+    config = yaml.safe_load((folder / "prometheus.yml").read_text())
+    assert [folder / name for name in config["rule_files"]] == [folder / "alerts.yml"]
+    volumes = COMPOSE["services"]["prometheus"]["volumes"]
+    assert "./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro" in volumes
+    assert "./prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro" in volumes
 
+
+def test_alerting_rules_use_metrics_the_code_exports():
+    rules = yaml.safe_load((ROOT / "deploy" / "prometheus" / "alerts.yml").read_text())
+    exprs = [rule["expr"] for group in rules["groups"] for rule in group["rules"]]
+    named = {name for expr in exprs for name in re.findall(r"\b(vpr_[a-z_]+)", expr)}
+    exported = _exported_metrics()
+    assert named and not (named - exported), f"unknown metrics: {sorted(named - exported)}"
+
+
+def _exported_metrics() -> set[str]:
     from prometheus_client import REGISTRY
 
     import services.embedder.server  # noqa: F401  importing a tier registers its metrics
+    import services.gateway.metrics  # noqa: F401
     import services.router.server  # noqa: F401
     import services.shard.server  # noqa: F401
 
     suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count"), "gauge": ("",), "info": ("_info",)}
-    exported = {family.name + suffix for family in REGISTRY.collect() for suffix in suffixes.get(family.type, ("",))}
+    return {family.name + suffix for family in REGISTRY.collect() for suffix in suffixes.get(family.type, ("",))}
+
+
+def test_grafana_dashboard_queries_metrics_the_code_exports():
+    import json
+
+    exported = _exported_metrics()
     dashboard = json.loads((ROOT / "deploy" / "grafana" / "vpr-dashboard.json").read_text())
     queried = {
         name
