@@ -16,8 +16,9 @@ photos with ground-truth lat/lng (positives within 25 m):
   tell places apart: the condition in which spatial verification overrides a right global answer.
 
 The worlds are cities of their own, named suite-synthetic and suite-repetitive, seed 23, around Bologna: the
-renderer keys its RNG by name and seed, the demo cities use seeds 0-2 and bench/calibrate_confidence.py uses
-'calibration' seed 7, so nothing in the suite is any benchmark's training or tuning data. Rendering is
+renderer keys its RNG by name and seed and the demo cities use seeds 0-2, so no demo city is in the suite.
+The suite is tuning data itself: it chose the re-ranking overtake rule (bench/bench_suite.py, with Gardens
+Point) and, alone, the confidence calibration (bench/calibration_suite.py). Rendering is
 deterministic (fixed seed), and datasets are cached under --out: a gallery or query set whose marker file
 records the same parameters (and the same renderer source) is not rendered again.
 
@@ -67,7 +68,7 @@ import numpy as np
 from vpr import synthetic
 from vpr.synthetic import QueryDefaults, SyntheticCity, write_city, write_queries
 
-SEED = 23  # the demo cities use 0-2, bench/calibrate_confidence.py 7: the suite is nobody's tuning data
+SEED = 23  # the demo cities use seeds 0-2: no demo city is in the suite
 CENTRE = (44.4949, 11.3426)  # Bologna, which is no demo city
 RADIUS_M = 25.0
 # The renderer's source in the cache markers: a changed renderer renders the datasets again.

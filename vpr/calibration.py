@@ -2,26 +2,27 @@
 
 The uncalibrated confidence (vpr.search.confidences without a calibration) is a softmax over the returned
 candidates alone, so it sums to 100 over them whatever they are: a flat grey photo's nearest candidate
-still gets most of the mass when the others lie a little further. A calibration adds one pseudo-candidate,
-"no match", at a fixed descriptor distance d₀:
+still gets most of the mass when the others lie a little further. A calibration replaces it with the
+probability that each candidate is the query's place (within 25 m), a logistic model of two distances:
 
-    pᵢ = exp(−dᵢ/T) / (exp(−d₀/T) + Σⱼ exp(−dⱼ/T))        p_none = exp(−d₀/T) / (same sum)
+    pᵢ = σ(a + b·dᵢ + c·(d_ref − dᵢ))
 
-T and d₀ are fitted by maximum likelihood on a calibration set whose label per query is the first returned
-candidate that is a true match (within 25 m), or "none" when no returned candidate is (`fit`). pᵢ is then
-the probability that candidate i is the query's place, judged by descriptor distances only, never by the
-image's size or content: a tiny frame that matches is as confident as a large one. The query is flagged
-`no_match` exactly when the no-match pseudo-candidate is likelier than the best candidate, that is when
-the best distance d₁ > d₀. The flag never refuses: the predictions still come back.
+dᵢ is the candidate's descriptor distance and d_ref the distance of the query's 10th candidate
+(`reference_rank`; its last one when fewer came back). d_ref − dᵢ says how far the candidate stands out from
+the crowd of lookalikes: night or blur raise every distance of a query together, which moves dᵢ but
+hardly the gap, so the gap carries what transfers between conditions (bench/calibration_suite.py shows it).
+Several candidates may each be a true match (neighbouring views of one place), so the pᵢ need not sum to 1.
 
-Why this model and not more: two parameters are fitted on a few hundred queries without over-fitting, the
-candidates' ranking and the uncalibrated formula's shape stay as they were (T alone changes), and d₀ has
-a meaning a reader can check against `knn_d`. A margin term (d₂ − d₁) was considered; the two-parameter
-model is what the bench measures (bench/calibrate_confidence.py prints its ECE against the old softmax).
+A candidate beyond d₀, the distance no true match reaches, gets pᵢ = 0, and a query whose best distance
+d₁ lies beyond d₀ is flagged `no_match`. d₀ is fitted as the midpoint between the 99th percentile of the true matches' distances and the 1st
+percentile of the best distances of queries that show no place at all (flat greys, noise). The flag is
+judged by descriptor distance alone, never by the image's size (a tiny frame that matches is a legitimate
+query), and it never refuses: the predictions still come back.
 
 The fitted parameters ship in vpr/calibration.json, keyed by the descriptor's model id, written by
-bench/calibrate_confidence.py. A model id without an entry keeps the uncalibrated softmax and answers
-no_match = None (unknown), because d₀ of one descriptor means nothing for another.
+bench/calibration_suite.py, with the data that chose them in `fitted_on`. A model id without an entry keeps
+the uncalibrated softmax and answers no_match = None (unknown), because distances of one descriptor mean
+nothing for another.
 """
 
 from __future__ import annotations
@@ -37,29 +38,37 @@ import numpy as np
 from vpr.errors import InputError
 
 PACKAGED_CALIBRATIONS = Path(__file__).with_name("calibration.json")
+REFERENCE_RANK = 10  # the gateway's default k: d_ref is the 10th candidate's distance
 
 
 @dataclass(frozen=True)
 class Calibration:
-    temperature: float  # T, in squared-L2 distance units
-    no_match_distance: float  # d₀: the no-match pseudo-candidate's distance
+    intercept: float  # a
+    distance_weight: float  # b, per unit of squared-L2 descriptor distance
+    gap_weight: float  # c, per unit of d_ref − dᵢ
+    no_match_distance: float  # d₀
+    reference_rank: int = REFERENCE_RANK
     fitted_on: str = ""  # which data chose the parameters (for people; nothing reads it)
 
     def __post_init__(self):
-        if not (self.temperature > 0 and math.isfinite(self.temperature)):
-            raise InputError(f"calibration temperature must be > 0, got {self.temperature}", field="temperature")
-        if not math.isfinite(self.no_match_distance):
-            raise InputError(
-                f"calibration no_match_distance must be finite, got {self.no_match_distance}",
-                field="no_match_distance",
-            )
+        for field in ("intercept", "distance_weight", "gap_weight", "no_match_distance"):
+            if not math.isfinite(getattr(self, field)):
+                raise InputError(f"calibration {field} must be finite, got {getattr(self, field)}", field=field)
+        if self.reference_rank < 1:
+            raise InputError(f"calibration reference_rank must be >= 1, got {self.reference_rank}", field="rank")
 
-    def probabilities(self, distances: Sequence[float]) -> tuple[np.ndarray, float]:
-        """(pᵢ per candidate, p_none) for one query's candidate distances (any order)."""
-        logits = -np.append(np.asarray(distances, np.float64), self.no_match_distance) / self.temperature
-        weights = np.exp(logits - logits.max())
-        probabilities = weights / weights.sum()
-        return probabilities[:-1], float(probabilities[-1])
+    def reference_distance(self, distances: np.ndarray) -> float:
+        ordered = np.sort(distances)
+        return float(ordered[min(self.reference_rank, len(ordered)) - 1])
+
+    def probabilities(self, distances: Sequence[float]) -> np.ndarray:
+        """pᵢ per candidate of one query, in the order given (re-ranked hits come in score order); 0 for a
+        candidate beyond d₀."""
+        d = np.asarray(distances, np.float64)
+        if not len(d):
+            return d
+        logits = self.intercept + self.distance_weight * d + self.gap_weight * (self.reference_distance(d) - d)
+        return np.where(d > self.no_match_distance, 0.0, 1 / (1 + np.exp(-logits)))
 
     def no_match(self, distances: Sequence[float]) -> bool:
         """True when the best distance d₁ lies beyond d₀ (or there is no candidate at all)."""
@@ -70,7 +79,7 @@ class Calibration:
 
 
 def load_calibrations(path: str | Path) -> dict[str, Calibration]:
-    """{model id: Calibration} from a JSON file of {model id: {"temperature", "no_match_distance", ...}}."""
+    """{model id: Calibration} from a JSON file of {model id: {field of Calibration: value}}."""
     path = Path(path)
     try:
         table = json.loads(path.read_text())
@@ -80,16 +89,18 @@ def load_calibrations(path: str | Path) -> dict[str, Calibration]:
         raise InputError(f"calibration file {path} is not JSON: {error}", field="calibration") from None
     if not isinstance(table, dict):
         raise InputError(f"calibration file {path} must hold an object keyed by model id", field="calibration")
+    numbers = ("intercept", "distance_weight", "gap_weight", "no_match_distance")
     calibrations = {}
     for model_id, entry in table.items():
         try:
             calibrations[model_id] = Calibration(
-                float(entry["temperature"]), float(entry["no_match_distance"]), str(entry.get("fitted_on", ""))
+                *(float(entry[name]) for name in numbers),
+                reference_rank=int(entry.get("reference_rank", REFERENCE_RANK)),
+                fitted_on=str(entry.get("fitted_on", "")),
             )
         except (KeyError, TypeError, ValueError) as error:
             raise InputError(
-                f"calibration file {path}: the entry for {model_id!r} needs numbers temperature and "
-                f"no_match_distance ({error!r})",
+                f"calibration file {path}: the entry for {model_id!r} needs numbers {', '.join(numbers)} ({error!r})",
                 field="calibration",
             ) from None
     return calibrations
@@ -116,46 +127,56 @@ def calibration_for(model_id: str, table: Mapping[str, Calibration] | None = Non
     return (packaged_calibrations() if table is None else table).get(model_id)
 
 
-def negative_log_likelihood(
-    temperature: float, no_match_distance: float, distances: np.ndarray, labels: np.ndarray
-) -> float:
-    """Mean NLL of `labels` (candidate index, or distances.shape[1] for "none") under the model; `distances`
-    (queries × candidates) may hold inf where a query had fewer candidates."""
-    n, k = distances.shape
-    logits = np.concatenate([-distances, np.full((n, 1), -no_match_distance)], axis=1) / temperature
-    top = logits.max(axis=1, keepdims=True)
-    log_norm = top[:, 0] + np.log(np.exp(logits - top).sum(axis=1))
-    return float(np.mean(log_norm - logits[np.arange(n), labels]))
+def _features(distances: np.ndarray, reference_rank: int) -> np.ndarray:
+    """(queries × candidates × 2): dᵢ and d_ref − dᵢ, nan where a query had fewer candidates (inf)."""
+    finite = np.isfinite(distances)
+    counts = finite.sum(axis=1)
+    ordered = np.sort(np.where(finite, distances, np.inf), axis=1)
+    reference = ordered[np.arange(len(distances)), np.minimum(reference_rank, np.maximum(counts, 1)) - 1]
+    d = np.where(finite, distances, np.nan)
+    return np.stack([d, reference[:, None] - d], axis=2)
 
 
-def fit(distances, labels, fitted_on: str = "") -> Calibration:
-    """Maximum-likelihood T and d₀ from a calibration set: `distances` (queries × candidates, ascending per
-    row, inf for missing candidates) and `labels` (per query, the index of the first candidate that is a
-    true match, or the number of candidates when none is). scipy's L-BFGS-B over (log T, d₀)."""
+def fit(distances, correct, no_place, fitted_on: str = "", reference_rank: int = REFERENCE_RANK) -> Calibration:
+    """The logistic model and d₀ from a calibration set: `distances` (queries × candidates, inf for missing
+    candidates), `correct` (same shape: the candidate lies within 25 m of the query's truth) and `no_place`
+    (per query: an image of no place at all, such as a flat grey, used only for d₀). Maximum likelihood
+    over every present candidate of the other queries with a small L2 penalty, by scipy's L-BFGS-B on
+    standardised features."""
     # scipy is slow to import and only fitting needs it, not every search that reads a calibration
     from scipy.optimize import minimize  # noqa: PLC0415
 
     distances = np.asarray(distances, np.float64)
-    labels = np.asarray(labels, np.int64)
-    if distances.ndim != 2 or len(distances) != len(labels) or not len(labels):
-        raise InputError("fit needs a (queries × candidates) distance matrix and one label per query", field="labels")
-    k = distances.shape[1]
-    if labels.min() < 0 or labels.max() > k:
-        raise InputError(f"labels must be 0 to {k} ({k} = no true match among the candidates)", field="labels")
-    matched = labels < k
-    if not np.all(np.isfinite(distances[matched, labels[matched]])):
-        raise InputError("a label points at a missing (inf) candidate", field="labels")
-    finite = distances[np.isfinite(distances)]
-    start = np.array([math.log(max(float(np.std(finite)), 1e-3)), float(np.median(finite))])
-    result = minimize(
-        lambda x: negative_log_likelihood(math.exp(x[0]), x[1], distances, labels),
-        start,
-        method="L-BFGS-B",
-        bounds=[(math.log(1e-4), math.log(10.0)), (float(finite.min()) - 4.0, float(finite.max()) + 4.0)],
-    )
+    correct = np.asarray(correct, bool)
+    no_place = np.asarray(no_place, bool)
+    if distances.ndim != 2 or correct.shape != distances.shape or no_place.shape != (len(distances),):
+        raise InputError("fit needs distances and correct (queries × candidates) and no_place per query", field="fit")
+    present = np.isfinite(distances)
+    if (correct & ~present).any():
+        raise InputError("a candidate marked correct is missing (inf)", field="correct")
+    if not correct.any() or not no_place.any() or not present[:, 0].all():
+        raise InputError("fit needs true matches, queries of no place, and a candidate for every query", field="fit")
+    # The logistic model learns from the queries of real places; the images of no place only set d₀.
+    rows = present & ~no_place[:, None]
+    x = _features(distances, reference_rank)[rows]
+    y = correct[rows].astype(np.float64)
+    mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-9
+    z = np.column_stack([np.ones(len(x)), (x - mean) / scale])
+
+    def loss(w: np.ndarray) -> float:
+        logits = z @ w
+        return float(np.mean(np.logaddexp(0, logits) - y * logits) + 1e-3 * np.sum(w[1:] ** 2))
+
+    result = minimize(loss, np.zeros(3), method="L-BFGS-B")
     if not result.success:
         raise RuntimeError(f"calibration fit did not converge: {result.message}")
-    return Calibration(math.exp(float(result.x[0])), float(result.x[1]), fitted_on)
+    weights = result.x[1:] / scale  # back from standardised features to distances
+    intercept = float(result.x[0] - np.sum(weights * mean))
+    true_far = float(np.percentile(distances[correct], 99))
+    junk_near = float(np.percentile(distances[no_place, 0], 1))
+    return Calibration(
+        intercept, float(weights[0]), float(weights[1]), (true_far + junk_near) / 2, reference_rank, fitted_on
+    )
 
 
 def expected_calibration_error(confidence, correct, bins: int = 10) -> float:

@@ -122,9 +122,10 @@ def confidences(
 ) -> list[int]:
     """0–100 per candidate.
 
-    With a `calibration` (vpr.calibration: the descriptor model's fitted T and d₀), the calibrated probability
-    that the candidate is the query's place: 100·exp(−dᵢ/T) / (exp(−d₀/T) + Σⱼ exp(−dⱼ/T)), which is low for
-    every candidate of a query whose best distance is far. Without one (a model id nobody calibrated), the
+    With a `calibration` (vpr.calibration: the descriptor model's fitted logistic model), the calibrated
+    probability that the candidate is the query's place, from its distance and its gap to the query's 10th
+    candidate: low for every candidate of a query whose candidates all lie far, or close together. Without
+    one (a model id nobody calibrated), the
     uncalibrated softmax over the returned candidates, 100·exp(−dᵢ/T) / Σⱼ exp(−dⱼ/T) with
     T = CONFIDENCE_TEMPERATURE: it compares candidates of one query, not queries with each other.
     Re-ranked candidates (`scores` given) use their fused scores in either case:
@@ -134,8 +135,7 @@ def confidences(
     if not distances:
         return []
     if scores is None and calibration is not None:
-        probabilities, _ = calibration.probabilities(distances)
-        return [int(round(x)) for x in 100 * probabilities]
+        return [int(round(x)) for x in 100 * calibration.probabilities(distances)]
     if scores is not None:
         values = np.asarray(scores, np.float64) / RERANK_CONFIDENCE_TEMPERATURE
     else:

@@ -39,9 +39,10 @@ def fitted(gateway_cluster) -> Calibration:
     junk += [np.full((120, 160, 3), level, np.uint8) for level in (30, 210)]
     found = searcher.search_images(matches + junk, SearchOptions(k=K))
     distances = np.array([[p.distance for p in row] for row in found])
-    # the label: where the query's own item came back among the candidates, or "none" (K) when it did not
-    labels = [next((i for i, p in enumerate(row) if p.item_key == key), K) for row, key in zip(found, keys)]
-    return fit(distances, labels + [K] * len(junk), "test: the session cluster's galleries")
+    # a candidate is right when it is the query's own item; the junk shows no place
+    correct = np.array([[p.item_key == key for p in row] for row, key in zip(found, keys + [None] * len(junk))])
+    no_place = np.arange(len(found)) >= len(matches)
+    return fit(distances, correct, no_place, "test: the session cluster's galleries")
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +75,7 @@ def test_a_flat_grey_image_is_flagged_and_its_confidence_is_low(calibrated_gw, f
         assert [p["confidence"] for p in entry["predictions"]] == confidences(distances, calibration=fitted)
         assert entry["no_match"] is (min(distances) > fitted.no_match_distance)
     assert grey_entry["no_match"] is True and len(grey_entry["predictions"]) == K  # flagged, not refused
-    assert grey_entry["predictions"][0]["confidence"] < 20
+    assert grey_entry["predictions"][0]["confidence"] == 0  # beyond d₀, where no true match lies
     assert match_entry["no_match"] is False and match_entry["predictions"][0]["item_key"] == item["key"]
     assert match_entry["predictions"][0]["confidence"] > grey_entry["predictions"][0]["confidence"]
 
@@ -88,7 +89,7 @@ def test_the_sdk_reads_the_flag(calibrated_gw):
     client = Client("http://testserver", user.key, http_client=calibrated_gw.client)
     grey_result, match_result = client.search([grey, match], k=K)
     assert grey_result.no_match is True and match_result.no_match is False
-    assert grey_result.predictions and grey_result.predictions[0].confidence < 20
+    assert grey_result.predictions and grey_result.predictions[0].confidence == 0
 
 
 def test_an_uncalibrated_model_answers_null_and_the_old_softmax(gw):
