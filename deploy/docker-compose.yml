@@ -4,7 +4,13 @@ x-vpr: &vpr
   image: vpr:0.1.0
   build: {context: .., dockerfile: deploy/Dockerfile}
   volumes: ["gallery:/data/gallery"]
+  configs: [{source: vpr-config, target: /etc/vpr/vpr.toml}]
   restart: unless-stopped
+
+# Every tier and the CLI read deploy/vpr.toml, mounted by x-vpr; each service's environment overrides it
+# with what differs per service.
+x-vpr-env: &vpr-env
+  VPR_CONFIG: /etc/vpr/vpr.toml
 
 services:
   redis:
@@ -16,15 +22,16 @@ services:
     command: ["python", "-m", "services.embedder"]
     deploy: {replicas: 2}
     environment:
+      <<: *vpr-env
       VPR_EMBEDDER_HOST: 0.0.0.0
       VPR_EMBEDDER_PORT: "50051"
       VPR_EMBEDDER_METRICS_PORT: "9100"
-      VPR_ENGINE: onnxruntime
       VPR_EMBEDDER_ONNX_CACHE_DIR: /data/gallery/.onnx-cache
 
   gallery-build:
     <<: *vpr
     restart: "no"
+    environment: *vpr-env
     command: ["vpr", "--store", "/data/gallery", "--embedder", "embedder:50051",
               "demo", "--no-serve", "--data", "/data/gallery/.demo-data"]
     depends_on: [embedder]
@@ -33,13 +40,13 @@ services:
     <<: *vpr
     command: ["python", "-m", "services.shard"]
     environment: &shard-env
+      <<: *vpr-env
       VPR_SHARD_HOST: 0.0.0.0
       VPR_SHARD_PORT: "50052"
       VPR_SHARD_METRICS_PORT: "9100"
       VPR_SHARD_STORE_ROOT: /data/gallery
       VPR_SHARD_CITY: turin
       VPR_SHARD_REGISTRY_REDIS_URL: redis://redis:6379/0
-      VPR_SHARD_RERANK_PREPARE: "1"  # gallery local features cached in the background after each load
       VPR_SHARD_ADVERTISE_ADDRESS: shard-turin:50052
     depends_on: [redis]
   shard-milan:
@@ -59,6 +66,7 @@ services:
     <<: *vpr
     command: ["python", "-m", "services.router"]
     environment:
+      <<: *vpr-env
       VPR_ROUTER_HOST: 0.0.0.0
       VPR_ROUTER_PORT: "50053"
       VPR_ROUTER_METRICS_PORT: "9100"
@@ -71,6 +79,7 @@ services:
     <<: *vpr
     command: ["python", "-m", "services.gateway"]
     environment:
+      <<: *vpr-env
       VPR_GATEWAY_HOST: 0.0.0.0
       VPR_GATEWAY_PORT: "8080"
       VPR_GATEWAY_EMBEDDER_ADDR: embedder:50051
@@ -93,6 +102,8 @@ services:
     ports: ["9090:9090"]
 
 configs:
+  vpr-config:
+    file: ./vpr.toml
   gateway-metrics-token:  # the same token, as the file prometheus.yml's gateway job reads
     content: ${VPR_METRICS_TOKEN:?set VPR_METRICS_TOKEN (16+ characters) for /metrics}
 

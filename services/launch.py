@@ -5,6 +5,10 @@ reuses it), starts one shard per city, the router and the HTTP gateway, waits un
 is ready, prints where to connect (with a fresh demo login and API key), restarts a tier that
 crashes (with backoff, saying so), and stops everything cleanly on Ctrl-C. Redis at 127.0.0.1:6379 is
 used for the router's cache when it answers; otherwise the router caches in process.
+
+Every tier reads the one configuration file (--config, default $VPR_CONFIG or deploy/vpr.toml, as compose
+and Kubernetes do); the launcher sets only what differs per process (ports, paths, a shard's city) in
+each one's environment, which overrides the file.
 """
 
 from __future__ import annotations
@@ -26,12 +30,14 @@ import httpx
 import redis
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from services.settings import CONFIG_ENV, ConfigFile
 from vpr.api import VPR
 from vpr.cluster.remote import RemoteEmbedder
 from vpr.cluster.tls import blocking_channel
 from vpr.demo import build_demo
 
 ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "deploy" / "vpr.toml"
 RESTART_BACKOFF_S = (1.0, 30.0)  # first wait before restarting a crashed tier, and the longest
 RESTART_RESET_S = 60.0  # a tier up this long is healthy again: its next crash waits the first backoff
 
@@ -108,6 +114,7 @@ class Tier:
 @dataclass
 class Cluster:
     logs: Path
+    env: dict[str, str] = field(default_factory=dict)  # every tier's, under its own
     tiers: list[Tier] = field(default_factory=list)
 
     @property
@@ -119,7 +126,7 @@ class Cluster:
         with open(self.logs / f"{name}.log", "ab") as log:
             return subprocess.Popen(
                 [sys.executable, "-m", module],
-                env={**os.environ, **env},
+                env={**os.environ, **self.env, **env},
                 cwd=ROOT,
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -181,7 +188,7 @@ def launch(args) -> None:
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     store, data, logs = Path(args.store), Path(args.data), Path(args.state) / "logs"
-    cluster = Cluster(logs)
+    cluster = Cluster(logs, env={CONFIG_ENV: str(Path(args.config).resolve())})
     try:
         started = time.monotonic()
         embedders = []
@@ -216,8 +223,7 @@ def launch(args) -> None:
                 "VPR_SHARD_PORT": str(port),
                 "VPR_SHARD_STORE_ROOT": str(store),
                 "VPR_SHARD_CITY": city,
-                "VPR_SHARD_RERANK_PREPARE": "1",
-            }  # the demo's re-rank box works from the first search
+            }
             if registry:
                 env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
             return city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
@@ -303,6 +309,11 @@ def main(argv=None) -> None:
     parser.add_argument("--store", default="var/gallery", help="gallery store (reused when present)")
     parser.add_argument("--data", default="var/demo-data", help="synthetic demo data")
     parser.add_argument("--state", default="var/cluster", help="logs, ONNX cache, shard registry file")
+    parser.add_argument(
+        "--config",
+        default=os.environ.get(CONFIG_ENV) or str(CONFIG),
+        help="configuration file every tier reads (default $VPR_CONFIG, else deploy/vpr.toml)",
+    )
     parser.add_argument("--embedders", type=int, default=2)
     parser.add_argument("--panoramas", type=int, default=100, help="panoramas per demo city")
     parser.add_argument("--queries", type=int, default=60, help="query photos per demo city")
@@ -310,7 +321,12 @@ def main(argv=None) -> None:
     parser.add_argument("--gateway-port", type=int, default=0, help="HTTP port of the gateway (0: a free one)")
     parser.add_argument("--timeout-s", type=float, default=300.0, help="longest wait for a tier to be SERVING")
     parser.add_argument("--exit-when-ready", action="store_true", help="stop the cluster once it is up (for tests)")
-    launch(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    # A file that is missing, no TOML or has an unknown section would stop every tier: say so once, up front.
+    # (Each tier checks the keys of its own sections as it starts, and its log names a bad one.)
+    if problems := ConfigFile.read(args.config).problems:
+        parser.error("\n  ".join(problems))
+    launch(args)
 
 
 if __name__ == "__main__":

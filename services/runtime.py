@@ -14,6 +14,7 @@ tier says NOT_SERVING, drains in-flight rpcs for `grace_s`, then stops its backg
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import logging
@@ -33,7 +34,7 @@ from grpc_reflection.v1alpha import reflection
 from grpc_status import rpc_status
 from prometheus_client import Counter, Histogram, start_http_server
 
-from services.settings import ServiceSettings, settings_or_exit
+from services.settings import ServiceSettings, add_config_argument, settings_or_exit
 from vpr.cluster.request_id import REQUEST_ID, REQUEST_ID_HEADER
 from vpr.errors import CorruptFileError, NotFoundError, VPRError
 
@@ -257,11 +258,17 @@ async def serve(service: GrpcService) -> None:
     await service.stop()
 
 
-def run_tier(settings_class: type[ServiceSettings], create: Callable[[ServiceSettings], GrpcService]) -> int:
-    """A tier's whole __main__: settings (exit 2 naming each bad variable), JSON logs, /metrics, serve.
-    Exit 0 after a drain, 3 when the tier refused to serve (a model that fails its probe, a gallery of
-    another model)."""
-    settings = settings_or_exit(settings_class)
+def run_tier(
+    settings_class: type[ServiceSettings],
+    create: Callable[[ServiceSettings], GrpcService],
+    argv: list[str] | None = None,
+) -> int:
+    """A tier's whole __main__: `--config PATH` from `argv`, settings (exit 2 naming each bad variable or file
+    key), JSON logs, /metrics, serve. Exit 0 after a drain, 3 when the tier refused to serve (a model that fails
+    its probe, a gallery of another model)."""
+    parser = argparse.ArgumentParser(prog=f"python -m services.{settings_class.section}")
+    add_config_argument(parser)
+    settings = settings_or_exit(settings_class, parser.parse_args(argv).config)
     configure_logging(settings.log_level)
     metrics_port = start_metrics(settings)
     if metrics_port is not None:

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import click
 
+from services.config import CliSettings, check_file, effective_toml
+from services.settings import CONFIG_ENV, DescriptorSettings, SettingsError, load_settings
 from vpr.api import VPR, dump_json
 from vpr.cluster.remote import RemoteEmbedder
 from vpr.demo import build_demo, check_demo, serve_prompt
@@ -38,11 +40,49 @@ def _center(value: str | None) -> tuple[float, float] | None:
     return lat, lng
 
 
+# The option each [descriptor] key of the configuration file sets (the [cli] keys are the options' names).
+_DESCRIPTOR_OPTIONS = {
+    "model_name": "model",
+    "checkpoint": "checkpoint",
+    "long_sides": "long_sides",
+    "engine": "engine",
+}
+
+
+def _option_text(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def _config_defaults(ctx, param, path):
+    """--config: the file's [cli] and [descriptor] values become the options' defaults, so that the command line
+    and the environment, which click reads first, override them, as in every tier. The whole file is checked:
+    a typo in any section stops the CLI as it would stop that tier."""
+    if not path:
+        return path
+    sections = check_file(path).sections
+    cli, descriptor = load_settings(CliSettings, path), load_settings(DescriptorSettings, path)
+    defaults = {key: _option_text(getattr(cli, key)) for key in sections.get("cli", {})}
+    for key in sections.get("descriptor", {}):
+        if key in _DESCRIPTOR_OPTIONS:
+            defaults[_DESCRIPTOR_OPTIONS[key]] = _option_text(getattr(descriptor, key))
+    ctx.default_map = {**(ctx.default_map or {}), **defaults}
+    return path
+
+
 @click.group()
+@click.option(
+    "--config",
+    envvar=CONFIG_ENV,
+    type=click.Path(dir_okay=False),
+    is_eager=True,
+    callback=_config_defaults,
+    help=f"Configuration file (TOML) of the cluster and the CLI, as every tier reads it (env {CONFIG_ENV}); "
+    "its [cli] and [descriptor] values are defaults that options and the environment override.",
+)
 @click.option(
     "--store",
     envvar="VPR_STORE",
-    default="var/gallery",
+    default=str(CliSettings.model_fields["store"].default),
     show_default=True,
     help="Gallery store folder (env VPR_STORE).",
 )
@@ -77,9 +117,11 @@ def _center(value: str | None) -> tuple[float, float] | None:
 )
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.pass_context
-def cli(ctx, store, model, checkpoint, long_sides, engine, embedder, router, quiet):
+def cli(ctx, config, store, model, checkpoint, long_sides, engine, embedder, router, quiet):
     """Visual place recognition: build city galleries, search photos, evaluate, run the demo."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if ctx.invoked_subcommand == "config":
+        return  # describes the configuration: nothing to open
     if router and not embedder:
         raise click.UsageError("--router needs --embedder: the cluster embeds the queries too")
     remote = None
@@ -523,9 +565,25 @@ def demo(api: VPR, data, panoramas, queries, serve):
         serve_prompt(api, Path(data))
 
 
+@cli.group("config")
+def config_group():
+    """The configuration file (--config or VPR_CONFIG) under the environment, as the tiers read it."""
+
+
+@config_group.command("show")
+@click.pass_context
+def config_show(ctx):
+    """Print the effective configuration of every section, the file under the environment, in TOML, secrets
+    masked."""
+    click.echo(effective_toml(ctx.find_root().params["config"]), nl=False)
+
+
 def main(argv=None):
     try:
         cli.main(args=argv, prog_name="vpr", standalone_mode=False)
+    except SettingsError as error:
+        click.echo(error, err=True)
+        sys.exit(2)
     except VPRError as error:
         click.echo(f"error: {error.describe()}", err=True)
         sys.exit(2)

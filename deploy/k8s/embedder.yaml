@@ -19,13 +19,13 @@ spec:
             - {containerPort: 50051, name: grpc}
             - {containerPort: 9100, name: metrics}
           env:
+            - {name: VPR_CONFIG, value: /etc/vpr/vpr.toml}  # the vpr-config ConfigMap (config.yaml)
             - {name: VPR_EMBEDDER_HOST, value: "0.0.0.0"}
             - {name: VPR_EMBEDDER_PORT, value: "50051"}
             - {name: VPR_EMBEDDER_METRICS_PORT, value: "9100"}
-            - {name: VPR_ENGINE, value: onnxruntime}
             - {name: VPR_EMBEDDER_THREADS, value: "2"}
             - {name: VPR_EMBEDDER_ONNX_CACHE_DIR, value: /data/gallery/.onnx-cache}
-          volumeMounts: [{name: gallery, mountPath: /data/gallery}]
+          volumeMounts: [{name: gallery, mountPath: /data/gallery}, {name: config, mountPath: /etc/vpr, readOnly: true}]
           # The probe batch against eager torch runs before SERVING; give it time.
           startupProbe: {grpc: {port: 50051}, periodSeconds: 5, failureThreshold: 60}
           readinessProbe: {grpc: {port: 50051}, periodSeconds: 5}
@@ -36,6 +36,8 @@ spec:
       volumes:
         - name: gallery
           persistentVolumeClaim: {claimName: vpr-gallery}
+        - name: config
+          configMap: {name: vpr-config}
 ---
 # Headless, so clients resolve every replica and balance round-robin themselves (gRPC keeps
 # connections open, which a ClusterIP would pin to one pod).

@@ -18,6 +18,7 @@ spec:
         - name: build
           image: vpr:0.1.0
           command: ["sh", "-c"]
+          env: [{name: VPR_CONFIG, value: /etc/vpr/vpr.toml}]  # the vpr-config ConfigMap (config.yaml)
           args:
             - >-
               set -e; CITIES="turin milan rome";
@@ -26,6 +27,7 @@ spec:
               gallery update "$CITY" "/data/incoming/$CITY/panoramas.csv" --panoramas
               --pois "/data/incoming/$CITY/pois.csv"
           volumeMounts:
+            - {name: config, mountPath: /etc/vpr, readOnly: true}
             - {name: gallery, mountPath: /data/gallery}
             - {name: gallery, mountPath: /data/incoming, subPath: incoming}
           resources:
@@ -33,3 +35,5 @@ spec:
       volumes:
         - name: gallery
           persistentVolumeClaim: {claimName: vpr-gallery}
+        - name: config
+          configMap: {name: vpr-config}

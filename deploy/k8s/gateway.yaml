@@ -19,6 +19,7 @@ spec:
           command: ["python", "-m", "services.gateway"]
           ports: [{containerPort: 8080, name: http}]
           env:
+            - {name: VPR_CONFIG, value: /etc/vpr/vpr.toml}  # the vpr-config ConfigMap (config.yaml)
             - {name: VPR_GATEWAY_HOST, value: "0.0.0.0"}
             - {name: VPR_GATEWAY_PORT, value: "8080"}
             - {name: VPR_GATEWAY_EMBEDDER_ADDR, value: "dns:///embedder:50051"}
@@ -38,7 +39,7 @@ spec:
               valueFrom: {secretKeyRef: {name: vpr-secrets, key: first-admin-username}}
             - name: VPR_GATEWAY_ADMIN_PASSWORD
               valueFrom: {secretKeyRef: {name: vpr-secrets, key: first-admin-password}}
-          volumeMounts: [{name: gallery, mountPath: /data/gallery}]
+          volumeMounts: [{name: gallery, mountPath: /data/gallery}, {name: config, mountPath: /etc/vpr, readOnly: true}]
           readinessProbe: {httpGet: {path: /readyz, port: 8080}, periodSeconds: 5}
           livenessProbe: {httpGet: {path: /healthz, port: 8080}, periodSeconds: 10, failureThreshold: 3}
           resources:
@@ -47,6 +48,8 @@ spec:
       volumes:
         - name: gallery
           persistentVolumeClaim: {claimName: vpr-gallery}
+        - name: config
+          configMap: {name: vpr-config}
 ---
 apiVersion: v1
 kind: Service

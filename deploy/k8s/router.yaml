@@ -19,16 +19,21 @@ spec:
             - {containerPort: 50053, name: grpc}
             - {containerPort: 9100, name: metrics}
           env:
+            - {name: VPR_CONFIG, value: /etc/vpr/vpr.toml}  # the vpr-config ConfigMap (config.yaml)
             - {name: VPR_ROUTER_HOST, value: "0.0.0.0"}
             - {name: VPR_ROUTER_PORT, value: "50053"}
             - {name: VPR_ROUTER_METRICS_PORT, value: "9100"}
             - {name: VPR_ROUTER_REGISTRY_REDIS_URL, value: "redis://redis:6379/0"}
             - {name: VPR_ROUTER_CACHE_REDIS_URL, value: "redis://redis:6379/1"}
+          volumeMounts: [{name: config, mountPath: /etc/vpr, readOnly: true}]
           readinessProbe: {grpc: {port: 50053}, periodSeconds: 5}
           livenessProbe: {grpc: {port: 50053}, periodSeconds: 10, failureThreshold: 3}
           resources:
             requests: {cpu: 500m, memory: 512Mi}
             limits: {memory: 2Gi}
+      volumes:
+        - name: config
+          configMap: {name: vpr-config}
 ---
 apiVersion: v1
 kind: Service

@@ -20,18 +20,18 @@ spec:
             - {containerPort: 50052, name: grpc}
             - {containerPort: 9100, name: metrics}
           env:
+            - {name: VPR_CONFIG, value: /etc/vpr/vpr.toml}  # the vpr-config ConfigMap (config.yaml)
             - {name: VPR_SHARD_HOST, value: "0.0.0.0"}
             - {name: VPR_SHARD_PORT, value: "50052"}
             - {name: VPR_SHARD_METRICS_PORT, value: "9100"}
             - {name: VPR_SHARD_STORE_ROOT, value: /data/gallery}
             - {name: VPR_SHARD_CITY, value: milan}
-            - {name: VPR_SHARD_RERANK_PREPARE, value: "1"}
             - {name: VPR_SHARD_EAGER_LOAD, value: "true"}
             - {name: VPR_SHARD_REGISTRY_REDIS_URL, value: "redis://redis:6379/0"}
             - name: POD_IP
               valueFrom: {fieldRef: {fieldPath: status.podIP}}
             - {name: VPR_SHARD_ADVERTISE_ADDRESS, value: "$(POD_IP):50052"}
-          volumeMounts: [{name: gallery, mountPath: /data/gallery, readOnly: true}]
+          volumeMounts: [{name: gallery, mountPath: /data/gallery, readOnly: true}, {name: config, mountPath: /etc/vpr, readOnly: true}]
           # Loading a large city's index takes a while: the startup probe covers it.
           startupProbe: {grpc: {port: 50052}, periodSeconds: 5, failureThreshold: 120}
           readinessProbe: {grpc: {port: 50052}, periodSeconds: 5}
@@ -42,6 +42,8 @@ spec:
       volumes:
         - name: gallery
           persistentVolumeClaim: {claimName: vpr-gallery}
+        - name: config
+          configMap: {name: vpr-config}
 ---
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler

@@ -8,6 +8,7 @@ at import.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
@@ -21,6 +22,7 @@ ENV_PREFIX = "VPR_EMBEDDER_"
 class EmbedderSettings(ServiceSettings, DescriptorSettings):
     # threads / max_batch / max_wait_ms defaults: services/embedder/batcher.py says why, and
     # bench/bench_embedder.py --sweep measures them.
+    section: ClassVar[str] = "embedder"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
     threads: int = Field(

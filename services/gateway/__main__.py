@@ -1,6 +1,7 @@
-"""python -m services.gateway [serve | migrate | create-admin --username NAME [--password-stdin]]
+"""python -m services.gateway [--config PATH] [serve | migrate | create-admin --username NAME [--password-stdin]]
 
-serve (default)  settings from VPR_GATEWAY_* variables, JSON logs, HTTP on host:port until SIGTERM.
+serve (default)  settings from VPR_GATEWAY_* variables over the configuration file's [gateway] and [tls]
+                 (--config or VPR_CONFIG), JSON logs, HTTP on host:port until SIGTERM.
 migrate          upgrade the database to the newest schema and exit.
 create-admin     create an admin. Without --password-stdin a password is generated and printed to this
                  terminal (stdout) once; it never goes to a log.
@@ -25,7 +26,7 @@ from services.gateway.db import Database, migrate
 from services.gateway.errors import ApiError
 from services.gateway.state import utc_now
 from services.runtime import configure_logging
-from services.settings import settings_or_exit
+from services.settings import add_config_argument, settings_or_exit
 
 log = logging.getLogger("services.gateway")
 
@@ -72,6 +73,7 @@ def create_admin(settings, username: str, password_from_stdin: bool) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.gateway", description=__doc__.splitlines()[0])
+    add_config_argument(parser)
     commands = parser.add_subparsers(dest="command")
     commands.add_parser("serve", help="serve HTTP (default)")
     commands.add_parser("migrate", help="upgrade the database schema to head")
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     admin.add_argument("--username", required=True)
     admin.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     args = parser.parse_args(argv)
-    settings = settings_or_exit(GatewaySettings)
+    settings = settings_or_exit(GatewaySettings, args.config)
     configure_logging(settings.log_level)
     if args.command == "create-admin":
         return create_admin(settings, args.username, args.password_stdin)

@@ -7,7 +7,7 @@ never read at import.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
@@ -24,6 +24,7 @@ MIB = 1024 * 1024
 
 
 class GatewaySettings(MutualTlsSettings):
+    section: ClassVar[str] = "gateway"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
     host: str = "127.0.0.1"

@@ -1,4 +1,5 @@
-"""python -m services.router: settings from VPR_ROUTER_* variables, JSON logs, /metrics, serve until SIGTERM
+"""python -m services.router [--config PATH]: settings from VPR_ROUTER_* variables over the configuration
+file (--config or VPR_CONFIG), JSON logs, /metrics, serve until SIGTERM
 (services.runtime.run_tier). Exit status: 0 after a drain, 2 for invalid settings."""
 
 import sys

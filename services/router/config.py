@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
@@ -11,6 +12,7 @@ from services.settings import ServiceSettings
 
 
 class RouterSettings(ServiceSettings):
+    section: ClassVar[str] = "router"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix="VPR_ROUTER_")
 
     # Where shards come from: a static file, Redis registrations (vpr/cluster/discovery.py), or both.

@@ -1,4 +1,5 @@
-"""python -m services.shard: settings from VPR_SHARD_* (and the shared VPR_MODEL, ...) variables, JSON logs,
+"""python -m services.shard [--config PATH]: settings from VPR_SHARD_* (and the shared VPR_MODEL, ...)
+variables over the configuration file (--config or VPR_CONFIG), JSON logs,
 /metrics, serve until SIGTERM (services.runtime.run_tier). Exit status: 0 after a drain, 2 for invalid
 settings, 3 when the descriptor spec does not produce the gallery's model id."""
 

@@ -4,6 +4,7 @@ under the names every tier shares (services.settings.DescriptorSettings)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
@@ -14,6 +15,7 @@ from vpr.gallery.store import check_city
 
 
 class ShardSettings(ServiceSettings, DescriptorSettings):
+    section: ClassVar[str] = "shard"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix="VPR_SHARD_")
 
     store_root: Path = Field(description="the gallery store's root folder (GalleryStore)")

@@ -6,6 +6,7 @@ the compose file and the manifests name must be the ones the services actually r
 """
 
 import importlib.util
+import os
 import re
 from pathlib import Path
 
@@ -218,3 +219,73 @@ def test_prometheus_scrapes_the_gateway_with_the_metrics_token_it_is_given():
     assert {job["authorization"]["credentials_file"] for job in gateway_jobs} <= mounted
     [container] = [c for name, c in containers() if name == "gateway.yaml"]
     assert "VPR_GATEWAY_METRICS_TOKEN" in env_names(container["env"])
+
+
+SHIPPED_CONFIG = ROOT / "deploy" / "vpr.toml"
+
+
+def vpr_processes():
+    """(where, command, env, {mount point: ConfigMap or file}) of every process the vpr image runs in compose and
+    Kubernetes."""
+    for name, doc in k8s_documents():
+        template = doc.get("spec", {}).get("template")
+        for container in (template or {}).get("spec", {}).get("containers", []):
+            if container["image"].startswith("vpr:"):
+                volumes = {v["name"]: v for v in template["spec"].get("volumes", [])}
+                mounts = {
+                    m["mountPath"]: volumes[m["name"]].get("configMap", {}).get("name")
+                    for m in container.get("volumeMounts", [])
+                }
+                yield f"k8s {name}", container["command"], container.get("env", []), mounts
+    compose_configs = COMPOSE["configs"]
+    for name, service in compose_services():
+        mounts = {c["target"]: compose_configs[c["source"]].get("file") for c in service.get("configs", [])}
+        yield f"compose {name}", service["command"], service.get("environment", {}), mounts
+
+
+def test_every_process_reads_the_shipped_configuration_file():
+    configmaps = {doc["metadata"]["name"]: doc for _, doc in k8s_documents() if doc["kind"] == "ConfigMap"}
+    assert configmaps["vpr-config"]["data"]["vpr.toml"] == SHIPPED_CONFIG.read_text()  # the file, verbatim
+    checked = 0
+    for where, _, env, mounts in vpr_processes():
+        values = {e["name"]: e.get("value") for e in env} if isinstance(env, list) else env
+        config = Path(values.get("VPR_CONFIG", ""))
+        assert config.name == "vpr.toml", f"{where}: VPR_CONFIG is {values.get('VPR_CONFIG')!r}"
+        if where.startswith("k8s"):
+            assert mounts.get(str(config.parent)) == "vpr-config", f"{where}: the ConfigMap is not at {config.parent}"
+        else:
+            assert (ROOT / "deploy" / mounts.get(str(config), "")).resolve() == SHIPPED_CONFIG, where
+        checked += 1
+    assert checked >= 12  # 5 k8s Deployments + the build Job, 6 compose services
+
+
+def literal_env(env) -> dict[str, str]:
+    """The values a manifest gives its process; compose's ${VAR:?...} stand for the operator's (16+ characters,
+    as VPR_GATEWAY_METRICS_TOKEN needs), and Kubernetes Secret references are left out, as an unset Secret."""
+    if isinstance(env, list):
+        return {e["name"]: e["value"] for e in env if "value" in e}
+    return {k: re.sub(r"\$\{[^}]*\}", "operator-value-0123456789", str(v)) for k, v in env.items()}
+
+
+def test_the_shipped_file_configures_every_tier_as_deployed(monkeypatch):
+    """deploy/vpr.toml holds no typo, no unknown section and no secret, and under the environment each
+    manifest gives, every tier loads it: the shared descriptor spec is the file's everywhere."""
+    from services.config import check_file
+    from services.settings import load_settings
+
+    file = check_file(SHIPPED_CONFIG)
+    loaded = 0
+    for where, command, env, _ in vpr_processes():
+        if command[:2] != ["python", "-m"]:
+            continue  # the CLI (the gallery build): its own test reads the file through `vpr --config`
+        for name in [name for name in os.environ if name.startswith("VPR_")]:
+            monkeypatch.delenv(name)
+        for name, value in literal_env(env).items():
+            monkeypatch.setenv(name, value)
+        # the file VPR_CONFIG names there is this one (the test above)
+        settings = load_settings(settings_for(command[2].split(".")[1].upper()), SHIPPED_CONFIG)
+        for key, value in file.sections["descriptor"].items():
+            if key in type(settings).model_fields:
+                assert getattr(settings, key) == (tuple(value) if isinstance(value, list) else value), where
+        loaded += 1
+    assert loaded >= 10

@@ -127,3 +127,27 @@ def test_error_unknown_model_and_city(built, tmp_path, capsys):
     assert code == 2 and "nope" in err and "lite0-gem" in err
     code, _, err = run(capsys, "--store", str(built), "search", "--city", "rome", str(tmp_path / "imgs" / "g0.jpg"))
     assert code == 2 and "unknown city 'rome'" in err
+
+
+def test_the_configuration_file_sets_the_store_and_the_descriptor_under_the_environment(
+    built, tmp_path, capsys, monkeypatch
+):
+    """`--config`: [cli] and [descriptor] are the options' defaults; the environment and the options win."""
+    for name in ("VPR_CONFIG", "VPR_STORE", "VPR_LONG_SIDES", "VPR_MODEL"):
+        monkeypatch.delenv(name, raising=False)
+    config = tmp_path / "vpr.toml"
+    config.write_text(f'[cli]\nstore = "{built}"\n[descriptor]\nmodel_name = "lite0-cmap"\n')
+    query = str(tmp_path / "imgs" / "g0.jpg")
+    code, out, _ = run(capsys, "--config", str(config), "gallery", "info", "turin")
+    assert code == 0 and json.loads(out)[0]["count"] == 6  # the file's store
+    code, _, err = run(capsys, "--config", str(config), "search", query)
+    assert code == 2 and "was built with lite0-gem" in err  # the file's model
+    monkeypatch.setenv("VPR_MODEL", "lite0-gem")
+    code, out, err = run(capsys, "--config", str(config), "search", query, "--format", "json")
+    assert code == 0, err
+    monkeypatch.delenv("VPR_MODEL")
+    code, _, err = run(capsys, "--config", str(config), "--model", "lite0-gem", "search", query)
+    assert code == 0, err
+    config.write_text(f'[cli]\nstore = "{built}"\nstor = "x"\n')
+    code, _, err = run(capsys, "--config", str(config), "gallery", "info")
+    assert code == 2 and f"{config}: [cli] stor: unknown key" in err
