@@ -149,15 +149,17 @@ def test_cache_round_trip_and_keys(lite0, tmp_path):
     assert [level.grid for level in again.levels] == [level.grid for level in first.levels] == [(11, 20)]
     # a caller on a deadline does not extract: one missing item and it gets None, nothing extracted
     assert fresh.get_many(["item-a", "item-b"], [path, path], extract=False) is None
-    assert extractor.images_extracted == 1 and not fresh.path("item-b").exists()
+    assert extractor.images_extracted == 1 and not fresh.path("item-b", path).exists()
     # other settings -> another folder, never mixed
     other = LocalFeatureExtractor(lite0, RerankSettings(max_keypoints=100))
     assert other.settings_id != extractor.settings_id
-    assert LocalFeatureCache(tmp_path, other).load("item-a") is None
+    assert LocalFeatureCache(tmp_path, other).load("item-a", path) is None
+    # the same key at another path (a new capture under the old id) is another entry
+    assert fresh.load("item-a", tmp_path / "recaptured.jpg") is None
     # corrupt file -> a clear error
-    cache.path("item-a").write_bytes(b"not a zip")
+    cache.path("item-a", path).write_bytes(b"not a zip")
     with pytest.raises(CorruptFileError):
-        LocalFeatureCache(tmp_path, extractor).load("item-a")
+        LocalFeatureCache(tmp_path, extractor).load("item-a", path)
     with pytest.raises(CorruptFileError):
         LocalFeatures.from_bytes(b"junk")
 

@@ -14,11 +14,13 @@ from vpr.rerank.features import LocalFeatures
 
 
 class LocalFeatureCache:
-    """Gallery local features on disk: <root>/<settings_id>/<2 hex>/<sha1(item key)>.npz (compressed).
+    """Gallery local features on disk: <root>/<settings_id>/<2 hex>/<sha1(item key, image path)>.npz.
 
     Keyed by item key (the gallery's stable item identity, shared by all its versions, as descriptors
-    are) and by the extractor's settings id (model id + block + resolution + keypoints + dtype), so a
-    new model or setting never reads stale features. Writes are atomic (temp file + rename)."""
+    are) together with the item's image path, so a new capture of a panorama under its old id (a gallery
+    refresh writes it to a new path) never reads the old capture's features; and by the extractor's
+    settings id (model id + block + resolution + keypoints + dtype), so a new model or setting never reads
+    stale features. Writes are atomic (temp file + rename)."""
 
     def __init__(self, root: str | Path, extractor: LocalFeatureExtractor, memory_bytes: int = 256 << 20):
         self.extractor = extractor
@@ -43,17 +45,18 @@ class LocalFeatureCache:
                 _, old = self._memory.popitem(last=False)
                 self._memory_used -= old.nbytes
 
-    def path(self, key: str) -> Path:
-        digest = hashlib.sha1(key.encode()).hexdigest()
+    def path(self, key: str, image: str | Path) -> Path:
+        digest = hashlib.sha1(f"{key}\0{image}".encode()).hexdigest()
         return self.folder / digest[:2] / f"{digest}.npz"
 
-    def load(self, key: str) -> LocalFeatures | None:
+    def load(self, key: str, image: str | Path) -> LocalFeatures | None:
+        path = self.path(key, image)
+        key = path.stem  # the memory LRU by the same identity as the disk
         with self._lock:
             cached = self._memory.get(key)
             if cached is not None:
                 self._memory.move_to_end(key)
                 return cached
-        path = self.path(key)
         try:
             data = path.read_bytes()
         except FileNotFoundError:
@@ -62,14 +65,14 @@ class LocalFeatureCache:
         self._remember(key, features)
         return features
 
-    def store(self, key: str, features: LocalFeatures) -> int:
-        path = self.path(key)
+    def store(self, key: str, image: str | Path, features: LocalFeatures) -> int:
+        path = self.path(key, image)
         path.parent.mkdir(parents=True, exist_ok=True)
         data = features.to_bytes()
         temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         temporary.write_bytes(data)
         os.replace(temporary, path)
-        self._remember(key, features)
+        self._remember(path.stem, features)
         return len(data)
 
     def get_many(
@@ -79,13 +82,13 @@ class LocalFeatureCache:
         `extract`, None as soon as one is missing (a caller on a deadline answers without them)."""
         out = []
         for key, path in zip(keys, paths):
-            features = self.load(key)
+            features = self.load(key, path)
             if features is None:
                 self.misses += 1
                 if not extract:
                     return None
                 features = self.extractor.extract_files([path])[0]
-                self.store(key, features)
+                self.store(key, path, features)
             else:
                 self.hits += 1
             out.append(features)

@@ -94,8 +94,8 @@ class GalleryReranker:
         cache = self.cache(gallery.city)
         extracted = 0
         for item in gallery.items.iter_items():
-            if not cache.path(item["key"]).exists():
-                cache.store(item["key"], self.extractor.extract_files([item["path"]])[0])
+            if not cache.path(item["key"], item["path"]).exists():
+                cache.store(item["key"], item["path"], self.extractor.extract_files([item["path"]])[0])
                 extracted += 1
             if progress:
                 progress(1)
