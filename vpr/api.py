@@ -42,6 +42,7 @@ from vpr.multiscale import DEFAULT_LONG_SIDES, parse_long_sides
 from vpr.panorama import PanoramaConfig
 from vpr.pixels import query_thumbnails
 from vpr.poi import read_pois
+from vpr.refresh import RefreshReport, refresh
 from vpr.rerank import GalleryReranker, settings_for
 from vpr.search import (
     EVAL_RETRY_DELAYS_S,
@@ -134,12 +135,14 @@ class VPR:
         pois: str | Path | None = None,
         index_type: str = "auto",
         add: bool = False,
+        retire: Sequence[str] = (),
         config: PanoramaConfig = PanoramaConfig(),
     ) -> BuildReport:
         """Publish a new version of `city` from gallery images, or from panoramas (cropped first).
 
         With `add`, the items join the current version's; otherwise they replace them. Either way
-        only items without a stored descriptor for this model are embedded.
+        only items without a stored descriptor for this model are embedded. `retire`: panorama ids of
+        the current version to leave out (a record under a retired id is a new capture, embedded afresh).
         """
         check_city(city)
         if (images is None) == (panoramas is None):
@@ -153,7 +156,14 @@ class VPR:
         poi_table = read_pois(pois) if pois else None
         with _Bar(self.progress, len(records), f"embedding {city}") as bar:
             report = self.store.build(
-                city, records, self.embedder, index_type=index_type, pois=poi_table, add_to_current=add, progress=bar
+                city,
+                records,
+                self.embedder,
+                index_type=index_type,
+                pois=poi_table,
+                add_to_current=add,
+                retire=retire,
+                progress=bar,
             )
         if self.router:
             # Publishing through a cluster returns once every replica of the city serves the new version.
@@ -162,6 +172,10 @@ class VPR:
 
     def remove(self, city: str, items: Sequence[str]) -> BuildReport:
         return self.store.remove(city, list(items))
+
+    def refresh(self, city: str) -> RefreshReport:
+        """Ingest what is new from `city`'s stored source and publish it (vpr.refresh)."""
+        return refresh(self, city)
 
     def rollback(self, city: str, version: str) -> None:
         self.store.rollback(city, version)

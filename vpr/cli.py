@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -18,6 +19,7 @@ from vpr.errors import InputError, VPRError
 from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
 from vpr.ingest.http_source import fetch_http_panoramas
 from vpr.pixels import PIXEL_MODES
+from vpr.refresh import GallerySource, write_source
 from vpr.sdk import Client, GatewayError
 from vpr.sequence import (
     DEFAULT_LENGTH,
@@ -271,6 +273,43 @@ def gallery_rollback(api: VPR, city, version):
 def gallery_gc(api: VPR, city, keep):
     """Delete old versions of CITY, keeping the newest ones and the published one."""
     click.echo(dump_json({"deleted": api.gc(city, keep)}))
+
+
+@gallery.command("source")
+@click.argument("city")
+@click.option("--ids", required=True, help="URL or file listing the source's panoramas: pano_id[,date] per line.")
+@click.option("--metadata-url", required=True, help="URL template with {pano_id}, returning JSON.")
+@click.option("--image-url", required=True, help="URL template with {pano_id}, returning the panorama.")
+@click.option("--workers", default=4, show_default=True)
+@click.option("--rate", default=20.0, show_default=True, help="Max requests per second, all workers together.")
+@click.pass_obj
+def gallery_source(api: VPR, city, ids, metadata_url, image_url, workers, rate):
+    """Store where CITY's panoramas come from, for `gallery refresh`."""
+    source = GallerySource(ids, metadata_url, image_url, workers=workers, rate=rate)
+    path = write_source(api.store, city, source)
+    click.echo(f"{city}'s source written to {path}")
+
+
+@gallery.command("refresh")
+@click.argument("city")
+@click.option(
+    "--every", type=click.FloatRange(min=1), default=None, help="Refresh again every this many seconds, until stopped."
+)
+@click.pass_obj
+def gallery_refresh(api: VPR, city, every):
+    """Ingest what is new in CITY's source, embed only that, publish it; newer captures replace older ones."""
+    while True:
+        try:
+            report = api.refresh(city)
+        except VPRError as error:
+            if every is None:
+                raise
+            click.echo(f"refresh of {city} failed: {error}; again in {every:g} s", err=True)
+        else:
+            click.echo(dump_json(dataclasses.asdict(report)))
+            if every is None:
+                sys.exit(1 if report.failed else 0)
+        time.sleep(every)
 
 
 @cli.command()

@@ -4,27 +4,22 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import os
-import random
-import re
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections import Counter
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from tests.support.panorama_server import FAILURE_MODES, FlakyServer
 from vpr.ingest.http_source import CSV_HEADER, _RateLimiter, fetch_http_panoramas
 
 REPO = Path(__file__).resolve().parents[2]
-FAILURE_MODES = ("500", "503", "429", "drop", "truncate", "slow", "stall")
 
 
 def make_panos(n: int, seed: int = 0) -> dict[str, tuple[dict, bytes]]:
@@ -41,87 +36,6 @@ def make_panos(n: int, seed: int = 0) -> dict[str, tuple[dict, bytes]]:
             meta["heading"] = float(i * 7 % 360)
         panos[meta["pano_id"]] = (meta, buf.getvalue())
     return panos
-
-
-class FlakyServer:
-    """Serves /meta/<id>.json and /pano/<id>.jpg. The first `max_failures` hits on a path fail with
-    probability `fail_rate`, the mode picked by an RNG seeded with (seed, path, hit number), so which
-    requests fail does not depend on thread timing. "stall" outlasts the client's timeout, "slow" doesn't."""
-
-    def __init__(self, panos, *, fail_rate=0.0, max_failures=3, seed=0, stall_s=1.0, modes=FAILURE_MODES):
-        self.panos, self.fail_rate, self.max_failures, self.seed = panos, fail_rate, max_failures, seed
-        self.stall_s, self.modes = stall_s, modes
-        self.hits, self.injected, self.lock = Counter(), Counter(), threading.Lock()
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), self._handler())
-        self.httpd.daemon_threads = True
-        self.httpd.handle_error = lambda request, address: None  # clients hanging up on stalls is expected
-        self.thread = threading.Thread(target=self.httpd.serve_forever, args=(0.05,), daemon=True)
-        self.base = f"http://127.0.0.1:{self.httpd.server_address[1]}"
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.httpd.shutdown()
-        self.httpd.server_close()
-
-    def body(self, path: str) -> bytes | None:
-        m = re.fullmatch(r"/(meta|pano)/([^/]+)\.(json|jpg)", path)
-        if not m or m[2] not in self.panos:
-            return None
-        meta, image = self.panos[m[2]]
-        return json.dumps(meta).encode() if m[1] == "meta" else image
-
-    def _handler(self):
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"  # keep-alive, so dropped connections hit a pooled client too
-
-            def log_message(self, *args):
-                pass
-
-            def send(self, status, body, headers=()):
-                self.send_response(status)
-                for name, value in headers:
-                    self.send_header(name, value)
-                self.send_header("Content-Length", str(len(body)))
-                self.end_headers()
-                self.wfile.write(body)
-
-            def do_GET(self):
-                with server.lock:
-                    hit = server.hits[self.path]
-                    server.hits[self.path] += 1
-                rng = random.Random(f"{server.seed}:{self.path}:{hit}")
-                mode = None
-                if hit < server.max_failures and rng.random() < server.fail_rate:
-                    mode = rng.choice(server.modes)
-                    with server.lock:
-                        server.injected[mode] += 1
-                body = server.body(self.path)
-                if mode in ("500", "503"):
-                    return self.send(int(mode), b"oops")
-                if mode == "429":
-                    return self.send(429, b"slow down", [("Retry-After", "0")])
-                if mode == "drop":  # close without a status line
-                    self.close_connection = True
-                    return
-                if mode in ("slow", "stall"):
-                    time.sleep(0.05 if mode == "slow" else server.stall_s)
-                if body is None:
-                    return self.send(404, b"no such pano")
-                if mode == "truncate":  # promise the whole body, send half, hang up
-                    self.send_response(200)
-                    self.send_header("Content-Length", str(len(body)))
-                    self.end_headers()
-                    self.wfile.write(body[: len(body) // 2])
-                    self.close_connection = True
-                    return
-                self.send(200, body)
-
-        return Handler
 
 
 def read_rows(out: Path) -> list[dict]:

@@ -39,7 +39,7 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -353,12 +353,15 @@ class GalleryStore:
         index_type: str = "auto",
         pois: PoiTable | None = None,
         add_to_current: bool = False,
+        retire: Sequence[str] = (),
         progress=None,
     ) -> BuildReport:
-        """Publish a version holding `records` (plus the current items when `add_to_current`).
+        """Publish a version holding `records` (plus the current items when `add_to_current`), without the
+        current version's panoramas whose ids are in `retire`.
 
         Only items not in the current version with the same model id go through `embedder`;
-        a new model id means a full re-embed, never a mix.
+        a new model id means a full re-embed, never a mix. A record of a retired panorama is a new capture
+        under the old id: it is embedded afresh, never given the old capture's descriptor.
         """
         started = time.monotonic()
         check_city(city)
@@ -368,12 +371,17 @@ class GalleryStore:
         absent = np.zeros(0, np.int64)  # positions of the previous version that this build drops
         if previous is not None and not add_to_current:
             absent = np.setdiff1d(np.arange(len(previous.items)), previous.items.positions_where("key", wanted["key"]))
+        retired = absent[:0]
+        if previous is not None and retire:
+            retired = previous.items.positions_where("pano_id", list(retire))
+        absent = np.union1d(absent, retired)
         base = previous if previous is not None and previous.model_id == embedder.model_id else None
         if previous is not None and base is None:
             log.info("model changed from %s to %s: re-embedding all of %s", previous.model_id, embedder.model_id, city)
             if add_to_current:
                 kept = np.setdiff1d(
-                    np.arange(len(previous.items)), previous.items.positions_where("key", wanted["key"])
+                    np.arange(len(previous.items)),
+                    np.union1d(previous.items.positions_where("key", wanted["key"]), retired),
                 )
                 old = pa.Table.from_pylist(previous.items.items_at(kept), schema=wanted.schema) if len(kept) else None
                 wanted = pa.concat_tables([old, wanted]) if old is not None else wanted
@@ -383,6 +391,7 @@ class GalleryStore:
         if base is not None:
             keys = base.items.column("key").combine_chunks()
             at = pc.fill_null(pc.index_in(wanted["key"], value_set=keys), -1).to_numpy().astype(np.int64)
+            at[np.isin(at, retired)] = -1  # a retired panorama's new capture is new, whatever its key
         known = at >= 0
         same = np.zeros(len(wanted), bool)
         if known.any():
