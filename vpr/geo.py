@@ -1,4 +1,4 @@
-"""The one geo-distance function and the small coordinate helpers built on it."""
+"""The one geo-distance function, the small coordinate helpers built on it, and the convex hull of points."""
 
 from __future__ import annotations
 
@@ -45,3 +45,29 @@ def lat_lng_to_offset(lat0: float, lng0: float, lat, lng):
     north = (np.asarray(lat) - lat0) * METRES_PER_DEGREE_LAT
     east = (np.asarray(lng) - lng0) * METRES_PER_DEGREE_LAT * np.cos(np.radians(lat0))
     return east, north
+
+
+def convex_hull(lat, lng) -> dict | None:
+    """The convex hull of points as a GeoJSON geometry ([lng, lat] order, as RFC 7946 has it): a Polygon whose
+    closed ring runs counterclockwise through hull vertices that are input points; a LineString between the two
+    ends when the points lie on one line (two distinct points included); a Point for one; None for none.
+
+    The hull is taken in the lng/lat plane, which is the web map's (Mercator) plane but for the bow of long edges:
+    under 2 m for an edge 10 km long at 45°, so a city's outline holds its points. Every vertex is an input
+    point. Exact over all the points (qhull: about 0.2 s per million).
+    """
+    # scipy comes with py360convert (a dependency); it is slow to import and only the hull needs it here
+    from scipy.spatial import ConvexHull, QhullError  # noqa: PLC0415
+
+    points = np.column_stack([np.asarray(lng, np.float64), np.asarray(lat, np.float64)])
+    points = points[np.isfinite(points).all(axis=1)]
+    if not len(points):
+        return None
+    try:
+        ring = points[ConvexHull(points).vertices]  # 2-D: counterclockwise
+    except QhullError:  # under 3 distinct points, or all on one line
+        distinct = np.unique(points, axis=0)  # sorted by lng then lat: along a line the ends come first and last
+        if len(distinct) == 1:
+            return {"type": "Point", "coordinates": distinct[0].tolist()}
+        return {"type": "LineString", "coordinates": [distinct[0].tolist(), distinct[-1].tolist()]}
+    return {"type": "Polygon", "coordinates": [[*ring.tolist(), ring[0].tolist()]]}

@@ -1,9 +1,10 @@
 """Gallery metadata for the web page and ML users, read from the shared gallery store.
 
 The router's ListShards says what is served (versions, boxes, health); the store adds what only it
-holds: item counts, the list of versions, POIs, item images. Opened versions are cached per city until
-CURRENT moves, as vpr.search.LocalSearcher does; items are looked up in the version's columns (no
-per-item dict is built). Blocking (file reads): call from a thread.
+holds: item counts, the list of versions, POIs, item images, and the city's outline on the map: the convex
+hull of its items' positions (a GeoJSON geometry, vpr.geo.convex_hull), computed once per version. Opened
+versions are cached per city until CURRENT moves, as vpr.search.LocalSearcher does; items are looked up in
+the version's columns (no per-item dict is built). Blocking (file reads): call from a thread.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from PIL import Image
 from services.gateway.errors import ApiError
 from vpr.errors import InputError
 from vpr.gallery.store import GalleryStore, GalleryVersion, check_city
+from vpr.geo import convex_hull
 from vpr.images import decode_image
 
 MEDIA_TYPES = {
@@ -38,6 +40,7 @@ class GalleryCatalog:
         self.store = GalleryStore(root)
         self.max_pixels = max_pixels
         self._open: dict[str, GalleryVersion] = {}
+        self._hulls: dict[str, tuple[str, dict | None]] = {}  # city -> (version, hull)
         self._lock = threading.Lock()
 
     def cities(self) -> list[str]:
@@ -68,6 +71,7 @@ class GalleryCatalog:
             "versions": self.store.versions(city),
             "model_id": gallery.model_id,
             "bbox": gallery.bounding_box(),
+            "hull": self.hull(gallery),
             "index_type": gallery.manifest.get("index_type"),
             "created_at": gallery.manifest.get("created_at"),
             "poi_count": len(gallery.pois),
@@ -75,6 +79,13 @@ class GalleryCatalog:
         if with_pois:
             entry["pois"] = gallery.pois.to_rows()
         return entry
+
+    def hull(self, gallery: GalleryVersion) -> dict | None:
+        # A version is immutable, so its hull is too: over every item once (not per listing of the cities).
+        cached = self._hulls.get(gallery.city)
+        if cached is None or cached[0] != gallery.version:
+            cached = self._hulls[gallery.city] = (gallery.version, convex_hull(gallery.lat, gallery.lng))
+        return cached[1]
 
     def item(self, city: str, key: str) -> dict:
         gallery = self.gallery(city)

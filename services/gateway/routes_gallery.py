@@ -1,5 +1,9 @@
-"""Gallery and model endpoints for the web page and ML users: cities (box, counts, versions, POIs), an
-item's crop and thumbnail, the points inside a box (offline map), and images -> descriptors."""
+"""Gallery and model endpoints for the web page and ML users: cities (box, outline, counts, versions, POIs),
+an item's crop and thumbnail, the points inside a box (offline map), and images -> descriptors.
+
+A city's `hull` is the convex hull of its gallery's item positions as a GeoJSON geometry ([lng, lat]): a
+Polygon, or a LineString / Point when the items lie on one line / at one place; null when the store does not
+describe the city (the router serves it, the gateway's store lacks it: the page falls back to `bbox`)."""
 
 from __future__ import annotations
 
@@ -20,7 +24,9 @@ router = APIRouter(dependencies=[Depends(current_principal)], tags=["gallery"])
 MAX_POINTS = 50_000
 
 
-@router.get("/api/v1/cities", summary="Cities: bounding box, item count, versions, serving shards, POIs")
+@router.get(
+    "/api/v1/cities", summary="Cities: bounding box, outline (hull), item count, versions, serving shards, POIs"
+)
 async def cities(gateway: GatewayDep, pois: bool = True):
     shards: dict[str, list[dict]] = {}
     router_error = None
@@ -46,7 +52,7 @@ async def cities(gateway: GatewayDep, pois: bool = True):
             try:
                 entry = gateway.catalog.describe(city, pois)
             except ApiError:
-                entry = {"city": city, "count": None, "version": None, "versions": [], "bbox": None}
+                entry = {"city": city, "count": None, "version": None, "versions": [], "bbox": None, "hull": None}
             served = shards.get(city, [])
             entry["shards"] = served
             entry["serving_versions"] = sorted({s["gallery_version"] for s in served if s["gallery_version"]})

@@ -1,9 +1,10 @@
 """The web interface: server-rendered pages (Jinja2 templates) with small vanilla scripts, served by the gateway.
 
 The pages are public shells (WEB_PAGES): they carry no data. Their scripts read everything from the API with
-the session cookie, and a 401 sends the browser back to /login. Leaflet is vendored from the npm registry by
-scripts/install-web-assets.sh into static/vendor/ (not committed); without it every page answers 503 saying so,
-and the gateway logs an error at start. The API keeps working either way.
+the session cookie, and a 401 sends the browser back to /login. Leaflet, topojson-client and world-atlas (the
+offline map's land and borders) are vendored from the npm registry by scripts/install-web-assets.sh into
+static/vendor/ (not committed); without them every page answers 503 saying so, and the gateway logs an error
+at start. The API keeps working either way.
 
 `GET /api/v1/demo/queries?name=` gives the true position of a demo query (by file name), read from
 `<demo_data_dir>/<city>/queries.csv`; 404 when the name is not a demo query or no demo data is configured.
@@ -33,8 +34,16 @@ HERE = Path(__file__).resolve().parent
 STATIC_DIR = HERE / "static"
 TEMPLATES_DIR = HERE / "templates"
 VENDOR_DIR = STATIC_DIR / "vendor"
-REQUIRED_VENDOR_FILES = ("leaflet/leaflet.js", "leaflet/leaflet.css")
-INSTALL_HINT = "run scripts/install-web-assets.sh (npm: leaflet@1.9.4, axe-core@4.10.2)"
+# the map's offline base (land, borders) is part of the interface: without it a map far from a city is blank
+REQUIRED_VENDOR_FILES = (
+    "leaflet/leaflet.js",
+    "leaflet/leaflet.css",
+    "topojson-client/topojson-client.min.js",
+    "world-atlas/countries-50m.json",
+)
+INSTALL_HINT = (
+    "run scripts/install-web-assets.sh (npm: leaflet@1.9.4, axe-core@4.10.2, topojson-client@3.1.0, world-atlas@2.0.2)"
+)
 # path -> (template, title, needs the admin role); every one is reachable without credentials.
 WEB_PAGES = {
     "/login": ("login.html", "Log in", False),

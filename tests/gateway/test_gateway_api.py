@@ -393,6 +393,13 @@ def test_cities_items_points_and_embed(gw):
     assert turin["count"] == ITEMS_PER_CITY and turin["version"] == "v000001" and turin["versions"] == ["v000001"]
     assert turin["serving_versions"] == ["v000001"] and turin["shards"][0]["healthy"]
     assert turin["bbox"]["min_lat"] == pytest.approx(CITY_CENTRES["turin"][0])
+    # the outline: the hull of the 4×2 grid of items is its 4 corner items (not the edge ones), [lng, lat]
+    assert turin["hull"]["type"] == "Polygon"
+    ring = turin["hull"]["coordinates"][0]
+    assert ring[0] == ring[-1] and len(ring) == 5
+    corners = [gw.cluster.items["turin"][i][0] for i in (0, 3, 4, 7)]
+    expected = sorted((c["lng"], c["lat"]) for c in corners)
+    assert np.allclose(sorted(map(tuple, ring[:-1])), expected, rtol=0, atol=1e-9)
     assert [p["name"] for p in turin["pois"]] == ["Turin Centrale", "Turin Porta"]
     assert turin["model_id"] == gw.cluster.model_id
 

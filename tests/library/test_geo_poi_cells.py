@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 from vpr.errors import InputError
 from vpr.gallery.cells import GeoCells
 from vpr.gallery.merge import merge_top_k
-from vpr.geo import check_lat_lng, haversine_m, lat_lng_to_offset, offset_to_lat_lng
+from vpr.geo import check_lat_lng, convex_hull, haversine_m, lat_lng_to_offset, offset_to_lat_lng
 from vpr.poi import read_pois
 
 
@@ -28,6 +28,56 @@ def test_lat_lng_validation_names_the_field():
         check_lat_lng(10, 181)
     with pytest.raises(InputError, match="field 'lat'.*not a number"):
         check_lat_lng("north", 7)
+
+
+def test_the_hull_of_a_square_with_points_inside_is_its_corners_counterclockwise():
+    lat = [45.0, 45.0, 45.01, 45.01, 45.005, 45.002, 45.0]  # the corners, two inside, one on an edge
+    lng = [7.6, 7.61, 7.61, 7.6, 7.605, 7.608, 7.605]
+    hull = convex_hull(lat, lng)
+    assert hull["type"] == "Polygon"
+    [ring] = hull["coordinates"]
+    assert ring[0] == ring[-1] and len(ring) == 5  # closed, 4 vertices: no inner or edge point
+    assert {tuple(v) for v in ring} == {(7.6, 45.0), (7.61, 45.0), (7.61, 45.01), (7.6, 45.01)}  # [lng, lat]
+    assert _signed_area(ring) > 0  # counterclockwise, as RFC 7946 wants an exterior ring
+
+
+def _signed_area(ring) -> float:
+    x, y = np.asarray(ring).T
+    return float(np.sum(x[:-1] * y[1:] - x[1:] * y[:-1]) / 2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(3, 400))
+def test_every_point_lies_inside_the_hull_and_every_vertex_is_a_point(seed, n):
+    rng = np.random.default_rng(seed)
+    lat, lng = offset_to_lat_lng(45.07, 7.68, rng.normal(0, 800, n), rng.normal(0, 500, n))
+    hull = convex_hull(lat, lng)
+    assert hull["type"] == "Polygon"
+    ring = np.asarray(hull["coordinates"][0])
+    assert 3 <= len(ring) - 1 <= n
+    points = np.column_stack([lng, lat])
+    assert {tuple(v) for v in ring} <= {tuple(p) for p in points}
+    # left of (or on) every edge of a counterclockwise ring: inside
+    for a, b in zip(ring[:-1], ring[1:]):
+        cross = (b[0] - a[0]) * (points[:, 1] - a[1]) - (b[1] - a[1]) * (points[:, 0] - a[0])
+        assert cross.min() >= -1e-12
+    assert _signed_area(ring) > 0
+
+
+def test_degenerate_hulls_are_a_point_a_segment_or_nothing():
+    assert convex_hull([], []) is None
+    assert convex_hull([np.nan], [7.6]) is None
+    assert convex_hull([45.0], [7.6]) == {"type": "Point", "coordinates": [7.6, 45.0]}
+    assert convex_hull([45.0] * 3, [7.6] * 3) == {"type": "Point", "coordinates": [7.6, 45.0]}  # one panorama's crops
+    two = convex_hull([45.01, 45.0, 45.01], [7.61, 7.6, 7.61])
+    assert two == {"type": "LineString", "coordinates": [[7.6, 45.0], [7.61, 45.01]]}
+    # a street: all on one line, the ends whatever the order
+    t = np.random.default_rng(1).permutation(np.linspace(0, 1, 50))
+    street = convex_hull(45.0 + 0.01 * t, 7.6 + 0.02 * t)
+    assert street["type"] == "LineString"
+    assert np.allclose(street["coordinates"], [[7.6, 45.0], [7.62, 45.01]])
+    # a NaN coordinate is left out, not drawn
+    assert convex_hull([45.0, np.nan, 45.01, 45.0], [7.6, 7.7, 7.6, 7.61])["type"] == "Polygon"
 
 
 @settings(max_examples=60, deadline=None)

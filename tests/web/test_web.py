@@ -13,8 +13,11 @@ import base64
 import csv
 import io
 import json
+import math
 import os
 import re
+import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -402,6 +405,106 @@ def test_dragging_the_radius_handle_sets_the_radius(context, web):
     # after the drag the handle is redrawn on the new edge, about twice as far out
     moved = point(page.locator("#search-map .radius-handle"), 0.5, 0.5)
     assert (moved[0] - centre[0]) / (handle[0] - centre[0]) == pytest.approx(radius / 500, rel=0.1)
+
+
+VERTEX = re.compile(r"[ML](-?[\d.]+) (-?[\d.]+)")
+LAND_RGB, SEA_RGB = (0xF4, 0xF2, 0xEA), (0xD3, 0xE1, 0xEA)  # maps.js's land fill, web.css's .offline-map
+
+
+def rings(path) -> list[list[tuple[float, float]]]:
+    """The vertices of each ring of a Leaflet SVG path (`M x yL x y…z` per ring), in layer pixels; a layer
+    outside the view is `M0 0`."""
+    d = path.get_attribute("d") or ""
+    return [[(float(x), float(y)) for x, y in VERTEX.findall("M" + part)] for part in d.split("M")[1:]]
+
+
+def poll(page, check, timeout_s: float = 15.0):
+    """Wait for `check()` to be truthy and return it (no wait_for_function: the page's CSP refuses its eval)."""
+    deadline = time.monotonic() + timeout_s
+    while not (result := check()):
+        assert time.monotonic() < deadline, "timed out"
+        page.wait_for_timeout(100)
+    return result
+
+
+def mercator(lng: float, lat: float) -> tuple[float, float]:
+    """Web Mercator at zoom 0 (a 256-pixel world), as Leaflet projects."""
+    y = math.log(math.tan(math.radians(lat)) + 1 / math.cos(math.radians(lat)))
+    return (lng + 180) / 360 * 256, (1 - y / math.pi) / 2 * 256
+
+
+def test_the_map_reads_offline_at_country_zoom_and_outlines_cities_by_their_hull(context, web, tmp_path):
+    from collections import Counter
+
+    import numpy as np
+    from PIL import Image
+
+    username, password = web.user()
+    page = context.new_page()
+    requested: list[str] = []
+    page.on("request", lambda request: requested.append(request.url))
+    login(page, username, password)
+    page.goto("/search")
+    the_map = page.locator("#search-map")
+    land, borders = the_map.locator("path.world-land"), the_map.locator("path.world-borders")
+    # the first view fits the demo cities (Turin, Milan, Rome): a country's zoom, far from any gallery point
+    poll(page, lambda: land.count() and borders.count() and sum(map(len, rings(land))) > 200)
+    assert sum(map(len, rings(borders))) > 20  # Italy's borders with France, Switzerland, Austria, Slovenia
+    shot = tmp_path / "map-country-zoom.png"
+    the_map.screenshot(path=str(shot))
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shot, SCREENSHOTS / shot.name)  # for a person to look at
+    pixels = np.asarray(Image.open(shot).convert("RGB")).reshape(-1, 3)
+    colours = Counter(map(tuple, pixels.tolist()))
+    total = len(pixels)
+    assert colours[LAND_RGB] / total > 0.15 and colours[SEA_RGB] / total > 0.05, colours.most_common(4)
+    assert sum(n for c, n in colours.items() if sum(c) < 600) > 300  # coasts, borders, outlines, labels
+
+    # the whole world: no edge across it (world-atlas keeps Russia, Fiji, Antarctica whole at ±180°)
+    zoom_out = the_map.locator(".leaflet-control-zoom-out")
+    while "leaflet-disabled" not in (zoom_out.get_attribute("class") or ""):
+        zoom_out.click()
+        page.wait_for_timeout(300)
+
+    def width() -> float:
+        xs = [x for ring in rings(land) for x, _ in ring]
+        return max(xs) - min(xs)
+
+    poll(page, lambda: width() < 260)  # zoom 0: 256 pixels from -180° to 180°
+    bottom = max(y for ring in rings(land) for _, y in ring)
+    for ring in rings(land):
+        for (x0, y0), (x1, y1) in zip(ring, ring[1:] + ring[:1]):
+            if abs(x1 - x0) > 128:  # only Antarctica's edge along the pole (the bottom of the map) is that long
+                assert y0 == y1 == bottom, ((x0, y0), (x1, y1))
+
+    # a city, close: its outline is the convex hull of its items, drawn through the hull's vertices
+    place = page.get_by_label("Find a city or place")
+    place.fill("turin")
+    place.press("Enter")
+    for _ in range(4):  # past the place search's zoom 14: the demo's few panoramas lie within some 20 m
+        the_map.locator(".leaflet-control-zoom-in").click()
+        page.wait_for_timeout(300)
+    outlines = the_map.locator("path.city-outline")
+    drawn = poll(page, lambda: [r for i in range(outlines.count()) for r in rings(outlines.nth(i)) if len(r) > 1])
+    turin = next(c for c in page.request.get("/api/v1/cities").json()["cities"] if c["city"] == "turin")
+    assert turin["hull"]["type"] == "Polygon"
+    hull = turin["hull"]["coordinates"][0][:-1]
+    b = turin["bbox"]
+    assert {tuple(v) for v in hull} != {
+        (x, y) for x in (b["min_lng"], b["max_lng"]) for y in (b["min_lat"], b["max_lat"])
+    }
+    [ring] = drawn  # the other cities are far outside the view
+    assert len(ring) == len(hull) and math.dist(ring[0], ring[1]) > 10
+    projected = [mercator(lng, lat) for lng, lat in hull]
+    scale = math.dist(ring[0], ring[1]) / math.dist(projected[0], projected[1])
+    assert abs(math.log2(scale) - round(math.log2(scale))) < 0.05  # a zoom level
+    scale = 2 ** round(math.log2(scale))
+    for (x, y), (px, py) in zip(ring, projected):
+        assert abs((x - ring[0][0]) - scale * (px - projected[0][0])) <= 1.5
+        assert abs((y - ring[0][1]) - scale * (py - projected[0][1])) <= 1.5
+
+    outside = [url for url in requested if not url.startswith(web.url + "/")]
+    assert outside == [] and any(url.endswith("/static/vendor/world-atlas/countries-50m.json") for url in requested)
 
 
 def test_an_admin_creates_a_user_who_then_logs_in(context, web):
