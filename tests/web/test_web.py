@@ -507,6 +507,57 @@ def test_the_map_reads_offline_at_country_zoom_and_outlines_cities_by_their_hull
     assert outside == [] and any(url.endswith("/static/vendor/world-atlas/countries-50m.json") for url in requested)
 
 
+TILES = "https://tiles.example.test/{z}/{x}/{y}.png"
+PNG_1PX = base64.b64decode(
+    "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mNk+M9QDwADhgGAWjR9awAAAABJRU5ErkJggg=="
+)
+
+
+def test_tiles_stay_opt_in_and_replace_the_offline_base(browser, web, tmp_path):
+    """With VPR_GATEWAY_MAP_TILE_URL set, the map asks that server for tiles (answered here: nothing leaves the
+    machine), draws no land or borders of its own and never fetches them."""
+    from services.gateway.app import create_app
+
+    settings = web.gateway.settings.model_copy(
+        update={"database_url": f"sqlite:///{tmp_path / 'tiles.db'}", "map_tile_url": TILES}
+    )
+    app = create_app(settings, clock=web.clock)
+    with serve_app(app, settings) as url:
+        context = browser.new_context(base_url=url, viewport=DESKTOP)
+        context.set_default_timeout(20_000)
+        tiles: list[str] = []
+
+        def serve(route):
+            if route.request.url.startswith("https://tiles.example.test/"):
+                tiles.append(route.request.url)
+                route.fulfill(status=200, content_type="image/png", body=PNG_1PX)
+            elif route.request.url.startswith(url + "/"):
+                route.continue_()
+            else:
+                route.abort()
+
+        context.route("**/*", serve)
+        violations = watch_csp(context)
+        try:
+            page = context.new_page()
+            requested: list[str] = []
+            page.on("request", lambda request: requested.append(request.url))
+            login(page, *ADMIN)
+            page.goto("/search")
+            page.locator("#search-map .leaflet-tile-loaded").first.wait_for()
+            page.locator("#search-map path.city-outline").first.wait_for(state="attached")
+            assert page.locator("#search-map path.world-land, #search-map path.world-borders").count() == 0
+            assert "offline-map" not in (page.locator("#search-map").get_attribute("class") or "")
+        finally:
+            context.close()
+    # Leaflet cancels a tile it no longer wants by pointing it at a data: GIF of its own (a constant inside
+    # leaflet.js), which img-src refuses: harmless (the cancel happens either way), and not worth `data:` in CSP
+    blank_tile = "data:image/gif;base64,R0lGODlhAQABAAD/ACwAAAAAAQABAAACADs="
+    assert tiles and [v for v in violations if blank_tile not in v] == []
+    assert not any("world-atlas" in u for u in requested)
+    assert all(u.startswith((url + "/", "https://tiles.example.test/")) for u in requested)
+
+
 def test_an_admin_creates_a_user_who_then_logs_in(context, web):
     import httpx
 
