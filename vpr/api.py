@@ -53,6 +53,7 @@ from vpr.search import (
     until_complete,
 )
 from vpr.sequence import SequenceOptions, check_frames
+from vpr.views import cut_queries
 
 ImageInput = str | Path | bytes | np.ndarray
 
@@ -193,9 +194,15 @@ class VPR:
         rerank: bool = False,
         rerank_k: int = 20,
         sequence: bool | SequenceOptions = False,
+        ranking: str = "distance",
     ) -> list[list[Prediction]]:
         """Top-k predictions per image, merged over the cities by descriptor distance. With `rerank`,
         the top `rerank_k` global candidates are re-ordered by spatial verification (vpr.rerank).
+
+        With `ranking="voting"`, each image is cut into views (vpr.views: a panorama's 7 gnomonic crops, a
+        photo's 3 overlapping crops), each view is searched, and places rank by how many views have them
+        in their top-k, ties by best distance (vpr.voting); each place is reported by its best hit, so the
+        predictions are in vote order, not ascending distance. Not with `sequence`.
 
         With `sequence` (True for the defaults, or a vpr.sequence.SequenceOptions: length, speeds), the
         images are the ordered frames of one drive or video, searched as a sequence: each frame's top-k
@@ -212,6 +219,7 @@ class VPR:
             cities=tuple(cities),
             precision=precision,
             rerank_k=rerank_k if rerank else 0,
+            ranking=ranking,
         )
         pixels = [image if isinstance(image, np.ndarray) else decode_image(image).pixels for image in images]
         if sequence is not None:
@@ -220,11 +228,14 @@ class VPR:
             descriptors = self._embed_with_bar(pixels, "embedding frames")
             thumbs = query_thumbnails(pixels, sequence.pixels)
             return self.searcher().search_sequence(descriptors, options, sequence, thumbs)
+        views = None
+        if options.ranking == "voting":
+            pixels, views = cut_queries(pixels)
         if rerank:
             descriptors, local = self._embed_for_rerank(pixels)
         else:
             descriptors, local = self._embed_with_bar(pixels, "embedding queries"), None
-        return self.searcher().search_descriptors(descriptors, options, local)
+        return self.searcher().search_descriptors(descriptors, options, local, views)
 
     def reranker(self, settings=None):
         """The GalleryReranker of this store (gallery local features cached under each city's folder).

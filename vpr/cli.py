@@ -26,6 +26,7 @@ from vpr.sequence import (
     MAX_LENGTH,
     SequenceOptions,
 )
+from vpr.voting import RANKINGS
 
 
 def _center(value: str | None) -> tuple[float, float] | None:
@@ -285,6 +286,14 @@ def gallery_gc(api: VPR, city, keep):
     show_default=True,
     help="The pixels' share of the difference matrix, above 0 to 1 (1: pixels alone).",
 )
+@click.option(
+    "--ranking",
+    type=click.Choice(RANKINGS),
+    default="distance",
+    show_default=True,
+    help="voting: cut each image into views (a panorama's 7 crops, a photo's 3 overlapping crops) whose top-k "
+    "vote for places; predictions then come in vote order, one per place (vpr.voting). Not with --sequence.",
+)
 @click.pass_obj
 def search(
     api: VPR,
@@ -303,6 +312,7 @@ def search(
     speeds,
     pixels,
     pixel_weight,
+    ranking,
 ):
     """Where were IMAGES taken? Top-k gallery matches for each."""
     sequence_options = _sequence_options(sequence_length, speeds, pixels, pixel_weight) if sequence else False
@@ -327,6 +337,7 @@ def search(
             cities=cities,
             precision=precision,
             rerank=rerank,
+            ranking=ranking,
             **along,
         )
     else:
@@ -339,6 +350,7 @@ def search(
             precision=precision,
             rerank=rerank,
             sequence=sequence_options,
+            ranking=ranking,
         )
         rows = [[{**p.to_dict(), "label": p.pano_id or Path(p.image_path).name} for p in preds] for preds in results]
     if output == "json":

@@ -66,10 +66,16 @@ class Crop:
     pixels: np.ndarray
 
 
+def is_equirectangular(width: int, height: int) -> bool:
+    """Whether a width × height image is 2:1 (within 1 %, or 2 px for small ones): an equirectangular panorama.
+    The gallery build refuses other shapes; a voted query (vpr.views) is cut as a panorama when this holds."""
+    return abs(width - 2 * height) <= max(2, 0.01 * width)
+
+
 def to_equirectangular(pixels: np.ndarray, config: PanoramaConfig, source: str = "<panorama>") -> np.ndarray:
     """Check the 2:1 shape and resize to the configured width."""
     height, width = pixels.shape[:2]
-    if abs(width - 2 * height) > max(2, 0.01 * width):
+    if not is_equirectangular(width, height):
         raise InputError(
             f"{width}×{height} is not an equirectangular panorama (width must be 2 × height)", source=source
         )

@@ -115,6 +115,7 @@ class QueryResult:
     # True: the best distance lies beyond the model's calibrated no-match distance (the predictions still
     # come back); None: the served model has no calibration (or an older gateway did not say).
     no_match: bool | None = None
+    views: int | None = None  # ranking="voting": how many views of the image voted (None: distance ranking)
 
     @classmethod
     def from_json(cls, data: dict, latency_ms: dict | None = None) -> QueryResult:
@@ -134,6 +135,7 @@ class QueryResult:
             exif_gps=(gps["lat"], gps["lng"]) if gps else None,
             saved_url=query.get("url"),
             latency_ms=dict(latency_ms or {}),
+            views=data.get("views"),
             no_match=data.get("no_match"),
         )
 
@@ -183,6 +185,7 @@ class Client:
         speeds: tuple[float, float] | None = None,
         pixels: str | None = None,
         pixel_weight: float | None = None,
+        ranking: str = "distance",
     ) -> list[QueryResult]:
         """One QueryResult per image, in order. `center` and `radius_m` filter only together. `rerank`
         re-ranks the top candidates by spatial verification (the cluster's shards do it). `sequence`: the
@@ -190,13 +193,16 @@ class Client:
         line through the `sequence_length` frames ending at it, at `speeds` (min, max) gallery places per
         frame; the gateway's defaults when None); each prediction then has a sequence_score. `pixels`
         (auto, on, off; the gateway's auto when None): raw-pixel differences for tiny frames (vpr.pixels),
-        `pixel_weight` their share of the difference matrix (1: pixels alone)."""
+        `pixel_weight` their share of the difference matrix (1: pixels alone). `ranking="voting"`: each image
+        is cut into views (a panorama's 7 crops, a photo's 3) whose top-k vote for places; predictions are
+        then in vote order, one per place (vpr.voting)."""
         images = [paths_or_bytes] if isinstance(paths_or_bytes, (str, Path, bytes)) else list(paths_or_bytes)
         data: dict[str, str | list[str]] = {
             "num_preds_per_query": str(k),
             "precision": str(precision),
             "num_preds_to_save": str(save),
             "rerank": "on" if rerank else "off",
+            "ranking": ranking,
         }
         if center is not None:
             data["center_lat"], data["center_lng"] = str(center[0]), str(center[1])

@@ -21,6 +21,8 @@ from vpr.geo import check_lat_lng
 from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE, rerank
 from vpr.sequence import SequenceOptions
 from vpr.sequence_gallery import sequence_city
+from vpr.views import cut_queries
+from vpr.voting import check_ranking, place_key, split_views, vote
 
 MAX_K = 100
 # Confidence temperature in squared-L2 units: a gap of 0.1 between two candidates' distances
@@ -39,8 +41,12 @@ class SearchOptions:
     cities: tuple[str, ...] = ()
     precision: int = 5
     rerank_k: int = 0  # > 0: re-rank the top max(k, rerank_k) per city by spatial verification (vpr.rerank)
+    # "distance": predictions in ascending distance (or fused score when re-ranked); "voting": each query is
+    # several views (vpr.views) whose top-k vote for places (vpr.voting), predictions in vote order.
+    ranking: str = "distance"
 
     def __post_init__(self):
+        check_ranking(self.ranking)
         if not 1 <= self.k <= MAX_K:
             raise InputError(f"{self.k} is not allowed; k is 1 to {MAX_K}", field="k")
         if not 0 <= self.rerank_k <= MAX_K:
@@ -274,8 +280,15 @@ class LocalSearcher:
         return list(wanted) or available
 
     def search_descriptors(
-        self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
+        self,
+        descriptors: np.ndarray,
+        options: SearchOptions,
+        local: QueryLocalFeatures | None = None,
+        views: list[int] | None = None,
     ) -> list[list[Prediction]]:
+        """Top-k per query. With options.ranking == "voting" the descriptors are views: query i is the next
+        `views[i]` of them (vpr.views cut them), and its answer their vote (vpr.voting)."""
+        check_views(options, views, len(descriptors))
         reranker = checked_reranker(options, local, len(descriptors), self.reranker)
         rerank = reranker is not None
         per_city = [
@@ -283,12 +296,10 @@ class LocalSearcher:
             for city in self.cities(options.cities)
         ]
         calibration = calibration_for(self.embedder.model_id, self.calibrations)
-        return [
-            predictions_for(
-                merge_hits([city[q] for city in per_city], options.k, reranker is not None), rerank, calibration
-            )
-            for q in range(len(descriptors))
-        ]
+        merged = [merge_hits([city[q] for city in per_city], options.k, rerank) for q in range(len(descriptors))]
+        if views is not None:
+            merged = [vote(group, options.k, hit_place) for group in split_views(merged, views)]
+        return [predictions_for(hits, rerank, calibration) for hits in merged]
 
     def search_sequence(
         self, descriptors: np.ndarray, options: SearchOptions, sequence: SequenceOptions, thumbs=None
@@ -307,7 +318,25 @@ class LocalSearcher:
         ]
 
     def search_images(self, images: list[np.ndarray], options: SearchOptions) -> list[list[Prediction]]:
+        """Pixels in; with ranking=voting each image is cut into its views first (vpr.views)."""
+        if options.ranking == "voting":
+            pixels, views = cut_queries(images)
+            return self.search_descriptors(self.embedder.embed_pixels(pixels), options, views=views)
         return self.search_descriptors(self.embedder.embed_pixels(images), options)
+
+
+def hit_place(hit: Hit) -> tuple:
+    """The place a library Hit is of (vpr.voting.place_key), as the router reads it from a vpr.v1 Hit."""
+    item = hit.gallery.items.item(hit.position)
+    return place_key(hit.gallery.city, item["pano_id"], item["lat"], item["lng"])
+
+
+def check_views(options: SearchOptions, views: list[int] | None, descriptors: int) -> None:
+    """Voting needs each query's view count, and only voting takes one."""
+    if (options.ranking == "voting") != (views is not None):
+        raise InputError("ranking=voting searches views: give each query's view count, and only then", field="views")
+    if views is not None and (sum(views) != descriptors or min(views, default=1) < 1):
+        raise InputError(f"{descriptors} views cannot form queries of {views} views", field="views")
 
 
 def search_city(
@@ -364,6 +393,8 @@ def check_sequence_options(options: SearchOptions) -> None:
     """Sequence search ranks by its own line scores; spatial re-ranking of single frames does not combine."""
     if options.rerank_k:
         raise InputError("sequence search does not re-rank; ask for one or the other", field="rerank")
+    if options.ranking != "distance":
+        raise InputError("sequence search ranks by its own scores; allowed: ranking=distance", field="ranking")
 
 
 def checked_reranker(options: SearchOptions, local: QueryLocalFeatures | None, queries: int, reranker_factory):

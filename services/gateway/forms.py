@@ -77,10 +77,12 @@ async def values_and_files(
     return values, files
 
 
-def multipart_body(file_field: str, extra: dict[str, tuple[str, str]]) -> dict:
+def multipart_body(file_field: str, extra: dict[str, tuple]) -> dict:
     """OpenAPI requestBody for a handler that parses the form itself (to accept the thesis's spellings)."""
     properties = {file_field: {"type": "array", "items": {"type": "string", "format": "binary"}}}
-    properties.update({name: {"type": kind, "description": text} for name, (kind, text) in extra.items()})
+    # (kind, description) or (kind, description, allowed values)
+    for name, (kind, text, *allowed) in extra.items():
+        properties[name] = {"type": kind, "description": text, **({"enum": list(allowed[0])} if allowed else {})}
     return {
         "requestBody": {
             "required": True,

@@ -39,7 +39,7 @@ def record_search(
             created_at=gateway.clock(),
             endpoint=endpoint,
             parameters=parameters,
-            num_queries=len(uploads),
+            num_queries=len(uploads) // (params.files_per_query or 1),  # tot_q: N files are one query
             latency_ms=round(latency_ms, 2),
             status="error" if error else "ok",
             error=error[:500] if error else None,

@@ -28,10 +28,14 @@ from services.gateway.searching import (
     save_predictions,
     shape_results,
     thesis_entry,
+    with_tot_q,
 )
 from services.gateway.state import Gateway
+from vpr.panorama import PanoramaConfig
 from vpr.pixels import TINY_LONG_SIDE
 from vpr.sequence import DEFAULT_LENGTH, DEFAULT_MAX_SPEED, DEFAULT_MIN_SPEED, DEFAULT_PIXEL_WEIGHT, MAX_LENGTH
+from vpr.views import PHOTO_VIEW_WIDTH, PHOTO_VIEWS
+from vpr.voting import RANKINGS
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +52,14 @@ PARAMETERS = {
     "radius": ("number", "search circle radius in metres; applies only with both coordinates"),
     "cities": ("string", "restrict to these cities (repeat, or comma-separated)"),
     "rerank": ("string", "on/off: re-rank the top candidates by spatial verification of local features"),
+    "ranking": (
+        "string",
+        f"distance (default) or voting: each image is cut into views (a 2:1 panorama into its {PanoramaConfig().crop_count} "
+        f"gnomonic crops, a photo into {PHOTO_VIEWS} crops of {PHOTO_VIEW_WIDTH:.0%} of its width), each view votes for "
+        "the places in its top-k, places rank by votes then best distance, each reported by its best hit (vote "
+        "order, not ascending distance); not with sequence. Empty counts as absent",
+        (*RANKINGS, ""),
+    ),
     "sequence": (
         "boolean",
         "true: the files are the ordered frames of one drive or video, searched as a sequence (each frame by "
@@ -136,7 +148,11 @@ async def job_status(job_id: str, principal: CallerDep, gateway: GatewayDep):
         {
             **PARAMETERS,
             "uid": ("integer", "the API key owner's user id (403 otherwise)"),
-            "tot_q": ("integer", "informational; ignored"),
+            "tot_q": (
+                "integer",
+                "with ranking=voting: N > 1 makes each N consecutive files the views of one place (one result "
+                "per N files; N must divide the file count); otherwise informational and ignored",
+            ),
             "apiKey": ("string", "API key (or APIKey)"),
         },
     ),
@@ -151,6 +167,7 @@ async def upload_and_process_set(request: Request, principal: CallerDep, gateway
             raise ApiError(403, f"uid {uid} is not the owner of this API key", field="uid")
     params = parse_search_params(values, gateway.settings)
     uploads = await read_uploads(files, gateway.settings)
+    params = with_tot_q(params, values.get("tot_q", [""])[-1], len(uploads))
     entries, latency, _ = await run_search(gateway, principal, uploads, params, "thesis")
     return JSONResponse([thesis_entry(entry) for entry in entries], headers={"Server-Timing": _server_timing(latency)})
 

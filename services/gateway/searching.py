@@ -16,11 +16,12 @@ scores; `no_match` still comes from the hits' global distances.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 from urllib.parse import quote
@@ -43,7 +44,7 @@ from vpr.geo import check_lat_lng
 from vpr.images import decode_image
 from vpr.pixels import PIXEL_MODES, upload_thumbnails
 from vpr.poi import NearestPoi
-from vpr.search import SearchOptions, check_sequence_options
+from vpr.search import QueryLocalFeatures, SearchOptions, check_sequence_options
 from vpr.sequence import (
     DEFAULT_LENGTH,
     DEFAULT_MAX_SPEED,
@@ -55,6 +56,8 @@ from vpr.sequence import (
     SequenceOptions,
 )
 from vpr.v1 import common_pb2, router_pb2
+from vpr.views import cut_queries
+from vpr.voting import equal_runs
 from vpr.wire import hit_confidences, hit_no_match
 
 if TYPE_CHECKING:  # state.Gateway holds a SearchEngine: imported at run time it would be a cycle
@@ -65,6 +68,9 @@ log = logging.getLogger(__name__)
 MODEL_ID_TTL_S = 30.0
 MAX_RADIUS_M = 20_037_509  # half the Earth's circumference: every point on Earth lies inside such a circle
 TRUE, FALSE = ("1", "true", "on", "yes"), ("0", "false", "off", "no", "")
+# Views per router request when voting: a panorama's 7 crops, twice, or 5 photos' 3 (vpr.voting.equal_runs);
+# the router's re-rank allowance grows per query (vpr.cluster.requests.deadline_s), so batches stay small.
+MAX_VIEWS_PER_REQUEST = 16
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,13 @@ class SearchParams:
     options: SearchOptions
     save: int
     sequence: SequenceOptions | None = None  # the files are one sequence's frames, in order (vpr.sequence)
+    # ranking=voting on the thesis endpoint with tot_q=N > 1: each N consecutive files are the views of one
+    # place (voted as they are, not cut); 0: each file is one query, cut into views (vpr.views)
+    files_per_query: int = 0
+
+    @property
+    def ranking(self) -> str:
+        return self.options.ranking
 
     @property
     def k(self) -> int:
@@ -116,6 +129,8 @@ class SearchParams:
             "radius_m": self.radius_m,
             "cities": list(self.cities),
             "rerank": self.rerank,
+            "ranking": self.ranking,
+            "files_per_query": self.files_per_query or None,
             "sequence": None
             if self.sequence is None
             else {
@@ -209,6 +224,7 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
     rerank_value = (one("rerank") or "").strip().lower()
     if rerank_value not in TRUE + FALSE:
         raise ApiError(400, f"{rerank_value!r} is not allowed; allowed: on, off", field="rerank")
+    ranking = one("ranking") or "distance"  # exactly as the schema's enum spells it; empty counts as absent
     sequence_value = (one("sequence") or "").strip().lower()
     if sequence_value not in TRUE + FALSE:
         raise ApiError(400, f"{sequence_value!r} is not allowed; allowed: true, false", field="sequence")
@@ -246,6 +262,7 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
             cities=tuple(dict.fromkeys(cities)),
             precision=precision,
             rerank_k=settings.rerank_candidates if rerank_value in TRUE else 0,
+            ranking=ranking,
         )
         sequence = None
         if sequence_value in TRUE:
@@ -263,6 +280,21 @@ def parse_search_params(values: Mapping[str, Sequence[str]], settings: GatewaySe
         name, words = allowed[error.field]
         raise _refused(name, sent[error.field], words) from None
     return SearchParams(options=options, save=save, sequence=sequence)
+
+
+def with_tot_q(params: SearchParams, value: str | None, files: int) -> SearchParams:
+    """The thesis endpoint's `tot_q`: with ranking=voting, N > 1 says each N consecutive files are the views of
+    one place (so `files` must be a multiple of N). Otherwise it stays what the thesis's clients send it as,
+    informational (they send tot_q=7 with one file), and is ignored."""
+    if params.ranking != "voting":
+        return params
+    allowed = f"a divisor of the {files} files uploaded (each N files are the views of one place)"
+    tot_q = _integer("tot_q", value, 0, allowed)
+    if tot_q <= 1:
+        return params
+    if files % tot_q:
+        raise _refused("tot_q", tot_q, allowed)
+    return replace(params, files_per_query=tot_q)
 
 
 @dataclass(frozen=True)
@@ -315,6 +347,7 @@ class SearchOutcome:
     latency_ms: dict[str, float] = field(default_factory=dict)
     rerank: bool = False  # re-ranking was asked for: predictions say whether they were verified
     calibration: Calibration | None = None  # the descriptor model's confidence calibration, when it has one
+    views: list[int] | None = None  # ranking=voting: each query's number of views that voted
 
 
 def coverage_dict(coverage: router_pb2.Coverage) -> dict:
@@ -365,6 +398,8 @@ class SearchEngine:
             raise from_grpc_error(error, "embedder") from None
 
     async def search(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
+        if params.ranking == "voting":
+            return await self.search_views(uploads, params)
         latency: dict[str, float] = {}
         started = time.perf_counter()
         embedding = await self.embed(uploads, await self.cluster_model_id(), local_features=params.rerank)
@@ -395,6 +430,82 @@ class SearchEngine:
             rerank=params.rerank,
             calibration=calibration_for(embedding.model_id, self.calibrations),
         )
+
+    async def search_views(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
+        """ranking=voting: each query's views (vpr.views cuts each file; or, with files_per_query, the files
+        themselves) are embedded, and the router votes them (vote_groups), one request per run of queries
+        with equal view counts (vpr.voting.equal_runs). A query's first file stands for it in the answer."""
+        latency: dict[str, float] = {}
+        started = time.perf_counter()
+        pixels, views, queries, gps = await run_in_threadpool(self._views, uploads, params.files_per_query)
+        latency["views_ms"] = (time.perf_counter() - started) * 1000
+        started = time.perf_counter()
+        names = [f"{query.name} view {i}" for query, size in zip(queries, views) for i in range(size)]
+        try:
+            embedding = await embed_in_chunks(
+                self.embedder,
+                pixels,
+                names,
+                expected_model_id=await self.cluster_model_id(),
+                local_features=params.rerank,
+                timeout_s=self.settings.embedder_timeout_s,
+            )
+        except grpc.aio.AioRpcError as error:
+            raise from_grpc_error(error, "embedder") from None
+        latency["embed_ms"] = (time.perf_counter() - started) * 1000
+        TIER_LATENCY.labels("embedder").observe(latency["embed_ms"] / 1000)
+        routed = time.perf_counter()
+        offsets = [0, *itertools.accumulate(views)]
+        responses = []
+        for first, count in equal_runs(views, MAX_VIEWS_PER_REQUEST):
+            start, end = offsets[first], offsets[first + count]
+            local = embedding.local
+            part = QueryLocalFeatures(local.features[start:end], local.settings_id) if local else None
+            request = search_request(
+                embedding.descriptors[start:end], embedding.model_id, params.options, part, vote_groups=count
+            )
+            try:
+                timeout_s = deadline_s(self.settings.router_timeout_s, request)
+                responses.append(await self.router.search(request, timeout_s=timeout_s))
+            except grpc.aio.AioRpcError as error:
+                raise from_grpc_error(error, "router") from None
+        latency["route_ms"] = (time.perf_counter() - routed) * 1000
+        TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
+        return SearchOutcome(
+            queries=queries,
+            model_id=embedding.model_id,
+            exif_gps=gps,
+            results=[list(hits.hits) for response in responses for hits in response.results],
+            coverage=merged_coverage([response.coverage for response in responses]),
+            gallery_versions={c: v for response in responses for c, v in response.gallery_versions.items()},
+            latency_ms=latency,
+            rerank=params.rerank,
+            calibration=calibration_for(embedding.model_id, self.calibrations),
+            views=views,
+        )
+
+    def _views(self, uploads: list[Upload], files_per_query: int):
+        """(views' pixels, views per query, the uploads standing for the queries, their EXIF positions)."""
+        decoded = [decode_image(u.data, source=u.name, max_pixels=self.settings.max_pixels) for u in uploads]
+        if files_per_query:
+            queries = uploads[::files_per_query]
+            gps = [image.exif_gps for image in decoded[::files_per_query]]
+            return [image.pixels for image in decoded], [files_per_query] * len(queries), queries, gps
+        pixels, views = cut_queries([image.pixels for image in decoded])
+        return pixels, views, uploads, [image.exif_gps for image in decoded]
+
+
+def merged_coverage(coverages: list[router_pb2.Coverage]) -> dict:
+    """Several router answers' coverage as one: a city answered when it answered every request."""
+    parts = [coverage_dict(coverage) for coverage in coverages]
+    asked = list(dict.fromkeys(city for part in parts for city in part["asked"]))
+    answered = [city for city in asked if all(city in part["answered"] for part in parts)]
+    return {
+        "asked": asked,
+        "answered": answered,
+        "failed": [failure for part in parts for failure in part["failed"]],
+        "hedged": sum(part["hedged"] for part in parts),
+    }
 
 
 # -- saving ------------------------------------------------------------------------------------------------
@@ -469,9 +580,9 @@ def prediction_dict(
 
 
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
-    """One entry per query: {"query", "no_match", "predictions", "coverage", "gallery_versions", "verification"}
-    (no_match: None for an uncalibrated model; verification: counts of verified and unverified predictions
-    when re-ranking was asked, else None)."""
+    """One entry per query: {"query", "no_match", "predictions", "coverage", "gallery_versions", "verification",
+    "views"} (no_match: None for an uncalibrated model; verification: counts of verified and unverified
+    predictions when re-ranking was asked, else None; views: how many views voted, with ranking=voting)."""
     entries = []
     for index, hits in enumerate(outcome.results):
         scores = hit_confidences(hits, outcome.calibration)
@@ -494,6 +605,8 @@ def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], sav
                 "verification": (
                     {"verified": verified, "unverified": len(predictions) - verified} if outcome.rerank else None
                 ),
+                # ranking=voting: the views that voted (predictions then in vote order); None: distance order
+                "views": outcome.views[index] if outcome.views else None,
             }
         )
     return entries

@@ -62,6 +62,25 @@ def test_build_info_search_json_and_table(built, tmp_path, capsys):
     assert lats and all(abs(lat - 45.075) <= 0.0014 for lat in lats), report
 
 
+def test_search_ranking_voting_votes_the_views_of_each_image(built, tmp_path, capsys):
+    query = tmp_path / "imgs" / "g2.jpg"
+    code, out, err = run(
+        capsys, "--store", str(built), "search", str(query), "-k", "3", "--ranking", "voting", "--format", "json"
+    )
+    assert code == 0, err
+    [result] = json.loads(out)
+    predictions = result["predictions"]
+    assert predictions[0]["lat"] == pytest.approx(45.072)  # its three crops find the image they were cut from
+    assert predictions[0]["distance"] > 1e-4  # reported by a crop's hit: the whole image would lie at 0
+    assert len({(p["lat"], p["lng"]) for p in predictions}) == 3  # one prediction per place
+    code, _, err = run(capsys, "--store", str(built), "search", str(query), "--ranking", "foo")
+    assert code == 2 and "--ranking" in err
+    code, _, err = run(
+        capsys, "--store", str(built), "search", str(query), str(query), "--sequence", "--ranking", "voting"
+    )
+    assert code == 2 and "ranking" in err
+
+
 def test_update_remove_rollback(built, tmp_path, capsys):
     extra = tmp_path / "extra.csv"
     Image.fromarray(textured_image(999)).save(tmp_path / "imgs" / "new.jpg")

@@ -369,6 +369,26 @@ def test_a_re_ranked_search_shows_verified_inliers(context, web):
     assert "inliers" not in heads.first.inner_text()
 
 
+def test_a_voted_search_says_its_views_voted(context, web):
+    username, password = web.user()
+    page = context.new_page()
+    login(page, username, password)
+    page.goto("/search")
+    page.locator("#files").set_input_files(str(Path(web.queries("turin")[0].path)))
+    page.get_by_label("Number of predictions").fill("4")
+    page.get_by_label("Ranking").select_option("voting")
+    page.get_by_role("button", name="Search", exact=True).click()
+    table = page.locator("#results table.predictions").first
+    table.wait_for()
+    assert table.locator("tbody tr").count() == 4
+    # the gateway voted (the note comes from the answer's `views`): a demo query photo is cut into 3 views
+    assert "each of this image's 3 views voted" in page.locator("#results .voted").first.inner_text()
+    check_accessibility(page, "voted results")
+    page.get_by_label("Ranking").select_option("distance")  # and back: no such note
+    page.get_by_role("button", name="Search", exact=True).click()
+    page.locator("#results .voted").wait_for(state="detached")
+
+
 def test_dragging_the_radius_handle_sets_the_radius(context, web):
     username, password = web.user()
     page = context.new_page()

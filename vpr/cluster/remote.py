@@ -21,8 +21,16 @@ from vpr.cluster.clients import EmbedderClient, Embedding, RouterClient
 from vpr.cluster.embedding import embed_in_chunks
 from vpr.cluster.requests import deadline_s, search_request
 from vpr.errors import InputError, NotFoundError
-from vpr.search import Prediction, QueryLocalFeatures, SearchOptions, needs_local_features, until_complete
+from vpr.search import (
+    Prediction,
+    QueryLocalFeatures,
+    SearchOptions,
+    check_views,
+    needs_local_features,
+    until_complete,
+)
 from vpr.v1 import router_pb2
+from vpr.voting import equal_runs
 from vpr.wire import predictions_from_hits
 
 # Queries per router request: one request's shard work must fit the router's per-shard deadline (the
@@ -155,22 +163,32 @@ class ClusterSearcher:
         return [predictions_from_hits(list(r.hits), calibration=calibration) for r in response.results]
 
     def search_descriptors(
-        self, descriptors: np.ndarray, options: SearchOptions, local: QueryLocalFeatures | None = None
+        self,
+        descriptors: np.ndarray,
+        options: SearchOptions,
+        local: QueryLocalFeatures | None = None,
+        views: list[int] | None = None,
     ) -> list[list[Prediction]]:
+        """As LocalSearcher.search_descriptors; with ranking=voting the router votes each query's views, one
+        request per run of queries with equal view counts (vpr.voting.equal_runs)."""
+        check_views(options, views, len(descriptors))
         needs_local_features(options, local, len(descriptors))
         results = []
         calibration = calibration_for(self.embedder.model_id, self.calibrations)
-        for start in range(0, len(descriptors), ROUTER_BATCH):
-            end = min(start + ROUTER_BATCH, len(descriptors))
+        sizes = views or [1] * len(descriptors)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        for first, count in equal_runs(sizes, ROUTER_BATCH):
+            start, end = offsets[first], offsets[first + count]
             part = QueryLocalFeatures(local.features[start:end], local.settings_id) if local else None
-            request = search_request(descriptors[start:end], self.embedder.model_id, options, part)
+            groups = count if views is not None else 0
+            request = search_request(descriptors[start:end], self.embedder.model_id, options, part, vote_groups=groups)
             response, complete = until_complete(
                 lambda: asyncio.run(self._search(request)),
                 lambda answer: not answer.coverage.failed,
                 self.retry_delays_s,
             )
             self.last_coverage = response.coverage
-            self.incomplete_queries += 0 if complete else end - start
+            self.incomplete_queries += 0 if complete else count
             results.extend(
                 predictions_from_hits(list(r.hits), options.rerank_k > 0, calibration) for r in response.results
             )

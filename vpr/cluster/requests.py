@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vpr.errors import InputError
 from vpr.search import QueryLocalFeatures, SearchOptions, check_sequence_options, needs_local_features
 from vpr.sequence import SequenceOptions, check_frames
 from vpr.v1 import common_pb2, router_pb2
@@ -30,16 +31,22 @@ def search_request(
     local: QueryLocalFeatures | None = None,
     sequence: SequenceOptions | None = None,
     thumbs: np.ndarray | None = None,
+    vote_groups: int = 0,
 ) -> router_pb2.RouterSearchRequest:
     """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
     query's local features (`local`, one set per query, checked here); with `sequence`, the descriptors
     are one sequence's frames in order (vpr.sequence), which does not combine with re-ranking, and
-    `thumbs` their thumbnails (vpr.pixels) when the search may use raw pixels."""
+    `thumbs` their thumbnails (vpr.pixels) when the search may use raw pixels. With options.ranking ==
+    "voting", the descriptors are the views of `vote_groups` images, equal in count (vpr.voting.equal_runs
+    cuts a batch so), and the router votes each image's."""
+    if (options.ranking == "voting") != (vote_groups > 0):
+        raise InputError("ranking=voting sends views: give vote_groups, and only then", field="vote_groups")
     request = router_pb2.RouterSearchRequest(
         queries=descriptors_to_proto(descriptors, model_id),
         k=options.k,
         cities=list(options.cities),
         precision=options.precision,
+        vote_groups=vote_groups,
     )
     if sequence is not None:
         check_sequence_options(options)

@@ -106,6 +106,9 @@
         // a calibrated model flags a query whose best candidate is too far to be its place (null: uncalibrated)
         entry.no_match ? el("p", {class: "no-match", role: "status", text: "No match: no gallery image is close " +
           "enough to this photo to be its place. The nearest candidates are listed anyway, with low confidence."}) : "",
+        // ranking=voting: the order is the views' votes, not the distance column's
+        entry.views ? el("p", {class: "hint voted", text: "Ranked by votes: each of this image's " + entry.views +
+          " views voted for the places among its matches; places are in vote order, each shown by its best match."}) : "",
         unverified ? el("p", {class: "hint unverified", text: unverified + " of " + entry.predictions.length +
           " predictions are not re-ranked: the gallery's local features are still being prepared, so they " +
           "keep the global order"}) : "",

@@ -149,6 +149,7 @@
     selected.forEach(function (item) { data.append("files", item.file, item.file.name); });
     ["num_preds_per_query", "precision", "num_preds_to_save"].forEach(function (n) { data.append(n, form[n].value); });
     data.append("rerank", form.rerank.checked ? "on" : "off");
+    data.append("ranking", form.ranking.value);
     const circleNow = centre && Number(radius.value) > 0 ?
       {lat: parseFloat(lat.value), lng: parseFloat(lng.value), radius: Number(radius.value)} : null;
     if (circleNow) { data.append("center_lat", lat.value); data.append("center_lng", lng.value); data.append("radius", radius.value); }
@@ -174,6 +175,7 @@
       await VPRResults.render(body, status.results, {circle: circleNow, queryUrls: urls,
                                                      parameters: {num_preds_per_query: form.num_preds_per_query.value, precision: form.precision.value,
                                                                   num_preds_to_save: form.num_preds_to_save.value, rerank: form.rerank.checked,
+                                                                  ranking: form.ranking.value,
                                                                   circle: circleNow, files: names}});
       body.prepend(el("p", {}, [el("a", {href: "/results?job=" + encodeURIComponent(job.job_id), text: "Link to these results"})]));
       document.getElementById("results-title").setAttribute("tabindex", "-1");
