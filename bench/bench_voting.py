@@ -20,6 +20,13 @@ embedders' engine). Conditions (R@1 at 25 m; with --k candidates per view for vo
   3 overlapping crops of each query frame can still be measured; skipped when the data is not there.
 
 Datasets are rendered once and cached under --out (suite_synthetic's markers), so a rerun only searches.
+
+Measured 2026-12-17 at the defaults (424 s from scratch on 2 shared cores):
+
+    condition                 n  views dist R@1      [95% CI] vote R@1      [95% CI] fixed broke      s
+    synthetic photos         60      3   0.450  [0.33, 0.58]   0.550  [0.42, 0.67]    13     7     24
+    synthetic panoramas      30      7   0.200  [0.07, 0.33]   0.833  [0.70, 0.97]    21     2     30
+    GP day_right→night_right  200      3   0.790  [0.73, 0.84]   0.600  [0.53, 0.67]     5    43     95
 """
 
 from __future__ import annotations
