@@ -252,6 +252,36 @@ def test_vote_ranks_places_by_crop_votes_then_distance():
     assert ranked[0].distance == pytest.approx(0.20)
 
 
+def test_the_cluster_votes_as_the_library_does(cluster, router):
+    """ClusterSearcher (the router's vote_groups, a request per run of equal view counts) and LocalSearcher
+    (the library's vote) give the same voted answers over the same store: one voting implementation."""
+    from types import SimpleNamespace
+
+    from vpr.cluster.remote import ClusterSearcher
+    from vpr.search import LocalSearcher, SearchOptions
+
+    rng = np.random.default_rng(7)
+    descriptors = cluster["descriptors"]
+    # query 0: 3 views near items 3, 3 and 200; query 1: 7 views near 10 or 11; query 2: 3 views, all near 300
+    views = descriptors[[3, 3, 200, 10, 11, 10, 11, 10, 10, 11, 300, 300, 300]]
+    views = views + 0.05 * rng.standard_normal(views.shape).astype(np.float32)
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    embedder = SimpleNamespace(model_id=MODEL_ID)
+    options = SearchOptions(k=4, ranking="voting")
+    remote = ClusterSearcher(f"127.0.0.1:{router[0].port}", embedder, timeout_s=10.0)
+    local = LocalSearcher(cluster["store"], embedder)
+    over_the_wire = remote.search_descriptors(views, options, views=[3, 7, 3])
+    in_process = local.search_descriptors(views, options, views=[3, 7, 3])
+    assert len(over_the_wire) == 3
+    assert [[(p.city, p.item_key) for p in preds] for preds in over_the_wire] == [
+        [(p.city, p.item_key) for p in preds] for preds in in_process
+    ]
+    assert [p.distance for p in over_the_wire[0]] == pytest.approx([p.distance for p in in_process[0]], abs=1e-5)
+    names = cluster["names"]
+    assert (over_the_wire[0][0].city, over_the_wire[0][0].item_key) == names[3]  # 2 of 3 views
+    assert (over_the_wire[2][0].city, over_the_wire[2][0].item_key) == names[300]
+
+
 def test_vote_groups_over_the_wire(loop, cluster, router):
     descriptors = cluster["descriptors"]
     crops = np.concatenate([descriptors[[3, 3, 4]] + 0.001, descriptors[[200, 201, 200]] + 0.001])
