@@ -30,6 +30,9 @@ from vpr.sequence import (
     MAX_LENGTH,
     SequenceOptions,
 )
+from vpr.training import TrainingSet, TrainSettings
+from vpr.training import train as train_model
+from vpr.training.synthetic_data import FIRST_TRAINING_SEED, training_city
 from vpr.voting import RANKINGS
 
 
@@ -614,6 +617,48 @@ def demo(api: VPR, data, panoramas, queries, serve):
     click.echo(check["summary"])
     if serve:
         serve_prompt(api, Path(data))
+
+
+@cli.command()
+@click.option("--out", required=True, type=click.Path(), help="Run folder: best.pt, metrics.csv/.png, state.pt.")
+@click.option("--gallery", type=click.Path(exists=True), help="Training gallery manifest (else synthetic cities).")
+@click.option("--queries", type=click.Path(exists=True), help="Training queries manifest, with positions.")
+@click.option("--val-gallery", type=click.Path(exists=True), help="Validation gallery manifest.")
+@click.option("--val-queries", type=click.Path(exists=True), help="Validation queries manifest.")
+@click.option("--synthetic-seed", default=FIRST_TRAINING_SEED, show_default=True, help="Synthetic training city.")
+@click.option("--input-long-side", type=click.IntRange(min=32), default=None, help="Train at this input size.")
+@click.option("--train-stages", default=2, show_default=True, help="The backbone's last stages trained.")
+@click.option("--epochs", default=5, show_default=True)
+@click.option("--queries-per-epoch", type=click.IntRange(min=1), default=None)
+@click.option("--batch-size", default=4, show_default=True, help="Queries per optimiser step.")
+@click.option("--lr", default=1e-4, show_default=True)
+@click.option("--margin", default=0.1, show_default=True)
+@click.option("--dropout", default=0.0, show_default=True)
+@click.option("--cache-refresh", default=1000, show_default=True, help="Queries between mining-cache refreshes.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--max-steps", type=click.IntRange(min=1), default=None)
+@click.pass_obj
+def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_seed, **options):
+    """Fine-tune the model (--model/--checkpoint) with the triplet loss and hard-negative mining."""
+    given = [gallery, queries, val_gallery, val_queries]
+    if any(given) and not all(given):
+        raise click.UsageError("give all of --gallery, --queries, --val-gallery, --val-queries, or none (synthetic)")
+    if all(given):
+        train_set = TrainingSet.from_manifests(gallery, queries)
+        val_set = TrainingSet.from_manifests(val_gallery, val_queries)
+    else:
+        data = Path(out) / "data"
+        train_set = training_city(data, synthetic_seed)
+        val_set = training_city(data, synthetic_seed + 1, panoramas=30, queries=60)
+    settings = TrainSettings(
+        out_dir=Path(out),
+        model=api.descriptor.model_name,
+        checkpoint=api.descriptor.checkpoint,
+        progress=api.progress,
+        **options,
+    )
+    result = train_model(settings, train_set, val_set)
+    click.echo(dump_json({**dataclasses.asdict(result), "checkpoint": str(result.checkpoint)}))
 
 
 @cli.group("config")

@@ -186,7 +186,7 @@ def read_checkpoint(path: str | Path, family: str | None = None) -> Checkpoint:
             obj.get("name"),
             obj["config"],
             obj.get("model_id"),
-            extra={"model_code_version": obj.get("model_code_version")},
+            extra={"model_code_version": obj.get("model_code_version"), "provenance": obj.get("provenance")},
         )
     if family == "vpr":
         raise CorruptFileError("not a vpr checkpoint (no 'format': 'vpr-checkpoint')", source=str(path))
@@ -275,10 +275,10 @@ def apply_checkpoint(
     model.load_state_dict(new_state, strict=True)
 
 
-def save_checkpoint(model, path: str | Path) -> Path:
+def save_checkpoint(model, path: str | Path, provenance: dict | None = None) -> Path:
     """Write {"format": "vpr-checkpoint", "version": 1, name, config, model_id, model_code_version,
-    state_dict} atomically
-    (temp file + rename), so a reader never sees half a file."""
+    state_dict[, provenance]} atomically (temp file + rename), so a reader never sees half a file.
+    `provenance`: what made the weights (a training run's data, seed, code commit, settings)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -290,6 +290,8 @@ def save_checkpoint(model, path: str | Path) -> Path:
         "model_code_version": getattr(model, "code_version", None),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
+    if provenance is not None:
+        payload["provenance"] = provenance
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:

@@ -220,7 +220,19 @@ class VPRModel(nn.Module):
 
     def forward_unprojected(self, x: torch.Tensor) -> torch.Tensor:
         """Descriptors before the fitted projection (what fit_projection expects)."""
-        f = self.features(x)
+        return self.aggregate_unprojected(self.features(x))
+
+    def aggregate(self, f: torch.Tensor) -> torch.Tensor:
+        """A backbone feature map (N, C, h, w) -> descriptors: everything forward() does after the backbone
+        (training runs the backbone's last stages and this on cached feature maps)."""
+        d = self.aggregate_unprojected(f)
+        if self.projection is not None:
+            d = self.projection(d)
+            if self.config.l2_after:
+                d = F.normalize(d, p=2.0, dim=1)
+        return d
+
+    def aggregate_unprojected(self, f: torch.Tensor) -> torch.Tensor:
         if self.config.l2_before:
             f = F.normalize(f, p=2.0, dim=1)
         d = self.dropout(self.pool(f))
@@ -230,12 +242,7 @@ class VPRModel(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised float (N, 3, H, W) -> descriptors (N, descriptor_dim)."""
-        d = self.forward_unprojected(x)
-        if self.projection is not None:
-            d = self.projection(d)
-            if self.config.l2_after:
-                d = F.normalize(d, p=2.0, dim=1)
-        return d
+        return self.aggregate(self.features(x))
 
     def _check_input(self, x) -> None:
         # dtype/rank are static under tracing; shape values are skipped there so export stays dynamic

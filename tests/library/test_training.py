@@ -1,0 +1,119 @@
+"""Training (vpr.training): the loss against a hand-computed example, the mining, the frozen/trained split of
+the backbone, and a short bounded run on a tiny synthetic city whose checkpoint the library then serves."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from vpr.api import VPR
+from vpr.embedding import Embedder
+from vpr.errors import InputError
+from vpr.forward import build_forward
+from vpr.models import load_model, read_checkpoint
+from vpr.training import NegativeMiner, TrainSettings, train, triplet_loss
+from vpr.training.synthetic_data import training_city
+
+SIDE = 64  # the test's input size: small enough for a run of a few steps in seconds
+
+
+def test_the_triplet_loss_matches_a_hand_computed_example():
+    q = torch.tensor([1.0, 0.0])
+    p = torch.tensor([0.8, 0.6])  # ‖q − p‖² = 0.04 + 0.36 = 0.4
+    n = torch.tensor([[0.0, 1.0], [1.0, 0.0]])  # ‖q − n‖² = 2 and 0
+    # max(0, 0.1 + 0.4 − 2) + max(0, 0.1 + 0.4 − 0) = 0 + 0.5
+    assert float(triplet_loss(q, p, n, margin=0.1)) == pytest.approx(0.5)
+    assert float(triplet_loss(q, q, n[:1], margin=0.1)) == 0.0  # the negative is far enough: no loss
+    q.requires_grad_(True)
+    triplet_loss(q, p, n, margin=0.1).backward()
+    assert q.grad is not None and torch.allclose(q.grad, 2 * (q - p).detach() - 2 * (q - n[1]).detach())
+
+
+def test_mining_picks_the_hardest_negatives_by_the_cache_and_keeps_the_previous_ones():
+    gallery = np.array([[float(i), 0.0] for i in range(10)], np.float32)  # distance to the origin = i²
+    miner = NegativeMiner(pool=1000, hardest=3, seed=1)
+    miner.refresh(gallery)
+    negatives = np.array([2, 3, 5, 7, 8, 9])
+    assert list(miner.hard_negatives(0, np.zeros(2, np.float32), negatives)) == [2, 3, 5]
+    # a pool of one draws a single random negative, but the previous hard ones stay candidates
+    small = NegativeMiner(pool=1, hardest=3, seed=1)
+    small.refresh(gallery)
+    small.previous[0] = np.array([2, 3, 5])
+    assert list(small.hard_negatives(0, np.zeros(2, np.float32), negatives)) == [2, 3, 5]
+    with pytest.raises(RuntimeError, match="refresh"):
+        NegativeMiner().hard_negatives(0, np.zeros(2, np.float32), negatives)
+
+
+@pytest.mark.parametrize("name", ["lite0-gem", "resnet18-gem"])
+def test_the_backbone_stages_fold_into_its_forward_pass(name):
+    model = load_model(name, input_long_side=SIDE)
+    x = torch.randn(2, 3, SIDE, SIDE)
+    stages = model.backbone.stages()
+    with torch.inference_mode():
+        cached = x
+        for _, step in stages[:-2]:  # the frozen part, as the trainer caches it
+            cached = step(cached)
+        tail = cached
+        for _, step in stages[-2:]:
+            tail = step(tail)
+        torch.testing.assert_close(model.aggregate(tail), model(x))
+
+
+@pytest.fixture(scope="module")
+def tiny_sets(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("training-data")
+    small = dict(panoramas=12, pano_height=256, query_size=(160, 120))
+    return training_city(folder, 1000, queries=24, **small), training_city(folder, 1001, queries=12, **small)
+
+
+def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_path, tiny_sets):
+    train_set, val_set = tiny_sets
+    settings = TrainSettings(
+        out_dir=tmp_path / "run", input_long_side=SIDE, epochs=2, queries_per_epoch=6, batch_size=2, lr=1e-3,
+        negatives_pool=50, cache_refresh=4, max_steps=4, progress=False,
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    assert [row["epoch"] for row in result.history] == [0, 1, 2] and result.history[-1]["step"] == 4
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [row["epoch"] for row in rows] == ["0", "1", "2"] and (tmp_path / "run" / "metrics.png").stat().st_size
+    assert (tmp_path / "run" / "mining-cache.npy").exists()
+    provenance = read_checkpoint(result.checkpoint).extra["provenance"]
+    assert provenance["seed"] == 0 and "train-1000" in provenance["data"]["train"] and "commit" in provenance
+    pretrained = load_model(input_long_side=SIDE)
+    trained = load_model(checkpoint=result.checkpoint)
+    assert trained.model_id == result.model_id != pretrained.model_id  # new weights, a new descriptor space
+
+    # served as it was trained: the trainer's descriptors (cached frozen maps + trained stages) are the
+    # embedder's for the checkpoint
+    from vpr.training.trainer import CachedTrunk, Trainable
+
+    paths = [r.path for r in val_set.queries[:4]]
+    stages = trained.backbone.stages()
+    trainer_view = Trainable(trained, stages[-2:], CachedTrunk(trained, stages[:-2], paths, progress=False))
+    served = Embedder(trained).embed_files(paths)
+    cosine = (trainer_view.descriptors(paths) * served).sum(axis=1)
+    assert cosine.min() >= 0.999, cosine
+    # and ONNX Runtime, the embedders' engine, agrees with torch on the trained weights
+    onnx = Embedder(trained, forward=build_forward("onnxruntime", trained, threads=1, cache_dir=tmp_path / "onnx"))
+    assert (onnx.embed_files(paths) * served).sum(axis=1).min() >= 0.999
+
+    # a gallery of the trained model, searched through the library's API with the checkpoint
+    api = VPR(tmp_path / "store", checkpoint=result.checkpoint, long_sides=(), progress=False)
+    assert api.embedder.model_id == result.model_id
+    api.build("florence", [r for r in val_set.gallery])
+    [predictions] = api.search([val_set.gallery[5].path], k=1)
+    assert predictions[0].pano_id == val_set.gallery[5].pano_id
+
+    # a second run in the same folder resumes after the last epoch instead of starting again
+    more = train(TrainSettings(**{**settings.__dict__, "epochs": 3, "max_steps": 6}), train_set, val_set)
+    assert [row["epoch"] for row in more.history] == [0, 1, 2, 3] and more.history[-1]["step"] == 6
+
+
+def test_bad_settings_and_data_are_named():
+    with pytest.raises(InputError, match="batch_size"):
+        TrainSettings(out_dir="x", batch_size=0)
+    with pytest.raises(InputError, match="training seeds start at 1000"):
+        training_city("/tmp/unused", 23)

@@ -1,0 +1,294 @@
+"""`vpr train`: weakly supervised triplet training with NetVLAD-style hard-negative mining.
+
+The backbone's first stages stay frozen: their output for every image is computed once and cached, and
+only the last `train_stages` stages (vpr.models backbones' `stages()`: for Lite0 the 1x1 head, then MBConv
+blocks from the last) and the pooling (GeM's p) are trained on those cached maps. That makes a run on the
+CPU practical: each step costs the trained stages alone. Batch norm keeps its pretrained statistics (a
+batch here is one query's dozen images of mixed sizes, too few to estimate them).
+
+Per query (those with a potential positive within 10 m and a negative beyond 25 m; the rest are skipped
+and counted): the best potential positive by the current model, and the hard negatives of
+vpr.training.mining, whose descriptor cache is refreshed every `cache_refresh` queries. The loss is
+vpr.training.loss.triplet_loss, averaged over `batch_size` queries per Adam step.
+
+Each epoch is validated (R@1 and R@5 at 25 m on the validation set, with the trained model at its input
+size); the best R@5 is written as a vpr checkpoint (`best.pt`, which load_model(checkpoint=...) and every
+tier's VPR_CHECKPOINT read, its provenance recording data, seed, settings and code commit), with
+`metrics.csv`, `metrics.png` and `state.pt` beside it. A run started again in the same folder resumes from
+`state.pt`, and its seed makes it deterministic.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from vpr.errors import InputError
+from vpr.geo import haversine_m
+from vpr.images import decode_image, resize_long_side
+from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
+from vpr.training.data import NEGATIVE_M, TrainingSet
+from vpr.training.loss import triplet_loss
+from vpr.training.mining import NegativeMiner
+
+log = logging.getLogger(__name__)
+RECALL_RADIUS_M = 25.0
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    out_dir: Path
+    model: str = DEFAULT_MODEL
+    checkpoint: Path | None = None  # start from these weights instead of the model's pretrained ones
+    input_long_side: int | None = None  # train (and serve) at this input size instead of the model's
+    train_stages: int = 2  # the backbone's last stages trained; the earlier ones are frozen and cached
+    epochs: int = 5
+    queries_per_epoch: int | None = None  # None: every trainable query, in a new random order each epoch
+    batch_size: int = 4  # queries per optimiser step
+    lr: float = 1e-4
+    margin: float = 0.1  # in squared L2 between unit descriptors
+    dropout: float = 0.0  # after pooling (a model option: it changes the config, so the model id)
+    negatives_pool: int = 1000
+    hard_negatives: int = 10
+    cache_refresh: int = 1000  # queries between refreshes of the mining cache
+    seed: int = 0
+    max_steps: int | None = None  # stop after this many optimiser steps in all (a bound for tests)
+    progress: bool = True
+
+    def __post_init__(self):
+        for name in ("train_stages", "epochs", "batch_size", "negatives_pool", "hard_negatives", "cache_refresh"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name)
+        if not self.lr > 0 or not self.margin > 0:
+            raise InputError("lr and margin must be > 0", field="lr")
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path  # the best epoch's weights
+    model_id: str
+    history: list[dict] = field(default_factory=list)  # one row per epoch (metrics.csv)
+    skipped_queries: int = 0  # training queries without a potential positive or a negative
+
+
+def code_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+class CachedTrunk:
+    """The frozen stages' output map for every image of the sets, float16, keyed by path."""
+
+    def __init__(self, model, frozen, paths: list[str], progress: bool):
+        self.maps: dict[str, torch.Tensor] = {}
+        side = model.input_long_side
+        with torch.inference_mode():
+            for path in tqdm(sorted(set(paths)), desc="caching frozen features", unit="img", disable=not progress):
+                pixels = resize_long_side(decode_image(path).pixels, side)
+                x = model.preprocess(torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))[None])
+                for _, step in frozen:
+                    x = step(x)
+                self.maps[path] = x[0].to(torch.float16)
+
+    def __getitem__(self, path: str) -> torch.Tensor:
+        return self.maps[path]
+
+
+class Trainable:
+    """The trained stages plus the model's aggregation, over cached maps."""
+
+    def __init__(self, model, stages, trunk: CachedTrunk):
+        self.model, self.stages, self.trunk = model, stages, trunk
+
+    def __call__(self, paths: list[str]) -> torch.Tensor:
+        out = []
+        for path in paths:  # maps differ in size between images: one at a time
+            x = self.trunk[path].float()[None]
+            for _, step in self.stages:
+                x = step(x)
+            out.append(self.model.aggregate(x)[0])
+        return torch.stack(out)
+
+    @torch.no_grad()
+    def descriptors(self, paths: list[str]) -> np.ndarray:
+        """As served: no dropout (and no gradients)."""
+        training = self.model.dropout.training
+        self.model.dropout.eval()
+        try:
+            return self(paths).numpy()
+        finally:
+            self.model.dropout.train(training)
+
+
+def recalls(trainable: Trainable, data: TrainingSet, at=(1, 5)) -> dict[str, float]:
+    """R@N at 25 m of `data`'s queries against its gallery, by the current model."""
+    gallery = trainable.descriptors([r.path for r in data.gallery])
+    queries = trainable.descriptors([r.path for r in data.queries])
+    lat = np.array([r.lat for r in data.gallery])
+    lng = np.array([r.lng for r in data.gallery])
+    hits = {n: 0 for n in at}
+    for q, query in enumerate(data.queries):
+        order = np.argsort(((gallery - queries[q]) ** 2).sum(axis=1), kind="stable")[: max(at)]
+        near = haversine_m(query.lat, query.lng, lat[order], lng[order]) <= RECALL_RADIUS_M
+        for n in at:
+            hits[n] += bool(near[:n].any())
+    return {f"r@{n}": hits[n] / len(data.queries) for n in at}
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib  # noqa: PLC0415 - only the report needs it
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
+    epochs = [row["epoch"] for row in history]
+    left.plot(epochs[1:], [row["loss"] for row in history[1:]], "o-")
+    left.set(xlabel="epoch", ylabel="mean triplet loss")
+    for key in ("val_r@1", "val_r@5"):
+        right.plot(epochs, [row[key] for row in history], "o-", label=key)
+    right.set(xlabel="epoch", ylabel="recall at 25 m", ylim=(0, 1))
+    right.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet) -> TrainResult:
+    out = Path(settings.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(settings.seed)
+    overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
+    if settings.dropout:
+        overrides["dropout"] = settings.dropout
+    model = load_model(settings.model, settings.checkpoint, **overrides)
+    stages = model.backbone.stages()
+    if settings.train_stages > len(stages):
+        raise InputError(f"train_stages {settings.train_stages} > the backbone's {len(stages)} stages", field="train")
+    frozen, trained = stages[: -settings.train_stages], stages[-settings.train_stages :]
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    parameters = [p for module, _ in trained for p in module.parameters()] + list(model.pool.parameters())
+    for parameter in parameters:
+        parameter.requires_grad_(True)
+    model.eval()  # batch norm keeps its statistics; dropout alone trains
+    model.dropout.train()
+    optimizer = torch.optim.Adam(parameters, lr=settings.lr)
+
+    paths = [r.path for s in (train_set, val_set) for r in (*s.gallery, *s.queries)]
+    trainable = Trainable(model, trained, CachedTrunk(model, frozen, paths, settings.progress))
+    gallery_paths = [r.path for r in train_set.gallery]
+    query_paths = [r.path for r in train_set.queries]
+    miner = NegativeMiner(settings.negatives_pool, settings.hard_negatives, settings.seed)
+    usable = train_set.trainable
+    skipped = len(train_set.queries) - len(usable)
+    if not len(usable):
+        raise InputError(f"no training query has a gallery image within 10 m and one beyond {NEGATIVE_M:g} m")
+    if skipped:
+        log.warning(
+            "%d of %d training queries have no potential positive or negative: skipped", skipped, len(query_paths)
+        )
+
+    history: list[dict] = []
+    epoch0, step, best_r5 = 0, 0, -1.0
+    state_path, best_path = out / "state.pt", out / "best.pt"
+    if state_path.exists():  # resume
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        epoch0, step, best_r5, history = state["epoch"], state["step"], state["best_r5"], state["history"]
+        rng.bit_generator.state, miner.rng.bit_generator.state = state["rng"], state["miner_rng"]
+        miner.previous = state["previous"]
+        log.info("resuming %s after epoch %d", out, epoch0)
+    provenance = {
+        "data": {"train": train_set.name, "val": val_set.name},
+        "seed": settings.seed,
+        "commit": code_commit(),
+        "settings": {k: str(v) for k, v in dataclasses.asdict(settings).items()},
+        "started_from": str(settings.checkpoint) if settings.checkpoint else f"{settings.model} (pretrained)",
+    }
+    if not history:  # the starting point, measured the same way, so every run shows what it changed
+        history.append(
+            {
+                "epoch": 0,
+                "step": 0,
+                "loss": None,
+                **{f"val_{k}": v for k, v in recalls(trainable, val_set).items()},
+                "seconds": 0.0,
+            }
+        )
+    since_refresh = settings.cache_refresh  # refresh before the first query
+    for epoch in range(epoch0 + 1, settings.epochs + 1):
+        if settings.max_steps is not None and step >= settings.max_steps:
+            break
+        started, losses = time.monotonic(), []
+        order = rng.permutation(usable)[: settings.queries_per_epoch]
+        batches = range(0, len(order), settings.batch_size)
+        for start in tqdm(batches, desc=f"epoch {epoch}", unit="step", disable=not settings.progress):
+            if since_refresh >= settings.cache_refresh:
+                miner.refresh(trainable.descriptors(gallery_paths), out / "mining-cache.npy")
+                since_refresh = 0
+            batch = order[start : start + settings.batch_size]
+            optimizer.zero_grad()
+            total = torch.zeros(())
+            for q in batch:
+                query = trainable([query_paths[q]])[0]
+                with torch.no_grad():
+                    candidates = trainable([gallery_paths[i] for i in train_set.positives[q]])
+                best = train_set.positives[q][int(((candidates - query.detach()) ** 2).sum(dim=1).argmin())]
+                hard = miner.hard_negatives(int(q), query.detach().numpy(), train_set.negatives[q])
+                targets = trainable([gallery_paths[best], *(gallery_paths[i] for i in hard)])
+                total = total + triplet_loss(query, targets[0], targets[1:], settings.margin)
+            loss = total / len(batch)
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+            since_refresh += len(batch)
+            step += 1
+            if settings.max_steps is not None and step >= settings.max_steps:
+                break
+        row = {"epoch": epoch, "step": step, "loss": float(np.mean(losses)) if losses else 0.0}
+        row.update({f"val_{k}": v for k, v in recalls(trainable, val_set).items()})
+        row["seconds"] = round(time.monotonic() - started, 1)
+        history.append(row)
+        log.info("epoch %d: %s", epoch, row)
+        if row["val_r@5"] > best_r5:
+            best_r5 = row["val_r@5"]
+            save_checkpoint(model, best_path, {**provenance, "epoch": epoch, "val": row})
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "epoch": epoch,
+                "step": step,
+                "best_r5": best_r5,
+                "history": history,
+                "rng": rng.bit_generator.state,
+                "miner_rng": miner.rng.bit_generator.state,
+                "previous": miner.previous,
+            },
+            state_path,
+        )
+        with open(out / "metrics.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(history[0]))
+            writer.writeheader()
+            writer.writerows(history)
+        _plot(history, out / "metrics.png")
+    if not best_path.exists():
+        raise InputError(f"{out} holds no trained epoch (max_steps reached before the first?)", field="max_steps")
+    trained_model = load_model(checkpoint=best_path)
+    return TrainResult(best_path, trained_model.model_id, history, skipped)
