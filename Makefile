@@ -17,7 +17,7 @@ WEB_ASSETS := services/gateway/static/vendor/VERSIONS
 
 # Leaflet and axe-core, pinned, from the npm registry; served by the gateway, never from a CDN.
 $(WEB_ASSETS): scripts/install-web-assets.sh
-	bash scripts/install-web-assets.sh
+	sh scripts/install-web-assets.sh
 
 install: $(STAMP) $(WEB_ASSETS)
 

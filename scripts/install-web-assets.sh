@@ -1,4 +1,4 @@
-#!/usr/bin/env bash
+#!/bin/sh
 # Vendor the web interface's third-party assets (pinned, from the npm registry) into the folder the gateway
 # serves: services/gateway/static/vendor/{leaflet,axe-core,topojson-client,world-atlas}. Needs npm at set-up
 # time only, never at run time. The vendored files are not committed (static/vendor/.gitignore); without them
@@ -6,7 +6,7 @@
 # world-atlas is Natural Earth's admin-0 countries as TopoJSON (the data public domain, the package ISC): the
 # offline map's land and borders. 1:50m (756 KB, one request) is sharp at country zoom; 1:10m is 3.6 MB and
 # 1:110m too coarse. Land is merged from the countries in the browser, so land-50m.json is not needed.
-set -euo pipefail
+set -eu
 LEAFLET_VERSION=1.9.4
 AXE_VERSION=4.10.2
 TOPOJSON_CLIENT_VERSION=3.1.0

@@ -8,6 +8,7 @@ the compose file and the manifests name must be the ones the services actually r
 import importlib.util
 import os
 import re
+import subprocess
 from pathlib import Path
 
 import kubernetes_validate
@@ -317,3 +318,21 @@ def test_the_shipped_file_configures_every_tier_as_deployed(monkeypatch):
                 assert getattr(settings, key) == (tuple(value) if isinstance(value, list) else value), where
         loaded += 1
     assert loaded >= 10
+
+
+# The Debian set-up installs with apt and may use bash; every other script runs on any POSIX sh.
+DEBIAN_SETUP = {"install-browser.sh", "install-prometheus.sh", "ensure-services.sh"}
+
+
+def test_scripts_other_than_the_debian_setup_are_posix_sh():
+    scripts = [ROOT / ".ci" / "run", *(p for p in (ROOT / "scripts").glob("*.sh") if p.name not in DEBIAN_SETUP)]
+    assert len(scripts) >= 2
+    for script in scripts:
+        text = script.read_text()
+        assert text.startswith("#!/bin/sh\n"), script
+        assert "pipefail" not in text and "[[" not in text and "function " not in text, script
+        # dash is Debian's /bin/sh and close to POSIX: it must at least parse them (make runs
+        # install-web-assets.sh with sh, so dash also runs it for real on every install)
+        subprocess.run(["dash", "-n", str(script)], check=True)
+    makefile = (ROOT / "Makefile").read_text()
+    assert "\tsh scripts/install-web-assets.sh" in makefile
