@@ -14,7 +14,7 @@ from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.forward import build_forward
 from vpr.models import load_model, read_checkpoint
-from vpr.training import NegativeMiner, TrainSettings, train, triplet_loss
+from vpr.training import NegativeMiner, TrainingSet, TrainSettings, train, triplet_loss
 from vpr.training.synthetic_data import training_city
 
 SIDE = 64  # the test's input size: small enough for a run of a few steps in seconds
@@ -117,3 +117,11 @@ def test_bad_settings_and_data_are_named():
         TrainSettings(out_dir="x", batch_size=0)
     with pytest.raises(InputError, match="training seeds start at 1000"):
         training_city("/tmp/unused", 23)
+
+
+def test_joined_training_cities_never_pair_places_across_cities(tiny_sets):
+    joined = TrainingSet.joined(list(tiny_sets))
+    assert len(joined.queries) == sum(len(s.queries) for s in tiny_sets)
+    for query, positives, negatives in zip(joined.queries, joined.positives, joined.negatives):
+        assert {joined.gallery[i].city for i in positives} <= {query.city}
+        assert {joined.gallery[i].city for i in negatives} == {s.gallery[0].city for s in tiny_sets}

@@ -41,6 +41,15 @@ class TrainingSet:
         """Two manifests of the library's formats (path,lat,lng,... or VPR file names)."""
         return cls(f"{gallery_csv} + {queries_csv}", read_images(gallery_csv), read_images(queries_csv))
 
+    @classmethod
+    def joined(cls, sets: list[TrainingSet]) -> TrainingSet:
+        """One set of several (positives and negatives recomputed over the joined gallery)."""
+        return cls(
+            " + ".join(s.name for s in sets),
+            [r for s in sets for r in s.gallery],
+            [r for s in sets for r in s.queries],
+        )
+
     @property
     def trainable(self) -> np.ndarray:
         """Indices of the queries with a potential positive and a negative (the others are skipped)."""

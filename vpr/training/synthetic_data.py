@@ -17,6 +17,12 @@ from vpr.training.data import TrainingSet
 # cities draw from here up, and a held-out city's seed is never a training city's.
 FIRST_TRAINING_SEED = 1000
 CENTRE = (43.7696, 11.2558)  # Florence: no demo city
+CITY_SPACING_DEG = 0.1  # each seed's city 11 km north of the previous: no two cities' places overlap
+
+
+def training_cities(out_dir: str | Path, seeds, **options) -> TrainingSet:
+    """Several training cities as one set (their places lie apart, so no pair crosses cities)."""
+    return TrainingSet.joined([training_city(out_dir, seed, **options) for seed in seeds])
 
 
 def training_city(
@@ -39,7 +45,14 @@ def training_city(
         width, height = query_size
         defaults = QueryDefaults(max_offset_m=max_offset_m, night_fraction=night_fraction, width=width, height=height)
         write_city(
-            name, folder, panoramas, queries, seed=seed, query_defaults=defaults, pano_height=pano_height, center=CENTRE
+            name,
+            folder,
+            panoramas,
+            queries,
+            seed=seed,
+            query_defaults=defaults,
+            pano_height=pano_height,
+            center=(CENTRE[0] + CITY_SPACING_DEG * (seed - FIRST_TRAINING_SEED), CENTRE[1]),
         )
         crop_records(read_panorama_metadata(folder / "panoramas.csv", name), folder)  # writes crops.csv last
     return TrainingSet(f"synthetic {name}", read_images(folder / "crops.csv"), read_images(folder / "queries.csv"))
