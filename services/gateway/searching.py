@@ -413,10 +413,7 @@ class SearchEngine:
             embedding.descriptors, embedding.model_id, params.options, embedding.local, params.sequence, thumbs
         )
         routed = time.perf_counter()
-        try:
-            response = await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
-        except grpc.aio.AioRpcError as error:
-            raise from_grpc_error(error, "router") from None
+        response = await self._route(request)
         latency["route_ms"] = (time.perf_counter() - routed) * 1000
         TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
         return SearchOutcome(
@@ -430,6 +427,13 @@ class SearchEngine:
             rerank=params.rerank,
             calibration=calibration_for(embedding.model_id, self.calibrations),
         )
+
+    async def _route(self, request):
+        """One router search under the request's deadline; a router error becomes the gateway's."""
+        try:
+            return await self.router.search(request, timeout_s=deadline_s(self.settings.router_timeout_s, request))
+        except grpc.aio.AioRpcError as error:
+            raise from_grpc_error(error, "router") from None
 
     async def search_views(self, uploads: list[Upload], params: SearchParams) -> SearchOutcome:
         """ranking=voting: each query's views (vpr.views cuts each file; or, with files_per_query, the files
@@ -464,11 +468,7 @@ class SearchEngine:
             request = search_request(
                 embedding.descriptors[start:end], embedding.model_id, params.options, part, vote_groups=count
             )
-            try:
-                timeout_s = deadline_s(self.settings.router_timeout_s, request)
-                responses.append(await self.router.search(request, timeout_s=timeout_s))
-            except grpc.aio.AioRpcError as error:
-                raise from_grpc_error(error, "router") from None
+            responses.append(await self._route(request))
         latency["route_ms"] = (time.perf_counter() - routed) * 1000
         TIER_LATENCY.labels("router").observe(latency["route_ms"] / 1000)
         return SearchOutcome(

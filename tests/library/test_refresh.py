@@ -15,11 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from tests.support.panorama_server import FlakyServer, add, source_at
-from vpr.api import VPR
+from tests.support.panorama_server import add, served_city, source_at
 from vpr.descriptor import DescriptorSpec
 from vpr.errors import InputError, NotFoundError
-from vpr.ingest.http_source import fetch_http_panoramas
 from vpr.refresh import GallerySource, list_source, read_source, write_source
 
 CITY = "turin"
@@ -34,17 +32,8 @@ def embedder():
 
 @pytest.fixture
 def served(tmp_path, embedder):
-    """A source of 3 panoramas 100 m apart, ingested and built into a gallery that knows its source."""
-    catalogue: dict = {}
-    for seed in range(3):
-        add(catalogue, seed, "2020-05", 100.0 * seed)
-    with FlakyServer(catalogue) as server:
-        api = VPR(tmp_path / "store", progress=False, embedder=embedder)
-        source = source_at(server.base)
-        fetch_http_panoramas(list(catalogue), source.metadata_url, source.image_url, tmp_path / "ingested", city=CITY)
-        api.build(CITY, panoramas=tmp_path / "ingested" / "panoramas.csv")
-        write_source(api.store, CITY, source)
-        yield api, server, catalogue
+    with served_city(tmp_path, embedder, CITY) as served:
+        yield served
 
 
 def panoramas_of(api, version: str | None = None) -> dict[str, str]:

@@ -12,11 +12,9 @@ import pytest
 from services.router.config import RouterSettings
 from services.settings import load_settings
 from services.shard.config import ShardSettings
-from tests.support.panorama_server import FlakyServer, add, source_at
+from tests.support.panorama_server import add, served_city
 from vpr.api import VPR
 from vpr.descriptor import DescriptorSpec
-from vpr.ingest.http_source import fetch_http_panoramas
-from vpr.refresh import write_source
 
 CITY = "turin"
 LONG_SIDES = "128"  # the shard serves the descriptor the test's embedder computes
@@ -28,15 +26,7 @@ def embedder():
 
 
 def test_a_refresh_publishes_through_the_cluster_while_searches_run(loop, tmp_path, embedder):
-    catalogue: dict = {}
-    for seed in range(3):
-        add(catalogue, seed, "2020-05", 100.0 * seed)
-    with FlakyServer(catalogue) as server:
-        local = VPR(tmp_path / "store", progress=False, embedder=embedder)
-        source = source_at(server.base)
-        fetch_http_panoramas(list(catalogue), source.metadata_url, source.image_url, tmp_path / "in", city=CITY)
-        local.build(CITY, panoramas=tmp_path / "in" / "panoramas.csv")
-        write_source(local.store, CITY, source)
+    with served_city(tmp_path, embedder, CITY) as (local, server, catalogue):
         shard, shard_address = loop.start_shard(
             load_settings(
                 ShardSettings,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import random
@@ -129,3 +130,23 @@ def add(catalogue: dict, seed: int, date: str, east_m: float, north_m: float = 0
 
 def source_at(base: str, ids: str | None = None) -> GallerySource:
     return GallerySource(ids or f"{base}/ids.txt", f"{base}/meta/{{pano_id}}.json", f"{base}/pano/{{pano_id}}.jpg")
+
+
+@contextlib.contextmanager
+def served_city(folder, embedder, city: str, count: int = 3):
+    """A source of `count` panoramas 100 m apart, ingested and built into a gallery of `city` under `folder`
+    that knows its source: yields (the VPR over that store, the running FlakyServer, its catalogue)."""
+    from vpr.api import VPR
+    from vpr.ingest.http_source import fetch_http_panoramas
+    from vpr.refresh import write_source
+
+    catalogue: dict = {}
+    for seed in range(count):
+        add(catalogue, seed, "2020-05", 100.0 * seed)
+    with FlakyServer(catalogue) as server:
+        api = VPR(folder / "store", progress=False, embedder=embedder)
+        source = source_at(server.base)
+        fetch_http_panoramas(list(catalogue), source.metadata_url, source.image_url, folder / "ingested", city=city)
+        api.build(city, panoramas=folder / "ingested" / "panoramas.csv")
+        write_source(api.store, city, source)
+        yield api, server, catalogue
