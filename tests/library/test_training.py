@@ -84,7 +84,13 @@ def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_pa
     assert provenance["seed"] == 0 and "train-1000" in provenance["data"]["train"] and "commit" in provenance
     pretrained = load_model(input_long_side=SIDE)
     trained = load_model(checkpoint=result.checkpoint)
-    assert trained.model_id == result.model_id != pretrained.model_id  # new weights, a new descriptor space
+    assert trained.model_id == result.model_id
+    # the best validation R@5 is kept, the starting point competing (the first epoch wins a tie)
+    best = max(result.history, key=lambda row: (row["val_r@5"], -row["epoch"]))
+    assert read_checkpoint(result.checkpoint).extra["provenance"]["epoch"] == best["epoch"]
+    assert (trained.model_id == pretrained.model_id) == (best["epoch"] == 0)  # new weights: a new id
+    state = torch.load(tmp_path / "run" / "state.pt", weights_only=False)["model"]
+    assert any(not torch.equal(state[k], v) for k, v in pretrained.state_dict().items())  # it did train
 
     # served as it was trained: the trainer's descriptors (cached frozen maps + trained stages) are the
     # embedder's for the checkpoint

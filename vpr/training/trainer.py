@@ -12,7 +12,8 @@ vpr.training.mining, whose descriptor cache is refreshed every `cache_refresh` q
 vpr.training.loss.triplet_loss, averaged over `batch_size` queries per Adam step.
 
 Each epoch is validated (R@1 and R@5 at 25 m on the validation set, with the trained model at its input
-size); the best R@5 is written as a vpr checkpoint (`best.pt`, which load_model(checkpoint=...) and every
+size), and so is the starting point (epoch 0); the best R@5, the starting point included, is written as a
+vpr checkpoint (`best.pt`, which load_model(checkpoint=...) and every
 tier's VPR_CHECKPOINT read, its provenance recording data, seed, settings and code commit), with
 `metrics.csv`, `metrics.png` and `state.pt` beside it. A run started again in the same folder resumes from
 `state.pt`, and its seed makes it deterministic.
@@ -231,6 +232,9 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
                 "seconds": 0.0,
             }
         )
+        # The starting point competes too: a run whose epochs never beat it keeps the starting weights.
+        best_r5 = history[0]["val_r@5"]
+        save_checkpoint(model, best_path, {**provenance, "epoch": 0, "val": history[0]})
     since_refresh = settings.cache_refresh  # refresh before the first query
     for epoch in range(epoch0 + 1, settings.epochs + 1):
         if settings.max_steps is not None and step >= settings.max_steps:
@@ -288,7 +292,9 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
             writer.writeheader()
             writer.writerows(history)
         _plot(history, out / "metrics.png")
-    if not best_path.exists():
-        raise InputError(f"{out} holds no trained epoch (max_steps reached before the first?)", field="max_steps")
+    if history[-1]["epoch"] and best_r5 == history[0]["val_r@5"]:
+        log.warning(
+            "no epoch beat the starting point's validation R@5 (%.3f): %s keeps its weights", best_r5, best_path
+        )
     trained_model = load_model(checkpoint=best_path)
     return TrainResult(best_path, trained_model.model_id, history, skipped)
