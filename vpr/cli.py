@@ -635,6 +635,10 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--margin", default=0.1, show_default=True)
 @click.option("--dropout", default=0.0, show_default=True)
 @click.option("--cache-refresh", default=1000, show_default=True, help="Queries between mining-cache refreshes.")
+@click.option("--triplet-weight", default=1.0, show_default=True, help="λm: the untouched triplets.")
+@click.option("--fda-band", default=0.0, show_default=True, help="FDA's L (0 = off): day queries night-styled.")
+@click.option("--fda-weight", default=1.0, show_default=True, help="λs: the FDA-styled queries' triplets.")
+@click.option("--revgrad-weight", default=0.0, show_default=True, help="λd: day/night head, gradient reversal.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--max-steps", type=click.IntRange(min=1), default=None)
 @click.pass_obj

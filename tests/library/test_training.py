@@ -15,6 +15,7 @@ from vpr.errors import InputError
 from vpr.forward import build_forward
 from vpr.models import load_model, read_checkpoint
 from vpr.training import NegativeMiner, TrainingSet, TrainSettings, train, triplet_loss
+from vpr.training.adaptation import GradientReversal, fda
 from vpr.training.synthetic_data import training_city
 
 SIDE = 64  # the test's input size: small enough for a run of a few steps in seconds
@@ -131,3 +132,41 @@ def test_joined_training_cities_never_pair_places_across_cities(tiny_sets):
     for query, positives, negatives in zip(joined.queries, joined.positives, joined.negatives):
         assert {joined.gallery[i].city for i in positives} <= {query.city}
         assert {joined.gallery[i].city for i in negatives} == {s.gallery[0].city for s in tiny_sets}
+
+
+def test_fda_with_no_band_returns_the_source_and_a_wider_band_takes_the_targets_low_frequencies():
+    rng = np.random.default_rng(3)
+    source = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    target = np.clip(rng.normal(40, 10, (48, 64, 3)), 0, 255).astype(np.uint8)  # dark, like a night image
+    same = fda(source, target, 0.0)
+    assert same.dtype == np.uint8 and same.shape == source.shape and np.array_equal(same, source)
+
+    def low_amplitude(image):
+        spectrum = np.abs(np.fft.fftshift(np.fft.fft2(image.astype(np.float64), axes=(0, 1)), axes=(0, 1)))
+        return spectrum[22:27, 30:35]  # the centre: the lowest frequencies
+
+    gaps = [np.abs(low_amplitude(fda(source, target, band)) - low_amplitude(target)).mean() for band in (0.03, 0.06)]
+    assert gaps[1] < gaps[0] < np.abs(low_amplitude(source) - low_amplitude(target)).mean()
+    assert fda(source, target, 0.05).mean() < source.mean() - 20  # it took the dark target's light
+    with pytest.raises(InputError, match="band"):
+        fda(source, target, 0.7)
+
+
+def test_gradient_reversal_negates_and_scales_gradients():
+    x = torch.tensor([1.0, -2.0, 3.0], requires_grad=True)
+    y = GradientReversal(0.5)(x)
+    assert torch.equal(y, x)
+    (y * torch.tensor([1.0, 2.0, 3.0])).sum().backward()
+    assert torch.equal(x.grad, torch.tensor([-0.5, -1.0, -1.5]))
+
+
+def test_a_run_with_fda_and_gradient_reversal_trains(tmp_path, tiny_sets):
+    train_set, val_set = tiny_sets
+    settings = TrainSettings(
+        out_dir=tmp_path / "adapted", input_long_side=SIDE, epochs=1, queries_per_epoch=4, batch_size=2,
+        negatives_pool=50, max_steps=2, fda_band=0.05, fda_weight=0.5, revgrad_weight=0.1, progress=False,
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    assert [row["epoch"] for row in result.history] == [0, 1] and result.history[1]["loss"] > 0
+    state = torch.load(tmp_path / "adapted" / "state.pt", weights_only=False)
+    assert state["domain"] is not None and "classify.weight" in state["domain"]

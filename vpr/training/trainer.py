@@ -9,7 +9,11 @@ batch here is one query's dozen images of mixed sizes, too few to estimate them)
 Per query (those with a potential positive within 10 m and a negative beyond 25 m; the rest are skipped
 and counted): the best potential positive by the current model, and the hard negatives of
 vpr.training.mining, whose descriptor cache is refreshed every `cache_refresh` queries. The loss is
-vpr.training.loss.triplet_loss, averaged over `batch_size` queries per Adam step.
+vpr.training.loss.triplet_loss, averaged over `batch_size` queries per Adam step, weighted λm. Day -> night
+adaptation (vpr.training.adaptation) adds, with `fda_band`, each day query restyled by a random night
+query's low-frequency amplitude (cached like the others) and its triplet against the same positive and
+negatives, weighted λs; and with `revgrad_weight` (λd), a day/night classifier on the queries' descriptors
+behind gradient reversal.
 
 Each epoch is validated (R@1 and R@5 at 25 m on the validation set, with the trained model at its input
 size), and so is the starting point (epoch 0); the best R@5, the starting point included, is written as a
@@ -31,12 +35,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from vpr.errors import InputError
 from vpr.geo import haversine_m
 from vpr.images import decode_image, resize_long_side
 from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
+from vpr.training.adaptation import DomainHead, fda
 from vpr.training.data import NEGATIVE_M, TrainingSet
 from vpr.training.loss import triplet_loss
 from vpr.training.mining import NegativeMiner
@@ -61,6 +67,10 @@ class TrainSettings:
     negatives_pool: int = 1000
     hard_negatives: int = 10
     cache_refresh: int = 1000  # queries between refreshes of the mining cache
+    triplet_weight: float = 1.0  # λm: the untouched triplets
+    fda_band: float = 0.0  # FDA's L (vpr.training.adaptation.fda): 0 = off; each day query also night-styled
+    fda_weight: float = 1.0  # λs: the triplets of the FDA-styled queries
+    revgrad_weight: float = 0.0  # λd: the day/night head behind gradient reversal; 0 = off
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps in all (a bound for tests)
     progress: bool = True
@@ -71,6 +81,11 @@ class TrainSettings:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name)
         if not self.lr > 0 or not self.margin > 0:
             raise InputError("lr and margin must be > 0", field="lr")
+        if not 0.0 <= self.fda_band <= 0.5:
+            raise InputError(f"fda_band must be in [0, 0.5], got {self.fda_band}", field="fda_band")
+        for name in ("triplet_weight", "fda_weight", "revgrad_weight"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name} must be >= 0, got {getattr(self, name)}", field=name)
 
 
 @dataclass
@@ -94,15 +109,21 @@ class CachedTrunk:
     """The frozen stages' output map for every image of the sets, float16, keyed by path."""
 
     def __init__(self, model, frozen, paths: list[str], progress: bool):
+        self.model, self.frozen = model, frozen
         self.maps: dict[str, torch.Tensor] = {}
-        side = model.input_long_side
-        with torch.inference_mode():
-            for path in tqdm(sorted(set(paths)), desc="caching frozen features", unit="img", disable=not progress):
-                pixels = resize_long_side(decode_image(path).pixels, side)
-                x = model.preprocess(torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))[None])
-                for _, step in frozen:
-                    x = step(x)
-                self.maps[path] = x[0].to(torch.float16)
+        for path in tqdm(sorted(set(paths)), desc="caching frozen features", unit="img", disable=not progress):
+            self.add(path, self.pixels(path))
+
+    def pixels(self, path: str) -> np.ndarray:
+        """The image as the embedder feeds it: decoded, its long side at the model's input size."""
+        return resize_long_side(decode_image(path).pixels, self.model.input_long_side)
+
+    @torch.inference_mode()
+    def add(self, key: str, pixels: np.ndarray) -> None:
+        x = self.model.preprocess(torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))[None])
+        for _, step in self.frozen:
+            x = step(x)
+        self.maps[key] = x[0].to(torch.float16)
 
     def __getitem__(self, path: str) -> torch.Tensor:
         return self.maps[path]
@@ -194,6 +215,19 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
     trainable = Trainable(model, trained, CachedTrunk(model, frozen, paths, settings.progress))
     gallery_paths = [r.path for r in train_set.gallery]
     query_paths = [r.path for r in train_set.queries]
+    night = np.array([str(r.extra.get("night", "")).lower() in ("1", "true") for r in train_set.queries])
+    if (settings.fda_band or settings.revgrad_weight) and not (night.any() and (~night).any()):
+        raise InputError("FDA and gradient reversal need day and night training queries (a `night` column)")
+    styled = {}  # training query -> the key of its night-styled copy (FDA)
+    if settings.fda_band:
+        nights = np.flatnonzero(night)
+        for q in tqdm(np.flatnonzero(~night), desc="FDA night styles", unit="img", disable=not settings.progress):
+            target = trainable.trunk.pixels(query_paths[int(rng.choice(nights))])
+            styled[int(q)] = f"{query_paths[q]}#fda"
+            trainable.trunk.add(styled[int(q)], fda(trainable.trunk.pixels(query_paths[q]), target, settings.fda_band))
+    domain = DomainHead(model.descriptor_dim) if settings.revgrad_weight else None
+    if domain is not None:
+        optimizer.add_param_group({"params": list(domain.parameters())})
     miner = NegativeMiner(settings.negatives_pool, settings.hard_negatives, settings.seed)
     usable = train_set.trainable
     skipped = len(train_set.queries) - len(usable)
@@ -214,6 +248,8 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         epoch0, step, best_r5, history = state["epoch"], state["step"], state["best_r5"], state["history"]
         rng.bit_generator.state, miner.rng.bit_generator.state = state["rng"], state["miner_rng"]
         miner.previous = state["previous"]
+        if domain is not None and state.get("domain"):
+            domain.load_state_dict(state["domain"])
         log.info("resuming %s after epoch %d", out, epoch0)
     provenance = {
         "data": {"train": train_set.name, "val": val_set.name},
@@ -256,7 +292,20 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
                 best = train_set.positives[q][int(((candidates - query.detach()) ** 2).sum(dim=1).argmin())]
                 hard = miner.hard_negatives(int(q), query.detach().numpy(), train_set.negatives[q])
                 targets = trainable([gallery_paths[best], *(gallery_paths[i] for i in hard)])
-                total = total + triplet_loss(query, targets[0], targets[1:], settings.margin)
+                total = total + settings.triplet_weight * triplet_loss(query, targets[0], targets[1:], settings.margin)
+                views, domains = [query], [float(night[q])]
+                if int(q) in styled:
+                    shifted = trainable([styled[int(q)]])[0]
+                    total = total + settings.fda_weight * triplet_loss(
+                        shifted, targets[0], targets[1:], settings.margin
+                    )
+                    views.append(shifted)
+                    domains.append(1.0)  # night-styled
+                if domain is not None:
+                    logits = domain(torch.stack(views))
+                    total = total + settings.revgrad_weight * F.binary_cross_entropy_with_logits(
+                        logits, torch.tensor(domains)
+                    )
             loss = total / len(batch)
             loss.backward()
             optimizer.step()
@@ -284,6 +333,7 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
                 "rng": rng.bit_generator.state,
                 "miner_rng": miner.rng.bit_generator.state,
                 "previous": miner.previous,
+                "domain": domain.state_dict() if domain is not None else None,
             },
             state_path,
         )
