@@ -156,6 +156,8 @@ def _newest_per_place(fetched, current: dict[str, tuple[str, float, float]]) -> 
     a fetched one is added unless the gallery holds a later one of its id, or a later one (under any id)
     within REPLACE_WITHIN_M, or a later fetched one lies that close; an added capture retires the gallery's
     capture of its id and every gallery panorama within REPLACE_WITHIN_M that is not later."""
+    # One distance scan over the city's panoramas per capture: fine for the thousands of a refresh against
+    # a city of 10^5 panoramas; a country-scale refresh would look them up in the gallery's geo-cells.
     ids = list(current)
     dates = np.array([current[i][0] for i in ids], dtype=object)
     lat = np.array([current[i][1] for i in ids])
@@ -204,7 +206,8 @@ def refresh(api, city: str) -> RefreshReport:
     )
     report.failed = dict(summary.failed)
     fetched = read_panorama_metadata(work / "panoramas.csv", city) if (work / "panoramas.csv").exists() else []
-    fetched = [r for r in fetched if r.pano_id in set(wanted) and r.pano_id not in report.failed]
+    asked = set(wanted)
+    fetched = [r for r in fetched if r.pano_id in asked and r.pano_id not in report.failed]
     report.fetched = len(fetched)
     # The listing's date is a hint; the metadata's decides.
     news, retired = _newest_per_place(fetched, current)
