@@ -109,6 +109,21 @@ def synthetic_conditions(out_dir: Path, queries: int) -> list[Condition]:
     ]
 
 
+def suite_conditions(
+    wanted: set[str], data: Path, synthetic_dir: Path, synthetic_queries: int, degradations: set[str] | None = None
+) -> list[Condition]:
+    """The conditions of the named parts of the suite ("gp", "gp-degraded", "synthetic"), in that order;
+    `degradations`: only these of DEGRADATIONS (None: all)."""
+    conds = []
+    if "gp" in wanted:
+        conds += gp_conditions(data, degraded=False)
+    if "gp-degraded" in wanted:
+        conds += [c for c in gp_conditions(data, degraded=True) if degradations is None or c.degrade in degradations]
+    if "synthetic" in wanted:
+        conds += synthetic_conditions(synthetic_dir, synthetic_queries)
+    return conds
+
+
 def read_queries(csv_path: Path) -> list[tuple[str, float, float]]:
     base = csv_path.parent
     with open(csv_path, newline="") as handle:
@@ -252,14 +267,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.mode == "dump":
-        wanted = set(args.conditions.split(","))
-        conds = []
-        if "gp" in wanted:
-            conds += gp_conditions(args.data, degraded=False)
-        if "gp-degraded" in wanted:
-            conds += gp_conditions(args.data, degraded=True)
-        if "synthetic" in wanted:
-            conds += synthetic_conditions(args.synthetic, args.synthetic_queries)
+        conds = suite_conditions(set(args.conditions.split(",")), args.data, args.synthetic, args.synthetic_queries)
         api = VPR(args.store, progress=False, engine="onnxruntime")
         if args.only:
             conds = [c for c in conds if c.name in args.only.split(",")]

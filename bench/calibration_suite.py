@@ -28,7 +28,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_suite import Condition, gp_conditions, query_pixels, read_queries, synthetic_conditions  # noqa: E402
+from bench_gardens_point import DEFAULT_DATA  # noqa: E402
+from bench_suite import Condition, query_pixels, read_queries, suite_conditions  # noqa: E402
 
 from vpr.api import VPR  # noqa: E402
 from vpr.calibration import PACKAGED_CALIBRATIONS, Calibration, expected_calibration_error, fit  # noqa: E402
@@ -232,7 +233,7 @@ def main() -> None:
     parser.add_argument("--degradations", default="", help="Only these of bench_suite.DEGRADATIONS (,).")
     parser.add_argument("--synthetic", type=Path, default=Path("var/bench/suite_synthetic"), help="Rendered here.")
     parser.add_argument("--synthetic-queries", type=int, default=200)
-    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/gardens_point")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--out", type=Path, default=Path("var/bench/calibration_suite"))
     parser.add_argument("--store", type=Path, default=Path("var/bench/suite_store"))
     parser.add_argument("--threads", type=int, default=2)
@@ -240,15 +241,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.mode == "dump":
-        wanted = set(args.conditions.split(","))
-        conds = []
-        if "synthetic" in wanted:
-            conds += synthetic_conditions(args.synthetic, args.synthetic_queries)
-        if "gp" in wanted:
-            conds += gp_conditions(args.data, degraded=False)
-        if "gp-degraded" in wanted:
-            only = set(args.degradations.split(",")) if args.degradations else None
-            conds += [c for c in gp_conditions(args.data, degraded=True) if only is None or c.degrade in only]
+        only = set(args.degradations.split(",")) if args.degradations else None
+        conds = suite_conditions(
+            set(args.conditions.split(",")), args.data, args.synthetic, args.synthetic_queries, only
+        )
         api = VPR(args.store, progress=False, engine="onnxruntime")
         junk = junk_images()
         for cond in conds:
