@@ -90,6 +90,12 @@ class Condition:
     panoramas: bool = False  # the database is panorama metadata, cut into crops by the build
     pois_csv: Path | None = None
 
+    def build(self, api: VPR):
+        """Publish the condition's gallery (panorama metadata is cut into crops by the build)."""
+        if self.panoramas:
+            return api.build(self.city, panoramas=self.database_csv, pois=self.pois_csv)
+        return api.build(self.city, self.database_csv)
+
 
 def gp_conditions(data: Path, degraded: bool) -> list[Condition]:
     out = []
@@ -150,10 +156,7 @@ def dump_condition(api: VPR, cond: Condition, out: Path, batch: int = 8, geometr
     path = out / f"{cond.name.replace(' ', '_').replace('→', '-')}.npz"
     if path.exists():
         return path
-    if cond.panoramas:
-        api.build(cond.city, panoramas=cond.database_csv, pois=cond.pois_csv)
-    else:
-        api.build(cond.city, cond.database_csv)
+    cond.build(api)
     api.prepare_rerank(cond.city)
     gallery = api.store.open(cond.city)
     reranker = api.reranker()

@@ -49,10 +49,7 @@ def dump_condition(api: VPR, cond: Condition, out: Path, junk: list[np.ndarray],
     path = out / file_name(cond.name)
     if path.exists():
         return path
-    if cond.panoramas:
-        api.build(cond.city, panoramas=cond.database_csv, pois=cond.pois_csv)
-    else:
-        api.build(cond.city, cond.database_csv)
+    cond.build(api)
     searcher = api.searcher()
     options = SearchOptions(k=K, cities=(cond.city,))
     queries = read_queries(cond.queries_csv)
