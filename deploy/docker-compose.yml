@@ -32,8 +32,8 @@ services:
     <<: *vpr
     restart: "no"
     environment: *vpr-env
-    command: ["vpr", "--store", "/data/gallery", "--embedder", "embedder:50051",
-              "demo", "--no-serve", "--data", "/data/gallery/.demo-data"]
+    command: ["sh", "-c", "vpr --store /data/gallery --embedder embedder:50051 demo --no-serve
+              --data /data/gallery/.demo-data && vpr --store /data/gallery gallery split milan 2"]
     depends_on: [embedder]
 
   shard-turin: &shard
@@ -49,12 +49,22 @@ services:
       VPR_SHARD_REGISTRY_REDIS_URL: redis://redis:6379/0
       VPR_SHARD_ADVERTISE_ADDRESS: shard-turin:50052
     depends_on: [redis]
-  shard-milan:
+  # milan is split into two partitions (gallery-build splits it), one service each, to show how a city
+  # too big for one process runs (README "A city split into partitions"); scale each for replicas.
+  shard-milan-p0:
     <<: *shard
     environment:
       <<: *shard-env
       VPR_SHARD_CITY: milan
-      VPR_SHARD_ADVERTISE_ADDRESS: shard-milan:50052
+      VPR_SHARD_PARTITION: "0"
+      VPR_SHARD_ADVERTISE_ADDRESS: shard-milan-p0:50052
+  shard-milan-p1:
+    <<: *shard
+    environment:
+      <<: *shard-env
+      VPR_SHARD_CITY: milan
+      VPR_SHARD_PARTITION: "1"
+      VPR_SHARD_ADVERTISE_ADDRESS: shard-milan-p1:50052
   shard-rome:
     <<: *shard
     environment:

@@ -137,6 +137,7 @@ class VPR:
         index_type: str = "auto",
         add: bool = False,
         retire: Sequence[str] = (),
+        partitions: int | None = None,
         config: PanoramaConfig = PanoramaConfig(),
     ) -> BuildReport:
         """Publish a new version of `city` from gallery images, or from panoramas (cropped first).
@@ -144,6 +145,7 @@ class VPR:
         With `add`, the items join the current version's; otherwise they replace them. Either way
         only items without a stored descriptor for this model are embedded. `retire`: panorama ids of
         the current version to leave out (a record under a retired id is a new capture, embedded afresh).
+        `partitions`: split the city for that many shards (vpr.gallery.partitions; default: as it is).
         """
         check_city(city)
         if (images is None) == (panoramas is None):
@@ -164,6 +166,7 @@ class VPR:
                 pois=poi_table,
                 add_to_current=add,
                 retire=retire,
+                partitions=partitions,
                 progress=bar,
             )
         if self.router:

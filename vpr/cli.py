@@ -17,6 +17,7 @@ from vpr.cluster.remote import RemoteEmbedder
 from vpr.demo import build_demo, check_demo, serve_prompt
 from vpr.errors import InputError, VPRError
 from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
+from vpr.gallery.partitions import MAX_PARTITIONS
 from vpr.ingest.http_source import fetch_http_panoramas
 from vpr.pixels import PIXEL_MODES
 from vpr.refresh import GallerySource, write_source
@@ -214,33 +215,50 @@ def _build_options(command):
                 show_default=True,
                 help="Crops from which --index auto uses IVF-PQ.",
             ),
+            click.option(
+                "--partitions",
+                type=click.IntRange(min=1, max=MAX_PARTITIONS),
+                default=None,
+                help="Split CITY into this many partitions, one shard each (default: as it is, else 1).",
+            ),
         ]
     ):
         command = option(command)
     return command
 
 
-def _build(api: VPR, city, source, as_panoramas, pois, index_type, approximate_from, add):
+def _build(api: VPR, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add):
     kwargs = {"panoramas": source} if as_panoramas else {"images": source}
     api.store.approximate_from = approximate_from
-    report = api.build(city, pois=pois, index_type=index_type, add=add, **kwargs)
+    report = api.build(city, pois=pois, index_type=index_type, add=add, partitions=partitions, **kwargs)
     click.echo(dump_json(dataclasses.asdict(report)))
 
 
 @gallery.command("build")
 @_build_options
 @click.pass_obj
-def gallery_build(api, city, source, as_panoramas, pois, index_type, approximate_from):
+def gallery_build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions):
     """Publish a version of CITY holding exactly SOURCE's items (unchanged ones are not re-embedded)."""
-    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, add=False)
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add=False)
 
 
 @gallery.command("update")
 @_build_options
 @click.pass_obj
-def gallery_update(api, city, source, as_panoramas, pois, index_type, approximate_from):
+def gallery_update(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions):
     """Publish a version of CITY with SOURCE's items added to the current ones."""
-    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, add=True)
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add=True)
+
+
+@gallery.command("split")
+@click.argument("city")
+@click.argument("partitions", type=click.IntRange(min=1, max=MAX_PARTITIONS))
+@click.pass_obj
+def gallery_split(api: VPR, city, partitions):
+    """Publish CITY's current items again, split into PARTITIONS (1 joins them), one shard each; nothing
+    is re-embedded."""
+    version = api.store.revise(city, partitions=partitions)
+    click.echo(dump_json({"city": city, "version": version, "partitions": api.store.manifest(city).get("partitions")}))
 
 
 @gallery.command("remove")

@@ -259,14 +259,27 @@ class LocalSearcher:
         self.embedder = embedder
         self.reranker = reranker
         self.calibrations = calibrations
-        self._galleries: dict[str, GalleryVersion] = {}
+        self._galleries: dict[str, list[GalleryVersion]] = {}
 
-    def gallery(self, city: str) -> GalleryVersion:
+    def partitions(self, city: str) -> list[GalleryVersion]:
+        """The city's current version: whole, or one GalleryVersion per partition of a split city, searched
+        and merged as the cluster's partition shards are (each with its own index)."""
         current = self.store.current_version(city)
         cached = self._galleries.get(city)
-        if cached is None or cached.version != current:
-            cached = self._galleries[city] = self.store.open(city)
+        if cached is None or cached[0].version != current:
+            whole = self.store.open(city, current)
+            cached = (
+                [whole]
+                if whole.partitions == 1
+                else [self.store.open(city, current, p) for p in range(whole.partitions)]
+            )
+            self._galleries[city] = cached
         return cached
+
+    def gallery(self, city: str) -> GalleryVersion:
+        """The city's current version, whole (a sequence is searched over a whole city's order)."""
+        parts = self.partitions(city)
+        return parts[0] if len(parts) == 1 else self.store.open(city, parts[0].version)
 
     def cities(self, wanted: tuple[str, ...] = ()) -> list[str]:
         available = self.store.cities()
@@ -292,8 +305,9 @@ class LocalSearcher:
         reranker = checked_reranker(options, local, len(descriptors), self.reranker)
         rerank = reranker is not None
         per_city = [
-            search_city(self.gallery(city), descriptors, self.embedder.model_id, options, reranker, local)
+            search_city(part, descriptors, self.embedder.model_id, options, reranker, local)
             for city in self.cities(options.cities)
+            for part in self.partitions(city)
         ]
         calibration = calibration_for(self.embedder.model_id, self.calibrations)
         merged = [merge_hits([city[q] for city in per_city], options.k, rerank) for q in range(len(descriptors))]

@@ -8,7 +8,7 @@ tests:
   - name: a shard unscraped for its whole `for:` (1m) pages; a healthy shard and a down router do not
     interval: 15s
     input_series:
-      - series: 'up{job="vpr-compose", instance="shard-milan:9100", tier="shard"}'
+      - series: 'up{job="vpr-compose", instance="shard-milan-p0:9100", tier="shard"}'
         values: "1 1 0 0 0 0 0 0 0 0"  # down from 30s
       - series: 'up{job="vpr-compose", instance="shard-turin:9100", tier="shard"}'
         values: "1x9"
@@ -20,9 +20,9 @@ tests:
       - eval_time: 90s
         alertname: VprShardDown
         exp_alerts:
-          - exp_labels: {severity: page, job: vpr-compose, instance: "shard-milan:9100", tier: shard}
+          - exp_labels: {severity: page, job: vpr-compose, instance: "shard-milan-p0:9100", tier: shard}
             exp_annotations:
-              summary: "shard shard-milan:9100 is down"
+              summary: "shard shard-milan-p0:9100 is down"
               description: "Prometheus cannot scrape this shard; its city is answered only by other replicas, or not at all."
 
   - name: partial answers for 5m page with the coverage; full coverage or no searches do not

@@ -14,7 +14,7 @@ scrape_configs:
   - job_name: vpr-compose
     static_configs:
       - {targets: ["embedder:9100"], labels: {tier: embedder}}
-      - {targets: ["shard-turin:9100", "shard-milan:9100", "shard-rome:9100"], labels: {tier: shard}}
+      - {targets: ["shard-turin:9100", "shard-milan-p0:9100", "shard-milan-p1:9100", "shard-rome:9100"], labels: {tier: shard}}
       - {targets: ["router:9100"], labels: {tier: router}}
   - job_name: vpr-compose-gateway
     authorization: {type: Bearer, credentials_file: /etc/prometheus/gateway-metrics-token}

@@ -128,15 +128,15 @@ class ShardRegistry:
         except grpc.aio.AioRpcError as error:
             self.mark_failed(endpoint, f"{error.code().name}: {error.details()}")
 
-    async def confirm_version(self, endpoint: ShardEndpoint) -> str | None:
-        """The version `endpoint` serves now (its Info, which also refreshes what we know of it), or None when
-        it does not answer within CONFIRM_TIMEOUT_S. A slow answer here is no verdict on the shard's health:
-        the search that follows finds out."""
+    async def confirm_info(self, endpoint: ShardEndpoint) -> shard_pb2.ShardInfo | None:
+        """`endpoint`'s Info now (which also refreshes what we know of it), or None when it does not answer
+        within CONFIRM_TIMEOUT_S. A slow answer here is no verdict on the shard's health: the search that
+        follows finds out."""
         try:
             endpoint.info = await endpoint.client.info(timeout_s=CONFIRM_TIMEOUT_S)
         except grpc.aio.AioRpcError:
             return None
-        return endpoint.info.gallery_version
+        return endpoint.info
 
     async def refresh_info(self) -> None:
         await asyncio.gather(*(self.refresh_endpoint(e) for e in self.endpoints()))

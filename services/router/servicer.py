@@ -12,6 +12,7 @@ from services.router.cache import CACHE_HITS, CACHE_MISSES, QueryCache, cache_ke
 from services.router.config import RouterSettings
 from services.router.fanout import ask_city_in_slices
 from services.router.hedging import LatencyTracker
+from services.router.partitions import CityPlan, Part, confirmed_version, plan_city
 from services.router.registry import ShardRegistry
 from services.router.selection import touches
 from services.router.sequences import SequenceFrames
@@ -37,6 +38,16 @@ SHARD_FAILURES = Counter("vpr_router_shard_failures_total", "cities missing from
 
 # Time kept back from the deadline for merging and answering.
 ANSWER_MARGIN_S = 0.005
+
+
+def _for_part(request: shard_pb2.ShardSearchRequest, part: Part) -> shard_pb2.ShardSearchRequest:
+    """The shard request for one part: a split city's partitions are all asked for the same version."""
+    if not part.version:
+        return request
+    asked = shard_pb2.ShardSearchRequest()
+    asked.CopyFrom(request)
+    asked.gallery_version = part.version
+    return asked
 
 
 class RouterServicer(router_pb2_grpc.RouterServicer):
@@ -122,10 +133,18 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             await abort(context, grpc.StatusCode.FAILED_PRECONDITION, mixed)
         selected = self._select(request)
         FANOUT_WIDTH.observe(len(selected))
-        plan = {city: self.registry.replicas(city) for city in selected}
+        plans = [plan_city(city, self.registry.replicas(city)) for city in selected]
+        split = [plan.city for plan in plans if plan.parts and plan.parts[0].partition is not None]
+        if request.HasField("sequence") and split:
+            error = InputError(
+                f"{split[0]} is split into partitions, and a sequence is searched over a whole city's order",
+                field="sequence",
+            )
+            await abort_for(context, error)
+        parts = [part for plan in plans for part in plan.parts]
 
-        if self.cache.enabled and not request.bypass_cache and selected:
-            cached = await self._cached(request, plan)
+        if self.cache.enabled and not request.bypass_cache and selected and all(plan.parts for plan in plans):
+            cached = await self._cached(request, plans)
             if cached is not None:
                 return cached
 
@@ -145,15 +164,15 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         outcomes = await asyncio.gather(
             *(
                 ask_city_in_slices(
-                    city,
-                    plan[city],
-                    shard_request,
+                    part.city,
+                    part.replicas,
+                    _for_part(shard_request, part),
                     deadline=deadline,
                     shard_deadline_s=deadline_s(self.settings.shard_deadline_s, request),
                     tracker=self.tracker,
                     registry=self.registry,
                 )
-                for city in selected
+                for part in parts
             )
         )
 
@@ -169,9 +188,11 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 grpc.StatusCode.FAILED_PRECONDITION,
                 f"shards answered with different model ids, refusing to merge them: {', '.join(sorted(models))}",
             )
-        for outcome in answered:
-            if outcome.endpoint.answered_other_version(outcome.response.gallery_version):
-                self.registry.refresh_soon(outcome.endpoint)
+        for part, outcome in zip(parts, outcomes):
+            # a partition asked for its previous version answers with it: no news there
+            if outcome.response is not None and not part.version:
+                if outcome.endpoint.answered_other_version(outcome.response.gallery_version):
+                    self.registry.refresh_soon(outcome.endpoint)
 
         if len(answered) == 1 and not request.vote_groups:
             results = answered[0].response.results  # one city's top-k is the merged top-k: no copying hit by hit
@@ -193,20 +214,28 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 per_query = [vote(group, request.k) for group in group_crops(per_query, request.vote_groups)]
             results = [common_pb2.HitList(hits=hits) for hits in per_query]
 
+        failed = {o.city for o in outcomes if o.response is None} | {plan.city for plan in plans if plan.refusal}
         coverage = router_pb2.Coverage(
-            asked=selected, answered=[o.city for o in answered], hedged=sum(o.hedged for o in outcomes)
+            asked=selected,
+            answered=[city for city in selected if city not in failed],
+            hedged=sum(o.hedged for o in outcomes),
         )
-        for outcome in outcomes:
+        for part, outcome in zip(parts, outcomes):
             if outcome.hedged:
                 HEDGES.labels(outcome.city).inc(outcome.hedged)
             if outcome.failovers:
                 FAILOVERS.labels(outcome.city).inc(outcome.failovers)
             if outcome.response is None:
                 SHARD_FAILURES.labels(outcome.city).inc()
+                reason = outcome.reason if part.partition is None else f"{part.name}: {outcome.reason}"
                 coverage.failed.append(
-                    router_pb2.ShardFailure(city=outcome.city, address=outcome.failed_address, reason=outcome.reason)
+                    router_pb2.ShardFailure(city=outcome.city, address=outcome.failed_address, reason=reason)
                 )
-        versions = {o.city: o.response.gallery_version for o in answered}
+        for plan in plans:
+            if plan.refusal:
+                SHARD_FAILURES.labels(plan.city).inc()
+                coverage.failed.append(router_pb2.ShardFailure(city=plan.city, reason=plan.refusal))
+        versions = {o.city: o.response.gallery_version for o in answered if o.city not in failed}
         response = router_pb2.RouterSearchResponse(
             results=results, coverage=coverage, gallery_versions=versions, model_id=request.queries.model_id
         )
@@ -218,19 +247,24 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             await self.cache.set(cache_key(request), response.SerializeToString())
         return response
 
-    async def _cached(self, request, plan: dict[str, list]) -> router_pb2.RouterSearchResponse | None:
-        """The cached answer, if the versions it came from are those the replicas to be asked serve now.
+    async def _cached(self, request, plans: list[CityPlan]) -> router_pb2.RouterSearchResponse | None:
+        """The cached answer, if the versions it came from are those the cities would be asked for now.
 
-        The replicas' Info runs beside the cache read: a hit costs one Info round trip per city
-        instead of a search, and never trusts this router's view of the versions, which lags.
+        The Info of one replica of each city (of each partition, for a split city) runs beside the cache
+        read: a hit costs one Info round trip per part instead of a search, and never trusts this
+        router's view of the versions, which lags.
         """
-        stored, *versions = await asyncio.gather(
+        stored, *infos = await asyncio.gather(
             self.cache.get(cache_key(request)),
-            *(self.registry.confirm_version(replicas[0]) for replicas in plan.values()),
+            *(self.registry.confirm_info(part.replicas[0]) for plan in plans for part in plan.parts),
         )
+        versions, at = {}, 0
+        for plan in plans:
+            versions[plan.city] = confirmed_version(infos[at : at + len(plan.parts)])
+            at += len(plan.parts)
         if stored is not None:
             response = router_pb2.RouterSearchResponse.FromString(stored)
-            if dict(response.gallery_versions) == dict(zip(plan, versions)):
+            if dict(response.gallery_versions) == versions:
                 CACHE_HITS.inc()
                 response.cached = True
                 response.coverage.hedged = 0
@@ -272,5 +306,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
                 status.count = endpoint.info.count
                 status.local_features_preparing = endpoint.info.local_features_preparing
                 status.local_features_ready = endpoint.info.local_features_ready
+                status.partition = endpoint.info.partition
+                status.partitions = endpoint.info.partitions or 1
             shards.append(status)
         return router_pb2.ListShardsResponse(shards=shards)

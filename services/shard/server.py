@@ -11,7 +11,7 @@ from services.runtime import GrpcService
 from services.shard.config import ShardSettings
 from services.shard.servicer import ShardServicer
 from vpr.cluster.discovery import ShardAnnouncer
-from vpr.errors import ModelMismatchError, VPRError
+from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.v1 import shard_pb2, shard_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,11 @@ class ShardServer(GrpcService):
                 await self.servicer.prepare()
             except ModelMismatchError:
                 raise
+            except InputError as error:
+                if error.field == "partition":  # the shard's partition setting does not fit the city: ends it too
+                    raise
+                log.warning("%s: not ready yet: %s", self.settings.city, error)
+                return False
             except VPRError as error:
                 log.warning("%s: not ready yet: %s", self.settings.city, error)
                 return False
@@ -70,7 +75,8 @@ class ShardServer(GrpcService):
         return True
 
     def _tick_s(self) -> float:
-        ticks = [t for t in (self.settings.watch_interval_s, self.settings.idle_unload_s / 4) if t > 0]
+        grace_s = self.settings.previous_grace_s / 4 if self.settings.partition is not None else 0
+        ticks = [t for t in (self.settings.watch_interval_s, self.settings.idle_unload_s / 4, grace_s) if t > 0]
         if not self._serving:
             ticks.append(NOT_READY_RETRY_S)
         return min(ticks) if ticks else 3600.0
@@ -84,6 +90,7 @@ class ShardServer(GrpcService):
             self._last_watch = time.monotonic()
             await self.servicer.check_current()
         self.servicer.check_idle()
+        self.servicer.check_previous()
 
     async def release(self) -> None:
         if self.announcer:

@@ -22,8 +22,9 @@ from prometheus_client import Gauge, Histogram, Info
 
 from services.runtime import abort_for
 from services.shard.config import ShardSettings
-from vpr.errors import ModelMismatchError, NotFoundError, VPRError
-from vpr.gallery.store import GalleryStore, GalleryVersion
+from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
+from vpr.gallery.partitions import check_partition, partitions_of
+from vpr.gallery.store import GalleryStore, GalleryVersion, partition_view
 from vpr.multiscale import descriptor_model_id
 from vpr.rerank import GalleryReranker
 from vpr.search import (
@@ -100,6 +101,10 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self.clock = clock
         self.before_search = before_search
         self.gallery: GalleryVersion | None = None  # the loaded version; replaced whole, never mutated
+        # A partition's shard also serves the version it swapped out, until routers have moved on (the
+        # settings' partition says why); `newest_asked_at` is when a search first named `gallery`'s version.
+        self.previous: GalleryVersion | None = None
+        self.newest_asked_at: float | None = None
         self.manifest: dict | None = None  # the version served (or to be loaded on the first search)
         self.memory_bytes = 0
         self.last_used = clock()
@@ -136,8 +141,21 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
     def _manifest_of(self, version: str) -> dict:
         manifest = self.store.manifest(self.city, version)
+        self.check_partition(manifest)
         self.check_model(manifest)
         return manifest
+
+    def check_partition(self, manifest: dict) -> None:
+        """InputError unless this shard's partition setting fits how the version is split."""
+        partitions, partition = partitions_of(manifest), self.settings.partition
+        if partitions > 1 and partition is None:
+            raise InputError(
+                f"{self.city} {manifest['version']} is split into {partitions} partitions: set VPR_SHARD_PARTITION "
+                f"to the one this shard serves (0 to {partitions - 1})",
+                field="partition",
+            )
+        if partition is not None:
+            check_partition(partition, partitions, self.city)
 
     def spec_model(self):
         """The VPRModel of the shard's descriptor spec, loaded once (blocking)."""
@@ -161,7 +179,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
 
     def _point_at(self, manifest: dict) -> None:
         self.manifest = manifest
-        INDEX_ITEMS.labels(self.city).set(manifest["count"])
+        INDEX_ITEMS.labels(self.city).set(partition_view(manifest, self.settings.partition)["count"])
         GALLERY.labels(self.city).info({"version": manifest["version"], "model_id": manifest["model_id"]})
 
     async def _load(self, version: str | None) -> GalleryVersion:
@@ -170,10 +188,14 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             if self.gallery is not None and version is not None and self.gallery.version == version:
                 return self.gallery
             started = time.perf_counter()
-            opened = await asyncio.to_thread(self.store.open, self.city, version)
+            manifest = await asyncio.to_thread(self.store.manifest, self.city, version)
+            self.check_partition(manifest)
+            opened = await asyncio.to_thread(self.store.open, self.city, version, self.settings.partition)
             await asyncio.to_thread(self.check_model, opened.manifest)
             memory = await asyncio.to_thread(lambda: opened.memory_bytes)
             previous = self.gallery.version if self.gallery else None
+            if self.settings.partition is not None and self.gallery is not None:
+                self.previous, self.newest_asked_at = self.gallery, None
             self.gallery, self.memory_bytes = opened, max(0, memory)
             self._point_at(opened.manifest)
             INDEX_LOADED.labels(self.city).set(1)
@@ -215,9 +237,38 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             return False
         log.info("%s: unloading %s after %.0fs idle", self.city, self.gallery.version, self.clock() - self.last_used)
         self.gallery, self.memory_bytes = None, 0  # in-flight readers (none now) would keep their own reference
+        self.previous = None
         INDEX_LOADED.labels(self.city).set(0)
         INDEX_MEMORY.labels(self.city).set(0)
         return True
+
+    def check_previous(self) -> bool:
+        """Drop the previous version `previous_grace_s` after a search first asked for the new one; True
+        when it was dropped."""
+        asked = self.newest_asked_at
+        if self.previous is None or asked is None or self.clock() - asked < self.settings.previous_grace_s:
+            return False
+        log.info("%s: dropping %s, routers ask for %s", self.city, self.previous.version, self.gallery.version)
+        self.previous = None
+        return True
+
+    async def version_asked(self, version: str) -> GalleryVersion:
+        """The loaded version a search names: the served one, the previous one (a partition's shard keeps it
+        while routers move on), or the store's published one, loaded now (this shard has not seen the
+        pointer move yet). NotFoundError otherwise: the router asks another replica."""
+        gallery = await self.ensure_loaded()
+        if gallery.version != version:
+            previous = self.previous
+            if previous is not None and previous.version == version:
+                return previous
+            if version != await asyncio.to_thread(self.store.current_version, self.city):
+                held = ", ".join(v.version for v in (gallery, previous) if v is not None)
+                raise NotFoundError(f"this shard of {self.city} holds {held}, not {version}", field="gallery_version")
+            self.seen_current = version
+            gallery = await self._load(version)
+        if self.newest_asked_at is None:
+            self.newest_asked_at = self.clock()
+        return gallery
 
     async def check_current(self) -> bool:
         """React to a moved CURRENT pointer: swap (loaded) or repoint (lazy). True when it moved."""
@@ -325,7 +376,10 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 await self.before_search(request)
             self.in_flight += 1
             try:
-                gallery = await self.ensure_loaded()
+                if request.gallery_version:
+                    gallery = await self.version_asked(request.gallery_version)
+                else:
+                    gallery = await self.ensure_loaded()
                 started = time.perf_counter()
                 search = (
                     functools.partial(
@@ -369,19 +423,23 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             except VPRError as error:
                 await abort_for(context, error)
             manifest = self.manifest
-        gallery = self.gallery
+        gallery, previous = self.gallery, self.previous
+        view = partition_view(manifest, self.settings.partition)
         return shard_pb2.ShardInfo(
             city=self.city,
             gallery_version=manifest["version"],
             model_id=manifest["model_id"],
-            count=manifest["count"],
-            bbox=bbox_to_proto(manifest["bbox"]),
+            count=view["count"],
+            bbox=bbox_to_proto(view["bbox"]),
             memory_bytes=self.memory_bytes if gallery is not None else 0,
             loaded=gallery is not None,
             descriptor_dim=manifest["descriptor_dim"],
             index_type=manifest.get("index_type", "flat"),
             local_features_preparing=self.settings.rerank_prepare and manifest["version"] not in self._local_failed,
             local_features_ready=self._local_ready.get(manifest["version"], 0),
+            partition=self.settings.partition or 0,
+            partitions=partitions_of(manifest),
+            held_versions=[v.version for v in (gallery, previous) if v is not None] or [manifest["version"]],
         )
 
     async def Reload(self, request: shard_pb2.ReloadRequest, context) -> shard_pb2.ShardInfo:

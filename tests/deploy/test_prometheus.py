@@ -140,7 +140,8 @@ def prometheus(cluster, tmp_path_factory):
     targets = {
         "embedder:9100": [cluster.metrics_address(cluster.embedder)],
         "shard-turin:9100": [cluster.metrics_address(s) for s in cluster.turin],
-        "shard-milan:9100": [cluster.metrics_address(cluster.milan)],
+        "shard-milan-p0:9100": [cluster.metrics_address(cluster.milan)],  # the test cluster's milan is whole
+        "shard-milan-p1:9100": [],
         "shard-rome:9100": [],  # the test cluster has no rome shard
         "router:9100": [cluster.metrics_address(cluster.router)],
         "gateway:8080": [cluster.gateway.address],

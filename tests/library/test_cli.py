@@ -170,3 +170,29 @@ def test_the_configuration_file_sets_the_store_and_the_descriptor_under_the_envi
     config.write_text(f'[cli]\nstore = "{built}"\nstor = "x"\n')
     code, _, err = run(capsys, "--config", str(config), "gallery", "info")
     assert code == 2 and f"{config}: [cli] stor: unknown key" in err
+
+
+def test_build_split_into_partitions_searches_as_a_whole(tmp_path, manifest, capsys):
+    # panorama ids, not paths under tmp_path, name the places: their partitions are the same on every run
+    rows = list(csv.reader(manifest.open()))
+    with manifest.open("w", newline="") as handle:
+        csv.writer(handle).writerows(
+            [[*rows[0], "pano_id", "crop_index"], *([*row, f"p{i}", "0"] for i, row in enumerate(rows[1:]))]
+        )
+    store = str(tmp_path / "split")
+    code, _, err = run(capsys, "--store", store, "gallery", "build", "turin", str(manifest), "--partitions", "2")
+    assert code == 0, err
+    code, out, _ = run(capsys, "--store", store, "gallery", "info", "turin")
+    [info] = json.loads(out)
+    assert [part["count"] for part in info["partitions"]] and sum(p["count"] for p in info["partitions"]) == 6
+    query = tmp_path / "imgs" / "g4.jpg"
+    code, out, _ = run(capsys, "--store", store, "search", str(query), "-k", "6", "--format", "json")
+    [result] = json.loads(out)
+    assert code == 0 and len(result["predictions"]) == 6  # every partition searched and merged
+    assert result["predictions"][0]["lat"] == pytest.approx(45.074)
+    code, out, err = run(capsys, "--store", store, "gallery", "split", "turin", "1")
+    assert code == 0 and json.loads(out) == {"city": "turin", "version": "v000002", "partitions": None}, err
+    code, out, _ = run(capsys, "--store", store, "search", str(query), "-k", "6", "--format", "json")
+    assert [p["item_key"] for p in json.loads(out)[0]["predictions"]] == [p["item_key"] for p in result["predictions"]]
+    code, _, err = run(capsys, "--store", store, "gallery", "build", "turin", str(manifest), "--partitions", "0")
+    assert code == 2 and "--partitions" in err

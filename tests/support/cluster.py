@@ -44,9 +44,18 @@ def unit_rows(rng: np.random.Generator, count: int, dim: int = DIM) -> np.ndarra
 
 
 def publish(
-    store: GalleryStore, city: str, descriptors: np.ndarray, lat, lng, *, model_id: str = MODEL_ID, tag: str = "a"
+    store: GalleryStore,
+    city: str,
+    descriptors: np.ndarray,
+    lat,
+    lng,
+    *,
+    model_id: str = MODEL_ID,
+    tag: str = "a",
+    partitions: int = 1,
 ) -> str:
-    """Publish a version of `city` holding exactly these items; `tag` makes the item keys distinct per version."""
+    """Publish a version of `city` holding exactly these items, split into `partitions`; `tag` makes the item
+    keys distinct per version."""
     items = [
         item_from_record(
             ImageRecord(
@@ -64,7 +73,13 @@ def publish(
         for i, (item_lat, item_lng) in enumerate(zip(lat, lng))
     ]
     return store.publish(
-        city, items, np.asarray(descriptors, np.float32), model_id, "flat", parent=store.current_version(city)
+        city,
+        items,
+        np.asarray(descriptors, np.float32),
+        model_id,
+        "flat",
+        parent=store.current_version(city),
+        partitions=partitions,
     )
 
 

@@ -27,6 +27,11 @@ Builds are incremental: items already in the published version (same model id) k
 descriptors and, when their metadata is unchanged, their place in a shared segment; only new items
 go through the model. Descriptors stream: `publish` takes chunks, a build embeds a chunk at a time.
 
+A city may be split into partitions (vpr.gallery.partitions), each served by its own shard: one
+version still covers them all, so publishing, rollback and gc stay atomic for the whole city, and
+the manifest adds each partition's count and bbox; its segments say their partition, and each
+partition of an approximate type has its own index-pNNN.faiss.
+
 Versions written before segments (items.jsonl, descriptors.npy, index.faiss in the version folder)
 still open and serve; the next build copies their rows into segments.
 """
@@ -60,7 +65,14 @@ from vpr.gallery.index import (
     search,
 )
 from vpr.gallery.items import item_from_record, item_table, null_safe_equal
-from vpr.gallery.segments import SegmentSet, SegmentWriter, default_segment_rows, sha256_file
+from vpr.gallery.partitions import (
+    PartitionedWriter,
+    check_partition,
+    check_partitions,
+    partition_rows,
+    partitions_of,
+)
+from vpr.gallery.segments import SegmentSet, default_segment_rows, sha256_file
 from vpr.pixels import file_thumbnails
 from vpr.poi import PoiTable, read_pois, write_pois
 
@@ -126,13 +138,28 @@ def read_manifest(folder: Path) -> dict:
     return manifest
 
 
+def index_file(partition: int | None) -> str:
+    """A version's approximate index file: one per partition when the city is split."""
+    return "index.faiss" if partition is None else f"index-p{partition:03d}.faiss"
+
+
+def partition_view(manifest: dict, partition: int | None) -> dict:
+    """What a reader of one partition sees of a version without opening it: count and bbox."""
+    if partition is None or partitions_of(manifest) == 1:
+        return {"count": manifest["count"], "bbox": manifest["bbox"]}
+    return manifest["partitions"][check_partition(partition, partitions_of(manifest), manifest["city"])]
+
+
 class GalleryVersion:
     """A published, immutable version of one city's gallery, opened for search.
 
     `items` is a vpr.gallery.items.ItemTable (vectorised columns; `items.item(position)` for one hit).
+    `partition`: of a city split into partitions (vpr.gallery.partitions), open that partition's rows
+    only, with its own index; positions then number that partition's rows. Opened whole, a split city's
+    items are all there, but with an approximate index type it searches only partition by partition.
     """
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, partition: int | None = None):
         self.folder = folder
         self.manifest = read_manifest(folder)
         self.city: str = self.manifest["city"]
@@ -140,11 +167,16 @@ class GalleryVersion:
         self.model_id: str = self.manifest["model_id"]
         self.dim = int(self.manifest["descriptor_dim"])
         self.index_type: str = self.manifest.get("index_type", "flat")
+        self.partitions = partitions_of(self.manifest)
+        if partition is not None:
+            check_partition(partition, self.partitions, self.city)
+        self.partition = partition if self.partitions > 1 else None
         self.segments = self._open_segments() if "segments" in self.manifest else self._open_old_format()
         self.items = self.segments.items
-        if len(self.items) != self.manifest["count"]:
+        expected = partition_view(self.manifest, self.partition)["count"]
+        if len(self.items) != expected:
             raise CorruptFileError(
-                f"{len(self.items)} items, manifest says {self.manifest['count']}", source=str(folder / "manifest.json")
+                f"{len(self.items)} items, manifest says {expected}", source=str(folder / "manifest.json")
             )
         self.lat, self.lng = self.items.lat, self.items.lng
         self.cells = GeoCells(self.lat, self.lng)
@@ -172,8 +204,11 @@ class GalleryVersion:
                 removed = np.load(path).astype(np.int64)
             except ValueError as error:
                 raise CorruptFileError(f"cannot read the removed rows ({error})", source=str(path)) from None
+        entries = self.manifest["segments"]
+        if self.partition is not None:
+            entries, removed = partition_rows(entries, removed, self.partition)
         try:
-            return SegmentSet.open(self.folder.parent.parent / "segments", self.manifest["segments"], removed, self.dim)
+            return SegmentSet.open(self.folder.parent.parent / "segments", entries, removed, self.dim)
         except CorruptFileError as error:
             if error.source is None:
                 raise CorruptFileError(error.message, source=str(self.folder / "manifest.json")) from None
@@ -196,7 +231,9 @@ class GalleryVersion:
     def _read_index(self):
         if self.index_type == "flat":
             return ExactSegments(self.segments.blocks, self.segments.offsets, self.segments.rows)
-        path = self._checked("index.faiss")
+        if self.partitions > 1 and self.partition is None:
+            return None  # each partition has its own index; whole, the city is read for its items
+        path = self._checked(index_file(self.partition))
         # Approximate indexes stay on disk where faiss allows it: a swap maps the new one beside the old.
         flags = 0 if "segments" not in self.manifest else faiss.IO_FLAG_MMAP
         if self.index_type == "hnsw" and flags:
@@ -222,10 +259,12 @@ class GalleryVersion:
         """Bytes that search maps: the descriptor segments (flat) or the index file (file-backed pages)."""
         if isinstance(self.index, ExactSegments):
             return int(sum(block.nbytes for block in self.segments.blocks))
-        return (self.folder / "index.faiss").stat().st_size
+        if self.index is None:
+            return 0
+        return (self.folder / index_file(self.partition)).stat().st_size
 
     def bounding_box(self) -> dict:
-        return self.manifest["bbox"]
+        return partition_view(self.manifest, self.partition)["bbox"]
 
     def check_model(self, model_id: str) -> None:
         if model_id != self.model_id:
@@ -247,6 +286,12 @@ class GalleryVersion:
     ) -> list[list[tuple[float, int]]]:
         """Per query, [(distance, position), ...] ascending. Refuses descriptors of another model."""
         self.check_model(model_id)
+        if self.index is None:
+            raise InputError(
+                f"{self.city} is split into {self.partitions} partitions, each with its own {self.index_type} index: "
+                "search it partition by partition",
+                field="partition",
+            )
         queries = np.atleast_2d(np.asarray(queries, np.float32))
         if queries.shape[1] != self.index.d:
             raise InputError(
@@ -259,6 +304,30 @@ class GalleryVersion:
         return [
             [(float(d), int(p)) for d, p in zip(row_d, row_p) if p >= 0] for row_d, row_p in zip(distances, positions)
         ]
+
+
+def _bbox(items) -> dict:
+    return {
+        "min_lat": float(items.lat.min()),
+        "min_lng": float(items.lng.min()),
+        "max_lat": float(items.lat.max()),
+        "max_lng": float(items.lng.max()),
+    }
+
+
+def _write_index(path: Path, index_type: str, rows: SegmentSet) -> None:
+    """An approximate index over `rows`, trained on a seeded sample and filled chunk by chunk."""
+    count, rng = len(rows.items), np.random.default_rng(0)
+    index = fill_index(
+        index_type,
+        count,
+        rows.dim,
+        lambda n: rows.descriptors(np.sort(rng.choice(count, n, replace=False))),
+        rows.live_chunks(COPY_CHUNK),
+    )
+    faiss.write_index(index, str(path))
+    with open(path, "rb") as handle:
+        os.fsync(handle.fileno())
 
 
 def with_thumbs(items: pa.Table, thumbs: list[bytes | None]) -> pa.Table:
@@ -337,8 +406,8 @@ class GalleryStore:
             )
         return folder
 
-    def open(self, city: str, version: str | None = None) -> GalleryVersion:
-        return GalleryVersion(self._version_folder(city, version))
+    def open(self, city: str, version: str | None = None, partition: int | None = None) -> GalleryVersion:
+        return GalleryVersion(self._version_folder(city, version), partition)
 
     def manifest(self, city: str, version: str | None = None) -> dict:
         """The (current) version's checked manifest, without loading its items or index."""
@@ -354,10 +423,12 @@ class GalleryStore:
         pois: PoiTable | None = None,
         add_to_current: bool = False,
         retire: Sequence[str] = (),
+        partitions: int | None = None,
         progress=None,
     ) -> BuildReport:
         """Publish a version holding `records` (plus the current items when `add_to_current`), without the
-        current version's panoramas whose ids are in `retire`.
+        current version's panoramas whose ids are in `retire`, split into `partitions` (default: as the
+        current version is, else 1; a new count moves every row, vpr.gallery.partitions).
 
         Only items not in the current version with the same model id go through `embedder`;
         a new model id means a full re-embed, never a mix. A record of a retired panorama is a new capture
@@ -424,6 +495,7 @@ class GalleryStore:
             base=base,
             drop=np.concatenate([absent, at[changed]]) if base is not None else np.zeros(0, np.int64),
             fresh=fresh(),
+            partitions=partitions,
         )
         count = self.manifest(city, version)["count"]
         return BuildReport(
@@ -447,19 +519,31 @@ class GalleryStore:
         return BuildReport(city, version, count, 0, count, len(drop), time.monotonic() - started)
 
     def revise(
-        self, city: str, items=(), descriptors=(), *, remove: Iterable[str] = (), index_type: str | None = None
+        self,
+        city: str,
+        items=(),
+        descriptors=(),
+        *,
+        remove: Iterable[str] = (),
+        index_type: str | None = None,
+        partitions: int | None = None,
     ) -> str:
         """Publish the current version changed: without the `remove`d items (keys or panorama ids), with
         `items` and their `descriptors` added (one chunk each, or iterables of chunks as in `publish`),
-        replacing any item of the same key. Unchanged segments are shared; nothing is re-embedded."""
+        replacing any item of the same key, split into `partitions` (default: as it is). Unchanged segments
+        are shared; nothing is re-embedded. `revise(city, partitions=N)` alone re-splits the city."""
         previous = self.open(city)
         doomed = sorted(set(remove))
         drop = np.union1d(
             previous.items.positions_where("key", doomed), previous.items.positions_where("pano_id", doomed)
         )
-        return self._revise(previous, drop=drop, fresh=_chunks(items, descriptors), index_type=index_type)
+        return self._revise(
+            previous, drop=drop, fresh=_chunks(items, descriptors), index_type=index_type, partitions=partitions
+        )
 
-    def _revise(self, previous: GalleryVersion, *, drop, fresh, index_type: str | None = None) -> str:
+    def _revise(
+        self, previous: GalleryVersion, *, drop, fresh, index_type: str | None = None, partitions: int | None = None
+    ) -> str:
         return self._publish(
             previous.city,
             model_id=previous.model_id,
@@ -471,6 +555,7 @@ class GalleryStore:
             drop=drop,
             fresh=fresh,
             replace_keys=True,
+            partitions=partitions,
         )
 
     def rollback(self, city: str, version: str) -> None:
@@ -525,8 +610,10 @@ class GalleryStore:
         index_type: str,
         pois: PoiTable | None = None,
         parent: str | None = None,
+        partitions: int = 1,
     ) -> str:
-        """Write items and their descriptors as a new version, publish it; returns its name.
+        """Write items and their descriptors as a new version, split into `partitions`, publish it; returns
+        its name.
 
         `items` (item dicts or a table of the item columns, vpr.gallery.items) and `descriptors`
         ((N, D) float32) are one chunk each, or two iterables yielding chunks of matching lengths:
@@ -556,6 +643,7 @@ class GalleryStore:
             base=None,
             drop=np.zeros(0, np.int64),
             fresh=all_chunks(),
+            partitions=partitions,
         )
 
     def _publish(
@@ -571,10 +659,15 @@ class GalleryStore:
         drop: np.ndarray,
         fresh: Iterable,
         replace_keys: bool = False,
+        partitions: int | None = None,
     ) -> str:
         """The one way a version is written: `base`'s rows minus the `drop`ped positions (its segments
-        listed again, or copied when mostly dropped), then the `fresh` (items, descriptors) chunks."""
+        listed again, or copied when mostly dropped or split otherwise), then the `fresh` (items,
+        descriptors) chunks, each row into its partition's segments."""
         check_index_type(index_type)
+        if partitions is None:
+            partitions = partitions_of(base.manifest) if base is not None else 1
+        check_partitions(partitions)
         folder = self.city_dir(city) / "versions"
         folder.mkdir(parents=True, exist_ok=True)
         existing = self.versions(city)
@@ -582,7 +675,9 @@ class GalleryStore:
         staging = folder / f".build-{version}-{os.getpid()}"
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
-        writer = SegmentWriter(self.segments_dir(city), dim, self.segment_rows or default_segment_rows(dim))
+        writer = PartitionedWriter(
+            self.segments_dir(city), dim, self.segment_rows or default_segment_rows(dim), partitions
+        )
         try:
             dropped = [np.asarray(drop, np.int64)]
             for chunk_items, chunk in fresh:
@@ -597,12 +692,12 @@ class GalleryStore:
             removed = np.concatenate(removed) if removed else np.zeros(0, np.int64)
             rows = SegmentSet.open(self.segments_dir(city), entries, removed, dim)
             choice, index_type = index_type, index_type_for(index_type, len(rows.items), self.approximate_from)
-            manifest = self._write_version_files(staging, rows, index_type, pois)
+            parts = self._partition_sets(city, entries, removed, dim, partitions)
+            manifest = self._write_version_files(staging, rows, parts, index_type, pois)
         except BaseException:
             writer.abort()
             shutil.rmtree(staging, ignore_errors=True)
             raise
-        lat, lng = rows.items.lat, rows.items.lng
         manifest = {
             "format": FORMAT,
             "city": city,
@@ -615,15 +710,12 @@ class GalleryStore:
             "index_choice": choice,  # what the builder asked for: "auto" follows the size at each revision
             "count": len(rows.items),
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "bbox": {
-                "min_lat": float(lat.min()),
-                "min_lng": float(lng.min()),
-                "max_lat": float(lat.max()),
-                "max_lng": float(lng.max()),
-            },
+            "bbox": _bbox(rows.items),
             "segments": entries,
             "files": manifest,
         }
+        if partitions > 1:
+            manifest["partitions"] = [{"count": len(part.items), "bbox": _bbox(part.items)} for part in parts]
         _fsync_write(staging / "manifest.json", json.dumps(manifest, indent=2).encode())
         os.replace(staging, folder / version)
         self._point_current(city, version)
@@ -639,12 +731,29 @@ class GalleryStore:
         )
         return version
 
+    def _partition_sets(self, city: str, entries: list, removed: np.ndarray, dim: int, partitions: int) -> list:
+        """Each partition's rows of a version being written (none when the city is not split)."""
+        if partitions == 1:
+            return []
+        parts = []
+        for partition in range(partitions):
+            chosen, dead = partition_rows(entries, removed, partition)
+            if not chosen or len(dead) == sum(int(entry["rows"]) for entry in chosen):
+                raise InputError(
+                    f"partition {partition} of {partitions} would hold no item: split {city} into fewer partitions",
+                    field="partitions",
+                )
+            parts.append(SegmentSet.open(self.segments_dir(city), chosen, dead, dim))
+        return parts
+
     @staticmethod
-    def _keep_from(base: GalleryVersion, dropped: np.ndarray, writer: SegmentWriter) -> tuple[list, list]:
+    def _keep_from(base: GalleryVersion, dropped: np.ndarray, writer: PartitionedWriter) -> tuple[list, list]:
         """`base`'s segments for the new version, minus `dropped` positions: the segment entries listed
-        again and their removed rows (numbered in the new version), after copying the live rows of
-        segments that cannot be shared (old format) or would be mostly dead into `writer`."""
+        again and their removed rows (numbered in the new version), after copying into `writer` the live
+        rows of segments that cannot be shared (old format, or split into another number of partitions)
+        or would be mostly dead."""
         segments = base.segments
+        resplit = partitions_of(base.manifest) != writer.partitions
         gone = np.union1d(segments.rows.removed, segments.rows.physical(dropped))
         entries, removed, first_row = [], [], 0
         for block, entry in enumerate(segments.entries):
@@ -653,7 +762,7 @@ class GalleryStore:
             live = (end - start) - len(dead)
             if live == 0:
                 continue
-            if entry is None or 2 * live < end - start:
+            if entry is None or resplit or 2 * live < end - start:
                 for table, descriptors in segments.block_chunks(block, dead, COPY_CHUNK):
                     writer.add(table, descriptors)
                 continue
@@ -663,8 +772,11 @@ class GalleryStore:
         return entries, removed
 
     @staticmethod
-    def _write_version_files(staging: Path, rows: SegmentSet, index_type: str, pois: PoiTable | None) -> dict:
-        """removed.npy, index.faiss (approximate types) and pois.csv into `staging`; their checksums."""
+    def _write_version_files(
+        staging: Path, rows: SegmentSet, parts: list[SegmentSet], index_type: str, pois: PoiTable | None
+    ) -> dict:
+        """removed.npy, the approximate types' index (index.faiss, or one per partition of a split city)
+        and pois.csv into `staging`; their checksums."""
         if not len(rows.items):
             raise InputError("a gallery needs at least one item", field="items")
         if len(rows.rows.removed):
@@ -673,17 +785,8 @@ class GalleryStore:
                 handle.flush()
                 os.fsync(handle.fileno())
         if index_type != "flat":
-            count, rng = len(rows.items), np.random.default_rng(0)
-            index = fill_index(
-                index_type,
-                count,
-                rows.dim,
-                lambda n: rows.descriptors(np.sort(rng.choice(count, n, replace=False))),
-                rows.live_chunks(COPY_CHUNK),
-            )
-            faiss.write_index(index, str(staging / "index.faiss"))
-            with open(staging / "index.faiss", "rb") as handle:
-                os.fsync(handle.fileno())
+            for partition, part in enumerate(parts) if parts else [(None, rows)]:
+                _write_index(staging / index_file(partition), index_type, part)
         if pois is not None and len(pois):
             write_pois(pois, staging / "pois.csv")
         return {path.name: sha256_file(path) for path in sorted(staging.iterdir())}

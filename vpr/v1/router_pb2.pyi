@@ -110,7 +110,7 @@ class ListShardsRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ShardStatus(_message.Message):
-    __slots__ = ("city", "address", "healthy", "gallery_version", "model_id", "bbox", "count", "local_features_preparing", "local_features_ready")
+    __slots__ = ("city", "address", "healthy", "gallery_version", "model_id", "bbox", "count", "local_features_preparing", "local_features_ready", "partition", "partitions")
     CITY_FIELD_NUMBER: _ClassVar[int]
     ADDRESS_FIELD_NUMBER: _ClassVar[int]
     HEALTHY_FIELD_NUMBER: _ClassVar[int]
@@ -120,6 +120,8 @@ class ShardStatus(_message.Message):
     COUNT_FIELD_NUMBER: _ClassVar[int]
     LOCAL_FEATURES_PREPARING_FIELD_NUMBER: _ClassVar[int]
     LOCAL_FEATURES_READY_FIELD_NUMBER: _ClassVar[int]
+    PARTITION_FIELD_NUMBER: _ClassVar[int]
+    PARTITIONS_FIELD_NUMBER: _ClassVar[int]
     city: str
     address: str
     healthy: bool
@@ -129,7 +131,9 @@ class ShardStatus(_message.Message):
     count: int
     local_features_preparing: bool
     local_features_ready: int
-    def __init__(self, city: _Optional[str] = ..., address: _Optional[str] = ..., healthy: _Optional[bool] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ..., count: _Optional[int] = ..., local_features_preparing: _Optional[bool] = ..., local_features_ready: _Optional[int] = ...) -> None: ...
+    partition: int
+    partitions: int
+    def __init__(self, city: _Optional[str] = ..., address: _Optional[str] = ..., healthy: _Optional[bool] = ..., gallery_version: _Optional[str] = ..., model_id: _Optional[str] = ..., bbox: _Optional[_Union[_common_pb2.BoundingBox, _Mapping]] = ..., count: _Optional[int] = ..., local_features_preparing: _Optional[bool] = ..., local_features_ready: _Optional[int] = ..., partition: _Optional[int] = ..., partitions: _Optional[int] = ...) -> None: ...
 
 class ListShardsResponse(_message.Message):
     __slots__ = ("shards",)

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from vpr.v1 import common_pb2 as vpr_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12vpr/v1/shard.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\"\xd1\x01\n\x12ShardSearchRequest\x12(\n\x07queries\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12\t\n\x01k\x18\x02 \x01(\r\x12!\n\x06\x63ircle\x18\x03 \x01(\x0b\x32\x11.vpr.v1.GeoCircle\x12\x11\n\tprecision\x18\x05 \x01(\r\x12%\n\x06rerank\x18\x06 \x01(\x0b\x32\x15.vpr.v1.RerankRequest\x12)\n\x08sequence\x18\x07 \x01(\x0b\x32\x17.vpr.v1.SequenceRequest\"p\n\x13ShardSearchResponse\x12 \n\x07results\x18\x01 \x03(\x0b\x32\x0f.vpr.v1.HitList\x12\x0c\n\x04\x63ity\x18\x02 \x01(\t\x12\x17\n\x0fgallery_version\x18\x03 \x01(\t\x12\x10\n\x08model_id\x18\x04 \x01(\t\"\x12\n\x10ShardInfoRequest\"\x88\x02\n\tShardInfo\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x17\n\x0fgallery_version\x18\x02 \x01(\t\x12\x10\n\x08model_id\x18\x03 \x01(\t\x12\r\n\x05\x63ount\x18\x04 \x01(\x04\x12!\n\x04\x62\x62ox\x18\x05 \x01(\x0b\x32\x13.vpr.v1.BoundingBox\x12\x14\n\x0cmemory_bytes\x18\x06 \x01(\x04\x12\x0e\n\x06loaded\x18\x07 \x01(\x08\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x08 \x01(\r\x12\x12\n\nindex_type\x18\t \x01(\t\x12 \n\x18local_features_preparing\x18\n \x01(\x08\x12\x1c\n\x14local_features_ready\x18\x0b \x01(\x04\" \n\rReloadRequest\x12\x0f\n\x07version\x18\x01 \x01(\t2\xb3\x01\n\x05Shard\x12\x41\n\x06Search\x12\x1a.vpr.v1.ShardSearchRequest\x1a\x1b.vpr.v1.ShardSearchResponse\x12\x33\n\x04Info\x12\x18.vpr.v1.ShardInfoRequest\x1a\x11.vpr.v1.ShardInfo\x12\x32\n\x06Reload\x12\x15.vpr.v1.ReloadRequest\x1a\x11.vpr.v1.ShardInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12vpr/v1/shard.proto\x12\x06vpr.v1\x1a\x13vpr/v1/common.proto\"\xea\x01\n\x12ShardSearchRequest\x12(\n\x07queries\x18\x01 \x01(\x0b\x32\x17.vpr.v1.DescriptorBatch\x12\t\n\x01k\x18\x02 \x01(\r\x12!\n\x06\x63ircle\x18\x03 \x01(\x0b\x32\x11.vpr.v1.GeoCircle\x12\x11\n\tprecision\x18\x05 \x01(\r\x12%\n\x06rerank\x18\x06 \x01(\x0b\x32\x15.vpr.v1.RerankRequest\x12)\n\x08sequence\x18\x07 \x01(\x0b\x32\x17.vpr.v1.SequenceRequest\x12\x17\n\x0fgallery_version\x18\x08 \x01(\t\"p\n\x13ShardSearchResponse\x12 \n\x07results\x18\x01 \x03(\x0b\x32\x0f.vpr.v1.HitList\x12\x0c\n\x04\x63ity\x18\x02 \x01(\t\x12\x17\n\x0fgallery_version\x18\x03 \x01(\t\x12\x10\n\x08model_id\x18\x04 \x01(\t\"\x12\n\x10ShardInfoRequest\"\xc6\x02\n\tShardInfo\x12\x0c\n\x04\x63ity\x18\x01 \x01(\t\x12\x17\n\x0fgallery_version\x18\x02 \x01(\t\x12\x10\n\x08model_id\x18\x03 \x01(\t\x12\r\n\x05\x63ount\x18\x04 \x01(\x04\x12!\n\x04\x62\x62ox\x18\x05 \x01(\x0b\x32\x13.vpr.v1.BoundingBox\x12\x14\n\x0cmemory_bytes\x18\x06 \x01(\x04\x12\x0e\n\x06loaded\x18\x07 \x01(\x08\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x08 \x01(\r\x12\x12\n\nindex_type\x18\t \x01(\t\x12 \n\x18local_features_preparing\x18\n \x01(\x08\x12\x1c\n\x14local_features_ready\x18\x0b \x01(\x04\x12\x11\n\tpartition\x18\x0c \x01(\r\x12\x12\n\npartitions\x18\r \x01(\r\x12\x15\n\rheld_versions\x18\x0e \x03(\t\" \n\rReloadRequest\x12\x0f\n\x07version\x18\x01 \x01(\t2\xb3\x01\n\x05Shard\x12\x41\n\x06Search\x12\x1a.vpr.v1.ShardSearchRequest\x1a\x1b.vpr.v1.ShardSearchResponse\x12\x33\n\x04Info\x12\x18.vpr.v1.ShardInfoRequest\x1a\x11.vpr.v1.ShardInfo\x12\x32\n\x06Reload\x12\x15.vpr.v1.ReloadRequest\x1a\x11.vpr.v1.ShardInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,15 +33,15 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'vpr.v1.shard_pb2', _globals
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SHARDSEARCHREQUEST']._serialized_start=52
-  _globals['_SHARDSEARCHREQUEST']._serialized_end=261
-  _globals['_SHARDSEARCHRESPONSE']._serialized_start=263
-  _globals['_SHARDSEARCHRESPONSE']._serialized_end=375
-  _globals['_SHARDINFOREQUEST']._serialized_start=377
-  _globals['_SHARDINFOREQUEST']._serialized_end=395
-  _globals['_SHARDINFO']._serialized_start=398
-  _globals['_SHARDINFO']._serialized_end=662
-  _globals['_RELOADREQUEST']._serialized_start=664
-  _globals['_RELOADREQUEST']._serialized_end=696
-  _globals['_SHARD']._serialized_start=699
-  _globals['_SHARD']._serialized_end=878
+  _globals['_SHARDSEARCHREQUEST']._serialized_end=286
+  _globals['_SHARDSEARCHRESPONSE']._serialized_start=288
+  _globals['_SHARDSEARCHRESPONSE']._serialized_end=400
+  _globals['_SHARDINFOREQUEST']._serialized_start=402
+  _globals['_SHARDINFOREQUEST']._serialized_end=420
+  _globals['_SHARDINFO']._serialized_start=423
+  _globals['_SHARDINFO']._serialized_end=749
+  _globals['_RELOADREQUEST']._serialized_start=751
+  _globals['_RELOADREQUEST']._serialized_end=783
+  _globals['_SHARD']._serialized_start=786
+  _globals['_SHARD']._serialized_end=965
 # @@protoc_insertion_point(module_scope)
