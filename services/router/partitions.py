@@ -68,7 +68,9 @@ def plan_city(city: str, replicas: list[ShardEndpoint]) -> CityPlan:
     ]
     missing = [p for p, group in enumerate(groups) if not group]
     if missing:
-        return CityPlan(city, refusal=f"no shard serves partition {missing[0]} of the {partitions} of {city}")
+        silent = sum(e.info is None for e in replicas)
+        unknown = f" ({silent} of its shards have not described themselves yet)" if silent else ""
+        return CityPlan(city, refusal=f"no shard serves partition {missing[0]} of the {partitions} of {city}{unknown}")
     version = common_version([[e.info for e in group] for group in groups])
     if version is None:
         holdings = "; ".join(

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from services.router.config import RouterSettings
+from services.router.partitions import common_version
 from services.shard.config import ShardSettings
 from tests.support.cluster import (
     DIM,
@@ -30,7 +31,7 @@ from vpr.gallery.store import GalleryStore
 from vpr.geo import haversine_m
 from vpr.search import SearchOptions
 from vpr.sequence import SequenceOptions
-from vpr.v1 import common_pb2
+from vpr.v1 import common_pb2, shard_pb2
 
 PARTITIONS = 3
 FAST = {"info_refresh_s": 0.05, "registry_refresh_s": 0.1, "reconnect_backoff_max_s": 0.2, "grace_s": 0}
@@ -231,3 +232,19 @@ def test_the_cache_answers_a_split_city_only_for_the_version_its_partitions_hold
     assert dict(response.gallery_versions) == {"milan": new} and not response.cached
     assert all(key.startswith("c") for key in _keys(response.results[0]))
     assert loop.run(client.search(request)).cached
+
+
+def _info(served, *held):
+    return shard_pb2.ShardInfo(gallery_version=served, held_versions=[served, *held])
+
+
+def test_the_version_asked_is_the_newest_every_partition_holds():
+    # a publish under way: partition 0 swapped (keeping v1), partition 1 not yet
+    assert common_version([[_info("v000002", "v000001")], [_info("v000001")]]) == "v000001"
+    # both swapped: the new one, though both still hold the old one
+    assert common_version([[_info("v000002", "v000001")], [_info("v000002", "v000001")]]) == "v000002"
+    # a rollback: both serve v1 again and still hold v2; the version served wins over the newer name
+    assert common_version([[_info("v000001", "v000002")], [_info("v000001", "v000002")]]) == "v000001"
+    # one replica of partition 1 swapped, another not: any replica holding it will do
+    assert common_version([[_info("v000002")], [_info("v000001"), _info("v000002", "v000001")]]) == "v000002"
+    assert common_version([[_info("v000003")], [_info("v000001")]]) is None
