@@ -33,8 +33,8 @@ test: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	# Everything is installed and up, so a database, browser or Prometheus test that cannot run fails instead of
-	# skipping.
-	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 VPR_TEST_REQUIRE_PROMETHEUS=1 $(VENV)/bin/pytest -q
+	# skipping. --durations names the slowest tests in every run, so the suite's growth shows where it comes from.
+	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 VPR_TEST_REQUIRE_PROMETHEUS=1 $(VENV)/bin/pytest -q --durations=20
 
 bench: install
 	$(VENV)/bin/python bench/bench_gardens_point.py
