@@ -626,24 +626,43 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--val-gallery", type=click.Path(exists=True), help="Validation gallery manifest.")
 @click.option("--val-queries", type=click.Path(exists=True), help="Validation queries manifest.")
 @click.option("--synthetic-seed", default=FIRST_TRAINING_SEED, show_default=True, help="Synthetic training city.")
+@click.option(
+    "--method",
+    type=click.Choice(["triplet", "cosface", "arcface"]),
+    default="triplet",
+    show_default=True,
+    help="Triplets with mined negatives, or CosPlace's classification with a CosFace / ArcFace head.",
+)
 @click.option("--input-long-side", type=click.IntRange(min=32), default=None, help="Train at this input size.")
 @click.option("--train-stages", default=2, show_default=True, help="The backbone's last stages trained.")
 @click.option("--epochs", default=5, show_default=True)
 @click.option("--queries-per-epoch", type=click.IntRange(min=1), default=None)
-@click.option("--batch-size", default=4, show_default=True, help="Queries per optimiser step.")
-@click.option("--lr", default=1e-4, show_default=True)
-@click.option("--margin", default=0.1, show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Per step: 4 queries, 32 images.")
+@click.option("--lr", type=float, default=None, help="Trained stages: 1e-4 (triplet, Adam), 1e-3 (SGD).")
+@click.option("--margin", default=0.1, show_default=True, help="Triplet margin, squared L2.")
 @click.option("--dropout", default=0.0, show_default=True)
 @click.option("--cache-refresh", default=1000, show_default=True, help="Queries between mining-cache refreshes.")
 @click.option("--triplet-weight", default=1.0, show_default=True, help="λm: the untouched triplets.")
 @click.option("--fda-band", default=0.0, show_default=True, help="FDA's L (0 = off): day queries night-styled.")
 @click.option("--fda-weight", default=1.0, show_default=True, help="λs: the FDA-styled queries' triplets.")
 @click.option("--revgrad-weight", default=0.0, show_default=True, help="λd: day/night head, gradient reversal.")
+@click.option("--cell-m", default=10.0, show_default=True, help="Classification: cell side M, metres.")
+@click.option("--heading-bin-deg", default=30.0, show_default=True, help="Classification: heading bin α.")
+@click.option("--group-gap", default=5, show_default=True, help="Classification: N cells between a group's.")
+@click.option("--heading-gap", default=2, show_default=True, help="Classification: L bins between a group's.")
+@click.option("--groups", type=click.IntRange(min=1), default=None, help="The largest groups trained (all).")
+@click.option("--min-class-images", default=2, show_default=True, help="Smaller classes are not trained.")
+@click.option("--images-per-epoch", type=click.IntRange(min=1), default=None, help="Classification (all).")
+@click.option("--class-margin", type=float, default=None, help="m: 0.4 (CosFace), 0.5 rad (ArcFace).")
+@click.option("--class-scale", default=30.0, show_default=True, help="s of CosFace / ArcFace.")
+@click.option("--classifier-lr", default=1e-2, show_default=True, help="The classification heads' SGD rate.")
+@click.option("--momentum", default=0.9, show_default=True, help="SGD's (classification).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--max-steps", type=click.IntRange(min=1), default=None)
 @click.pass_obj
 def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_seed, **options):
-    """Fine-tune the model (--model/--checkpoint) with the triplet loss and hard-negative mining."""
+    """Fine-tune the model (--model/--checkpoint): triplets with hard-negative mining, or CosPlace's
+    classification of map cells × heading bins (--method cosface / arcface)."""
     given = [gallery, queries, val_gallery, val_queries]
     if any(given) and not all(given):
         raise click.UsageError("give all of --gallery, --queries, --val-gallery, --val-queries, or none (synthetic)")

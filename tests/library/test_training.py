@@ -170,3 +170,28 @@ def test_a_run_with_fda_and_gradient_reversal_trains(tmp_path, tiny_sets):
     assert [row["epoch"] for row in result.history] == [0, 1] and result.history[1]["loss"] > 0
     state = torch.load(tmp_path / "adapted" / "state.pt", weights_only=False)
     assert state["domain"] is not None and "classify.weight" in state["domain"]
+
+
+def test_a_cosface_run_trains_a_descriptor_model_its_loss_falling_and_resumes(tmp_path, tiny_sets):
+    train_set, val_set = tiny_sets
+    # one group of 30 m cells × 90° bins, so every epoch trains the same classes and the losses compare
+    settings = TrainSettings(
+        out_dir=tmp_path / "cosface", method="cosface", input_long_side=SIDE, epochs=3, batch_size=8,
+        cell_m=30.0, heading_bin_deg=90.0, group_gap=1, heading_gap=1, progress=False,
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    losses = [row["loss"] for row in result.history[1:]]
+    assert len(losses) == 3 and losses[-1] < losses[0], losses
+    state = torch.load(tmp_path / "cosface" / "state.pt", weights_only=False)
+    assert state["heads"] and state["optimizer"]["param_groups"][1]["lr"] == 1e-2  # the heads' own rate
+    assert isinstance(state["optimizer"]["param_groups"][0].get("momentum"), float)  # SGD
+    # the checkpoint is the descriptor model alone, served like a triplet run's
+    checkpoint = read_checkpoint(result.checkpoint)
+    provenance = checkpoint.extra["provenance"]
+    assert provenance["settings"]["method"] == "cosface" and provenance["data"]["groups"] == 1
+    trained = load_model(checkpoint=result.checkpoint)
+    assert trained.model_id == result.model_id and set(checkpoint.state_dict) == set(trained.state_dict())
+    served = Embedder(trained).embed_files([r.path for r in val_set.queries[:2]])
+    assert served.shape == (2, trained.descriptor_dim) and np.allclose(np.linalg.norm(served, axis=1), 1, atol=1e-3)
+    more = train(TrainSettings(**{**settings.__dict__, "epochs": 4}), train_set, val_set)
+    assert [row["epoch"] for row in more.history] == [0, 1, 2, 3, 4]

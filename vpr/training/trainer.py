@@ -1,19 +1,16 @@
-"""`vpr train`: weakly supervised triplet training with NetVLAD-style hard-negative mining.
+"""`vpr train`: fine-tuning a descriptor model by one of two objectives, on the same machinery.
+
+- method "triplet" (vpr.training.triplets): NetVLAD's weakly supervised triplet ranking loss with
+  hard-negative mining, Adam, and optionally day -> night adaptation (FDA, gradient reversal).
+- methods "cosface" and "arcface" (vpr.training.classification): CosPlace's classification of map cells ×
+  heading bins, one group of classes N cells apart per epoch, a margin-based cosine head, SGD. The heads
+  serve training alone: the checkpoint is the descriptor model, as a triplet run's is.
 
 The backbone's first stages stay frozen: their output for every image is computed once and cached, and
 only the last `train_stages` stages (vpr.models backbones' `stages()`: for Lite0 the 1x1 head, then MBConv
 blocks from the last) and the pooling (GeM's p) are trained on those cached maps. That makes a run on the
 CPU practical: each step costs the trained stages alone. Batch norm keeps its pretrained statistics (a
-batch here is one query's dozen images of mixed sizes, too few to estimate them).
-
-Per query (those with a potential positive within 10 m and a negative beyond 25 m; the rest are skipped
-and counted): the best potential positive by the current model, and the hard negatives of
-vpr.training.mining, whose descriptor cache is refreshed every `cache_refresh` queries. The loss is
-vpr.training.loss.triplet_loss, averaged over `batch_size` queries per Adam step, weighted λm. Day -> night
-adaptation (vpr.training.adaptation) adds, with `fda_band`, each day query restyled by a random night
-query's low-frequency amplitude (cached like the others) and its triplet against the same positive and
-negatives, weighted λs; and with `revgrad_weight` (λd), a day/night classifier on the queries' descriptors
-behind gradient reversal.
+batch here is a few images of mixed sizes, too few to estimate them).
 
 Each epoch is validated (R@1 and R@5 at 25 m on the validation set, with the trained model at its input
 size), and so is the starting point (epoch 0); the best R@5, the starting point included, is written as a
@@ -28,6 +25,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import logging
+import math
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -35,34 +33,44 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from vpr.errors import InputError
 from vpr.geo import haversine_m
 from vpr.images import decode_image, resize_long_side
 from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
-from vpr.training.adaptation import DomainHead, fda
-from vpr.training.data import NEGATIVE_M, TrainingSet
-from vpr.training.loss import triplet_loss
-from vpr.training.mining import NegativeMiner
+from vpr.training.classification import ClassificationObjective
+from vpr.training.data import TrainingSet
+from vpr.training.triplets import TripletObjective
 
 log = logging.getLogger(__name__)
 RECALL_RADIUS_M = 25.0
 
 
+METHODS = ("triplet", "cosface", "arcface")
+# What a setting left at None means, by method: the triplet's Adam steps on a few queries (each a dozen
+# images), the classification's SGD steps on a batch of images; the margins are CosPlace's (CosFace) and
+# ArcFace's own.
+METHOD_DEFAULTS = {
+    "triplet": {"lr": 1e-4, "batch_size": 4},
+    "cosface": {"lr": 1e-3, "batch_size": 32, "class_margin": 0.4},
+    "arcface": {"lr": 1e-3, "batch_size": 32, "class_margin": 0.5},
+}
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     out_dir: Path
+    method: str = "triplet"  # "triplet" (NetVLAD), or "cosface" / "arcface" (CosPlace's classification)
     model: str = DEFAULT_MODEL
     checkpoint: Path | None = None  # start from these weights instead of the model's pretrained ones
     input_long_side: int | None = None  # train (and serve) at this input size instead of the model's
     train_stages: int = 2  # the backbone's last stages trained; the earlier ones are frozen and cached
     epochs: int = 5
-    queries_per_epoch: int | None = None  # None: every trainable query, in a new random order each epoch
-    batch_size: int = 4  # queries per optimiser step
-    lr: float = 1e-4
-    margin: float = 0.1  # in squared L2 between unit descriptors
+    queries_per_epoch: int | None = None  # triplet; None: every trainable query, in a new random order each epoch
+    batch_size: int | None = None  # per optimiser step; None: 4 queries (triplet), 32 images (classification)
+    lr: float | None = None  # the trained stages'; None: 1e-4 (triplet, Adam), 1e-3 (classification, SGD)
+    margin: float = 0.1  # triplet: in squared L2 between unit descriptors
     dropout: float = 0.0  # after pooling (a model option: it changes the config, so the model id)
     negatives_pool: int = 1000
     hard_negatives: int = 10
@@ -71,11 +79,28 @@ class TrainSettings:
     fda_band: float = 0.0  # FDA's L (vpr.training.adaptation.fda): 0 = off; each day query also night-styled
     fda_weight: float = 1.0  # λs: the triplets of the FDA-styled queries
     revgrad_weight: float = 0.0  # λd: the day/night head behind gradient reversal; 0 = off
+    # classification (vpr.training.classification); the grid's defaults are CosPlace's
+    cell_m: float = 10.0  # M: square cells of the map, metres
+    heading_bin_deg: float = 30.0  # α: heading bins, degrees (a divisor of 360)
+    group_gap: int = 5  # N: cells between classes of one group
+    heading_gap: int = 2  # L: heading bins between classes of one group that share a cell
+    groups: int | None = None  # the largest groups trained, one per epoch in turn; None: all
+    min_class_images: int = 2  # smaller classes are not trained (CosPlace: 10, on far denser imagery)
+    images_per_epoch: int | None = None  # None: all of the epoch's group's images
+    class_margin: float | None = None  # m; None: 0.4 (CosFace, cosine), 0.5 (ArcFace, radians)
+    class_scale: float = 30.0  # s
+    classifier_lr: float = 1e-2  # the heads' (they start random)
+    momentum: float = 0.9  # SGD's
     seed: int = 0
     max_steps: int | None = None  # stop after this many optimiser steps in all (a bound for tests)
     progress: bool = True
 
     def __post_init__(self):
+        if self.method not in METHODS:
+            raise InputError(f"method must be one of {METHODS}, got {self.method!r}", field="method")
+        for name, value in METHOD_DEFAULTS[self.method].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)  # frozen: resolved once, so provenance records the value
         for name in ("train_stages", "epochs", "batch_size", "negatives_pool", "hard_negatives", "cache_refresh"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name)
@@ -86,6 +111,29 @@ class TrainSettings:
         for name in ("triplet_weight", "fda_weight", "revgrad_weight"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}", field=name)
+        if self.method != "triplet":
+            self._check_classification()
+
+    def _check_classification(self):
+        if self.fda_band or self.revgrad_weight:
+            raise InputError("FDA and gradient reversal ride on the triplet method alone", field="method")
+        if not self.cell_m > 0 or not self.class_scale > 0 or not self.classifier_lr > 0:
+            raise InputError("cell_m, class_scale and classifier_lr must be > 0", field="cell_m")
+        bins = 360.0 / self.heading_bin_deg if self.heading_bin_deg > 0 else 0.0
+        # Bins must tile the circle, and wrap onto the same group pattern, or the last bin and the first
+        # (neighbours) could share a group.
+        if not (bins >= 1 and bins == round(bins)) or round(bins) % self.heading_gap:
+            raise InputError(
+                f"heading_bin_deg must divide 360 into a multiple of heading_gap ({self.heading_gap}) bins",
+                field="heading_bin_deg",
+            )
+        for name in ("group_gap", "heading_gap", "min_class_images"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name)
+        if self.groups is not None and self.groups < 1:
+            raise InputError(f"groups must be >= 1, got {self.groups}", field="groups")
+        if not 0 <= self.class_margin < math.pi / 2 or not 0 <= self.momentum < 1:
+            raise InputError("class_margin must be in [0, π/2) and momentum in [0, 1)", field="class_margin")
 
 
 @dataclass
@@ -93,7 +141,9 @@ class TrainResult:
     checkpoint: Path  # the best epoch's weights
     model_id: str
     history: list[dict] = field(default_factory=list)  # one row per epoch (metrics.csv)
-    skipped_queries: int = 0  # training queries without a potential positive or a negative
+    # triplet: training queries without a potential positive or a negative; classification: training
+    # images in classes too small to train
+    skipped_queries: int = 0
 
 
 def code_commit() -> str:
@@ -170,7 +220,7 @@ def recalls(trainable: Trainable, data: TrainingSet, at=(1, 5)) -> dict[str, flo
     return {f"r@{n}": hits[n] / len(data.queries) for n in at}
 
 
-def _plot(history: list[dict], path: Path) -> None:
+def _plot(history: list[dict], path: Path, method: str) -> None:
     import matplotlib  # noqa: PLC0415 - only the report needs it
 
     matplotlib.use("Agg")
@@ -179,7 +229,7 @@ def _plot(history: list[dict], path: Path) -> None:
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5), dpi=100)
     epochs = [row["epoch"] for row in history]
     left.plot(epochs[1:], [row["loss"] for row in history[1:]], "o-")
-    left.set(xlabel="epoch", ylabel="mean triplet loss")
+    left.set(xlabel="epoch", ylabel=f"mean {method} loss")
     for key in ("val_r@1", "val_r@5"):
         right.plot(epochs, [row[key] for row in history], "o-", label=key)
     right.set(xlabel="epoch", ylabel="recall at 25 m", ylim=(0, 1))
@@ -209,34 +259,12 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         parameter.requires_grad_(True)
     model.eval()  # batch norm keeps its statistics; dropout alone trains
     model.dropout.train()
-    optimizer = torch.optim.Adam(parameters, lr=settings.lr)
 
     paths = [r.path for s in (train_set, val_set) for r in (*s.gallery, *s.queries)]
     trainable = Trainable(model, trained, CachedTrunk(model, frozen, paths, settings.progress))
-    gallery_paths = [r.path for r in train_set.gallery]
-    query_paths = [r.path for r in train_set.queries]
-    night = np.array([str(r.extra.get("night", "")).lower() in ("1", "true") for r in train_set.queries])
-    if (settings.fda_band or settings.revgrad_weight) and not (night.any() and (~night).any()):
-        raise InputError("FDA and gradient reversal need day and night training queries (a `night` column)")
-    styled = {}  # training query -> the key of its night-styled copy (FDA)
-    if settings.fda_band:
-        nights = np.flatnonzero(night)
-        for q in tqdm(np.flatnonzero(~night), desc="FDA night styles", unit="img", disable=not settings.progress):
-            target = trainable.trunk.pixels(query_paths[int(rng.choice(nights))])
-            styled[int(q)] = f"{query_paths[q]}#fda"
-            trainable.trunk.add(styled[int(q)], fda(trainable.trunk.pixels(query_paths[q]), target, settings.fda_band))
-    domain = DomainHead(model.descriptor_dim) if settings.revgrad_weight else None
-    if domain is not None:
-        optimizer.add_param_group({"params": list(domain.parameters())})
-    miner = NegativeMiner(settings.negatives_pool, settings.hard_negatives, settings.seed)
-    usable = train_set.trainable
-    skipped = len(train_set.queries) - len(usable)
-    if not len(usable):
-        raise InputError(f"no training query has a gallery image within 10 m and one beyond {NEGATIVE_M:g} m")
-    if skipped:
-        log.warning(
-            "%d of %d training queries have no potential positive or negative: skipped", skipped, len(query_paths)
-        )
+    kind = TripletObjective if settings.method == "triplet" else ClassificationObjective
+    objective = kind(settings, trainable, train_set, rng, out)
+    optimizer = objective.optimizer(parameters)
 
     history: list[dict] = []
     epoch0, step, best_r5 = 0, 0, -1.0
@@ -246,13 +274,11 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         epoch0, step, best_r5, history = state["epoch"], state["step"], state["best_r5"], state["history"]
-        rng.bit_generator.state, miner.rng.bit_generator.state = state["rng"], state["miner_rng"]
-        miner.previous = state["previous"]
-        if domain is not None and state.get("domain"):
-            domain.load_state_dict(state["domain"])
+        rng.bit_generator.state = state["rng"]
+        objective.load(state)
         log.info("resuming %s after epoch %d", out, epoch0)
     provenance = {
-        "data": {"train": train_set.name, "val": val_set.name},
+        "data": {"train": train_set.name, "val": val_set.name, **objective.describe()},
         "seed": settings.seed,
         "commit": code_commit(),
         "settings": {k: str(v) for k, v in dataclasses.asdict(settings).items()},
@@ -271,46 +297,18 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         # The starting point competes too: a run whose epochs never beat it keeps the starting weights.
         best_r5 = history[0]["val_r@5"]
         save_checkpoint(model, best_path, {**provenance, "epoch": 0, "val": history[0]})
-    since_refresh = settings.cache_refresh  # refresh before the first query
     for epoch in range(epoch0 + 1, settings.epochs + 1):
         if settings.max_steps is not None and step >= settings.max_steps:
             break
         started, losses = time.monotonic(), []
-        order = rng.permutation(usable)[: settings.queries_per_epoch]
+        order = objective.epoch_order(epoch)
         batches = range(0, len(order), settings.batch_size)
         for start in tqdm(batches, desc=f"epoch {epoch}", unit="step", disable=not settings.progress):
-            if since_refresh >= settings.cache_refresh:
-                miner.refresh(trainable.descriptors(gallery_paths), out / "mining-cache.npy")
-                since_refresh = 0
-            batch = order[start : start + settings.batch_size]
             optimizer.zero_grad()
-            total = torch.zeros(())
-            for q in batch:
-                query = trainable([query_paths[q]])[0]
-                with torch.no_grad():
-                    candidates = trainable([gallery_paths[i] for i in train_set.positives[q]])
-                best = train_set.positives[q][int(((candidates - query.detach()) ** 2).sum(dim=1).argmin())]
-                hard = miner.hard_negatives(int(q), query.detach().numpy(), train_set.negatives[q])
-                targets = trainable([gallery_paths[best], *(gallery_paths[i] for i in hard)])
-                total = total + settings.triplet_weight * triplet_loss(query, targets[0], targets[1:], settings.margin)
-                views, domains = [query], [float(night[q])]
-                if int(q) in styled:
-                    shifted = trainable([styled[int(q)]])[0]
-                    total = total + settings.fda_weight * triplet_loss(
-                        shifted, targets[0], targets[1:], settings.margin
-                    )
-                    views.append(shifted)
-                    domains.append(1.0)  # night-styled
-                if domain is not None:
-                    logits = domain(torch.stack(views))
-                    total = total + settings.revgrad_weight * F.binary_cross_entropy_with_logits(
-                        logits, torch.tensor(domains)
-                    )
-            loss = total / len(batch)
+            loss = objective.loss(order[start : start + settings.batch_size])
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-            since_refresh += len(batch)
             step += 1
             if settings.max_steps is not None and step >= settings.max_steps:
                 break
@@ -331,9 +329,7 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
                 "best_r5": best_r5,
                 "history": history,
                 "rng": rng.bit_generator.state,
-                "miner_rng": miner.rng.bit_generator.state,
-                "previous": miner.previous,
-                "domain": domain.state_dict() if domain is not None else None,
+                **objective.state(),
             },
             state_path,
         )
@@ -341,10 +337,10 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
             writer = csv.DictWriter(handle, fieldnames=list(history[0]))
             writer.writeheader()
             writer.writerows(history)
-        _plot(history, out / "metrics.png")
+        _plot(history, out / "metrics.png", settings.method)
     if history[-1]["epoch"] and best_r5 == history[0]["val_r@5"]:
         log.warning(
             "no epoch beat the starting point's validation R@5 (%.3f): %s keeps its weights", best_r5, best_path
         )
     trained_model = load_model(checkpoint=best_path)
-    return TrainResult(best_path, trained_model.model_id, history, skipped)
+    return TrainResult(best_path, trained_model.model_id, history, objective.skipped)
