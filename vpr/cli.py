@@ -652,7 +652,7 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--heading-gap", default=2, show_default=True, help="Classification: L bins between a group's.")
 @click.option("--groups", type=click.IntRange(min=1), default=None, help="The largest groups trained (all).")
 @click.option("--min-class-images", default=2, show_default=True, help="Smaller classes are not trained.")
-@click.option("--images-per-epoch", type=click.IntRange(min=1), default=None, help="Classification (all).")
+@click.option("--images-per-epoch", type=click.IntRange(min=1), default=None, help="Classification (a group once).")
 @click.option("--class-margin", type=float, default=None, help="m: 0.4 (CosFace), 0.5 rad (ArcFace).")
 @click.option("--class-scale", default=30.0, show_default=True, help="s of CosFace / ArcFace.")
 @click.option("--classifier-lr", default=1e-2, show_default=True, help="The classification heads' SGD rate.")

@@ -183,10 +183,14 @@ class ClassificationObjective:
         return {"classes": sizes, "groups": len(self.groups), "headings": self.classes.uses_headings}
 
     def epoch_order(self, epoch: int) -> np.ndarray:
-        """This epoch's group's images (positions into it), in a new random order."""
+        """This epoch's group's images (positions into it), in a new random order; `images_per_epoch`
+        beyond the group's size takes further passes, each in its own order (a group of a small map
+        would otherwise train for a step or two per epoch)."""
         self.group = (epoch - 1) % len(self.groups)
         self.images, self.rows = self.classes.group_images(self.group)
-        return self.rng.permutation(len(self.images))[: self.settings.images_per_epoch]
+        count = self.settings.images_per_epoch or len(self.images)
+        passes = -(-count // len(self.images))
+        return np.concatenate([self.rng.permutation(len(self.images)) for _ in range(passes)])[:count]
 
     def loss(self, batch: np.ndarray) -> torch.Tensor:
         descriptors = self.trainable([self.paths[self.images[i]] for i in batch])

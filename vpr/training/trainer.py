@@ -86,7 +86,7 @@ class TrainSettings:
     heading_gap: int = 2  # L: heading bins between classes of one group that share a cell
     groups: int | None = None  # the largest groups trained, one per epoch in turn; None: all
     min_class_images: int = 2  # smaller classes are not trained (CosPlace: 10, on far denser imagery)
-    images_per_epoch: int | None = None  # None: all of the epoch's group's images
+    images_per_epoch: int | None = None  # None: the epoch's group's images once; more: further passes
     class_margin: float | None = None  # m; None: 0.4 (CosFace, cosine), 0.5 (ArcFace, radians)
     class_scale: float = 30.0  # s
     classifier_lr: float = 1e-2  # the heads' (they start random)
