@@ -152,6 +152,8 @@ class ClassificationObjective:
     margin logits."""
 
     def __init__(self, settings, trainable, train_set, rng: np.random.Generator, out=None):
+        # `out`, the run folder, is every objective's argument (the triplets keep their mining cache
+        # there); this one writes nothing beyond the trainer's files
         self.settings, self.trainable, self.rng = settings, trainable, rng
         records = [*train_set.gallery, *train_set.queries]
         self.paths = [r.path for r in records]
@@ -160,10 +162,9 @@ class ClassificationObjective:
             settings.min_class_images,
         )  # fmt: skip
         self.groups = self.classes.groups[: settings.groups]
-        margin = settings.class_margin
-        dim = trainable.model.descriptor_dim
+        dim, kind = trainable.model.descriptor_dim, settings.method
         self.heads = nn.ModuleList(
-            MarginCosineHead(dim, len(g), settings.method, settings.class_scale, margin) for g in self.groups
+            MarginCosineHead(dim, len(g), kind, settings.class_scale, settings.class_margin) for g in self.groups
         )
         self.skipped = int((self.classes.image_class < 0).sum())  # images of classes too small
         self.group, self.images, self.rows = 0, np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -171,11 +172,10 @@ class ClassificationObjective:
     def optimizer(self, parameters: list) -> torch.optim.Optimizer:
         # The heads start random, so they learn at their own (higher) rate; a head not trained this epoch
         # has no gradient, and SGD leaves it and its momentum alone.
-        momentum = self.settings.momentum
         return torch.optim.SGD(
             [{"params": parameters}, {"params": list(self.heads.parameters()), "lr": self.settings.classifier_lr}],
             lr=self.settings.lr,
-            momentum=momentum,
+            momentum=self.settings.momentum,
         )
 
     def describe(self) -> dict:
