@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import click
+from tqdm import tqdm
 
 from services.config import CliSettings, check_file, effective_toml
 from services.settings import CONFIG_ENV, DescriptorSettings, SettingsError, load_settings
@@ -19,6 +20,8 @@ from vpr.errors import InputError, VPRError
 from vpr.gallery.index import APPROXIMATE_FROM, AUTO, INDEX_TYPES
 from vpr.gallery.partitions import MAX_PARTITIONS
 from vpr.ingest.http_source import fetch_http_panoramas
+from vpr.models.checkpoints import save_checkpoint
+from vpr.multiscale import descriptor_model_id
 from vpr.pixels import PIXEL_MODES
 from vpr.refresh import GallerySource, write_source
 from vpr.sdk import Client, GatewayError
@@ -33,6 +36,7 @@ from vpr.sequence import (
 )
 from vpr.training import TrainingSet, TrainSettings
 from vpr.training import train as train_model
+from vpr.training.compact import COMPACT_DIM, COMPACT_SEEDS, COMPACT_WHITEN, fit_compact
 from vpr.training.synthetic_data import FIRST_TRAINING_SEED, training_city
 from vpr.voting import RANKINGS
 
@@ -700,6 +704,44 @@ def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_s
     )
     result = train_model(settings, train_set, val_set)
     click.echo(dump_json({**dataclasses.asdict(result), "checkpoint": str(result.checkpoint)}))
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of seeds", param_hint="--seeds") from None
+
+
+@cli.command()
+@click.argument("out", type=click.Path(dir_okay=False))
+@click.option("--dim", default=COMPACT_DIM, show_default=True, type=click.IntRange(min=1), help="Descriptor size.")
+@click.option("--whiten/--no-whiten", default=COMPACT_WHITEN, show_default=True, help="PCA-whitening or plain PCA.")
+@click.option("--data", default="var/training-data", show_default=True, type=click.Path(), help="Rendered cities.")
+@click.option("--seeds", default=",".join(map(str, COMPACT_SEEDS)), show_default=True, help="Training cities.")
+@click.option("--panoramas", default=40, show_default=True, type=click.IntRange(min=1), help="Per city.")
+@click.option("--queries", default=120, show_default=True, type=click.IntRange(min=1), help="Per city.")
+@click.pass_obj
+def compact(api: VPR, out, dim, whiten, data, seeds, panoramas, queries):
+    """Fit the model's (--model/--checkpoint) compact projection on the synthetic training cities and write it
+    as a checkpoint OUT: serve it with VPR_CHECKPOINT=OUT on every tier (its model id says the projection)."""
+    spec = api.descriptor
+    sides = spec.long_sides
+    with tqdm(desc="embedding the training cities", unit="img", disable=not api.progress, leave=False) as bar:
+        fitted, provenance = fit_compact(
+            spec.load_model(),
+            data,
+            dim=dim,
+            whiten=whiten,
+            seeds=_seeds(seeds),
+            long_sides=sides,
+            progress=bar.update,
+            panoramas=panoramas,
+            queries=queries,
+        )
+    save_checkpoint(fitted, out, provenance)
+    served = descriptor_model_id(fitted, sides)
+    click.echo(dump_json({"checkpoint": out, "model_id": served, "descriptor_dim": dim, **provenance}))
 
 
 @cli.group("config")

@@ -1,0 +1,66 @@
+"""The compact descriptor: a PCA(-whitening) projection fitted on synthetic training cities, kept in a checkpoint that
+serves as any other (its model id and size say the projection), and `vpr compact` that writes it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tests.library.test_cli import run
+from tests.support.factories import textured_image
+from vpr.embedding import Embedder
+from vpr.images import decode_image
+from vpr.models import load_model
+from vpr.models.checkpoints import read_checkpoint
+from vpr.multiscale import DEFAULT_LONG_SIDES, combine_scales
+from vpr.training.compact import fit_compact, unprojected
+
+TINY = {"seeds": (1000,), "panoramas": 3, "queries": 6}  # 21 crops + 6 queries, two scales: 54 rows
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    base = load_model()
+    model, provenance = fit_compact(base, tmp_path_factory.mktemp("cities"), dim=16, **TINY)
+    return base, model, provenance
+
+
+def test_the_projection_is_part_of_the_model_and_its_id(fitted):
+    base, model, provenance = fitted
+    assert model.descriptor_dim == 16 and base.descriptor_dim == 1280
+    assert model.model_id != base.model_id and "-d16-" in model.model_id
+    assert provenance["projection"] == {"dim": 16, "whiten": True, "fitted_on": "synthetic train-1000", "images": 27}
+    assert provenance["base_model_id"] == base.model_id and provenance["seeds"] == [1000]
+
+
+def test_the_served_descriptor_is_the_projection_of_each_scale_combined(fitted, tmp_path):
+    """What bench/bench_projection.py applies to cached rows is what the served model computes."""
+    base, model, _ = fitted
+    path = tmp_path / "photo.jpg"
+    Image.fromarray(textured_image(7)).save(path)
+    rows = unprojected(base, decode_image(str(path)).pixels)
+    weight, bias = model.projection.weight.detach().numpy(), model.projection.bias.detach().numpy()
+    projected = rows @ weight.T + bias
+    projected /= np.linalg.norm(projected, axis=1, keepdims=True)
+    expected = combine_scales(projected[None])[0]
+    served = Embedder(model, DEFAULT_LONG_SIDES).embed_files([str(path)])[0]
+    assert float(served @ expected) > 0.9999
+
+
+def test_vpr_compact_writes_a_checkpoint_that_serves(tmp_path, capsys):
+    out = tmp_path / "compact.pt"
+    options = ["--seeds", "1000", "--panoramas", "3", "--queries", "6", "--data", str(tmp_path / "cities")]
+    code, stdout, err = run(capsys, "compact", str(out), "--dim", "24", "--no-whiten", *options)
+    assert code == 0, err
+    report = json.loads(stdout)
+    assert report["descriptor_dim"] == 24 and report["projection"]["whiten"] is False
+    assert report["model_id"].endswith("-ms320+512") and "-d24-" in report["model_id"]
+    provenance = read_checkpoint(out).extra["provenance"]
+    assert provenance["projection"]["dim"] == 24 and "commit" in provenance
+    served = load_model(checkpoint=out)
+    assert served.descriptor_dim == 24 and report["model_id"].startswith(served.model_id)
+    code, _, err = run(capsys, "compact", str(out), "--seeds", "12,x")
+    assert code == 2 and "--seeds" in err
