@@ -1,0 +1,105 @@
+"""Distractor descriptors for the scale benchmarks (issue 12, item 5): a generator fitted to real descriptors.
+
+A probabilistic PCA in the descriptors' full dimension: the real rows' mean, their top `rank` principal
+directions with their variances, and isotropic noise of the remaining variance in every other direction
+(so the rows are not confined to the PCA space, which no compression could lose), then L2-normalised as
+served descriptors are. Independent draws of it have no near neighbours, unlike a gallery, where the
+next panorama along a street looks much like this one; so rows come in streets of STREET rows, each a
+step of an AR(1) walk in that distribution (row t+1 = ρ·row t + √(1−ρ²)·fresh, which keeps every row's
+distribution), with ρ fitted so that the median nearest-neighbour distance of generated rows matches the
+fitted rows'. It is seeded chunk by chunk: chunk i is always the same rows, so a brute force over
+10^7 of them regenerates its chunks instead of storing 51 GB. `bench/bench_distractors.py` checks how real
+its rows look before any benchmark trusts them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CHUNK_ROWS = 1 << 16
+STREET = 32  # rows per street walk
+
+
+@dataclass(frozen=True)
+class DistractorGenerator:
+    mean: np.ndarray  # (D,)
+    components: np.ndarray  # (rank, D), orthonormal rows
+    scales: np.ndarray  # (rank,): the standard deviation along each component
+    residual_sigma: float  # per dimension, in the directions the components leave out
+    rho: float = 0.0  # a street's step correlation (0: independent rows)
+    seed: int = 0
+
+    @classmethod
+    def fit(cls, descriptors: np.ndarray, rank: int = 128, seed: int = 0) -> DistractorGenerator:
+        x = np.asarray(descriptors, np.float64)
+        if x.ndim != 2 or len(x) <= rank:
+            raise ValueError(f"fitting rank {rank} needs more than {rank} rows of (n, D), got {x.shape}")
+        mean = x.mean(0)
+        _, singular, vt = np.linalg.svd(x - mean, full_matrices=False)
+        variances = singular**2 / (len(x) - 1)
+        dim = x.shape[1]
+        # the variance left after the top components, spread over the dimensions they leave out
+        residual = variances[rank:].sum() / max(1, dim - rank)
+        generator = cls(
+            mean.astype(np.float32),
+            vt[:rank].astype(np.float32),
+            np.sqrt(np.maximum(variances[:rank] - residual, 0)).astype(np.float32),
+            float(np.sqrt(residual)),
+            0.0,
+            seed,
+        )
+        return generator.with_rho(_fit_rho(generator, np.asarray(descriptors, np.float32)))
+
+    def with_rho(self, rho: float) -> DistractorGenerator:
+        return DistractorGenerator(self.mean, self.components, self.scales, self.residual_sigma, rho, self.seed)
+
+    @property
+    def dim(self) -> int:
+        return len(self.mean)
+
+    def chunk(self, number: int, rows: int = CHUNK_ROWS) -> np.ndarray:
+        """Chunk `number`'s rows, (rows, D) float32 unit vectors; the same for the same seed and number."""
+        rng = np.random.default_rng([self.seed, number])
+        along = _streets(rng.standard_normal((rows, len(self.scales)), dtype=np.float32), self.rho)
+        out = self.mean + (along * self.scales) @ self.components
+        out += _streets(rng.standard_normal((rows, self.dim), dtype=np.float32), self.rho) * self.residual_sigma
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        return out
+
+    def rows(self, count: int, chunk_rows: int = CHUNK_ROWS):
+        """`count` rows, chunk by chunk."""
+        for number, start in enumerate(range(0, count, chunk_rows)):
+            yield self.chunk(number, min(chunk_rows, count - start))
+
+
+def _streets(fresh: np.ndarray, rho: float) -> np.ndarray:
+    """Standard normal rows → AR(1) walks of STREET rows each (still standard normal row by row)."""
+    if rho == 0.0:
+        return fresh
+    out = fresh.copy()
+    keep, add = np.float32(rho), np.float32(np.sqrt(1 - rho * rho))
+    for t in range(1, len(out)):
+        if t % STREET:
+            out[t] = keep * out[t - 1] + add * fresh[t]
+    return out
+
+
+def nearest_median(rows: np.ndarray) -> float:
+    """The median of each row's squared L2 distance to its nearest other row."""
+    gram = rows @ rows.T
+    np.fill_diagonal(gram, -np.inf)
+    return float(np.median(2 - 2 * gram.max(1)))
+
+
+def _fit_rho(generator: DistractorGenerator, real: np.ndarray, steps: int = 20) -> float:
+    """ρ whose generated rows' median nearest-neighbour distance matches `real`'s (bisection: it falls as ρ rises)."""
+    target, low, high = nearest_median(real), 0.0, 0.999
+    for _ in range(steps):
+        rho = (low + high) / 2
+        if nearest_median(generator.with_rho(rho).chunk(0, len(real))) > target:
+            low = rho
+        else:
+            high = rho
+    return (low + high) / 2
