@@ -13,7 +13,11 @@ How it works (all of it batched in torch over the K candidates, no per-candidate
    MULTI_SCALE_SETTINGS, what the cluster serves with its multi-scale 320+512 descriptor, add 320 px
    (`extra_scales`, kept as the LocalFeatures' `levels`), each scale verified on its own and their
    inliers added. Stored as int8
-   (unit vectors × 127) plus the cell coordinates.
+   (unit vectors × 127) plus the cell coordinates (npz). COMPACT_SETTINGS, an option (not served: it
+   loses R@1, README "Re-ranking and evaluation"), store the gallery's 384 + 128 strongest cells as
+   112-bit sign codes in a packed format (about 7 KB a 512² crop) while the query keeps every cell at
+   int8 (`full_query`); `projection` (a PCA shipped as local_pca.npz, vpr.rerank.projection) and
+   `keypoint_score` are further levers bench/bench_local_storage.py measures.
 2. Matches = mutual nearest neighbours between the query's cells and each candidate's cells (cosine).
 3. Geometry = RANSAC over all K candidates at once: `hypotheses` minimal samples per candidate drawn from
    its matches (weighted by match similarity), a model per sample from a batched linear solve (homography:
@@ -31,7 +35,7 @@ take a second, partial pass (to block 10 at 512 px). `settings_for` picks the fr
 global descriptor's scales.
 
 Modules: settings (RerankSettings, the frozen settings), features (LocalFeatures, made from a block's
-map), extractor (LocalFeatureExtractor), cache (LocalFeatureCache), geometry (batched RANSAC),
+map, and their file formats), projection (the shipped PCA), extractor (LocalFeatureExtractor), cache (LocalFeatureCache), geometry (batched RANSAC),
 verification (mutual matches, then RANSAC, per scale) and reranker, which joins them (rerank,
 GalleryReranker). Their public names are re-exported here: import them from vpr.rerank.
 """
@@ -42,6 +46,7 @@ from vpr.rerank.features import LocalFeatures, features_from_map, normalize_illu
 from vpr.rerank.geometry import SAMPLE_SIZE, ransac
 from vpr.rerank.reranker import RERANK_CONFIDENCE_TEMPERATURE, GalleryReranker, RerankResult, global_similarity, rerank
 from vpr.rerank.settings import (
+    COMPACT_SETTINGS,
     GEOMETRIES,
     ILLUMINATIONS,
     LOCAL_CODE_VERSION,
@@ -56,6 +61,7 @@ from vpr.rerank.settings import (
 from vpr.rerank.verification import mutual_matches, verify
 
 __all__ = [
+    "COMPACT_SETTINGS",
     "GEOMETRIES",
     "ILLUMINATIONS",
     "LOCAL_CODE_VERSION",

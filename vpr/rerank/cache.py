@@ -14,12 +14,14 @@ from vpr.rerank.features import LocalFeatures
 
 
 class LocalFeatureCache:
-    """Gallery local features on disk: <root>/<settings_id>/<2 hex>/<sha1(item key, image path)>.npz.
+    """Gallery local features on disk: <root>/<settings_id>/<2 hex>/<sha1(item key, image path)>.npz (an npz
+    archive, or for compact features the packed format, LocalFeatures.to_bytes).
 
     Keyed by item key (the gallery's stable item identity, shared by all its versions, as descriptors
     are) together with the item's image path, so a new capture of a panorama under its old id (a gallery
     refresh writes it to a new path) never reads the old capture's features; and by the extractor's
-    settings id (model id + block + resolution + keypoints + dtype), so a new model or setting never reads
+    settings id (model id + block + resolution + keypoints + dtype + the compact format's fields: projection
+    and its PCA file's hash, full_query, keypoint score), so a new model, setting or format never reads
     stale features. Writes are atomic (temp file + rename)."""
 
     def __init__(self, root: str | Path, extractor: LocalFeatureExtractor, memory_bytes: int = 256 << 20):

@@ -16,6 +16,7 @@ from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
 from vpr.models import VPRModel
 from vpr.rerank.features import LocalFeatures, features_from_map, normalize_illumination
+from vpr.rerank.projection import pca_projection
 from vpr.rerank.settings import LOCAL_CODE_VERSION, RerankSettings, settings_for
 
 
@@ -50,10 +51,18 @@ class LocalFeatureExtractor:
         payload = json.dumps(
             {"v": LOCAL_CODE_VERSION, "model": model.model_id, **settings.extraction_dict()}, sort_keys=True
         )
+        projected = f"-p{settings.projection}" if settings.projection else ""
         self.settings_id = (
-            f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}-"
+            f"b{settings.block}-{settings.long_side}-{settings.max_keypoints or 'all'}{projected}-"
             f"{settings.storage}-{hashlib.sha256(payload.encode()).hexdigest()[:12]}"
         )
+        self.projection = pca_projection(settings.projection) if settings.projection else None
+        if self.projection is not None and self.projection[1].shape[1] != self.channels:
+            raise InputError(
+                f"the shipped PCA is of {self.projection[1].shape[1]} channels, block {settings.block} has "
+                f"{self.channels}",
+                field="projection",
+            )
         self.images_extracted = 0
 
     @property
@@ -91,9 +100,14 @@ class LocalFeatureExtractor:
             x = block(x)
         return x
 
-    def from_map(self, fmap: torch.Tensor) -> LocalFeatures:
+    def from_map(self, fmap: torch.Tensor, query: bool = False) -> LocalFeatures:
+        """A block map -> LocalFeatures; a query's keep every cell at int8 under `full_query` settings."""
         s = self.settings
-        return features_from_map(fmap, self.stride, s.max_keypoints, s.storage, s.transform)
+        if query and s.full_query:
+            return features_from_map(fmap, self.stride, None, "int8", s.transform, self.projection)
+        return features_from_map(
+            fmap, self.stride, s.max_keypoints, s.storage, s.transform, self.projection, s.keypoint_score
+        )
 
     def extract(self, images: Sequence[np.ndarray], query: bool = False) -> list[LocalFeatures]:
         """H×W×3 uint8 images (any sizes) -> LocalFeatures (with their extra scales' levels), one forward
@@ -115,7 +129,7 @@ class LocalFeatureExtractor:
                 chunk = indices[start : start + 8]
                 maps = self.feature_maps(np.stack([prepared[i] for i in chunk]))
                 for i, fmap in zip(chunk, maps):
-                    out[i] = self.from_map(fmap)
+                    out[i] = self.from_map(fmap, query)
                 self.images_extracted += len(chunk)
         return out  # type: ignore[return-value]
 
@@ -142,7 +156,7 @@ class LocalFeatureExtractor:
             parts = []
             for side, extractor in zip(sides, extractors):
                 if side in maps:
-                    parts.append(extractor.from_map(maps[side]))
+                    parts.append(extractor.from_map(maps[side], query=True))
                     extractor.images_extracted += 1
                 else:
                     parts.append(extractor._extract_one_scale([image], query=True)[0])

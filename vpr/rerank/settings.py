@@ -7,10 +7,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from vpr.errors import InputError
+from vpr.rerank.projection import pca_fingerprint
 
 GEOMETRIES = ("homography", "affine", "fundamental", "none")
 ILLUMINATIONS = (None, "clahe", "gamma")
-STORAGE_DTYPES = ("int8", "float16")
+STORAGE_DTYPES = ("int8", "float16", "binary")
+KEYPOINT_SCORES = ("norm", "centred")
 TRANSFORMS = (None, "center", "sqrt", "center_sqrt")
 LOCAL_CODE_VERSION = 1  # hashed into settings ids: bump when extraction semantics change
 
@@ -25,7 +27,16 @@ class RerankSettings:
     # multi-scale 320+512 global descriptor, vpr.multiscale; with a
     # single-scale 320 model it takes a second, partial pass)
     max_keypoints: int | None = None  # keep the N cells with the largest activation norm (None: all)
-    storage: str = "int8"  # "int8" (unit vectors × 127) or "float16"
+    extra_keypoints: int | None = None  # the same at the extra scales (None: max_keypoints)
+    keypoint_score: str = "norm"  # which cells max_keypoints keeps: "norm" (the largest activation norm) or
+    # "centred" (the farthest from the image's mean cell)
+    projection: int | None = None  # project unit descriptors on the first N components of the shipped PCA
+    # (vpr/rerank/local_pca.npz, vpr.rerank.projection; None: all channels)
+    storage: str = "int8"  # "int8" (unit vectors × 127), "float16" or "binary" (signs, 8 a byte)
+    # the query's features (never stored) keep every cell, int8 (projected when the gallery's are), whatever
+    # the gallery's max_keypoints and storage: an asymmetric match of a full query against compact gallery
+    # features (False: the query's are made as the gallery's)
+    full_query: bool = False
     transform: str | None = "center"  # before L2: None | "center" (minus the image's mean cell) | "sqrt"
     # (signed square root) | "center_sqrt"
     illumination: str | None = None  # query-side only: None | "clahe" | "gamma" (not in the cache key)
@@ -64,8 +75,16 @@ class RerankSettings:
             raise InputError(f"storage must be one of {STORAGE_DTYPES}, got {self.storage!r}", field="storage")
         if self.long_side < 32:
             raise InputError(f"long_side must be >= 32, got {self.long_side}", field="long_side")
-        if self.max_keypoints is not None and self.max_keypoints < 8:
-            raise InputError(f"max_keypoints must be None or >= 8, got {self.max_keypoints}", field="max_keypoints")
+        for name in ("max_keypoints", "extra_keypoints"):
+            value = getattr(self, name)
+            if value is not None and value < 8:
+                raise InputError(f"{name} must be None or >= 8, got {value}", field=name)
+        if self.keypoint_score not in KEYPOINT_SCORES:
+            raise InputError(
+                f"keypoint_score must be one of {KEYPOINT_SCORES}, got {self.keypoint_score!r}", field="keypoint_score"
+            )
+        if self.projection is not None and (self.projection < 8 or self.projection % 8):
+            raise InputError(f"projection must be None or a multiple of 8, got {self.projection}", field="projection")
         if self.overtake_ratio < 1 or self.overtake_margin < 0:
             raise InputError(
                 f"overtake_ratio must be >= 1 and overtake_margin >= 0, got {self.overtake_ratio}, "
@@ -84,8 +103,16 @@ class RerankSettings:
 
     def levels(self) -> list[RerankSettings]:
         """One single-scale settings per scale: these, then one per extra scale."""
-        return [dataclasses.replace(self, extra_scales=())] + [
-            dataclasses.replace(self, long_side=side, threshold=self.extra_threshold, extra_scales=())
+        extra = self.max_keypoints if self.extra_keypoints is None else self.extra_keypoints
+        return [dataclasses.replace(self, extra_scales=(), extra_keypoints=None)] + [
+            dataclasses.replace(
+                self,
+                long_side=side,
+                threshold=self.extra_threshold,
+                extra_scales=(),
+                max_keypoints=extra,
+                extra_keypoints=None,
+            )
             for side in self.extra_scales
         ]
 
@@ -99,6 +126,15 @@ class RerankSettings:
         }
         if self.extra_scales:
             out["extra_scales"] = list(self.extra_scales)
+        # the compact formats' fields only when set: the full-size settings keep their ids (and caches)
+        if self.extra_keypoints is not None and self.extra_scales:
+            out["extra_keypoints"] = self.extra_keypoints
+        if self.projection is not None:
+            out["projection"] = [self.projection, pca_fingerprint()]
+        if self.full_query:
+            out["full_query"] = True
+        if self.keypoint_score != "norm" and (self.max_keypoints is not None or self.extra_keypoints is not None):
+            out["keypoint_score"] = self.keypoint_score
         return out
 
     def to_dict(self) -> dict:
@@ -131,3 +167,17 @@ def settings_for(long_sides: Sequence[int]) -> RerankSettings:
     SINGLE_SCALE_SETTINGS."""
     wanted = (MULTI_SCALE_SETTINGS.long_side, *MULTI_SCALE_SETTINGS.extra_scales)
     return MULTI_SCALE_SETTINGS if all(side in tuple(long_sides) for side in wanted) else SINGLE_SCALE_SETTINGS
+
+
+# The compact gallery format (issue 12, item 3), an option, not served: the gallery keeps its 384 (512 px)
+# and 128 (320 px) cells of the largest activation norm as 112-bit sign codes (packed format, about 7.3 KB
+# a Gardens Point frame or a 512² crop against 67 and 119 KB), the query every cell at int8 (full_query),
+# verification and scoring as served. Chosen with bench/bench_local_storage.py on 8 conditions of the
+# validation suite (Gardens Point's three pairs; day_right → night_right at long side 64, day_left →
+# night_right at JPEG 20, day_left → day_right right half cut; synthetic night; repetitive day), as the
+# smallest worst R@1 loss against the full-size features among the variants within 8 KB measured there
+# (2026-12-17): 0.030 (mean −0.006), so it misses "within 0.01 everywhere" and the served default stays
+# MULTI_SCALE_SETTINGS. No PCA is in it (the shipped one, vpr.rerank.projection, is a measured lever).
+COMPACT_SETTINGS = dataclasses.replace(
+    MULTI_SCALE_SETTINGS, max_keypoints=384, extra_keypoints=128, storage="binary", full_query=True
+)

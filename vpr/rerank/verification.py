@@ -57,15 +57,15 @@ def _verify_one_scale(
     if K == 0:
         return np.zeros(0), np.zeros(0)
     m = max(c.count for c in candidates)
-    C = query.descriptors.shape[1]
+    C = query.dims
     cand = torch.zeros(K, m, C)
     cxy = torch.zeros(K, m, 2)
     valid = torch.zeros(K, m, dtype=torch.bool)
     for k, c in enumerate(candidates):
-        if c.descriptors.shape[1] != C:
+        if c.dims != C:
             raise InputError(
-                f"candidate local features have {c.descriptors.shape[1]} channels, the query "
-                f"{C}: extracted with other settings",
+                f"candidate local features have {c.dims} channels ({c.descriptors.dtype}), the query "
+                f"{C} ({query.descriptors.dtype}): extracted with other settings",
                 field="local_features",
             )
         cand[k, : c.count] = c.float_descriptors()
