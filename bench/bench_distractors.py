@@ -89,6 +89,7 @@ def main() -> None:
     api = VPR(store=args.cache / "store", progress=False)
     training = training_cities(args.cache / "training", (1000, 1001, 1002, 1003))
     fit = project(rows.many([r.path for r in training.gallery + training.queries]), None)
+    fit_gallery = fit[: len(training.gallery)]
     suite = conditions(args.cache / "synthetic", n_queries=60, log=lambda *_: None)
     crops = []
     for condition in {c.city: c for c in suite}.values():
@@ -101,7 +102,7 @@ def main() -> None:
         "suite crops + Gardens Point": np.concatenate([suite_rows, gp_rows]),
     }
     rows.save()
-    generator = DistractorGenerator.fit(fit, rank=args.rank)
+    generator = DistractorGenerator.fit(fit, rank=args.rank, gallery=fit_gallery)
     print(
         f"generator: rank {args.rank} fitted on {len(fit)} training-city rows; residual σ {generator.residual_sigma:.5f}"
     )

@@ -6,8 +6,8 @@ directions with their variances, and isotropic noise of the remaining variance i
 served descriptors are. Independent draws of it have no near neighbours, unlike a gallery, where the
 next panorama along a street looks much like this one; so rows come in streets of STREET rows, each a
 step of an AR(1) walk in that distribution (row t+1 = ρ·row t + √(1−ρ²)·fresh, which keeps every row's
-distribution), with ρ fitted so that the median nearest-neighbour distance of generated rows matches the
-fitted rows'. It is seeded chunk by chunk: chunk i is always the same rows, so a brute force over
+distribution), with ρ fitted so that the median nearest-neighbour distance of generated rows matches a
+fitted gallery's. It is seeded chunk by chunk: chunk i is always the same rows, so a brute force over
 10^7 of them regenerates its chunks instead of storing 51 GB. `bench/bench_distractors.py` checks how real
 its rows look before any benchmark trusts them.
 """
@@ -32,7 +32,11 @@ class DistractorGenerator:
     seed: int = 0
 
     @classmethod
-    def fit(cls, descriptors: np.ndarray, rank: int = 128, seed: int = 0) -> DistractorGenerator:
+    def fit(
+        cls, descriptors: np.ndarray, rank: int = 128, seed: int = 0, gallery: np.ndarray | None = None
+    ) -> DistractorGenerator:
+        """Fitted to `descriptors`; the streets' ρ to `gallery` (default: the same rows), the rows the
+        distractors stand for: a gallery's crops lie closer together than photos taken anywhere."""
         x = np.asarray(descriptors, np.float64)
         if x.ndim != 2 or len(x) <= rank:
             raise ValueError(f"fitting rank {rank} needs more than {rank} rows of (n, D), got {x.shape}")
@@ -50,7 +54,8 @@ class DistractorGenerator:
             0.0,
             seed,
         )
-        return generator.with_rho(_fit_rho(generator, np.asarray(descriptors, np.float32)))
+        like = descriptors if gallery is None else gallery
+        return generator.with_rho(_fit_rho(generator, np.asarray(like, np.float32)))
 
     def with_rho(self, rho: float) -> DistractorGenerator:
         return DistractorGenerator(self.mean, self.components, self.scales, self.residual_sigma, rho, self.seed)
