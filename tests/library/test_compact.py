@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from tests.library.test_cli import run
@@ -14,9 +15,11 @@ from tests.support.factories import textured_image
 from vpr.embedding import Embedder
 from vpr.images import decode_image
 from vpr.models import load_model
-from vpr.models.checkpoints import read_checkpoint
+from vpr.models.checkpoints import read_checkpoint, save_checkpoint
 from vpr.multiscale import DEFAULT_LONG_SIDES, combine_scales
+from vpr.training import TrainSettings, train
 from vpr.training.compact import fit_compact, unprojected
+from vpr.training.synthetic_data import training_city
 
 TINY = {"seeds": (1000,), "panoramas": 3, "queries": 6}  # 21 crops + 6 queries, two scales: 54 rows
 
@@ -64,3 +67,28 @@ def test_vpr_compact_writes_a_checkpoint_that_serves(tmp_path, capsys):
     assert served.descriptor_dim == 24 and report["model_id"].startswith(served.model_id)
     code, _, err = run(capsys, "compact", str(out), "--seeds", "12,x")
     assert code == 2 and "--seeds" in err
+
+
+def test_training_a_compact_model_refits_its_projection(fitted, tmp_path, tmp_path_factory):
+    """The projection is frozen while the trunk's last stages train; after the run it is fitted again for the
+    trained weights, so best.pt's id says the new projection."""
+    _, model, _ = fitted
+    start = tmp_path / "compact.pt"
+    save_checkpoint(model, start)
+    folder = tmp_path_factory.mktemp("training-cities")
+    small = dict(panoramas=4, pano_height=256, query_size=(160, 120))
+    train_set, val_set = (
+        training_city(folder, 1000, queries=12, **small),
+        training_city(folder, 1001, queries=6, **small),
+    )
+    settings = TrainSettings(
+        out_dir=tmp_path / "run", checkpoint=start, input_long_side=160, epochs=1, queries_per_epoch=4,
+        batch_size=2, negatives_pool=20, max_steps=2, progress=False, projection_long_sides=(160,),
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    trained = load_model(checkpoint=result.checkpoint)
+    assert trained.descriptor_dim == 16 and trained.config.whiten
+    assert not torch.equal(trained.projection.weight, model.projection.weight)
+    refit = read_checkpoint(result.checkpoint).extra["provenance"]["projection_refitted"]
+    assert refit == {"on": train_set.name, "images": 40, "long_sides": [160]}
+    assert result.model_id == trained.model_id

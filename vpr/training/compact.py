@@ -18,8 +18,8 @@ import torch
 from vpr.images import decode_image, resize_long_side
 from vpr.models.model import VPRModel, fit_projection
 from vpr.multiscale import DEFAULT_LONG_SIDES
+from vpr.training.provenance import code_commit
 from vpr.training.synthetic_data import training_cities
-from vpr.training.trainer import code_commit
 
 COMPACT_DIM = 768
 COMPACT_WHITEN = True

@@ -26,7 +26,6 @@ import csv
 import dataclasses
 import logging
 import math
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,8 +38,13 @@ from vpr.errors import InputError
 from vpr.geo import haversine_m
 from vpr.images import decode_image, resize_long_side
 from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
+from vpr.models.checkpoints import read_checkpoint
+from vpr.models.model import fit_projection
+from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.training.classification import ClassificationObjective
+from vpr.training.compact import unprojected
 from vpr.training.data import TrainingSet
+from vpr.training.provenance import code_commit
 from vpr.training.triplets import TripletObjective
 
 log = logging.getLogger(__name__)
@@ -72,6 +76,8 @@ class TrainSettings:
     lr: float | None = None  # the trained stages'; None: 1e-4 (triplet, Adam), 1e-3 (classification, SGD)
     margin: float = 0.1  # triplet: in squared L2 between unit descriptors
     dropout: float = 0.0  # after pooling (a model option: it changes the config, so the model id)
+    # a compact model's projection is refitted after training, on the training images at these scales
+    projection_long_sides: tuple[int, ...] = DEFAULT_LONG_SIDES
     negatives_pool: int = 1000
     hard_negatives: int = 10
     cache_refresh: int = 1000  # queries between refreshes of the mining cache
@@ -144,15 +150,6 @@ class TrainResult:
     # triplet: training queries without a potential positive or a negative; classification: training
     # images in classes too small to train
     skipped_queries: int = 0
-
-
-def code_commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
 
 
 class CachedTrunk:
@@ -343,4 +340,21 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
             "no epoch beat the starting point's validation R@5 (%.3f): %s keeps its weights", best_r5, best_path
         )
     trained_model = load_model(checkpoint=best_path)
+    if trained_model.projection is not None:
+        trained_model = refit_projection(trained_model, train_set, settings.projection_long_sides, best_path)
     return TrainResult(best_path, trained_model.model_id, history, objective.skipped)
+
+
+def refit_projection(model, train_set: TrainingSet, long_sides, best_path: Path):
+    """A compact model's projection (vpr.training.compact) was fitted to the starting weights, and training
+    leaves it frozen: fit it again, to the same size and kind, for the trained weights, on the training
+    images at the served scales, and write best.pt again, its id now saying the new projection. The
+    validation R@5 in the history was measured with the old projection."""
+    records = [*train_set.gallery, *train_set.queries]
+    rows = np.concatenate([unprojected(model, decode_image(r.path).pixels, long_sides) for r in records])
+    refitted = fit_projection(model, rows, model.config.projection_dim, model.config.whiten)
+    provenance = read_checkpoint(best_path).extra["provenance"]
+    provenance["projection_refitted"] = {"on": train_set.name, "images": len(records), "long_sides": list(long_sides)}
+    save_checkpoint(refitted, best_path, provenance)
+    log.info("refitted the %d-d projection of %s for its trained weights", model.config.projection_dim, best_path)
+    return refitted
