@@ -98,17 +98,20 @@ def main() -> None:
     walks = ("day_left", "day_right", "night_right")
     gp_rows = project(rows.many([r.path for walk in walks for r in read_images(args.data / f"{walk}.csv")]), None)
     real_sets = {
+        "training-city crops (the fit)": fit_gallery,
         "suite gallery crops": suite_rows,
         "suite crops + Gardens Point": np.concatenate([suite_rows, gp_rows]),
     }
     rows.save()
     generator = DistractorGenerator.fit(fit, rank=args.rank, gallery=fit_gallery)
     print(
-        f"generator: rank {args.rank} fitted on {len(fit)} training-city rows; residual σ {generator.residual_sigma:.5f}"
+        f"generator: rank {args.rank} fitted on {len(fit)} training-city rows; residual σ "
+        f"{generator.residual_sigma:.5f}; streets fitted to {len(fit_gallery)} of their crops: median ρ "
+        f"{generator.rho:.3f}, spread {generator.spread}"
     )
     header = "".join(f"{'nn d p' + str(p):>10}" for p in PERCENTILES) + f"{'IVF-PQ 10-R@10':>16}"
     print(f"{'set':<40}{'rows':>6}{header}")
-    report = {"rank": args.rank, "fit_rows": len(fit), "rho": generator.rho, "sets": {}}
+    report = {"rank": args.rank, "fit_rows": len(fit), "rho": generator.rho, "spread": generator.spread, "sets": {}}
     for name, real in real_sets.items():
         generated = next(generator.rows(len(real), chunk_rows=len(real)))
         for label, data in ((f"{name}, real", real), (f"{name}, generated", generated)):

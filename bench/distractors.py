@@ -14,6 +14,7 @@ its rows look before any benchmark trusts them.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +29,8 @@ class DistractorGenerator:
     components: np.ndarray  # (rank, D), orthonormal rows
     scales: np.ndarray  # (rank,): the standard deviation along each component
     residual_sigma: float  # per dimension, in the directions the components leave out
-    rho: float = 0.0  # a street's step correlation (0: independent rows)
+    rho: float = 0.0  # the median street's step correlation (0: independent rows)
+    spread: float = 0.0  # a street's 1 − ρ is the median's times exp(spread · a standard normal)
     seed: int = 0
 
     @classmethod
@@ -51,14 +53,12 @@ class DistractorGenerator:
             vt[:rank].astype(np.float32),
             np.sqrt(np.maximum(variances[:rank] - residual, 0)).astype(np.float32),
             float(np.sqrt(residual)),
-            0.0,
-            seed,
+            seed=seed,
         )
-        like = descriptors if gallery is None else gallery
-        return generator.with_rho(_fit_rho(generator, np.asarray(like, np.float32)))
+        return _fit_streets(generator, np.asarray(descriptors if gallery is None else gallery, np.float32))
 
-    def with_rho(self, rho: float) -> DistractorGenerator:
-        return DistractorGenerator(self.mean, self.components, self.scales, self.residual_sigma, rho, self.seed)
+    def with_streets(self, rho: float, spread: float) -> DistractorGenerator:
+        return dataclasses.replace(self, rho=rho, spread=spread)
 
     @property
     def dim(self) -> int:
@@ -67,9 +67,11 @@ class DistractorGenerator:
     def chunk(self, number: int, rows: int = CHUNK_ROWS) -> np.ndarray:
         """Chunk `number`'s rows, (rows, D) float32 unit vectors; the same for the same seed and number."""
         rng = np.random.default_rng([self.seed, number])
-        along = _streets(rng.standard_normal((rows, len(self.scales)), dtype=np.float32), self.rho)
+        gap = (1 - self.rho) * np.exp(self.spread * rng.standard_normal(-(-rows // STREET)))
+        rhos = np.clip(1 - gap, 0.0, 0.999)
+        along = _streets(rng.standard_normal((rows, len(self.scales)), dtype=np.float32), rhos)
         out = self.mean + (along * self.scales) @ self.components
-        out += _streets(rng.standard_normal((rows, self.dim), dtype=np.float32), self.rho) * self.residual_sigma
+        out += _streets(rng.standard_normal((rows, self.dim), dtype=np.float32), rhos) * self.residual_sigma
         out /= np.linalg.norm(out, axis=1, keepdims=True)
         return out
 
@@ -79,32 +81,42 @@ class DistractorGenerator:
             yield self.chunk(number, min(chunk_rows, count - start))
 
 
-def _streets(fresh: np.ndarray, rho: float) -> np.ndarray:
-    """Standard normal rows → AR(1) walks of STREET rows each (still standard normal row by row)."""
-    if rho == 0.0:
-        return fresh
+def _streets(fresh: np.ndarray, rhos: np.ndarray) -> np.ndarray:
+    """Standard normal rows → AR(1) walks of STREET rows each, street s stepping with rhos[s] (still standard
+    normal row by row)."""
     out = fresh.copy()
-    keep, add = np.float32(rho), np.float32(np.sqrt(1 - rho * rho))
     for t in range(1, len(out)):
         if t % STREET:
-            out[t] = keep * out[t - 1] + add * fresh[t]
+            rho = np.float32(rhos[t // STREET])
+            out[t] = rho * out[t - 1] + np.sqrt(1 - rho * rho) * fresh[t]
     return out
 
 
-def nearest_median(rows: np.ndarray) -> float:
-    """The median of each row's squared L2 distance to its nearest other row."""
+def nearest_distances(rows: np.ndarray) -> np.ndarray:
+    """Each row's squared L2 distance to its nearest other row."""
     gram = rows @ rows.T
     np.fill_diagonal(gram, -np.inf)
-    return float(np.median(2 - 2 * gram.max(1)))
+    return 2 - 2 * gram.max(1)
 
 
-def _fit_rho(generator: DistractorGenerator, real: np.ndarray, steps: int = 20) -> float:
-    """ρ whose generated rows' median nearest-neighbour distance matches `real`'s (bisection: it falls as ρ rises)."""
-    target, low, high = nearest_median(real), 0.0, 0.999
-    for _ in range(steps):
-        rho = (low + high) / 2
-        if nearest_median(generator.with_rho(rho).chunk(0, len(real))) > target:
-            low = rho
-        else:
-            high = rho
-    return (low + high) / 2
+SPREADS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
+
+
+def _fit_streets(generator: DistractorGenerator, real: np.ndarray, steps: int = 16) -> DistractorGenerator:
+    """For each spread in SPREADS, the median ρ whose generated rows' median nearest-neighbour distance
+    matches `real`'s (bisection: it falls as ρ rises); of those, the one whose 10th and 90th percentiles
+    come nearest to `real`'s, in log distance."""
+    target = np.log(np.percentile(nearest_distances(real), (10, 50, 90)))
+    best, best_error = generator, np.inf
+    for spread in SPREADS:
+        low, high = 0.0, 0.999
+        for _ in range(steps):
+            rho = (low + high) / 2
+            made = np.log(np.median(nearest_distances(generator.with_streets(rho, spread).chunk(0, len(real)))))
+            low, high = (rho, high) if made > target[1] else (low, rho)
+        candidate = generator.with_streets((low + high) / 2, spread)
+        made = np.log(np.percentile(nearest_distances(candidate.chunk(0, len(real))), (10, 50, 90)))
+        error = float(((made - target) ** 2).sum())
+        if error < best_error:
+            best, best_error = candidate, error
+    return best
