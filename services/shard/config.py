@@ -43,7 +43,8 @@ class ShardSettings(ServiceSettings, DescriptorSettings):
     # A city split into partitions (vpr.gallery.partitions) has a shard (with its replicas) per partition;
     # the router asks every partition and merges them, all at one version of the city. So a partition's
     # shard keeps its previous version after a swap until routers ask for the new one, which they do
-    # once every partition holds it; it is dropped `previous_grace_s` after the first such request.
+    # once every partition holds it; it is dropped `previous_grace_s` after the first such request, or
+    # `previous_max_s` after the swap.
     partition: int | None = Field(
         None, ge=0, description="the partition of a split city this shard serves; None: the whole city"
     )
@@ -52,6 +53,10 @@ class ShardSettings(ServiceSettings, DescriptorSettings):
         ge=0,
         description="how long a partition's shard still serves its previous version after a swap, "
         "counted from the first search that asked for the new one",
+    )
+    # A shard nobody searches is never asked for the new version: it lets the previous one go after this long.
+    previous_max_s: float = Field(
+        300.0, ge=0, description="the longest a partition's shard keeps its previous version after a swap, asked or not"
     )
     # Registration in Redis so routers find this shard without a static file (vpr/cluster/discovery.py).
     registry_redis_url: str | None = Field(None, description="e.g. redis://127.0.0.1:6379/0; None: no registration")

@@ -105,6 +105,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         # settings' partition says why); `newest_asked_at` is when a search first named `gallery`'s version.
         self.previous: GalleryVersion | None = None
         self.newest_asked_at: float | None = None
+        self.swapped_at = 0.0
         self.manifest: dict | None = None  # the version served (or to be loaded on the first search)
         self.memory_bytes = 0
         self.last_used = clock()
@@ -195,7 +196,7 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             memory = await asyncio.to_thread(lambda: opened.memory_bytes)
             previous = self.gallery.version if self.gallery else None
             if self.settings.partition is not None and self.gallery is not None:
-                self.previous, self.newest_asked_at = self.gallery, None
+                self.previous, self.newest_asked_at, self.swapped_at = self.gallery, None, self.clock()
             self.gallery, self.memory_bytes = opened, max(0, memory)
             self._point_at(opened.manifest)
             INDEX_LOADED.labels(self.city).set(1)
@@ -243,10 +244,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         return True
 
     def check_previous(self) -> bool:
-        """Drop the previous version `previous_grace_s` after a search first asked for the new one; True
-        when it was dropped."""
-        asked = self.newest_asked_at
-        if self.previous is None or asked is None or self.clock() - asked < self.settings.previous_grace_s:
+        """Drop the previous version `previous_grace_s` after a search first asked for the new one, or
+        `previous_max_s` after the swap; True when it was dropped."""
+        if self.previous is None:
+            return False
+        asked, now = self.newest_asked_at, self.clock()
+        moved_on = asked is not None and now - asked >= self.settings.previous_grace_s
+        if not moved_on and now - self.swapped_at < self.settings.previous_max_s:
             return False
         log.info("%s: dropping %s, routers ask for %s", self.city, self.previous.version, self.gallery.version)
         self.previous = None

@@ -248,3 +248,28 @@ def test_the_version_asked_is_the_newest_every_partition_holds():
     # one replica of partition 1 swapped, another not: any replica holding it will do
     assert common_version([[_info("v000002")], [_info("v000001"), _info("v000002", "v000001")]]) == "v000002"
     assert common_version([[_info("v000003")], [_info("v000001")]]) is None
+
+
+class _Clock:
+    now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_partition_nobody_searches_lets_its_previous_version_go(loop, city, tmp_path):
+    clock = _Clock()
+    settings = ShardSettings(verify_model=False, store_root=tmp_path / "store", city="milan", partition=0, grace_s=0)
+    shard, address = loop.start_shard(settings.model_copy(update={"watch_interval_s": 0}), clock=clock)
+    try:
+        new = publish(
+            city["store"], "milan", *random_city(np.random.default_rng(4), "milan", 300), tag="e", partitions=3
+        )
+        assert list(loop.run(_reload(address)).held_versions) == [new, "v000001"]
+        clock.now += 299
+        assert not shard.servicer.check_previous()
+        clock.now += 2  # previous_max_s (300 s) after the swap, though no search asked for the new version
+        assert shard.servicer.check_previous()
+        assert list(_shard_infos(loop, [address])[0].held_versions) == [new]
+    finally:
+        loop.run(shard.stop(0))
