@@ -51,7 +51,7 @@ def test_ivf_pq_hits_carry_exact_distances_and_merge_with_a_flat_city(tmp_path):
         distances = [d for d, _ in row]
         assert distances == sorted(distances)
         np.testing.assert_allclose(distances, truth[q, [p for _, p in row]], rtol=1e-4, atol=1e-5)
-    # re-scoring RESCORE_FACTOR·k candidates finds at least as many true neighbours as the codes alone
+    # re-scoring RESCORE_BY_PRECISION[p]·k candidates finds at least as many true neighbours as the codes alone
     exact_top = np.argsort(truth, axis=1)[:, :10]
     _, raw = turin.index.search(queries, 10)
     recall = np.mean([len(set(exact_top[q]) & {p for _, p in row}) / 10 for q, row in enumerate(found)])

@@ -22,10 +22,12 @@ INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
 # From this many crops a city is searched through IVF-PQ, below it exactly (GalleryStore's approximate_from).
 APPROXIMATE_FROM = 1_000_000
-# IVF-PQ distances are of the compressed codes: fetch this many times k, re-score them exactly, keep k.
-RESCORE_FACTOR = 4
-# precision 0 (fastest) .. 5 (most accurate)
-NPROBE_BY_PRECISION = (1, 2, 4, 8, 16, 64)
+# precision 0 (fastest) .. 5 (most accurate). IVF-PQ distances are of the compressed codes: fetch
+# RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were chosen by
+# bench/bench_scale.py's 10-recall@10 against exact search at 10^6 crops (the README has the figures):
+# more re-scored candidates lift it where more lists alone do not.
+NPROBE_BY_PRECISION = (4, 8, 16, 64, 128, 256)
+RESCORE_BY_PRECISION = (8, 8, 16, 32, 32, 64)
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
@@ -193,7 +195,7 @@ def search(
 
     With `allowed_ids`, faiss only ever visits those items (an ID selector), never the
     whole city followed by a post-filter. With `descriptors` (the stored vectors by position), an IVF-PQ
-    index's RESCORE_FACTOR·k candidates are re-scored exactly: every distance returned is then exact, so
+    index's RESCORE_BY_PRECISION[precision]·k candidates are re-scored exactly: every distance returned is then exact, so
     cities of any index type merge by the same distance.
     """
     queries = np.ascontiguousarray(queries, dtype=np.float32)
@@ -215,7 +217,7 @@ def search(
     params = search_params(index, precision, selector)
     if descriptors is None or not isinstance(faiss.downcast_index(_ivf(index)), faiss.IndexIVFPQ):
         return index.search(queries, k, params=params)
-    fetched = min(k * RESCORE_FACTOR, index.ntotal if allowed_ids is None else len(allowed_ids))
+    fetched = min(k * RESCORE_BY_PRECISION[precision], index.ntotal if allowed_ids is None else len(allowed_ids))
     _, positions = index.search(queries, fetched, params=params)
     distances = exact_distances(queries, positions, descriptors)
     order = np.argsort(distances, axis=1, kind="stable")[:, :k]
