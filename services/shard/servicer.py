@@ -191,7 +191,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             started = time.perf_counter()
             manifest = await asyncio.to_thread(self.store.manifest, self.city, version)
             self.check_partition(manifest)
-            opened = await asyncio.to_thread(self.store.open, self.city, version, self.settings.partition)
+            # the version whose split was checked, even if CURRENT moves meanwhile
+            opened = await asyncio.to_thread(self.store.open, self.city, manifest["version"], self.settings.partition)
             await asyncio.to_thread(self.check_model, opened.manifest)
             memory = await asyncio.to_thread(lambda: opened.memory_bytes)
             previous = self.gallery.version if self.gallery else None
@@ -252,7 +253,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         moved_on = asked is not None and now - asked >= self.settings.previous_grace_s
         if not moved_on and now - self.swapped_at < self.settings.previous_max_s:
             return False
-        log.info("%s: dropping %s, routers ask for %s", self.city, self.previous.version, self.gallery.version)
+        why = "routers ask for the new one" if moved_on else f"{self.settings.previous_max_s:.0f} s after the swap"
+        log.info("%s: dropping %s (serving %s): %s", self.city, self.previous.version, self.gallery.version, why)
         self.previous = None
         return True
 
