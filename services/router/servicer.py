@@ -57,6 +57,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         self.cache = cache
         self.tracker = tracker
         self.sequences = SequenceFrames()  # online sequences' frames (SearchFrame)
+        self._counted: set[str] = set()  # cities whose per-city counters exist (see _count_cities)
 
     def _check(self, request: router_pb2.RouterSearchRequest) -> SearchOptions:
         """Library validation of the request (field names and allowed values in the messages)."""
@@ -133,6 +134,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             await abort(context, grpc.StatusCode.FAILED_PRECONDITION, mixed)
         selected = self._select(request)
         FANOUT_WIDTH.observe(len(selected))
+        self._count_cities(selected)
         plans = [plan_city(city, self.registry.replicas(city)) for city in selected]
         split = [plan.city for plan in plans if plan.parts and plan.parts[0].partition is not None]
         if request.HasField("sequence") and split:
@@ -246,6 +248,14 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             # Keyed by the versions that actually answered, so an entry's key always matches its content.
             await self.cache.set(cache_key(request), response.SerializeToString())
         return response
+
+    def _count_cities(self, cities: list[str]) -> None:
+        """Start each city's hedge, failover and failure counters at 0 the first time it is asked: a counter
+        first exported at 1 has no earlier sample, so Prometheus's rate() never sees that first event."""
+        for city in set(cities) - self._counted:
+            for counter in (HEDGES, FAILOVERS, SHARD_FAILURES):
+                counter.labels(city)
+            self._counted.add(city)
 
     async def _cached(self, request, plans: list[CityPlan]) -> router_pb2.RouterSearchResponse | None:
         """The cached answer, if the versions it came from are those the cities would be asked for now.

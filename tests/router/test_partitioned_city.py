@@ -11,6 +11,7 @@ import faiss
 import grpc
 import numpy as np
 import pytest
+from prometheus_client import REGISTRY
 
 from services.router.config import RouterSettings
 from services.router.partitions import common_version
@@ -110,6 +111,9 @@ def test_a_split_city_answers_exactly_as_the_whole_city(loop, city, start):
         response = loop.run(client.search(router_request(queries, 10, circle=circle)))
         assert list(response.coverage.answered) == ["milan"] and not response.coverage.failed
         assert dict(response.gallery_versions) == {"milan": "v000001"}
+        # the per-city counters exist from the first search, at 0, so rate() sees their first event
+        for counter in ("vpr_router_hedges_total", "vpr_router_failovers_total", "vpr_router_shard_failures_total"):
+            assert REGISTRY.get_sample_value(counter, {"city": "milan"}) is not None
         for hits, truth in zip(response.results, _exact(city, queries, 10, circle)):
             assert _keys(hits) == [f"a{p}_0" for _, p in truth]
             assert np.allclose([hit.distance for hit in hits.hits], [d for d, _ in truth], atol=1e-5)
