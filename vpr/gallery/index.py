@@ -57,8 +57,12 @@ def exact_distances(queries: np.ndarray, positions: np.ndarray, descriptors) -> 
     found = positions >= 0
     if found.any():
         rows = np.asarray(descriptors(positions[found]), np.float32)
-        owners = np.nonzero(found)[0]
-        distances[found] = ((rows - queries[owners]) ** 2).sum(axis=1)
+        owners = queries[np.nonzero(found)[0]]
+        # |r|² + |q|² − 2 r·q, as faiss computes L2 (so these agree with exact search to float rounding),
+        # without the (candidates × D) temporaries of (r − q)², which cost more than the gather
+        dot = np.einsum("ij,ij->i", rows, owners)
+        norms = np.einsum("ij,ij->i", rows, rows) + np.einsum("ij,ij->i", owners, owners)
+        distances[found] = np.maximum(norms - 2 * dot, 0)
     return distances
 
 
