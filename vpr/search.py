@@ -16,6 +16,7 @@ import numpy as np
 from vpr.calibration import Calibration, calibration_for
 from vpr.errors import InputError, NotFoundError
 from vpr.gallery.merge import merge_top_k
+from vpr.gallery.partitions import partitions_of
 from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.geo import check_lat_lng
 from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE, rerank
@@ -267,11 +268,11 @@ class LocalSearcher:
         current = self.store.current_version(city)
         cached = self._galleries.get(city)
         if cached is None or cached[0].version != current:
-            whole = self.store.open(city, current)
+            count = partitions_of(self.store.manifest(city, current))  # the manifest alone says the split
             cached = (
-                [whole]
-                if whole.partitions == 1
-                else [self.store.open(city, current, p) for p in range(whole.partitions)]
+                [self.store.open(city, current)]
+                if count == 1
+                else [self.store.open(city, current, p) for p in range(count)]
             )
             self._galleries[city] = cached
         return cached
