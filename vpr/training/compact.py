@@ -37,6 +37,23 @@ def unprojected(model: VPRModel, pixels: np.ndarray, long_sides: Sequence[int] =
     return np.stack(rows)
 
 
+def projection_fitted_on(
+    model: VPRModel,
+    paths: Sequence[str],
+    dim: int,
+    whiten: bool,
+    long_sides: Sequence[int],
+    progress: Callable[[int], None] | None = None,
+) -> VPRModel:
+    """`model` with a new projection to `dim`, fitted on every scale's pre-projection descriptor of `paths`."""
+    rows = []
+    for path in paths:
+        rows.append(unprojected(model, decode_image(path).pixels, long_sides))
+        if progress is not None:
+            progress(1)
+    return fit_projection(model, np.concatenate(rows), dim, whiten)
+
+
 def fit_compact(
     model: VPRModel,
     data_dir: str | Path,
@@ -53,13 +70,7 @@ def fit_compact(
     to record in its checkpoint. `city_options` go to training_city (tests render small cities)."""
     data = training_cities(data_dir, seeds, **city_options)
     paths = [record.path for record in data.gallery + data.queries]
-    rows = []
-    for path in paths:
-        rows.append(unprojected(model, decode_image(path).pixels, long_sides))
-        if progress is not None:
-            progress(1)
-    learned = np.concatenate(rows)
-    compact = fit_projection(model, learned, dim, whiten)
+    compact = projection_fitted_on(model, paths, dim, whiten, long_sides, progress)
     provenance = {
         "projection": {"dim": dim, "whiten": whiten, "fitted_on": data.name, "images": len(paths)},
         "seeds": list(seeds),

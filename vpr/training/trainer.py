@@ -39,10 +39,9 @@ from vpr.geo import haversine_m
 from vpr.images import decode_image, resize_long_side
 from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
 from vpr.models.checkpoints import read_checkpoint
-from vpr.models.model import fit_projection
 from vpr.multiscale import DEFAULT_LONG_SIDES
 from vpr.training.classification import ClassificationObjective
-from vpr.training.compact import unprojected
+from vpr.training.compact import projection_fitted_on
 from vpr.training.data import TrainingSet
 from vpr.training.provenance import code_commit
 from vpr.training.triplets import TripletObjective
@@ -351,8 +350,8 @@ def refit_projection(model, train_set: TrainingSet, long_sides, best_path: Path)
     images at the served scales, and write best.pt again, its id now saying the new projection. The
     validation R@5 in the history was measured with the old projection."""
     records = [*train_set.gallery, *train_set.queries]
-    rows = np.concatenate([unprojected(model, decode_image(r.path).pixels, long_sides) for r in records])
-    refitted = fit_projection(model, rows, model.config.projection_dim, model.config.whiten)
+    config = model.config
+    refitted = projection_fitted_on(model, [r.path for r in records], config.projection_dim, config.whiten, long_sides)
     provenance = read_checkpoint(best_path).extra["provenance"]
     provenance["projection_refitted"] = {"on": train_set.name, "images": len(records), "long_sides": list(long_sides)}
     save_checkpoint(refitted, best_path, provenance)
