@@ -36,6 +36,7 @@ if MISSING and os.environ.get("VPR_TEST_REQUIRE_PROMETHEUS") == "1":
     raise RuntimeError(f"the Prometheus tests must run here (VPR_TEST_REQUIRE_PROMETHEUS=1), but {MISSING}")
 pytestmark = pytest.mark.skipif(MISSING is not None, reason=str(MISSING))
 
+HEDGE_WINDOW = 8
 SCRAPE = "1s"  # scrapes and rule evaluations; production's 15s would make the test minutes long
 MODEL = {"input_long_side": 64, "long_sides": ",".join(map(str, CLUSTER_LONG_SIDES))}
 
@@ -95,8 +96,11 @@ def cluster(tmp_path_factory):
                 cache_redis_url=cache_redis.url,
                 cache_retry_s=0.2,  # after a Redis error, try again soon: one error per scrape at least
                 hedge_min_samples=4,  # hedging starts after a few searches, not the default 16
-                hedge_window=8,
-                info_refresh_s=0.5,
+                hedge_window=HEDGE_WINDOW,
+                # A replica found silent by an Info call is asked last, so no search hedges around it any
+                # more: the refresh must come well after the searches that hedge (a loaded CI machine
+                # takes a second or more a search).
+                info_refresh_s=10,
                 reconnect_backoff_max_s=0.2,
                 grace_s=0.5,
             )
@@ -210,7 +214,10 @@ def exercised(cluster, prometheus):
     try:
         _drive(prometheus, searcher.search, 'sum(rate(vpr_rpc_requests_total{tier="shard", code="OK"}[1m]))')
         _drive(prometheus, lambda: searcher.search(crop=0), "sum(rate(vpr_router_cache_hits_total[5m]))")
-        # A paused turin replica answers nothing: searches asking it first hedge to the other one.
+        # A paused turin replica answers nothing: searches asking it first hedge to the other one, once
+        # the router knows turin's latencies (hedge_min_samples fresh searches, none of them cache hits).
+        for _ in range(HEDGE_WINDOW):
+            searcher.search()
         cluster.turin[1].pause()
         try:
             _drive(prometheus, searcher.search, "sum(rate(vpr_router_hedges_total[5m]))")
