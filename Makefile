@@ -27,14 +27,15 @@ demo: install
 test: install
 	bash scripts/install-browser.sh
 	bash scripts/install-prometheus.sh
+	bash scripts/install-docker.sh
 	bash scripts/ensure-services.sh
 	# The layering contracts and the lint rules hold before any test runs.
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	# Everything is installed and up, so a database, browser or Prometheus test that cannot run fails instead of
+	# Everything is installed and up, so a database, browser, Prometheus or Docker test that cannot run fails instead of
 	# skipping. --durations names the slowest tests in every run, so the suite's growth shows where it comes from.
-	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 VPR_TEST_REQUIRE_PROMETHEUS=1 $(VENV)/bin/pytest -q --durations=20
+	VPR_TEST_REQUIRE_DATABASES=1 VPR_TEST_REQUIRE_BROWSER=1 VPR_TEST_REQUIRE_PROMETHEUS=1 VPR_TEST_REQUIRE_DOCKER=1 $(VENV)/bin/pytest -q --durations=20
 
 bench: install
 	$(VENV)/bin/python bench/bench_gardens_point.py

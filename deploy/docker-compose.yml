@@ -1,5 +1,8 @@
 # The cluster on one Docker host: `docker compose -f deploy/docker-compose.yml up`.
-# Build the demo gallery into the `gallery` volume first (the gallery-build service does it).
+# The gallery-build service builds the demo gallery into the `gallery` volume; the shards serve each city
+# once it is published. Images: `docker compose build` from a registry's debian:bookworm-slim, or, with no
+# registry, deploy/build-images.sh (debootstrap and pip download; README "The cluster" says how).
+# deploy/docker-compose.host.yml runs the same stack on the host's network (tests/deploy/test_compose.py).
 x-vpr: &vpr
   image: vpr:0.1.0
   build: {context: .., dockerfile: deploy/Dockerfile}
@@ -13,9 +16,10 @@ x-vpr-env: &vpr-env
   VPR_CONFIG: /etc/vpr/vpr.toml
 
 services:
-  redis:
-    image: redis:7
-    command: ["redis-server", "--save", "", "--appendonly", "no"]
+  redis:  # Debian's redis-server (deploy/redis.Dockerfile); the other containers reach it over the network
+    image: vpr-redis:0.1.0
+    build: {context: .., dockerfile: deploy/redis.Dockerfile}
+    command: ["--protected-mode", "no"]
 
   embedder:
     <<: *vpr
@@ -27,6 +31,10 @@ services:
       VPR_EMBEDDER_PORT: "50051"
       VPR_EMBEDDER_METRICS_PORT: "9100"
       VPR_EMBEDDER_ONNX_CACHE_DIR: /data/gallery/.onnx-cache
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.probe", "127.0.0.1:50051"]
+      interval: 5s
+      start_period: 300s  # the first start exports the model to ONNX
 
   gallery-build:
     <<: *vpr
@@ -34,7 +42,7 @@ services:
     environment: *vpr-env
     command: ["sh", "-c", "vpr --store /data/gallery --embedder embedder:50051 demo --no-serve
               --data /data/gallery/.demo-data && vpr --store /data/gallery gallery split milan 2"]
-    depends_on: [embedder]
+    depends_on: {embedder: {condition: service_healthy}}
 
   shard-turin: &shard
     <<: *vpr
@@ -105,8 +113,9 @@ services:
     ports: ["8080:8080"]
     depends_on: [router, embedder]
 
-  prometheus:
-    image: prom/prometheus:v2.53.0
+  prometheus:  # Debian's prometheus (deploy/prometheus.Dockerfile)
+    image: vpr-prometheus:0.1.0
+    build: {context: .., dockerfile: deploy/prometheus.Dockerfile}
     volumes:  # alerts.yml beside prometheus.yml, which names it in rule_files
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ./prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro

@@ -25,11 +25,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import grpc
 import httpx
 import redis
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from services.probe import is_serving
 from services.settings import CONFIG_ENV, ConfigFile
 from vpr.api import VPR
 from vpr.cluster.remote import RemoteEmbedder
@@ -82,18 +81,11 @@ def wait_serving(address: str, process: subprocess.Popen, name: str, timeout_s: 
     """Poll grpc.health.v1 until SERVING; fail fast if the process died."""
     deadline = time.monotonic() + timeout_s
     with blocking_channel(address, []) as channel:  # mutual TLS too, when VPR_TLS_* name the files
-        stub = health_pb2_grpc.HealthStub(channel)
         while time.monotonic() < deadline:
             if process.poll() is not None:
                 raise RuntimeError(f"{name} exited with code {process.returncode}; see its log")
-            try:
-                if (
-                    stub.Check(health_pb2.HealthCheckRequest(), timeout=1.0).status
-                    == health_pb2.HealthCheckResponse.SERVING
-                ):
-                    return
-            except grpc.RpcError:
-                pass
+            if is_serving(channel):
+                return
             time.sleep(0.2)
     raise TimeoutError(f"{name} at {address} not SERVING after {timeout_s:.0f}s")
 

@@ -1,8 +1,9 @@
 """deploy/ is checked against the Kubernetes schemas and against the code it runs.
 
-Docker does not run on these machines, so the manifests are validated rather than applied:
-schemas (kubernetes-validate ships them), and the images, ports, env vars and commands that
-the compose file and the manifests name must be the ones the services actually read.
+No Kubernetes cluster runs here, so the manifests are validated rather than applied: schemas
+(kubernetes-validate ships them), and the images, ports, env vars and commands that the compose
+file and the manifests name must be the ones the services actually read. The compose stack itself
+is built and run for real by test_compose.py.
 """
 
 import importlib.util
@@ -321,12 +322,13 @@ def test_the_shipped_file_configures_every_tier_as_deployed(monkeypatch):
 
 
 # The Debian set-up installs with apt and may use bash; every other script runs on any POSIX sh.
-DEBIAN_SETUP = {"install-browser.sh", "install-prometheus.sh", "ensure-services.sh"}
+DEBIAN_SETUP = {"install-browser.sh", "install-prometheus.sh", "install-docker.sh", "ensure-services.sh"}
 
 
 def test_scripts_other_than_the_debian_setup_are_posix_sh():
     scripts = [ROOT / ".ci" / "run", *(p for p in (ROOT / "scripts").glob("*.sh") if p.name not in DEBIAN_SETUP)]
-    assert len(scripts) >= 2
+    scripts += (ROOT / "deploy").glob("*.sh")
+    assert len(scripts) >= 3
     for script in scripts:
         text = script.read_text()
         assert text.startswith("#!/bin/sh\n"), script
