@@ -96,16 +96,24 @@ def r_at_1(top: np.ndarray, distractors: int, frames_q: np.ndarray, frames_db: n
     return float(np.mean(right))
 
 
-def measure(size: int, args, generator, frames, frame_ids, queries, query_ids) -> dict:
+def scale_store(size: int, out: Path, index_type: str, generator, frames: np.ndarray):
+    """The city of `size` crops in its store under `out`, published unless a store of that size and index
+    type is already there: (store, build seconds or None when reused)."""
     distractors = size - len(frames)
-    store = GalleryStore(args.out / f"store-{size}")
+    store = GalleryStore(out / f"store-{size}")
     started, build_s = time.monotonic(), None
     built = store.current_version("scale") and store.manifest("scale")
-    if not built or built["count"] != size or built["index_type"] != args.index:  # else a rerun reuses it
+    if not built or built["count"] != size or built["index_type"] != index_type:  # else a rerun reuses it
         # publish() takes items and descriptors as two iterables of chunks and asks them in turn: tee holds one
         first, second = itertools.tee(gallery_chunks(generator, distractors, frames, np.random.default_rng(size)))
-        store.publish("scale", (items for items, _ in first), (rows for _, rows in second), MODEL_ID, args.index)
+        store.publish("scale", (items for items, _ in first), (rows for _, rows in second), MODEL_ID, index_type)
         build_s = time.monotonic() - started
+    return store, build_s
+
+
+def measure(size: int, args, generator, frames, frame_ids, queries, query_ids) -> dict:
+    distractors = size - len(frames)
+    store, build_s = scale_store(size, args.out, args.index, generator, frames)
     disk = folder_bytes(store.city_dir("scale"))
     before = anonymous_rss()
     gallery = store.open("scale")
@@ -187,6 +195,23 @@ def against_faiss(gallery, queries: np.ndarray, k: int = 10) -> list[dict]:
     return out
 
 
+def inputs(cache: Path, data: Path):
+    """(generator, frames, frame ids, queries, query ids): the distractor generator fitted on the training
+    cities, Gardens Point's day_right frames and its night_right queries, served descriptors cached in `cache`."""
+    model = load_model()
+    rows = Unprojected(model, cache / "unprojected.npz")
+    training = training_cities(cache / "training", (1000, 1001, 1002, 1003))
+    fit = project(rows.many([r.path for r in training.gallery + training.queries]), None)
+    generator = DistractorGenerator.fit(fit, gallery=fit[: len(training.gallery)])
+    database, night = read_images(data / "day_right.csv"), read_images(data / "night_right.csv")
+    frames = project(rows.many([r.path for r in database]), None)
+    queries = project(rows.many([r.path for r in night]), None)
+    rows.save()
+    frame_ids = np.array([int(r.extra["frame"]) for r in database])
+    query_ids = np.array([int(r.extra["frame"]) for r in night])
+    return generator, frames, frame_ids, queries, query_ids
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10000,100000,1000000")
@@ -197,17 +222,7 @@ def main() -> None:
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
-    model = load_model()
-    rows = Unprojected(model, args.cache / "unprojected.npz")
-    training = training_cities(args.cache / "training", (1000, 1001, 1002, 1003))
-    fit = project(rows.many([r.path for r in training.gallery + training.queries]), None)
-    generator = DistractorGenerator.fit(fit, gallery=fit[: len(training.gallery)])
-    database, night = read_images(args.data / "day_right.csv"), read_images(args.data / "night_right.csv")
-    frames = project(rows.many([r.path for r in database]), None)
-    queries = project(rows.many([r.path for r in night]), None)
-    rows.save()
-    frame_ids = np.array([int(r.extra["frame"]) for r in database])
-    query_ids = np.array([int(r.extra["frame"]) for r in night])
+    generator, frames, frame_ids, queries, query_ids = inputs(args.cache, args.data)
     report = [
         measure(int(size), args, generator, frames, frame_ids, queries, query_ids) for size in args.sizes.split(",")
     ]
