@@ -5,7 +5,7 @@
 # - Python's packages are `pip download .` into deploy/wheels; the build installs from there alone.
 # - Redis and Prometheus are Debian's packages on the same base.
 # The base root filesystem and the wheels are cached under VPR_IMAGE_CACHE (default ~/.cache/vpr/images),
-# each under a hash of what makes it (the debootstrap recipe; pyproject.toml), so a second run redoes only
+# each under a hash of what makes it (the debootstrap recipe; the requirements), so a second run redoes only
 # what changed; Docker's layer cache does the rest. Needs root (debootstrap) and a running dockerd.
 set -eu
 cd "$(dirname "$0")/.."
@@ -44,13 +44,13 @@ if ! docker image inspect "$base" >/dev/null 2>&1; then
   docker import "$tarball" "$base" >/dev/null
 fi
 
-# ---- the wheels: pip download, once per pyproject.toml and base ----
+# ---- the wheels: pip download, once per list of requirements and base ----
 # Two passes. This machine's pip takes what its own configuration offers (here: the CPU build of torch on
 # disk). Then the image's own Python (bookworm's 3.11.2) fills in what its markers add, such as
 # `python_full_version < "3.11.3"`: pip's --python-version does not evaluate markers for the target.
 docker build --quiet --network host --build-arg "BASE=$base" --target python -t "vpr-python:$tag" \
   -f deploy/Dockerfile . >/dev/null
-wheels_key=$( (cat pyproject.toml; echo "$base") | digest)
+wheels_key=$( (python3 deploy/requirements.py; echo "$base") | digest)
 wheels=$cache/wheels-$wheels_key
 if [ ! -d "$wheels" ]; then
   say "pip download the project's requirements into $wheels"
