@@ -48,8 +48,8 @@ fi
 # Two passes. This machine's pip takes what its own configuration offers (here: the CPU build of torch on
 # disk). Then the image's own Python (bookworm's 3.11.2) fills in what its markers add, such as
 # `python_full_version < "3.11.3"`: pip's --python-version does not evaluate markers for the target.
-docker build --quiet --network host --build-arg "BASE=$base" --target python -t "vpr-python:$tag" \
-  -f deploy/Dockerfile . >/dev/null
+docker build --quiet --network host --build-arg "BASE=$base" --target python -t "vpr-python:$tag" - \
+  <deploy/Dockerfile >/dev/null  # the python stage copies nothing in: no build context to send
 wheels_key=$( (python3 deploy/requirements.py; echo "$base") | digest)
 wheels=$cache/wheels-$wheels_key
 if [ ! -d "$wheels" ]; then
@@ -72,14 +72,10 @@ find deploy/wheels -mindepth 1 ! -name .gitignore -delete
 cp -l "$wheels"/* deploy/wheels/ 2>/dev/null || cp "$wheels"/* deploy/wheels/
 
 # ---- the images ----
-build() {  # image dockerfile [build args...]
-  image=$1 dockerfile=$2
-  shift 2
-  say "docker build $image:$tag ($dockerfile)"
-  docker build --quiet --network host --build-arg "BASE=$base" "$@" -t "$image:$tag" -f "$dockerfile" . >/dev/null
-}
-build vpr deploy/Dockerfile --build-arg PIP_ARGS=--no-index
-for image in redis prometheus; do  # these copy nothing in: no build context to send
+say "docker build vpr:$tag (deploy/Dockerfile)"
+docker build --quiet --network host --build-arg "BASE=$base" --build-arg PIP_ARGS=--no-index -t "vpr:$tag" \
+  -f deploy/Dockerfile . >/dev/null
+for image in redis prometheus; do  # these copy nothing in either
   say "docker build vpr-$image:$tag (deploy/$image.Dockerfile)"
   docker build --quiet --network host --build-arg "BASE=$base" -t "vpr-$image:$tag" - <"deploy/$image.Dockerfile" >/dev/null
 done
