@@ -12,7 +12,7 @@ executor (the backend's own intra-op threads do the parallel work), so the event
 health checks and admitting requests. Images that arrive during a forward pass form the next batch,
 which is where most batching comes from under load.
 
-Why the defaults (`bench/bench_embedder.py --sweep` measures them on the machine at hand; its output,
+Why the defaults (`bench/bench_embedder.py --service-sweep` measures them on the machine at hand; its output,
 not this docstring, carries the figures): on a shared CPU a second intra-op thread makes every pass wait
 for the slowest core, so a replica runs one thread and scales out by replicas, one per core; at one
 thread batches of a few images cost nothing and pay once threads are raised on dedicated cores, so

@@ -21,7 +21,7 @@ ENV_PREFIX = "VPR_EMBEDDER_"
 
 class EmbedderSettings(ServiceSettings, DescriptorSettings):
     # threads / max_batch / max_wait_ms defaults: services/embedder/batcher.py says why, and
-    # bench/bench_embedder.py --sweep measures them.
+    # bench/bench_embedder.py --service-sweep measures them.
     section: ClassVar[str] = "embedder"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX)
 
