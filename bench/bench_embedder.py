@@ -42,7 +42,6 @@ import json
 import os
 import platform
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -50,10 +49,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import grpc
 import numpy as np
 import onnxruntime as ort
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,6 +58,7 @@ sys.path.insert(0, str(ROOT))
 
 from services.embedder.backends import build_backend  # noqa: E402
 from services.embedder.config import EmbedderSettings  # noqa: E402
+from services.launch import free_port, wait_serving  # noqa: E402
 from services.settings import load_settings  # noqa: E402
 from vpr.cluster.clients import EmbedderClient  # noqa: E402
 from vpr.embedding import Embedder  # noqa: E402
@@ -87,12 +85,6 @@ def street_like_jpegs(count: int, height: int = 360, width: int = 640) -> list[b
         Image.fromarray(np.clip(image, 0, 255).astype(np.uint8)).save(buffer, "JPEG", quality=90)
         out.append(buffer.getvalue())
     return out
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 # -- (a) raw loop vs service, (b) onnxruntime vs torch through the service ----------------------------
@@ -126,23 +118,12 @@ def start_service(env: dict) -> tuple[subprocess.Popen, str]:
     env = {**os.environ, **env, "VPR_EMBEDDER_PORT": str(port), "VPR_EMBEDDER_LOG_LEVEL": "WARNING"}
     process = subprocess.Popen([sys.executable, "-m", "services.embedder"], cwd=ROOT, env=env)
     address = f"127.0.0.1:{port}"
-    with grpc.insecure_channel(address) as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            if process.poll() is not None:
-                raise SystemExit(f"embedder exited with {process.returncode}")
-            try:
-                if (
-                    stub.Check(health_pb2.HealthCheckRequest(service="vpr.v1.Embedder"), timeout=1).status
-                    == health_pb2.HealthCheckResponse.SERVING
-                ):
-                    return process, address
-            except grpc.RpcError:
-                pass
-            time.sleep(0.2)
-    process.kill()
-    raise SystemExit("embedder did not become SERVING within 300 s")
+    try:
+        wait_serving(address, process, "embedder", 300)
+    except (RuntimeError, TimeoutError) as error:
+        process.kill()
+        raise SystemExit(str(error)) from None
+    return process, address
 
 
 def long_sides_of(settings, model) -> tuple[int, ...]:
