@@ -63,10 +63,8 @@ def children_anonymous_rss() -> tuple[int, int]:
     for task in Path("/proc/self/task").iterdir():
         for pid in (task / "children").read_text().split():
             try:
-                for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                    if line.startswith("RssAnon:"):
-                        total += int(line.split()[1]) * 1024
-                        count += 1
+                total += anonymous_rss(pid)
+                count += 1
             except FileNotFoundError:
                 pass
     return total, count

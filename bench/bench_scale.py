@@ -47,8 +47,9 @@ RADIUS_M = 1000.0
 PRESETS = range(6)
 
 
-def anonymous_rss() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
+def anonymous_rss(pid: int | str = "self") -> int:
+    """The process's anonymous resident memory in bytes (its heap, not the page cache)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("RssAnon:"):
             return int(line.split()[1]) * 1024
     return 0
