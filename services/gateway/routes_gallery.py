@@ -41,6 +41,8 @@ async def cities(gateway: GatewayDep, pois: bool = True):
                     "bbox": bbox,
                     "gallery_version": s.gallery_version,
                     "model_id": s.model_id,
+                    "partition": s.partition,
+                    "partitions": s.partitions or 1,
                 }
             )
     except grpc.aio.AioRpcError as error:

@@ -120,11 +120,19 @@ def _gateway_up() -> bool:
 
 
 def _all_cities_served(key: str) -> bool:
+    """Every city has a healthy shard for each of its partitions, all at one version: the gallery build
+    publishes milan whole before it splits it, and a shard that has not loaded the split still says whole."""
     cities = httpx.get(f"{GATEWAY}/api/v1/cities", params={"pois": "false"}, headers={"X-API-Key": key}, timeout=10)
     if cities.status_code != 200:
         return False
-    healthy = {c["city"]: sum(s["healthy"] for s in c["shards"]) for c in cities.json()["cities"]}
-    return healthy == {"turin": 1, "milan": 2, "rome": 1}
+    served = {}
+    for city in cities.json()["cities"]:
+        shards = [s for s in city["shards"] if s["healthy"]]
+        served[city["city"]] = (
+            sorted((s["partition"], s["partitions"]) for s in shards),
+            len({s["gallery_version"] for s in shards}),
+        )
+    return served == {"turin": ([(0, 1)], 1), "milan": ([(0, 2), (1, 2)], 1), "rome": ([(0, 1)], 1)}
 
 
 def _panoramas(gallery: Path, city: str) -> dict[str, tuple[float, float]]:

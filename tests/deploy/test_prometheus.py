@@ -253,8 +253,10 @@ def test_every_dashboard_query_returns_data(exercised, prometheus):
         samples = prometheus.query(expr)
         if not samples:
             empty.append(title)
-        # Every rate() here counts an event the test caused; a gauge (queue depth) may rightly read 0 when idle.
-        elif not all(math.isfinite(v) and (v > 0 or "rate(" not in expr) for _, v in samples):
+        # Every rate() here counts an event the test caused, so some series of each is above zero; a single
+        # series may read 0 (a counter born at its only increment, such as the CANCELLED hedge losers, has no
+        # earlier sample to rise from), and a gauge (queue depth) may rightly read 0 when idle.
+        elif not all(math.isfinite(v) for _, v in samples) or ("rate(" in expr and max(v for _, v in samples) <= 0):
             not_positive.append((title, samples))
     assert not empty, f"dashboard panels without data: {empty}"
     assert not not_positive, f"dashboard panels not above zero: {not_positive}"

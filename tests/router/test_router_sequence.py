@@ -67,9 +67,14 @@ def routes(loop, tmp_path_factory):
         shards_file = root.parent / "sequence-shards.json"
         layout = [{"city": city, "addresses": [address]} for city, (_, address) in shards.items()]
         shards_file.write_text(json.dumps({"shards": layout}))
-        router = create_router(RouterSettings(shards_file=shards_file, grace_s=0, cache_memory_entries=0))
+        # The tests compare answers, not latency: a 70-frame sequence takes a shard most of the default
+        # 1 s deadline on this loop (both shards share it), and a loaded machine would drop a city.
+        settings = RouterSettings(
+            shards_file=shards_file, grace_s=0, cache_memory_entries=0, shard_deadline_s=20, request_deadline_s=30
+        )
+        router = create_router(settings)
         await router.start()
-        return router, RouterClient(f"127.0.0.1:{router.port}", timeout_s=10)
+        return router, RouterClient(f"127.0.0.1:{router.port}", timeout_s=30)
 
     router, client = loop.run(start())
     yield {"store": store, "vectors": vectors, "client": client}
@@ -172,6 +177,7 @@ def test_frames_sent_one_at_a_time_get_the_batch_answer(loop, routes):
     batch = loop.run(
         routes["client"].search(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions()))
     )
+    assert sorted(batch.coverage.answered) == ["milan", "turin"]
     for index, row in enumerate(frames):
         answer = loop.run(routes["client"].search_frame(frame_request("drive-a", index, row)))
         assert answer.frame == index and answer.frames_used == index + 1
