@@ -22,6 +22,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from vpr.api import VPR
 from vpr.cluster.remote import RemoteEmbedder
 from vpr.cluster.tls import blocking_channel
 from vpr.demo import build_demo
+from vpr.gallery.store import GalleryStore
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "deploy" / "vpr.toml"
@@ -108,6 +110,8 @@ class Cluster:
     logs: Path
     env: dict[str, str] = field(default_factory=dict)  # every tier's, under its own
     tiers: list[Tier] = field(default_factory=list)
+    metrics: bool = False  # give every gRPC tier a Prometheus /metrics port (the gateway serves its own)
+    metrics_urls: dict[str, str] = field(default_factory=dict)  # tier name → its /metrics
 
     @property
     def processes(self) -> list[tuple[str, subprocess.Popen]]:
@@ -126,6 +130,10 @@ class Cluster:
             )
 
     def start(self, name: str, module: str, env: dict[str, str]) -> subprocess.Popen:
+        if self.metrics and module != "services.gateway":
+            port = free_port()
+            env = {**env, f"VPR_{module.rsplit('.', 1)[-1].upper()}_METRICS_PORT": str(port)}
+            self.metrics_urls[name] = f"http://127.0.0.1:{port}/metrics"
         tier = Tier(name, module, env, self._spawn(module, env, name))
         self.tiers.append(tier)
         return tier.process
@@ -175,128 +183,167 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+@dataclass
+class Started:
+    """What `start` brought up: where each tier answers, and the demo's fresh login."""
+
+    cities: list[str]
+    embedders: str  # comma-separated addresses
+    router: str
+    gateway: str  # URL
+    cache: str  # what the router caches in
+    password: str
+    user_id: int
+    key: str
+    add_shard: Callable[[str], str]  # starts a shard for a city built later; returns its address
+    registry: str | None  # with Redis, a city built later is found and gets a shard
+
+
+def start(args, cluster: Cluster) -> Started:
+    """Every tier of `cluster` up and ready, the demo gallery built first if `args.store` lacks it."""
+    store, data = Path(args.store), Path(args.data)
+    started = time.monotonic()
+    embedders = []
+    for index in range(args.embedders):
+        port = free_port()
+        env = {
+            "VPR_EMBEDDER_PORT": str(port),
+            "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
+            "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders)),
+        }
+        embedders.append(
+            (f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env))
+        )
+    for name, address, process in embedders:
+        wait_serving(address, process, name, args.timeout_s)
+    embedder_addresses = ",".join(address for _, address, _ in embedders)
+    print(f"embedders ready at {embedder_addresses} ({time.monotonic() - started:.0f}s)", flush=True)
+
+    with RemoteEmbedder(embedder_addresses) as remote:
+        api = VPR(store, embedder=remote, progress=True)
+        built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)
+    print(f"gallery: {'built ' + ', '.join(built) if built else 'reused'} in {store}", flush=True)
+
+    # With Redis, shards also register there and the router reads the registrations, so a city built
+    # into the store later (e.g. by `vpr eval --database`) gets a shard while the cluster runs.
+    registry = args.redis_url if redis_reachable(args.redis_url) else None
+    registry_prefix = f"vpr:demo:{secrets.token_hex(4)}:shard:"  # this launch's own: no stale entries
+
+    def start_shard(city: str) -> tuple[str, subprocess.Popen]:
+        port = free_port()
+        env = {
+            "VPR_SHARD_PORT": str(port),
+            "VPR_SHARD_STORE_ROOT": str(store),
+            "VPR_SHARD_CITY": city,
+        }
+        if registry:
+            env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
+        return f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
+
+    cities = api.store.cities()
+    shards = [(city, *start_shard(city)) for city in cities]
+    for city, address, process in shards:
+        wait_serving(address, process, f"shard {city}", args.timeout_s)
+    shards_file = Path(args.state) / "shards.json"
+    shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, a, _ in shards]}, indent=2))
+    router_port = free_port()
+    env = {"VPR_ROUTER_PORT": str(router_port), "VPR_ROUTER_SHARDS_FILE": str(shards_file)}
+    cache = "in-process cache"
+    if registry:
+        env.update(
+            {
+                "VPR_ROUTER_CACHE_REDIS_URL": registry,
+                "VPR_ROUTER_REGISTRY_REDIS_URL": registry,
+                "VPR_ROUTER_REGISTRY_PREFIX": registry_prefix,
+            }
+        )
+        cache = f"Redis cache and shard registry at {registry}"
+    router = cluster.start("router", "services.router", env)
+    router_address = f"127.0.0.1:{router_port}"
+    wait_serving(router_address, router, "router", args.timeout_s)
+
+    # The demo's accounts are fresh on every start; the password is printed here, never logged.
+    gateway_state = Path(args.state) / "gateway"
+    gateway_state.mkdir(parents=True, exist_ok=True)
+    (gateway_state / "gateway.db").unlink(missing_ok=True)
+    password = secrets.token_urlsafe(12)
+    gateway_port = args.gateway_port or free_port()
+    env = {
+        "VPR_GATEWAY_PORT": str(gateway_port),
+        "VPR_GATEWAY_EMBEDDER_ADDR": embedder_addresses,
+        "VPR_GATEWAY_ROUTER_ADDR": router_address,
+        "VPR_GATEWAY_STORE_ROOT": str(store),
+        "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
+        "VPR_GATEWAY_STORAGE_DIR": str(gateway_state),
+        "VPR_GATEWAY_ADMIN_USERNAME": "admin",
+        "VPR_GATEWAY_DEMO_DATA_DIR": str(data),
+        "VPR_GATEWAY_ADMIN_PASSWORD": password,
+    }
+    gateway = cluster.start("gateway", "services.gateway", env)
+    gateway_url = f"http://127.0.0.1:{gateway_port}"
+    wait_http_ready(f"{gateway_url}/readyz", gateway, "gateway", args.timeout_s)
+    if cluster.metrics:
+        cluster.metrics_urls["gateway"] = f"{gateway_url}/metrics"  # without a token: loopback clients only
+    user_id, key = demo_api_key(gateway_url, "admin", password)
+    print(
+        f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
+        f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
+        f"logs in {cluster.logs}"
+    )
+    return Started(
+        cities,
+        embedder_addresses,
+        router_address,
+        gateway_url,
+        cache,
+        password,
+        user_id,
+        key,
+        lambda city: start_shard(city)[0],
+        registry,
+    )
+
+
 def launch(args) -> None:
     # Ctrl-C and SIGTERM both stop everything cleanly, even when started from a script that ignores SIGINT.
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
-    store, data, logs = Path(args.store), Path(args.data), Path(args.state) / "logs"
-    cluster = Cluster(logs, env={CONFIG_ENV: str(Path(args.config).resolve())})
+    cluster = Cluster(Path(args.state) / "logs", env={CONFIG_ENV: str(Path(args.config).resolve())})
+    cluster.metrics = args.metrics
     try:
-        started = time.monotonic()
-        embedders = []
-        for index in range(args.embedders):
-            port = free_port()
-            env = {
-                "VPR_EMBEDDER_PORT": str(port),
-                "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
-                "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders)),
-            }
-            embedders.append(
-                (f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env))
-            )
-        for name, address, process in embedders:
-            wait_serving(address, process, name, args.timeout_s)
-        embedder_addresses = ",".join(address for _, address, _ in embedders)
-        print(f"embedders ready at {embedder_addresses} ({time.monotonic() - started:.0f}s)", flush=True)
-
-        with RemoteEmbedder(embedder_addresses) as remote:
-            api = VPR(store, embedder=remote, progress=True)
-            built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)
-        print(f"gallery: {'built ' + ', '.join(built) if built else 'reused'} in {store}", flush=True)
-
-        # With Redis, shards also register there and the router reads the registrations, so a city built
-        # into the store later (e.g. by `vpr eval --database`) gets a shard while the cluster runs.
-        registry = args.redis_url if redis_reachable(args.redis_url) else None
-        registry_prefix = f"vpr:demo:{secrets.token_hex(4)}:shard:"  # this launch's own: no stale entries
-
-        def start_shard(city: str) -> tuple[str, str, subprocess.Popen]:
-            port = free_port()
-            env = {
-                "VPR_SHARD_PORT": str(port),
-                "VPR_SHARD_STORE_ROOT": str(store),
-                "VPR_SHARD_CITY": city,
-            }
-            if registry:
-                env.update({"VPR_SHARD_REGISTRY_REDIS_URL": registry, "VPR_SHARD_REGISTRY_PREFIX": registry_prefix})
-            return city, f"127.0.0.1:{port}", cluster.start(f"shard-{city}", "services.shard", env)
-
-        cities = api.store.cities()
-        shards = [start_shard(city) for city in cities]
-        for city, address, process in shards:
-            wait_serving(address, process, f"shard {city}", args.timeout_s)
-        shards_file = Path(args.state) / "shards.json"
-        shards_file.write_text(json.dumps({"shards": [{"city": c, "addresses": [a]} for c, a, _ in shards]}, indent=2))
-        router_port = free_port()
-        env = {"VPR_ROUTER_PORT": str(router_port), "VPR_ROUTER_SHARDS_FILE": str(shards_file)}
-        cache = "in-process cache"
-        if registry:
-            env.update(
-                {
-                    "VPR_ROUTER_CACHE_REDIS_URL": registry,
-                    "VPR_ROUTER_REGISTRY_REDIS_URL": registry,
-                    "VPR_ROUTER_REGISTRY_PREFIX": registry_prefix,
-                }
-            )
-            cache = f"Redis cache and shard registry at {registry}"
-        router = cluster.start("router", "services.router", env)
-        router_address = f"127.0.0.1:{router_port}"
-        wait_serving(router_address, router, "router", args.timeout_s)
-
-        # The demo's accounts are fresh on every start; the password is printed here, never logged.
-        gateway_state = Path(args.state) / "gateway"
-        gateway_state.mkdir(parents=True, exist_ok=True)
-        (gateway_state / "gateway.db").unlink(missing_ok=True)
-        password = secrets.token_urlsafe(12)
-        gateway_port = args.gateway_port or free_port()
-        env = {
-            "VPR_GATEWAY_PORT": str(gateway_port),
-            "VPR_GATEWAY_EMBEDDER_ADDR": embedder_addresses,
-            "VPR_GATEWAY_ROUTER_ADDR": router_address,
-            "VPR_GATEWAY_STORE_ROOT": str(store),
-            "VPR_GATEWAY_DATABASE_URL": f"sqlite:///{(gateway_state / 'gateway.db').resolve()}",
-            "VPR_GATEWAY_STORAGE_DIR": str(gateway_state),
-            "VPR_GATEWAY_ADMIN_USERNAME": "admin",
-            "VPR_GATEWAY_DEMO_DATA_DIR": str(data),
-            "VPR_GATEWAY_ADMIN_PASSWORD": password,
-        }
-        gateway = cluster.start("gateway", "services.gateway", env)
-        gateway_url = f"http://127.0.0.1:{gateway_port}"
-        wait_http_ready(f"{gateway_url}/readyz", gateway, "gateway", args.timeout_s)
-        user_id, key = demo_api_key(gateway_url, "admin", password)
-
-        print(
-            f"\ncluster up in {time.monotonic() - started:.0f}s: {len(embedders)} embedders, "
-            f"shards {', '.join(cities)}, router at {router_address} ({cache}), gateway at {gateway_url}; "
-            f"logs in {logs}"
-        )
+        up = start(args, cluster)
         # a demo query photo (cities built later, e.g. by `vpr eval`, have none under the demo data)
-        example = next((p for city in cities for p in sorted((data / city / "queries").glob("*.jpg"))), "photo.jpg")
+        data = Path(args.data)
+        example = next((p for city in up.cities for p in sorted((data / city / "queries").glob("*.jpg"))), "photo.jpg")
         print(
-            f"web page: {gateway_url}/   login: admin / {password}   API key (user id {user_id}): {key}   "
-            f"docs: {gateway_url}/docs"
+            f"web page: {up.gateway}/   login: admin / {up.password}   API key (user id {up.user_id}): {up.key}   "
+            f"docs: {up.gateway}/docs"
         )
-        print(f"search it:  .venv/bin/vpr --embedder {embedder_addresses} --router {router_address} search {example}")
+        print(f"search it:  .venv/bin/vpr --embedder {up.embedders} --router {up.router} search {example}")
         print(
-            f"or:  curl -H 'X-API-Key: {key}' -F files=@{example} -F num_preds_per_query=5 {gateway_url}/api/v1/search"
+            f"or:  curl -H 'X-API-Key: {up.key}' -F files=@{example} -F num_preds_per_query=5 "
+            f"{up.gateway}/api/v1/search"
         )
+        if cluster.metrics:
+            print("metrics: " + ", ".join(f"{name} {url}" for name, url in cluster.metrics_urls.items()))
         print("Ctrl-C stops everything.", flush=True)
         if args.exit_when_ready:
             return
-        served = set(cities)
+        served = set(up.cities)
+        store = GalleryStore(args.store)
         while True:
             time.sleep(0.5)
             cluster.supervise()
-            for city in sorted(set(api.store.cities()) - served) if registry else ():
+            for city in sorted(set(store.cities()) - served) if up.registry else ():
                 served.add(city)
-                _, address, _ = start_shard(city)
-                print(f"new city {city} in the store: shard at {address}", flush=True)
+                print(f"new city {city} in the store: shard at {up.add_shard(city)}", flush=True)
     except KeyboardInterrupt:
         print("\nstopping the cluster", file=sys.stderr)
     finally:
         cluster.stop()
 
 
-def main(argv=None) -> None:
+def arguments() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="var/gallery", help="gallery store (reused when present)")
     parser.add_argument("--data", default="var/demo-data", help="synthetic demo data")
@@ -313,6 +360,12 @@ def main(argv=None) -> None:
     parser.add_argument("--gateway-port", type=int, default=0, help="HTTP port of the gateway (0: a free one)")
     parser.add_argument("--timeout-s", type=float, default=300.0, help="longest wait for a tier to be SERVING")
     parser.add_argument("--exit-when-ready", action="store_true", help="stop the cluster once it is up (for tests)")
+    parser.add_argument("--metrics", action="store_true", help="every tier serves Prometheus /metrics (printed)")
+    return parser
+
+
+def main(argv=None) -> None:
+    parser = arguments()
     args = parser.parse_args(argv)
     # A file that is missing, no TOML or has an unknown section would stop every tier: say so once, up front.
     # (Each tier checks the keys of its own sections as it starts, and its log names a bad one.)

@@ -9,7 +9,9 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -80,7 +82,7 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
     assert "gallery: built turin, milan, rome" in read_until(first, "cluster up", 240)
     assert first.wait(timeout=30) == 0
     # A later start reuses the gallery instead of rebuilding it.
-    process = run_launcher(tmp_path)
+    process = run_launcher(tmp_path, "--metrics")
     try:
         output = read_until(process, "Ctrl-C stops everything", 120)
         assert "gallery: reused" in output
@@ -134,6 +136,26 @@ def test_cluster_comes_up_searches_and_stops_cleanly(tmp_path):
         assert [(p["item_key"], p["gallery_version"]) for p in over_http] == [
             (p["item_key"], p["gallery_version"]) for p in over_grpc
         ]
+        # --metrics: every tier's /metrics, printed, counts the searches above under its own tier
+        listed = next(line for line in output.splitlines() if line.startswith("metrics: ")).split()[1:]
+        metrics = dict(zip(listed[::2], (url.rstrip(",") for url in listed[1::2])))
+        assert set(metrics) == {"embedder-0", "embedder-1", "shard-turin", "shard-milan", "shard-rome"} | {
+            "router",
+            "gateway",
+        }
+        searches: dict[str, float] = {}  # per process: the searches its own metrics counted
+        for name, url in metrics.items():
+            tier = name.split("-")[0]
+            for family in text_string_to_metric_families(httpx.get(url, timeout=10).text):
+                for sample in family.samples:
+                    if sample.name == "vpr_gateway_requests_total" and sample.labels["route"] == "/api/v1/search":
+                        searches[name] = searches.get(name, 0) + sample.value
+                    elif sample.name == "vpr_rpc_requests_total" and sample.labels["tier"] == tier:
+                        if sample.labels["method"] in ("Embed", "Search"):
+                            searches[name] = searches.get(name, 0) + sample.value
+        assert searches["gateway"] >= 1 and searches["router"] >= 3, searches
+        assert all(searches.get(f"shard-{city}", 0) >= 1 for city in ("turin", "milan", "rome")), searches
+        assert searches.get("embedder-0", 0) + searches.get("embedder-1", 0) >= 3, searches
         # `vpr eval` through the cluster: the database is built as a new city through the embedders, the
         # launcher starts its shard (Redis registration), and the queries go through the gateway, re-ranked.
         queries = tmp_path / "data" / "turin" / "queries.csv"
