@@ -59,7 +59,7 @@ class GalleryCatalog:
         with self._lock:
             cached = self._open.get(city)
             if cached is None or cached.version != current:
-                cached = self._open[city] = self.store.open(city, current)
+                cached = self._open[city] = self.store.open(city, current, items_only=True)
             return cached
 
     def describe(self, city: str, with_pois: bool) -> dict:

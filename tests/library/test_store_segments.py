@@ -194,6 +194,28 @@ def test_a_build_killed_midway_leaves_the_previous_version_and_its_segments(tmp_
     assert not list(store.city_dir("turin").glob("versions/.build-*"))
 
 
+def test_an_items_only_open_checks_sizes_but_reads_no_descriptor_bytes(tmp_path, rng):
+    """The gateway's catalog lists items of cities it never searches: hashing their descriptors on every new
+    version would read the whole city (51 GB at 10^7 crops). A truncated segment is still refused."""
+    store = GalleryStore(tmp_path / "store")
+    store.publish("turin", item_columns(0, 50), unit_rows(rng, 50), MODEL, "flat")
+    [entry] = store.manifest("turin")["segments"]
+    descriptors = store.segments_dir("turin") / entry["descriptors"]["file"]
+    data = bytearray(descriptors.read_bytes())
+    data[100] ^= 0xFF
+    descriptors.write_bytes(bytes(data))  # same size, other bytes, a new mtime: only a hash finds it
+    listed = store.open("turin", items_only=True)
+    assert len(listed.items) == 50 and listed.items.item(3)["key"] == "p3_0" and listed.index is None
+    with pytest.raises(InputError, match="opened for its items only") as refused:
+        listed.search(unit_rows(rng, 1), 1, MODEL)
+    assert refused.value.field == "items_only"
+    with pytest.raises(CorruptFileError, match="segment's checksum does not match"):
+        store.open("turin")
+    descriptors.write_bytes(bytes(data[:-4]))
+    with pytest.raises(CorruptFileError, match="segment holds 3196 bytes"):
+        store.open("turin", items_only=True)
+
+
 def test_a_corrupt_segment_is_named(tmp_path, rng):
     store = GalleryStore(tmp_path / "store")
     store.publish("turin", item_columns(0, 50), unit_rows(rng, 50), MODEL, "flat")

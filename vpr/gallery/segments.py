@@ -57,8 +57,9 @@ def _identity(path: Path) -> tuple:
     return (str(path), stat.st_size, stat.st_mtime_ns, stat.st_ino)
 
 
-def verify_segment(path: Path, expected_bytes: int, *, full: bool = False) -> None:
-    """CorruptFileError naming `path` when it is missing, of the wrong size, or not the bytes its name hashes."""
+def verify_segment(path: Path, expected_bytes: int, *, full: bool = False, checksum: bool = True) -> None:
+    """CorruptFileError naming `path` when it is missing, of the wrong size, or (`checksum`) not the bytes its
+    name hashes; `full` hashes again a file this process has verified already."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
@@ -67,6 +68,8 @@ def verify_segment(path: Path, expected_bytes: int, *, full: bool = False) -> No
         raise CorruptFileError(
             f"segment holds {size} bytes, the manifest says {expected_bytes} (truncated or replaced)", source=str(path)
         )
+    if not checksum:
+        return
     identity = _identity(path)
     with _verified_lock:
         if identity in _verified and not full:
@@ -121,7 +124,11 @@ class SegmentSet:
         self.dim = int(descriptors[0].shape[1])
 
     @classmethod
-    def open(cls, folder: Path, entries: list[dict], removed: np.ndarray, dim: int) -> SegmentSet:
+    def open(
+        cls, folder: Path, entries: list[dict], removed: np.ndarray, dim: int, *, hash_descriptors: bool = True
+    ) -> SegmentSet:
+        """`hash_descriptors=False` checks the descriptor files' sizes only, for a reader of items alone:
+        hashing is the cost of reading every descriptor byte once."""
         if not entries:
             raise InputError("a gallery needs at least one item", field="items")
         blocks, tables = [], []
@@ -130,7 +137,7 @@ class SegmentSet:
             path = folder / entry["descriptors"]["file"]
             if entry["descriptors"]["bytes"] != rows * dim * 4:
                 raise CorruptFileError(f"{rows}×{dim} float32 rows cannot take {entry['descriptors']['bytes']} bytes")
-            verify_segment(path, entry["descriptors"]["bytes"])
+            verify_segment(path, entry["descriptors"]["bytes"], checksum=hash_descriptors)
             blocks.append(np.memmap(path, dtype="<f4", mode="r", shape=(rows, dim)))
             tables.append(read_item_segment(folder / entry["items"]["file"], entry["items"]["bytes"], rows))
         if len(removed) and (removed[0] < 0 or removed[-1] >= sum(len(b) for b in blocks)):

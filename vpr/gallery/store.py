@@ -159,7 +159,7 @@ class GalleryVersion:
     items are all there, but with an approximate index type it searches only partition by partition.
     """
 
-    def __init__(self, folder: Path, partition: int | None = None):
+    def __init__(self, folder: Path, partition: int | None = None, *, items_only: bool = False):
         self.folder = folder
         self.manifest = read_manifest(folder)
         self.city: str = self.manifest["city"]
@@ -171,7 +171,7 @@ class GalleryVersion:
         if partition is not None:
             check_partition(partition, self.partitions, self.city)
         self.partition = partition if self.partitions > 1 else None
-        self.segments = self._open_segments() if "segments" in self.manifest else self._open_old_format()
+        self.segments = self._open_segments(items_only) if "segments" in self.manifest else self._open_old_format()
         self.items = self.segments.items
         expected = partition_view(self.manifest, self.partition)["count"]
         if len(self.items) != expected:
@@ -180,7 +180,8 @@ class GalleryVersion:
             )
         self.lat, self.lng = self.items.lat, self.items.lng
         self.cells = GeoCells(self.lat, self.lng)
-        self.index = self._read_index()
+        self.items_only = items_only
+        self.index = None if items_only else self._read_index()
         pois = folder / "pois.csv"
         self.pois = (
             read_pois(self._checked("pois.csv")) if pois.exists() else PoiTable([], [], np.zeros(0), np.zeros(0))
@@ -196,7 +197,7 @@ class GalleryVersion:
             raise CorruptFileError("checksum does not match the manifest (corrupt or truncated)", source=str(path))
         return path
 
-    def _open_segments(self) -> SegmentSet:
+    def _open_segments(self, items_only: bool = False) -> SegmentSet:
         removed = np.zeros(0, np.int64)
         if "removed.npy" in self.manifest["files"]:
             path = self._checked("removed.npy")
@@ -208,7 +209,8 @@ class GalleryVersion:
         if self.partition is not None:
             entries, removed = partition_rows(entries, removed, self.partition)
         try:
-            return SegmentSet.open(self.folder.parent.parent / "segments", entries, removed, self.dim)
+            segments = self.folder.parent.parent / "segments"
+            return SegmentSet.open(segments, entries, removed, self.dim, hash_descriptors=not items_only)
         except CorruptFileError as error:
             if error.source is None:
                 raise CorruptFileError(error.message, source=str(self.folder / "manifest.json")) from None
@@ -286,6 +288,8 @@ class GalleryVersion:
     ) -> list[list[tuple[float, int]]]:
         """Per query, [(distance, position), ...] ascending. Refuses descriptors of another model."""
         self.check_model(model_id)
+        if self.items_only:
+            raise InputError(f"{self.city} {self.version} was opened for its items only", field="items_only")
         if self.index is None:
             raise InputError(
                 f"{self.city} is split into {self.partitions} partitions, each with its own {self.index_type} index: "
@@ -406,8 +410,12 @@ class GalleryStore:
             )
         return folder
 
-    def open(self, city: str, version: str | None = None, partition: int | None = None) -> GalleryVersion:
-        return GalleryVersion(self._version_folder(city, version), partition)
+    def open(
+        self, city: str, version: str | None = None, partition: int | None = None, *, items_only: bool = False
+    ) -> GalleryVersion:
+        """The (current) version, checked. `items_only`: for a reader of its items, POIs and manifest (the
+        gateway's catalog), which skips hashing the descriptors and reading the index; it cannot search."""
+        return GalleryVersion(self._version_folder(city, version), partition, items_only=items_only)
 
     def manifest(self, city: str, version: str | None = None) -> dict:
         """The (current) version's checked manifest, without loading its items or index."""
