@@ -24,6 +24,9 @@ class ShardSettings(ServiceSettings, DescriptorSettings):
     idle_unload_s: float = Field(0.0, ge=0, description="drop the index after this long without a search; 0 never")
     watch_interval_s: float = Field(5.0, ge=0, description="poll the store's CURRENT pointer this often; 0 disables")
     search_threads: int = Field(2, ge=1, le=64, description="threads running faiss searches")
+    # Requests already run side by side on search_threads; OpenMP threads inside each search on top of them
+    # (faiss's default: every core) oversubscribe the cores, the more so with several shards on one machine.
+    faiss_threads: int = Field(1, ge=1, le=64, description="OpenMP threads inside one faiss search")
     # Re-ranking verifies candidates against their cached local features (<store>/<city>/local-features/);
     # the model only extracts the ones not cached yet, so it loads on the first re-ranked search.
     rerank_prepare: bool = Field(

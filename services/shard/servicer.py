@@ -17,6 +17,7 @@ import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 
+import faiss
 import torch
 from prometheus_client import Gauge, Histogram, Info
 
@@ -120,7 +121,13 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         self._model = None  # the descriptor spec's VPRModel, loaded by the first check or re-ranked search
         self._model_lock = threading.Lock()
         self._prepare_pool = ThreadPoolExecutor(1, thread_name_prefix=f"local-features-{self.city}")
-        self._executor = ThreadPoolExecutor(settings.search_threads, thread_name_prefix=f"faiss-{self.city}")
+        # OpenMP's thread count is per calling thread: each search thread sets its own
+        self._executor = ThreadPoolExecutor(
+            settings.search_threads,
+            thread_name_prefix=f"faiss-{self.city}",
+            initializer=faiss.omp_set_num_threads,
+            initargs=(settings.faiss_threads,),
+        )
 
     # ---- lifecycle (driven by ShardServer) ----
 

@@ -274,3 +274,16 @@ def test_a_shard_whose_descriptor_spec_makes_another_model_id_refuses_to_start(l
         loop.run(start(), timeout=120)
     message = str(refused.value)
     assert MODEL_ID in message and "lite0-gem" in message and "VPR_MODEL" in message
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_every_search_thread_runs_faiss_on_the_configured_openmp_threads(loop, turin, start_shard, threads):
+    """OpenMP's thread count belongs to the calling thread, so the main thread's setting never reaches the
+    search threads; left alone, each search would take every core on top of the other searches."""
+    import faiss
+
+    shard, client = start_shard(faiss_threads=threads, search_threads=2)
+    executor = shard.servicer._executor
+    seen = {executor.submit(faiss.omp_get_max_threads).result() for _ in range(8)}
+    assert seen == {threads}
+    assert loop.run(client.search(search_request(turin[0][:1]))).results[0].hits
