@@ -21,7 +21,9 @@ from vpr.errors import InputError
 INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
 # From this many crops a city is searched through IVF-PQ, below it exactly (GalleryStore's approximate_from).
-APPROXIMATE_FROM = 1_000_000
+# README "Benchmarks" (bench_scale, bench_gateway) has the measurements that set it: at 10^5 crops exact
+# search costs over ten times the most accurate preset, whose 10-recall@10 is 0.999 there.
+APPROXIMATE_FROM = 100_000
 # precision 0 (fastest) .. 5 (most accurate). IVF-PQ distances are of the compressed codes: fetch
 # RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were chosen by
 # bench/bench_scale.py's 10-recall@10 against exact search at 10^6 crops (the README has the figures):
