@@ -194,16 +194,25 @@ def test_a_build_killed_midway_leaves_the_previous_version_and_its_segments(tmp_
     assert not list(store.city_dir("turin").glob("versions/.build-*"))
 
 
-def test_an_items_only_open_checks_sizes_but_reads_no_descriptor_bytes(tmp_path, rng):
-    """The gateway's catalog lists items of cities it never searches: hashing their descriptors on every new
-    version would read the whole city (51 GB at 10^7 crops). A truncated segment is still refused."""
+def one_flipped_byte(tmp_path, rng):
+    """A published city whose one descriptor segment has one byte flipped: (store, its segment entry, the
+    segment's path, the flipped bytes)."""
     store = GalleryStore(tmp_path / "store")
     store.publish("turin", item_columns(0, 50), unit_rows(rng, 50), MODEL, "flat")
     [entry] = store.manifest("turin")["segments"]
     descriptors = store.segments_dir("turin") / entry["descriptors"]["file"]
     data = bytearray(descriptors.read_bytes())
     data[100] ^= 0xFF
-    descriptors.write_bytes(bytes(data))  # same size, other bytes, a new mtime: only a hash finds it
+    descriptors.write_bytes(bytes(data))
+    stat = descriptors.stat()
+    os.utime(descriptors, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))  # a write moves mtime
+    return store, entry, descriptors, data
+
+
+def test_an_items_only_open_checks_sizes_but_reads_no_descriptor_bytes(tmp_path, rng):
+    """The gateway's catalog lists items of cities it never searches: hashing their descriptors on every new
+    version would read the whole city (51 GB at 10^7 crops). A truncated segment is still refused."""
+    store, _, descriptors, data = one_flipped_byte(tmp_path, rng)  # same size: only a hash finds it
     listed = store.open("turin", items_only=True)
     assert len(listed.items) == 50 and listed.items.item(3)["key"] == "p3_0" and listed.index is None
     with pytest.raises(InputError, match="opened for its items only") as refused:
@@ -217,15 +226,7 @@ def test_an_items_only_open_checks_sizes_but_reads_no_descriptor_bytes(tmp_path,
 
 
 def test_a_corrupt_segment_is_named(tmp_path, rng):
-    store = GalleryStore(tmp_path / "store")
-    store.publish("turin", item_columns(0, 50), unit_rows(rng, 50), MODEL, "flat")
-    [entry] = store.manifest("turin")["segments"]
-    descriptors = store.segments_dir("turin") / entry["descriptors"]["file"]
-    data = bytearray(descriptors.read_bytes())
-    data[100] ^= 0xFF
-    descriptors.write_bytes(bytes(data))
-    stat = descriptors.stat()
-    os.utime(descriptors, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))  # a write moves mtime
+    store, entry, descriptors, data = one_flipped_byte(tmp_path, rng)
     with pytest.raises(CorruptFileError, match=f"{entry['descriptors']['file']}: segment's checksum does not match"):
         store.open("turin")
     descriptors.write_bytes(bytes(data[:-4]))
