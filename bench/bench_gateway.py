@@ -28,7 +28,6 @@ import io
 import itertools
 import json
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -42,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from bench_router import percentile_ms  # noqa: E402
 from distractors import CHUNK_ROWS, DistractorGenerator  # noqa: E402
 
 from services import launch  # noqa: E402
@@ -82,15 +82,24 @@ def big_city_chunks(version, city: str, crops: int, generator: DistractorGenerat
 
 def publish_big_cities(store: GalleryStore, crops: int) -> list[str]:
     """The big cities published unless the store holds them at `crops` already; returns those published."""
+
+    def built(city: str) -> bool:
+        if not store.current_version(big(city)):
+            return False
+        manifest = store.manifest(big(city))
+        return manifest["count"] == crops and manifest["index_type"] == index_type_for(
+            AUTO, crops, store.approximate_from
+        )
+
+    if all(built(city) for city in DEMO_CITIES):
+        return []
     demo = {city: store.open(city) for city in DEMO_CITIES}
     fit = np.concatenate([v.descriptors(np.arange(len(v.items))) for v in demo.values()])
     generator = DistractorGenerator.fit(fit, rank=min(128, len(fit) - 1))
     published = []
     for seed, (city, version) in enumerate(demo.items()):
-        if store.current_version(big(city)):
-            built = store.manifest(big(city))
-            if built["count"] == crops and built["index_type"] == index_type_for(AUTO, crops, store.approximate_from):
-                continue
+        if built(city):
+            continue
         started = time.monotonic()
         # publish() asks items and descriptors as two iterables in turn: tee holds one chunk between them
         first, second = itertools.tee(big_city_chunks(version, city, crops, generator, np.random.default_rng(seed)))
@@ -183,12 +192,11 @@ async def run_phase(gateway: str, key: str, photos: list[bytes], cities: str, co
     async with httpx.AsyncClient(base_url=gateway, timeout=120) as client:
         await asyncio.gather(*(one(client, photo) for photo in photos))
     wall = time.perf_counter() - started
-    ordered = sorted(latencies)
     return {
         "requests": len(photos),
         "failed": failed,
-        "p50_ms": 1000 * statistics.median(ordered),
-        "p99_ms": 1000 * ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))],
+        "p50_ms": percentile_ms(latencies, 50),
+        "p99_ms": percentile_ms(latencies, 99),
         "per_s": len(photos) / wall,
     }
 

@@ -29,12 +29,12 @@ sys.path.insert(0, str(ROOT))
 
 from tests.support.cluster import (  # noqa: E402
     PrivateRedis,
-    ShardProcess,
     free_port,
     health_status,
     publish,
     random_city,
     router_request,
+    shard_process,
     unit_rows,
     wait_until,
 )
@@ -126,7 +126,7 @@ def main() -> None:
         rng = np.random.default_rng(0)
         _, lat, lng = random_city(rng, "turin", args.items)
         publish(store, "turin", unit_rows(rng, args.items, args.dim), lat, lng, model_id=MODEL_ID)
-        shard = ShardProcess(store.root, "turin", watch_interval_s=0).start()
+        shard = shard_process(store.root, "turin", watch_interval_s=0).start()
         shards_file = folder / "shards.json"
         shards_file.write_text(json.dumps({"shards": [{"city": "turin", "addresses": [shard.address]}]}))
         redis = PrivateRedis(folder).start()

@@ -191,7 +191,6 @@ class Started:
     embedders: str  # comma-separated addresses
     router: str
     gateway: str  # URL
-    cache: str  # what the router caches in
     password: str
     user_id: int
     key: str
@@ -295,7 +294,6 @@ def start(args, cluster: Cluster) -> Started:
         embedder_addresses,
         router_address,
         gateway_url,
-        cache,
         password,
         user_id,
         key,
