@@ -36,8 +36,10 @@ from vpr.sequence import (
 )
 from vpr.training import TrainingSet, TrainSettings
 from vpr.training import train as train_model
+from vpr.training.augment import Augmentation
 from vpr.training.compact import COMPACT_DIM, COMPACT_SEEDS, COMPACT_WHITEN, fit_compact
-from vpr.training.synthetic_data import FIRST_TRAINING_SEED, training_city
+from vpr.training.hardware import DEVICES
+from vpr.training.synthetic_data import FIRST_TRAINING_SEED, training_cities, training_city
 from vpr.voting import RANKINGS
 
 
@@ -647,7 +649,13 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--queries", type=click.Path(exists=True), help="Training queries manifest, with positions.")
 @click.option("--val-gallery", type=click.Path(exists=True), help="Validation gallery manifest.")
 @click.option("--val-queries", type=click.Path(exists=True), help="Validation queries manifest.")
-@click.option("--synthetic-seed", default=FIRST_TRAINING_SEED, show_default=True, help="Synthetic training city.")
+@click.option(
+    "--synthetic-seeds",
+    default=str(FIRST_TRAINING_SEED),
+    show_default=True,
+    help="Synthetic training cities, comma-separated; several generalise better than one.",
+)
+@click.option("--val-seed", default=FIRST_TRAINING_SEED + 1, show_default=True, help="Synthetic validation city.")
 @click.option(
     "--method",
     type=click.Choice(["triplet", "cosface", "arcface"]),
@@ -668,6 +676,12 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--fda-band", default=0.0, show_default=True, help="FDA's L (0 = off): day queries night-styled.")
 @click.option("--fda-weight", default=1.0, show_default=True, help="λs: the FDA-styled queries' triplets.")
 @click.option("--revgrad-weight", default=0.0, show_default=True, help="λd: day/night head, gradient reversal.")
+@click.option("--augment-copies", default=0, show_default=True, help="Augmented copies per trained image (0 = off).")
+@click.option("--brightness", default=Augmentation.brightness, show_default=True, help="Augmentation: jitter ±.")
+@click.option("--contrast", default=Augmentation.contrast, show_default=True, help="Augmentation: jitter ±.")
+@click.option("--saturation", default=Augmentation.saturation, show_default=True, help="Augmentation: jitter ±.")
+@click.option("--perspective", default=Augmentation.perspective, show_default=True, help="Augmentation: corners ±.")
+@click.option("--rotation-deg", default=Augmentation.rotation_deg, show_default=True, help="Augmentation: ± degrees.")
 @click.option("--cell-m", default=10.0, show_default=True, help="Classification: cell side M, metres.")
 @click.option("--heading-bin-deg", default=30.0, show_default=True, help="Classification: heading bin α.")
 @click.option("--group-gap", default=5, show_default=True, help="Classification: N cells between a group's.")
@@ -680,9 +694,10 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--classifier-lr", default=1e-2, show_default=True, help="The classification heads' SGD rate.")
 @click.option("--momentum", default=0.9, show_default=True, help="SGD's (classification).")
 @click.option("--seed", default=0, show_default=True)
+@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True, help="auto: a GPU if any.")
 @click.option("--max-steps", type=click.IntRange(min=1), default=None)
 @click.pass_obj
-def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_seed, **options):
+def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_seeds, val_seed, **options):
     """Fine-tune the model (--model/--checkpoint): triplets with hard-negative mining, or CosPlace's
     classification of map cells × heading bins (--method cosface / arcface)."""
     given = [gallery, queries, val_gallery, val_queries]
@@ -692,25 +707,30 @@ def train(api: VPR, out, gallery, queries, val_gallery, val_queries, synthetic_s
         train_set = TrainingSet.from_manifests(gallery, queries)
         val_set = TrainingSet.from_manifests(val_gallery, val_queries)
     else:
+        seeds = _seeds(synthetic_seeds, "--synthetic-seeds")
+        if val_seed in seeds:
+            raise click.BadParameter(f"{val_seed} is also a training city", param_hint="--val-seed")
         data = Path(out) / "data"
-        train_set = training_city(data, synthetic_seed)
-        val_set = training_city(data, synthetic_seed + 1, panoramas=30, queries=60)
+        train_set = training_cities(data, seeds)
+        val_set = training_city(data, val_seed, panoramas=30, queries=60)
+    augmentation = Augmentation(**{f.name: options.pop(f.name) for f in dataclasses.fields(Augmentation)})
     settings = TrainSettings(
         out_dir=Path(out),
         model=api.descriptor.model_name,
         checkpoint=api.descriptor.checkpoint,
         progress=api.progress,
+        augmentation=augmentation,
         **options,
     )
     result = train_model(settings, train_set, val_set)
     click.echo(dump_json({**dataclasses.asdict(result), "checkpoint": str(result.checkpoint)}))
 
 
-def _seeds(text: str) -> list[int]:
+def _seeds(text: str, option: str = "--seeds") -> list[int]:
     try:
         return [int(part) for part in text.split(",")]
     except ValueError:
-        raise click.BadParameter(f"{text!r} is not a comma-separated list of seeds", param_hint="--seeds") from None
+        raise click.BadParameter(f"{text!r} is not a comma-separated list of seeds", param_hint=option) from None
 
 
 @cli.command()

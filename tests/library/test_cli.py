@@ -196,3 +196,11 @@ def test_build_split_into_partitions_searches_as_a_whole(tmp_path, manifest, cap
     assert [p["item_key"] for p in json.loads(out)[0]["predictions"]] == [p["item_key"] for p in result["predictions"]]
     code, _, err = run(capsys, "--store", store, "gallery", "build", "turin", str(manifest), "--partitions", "0")
     assert code == 2 and "--partitions" in err
+
+
+def test_train_names_a_validation_city_that_is_also_a_training_city(tmp_path, capsys):
+    code, _, err = run(capsys, "train", "--out", str(tmp_path / "run"), "--synthetic-seeds", "1000,1001")
+    assert code == 2 and "--val-seed" in err and "1001 is also a training city" in err
+    code, _, err = run(capsys, "train", "--out", str(tmp_path / "run"), "--synthetic-seeds", "1000,x")
+    assert code == 2 and "--synthetic-seeds" in err and "'1000,x'" in err
+    assert not (tmp_path / "run").exists()  # refused before anything was rendered

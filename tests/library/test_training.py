@@ -4,6 +4,7 @@ the backbone, and a short bounded run on a tiny synthetic city whose checkpoint 
 from __future__ import annotations
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -16,7 +17,10 @@ from vpr.forward import build_forward
 from vpr.models import load_model, read_checkpoint
 from vpr.training import NegativeMiner, TrainingSet, TrainSettings, train, triplet_loss
 from vpr.training.adaptation import GradientReversal, fda
+from vpr.training.augment import Augmentation, augment, perspective_coefficients
+from vpr.training.hardware import Precision, training_device
 from vpr.training.synthetic_data import training_city
+from vpr.training.trainer import CachedTrunk, Trainable
 
 SIDE = 64  # the test's input size: small enough for a run of a few steps in seconds
 
@@ -83,6 +87,7 @@ def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_pa
     assert (tmp_path / "run" / "mining-cache.npy").exists()
     provenance = read_checkpoint(result.checkpoint).extra["provenance"]
     assert provenance["seed"] == 0 and "train-1000" in provenance["data"]["train"] and "commit" in provenance
+    assert provenance["device"] == ("cuda (mixed precision)" if torch.cuda.is_available() else "cpu")
     pretrained = load_model(input_long_side=SIDE)
     trained = load_model(checkpoint=result.checkpoint)
     assert trained.model_id == result.model_id
@@ -95,11 +100,10 @@ def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_pa
 
     # served as it was trained: the trainer's descriptors (cached frozen maps + trained stages) are the
     # embedder's for the checkpoint
-    from vpr.training.trainer import CachedTrunk, Trainable
-
     paths = [r.path for r in val_set.queries[:4]]
     stages = trained.backbone.stages()
-    trainer_view = Trainable(trained, stages[-2:], CachedTrunk(trained, stages[:-2], paths, progress=False))
+    trunk = CachedTrunk(trained, stages[:-2], paths, progress=False)
+    trainer_view = Trainable(trained, stages[-2:], trunk, np.random.default_rng(0))
     served = Embedder(trained).embed_files(paths)
     cosine = (trainer_view.descriptors(paths) * served).sum(axis=1)
     assert cosine.min() >= 0.999, cosine
@@ -195,3 +199,64 @@ def test_a_cosface_run_trains_a_descriptor_model_its_loss_falling_and_resumes(tm
     assert served.shape == (2, trained.descriptor_dim) and np.allclose(np.linalg.norm(served, axis=1), 1, atol=1e-3)
     more = train(TrainSettings(**{**settings.__dict__, "epochs": 4}), train_set, val_set)
     assert [row["epoch"] for row in more.history] == [0, 1, 2, 3, 4]
+
+
+def test_an_augmented_copy_keeps_shape_and_dtype_and_each_transform_acts():
+    rng = np.random.default_rng(5)
+    image = np.zeros((60, 80, 3), np.uint8)
+    image[:, :, 0] = np.linspace(0, 255, 80, dtype=np.uint8)  # a red ramp, so saturation and geometry show
+    image[20:40, 30:50] = 200
+    still = Augmentation(brightness=0, contrast=0, saturation=0, perspective=0, rotation_deg=0)
+    assert np.array_equal(augment(image, still, rng), image)
+    for change in ({"brightness": 0.5}, {"saturation": 0.9}, {"perspective": 0.2}, {"rotation_deg": 20}):
+        copy = augment(image, dataclasses.replace(still, **change), rng)
+        assert copy.shape == image.shape and copy.dtype == np.uint8
+        assert np.abs(copy.astype(int) - image).mean() > 1, change
+    corners = np.array([[0, 0], [80, 0], [80, 60], [0, 60]], np.float64)
+    moved = corners + [[3, -2], [-4, 1], [2, 5], [-1, -3]]
+    a, b, c, d, e, f, g, h = perspective_coefficients(corners, moved)
+    for (x, y), (u, v) in zip(corners, moved):  # Pillow's mapping sends each output corner to its input
+        w = g * x + h * y + 1
+        assert (a * x + b * y + c) / w == pytest.approx(u) and (d * x + e * y + f) / w == pytest.approx(v)
+    with pytest.raises(InputError, match="rotation_deg"):
+        Augmentation(rotation_deg=90)
+    with pytest.raises(InputError, match="saturation"):
+        Augmentation(saturation=1.5)
+    with pytest.raises(InputError, match="uint8"):
+        augment(image.astype(np.float32), still, rng)
+
+
+def test_a_run_with_augmented_copies_draws_them_in_training_and_never_when_describing(tmp_path, tiny_sets):
+    train_set, val_set = tiny_sets
+    settings = TrainSettings(
+        out_dir=tmp_path / "augmented", input_long_side=SIDE, epochs=1, queries_per_epoch=4, batch_size=2,
+        negatives_pool=50, max_steps=2, augment_copies=2, progress=False,
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    assert [row["epoch"] for row in result.history] == [0, 1] and result.history[1]["loss"] > 0
+    # the copies live beside the originals in the cache, two for each training query and none for the gallery
+    model = load_model(input_long_side=SIDE)
+    stages = model.backbone.stages()
+    query = train_set.queries[0].path
+    trunk = CachedTrunk(model, stages[:-2], [query], progress=False)
+    trunk.add_copies([query], 2, settings.augmentation, np.random.default_rng(0))
+    assert set(trunk.maps) == {query, f"{query}#aug0", f"{query}#aug1"}
+    assert not torch.equal(trunk[query], trunk[f"{query}#aug0"])
+    trainable = Trainable(model, stages[-2:], trunk, np.random.default_rng(1))
+    assert {trainable.view(query) for _ in range(40)} == set(trunk.maps)  # the original or either copy
+    described = trainable.descriptors([query] * 3)
+    assert np.array_equal(described[0], described[1]) and np.array_equal(described[1], described[2])
+    assert trainable.augmenting  # describing left training's draws on
+
+
+def test_the_device_is_chosen_by_what_torch_sees_and_a_missing_gpu_is_named():
+    if torch.cuda.is_available():
+        assert training_device("auto").type == "cuda" and Precision(training_device("auto")).mixed
+    else:
+        assert training_device("auto").type == "cpu" and not Precision(training_device("auto")).mixed
+        with pytest.raises(InputError, match="no GPU"):
+            training_device("cuda")
+    with pytest.raises(InputError, match="device must be one of"):
+        training_device("tpu")
+    with pytest.raises(InputError, match="augment_copies"):
+        TrainSettings(out_dir="x", augment_copies=-1)

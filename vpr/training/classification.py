@@ -165,7 +165,7 @@ class ClassificationObjective:
         dim, kind = trainable.model.descriptor_dim, settings.method
         self.heads = nn.ModuleList(
             MarginCosineHead(dim, len(g), kind, settings.class_scale, settings.class_margin) for g in self.groups
-        )
+        ).to(trainable.device)
         self.skipped = int((self.classes.image_class < 0).sum())  # images of classes too small
         self.group, self.images, self.rows = 0, np.zeros(0, np.int64), np.zeros(0, np.int64)
 
@@ -182,6 +182,10 @@ class ClassificationObjective:
         sizes = [len(g) for g in self.groups]
         return {"classes": sizes, "groups": len(self.groups), "headings": self.classes.uses_headings}
 
+    def augmented_paths(self) -> list[str]:
+        """Every classified image: gallery crops and queries alike are members of their class."""
+        return [self.paths[i] for i in np.flatnonzero(self.classes.image_class >= 0)]
+
     def epoch_order(self, epoch: int) -> np.ndarray:
         """This epoch's group's images (positions into it), in a new random order; `images_per_epoch`
         beyond the group's size takes further passes, each in its own order (a group of a small map
@@ -194,7 +198,7 @@ class ClassificationObjective:
 
     def loss(self, batch: np.ndarray) -> torch.Tensor:
         descriptors = self.trainable([self.paths[self.images[i]] for i in batch])
-        labels = torch.from_numpy(self.rows[batch])
+        labels = torch.from_numpy(self.rows[batch]).to(descriptors.device)
         return F.cross_entropy(self.heads[self.group](descriptors, labels), labels)
 
     def state(self) -> dict:

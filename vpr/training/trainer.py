@@ -27,6 +27,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,20 +35,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.geo import haversine_m
 from vpr.images import decode_image, resize_long_side
 from vpr.models import DEFAULT_MODEL, load_model, save_checkpoint
 from vpr.models.checkpoints import read_checkpoint
 from vpr.multiscale import DEFAULT_LONG_SIDES
+from vpr.training.augment import Augmentation, augment
 from vpr.training.classification import ClassificationObjective
 from vpr.training.compact import projection_fitted_on
 from vpr.training.data import TrainingSet
+from vpr.training.hardware import Precision, training_device
 from vpr.training.provenance import code_commit
 from vpr.training.triplets import TripletObjective
 
 log = logging.getLogger(__name__)
 RECALL_RADIUS_M = 25.0
+BATCH = 64  # images of one size through the stages at once
 
 
 METHODS = ("triplet", "cosface", "arcface")
@@ -84,6 +89,10 @@ class TrainSettings:
     fda_band: float = 0.0  # FDA's L (vpr.training.adaptation.fda): 0 = off; each day query also night-styled
     fda_weight: float = 1.0  # λs: the triplets of the FDA-styled queries
     revgrad_weight: float = 0.0  # λd: the day/night head behind gradient reversal; 0 = off
+    # augmented copies of each trained image (the triplets' queries, every image of a classification),
+    # cached beside it; each use draws one of them or the original. 0 = off
+    augment_copies: int = 0
+    augmentation: Augmentation = Augmentation()
     # classification (vpr.training.classification); the grid's defaults are CosPlace's
     cell_m: float = 10.0  # M: square cells of the map, metres
     heading_bin_deg: float = 30.0  # α: heading bins, degrees (a divisor of 360)
@@ -97,6 +106,7 @@ class TrainSettings:
     classifier_lr: float = 1e-2  # the heads' (they start random)
     momentum: float = 0.9  # SGD's
     seed: int = 0
+    device: str = "auto"  # vpr.training.hardware: the GPU when one is present (mixed precision), else the CPU
     max_steps: int | None = None  # stop after this many optimiser steps in all (a bound for tests)
     progress: bool = True
 
@@ -106,6 +116,8 @@ class TrainSettings:
         for name, value in METHOD_DEFAULTS[self.method].items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)  # frozen: resolved once, so provenance records the value
+        if self.augment_copies < 0:
+            raise InputError(f"augment_copies must be >= 0, got {self.augment_copies}", field="augment_copies")
         for name in ("train_stages", "epochs", "batch_size", "negatives_pool", "hard_negatives", "cache_refresh"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}", field=name)
@@ -152,59 +164,118 @@ class TrainResult:
 
 
 class CachedTrunk:
-    """The frozen stages' output map for every image of the sets, float16, keyed by path."""
+    """The frozen stages' output map for every image of the sets, float16, keyed by path, and for some
+    images their augmented copies' maps."""
 
     def __init__(self, model, frozen, paths: list[str], progress: bool):
-        self.model, self.frozen = model, frozen
+        self.model, self.frozen, self.progress = model, frozen, progress
         self.maps: dict[str, torch.Tensor] = {}
-        for path in tqdm(sorted(set(paths)), desc="caching frozen features", unit="img", disable=not progress):
-            self.add(path, self.pixels(path))
+        self.copies: dict[str, list[str]] = {}  # an image's path -> its augmented copies' keys
+        unique = sorted(set(paths))
+        self.add(((path, self.pixels(path)) for path in unique), len(unique), "caching frozen features")
+
+    def add_copies(self, paths, count: int, augmentation: Augmentation, rng: np.random.Generator):
+        unique = sorted(set(paths))
+
+        def copies():
+            for path in unique:
+                pixels = self.pixels(path)
+                self.copies[path] = [f"{path}#aug{k}" for k in range(count)]
+                for key in self.copies[path]:
+                    yield key, augment(pixels, augmentation, rng)
+
+        self.add(copies(), count * len(unique), "augmenting")
 
     def pixels(self, path: str) -> np.ndarray:
         """The image as the embedder feeds it: decoded, its long side at the model's input size."""
         return resize_long_side(decode_image(path).pixels, self.model.input_long_side)
 
+    def add(self, images: Iterable[tuple[str, np.ndarray]], total: int, desc: str) -> None:
+        """Cache (key, pixels) pairs: images of one size go through the frozen stages together."""
+        pending: dict[tuple, list] = {}
+        with tqdm(total=total, desc=desc, unit="img", disable=not self.progress) as bar:
+            for key, pixels in images:
+                batch = pending.setdefault(pixels.shape, [])
+                batch.append((key, pixels))
+                if len(batch) == BATCH:
+                    self._add_batch(pending.pop(pixels.shape))
+                    bar.update(BATCH)
+            for batch in pending.values():
+                self._add_batch(batch)
+                bar.update(len(batch))
+
     @torch.inference_mode()
-    def add(self, key: str, pixels: np.ndarray) -> None:
-        x = self.model.preprocess(torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))[None])
+    def _add_batch(self, batch: list[tuple[str, np.ndarray]]) -> None:
+        images = torch.from_numpy(np.stack([pixels.transpose(2, 0, 1) for _, pixels in batch]))
+        x = self.model.preprocess(images.to(next(self.model.parameters()).device))
         for _, step in self.frozen:
             x = step(x)
-        self.maps[key] = x[0].to(torch.float16)
+        for (key, _), features in zip(batch, x):
+            self.maps[key] = features.to(torch.float16, copy=True)  # its own storage, not a view of the batch
 
     def __getitem__(self, path: str) -> torch.Tensor:
         return self.maps[path]
 
 
 class Trainable:
-    """The trained stages plus the model's aggregation, over cached maps."""
+    """The trained stages plus the model's aggregation, over cached maps. While training, an image with
+    augmented copies is seen as one of them or itself, drawn afresh each time."""
 
-    def __init__(self, model, stages, trunk: CachedTrunk):
-        self.model, self.stages, self.trunk = model, stages, trunk
+    def __init__(self, model, stages, trunk: CachedTrunk, rng: np.random.Generator):
+        self.model, self.stages, self.trunk, self.rng = model, stages, trunk, rng
+        self.device = next(model.parameters()).device
+        self.augmenting = True
+
+    def view(self, path: str) -> str:
+        copies = self.trunk.copies.get(path) if self.augmenting else None
+        if not copies:
+            return path
+        pick = int(self.rng.integers(len(copies) + 1))
+        return copies[pick] if pick < len(copies) else path
 
     def __call__(self, paths: list[str]) -> torch.Tensor:
-        out = []
-        for path in paths:  # maps differ in size between images: one at a time
-            x = self.trunk[path].float()[None]
-            for _, step in self.stages:
-                x = step(x)
-            out.append(self.model.aggregate(x)[0])
+        maps = [self.trunk[self.view(path)] for path in paths]
+        out: list[torch.Tensor | None] = [None] * len(maps)
+        by_size: dict[tuple, list[int]] = {}  # maps differ in size between images: each size is a batch
+        for i, features in enumerate(maps):
+            by_size.setdefault(tuple(features.shape), []).append(i)
+        for rows in by_size.values():
+            for start in range(0, len(rows), BATCH):
+                chunk = rows[start : start + BATCH]
+                x = torch.stack([maps[i] for i in chunk]).float()
+                for _, step in self.stages:
+                    x = step(x)
+                for i, descriptor in zip(chunk, self.model.aggregate(x)):
+                    out[i] = descriptor
         return torch.stack(out)
 
     @torch.no_grad()
     def descriptors(self, paths: list[str]) -> np.ndarray:
-        """As served: no dropout (and no gradients)."""
-        training = self.model.dropout.training
+        """As served: the images themselves, no dropout (and no gradients)."""
+        training, augmenting = self.model.dropout.training, self.augmenting
         self.model.dropout.eval()
+        self.augmenting = False
         try:
-            return self(paths).numpy()
+            return self(paths).float().cpu().numpy()
         finally:
             self.model.dropout.train(training)
+            self.augmenting = augmenting
 
 
 def recalls(trainable: Trainable, data: TrainingSet, at=(1, 5)) -> dict[str, float]:
     """R@N at 25 m of `data`'s queries against its gallery, by the current model."""
     gallery = trainable.descriptors([r.path for r in data.gallery])
-    queries = trainable.descriptors([r.path for r in data.queries])
+    return recalls_of(gallery, trainable.descriptors([r.path for r in data.queries]), data, at)
+
+
+def served_recalls(model, data: TrainingSet, at=(1, 5)) -> dict[str, float]:
+    """The same, through the embedder at the model's own input size, as a gallery of it would be served."""
+    embedder = Embedder(model)
+    gallery = embedder.embed_files([r.path for r in data.gallery])
+    return recalls_of(gallery, embedder.embed_files([r.path for r in data.queries]), data, at)
+
+
+def recalls_of(gallery: np.ndarray, queries: np.ndarray, data: TrainingSet, at=(1, 5)) -> dict[str, float]:
     lat = np.array([r.lat for r in data.gallery])
     lng = np.array([r.lng for r in data.gallery])
     hits = {n: 0 for n in at}
@@ -243,7 +314,10 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
     overrides = {"input_long_side": settings.input_long_side} if settings.input_long_side else {}
     if settings.dropout:
         overrides["dropout"] = settings.dropout
-    model = load_model(settings.model, settings.checkpoint, **overrides)
+    device = training_device(settings.device)
+    model = load_model(settings.model, settings.checkpoint, **overrides).to(device)
+    precision = Precision(device)
+    log.info("training on %s%s", device, " in mixed precision" if precision.mixed else "")
     stages = model.backbone.stages()
     if settings.train_stages > len(stages):
         raise InputError(f"train_stages {settings.train_stages} > the backbone's {len(stages)} stages", field="train")
@@ -257,9 +331,13 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
     model.dropout.train()
 
     paths = [r.path for s in (train_set, val_set) for r in (*s.gallery, *s.queries)]
-    trainable = Trainable(model, trained, CachedTrunk(model, frozen, paths, settings.progress))
+    trunk = CachedTrunk(model, frozen, paths, settings.progress)
+    views = np.random.default_rng([settings.seed, 1])  # its own stream: the copies leave `rng`'s draws alone
+    trainable = Trainable(model, trained, trunk, views)
     kind = TripletObjective if settings.method == "triplet" else ClassificationObjective
     objective = kind(settings, trainable, train_set, rng, out)
+    if settings.augment_copies:
+        trunk.add_copies(objective.augmented_paths(), settings.augment_copies, settings.augmentation, views)
     optimizer = objective.optimizer(parameters)
 
     history: list[dict] = []
@@ -269,13 +347,17 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         state = torch.load(state_path, map_location="cpu", weights_only=False)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
+        precision.scaler.load_state_dict(state.get("scaler", {}))
         epoch0, step, best_r5, history = state["epoch"], state["step"], state["best_r5"], state["history"]
         rng.bit_generator.state = state["rng"]
+        if "views_rng" in state:  # a run from before augmentation had none
+            views.bit_generator.state = state["views_rng"]
         objective.load(state)
         log.info("resuming %s after epoch %d", out, epoch0)
     provenance = {
         "data": {"train": train_set.name, "val": val_set.name, **objective.describe()},
         "seed": settings.seed,
+        "device": f"{device}{' (mixed precision)' if precision.mixed else ''}",
         "commit": code_commit(),
         "settings": {k: str(v) for k, v in dataclasses.asdict(settings).items()},
         "started_from": str(settings.checkpoint) if settings.checkpoint else f"{settings.model} (pretrained)",
@@ -301,9 +383,9 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         batches = range(0, len(order), settings.batch_size)
         for start in tqdm(batches, desc=f"epoch {epoch}", unit="step", disable=not settings.progress):
             optimizer.zero_grad()
-            loss = objective.loss(order[start : start + settings.batch_size])
-            loss.backward()
-            optimizer.step()
+            with precision.autocast():
+                loss = objective.loss(order[start : start + settings.batch_size])
+            precision.step(loss, optimizer)
             losses.append(loss.item())
             step += 1
             if settings.max_steps is not None and step >= settings.max_steps:
@@ -320,11 +402,13 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
             {
                 "model": model.state_dict(),
                 "optimizer": optimizer.state_dict(),
+                "scaler": precision.scaler.state_dict(),
                 "epoch": epoch,
                 "step": step,
                 "best_r5": best_r5,
                 "history": history,
                 "rng": rng.bit_generator.state,
+                "views_rng": views.bit_generator.state,
                 **objective.state(),
             },
             state_path,

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from vpr.errors import InputError
 from vpr.training.adaptation import DomainHead, fda
@@ -39,14 +38,10 @@ class TripletObjective:
             raise InputError("FDA and gradient reversal need day and night training queries (a `night` column)")
         self.styled = {}  # training query -> the key of its night-styled copy (FDA)
         if settings.fda_band:
-            nights = np.flatnonzero(self.night)
-            day = np.flatnonzero(~self.night)
-            for q in tqdm(day, desc="FDA night styles", unit="img", disable=not settings.progress):
-                target = trainable.trunk.pixels(self.query_paths[int(rng.choice(nights))])
-                self.styled[int(q)] = f"{self.query_paths[q]}#fda"
-                pixels = fda(trainable.trunk.pixels(self.query_paths[q]), target, settings.fda_band)
-                trainable.trunk.add(self.styled[int(q)], pixels)
-        self.domain = DomainHead(trainable.model.descriptor_dim) if settings.revgrad_weight else None
+            nights, day = np.flatnonzero(self.night), np.flatnonzero(~self.night)
+            trainable.trunk.add(self._night_styled(day, nights), len(day), "FDA night styles")
+        self.device = trainable.device
+        self.domain = DomainHead(trainable.model.descriptor_dim).to(self.device) if settings.revgrad_weight else None
         self.miner = NegativeMiner(settings.negatives_pool, settings.hard_negatives, settings.seed)
         self.usable = train_set.trainable
         self.skipped = len(train_set.queries) - len(self.usable)
@@ -59,6 +54,14 @@ class TripletObjective:
             )  # fmt: skip
         self.since_refresh = settings.cache_refresh  # refresh before the first query
 
+    def _night_styled(self, day: np.ndarray, nights: np.ndarray):
+        """Each day query restyled by a random night query (FDA), keyed as its styled copy."""
+        trunk = self.trainable.trunk
+        for q in day:
+            target = trunk.pixels(self.query_paths[int(self.rng.choice(nights))])
+            self.styled[int(q)] = f"{self.query_paths[q]}#fda"
+            yield self.styled[int(q)], fda(trunk.pixels(self.query_paths[q]), target, self.settings.fda_band)
+
     def optimizer(self, parameters: list) -> torch.optim.Optimizer:
         optimizer = torch.optim.Adam(parameters, lr=self.settings.lr)
         if self.domain is not None:
@@ -67,6 +70,10 @@ class TripletObjective:
 
     def describe(self) -> dict:
         return {"trainable_queries": len(self.usable)}
+
+    def augmented_paths(self) -> list[str]:
+        """The anchors: the queries (the gallery stays as it is served)."""
+        return [self.query_paths[q] for q in self.usable]
 
     def epoch_order(self, epoch: int) -> np.ndarray:
         """This epoch's queries, in a new random order."""
@@ -77,13 +84,13 @@ class TripletObjective:
         if self.since_refresh >= settings.cache_refresh:
             self.miner.refresh(trainable.descriptors(self.gallery_paths), self.out / "mining-cache.npy")
             self.since_refresh = 0
-        total = torch.zeros(())
+        total = torch.zeros((), device=self.device)
         for q in batch:
             query = trainable([self.query_paths[q]])[0]
             with torch.no_grad():
                 candidates = trainable([self.gallery_paths[i] for i in data.positives[q]])
             best = data.positives[q][int(((candidates - query.detach()) ** 2).sum(dim=1).argmin())]
-            hard = self.miner.hard_negatives(int(q), query.detach().numpy(), data.negatives[q])
+            hard = self.miner.hard_negatives(int(q), query.detach().float().cpu().numpy(), data.negatives[q])
             targets = trainable([self.gallery_paths[best], *(self.gallery_paths[i] for i in hard)])
             total = total + settings.triplet_weight * triplet_loss(query, targets[0], targets[1:], settings.margin)
             views, domains = [query], [float(self.night[q])]
@@ -95,7 +102,7 @@ class TripletObjective:
             if self.domain is not None:
                 logits = self.domain(torch.stack(views))
                 total = total + settings.revgrad_weight * F.binary_cross_entropy_with_logits(
-                    logits, torch.tensor(domains)
+                    logits, torch.tensor(domains, device=self.device)
                 )
         self.since_refresh += len(batch)
         return total / len(batch)
