@@ -52,7 +52,7 @@ from vpr.training.triplets import TripletObjective
 
 log = logging.getLogger(__name__)
 RECALL_RADIUS_M = 25.0
-BATCH = 64  # images of one size through the stages at once
+BATCH = 8  # images of one size through the stages at once; larger batches ran slower per image on a CPU
 
 
 METHODS = ("triplet", "cosface", "arcface")
