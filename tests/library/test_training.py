@@ -103,7 +103,7 @@ def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_pa
     paths = [r.path for r in val_set.queries[:4]]
     stages = trained.backbone.stages()
     trunk = CachedTrunk(trained, stages[:-2], paths, progress=False)
-    trainer_view = Trainable(trained, stages[-2:], trunk, np.random.default_rng(0))
+    trainer_view = Trainable(trained, stages[-2:], trunk)
     served = Embedder(trained).embed_files(paths)
     cosine = (trainer_view.descriptors(paths) * served).sum(axis=1)
     assert cosine.min() >= 0.999, cosine

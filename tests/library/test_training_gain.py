@@ -43,9 +43,8 @@ def test_a_short_run_on_six_synthetic_cities_lifts_held_out_cities_recall(tmp_pa
     stages = pretrained.backbone.stages()
     paths = [r.path for city in held_out for r in (*city.gallery, *city.queries)]
     trunk = CachedTrunk(pretrained, stages[:-1], paths, progress=False)
-    rng = np.random.default_rng(0)  # unused: nothing here has augmented copies
-    before = np.array([recalls(Trainable(pretrained, stages[-1:], trunk, rng), city)["r@1"] for city in held_out])
-    trained_head = Trainable(trained, trained.backbone.stages()[-1:], trunk, rng)
+    before = np.array([recalls(Trainable(pretrained, stages[-1:], trunk), city)["r@1"] for city in held_out])
+    trained_head = Trainable(trained, trained.backbone.stages()[-1:], trunk)
     after = np.array([recalls(trained_head, city)["r@1"] for city in held_out])
     print(
         f"held-out R@1 per city {before.round(3)} -> {after.round(3)}; pooled {before.mean():.3f} -> {after.mean():.3f}"

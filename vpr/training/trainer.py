@@ -221,8 +221,10 @@ class Trainable:
     """The trained stages plus the model's aggregation, over cached maps. While training, an image with
     augmented copies is seen as one of them or itself, drawn afresh each time."""
 
-    def __init__(self, model, stages, trunk: CachedTrunk, rng: np.random.Generator):
-        self.model, self.stages, self.trunk, self.rng = model, stages, trunk, rng
+    def __init__(self, model, stages, trunk: CachedTrunk, rng: np.random.Generator | None = None):
+        # `rng` draws among an image's copies; a trunk without copies never draws
+        self.model, self.stages, self.trunk = model, stages, trunk
+        self.rng = rng if rng is not None else np.random.default_rng()
         self.device = next(model.parameters()).device
         self.augmenting = True
 
@@ -347,7 +349,8 @@ def train(settings: TrainSettings, train_set: TrainingSet, val_set: TrainingSet)
         state = torch.load(state_path, map_location="cpu", weights_only=False)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        precision.scaler.load_state_dict(state.get("scaler", {}))
+        if state.get("scaler"):  # empty when the run so far had no GPU (or predates mixed precision)
+            precision.scaler.load_state_dict(state["scaler"])
         epoch0, step, best_r5, history = state["epoch"], state["step"], state["best_r5"], state["history"]
         rng.bit_generator.state = state["rng"]
         if "views_rng" in state:  # a run from before augmentation had none
