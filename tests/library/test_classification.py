@@ -117,7 +117,7 @@ def test_an_epoch_of_more_images_than_its_group_takes_further_passes_each_in_its
     lat, lng = offset_to_lat_lng(45.0, 7.0, np.array([0.0, 1.0, 2.0, 30.0, 31.0]), np.zeros(5))
     records = [ImageRecord(f"/x/{i}.jpg", float(a), float(b), heading=0.0) for i, (a, b) in enumerate(zip(lat, lng))]
     settings = TrainSettings(out_dir="x", method="cosface", group_gap=1, heading_gap=1, images_per_epoch=7)
-    trainable = SimpleNamespace(model=SimpleNamespace(descriptor_dim=4))
+    trainable = SimpleNamespace(model=SimpleNamespace(descriptor_dim=4), device="cpu")
     data = SimpleNamespace(gallery=records[:3], queries=records[3:])
     objective = ClassificationObjective(settings, trainable, data, np.random.default_rng(0))
     order = objective.epoch_order(1)  # one group of both classes: 5 images
