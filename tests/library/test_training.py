@@ -234,7 +234,7 @@ def test_a_run_with_augmented_copies_draws_them_in_training_and_never_when_descr
     )  # fmt: skip
     result = train(settings, train_set, val_set)
     assert [row["epoch"] for row in result.history] == [0, 1] and result.history[1]["loss"] > 0
-    # the copies live beside the originals in the cache, two for each training query and none for the gallery
+    # copies live in the cache beside their original, under keys of their own
     model = load_model(input_long_side=SIDE)
     stages = model.backbone.stages()
     query = train_set.queries[0].path
