@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tests.library.test_store_segments import MODEL, item_columns, unit_rows
-from vpr.gallery.index import index_type_for
+from vpr.gallery.index import exact_distances, index_type_for
 from vpr.gallery.store import GalleryStore
 from vpr.search import SearchOptions, merge_hits, search_city
 
@@ -65,3 +65,22 @@ def test_ivf_pq_hits_carry_exact_distances_and_merge_with_a_flat_city(tmp_path):
     merged = [merge_hits([city[q] for city in per_city], 5, False) for q in range(2)]
     assert (merged[0][0].gallery.city, merged[0][0].position) == ("turin", 7) and merged[0][0].distance < 1e-5
     assert (merged[1][0].gallery.city, merged[1][0].position) == ("milan", 11) and merged[1][0].distance < 1e-5
+
+
+def test_re_scoring_gathers_across_segments_and_pads_missing_candidates_with_infinity(tmp_path):
+    rng = np.random.default_rng(4)
+    store = GalleryStore(tmp_path, segment_rows=700)  # 3,000 rows in five segments, one with removed rows
+    rows = unit_rows(rng, 3_000, DIM)
+    store.publish("turin", item_columns(0, 3_000), rows, MODEL, "flat")
+    store.remove("turin", ["p5_0", "p1500_0"])
+    gallery = store.open("turin")
+    live = np.delete(rows, [5, 1500], axis=0)
+    assert len(gallery.segments.blocks) > 1
+    queries = unit_rows(rng, 3, DIM)
+    positions = rng.integers(0, len(live), (3, 9))
+    positions[1, 6:] = -1  # fewer candidates than asked, as a small circle leaves
+    distances = exact_distances(queries, positions, gallery.descriptors)
+    truth = ((live[positions.clip(0)] - queries[:, None, :]) ** 2).sum(axis=2)
+    np.testing.assert_allclose(distances[positions >= 0], truth[positions >= 0], rtol=1e-4, atol=1e-5)
+    assert np.isinf(distances[positions < 0]).all() and distances.dtype == np.float32
+    np.testing.assert_array_equal(gallery.descriptors(positions[0][::-1]), live[positions[0][::-1]])

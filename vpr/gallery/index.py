@@ -55,17 +55,17 @@ def index_type_for(choice: str, count: int, approximate_from: int = APPROXIMATE_
 def exact_distances(queries: np.ndarray, positions: np.ndarray, descriptors) -> np.ndarray:
     """Squared L2 between each query and its candidates' stored descriptors (-1 positions give inf);
     `descriptors(positions)` reads them from the store."""
-    distances = np.full(positions.shape, np.inf, np.float32)
     found = positions >= 0
-    if found.any():
-        rows = np.asarray(descriptors(positions[found]), np.float32)
-        owners = queries[np.nonzero(found)[0]]
-        # |r|² + |q|² − 2 r·q, as faiss computes L2 (so these agree with exact search to float rounding),
-        # without the (candidates × D) temporaries of (r − q)², which cost more than the gather
-        dot = np.einsum("ij,ij->i", rows, owners)
-        norms = np.einsum("ij,ij->i", rows, rows) + np.einsum("ij,ij->i", owners, owners)
-        distances[found] = np.maximum(norms - 2 * dot, 0)
-    return distances
+    if not found.any():
+        return np.full(positions.shape, np.inf, np.float32)
+    # the -1 padding reads row 0 and is masked below: one (Q, m, D) gather, with no per-query ragged copy
+    rows = np.asarray(descriptors(np.where(found, positions, 0).ravel()), np.float32)
+    rows = rows.reshape(*positions.shape, queries.shape[1])
+    # |r|² + |q|² − 2 r·q, as faiss computes L2 (so these agree with exact search to float rounding); a
+    # batched matrix-vector product reads the candidates once, without repeating each query per candidate
+    dot = np.matmul(rows, queries[:, :, None])[..., 0]
+    norms = np.einsum("qmd,qmd->qm", rows, rows) + np.einsum("qd,qd->q", queries, queries)[:, None]
+    return np.where(found, np.maximum(norms - 2 * dot, 0), np.inf).astype(np.float32)
 
 
 def new_index(index_type: str, count: int, dim: int) -> faiss.Index:

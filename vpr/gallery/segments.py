@@ -147,11 +147,17 @@ class SegmentSet:
     def descriptors(self, positions: np.ndarray) -> np.ndarray:
         """(len(positions), dim) float32, gathered from the blocks."""
         rows = self.rows.physical(positions)
+        if len(self.blocks) == 1:
+            return np.asarray(self.blocks[0][rows])
+        # one sort and one slice per block, instead of a mask over every row per block: a shard re-scores
+        # its candidates through here on every search
+        order = np.argsort(rows, kind="stable")
+        ordered = rows[order]
+        bounds = np.searchsorted(ordered, self.offsets)
         out = np.empty((len(rows), self.dim), np.float32)
-        block_of = np.searchsorted(self.offsets, rows, side="right") - 1
-        for block in np.unique(block_of):
-            chosen = block_of == block
-            out[chosen] = self.blocks[block][rows[chosen] - self.offsets[block]]
+        for block in np.flatnonzero(bounds[1:] > bounds[:-1]):
+            start, end = bounds[block], bounds[block + 1]
+            out[order[start:end]] = self.blocks[block][ordered[start:end] - self.offsets[block]]
         return out
 
     def block_chunks(self, block: int, removed: np.ndarray, chunk_rows: int) -> Iterator[tuple[pa.Table, np.ndarray]]:
