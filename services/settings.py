@@ -283,6 +283,14 @@ class DescriptorSettings(FileSettings):
         validation_alias=_names("VPR_ENGINE", *_old("VPR_ENGINE")),
         description=f"what runs the forward passes: {', '.join(ENGINES)}",
     )
+    # The embedders extract the query's local features and the shards the gallery's in this format, so it
+    # is shared like the model: a shard refuses query features of another format, naming both.
+    local_features: Literal["full", "compact"] = Field(
+        "full",
+        validation_alias=_names("VPR_LOCAL_FEATURES"),
+        description="re-ranking's gallery local features: full (about 119 KB a 512² crop) or compact "
+        "(about 7.4 KB; vpr.rerank.COMPACT_SETTINGS, its R@1 cost in the README)",
+    )
 
     @field_validator("model_name")
     @classmethod

@@ -24,6 +24,9 @@ data:
     model_name = "lite0-gem"
     long_sides = [320, 512]
     engine = "onnxruntime"
+    # Re-ranking's gallery local features: "full" (about 119 KB a 512² crop) or "compact" (about 7.4 KB, for
+    # country-scale cities; its R@1 cost is under "Re-ranking and evaluation" in the README).
+    local_features = "full"
 
     [shard]
     # Extract each new gallery version's missing local features in the background, so that the first re-ranked

@@ -82,6 +82,7 @@ class EmbedderServer(GrpcService):
             batcher,
             settings.descriptor.embedder(model=reference.model, forward=backend),
             threads=settings.threads,
+            local_features=settings.local_features,
         )
         await self.set_serving(True)
         return report

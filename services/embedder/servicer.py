@@ -25,7 +25,7 @@ from vpr.embedding import Embedder
 from vpr.errors import InputError
 from vpr.images import decode_image, resize_long_side
 from vpr.multiscale import combine_scales
-from vpr.rerank import LocalFeatureExtractor
+from vpr.rerank import LocalFeatureExtractor, settings_for
 from vpr.search import QueryLocalFeatures
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 from vpr.wire import descriptors_to_proto, local_features_to_proto
@@ -106,11 +106,19 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
         self.images_served = 0
 
-    def attach(self, backend: InferenceBackend, batcher: MicroBatcher, embedder: Embedder, threads: int = 1) -> None:
-        """`embedder`: the replica's descriptor, its passes run on `backend`."""
+    def attach(
+        self,
+        backend: InferenceBackend,
+        batcher: MicroBatcher,
+        embedder: Embedder,
+        threads: int = 1,
+        local_features: str = "full",
+    ) -> None:
+        """`embedder`: the replica's descriptor, its passes run on `backend`; `local_features`: the format
+        of the query local features it extracts (vpr.rerank.settings_for), the shards' too."""
         self.backend, self.batcher, self.embedder, self.threads = backend, batcher, embedder, threads
         self.model_id = embedder.model_id
-        self.extractor = LocalFeatureExtractor(embedder)  # the frozen settings for these scales (settings_for)
+        self.extractor = LocalFeatureExtractor(embedder, settings_for(embedder.long_sides, local_features))
 
     def _with_local_features(self, images: list[np.ndarray]) -> tuple[np.ndarray, QueryLocalFeatures]:
         if torch.get_num_threads() != self.threads:  # per calling thread under OpenMP

@@ -27,7 +27,7 @@ from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.partitions import check_partition, partitions_of
 from vpr.gallery.store import GalleryStore, GalleryVersion, partition_view
 from vpr.multiscale import descriptor_model_id
-from vpr.rerank import GalleryReranker
+from vpr.rerank import GalleryReranker, settings_for
 from vpr.search import (
     SearchOptions,
     check_sequence_options,
@@ -351,11 +351,12 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
         thread)."""
         with self._reranker_lock:  # a search and the preparation thread may both be first
             if self._reranker is None:
-                # the gallery's scales pick the frozen settings (vpr.rerank.settings_for)
+                # the gallery's scales and the cluster's format pick the frozen settings
                 embedder = self.settings.descriptor.embedder(
                     model=self.spec_model(), cache_dir=self.store.root / ".onnx-cache"
                 )
-                self._reranker = GalleryReranker(self.store.root, embedder)
+                settings = settings_for(embedder.long_sides, self.settings.local_features)
+                self._reranker = GalleryReranker(self.store.root, embedder, settings)
                 log.info("%s: re-ranking with %s", self.city, self._reranker.extractor.settings_id)
         served = self._reranker.extractor.embedder.model_id
         if served != gallery.model_id:

@@ -172,6 +172,22 @@ def test_multi_scale_replica_serves_the_library_descriptor_with_and_without_loca
     assert len(reranked.local.features) == 3 and reranked.local.settings_id == embedder.servicer.extractor.settings_id
 
 
+def test_local_features_compact_makes_the_query_features_of_the_compact_format(start_embedder, model):
+    """VPR_LOCAL_FEATURES=compact: the query's local features come in the compact format's settings (the
+    query keeps every cell, full_query), under that format's settings id, which the shards check."""
+    from vpr.rerank import LocalFeatureExtractor, settings_for
+
+    embedder = start_embedder(local_features="compact")
+    decoded = [decode_image(jpeg(image)).pixels for image in sample_images()[:1]]
+    with BlockingEmbedderClient(f"127.0.0.1:{embedder.port}", timeout_s=60) as client:
+        reranked = client.embed(decoded, local_features=True)
+    compact = LocalFeatureExtractor(Embedder(model), settings_for((), "compact"))
+    assert reranked.local.settings_id == compact.settings_id != LocalFeatureExtractor(Embedder(model)).settings_id
+    assert embedder.servicer.extractor.settings.storage == "binary" and embedder.servicer.extractor.settings.full_query
+    with pytest.raises(SettingsError, match="VPR_LOCAL_FEATURES.*compact.*tiny"):
+        load_settings(EmbedderSettings, local_features="tiny")
+
+
 def test_onnx_backend_passes_the_probe_and_reuses_its_export(loop, start_embedder, model, tmp_path):
     first = start_embedder(engine="onnxruntime")
     backend = first.servicer.backend

@@ -255,3 +255,69 @@ async def _list_shards(router_address: str):
 
     async with RouterClient(router_address, timeout_s=10) as router:
         return (await router.list_shards()).shards
+
+
+def test_a_shard_set_to_compact_local_features_verifies_compact_queries_and_refuses_full_ones(gateway_cluster, apis):
+    """local_features = "compact" (the [descriptor] setting every tier shares): the shard keeps the gallery's
+    features in the compact format (vpr.rerank.COMPACT_SETTINGS' fields), much smaller than the full ones
+    beside them, verifies queries whose features an extractor of the same format made, and refuses the full
+    format's, naming both."""
+    from services.shard.config import ShardSettings
+    from vpr.cluster.clients import ShardClient
+    from vpr.cluster.requests import search_request
+    from vpr.rerank import LocalFeatureExtractor, settings_for
+    from vpr.search import QueryLocalFeatures, SearchOptions
+    from vpr.v1 import shard_pb2
+
+    cluster, local = apis
+    shard, address = gateway_cluster.loop.start_shard(
+        ShardSettings(
+            store_root=gateway_cluster.store_root,
+            city="turin",
+            watch_interval_s=0,
+            grace_s=0,
+            input_long_side=64,
+            long_sides=CLUSTER_LONG_SIDES,
+            rerank_prepare=True,
+            local_features="compact",
+        )
+    )
+    try:
+        shard.servicer.wait_local_features(timeout_s=120)
+        compact = LocalFeatureExtractor(local.embedder, settings_for(CLUSTER_LONG_SIDES, "compact"))
+        full_id = LocalFeatureExtractor(local.embedder).settings_id
+        assert compact.settings_id != full_id and compact.settings.storage == "binary"
+        folders = {f.name: f for f in (gateway_cluster.store_root / "turin" / "local-features").iterdir()}
+        sizes = {
+            name: sum(p.stat().st_size for p in folders[name].rglob("*.npz")) / len(gateway_cluster.items["turin"])
+            for name in (compact.settings_id, full_id)
+        }
+        assert sizes[compact.settings_id] < 0.5 * sizes[full_id]
+
+        query = _query(gateway_cluster, "turin", 5)
+        descriptors, features = compact.embed_with_local_features([query])
+        features = QueryLocalFeatures(features, compact.settings_id)
+        request = search_request(descriptors, cluster.embedder.model_id, SearchOptions(k=3, rerank_k=6), features)
+
+        async def search(rerank):
+            client = ShardClient(address, timeout_s=30)  # made in the loop, as grpc.aio wants
+            try:
+                return await client.search(shard_pb2.ShardSearchRequest(queries=request.queries, k=3, rerank=rerank))
+            finally:
+                await client.close()
+
+        def call(rerank):
+            return gateway_cluster.loop.run(search(rerank))
+
+        [hits] = call(request.rerank).results
+        assert hits.hits[0].item.key == gateway_cluster.items["turin"][5][0]["key"]
+        assert all(hit.reranked for hit in hits.hits) and hits.hits[0].inliers > hits.hits[1].inliers
+
+        _, full = cluster.embedder.embed_with_local_features([query])
+        wrong = search_request(descriptors, cluster.embedder.model_id, SearchOptions(k=3, rerank_k=6), full)
+        with pytest.raises(grpc.RpcError) as raised:
+            call(wrong.rerank)
+        assert raised.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert full_id in raised.value.details() and compact.settings_id in raised.value.details()
+    finally:
+        gateway_cluster.loop.run(shard.stop(0))

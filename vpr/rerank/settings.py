@@ -161,12 +161,22 @@ PREVIOUS_SETTINGS = RerankSettings(
 )
 
 
-def settings_for(long_sides: Sequence[int]) -> RerankSettings:
+LOCAL_FEATURE_FORMATS = ("full", "compact")
+
+
+def settings_for(long_sides: Sequence[int], local_features: str = "full") -> RerankSettings:
     """The frozen settings for a global descriptor at these long sides: MULTI_SCALE_SETTINGS when its passes
     include both of their scales (the local features then cost no pass of their own), else
-    SINGLE_SCALE_SETTINGS."""
+    SINGLE_SCALE_SETTINGS; with `local_features` "compact", those in the compact gallery format below."""
+    if local_features not in LOCAL_FEATURE_FORMATS:
+        raise InputError(
+            f"unknown local feature format {local_features!r}; allowed: {', '.join(LOCAL_FEATURE_FORMATS)}",
+            field="local_features",
+        )
     wanted = (MULTI_SCALE_SETTINGS.long_side, *MULTI_SCALE_SETTINGS.extra_scales)
-    return MULTI_SCALE_SETTINGS if all(side in tuple(long_sides) for side in wanted) else SINGLE_SCALE_SETTINGS
+    multi = all(side in tuple(long_sides) for side in wanted)
+    base = MULTI_SCALE_SETTINGS if multi else SINGLE_SCALE_SETTINGS
+    return base if local_features == "full" else dataclasses.replace(base, **COMPACT_FORMAT)
 
 
 # The compact gallery format (issue 12, item 3), an option, not served: the gallery keeps its 384 (512 px)
@@ -178,6 +188,6 @@ def settings_for(long_sides: Sequence[int]) -> RerankSettings:
 # smallest worst R@1 loss against the full-size features among the variants within 8 KB measured there
 # (2026-12-17): 0.030 (mean −0.006), so it misses "within 0.01 everywhere" and the served default stays
 # MULTI_SCALE_SETTINGS. No PCA is in it (the shipped one, vpr.rerank.projection, is a measured lever).
-COMPACT_SETTINGS = dataclasses.replace(
-    MULTI_SCALE_SETTINGS, max_keypoints=384, extra_keypoints=128, storage="binary", full_query=True
-)
+# A cluster opts in with local_features = "compact" ([descriptor], VPR_LOCAL_FEATURES) on every tier.
+COMPACT_FORMAT = {"max_keypoints": 384, "extra_keypoints": 128, "storage": "binary", "full_query": True}
+COMPACT_SETTINGS = dataclasses.replace(MULTI_SCALE_SETTINGS, **COMPACT_FORMAT)
