@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install demo test bench
+.PHONY: install demo test bench bench-scale
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,3 +39,8 @@ test: install
 
 bench: install
 	$(VENV)/bin/python bench/bench_gardens_point.py
+
+# Every scale benchmark (issue 12) in turn, each under its time budget; COUNTRY=1 adds the 10^7 point.
+bench-scale: install
+	$(VENV)/bin/pip install --quiet -e '.[bench]'
+	$(VENV)/bin/python bench/run_all.py $(if $(COUNTRY),--country)

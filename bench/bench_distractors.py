@@ -7,11 +7,12 @@ of rows from bench/distractors.py's generator, on two measures, side by side:
 A generator whose rows are easier for the index than real data (higher recall, larger gaps) does not count.
 
     .venv/bin/python bench/bench_distractors.py [--out var/bench/distractors] [--rank 128]
-                                                [--cache var/bench/projection/unprojected.npz]
+                                                [--cache var/bench/projection]
 
 The real descriptors are the served 1280-d multi-scale descriptor of: the synthetic training cities
-1000-1003 (which fit the generator), the validation suite's synthetic gallery crops, and the Gardens
-Point frames; embedded through bench/bench_projection.py's cache (run there first, or pass --cache to a
+1000-1003 rendered as galleries are (which fit the generator: distractors.fitted_generator), the
+validation suite's synthetic gallery crops, and the Gardens Point frames; the generated rows are drawn
+before the projection, every scale apart, and combined as served; embedded through bench/bench_projection.py's cache (run there first, or pass --cache to a
 folder where they are embedded on the way).
 """
 
@@ -30,13 +31,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_projection import Unprojected, project  # noqa: E402
-from distractors import DistractorGenerator  # noqa: E402
+from distractors import FIT_PANO_HEIGHT, FIT_SEEDS, fitted_generator  # noqa: E402
 from suite_synthetic import conditions  # noqa: E402
 
 from vpr.api import VPR  # noqa: E402
 from vpr.datasets import read_images  # noqa: E402
 from vpr.models import load_model  # noqa: E402
-from vpr.training.synthetic_data import training_cities  # noqa: E402
 
 QUERIES = 200
 PERCENTILES = (5, 25, 50, 75, 95)
@@ -87,9 +87,8 @@ def main() -> None:
     model = load_model()
     rows = Unprojected(model, args.cache / "unprojected.npz")
     api = VPR(store=args.cache / "store", progress=False)
-    training = training_cities(args.cache / "training", (1000, 1001, 1002, 1003))
-    fit = project(rows.many([r.path for r in training.gallery + training.queries]), None)
-    fit_gallery = fit[: len(training.gallery)]
+    generator, fit_crops = fitted_generator(rows, args.cache, args.rank)
+    fit_gallery = project(fit_crops, None)
     suite = conditions(args.cache / "synthetic", n_queries=60, log=lambda *_: None)
     crops = []
     for condition in {c.city: c for c in suite}.values():
@@ -103,17 +102,23 @@ def main() -> None:
         "suite crops + Gardens Point": np.concatenate([suite_rows, gp_rows]),
     }
     rows.save()
-    generator = DistractorGenerator.fit(fit, rank=args.rank, gallery=fit_gallery)
     print(
-        f"generator: rank {args.rank} fitted on {len(fit)} training-city rows; residual σ "
+        f"generator: rank {args.rank} over {generator.parts} scales × {generator.dim // generator.parts}-d, fitted on"
+        f" the training cities {', '.join(map(str, FIT_SEEDS))} ({FIT_PANO_HEIGHT}-row panoramas); residual σ "
         f"{generator.residual_sigma:.5f}; streets fitted to {len(fit_gallery)} of their crops: median ρ "
         f"{generator.rho:.3f}, spread {generator.spread}"
     )
     header = "".join(f"{'nn d p' + str(p):>10}" for p in PERCENTILES) + f"{'IVF-PQ 10-R@10':>16}"
     print(f"{'set':<40}{'rows':>6}{header}")
-    report = {"rank": args.rank, "fit_rows": len(fit), "rho": generator.rho, "spread": generator.spread, "sets": {}}
+    report = {
+        "rank": args.rank,
+        "fit_crops": len(fit_gallery),
+        "rho": generator.rho,
+        "spread": generator.spread,
+        "sets": {},
+    }
     for name, real in real_sets.items():
-        generated = next(generator.rows(len(real), chunk_rows=len(real)))
+        generated = project(generator.chunk(0, len(real)).reshape(len(real), generator.parts, -1), None)
         for label, data in ((f"{name}, real", real), (f"{name}, generated", generated)):
             described = describe(np.ascontiguousarray(data, np.float32))
             report["sets"][label] = described

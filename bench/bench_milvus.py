@@ -5,8 +5,9 @@
                                            [--report var/bench/milvus]
 
 The city and the queries are bench/bench_scale.py's, built by its own code: Gardens Point's day_right
-frames among N − 200 of bench/distractors.py's distractors, the night_right frames as queries, the
-served 1280-d descriptor, and its store (`--out`; a store of the same size is reused). The shard side
+frames among N − 200 of bench/distractors.py's distractors, the night_right frames as queries, its
+descriptor space (`--space`: the compact 768-d model's by default, or the served 1280-d one), and its
+store (`--out`; a store of the same size and space is reused). The shard side
 is GalleryVersion.search at each precision preset. The Milvus Lite side (`pip install .[bench]`) gets
 the same rows in the same order (id = the shard's position), streamed chunk by chunk from the generator
 into one collection, with each index type in turn and a sweep of its nprobe. Milvus Lite 3.x is pure
@@ -37,7 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_scale import (  # noqa: E402
-    MODEL_ID,
     PRESETS,
     anonymous_rss,
     exact_search,
@@ -121,8 +121,8 @@ def timed(search, queries: np.ndarray, batch: int, repeats: int = REPEATS) -> tu
     return best, first
 
 
-def shard_side(size: int, args, generator, frames, queries, exact_p) -> dict:
-    store, build_s = scale_store(size, args.out, args.index, generator, frames)
+def shard_side(size: int, args, space, generator, frames, queries, exact_p) -> dict:
+    store, build_s = scale_store(size, args.out, args.index, generator, frames, space)
     before = anonymous_rss()
     gallery = store.open("scale")
     added = anonymous_rss() - before
@@ -130,7 +130,7 @@ def shard_side(size: int, args, generator, frames, queries, exact_p) -> dict:
     for preset in PRESETS:
 
         def search(chunk, preset=preset):
-            return [[p for _, p in hits] for hits in gallery.search(chunk, K, MODEL_ID, precision=preset)]
+            return [[p for _, p in hits] for hits in gallery.search(chunk, K, space.model_id, precision=preset)]
 
         timed(search, queries[:BATCH], 1, 1)  # warm
         qps1, found = timed(search, queries, 1)
@@ -150,10 +150,10 @@ def shard_side(size: int, args, generator, frames, queries, exact_p) -> dict:
     return {"build_s": build_s, "anon_rss_bytes_per_crop": added / size, "rows": rows, "gallery": gallery}
 
 
-def milvus_side(size: int, args, generator, frames, queries, exact_p, index_type: str) -> dict:
+def milvus_side(size: int, args, space, generator, frames, queries, exact_p, index_type: str) -> dict:
     from pymilvus import DataType, MilvusClient
 
-    path = args.report / f"milvus-{size}.db"
+    path = args.report / f"milvus-{space.name}-{size}.db"
     before = anonymous_rss()
     started = time.monotonic()
     client = MilvusClient(str(path))
@@ -163,10 +163,10 @@ def milvus_side(size: int, args, generator, frames, queries, exact_p, index_type
             client.drop_collection(COLLECTION)
         schema = client.create_schema(auto_id=False)
         schema.add_field("id", DataType.INT64, is_primary=True)
-        schema.add_field("vec", DataType.FLOAT_VECTOR, dim=frames.shape[1])
+        schema.add_field("vec", DataType.FLOAT_VECTOR, dim=queries.shape[1])
         client.create_collection(COLLECTION, schema=schema)
         start = 0
-        for _, rows in gallery_chunks(generator, size - len(frames), frames, np.random.default_rng(size)):
+        for _, rows in gallery_chunks(generator, size - len(frames), frames, space, np.random.default_rng(size)):
             for i in range(0, len(rows), INSERT_ROWS):
                 part = rows[i : i + INSERT_ROWS]
                 client.insert(COLLECTION, [{"id": start + j, "vec": v} for j, v in enumerate(part)])
@@ -283,12 +283,16 @@ def matches(shard_rows: list[dict], milvus_rows: list[dict]) -> list[dict]:
     return out
 
 
-def measure(size: int, args, generator, frames, queries) -> dict:
+def measure(size: int, args, space, generator, frames, queries) -> dict:
+    """`queries` in the stored space's terms come from `space.stored`; the exact search is in that space."""
     distractors = size - len(frames)
-    _, exact_p = exact_search(generator, distractors, frames, queries, K)
-    shard = shard_side(size, args, generator, frames, queries, exact_p)
+    exact_p = exact_search(generator, distractors, frames, queries, space, K)["stored"]
+    queries = space.stored(queries)
+    shard = shard_side(size, args, space, generator, frames, queries, exact_p)
     del shard["gallery"]
-    milvus = [milvus_side(size, args, generator, frames, queries, exact_p, t) for t in args.milvus_index.split(",")]
+    milvus = [
+        milvus_side(size, args, space, generator, frames, queries, exact_p, t) for t in args.milvus_index.split(",")
+    ]
     milvus_rows = [row for m in milvus for row in m["rows"]]
     equal = matches(shard["rows"], milvus_rows)
     for row in equal:
@@ -336,6 +340,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10000,100000")
     parser.add_argument("--index", default="ivf-pq", help="the shard's index type")
+    parser.add_argument("--space", choices=("served", "compact"), default="compact")
     parser.add_argument("--milvus-index", default="IVF_FLAT,IVF_SQ8,FLAT", help="Milvus Lite's, comma-separated")
     parser.add_argument("--cache", type=Path, default=Path("var/bench/projection"))
     parser.add_argument("--out", type=Path, default=Path("var/bench/scale"), help="bench_scale.py's store folder")
@@ -348,8 +353,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     args.report.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
-    generator, frames, _, queries, _ = inputs(args.cache, args.data)
-    report = [measure(int(size), args, generator, frames, queries) for size in args.sizes.split(",")]
+    space, generator, frames, _, queries, _ = inputs(args.cache, args.data, args.space)
+    report = [measure(int(size), args, space, generator, frames, queries) for size in args.sizes.split(",")]
     table(report)
     (args.report / "milvus.json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "sizes": report}, indent=1))
     plot(report, args.report / "milvus.png")

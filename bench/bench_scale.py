@@ -2,16 +2,24 @@
 in this process through GalleryVersion.search (the shard's own call), for each precision preset, at
 each N, against the exact search over the same rows measured in the same run.
 
-    .venv/bin/python bench/bench_scale.py [--sizes 10000,100000,1000000] [--index ivf-pq]
-                                          [--cache var/bench/projection] [--out var/bench/scale]
+    .venv/bin/python bench/bench_scale.py [--sizes 10000,100000,1000000] [--country] [--space served|compact]
+                                          [--index ivf-pq] [--cache var/bench/projection] [--out var/bench/scale]
 
 The city is Gardens Point's day_right frames among N − 200 distractors from bench/distractors.py's
-generator (fitted on the training cities; bench/bench_distractors.py says how real they look, and they
-are not trusted yet). The 200 frames lie 11 m apart along a line inside the distractors' 20 km square,
-which is what the 1 km radius filter cuts. Queries: the night_right frames, the served 1280-d
-descriptor. At each N: build seconds, disk bytes per crop, the anonymous memory the opened version adds
-per crop, and per preset the p50/p99 per query descriptor, the 10-recall@10 against the exact search of
-the same rows, and R@1 (±2 frames) with and without the radius, beside the exact search's.
+generator (fitted on the training cities rendered as galleries are; bench/bench_distractors.py says how
+real they look). The 200 frames lie 11 m apart along a line inside the distractors' 20 km square,
+which is what the 1 km radius filter cuts. Queries: the night_right frames.
+
+The generator draws every scale's descriptor before any projection (2 × 1280-d), so one distractor
+gives both the served 1280-d descriptor and, with --space compact, the compact model's (the projection
+`vpr compact` fits, PCA-whitening to 768-d, fitted here the same way on the same training cities). The
+city is stored in the space named; the end-to-end R@1 is measured against brute force over the full
+1280-d descriptors of the same rows. --country adds the 10^7 point (an hour or more here).
+
+At each N: build seconds, disk bytes per crop, the anonymous memory opening the version adds to a fresh
+process, per crop, and per preset the p50/p99 per query descriptor, the 10-recall@10 against the exact
+search of the same rows in the stored space, and R@1 (±2 frames) with and without the radius, beside the
+exact searches'.
 """
 
 from __future__ import annotations
@@ -19,6 +27,8 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,16 +40,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_projection import Unprojected, project  # noqa: E402
-from distractors import CHUNK_ROWS, DistractorGenerator  # noqa: E402
+from distractors import CHUNK_ROWS, DistractorGenerator, fitted_generator  # noqa: E402
 
 from vpr.datasets import read_images  # noqa: E402
 from vpr.gallery.index import search_params  # noqa: E402
 from vpr.gallery.store import GalleryStore  # noqa: E402
 from vpr.geo import offset_to_lat_lng  # noqa: E402
 from vpr.models import load_model  # noqa: E402
+from vpr.models.projection import fit_pca  # noqa: E402
+from vpr.training.compact import COMPACT_DIM, COMPACT_SEEDS, COMPACT_WHITEN  # noqa: E402
 from vpr.training.synthetic_data import training_cities  # noqa: E402
 
-MODEL_ID = "bench-scale"
+COUNTRY_SIZE = 10_000_000
 CENTRE = (45.0, 9.0)
 HALF_SIDE_M = 10_000.0
 FRAME_SPACING_M = 11.0
@@ -55,40 +67,122 @@ def anonymous_rss(pid: int | str = "self") -> int:
     return 0
 
 
+def opened_memory(root: Path, model_id: str) -> int:
+    """The anonymous memory that opening the city and one search add to a fresh process, as to a shard's:
+    in the process that built the store, freed build memory would be reused and hide it."""
+    code = (
+        "import sys, numpy as np; from bench_scale import anonymous_rss; from vpr.gallery.store import GalleryStore;"
+        "before = anonymous_rss(); gallery = GalleryStore(sys.argv[1]).open('scale');"
+        "gallery.search(np.ones((1, gallery.index.d), np.float32), 10, sys.argv[2], precision=0);"
+        "print(anonymous_rss() - before)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(root.resolve()), model_id],
+        cwd=Path(__file__).resolve().parent,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return int(done.stdout.split()[-1])
+
+
 def folder_bytes(folder: Path) -> int:
     return sum(path.stat().st_size for path in folder.rglob("*") if path.is_file())
 
 
-def gallery_chunks(generator: DistractorGenerator, distractors: int, frames: np.ndarray, rng):
-    """(items, descriptors) chunks: the distractors in generator chunks, then the Gardens Point frames."""
+class Space:
+    """The descriptor space a city is stored in: the served 1280-d descriptor, or the compact model's
+    projection of every scale's descriptor. Rows come as (N, S, D): each scale's, before any projection."""
+
+    def __init__(self, name: str, projection: tuple[np.ndarray, np.ndarray] | None):
+        self.name, self.projection = name, projection
+        self.model_id = f"bench-scale-{name}"
+
+    def stored(self, rows: np.ndarray) -> np.ndarray:
+        return project(rows, self.projection)
+
+    @staticmethod
+    def full(rows: np.ndarray) -> np.ndarray:
+        return project(rows, None)
+
+
+def distractor_chunks(generator: DistractorGenerator, distractors: int):
+    """The distractors chunk by chunk, (rows, S, D): the same rows on every pass."""
     for number, start in enumerate(range(0, distractors, CHUNK_ROWS)):
         rows = generator.chunk(number, min(CHUNK_ROWS, distractors - start))
-        east, north = rng.uniform(-HALF_SIDE_M, HALF_SIDE_M, (2, len(rows)))
-        lat, lng = offset_to_lat_lng(*CENTRE, east, north)
-        keys = [f"d{start + i}" for i in range(len(rows))]
-        yield [{"key": k, "path": k, "lat": float(a), "lng": float(b)} for k, a, b in zip(keys, lat, lng)], rows
-    lat, lng = frame_positions(len(frames))
-    items = [
-        {"key": f"gp{i}", "path": f"gp{i}", "lat": float(a), "lng": float(b)} for i, (a, b) in enumerate(zip(lat, lng))
-    ]
-    yield items, frames
+        yield rows.reshape(len(rows), generator.parts, generator.dim // generator.parts)
+
+
+class Exact:
+    """Brute force over a city's rows as they stream past (the distractors, then the frames), in the stored
+    space and in the full 1280-d one, so that a build computes it on the way instead of a second pass."""
+
+    def __init__(self, space: Space, queries: np.ndarray, k: int):
+        self.views = {"stored": space.stored}
+        if space.projection is not None:
+            self.views["full"] = space.full
+        self.queries = {name: view(queries) for name, view in self.views.items()}
+        self.heaps = {name: faiss.ResultHeap(len(queries), k) for name in self.views}
+        self.start, self.seconds = 0, 0.0
+
+    def add(self, rows: np.ndarray, stored: np.ndarray | None = None) -> None:
+        """`rows` (n, S, D); `stored`, their stored-space descriptors when the caller has them already."""
+        began = time.monotonic()
+        for name, view in self.views.items():
+            seen = stored if name == "stored" and stored is not None else view(rows)
+            distances, positions = faiss.knn(self.queries[name], seen, self.heaps[name].k)
+            self.heaps[name].add_result(distances, positions + self.start)
+        self.start += len(rows)
+        self.seconds += time.monotonic() - began
+
+    def positions(self) -> dict[str, np.ndarray]:
+        """{"stored": positions, "full": positions}, (Q, k) each (the same in the served space)."""
+        found = {}
+        for name, heap in self.heaps.items():
+            heap.finalize()
+            found[name] = heap.I
+        found.setdefault("full", found["stored"])
+        return found
+
+
+def city_rows(generator: DistractorGenerator, distractors: int, frames: np.ndarray):
+    """The city's rows chunk by chunk, (rows, S, D): the distractors, then the Gardens Point frames."""
+    yield from distractor_chunks(generator, distractors)
+    yield frames
+
+
+def exact_search(generator, distractors: int, frames: np.ndarray, queries: np.ndarray, space: Space, k: int):
+    """Brute force over the same rows, the distractors regenerated chunk by chunk (Exact.positions)."""
+    exact = Exact(space, queries, k)
+    for rows in city_rows(generator, distractors, frames):
+        exact.add(rows)
+    return exact.positions()
+
+
+def gallery_chunks(
+    generator: DistractorGenerator, distractors: int, frames: np.ndarray, space: Space, rng, exact: Exact | None = None
+):
+    """(items, descriptors) chunks in the stored space: the distractors, then the Gardens Point frames, each
+    chunk also handed to `exact` when given."""
+    start = 0
+    for rows in city_rows(generator, distractors, frames):
+        stored = space.stored(rows)
+        if exact is not None:
+            exact.add(rows, stored)
+        if start < distractors:
+            east, north = rng.uniform(-HALF_SIDE_M, HALF_SIDE_M, (2, len(rows)))
+            lat, lng = offset_to_lat_lng(*CENTRE, east, north)
+            keys = [f"d{start + i}" for i in range(len(rows))]
+        else:
+            lat, lng = frame_positions(len(rows))
+            keys = [f"gp{i}" for i in range(len(rows))]
+        start += len(rows)
+        items = [{"key": k, "path": k, "lat": float(a), "lng": float(b)} for k, a, b in zip(keys, lat, lng)]
+        yield items, stored
 
 
 def frame_positions(count: int):
     return offset_to_lat_lng(*CENTRE, np.zeros(count), np.arange(count) * FRAME_SPACING_M)
-
-
-def exact_search(generator, distractors: int, frames: np.ndarray, queries: np.ndarray, k: int):
-    """Brute force over the same rows, the distractors regenerated chunk by chunk: (distances, positions)."""
-    heap = faiss.ResultHeap(len(queries), k)
-    for number, start in enumerate(range(0, distractors, CHUNK_ROWS)):
-        rows = generator.chunk(number, min(CHUNK_ROWS, distractors - start))
-        distances, positions = faiss.knn(queries, rows, k)
-        heap.add_result(distances, positions + start)
-    distances, positions = faiss.knn(queries, frames, k)
-    heap.add_result(distances, positions + distractors)
-    heap.finalize()
-    return heap.D, heap.I
 
 
 def r_at_1(top: np.ndarray, distractors: int, frames_q: np.ndarray, frames_db: np.ndarray) -> float:
@@ -97,51 +191,68 @@ def r_at_1(top: np.ndarray, distractors: int, frames_q: np.ndarray, frames_db: n
     return float(np.mean(right))
 
 
-def scale_store(size: int, out: Path, index_type: str, generator, frames: np.ndarray):
-    """The city of `size` crops in its store under `out`, published unless a store of that size and index
-    type is already there: (store, build seconds or None when reused)."""
+def scale_store(
+    size: int, out: Path, index_type: str, generator, frames: np.ndarray, space: Space, exact: Exact | None = None
+):
+    """The city of `size` crops in its store under `out`, published unless a store of that size, index
+    type and space is already there: (store, build seconds or None when reused). A build hands every
+    chunk to `exact` on the way; its time is not counted in the build's."""
     distractors = size - len(frames)
-    store = GalleryStore(out / f"store-{size}")
+    store = GalleryStore(out / f"store-{space.name}-{size}")
     started, build_s = time.monotonic(), None
     built = store.current_version("scale") and store.manifest("scale")
     if not built or built["count"] != size or built["index_type"] != index_type:  # else a rerun reuses it
         # publish() takes items and descriptors as two iterables of chunks and asks them in turn: tee holds one
-        first, second = itertools.tee(gallery_chunks(generator, distractors, frames, np.random.default_rng(size)))
-        store.publish("scale", (items for items, _ in first), (rows for _, rows in second), MODEL_ID, index_type)
-        build_s = time.monotonic() - started
+        chunks = gallery_chunks(generator, distractors, frames, space, np.random.default_rng(size), exact)
+        first, second = itertools.tee(chunks)
+        faiss.omp_set_num_threads(os.cpu_count() or 1)  # a build uses every core, as `vpr gallery build` does
+        try:
+            store.publish(
+                "scale", (items for items, _ in first), (rows for _, rows in second), space.model_id, index_type
+            )
+        finally:
+            faiss.omp_set_num_threads(1)
+        build_s = time.monotonic() - started - (exact.seconds if exact is not None else 0.0)
     return store, build_s
 
 
-def measure(size: int, args, generator, frames, frame_ids, queries, query_ids) -> dict:
+def measure(size: int, args, space: Space, generator, frames, frame_ids, queries, query_ids) -> dict:
     distractors = size - len(frames)
-    store, build_s = scale_store(size, args.out, args.index, generator, frames)
+    exact = Exact(space, queries, 10)
+    store, build_s = scale_store(size, args.out, args.index, generator, frames, space, exact)
+    if build_s is None:  # a reused store: the brute force takes its own pass over the regenerated rows
+        for rows in city_rows(generator, distractors, frames):
+            exact.add(rows)
+    exact = exact.positions()
     disk = folder_bytes(store.city_dir("scale"))
-    before = anonymous_rss()
+    added = opened_memory(store.root, space.model_id)
     gallery = store.open("scale")
-    added = anonymous_rss() - before
-    exact_d, exact_p = exact_search(generator, distractors, frames, queries, 10)
+    stored_queries = space.stored(queries)
     lat, lng = frame_positions(len(frames))
     result = {
         "size": size,
+        "space": space.name,
+        "dim": int(stored_queries.shape[1]),
         "index": gallery.index_type,
         "build_s": build_s,
         "disk_bytes_per_crop": disk / size,
         "anon_rss_bytes_per_crop": added / size,
-        "exact_r@1": r_at_1(exact_p[:, 0], distractors, query_ids, frame_ids),
+        "exact_r@1": r_at_1(exact["full"][:, 0], distractors, query_ids, frame_ids),
+        "exact_stored_r@1": r_at_1(exact["stored"][:, 0], distractors, query_ids, frame_ids),
         "presets": {},
     }
     for preset in PRESETS:
         seconds, tops, recalls, radius_tops = [], [], [], []
-        for q, query in enumerate(queries):
+        for q, query in enumerate(stored_queries):
             began = time.perf_counter()
-            hits = gallery.search(query[None], 10, MODEL_ID, precision=preset)[0]
+            hits = gallery.search(query[None], 10, space.model_id, precision=preset)[0]
             seconds.append(time.perf_counter() - began)
             found = [position for _, position in hits]
             tops.append(found[0] if found else -1)
-            recalls.append(len(set(found) & set(exact_p[q].tolist())) / 10)
+            recalls.append(len(set(found) & set(exact["stored"][q].tolist())) / 10)
             true = int(np.searchsorted(frame_ids, query_ids[q]).clip(0, len(frames) - 1))
             circle = gallery.search(  # k = 10 as above: the approximate types re-score a multiple of k
-                query[None], 10, MODEL_ID, center=(lat[true], lng[true]), radius_m=RADIUS_M, precision=preset
+                query[None], 10, space.model_id, center=(lat[true], lng[true]), radius_m=RADIUS_M, precision=preset
             )[0]
             radius_tops.append(circle[0][1] if circle else -1)
         result["presets"][preset] = {
@@ -154,11 +265,12 @@ def measure(size: int, args, generator, frames, frame_ids, queries, query_ids) -
         row = result["presets"][preset]
         print(
             f"{size:>9} {gallery.index_type:<7} preset {preset}: p50 {row['p50_ms']:7.2f} ms p99 {row['p99_ms']:7.2f} ms"
-            f"  10-R@10 {row['10_recall@10']:.3f}  R@1 {row['r@1']:.3f} (exact {result['exact_r@1']:.3f})"
+            f"  10-R@10 {row['10_recall@10']:.3f}  R@1 {row['r@1']:.3f} (exact {result['exact_stored_r@1']:.3f},"
+            f" full 1280-d {result['exact_r@1']:.3f})"
             f"  R@1 within 1 km {row['r@1_radius_1km']:.3f}",
             flush=True,
         )
-    result["against_faiss"] = against_faiss(gallery, queries)
+    result["against_faiss"] = against_faiss(gallery, stored_queries, space.model_id)
     for row in result["against_faiss"]:
         print(
             f"{size:>9} preset {row['preset']} batch {row['batch']:>2}: shard {row['shard_qps']:8.0f} q/s, "
@@ -174,7 +286,7 @@ def measure(size: int, args, generator, frames, frame_ids, queries, query_ids) -
     return result
 
 
-def against_faiss(gallery, queries: np.ndarray, k: int = 10) -> list[dict]:
+def against_faiss(gallery, queries: np.ndarray, model_id: str, k: int = 10) -> list[dict]:
     """Queries per second of the shard's search (GalleryVersion.search: the index, then exact re-scoring
     of the approximate types' candidates and the hits' positions) against faiss called directly on the
     same index with the same nprobe, one thread, for presets 0 and 5 and batches of 1 and 16."""
@@ -185,7 +297,7 @@ def against_faiss(gallery, queries: np.ndarray, k: int = 10) -> list[dict]:
             chunks = [queries[i : i + batch] for i in range(0, len(queries) - batch + 1, batch)]
             began = time.perf_counter()
             for chunk in chunks:
-                gallery.search(chunk, k, MODEL_ID, precision=preset)
+                gallery.search(chunk, k, model_id, precision=preset)
             shard_s = time.perf_counter() - began
             began = time.perf_counter()
             for chunk in chunks:
@@ -196,26 +308,32 @@ def against_faiss(gallery, queries: np.ndarray, k: int = 10) -> list[dict]:
     return out
 
 
-def inputs(cache: Path, data: Path):
-    """(generator, frames, frame ids, queries, query ids): the distractor generator fitted on the training
-    cities, Gardens Point's day_right frames and its night_right queries, served descriptors cached in `cache`."""
+def inputs(cache: Path, data: Path, space_name: str):
+    """(space, generator, frames, frame ids, queries, query ids): the distractor generator and the compact
+    projection fitted on the training cities, Gardens Point's day_right frames and its night_right queries,
+    each scale's descriptor before any projection, (N, S, D), cached in `cache`."""
     model = load_model()
     rows = Unprojected(model, cache / "unprojected.npz")
-    training = training_cities(cache / "training", (1000, 1001, 1002, 1003))
-    fit = project(rows.many([r.path for r in training.gallery + training.queries]), None)
-    generator = DistractorGenerator.fit(fit, gallery=fit[: len(training.gallery)])
+    generator, _ = fitted_generator(rows, cache)
+    projection = None
+    if space_name == "compact":  # as `vpr compact` fits it (vpr.training.compact.fit_compact)
+        training = training_cities(cache / "training", COMPACT_SEEDS)
+        fit = rows.many([r.path for r in training.gallery + training.queries])
+        projection = fit_pca(fit.reshape(-1, fit.shape[2]), COMPACT_DIM, COMPACT_WHITEN)
     database, night = read_images(data / "day_right.csv"), read_images(data / "night_right.csv")
-    frames = project(rows.many([r.path for r in database]), None)
-    queries = project(rows.many([r.path for r in night]), None)
+    frames = rows.many([r.path for r in database])
+    queries = rows.many([r.path for r in night])
     rows.save()
     frame_ids = np.array([int(r.extra["frame"]) for r in database])
     query_ids = np.array([int(r.extra["frame"]) for r in night])
-    return generator, frames, frame_ids, queries, query_ids
+    return Space(space_name, projection), generator, frames, frame_ids, queries, query_ids
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10000,100000,1000000")
+    parser.add_argument("--country", action="store_true", help=f"Add the {COUNTRY_SIZE:,} point.")
+    parser.add_argument("--space", choices=("served", "compact"), default="compact")
     parser.add_argument("--index", default="ivf-pq")
     parser.add_argument("--cache", type=Path, default=Path("var/bench/projection"))
     parser.add_argument("--out", type=Path, default=Path("var/bench/scale"))
@@ -223,11 +341,65 @@ def main() -> None:
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
-    generator, frames, frame_ids, queries, query_ids = inputs(args.cache, args.data)
-    report = [
-        measure(int(size), args, generator, frames, frame_ids, queries, query_ids) for size in args.sizes.split(",")
-    ]
-    (args.out / "scale.json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "sizes": report}, indent=1))
+    space, *rest = inputs(args.cache, args.data, args.space)
+    sizes = [int(size) for size in args.sizes.split(",")] + ([COUNTRY_SIZE] if args.country else [])
+    report = []
+    for size in sizes:  # the JSON after every size: the 10^7 point comes last and takes the longest
+        report.append(measure(size, args, space, *rest))
+        (args.out / f"scale-{space.name}.json").write_text(
+            json.dumps({"date": time.strftime("%Y-%m-%d"), "space": space.name, "sizes": report}, indent=1)
+        )
+    summary(report)
+    plot(report, args.out / f"scale-{space.name}.png")
+
+
+def summary(report: list[dict]) -> None:
+    """Per preset and size: p50 and its ratio to the smallest size's (the curve's growth; the sizes grow
+    by 10× a step), 10-recall@10, and R@1 against the full 1280-d brute force over the same rows."""
+    base = report[0]
+    print(f"\n| preset | N | p50 ms | p50 / p50 at {base['size']:,} | 10-R@10 | R@1 | R@1 − brute force 1280-d |")
+    print("|---|---|---|---|---|---|---|")
+    for preset in PRESETS:
+        for entry in report:
+            row, first = entry["presets"][preset], base["presets"][preset]
+            print(
+                f"| {preset} | {entry['size']:,} | {row['p50_ms']:.2f} | {row['p50_ms'] / first['p50_ms']:.2f} |"
+                f" {row['10_recall@10']:.3f} | {row['r@1']:.3f} | {row['r@1'] - entry['exact_r@1']:+.3f} |"
+            )
+    print("\n| N | build s | disk B/crop | anon. RAM B/crop | shard / faiss q/s (preset, batch) |")
+    print("|---|---|---|---|---|")
+    for entry in report:
+        ratios = ", ".join(
+            f"{r['shard_qps'] / r['faiss_qps']:.2f}× ({r['preset']}, {r['batch']})" for r in entry["against_faiss"]
+        )
+        build = "reused" if entry["build_s"] is None else f"{entry['build_s']:.0f}"
+        print(
+            f"| {entry['size']:,} | {build} | {entry['disk_bytes_per_crop']:.0f} |"
+            f" {entry['anon_rss_bytes_per_crop']:.0f} | {ratios} |"
+        )
+
+
+def plot(report: list[dict], path: Path) -> None:
+    """p50 per query descriptor and 10-recall@10 against N, one line per preset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = [entry["size"] for entry in report]
+    figure, (latency, recall) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for preset in PRESETS:
+        rows = [entry["presets"][preset] for entry in report]
+        latency.plot(sizes, [r["p50_ms"] for r in rows], "o-", label=f"preset {preset}")
+        recall.plot(sizes, [r["10_recall@10"] for r in rows], "o-", label=f"preset {preset}")
+    latency.set(xscale="log", yscale="log", xlabel="crops in the city", ylabel="p50 ms per query descriptor")
+    recall.set(xscale="log", xlabel="crops in the city", ylabel="10-recall@10 against exact search")
+    for ax in (latency, recall):
+        ax.grid(True, which="both", alpha=0.3)
+    recall.legend(fontsize=8)
+    figure.suptitle(f"one shard process, one thread, {report[0]['space']} space ({report[0]['dim']}-d)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":

@@ -16,11 +16,19 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from vpr.multiscale import combine_scales
+from vpr.training.synthetic_data import training_cities
+
 CHUNK_ROWS = 1 << 16
 STREET = 32  # rows per street walk
+FIT_SEEDS = (1000, 1001, 1002, 1003)  # synthetic training cities: never a benchmark's or a demo's
+# write_city's default, at which the demo's and the suite's galleries are rendered: crops cut from smaller
+# panoramas are blurrier, and so lie farther from their neighbours than a served gallery's crops do
+FIT_PANO_HEIGHT = 1792
 
 
 @dataclass(frozen=True)
@@ -32,13 +40,22 @@ class DistractorGenerator:
     rho: float = 0.0  # the median street's step correlation (0: independent rows)
     spread: float = 0.0  # a street's 1 − ρ is the median's times exp(spread · a standard normal)
     seed: int = 0
+    parts: int = 1  # equal slices of a row L2-normalised each: a row of several scales' descriptors
 
     @classmethod
     def fit(
-        cls, descriptors: np.ndarray, rank: int = 128, seed: int = 0, gallery: np.ndarray | None = None
+        cls,
+        descriptors: np.ndarray,
+        rank: int = 128,
+        seed: int = 0,
+        gallery: np.ndarray | None = None,
+        parts: int = 1,
     ) -> DistractorGenerator:
         """Fitted to `descriptors`; the streets' ρ to `gallery` (default: the same rows), the rows the
-        distractors stand for: a gallery's crops lie closer together than photos taken anywhere."""
+        distractors stand for: a gallery's crops lie closer together than photos taken anywhere. With
+        `parts` > 1 a row is that many unit descriptors side by side (each scale's, before the projection
+        a compact space applies to each of them), and each slice is normalised on its own; the streets
+        then match the gallery's neighbours in the served space (`served`), where searches happen."""
         x = np.asarray(descriptors, np.float64)
         if x.ndim != 2 or len(x) <= rank:
             raise ValueError(f"fitting rank {rank} needs more than {rank} rows of (n, D), got {x.shape}")
@@ -54,8 +71,10 @@ class DistractorGenerator:
             np.sqrt(np.maximum(variances[:rank] - residual, 0)).astype(np.float32),
             float(np.sqrt(residual)),
             seed=seed,
+            parts=parts,
         )
-        return _fit_streets(generator, np.asarray(descriptors if gallery is None else gallery, np.float32))
+        real = np.asarray(descriptors if gallery is None else gallery, np.float32)
+        return _fit_streets(generator, generator.served(real))
 
     def with_streets(self, rho: float, spread: float) -> DistractorGenerator:
         return dataclasses.replace(self, rho=rho, spread=spread)
@@ -63,6 +82,12 @@ class DistractorGenerator:
     @property
     def dim(self) -> int:
         return len(self.mean)
+
+    def served(self, rows: np.ndarray) -> np.ndarray:
+        """(n, dim) rows → the served descriptors: with several parts, their combination (combine_scales)."""
+        if self.parts == 1:
+            return rows
+        return combine_scales(rows.reshape(len(rows), self.parts, -1))
 
     def chunk(self, number: int, rows: int = CHUNK_ROWS) -> np.ndarray:
         """Chunk `number`'s rows, (rows, D) float32 unit vectors; the same for the same seed and number."""
@@ -72,13 +97,26 @@ class DistractorGenerator:
         along = _streets(rng.standard_normal((rows, len(self.scales)), dtype=np.float32), rhos)
         out = self.mean + (along * self.scales) @ self.components
         out += _streets(rng.standard_normal((rows, self.dim), dtype=np.float32), rhos) * self.residual_sigma
-        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        slices = out.reshape(rows, self.parts, -1)
+        slices /= np.linalg.norm(slices, axis=2, keepdims=True)
         return out
 
     def rows(self, count: int, chunk_rows: int = CHUNK_ROWS):
         """`count` rows, chunk by chunk."""
         for number, start in enumerate(range(0, count, chunk_rows)):
             yield self.chunk(number, min(chunk_rows, count - start))
+
+
+def fitted_generator(rows, cache: Path, rank: int = 128) -> tuple[DistractorGenerator, np.ndarray]:
+    """The generator the scale benchmarks use, fitted on every scale's descriptor before any projection
+    ((N, S·D) rows, each scale normalised on its own) of the training cities' crops and queries, with its
+    streets fitted to the crops; and those crops' rows, (N, S, D). `rows` is bench_projection.Unprojected."""
+    training = training_cities(cache / "training", FIT_SEEDS, pano_height=FIT_PANO_HEIGHT)
+    fit = rows.many([r.path for r in training.gallery + training.queries])
+    flat = fit.reshape(len(fit), -1)
+    crops = len(training.gallery)
+    generator = DistractorGenerator.fit(flat, rank, gallery=flat[:crops], parts=fit.shape[1])
+    return generator, fit[:crops]
 
 
 def _streets(fresh: np.ndarray, rhos: np.ndarray) -> np.ndarray:
@@ -104,7 +142,7 @@ SPREADS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
 
 def _fit_streets(generator: DistractorGenerator, real: np.ndarray, steps: int = 16) -> DistractorGenerator:
     """For each spread in SPREADS, the median ρ whose generated rows' median nearest-neighbour distance
-    matches `real`'s (bisection: it falls as ρ rises); of those, the one whose 10th and 90th percentiles
+    (in the served space) matches `real`'s (served rows) (bisection: it falls as ρ rises); of those, the one whose 10th and 90th percentiles
     come nearest to `real`'s, in log distance."""
     target = np.log(np.percentile(nearest_distances(real), (10, 50, 90)))
     best, best_error = generator, np.inf
@@ -112,10 +150,12 @@ def _fit_streets(generator: DistractorGenerator, real: np.ndarray, steps: int = 
         low, high = 0.0, 0.999
         for _ in range(steps):
             rho = (low + high) / 2
-            made = np.log(np.median(nearest_distances(generator.with_streets(rho, spread).chunk(0, len(real)))))
+            made = np.log(
+                np.median(nearest_distances(generator.served(generator.with_streets(rho, spread).chunk(0, len(real)))))
+            )
             low, high = (rho, high) if made > target[1] else (low, rho)
         candidate = generator.with_streets((low + high) / 2, spread)
-        made = np.log(np.percentile(nearest_distances(candidate.chunk(0, len(real))), (10, 50, 90)))
+        made = np.log(np.percentile(nearest_distances(candidate.served(candidate.chunk(0, len(real)))), (10, 50, 90)))
         error = float(((made - target) ** 2).sum())
         if error < best_error:
             best, best_error = candidate, error
