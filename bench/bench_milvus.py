@@ -353,7 +353,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     args.report.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
-    space, generator, frames, _, queries, _ = inputs(args.cache, args.data, args.space)
+    space, generator, _, frames, _, queries, _ = inputs(args.cache, args.data, args.space)
     report = [measure(int(size), args, space, generator, frames, queries) for size in args.sizes.split(",")]
     table(report)
     (args.report / "milvus.json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "sizes": report}, indent=1))

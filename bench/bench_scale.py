@@ -19,7 +19,11 @@ city is stored in the space named; the end-to-end R@1 is measured against brute 
 At each N: build seconds, disk bytes per crop, the anonymous memory opening the version adds to a fresh
 process, per crop, and per preset the p50/p99 per query descriptor, the 10-recall@10 against the exact
 search of the same rows in the stored space, and R@1 (±2 frames) with and without the radius, beside the
-exact searches'.
+exact searches'. The night queries' neighbours are Gardens Point frames, which the synthetic distractors
+do not resemble, so their recall says little about the index; the recall reported first is that of 200
+queries copied from distractors with noise, at the median distance of a real query from its match
+(distractors.near_copies), whose neighbours are distractors, and their 1-recall@1 (the approximate first
+hit is brute force's). p50 and p99 are over both query sets.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_projection import Unprojected, project  # noqa: E402
-from distractors import CHUNK_ROWS, DistractorGenerator, fitted_generator  # noqa: E402
+from distractors import CHUNK_ROWS, DistractorGenerator, fitted_generator, match_distance, near_copies  # noqa: E402
 
 from vpr.datasets import read_images  # noqa: E402
 from vpr.gallery.index import search_params  # noqa: E402
@@ -52,6 +56,7 @@ from vpr.training.compact import COMPACT_DIM, COMPACT_SEEDS, COMPACT_WHITEN  # n
 from vpr.training.synthetic_data import training_cities  # noqa: E402
 
 COUNTRY_SIZE = 10_000_000
+GENERATED_QUERIES = 200
 CENTRE = (45.0, 9.0)
 HALF_SIDE_M = 10_000.0
 FRAME_SPACING_M = 11.0
@@ -216,18 +221,25 @@ def scale_store(
     return store, build_s
 
 
-def measure(size: int, args, space: Space, generator, frames, frame_ids, queries, query_ids) -> dict:
+def measure(size: int, args, space: Space, generator, match, frames, frame_ids, queries, query_ids) -> dict:
     distractors = size - len(frames)
-    exact = Exact(space, queries, 10)
+    # Gardens Point's night queries find Gardens Point frames, unlike the synthetic distractors, which makes
+    # the index's job easy; copies of distractors at a real query's distance from its match test it among them
+    sources = generator.chunk(0, min(CHUNK_ROWS, distractors))
+    picked = np.random.default_rng(size).choice(len(sources), GENERATED_QUERIES, replace=False)
+    copies = near_copies(generator, sources[picked], match).reshape(GENERATED_QUERIES, generator.parts, -1)
+    exact = Exact(space, np.concatenate([queries, copies]), 10)
     store, build_s = scale_store(size, args.out, args.index, generator, frames, space, exact)
     if build_s is None:  # a reused store: the brute force takes its own pass over the regenerated rows
         for rows in city_rows(generator, distractors, frames):
             exact.add(rows)
     exact = exact.positions()
+    exact_copies = exact["stored"][len(queries) :]
+    exact = {name: found[: len(queries)] for name, found in exact.items()}
     disk = folder_bytes(store.city_dir("scale"))
     added = opened_memory(store.root, space.model_id)
     gallery = store.open("scale")
-    stored_queries = space.stored(queries)
+    stored_queries, stored_copies = space.stored(queries), space.stored(copies)
     lat, lng = frame_positions(len(frames))
     result = {
         "size": size,
@@ -255,17 +267,28 @@ def measure(size: int, args, space: Space, generator, frames, frame_ids, queries
                 query[None], 10, space.model_id, center=(lat[true], lng[true]), radius_m=RADIUS_M, precision=preset
             )[0]
             radius_tops.append(circle[0][1] if circle else -1)
+        copy_recalls, copy_firsts = [], []
+        for q, query in enumerate(stored_copies):
+            began = time.perf_counter()
+            hits = gallery.search(query[None], 10, space.model_id, precision=preset)[0]
+            seconds.append(time.perf_counter() - began)
+            copy_recalls.append(len({p for _, p in hits} & set(exact_copies[q].tolist())) / 10)
+            copy_firsts.append(bool(hits) and hits[0][1] == exact_copies[q][0])
         result["presets"][preset] = {
             "p50_ms": 1e3 * float(np.percentile(seconds, 50)),
             "p99_ms": 1e3 * float(np.percentile(seconds, 99)),
-            "10_recall@10": float(np.mean(recalls)),
+            "10_recall@10": float(np.mean(copy_recalls)),
+            "1_recall@1": float(np.mean(copy_firsts)),
+            "10_recall@10_gardens_point": float(np.mean(recalls)),
             "r@1": r_at_1(np.array(tops), distractors, query_ids, frame_ids),
             "r@1_radius_1km": r_at_1(np.array(radius_tops), distractors, query_ids, frame_ids),
         }
         row = result["presets"][preset]
         print(
             f"{size:>9} {gallery.index_type:<7} preset {preset}: p50 {row['p50_ms']:7.2f} ms p99 {row['p99_ms']:7.2f} ms"
-            f"  10-R@10 {row['10_recall@10']:.3f}  R@1 {row['r@1']:.3f} (exact {result['exact_stored_r@1']:.3f},"
+            f"  10-R@10 {row['10_recall@10']:.3f} (Gardens Point {row['10_recall@10_gardens_point']:.3f})"
+            f"  1-R@1 {row['1_recall@1']:.3f}"
+            f"  R@1 {row['r@1']:.3f} (exact {result['exact_stored_r@1']:.3f},"
             f" full 1280-d {result['exact_r@1']:.3f})"
             f"  R@1 within 1 km {row['r@1_radius_1km']:.3f}",
             flush=True,
@@ -309,12 +332,14 @@ def against_faiss(gallery, queries: np.ndarray, model_id: str, k: int = 10) -> l
 
 
 def inputs(cache: Path, data: Path, space_name: str):
-    """(space, generator, frames, frame ids, queries, query ids): the distractor generator and the compact
-    projection fitted on the training cities, Gardens Point's day_right frames and its night_right queries,
+    """(space, generator, match distance, frames, frame ids, queries, query ids): the distractor generator,
+    a real query's distance to its match (distractors.match_distance) and the compact projection fitted on
+    the training cities, Gardens Point's day_right frames and its night_right queries,
     each scale's descriptor before any projection, (N, S, D), cached in `cache`."""
     model = load_model()
     rows = Unprojected(model, cache / "unprojected.npz")
     generator, _ = fitted_generator(rows, cache)
+    match = match_distance(rows, cache)
     projection = None
     if space_name == "compact":  # as `vpr compact` fits it (vpr.training.compact.fit_compact)
         training = training_cities(cache / "training", COMPACT_SEEDS)
@@ -326,7 +351,7 @@ def inputs(cache: Path, data: Path, space_name: str):
     rows.save()
     frame_ids = np.array([int(r.extra["frame"]) for r in database])
     query_ids = np.array([int(r.extra["frame"]) for r in night])
-    return Space(space_name, projection), generator, frames, frame_ids, queries, query_ids
+    return Space(space_name, projection), generator, match, frames, frame_ids, queries, query_ids
 
 
 def main() -> None:
@@ -357,14 +382,18 @@ def summary(report: list[dict]) -> None:
     """Per preset and size: p50 and its ratio to the smallest size's (the curve's growth; the sizes grow
     by 10× a step), 10-recall@10, and R@1 against the full 1280-d brute force over the same rows."""
     base = report[0]
-    print(f"\n| preset | N | p50 ms | p50 / p50 at {base['size']:,} | 10-R@10 | R@1 | R@1 − brute force 1280-d |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        f"\n| preset | N | p50 ms | p50 / p50 at {base['size']:,} | 10-R@10 copies | 1-R@1 copies |"
+        " 10-R@10 Gardens Point | R@1 | R@1 − brute force 1280-d |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for preset in PRESETS:
         for entry in report:
             row, first = entry["presets"][preset], base["presets"][preset]
             print(
                 f"| {preset} | {entry['size']:,} | {row['p50_ms']:.2f} | {row['p50_ms'] / first['p50_ms']:.2f} |"
-                f" {row['10_recall@10']:.3f} | {row['r@1']:.3f} | {row['r@1'] - entry['exact_r@1']:+.3f} |"
+                f" {row['10_recall@10']:.3f} | {row['1_recall@1']:.3f} | {row['10_recall@10_gardens_point']:.3f} |"
+                f" {row['r@1']:.3f} | {row['r@1'] - entry['exact_r@1']:+.3f} |"
             )
     print("\n| N | build s | disk B/crop | anon. RAM B/crop | shard / faiss q/s (preset, batch) |")
     print("|---|---|---|---|---|")
@@ -393,7 +422,7 @@ def plot(report: list[dict], path: Path) -> None:
         latency.plot(sizes, [r["p50_ms"] for r in rows], "o-", label=f"preset {preset}")
         recall.plot(sizes, [r["10_recall@10"] for r in rows], "o-", label=f"preset {preset}")
     latency.set(xscale="log", yscale="log", xlabel="crops in the city", ylabel="p50 ms per query descriptor")
-    recall.set(xscale="log", xlabel="crops in the city", ylabel="10-recall@10 against exact search")
+    recall.set(xscale="log", xlabel="crops in the city", ylabel="10-recall@10 against exact search (copies)")
     for ax in (latency, recall):
         ax.grid(True, which="both", alpha=0.3)
     recall.legend(fontsize=8)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vpr.geo import haversine_m
 from vpr.multiscale import combine_scales
 from vpr.training.synthetic_data import training_cities
 
@@ -119,15 +120,66 @@ def fitted_generator(rows, cache: Path, rank: int = 128) -> tuple[DistractorGene
     return generator, fit[:crops]
 
 
+def match_distance(rows, cache: Path, radius_m: float = 25.0) -> float:
+    """The median served distance from each of the fit's query photos to its nearest crop within `radius_m`
+    (its place): how far a real query lies from its match, which near_copies imitates."""
+    training = training_cities(cache / "training", FIT_SEEDS, pano_height=FIT_PANO_HEIGHT)
+    crops = combine_scales(rows.many([r.path for r in training.gallery]))
+    queries = combine_scales(rows.many([r.path for r in training.queries]))
+    lat = np.array([r.lat for r in training.gallery])
+    lng = np.array([r.lng for r in training.gallery])
+    nearest = []
+    for query, record in zip(queries, training.queries):
+        near = haversine_m(record.lat, record.lng, lat, lng) <= radius_m
+        if near.any():
+            nearest.append(float((2 - 2 * crops[near] @ query).min()))
+    return float(np.median(nearest))
+
+
+COPY_NOISE_CHUNK = 1 << 30  # the chunk number near_copies draws its noise from: never a city's
+
+
+def near_copies(generator: DistractorGenerator, rows: np.ndarray, distance: float) -> np.ndarray:
+    """Queries of indexed places: `rows` ((n, dim), a generator's) plus noise shaped like the rows' own
+    spread (other rows of the generator, centred), so that, like a real photo's change from its match, it
+    lies along the directions the descriptors vary in (isotropic noise would be blown up by a whitening
+    projection); scaled by bisection so that the median served distance to the row copied is `distance`."""
+    noise = generator.chunk(COPY_NOISE_CHUNK, len(rows))
+    noise -= noise.mean(0)
+
+    def copies(sigma: float) -> np.ndarray:
+        out = rows + sigma * noise
+        slices = out.reshape(len(out), generator.parts, -1)
+        slices /= np.linalg.norm(slices, axis=2, keepdims=True)
+        return out
+
+    source = generator.served(rows)
+
+    def median_distance(sigma: float) -> float:
+        return float(np.median(((generator.served(copies(sigma)) - source) ** 2).sum(1)))
+
+    low, high = 0.0, 1.0
+    while median_distance(high) < distance and high < 1e3:
+        low, high = high, 2 * high
+    for _ in range(30):
+        sigma = (low + high) / 2
+        low, high = (sigma, high) if median_distance(sigma) < distance else (low, sigma)
+    return copies((low + high) / 2)
+
+
 def _streets(fresh: np.ndarray, rhos: np.ndarray) -> np.ndarray:
     """Standard normal rows → AR(1) walks of STREET rows each, street s stepping with rhos[s] (still standard
-    normal row by row)."""
-    out = fresh.copy()
-    for t in range(1, len(out)):
-        if t % STREET:
-            rho = np.float32(rhos[t // STREET])
-            out[t] = rho * out[t - 1] + np.sqrt(1 - rho * rho) * fresh[t]
-    return out
+    normal row by row); stepped for every street at once, STREET steps in all."""
+    count, dim = fresh.shape
+    streets = -(-count // STREET)
+    out = np.zeros((streets * STREET, dim), fresh.dtype)
+    out[:count] = fresh
+    walks = out.reshape(streets, STREET, dim)
+    rho = rhos[:streets, None].astype(np.float32)
+    keep = np.sqrt(1 - rho * rho)
+    for t in range(1, STREET):
+        walks[:, t] = rho * walks[:, t - 1] + keep * walks[:, t]
+    return out[:count]
 
 
 def nearest_distances(rows: np.ndarray) -> np.ndarray:
