@@ -36,6 +36,22 @@ def apis(gateway_cluster):
     remote.close()
 
 
+def turin_shard_settings(store_root, **fields):
+    """A turin shard of the session cluster's descriptor spec (so that it re-ranks with the same model)."""
+    from services.shard.config import ShardSettings
+
+    return ShardSettings(
+        store_root=store_root,
+        city="turin",
+        watch_interval_s=0,
+        grace_s=0,
+        input_long_side=64,
+        long_sides=CLUSTER_LONG_SIDES,
+        rerank_prepare=True,
+        **fields,
+    )
+
+
 def _query(gateway_cluster, city: str = "turin", index: int = 5) -> np.ndarray:
     """A gallery image, cropped and shifted a little: the same place seen slightly differently."""
     _, path = gateway_cluster.items[city][index]
@@ -195,24 +211,12 @@ def test_a_shard_still_preparing_answers_at_once_unverified_and_those_follow_the
     import threading
 
     from services.router.config import RouterSettings
-    from services.shard.config import ShardSettings
 
     cluster, _ = apis
     fresh = tmp_path / "store"
     shutil.copytree(gateway_cluster.store_root / "turin", fresh / "turin", ignore=shutil.ignore_patterns("local-*"))
     loop = gateway_cluster.loop
-    turin, turin_address = loop.start_shard(
-        ShardSettings(
-            store_root=fresh,
-            city="turin",
-            watch_interval_s=0,
-            grace_s=0,
-            input_long_side=64,
-            long_sides=CLUSTER_LONG_SIDES,
-            rerank_prepare=True,
-            eager_load=False,
-        )
-    )
+    turin, turin_address = loop.start_shard(turin_shard_settings(fresh, eager_load=False))
     gate = threading.Event()
     turin.servicer._prepare_pool.submit(gate.wait, 60)  # the one preparation thread is busy elsewhere
     loop.run(turin.servicer.ensure_loaded(), timeout=120)  # loaded (its preparation queued), as after a start
@@ -262,7 +266,6 @@ def test_a_shard_set_to_compact_local_features_verifies_compact_queries_and_refu
     features in the compact format (vpr.rerank.COMPACT_SETTINGS' fields), much smaller than the full ones
     beside them, verifies queries whose features an extractor of the same format made, and refuses the full
     format's, naming both."""
-    from services.shard.config import ShardSettings
     from vpr.cluster.clients import ShardClient
     from vpr.cluster.requests import search_request
     from vpr.rerank import LocalFeatureExtractor, settings_for
@@ -271,16 +274,7 @@ def test_a_shard_set_to_compact_local_features_verifies_compact_queries_and_refu
 
     cluster, local = apis
     shard, address = gateway_cluster.loop.start_shard(
-        ShardSettings(
-            store_root=gateway_cluster.store_root,
-            city="turin",
-            watch_interval_s=0,
-            grace_s=0,
-            input_long_side=64,
-            long_sides=CLUSTER_LONG_SIDES,
-            rerank_prepare=True,
-            local_features="compact",
-        )
+        turin_shard_settings(gateway_cluster.store_root, local_features="compact")
     )
     try:
         shard.servicer.wait_local_features(timeout_s=120)
