@@ -113,8 +113,7 @@ class Space:
 
 def distractor_chunks(generator: DistractorGenerator, distractors: int):
     """The distractors chunk by chunk, (rows, S, D): the same rows on every pass."""
-    for number, start in enumerate(range(0, distractors, CHUNK_ROWS)):
-        rows = generator.chunk(number, min(CHUNK_ROWS, distractors - start))
+    for rows in generator.rows(distractors):
         yield rows.reshape(len(rows), generator.parts, generator.dim // generator.parts)
 
 
