@@ -50,6 +50,12 @@ def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool) -> tuple[np.ndarray
         pca.prepare_Ab()  # recompute A, b with the regularised eigenvalues
     a = faiss.vector_to_array(pca.A).reshape(dim, d_in).astype(np.float32)
     b = faiss.vector_to_array(pca.b).astype(np.float32)
+    # An eigenvector's sign is arbitrary, and the one the solver returns changed between runs on the same
+    # rows here (60 of 768 components flipped): each row's largest weight is made positive, so that a fit of
+    # the same rows is the same projection in every process (distances are the same either way).
+    signs = np.where(a[np.arange(dim), np.abs(a).argmax(axis=1)] < 0, -1, 1).astype(np.float32)
+    a *= signs[:, None]
+    b *= signs
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
         raise InputError("PCA produced non-finite weights (degenerate descriptors?)", field="descriptors")
     return a, b
