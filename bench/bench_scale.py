@@ -29,9 +29,11 @@ hit is brute force's). p50 and p99 are over both query sets.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -101,7 +103,10 @@ class Space:
 
     def __init__(self, name: str, projection: tuple[np.ndarray, np.ndarray] | None):
         self.name, self.projection = name, projection
-        self.model_id = f"bench-scale-{name}"
+        # the id names the projection's weights, as a served model's does: a store built under another fit
+        # is rebuilt (scale_store), never searched with queries of this one
+        weights = b"" if projection is None else b"".join(np.ascontiguousarray(x).tobytes() for x in projection)
+        self.model_id = f"bench-scale-{name}-{hashlib.sha256(weights).hexdigest()[:12]}"
 
     def stored(self, rows: np.ndarray) -> np.ndarray:
         return project(rows, self.projection)
@@ -205,7 +210,10 @@ def scale_store(
     store = GalleryStore(out / f"store-{space.name}-{size}")
     started, build_s = time.monotonic(), None
     built = store.current_version("scale") and store.manifest("scale")
-    if not built or built["count"] != size or built["index_type"] != index_type:  # else a rerun reuses it
+    same = built and (built["count"], built["index_type"], built["model_id"]) == (size, index_type, space.model_id)
+    if not same:  # else a rerun reuses it
+        if built:  # another size, index or fit: its versions would count in the disk per crop
+            shutil.rmtree(store.city_dir("scale"))
         # publish() takes items and descriptors as two iterables of chunks and asks them in turn: tee holds one
         chunks = gallery_chunks(generator, distractors, frames, space, np.random.default_rng(size), exact)
         first, second = itertools.tee(chunks)
