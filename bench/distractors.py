@@ -98,9 +98,13 @@ class DistractorGenerator:
         along = _streets(rng.standard_normal((rows, len(self.scales)), dtype=np.float32), rhos)
         out = self.mean + (along * self.scales) @ self.components
         out += _streets(rng.standard_normal((rows, self.dim), dtype=np.float32), rhos) * self.residual_sigma
-        slices = out.reshape(rows, self.parts, -1)
+        return self.normalised(out)
+
+    def normalised(self, rows: np.ndarray) -> np.ndarray:
+        """`rows` (n, dim) with each part L2-normalised, in place."""
+        slices = rows.reshape(len(rows), self.parts, -1)
         slices /= np.linalg.norm(slices, axis=2, keepdims=True)
-        return out
+        return rows
 
     def rows(self, count: int, chunk_rows: int = CHUNK_ROWS):
         """`count` rows, chunk by chunk."""
@@ -148,10 +152,7 @@ def near_copies(generator: DistractorGenerator, rows: np.ndarray, distance: floa
     noise -= noise.mean(0)
 
     def copies(sigma: float) -> np.ndarray:
-        out = rows + sigma * noise
-        slices = out.reshape(len(out), generator.parts, -1)
-        slices /= np.linalg.norm(slices, axis=2, keepdims=True)
-        return out
+        return generator.normalised(rows + sigma * noise)
 
     source = generator.served(rows)
 
