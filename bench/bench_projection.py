@@ -1,9 +1,10 @@
-"""The compact descriptor (issue 12, item 2): plain PCA against PCA-whitening of the multi-scale descriptor,
+"""The compact descriptor (issue 12, item 2): plain PCA against PCA-whitening (and fractions of it: each component
+divided by its eigenvalue to the power fraction / 2) of the multi-scale descriptor,
 at several dimensions, fitted on the synthetic training cities (vpr.training.synthetic_data, seeds 1000 and
 up: never a benchmark's gallery or queries) and measured by global R@1 on the validation suite, beside the
 unprojected 1280-d descriptor in the same run.
 
-    .venv/bin/python bench/bench_projection.py [--out var/bench/projection] [--dims 128,256,512]
+    .venv/bin/python bench/bench_projection.py [--out var/bench/projection] [--dims 128,256,512] [--whitenings 0,0.5,1]
                                                [--parts gp,gp-degraded,synthetic] [--degradations long128,...]
                                                [--fit-seeds 1000,1001,1002,1003]
 
@@ -89,6 +90,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("var/bench/projection"))
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--dims", default="128,256,512")
+    parser.add_argument("--whitenings", default="0,0.5,1", help="Fractions of a whitening (fit_pca).")
     parser.add_argument("--parts", default="gp,gp-degraded,synthetic")
     parser.add_argument("--degradations", default="long128,blur2,jpeg20,left-cut")
     parser.add_argument("--fit-seeds", default="1000,1001,1002,1003")
@@ -110,10 +112,10 @@ def main() -> None:
 
     variants: dict[str, tuple | None] = {"unprojected-1280": None}
     for dim in (int(d) for d in args.dims.split(",")):
-        for whiten in (False, True):
-            fitted = fit_projection(model, learned, dim, whiten).projection
-            projection = (fitted.weight.detach().numpy(), fitted.bias.detach().numpy())
-            variants[f"{'whitened' if whiten else 'PCA'}-{dim}"] = projection
+        for whiten in (float(w) for w in args.whitenings.split(",")):
+            layer = fit_projection(model, learned, dim, whiten).projection
+            kind = {0: "PCA", 1: "whitened"}.get(whiten, f"{whiten:g}-whitened")
+            variants[f"{kind}-{dim}"] = (layer.weight.detach().numpy(), layer.bias.detach().numpy())
 
     conditions = suite_conditions(
         set(args.parts.split(",")),

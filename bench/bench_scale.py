@@ -12,7 +12,7 @@ which is what the 1 km radius filter cuts. Queries: the night_right frames.
 
 The generator draws every scale's descriptor before any projection (2 × 1280-d), so one distractor
 gives both the served 1280-d descriptor and, with --space compact, the compact model's (the projection
-`vpr compact` fits, PCA-whitening to 768-d, fitted here the same way on the same training cities). The
+`vpr compact` fits, PCA to 768-d with a quarter of a whitening, fitted here the same way on the same training cities). The
 city is stored in the space named; the end-to-end R@1 is measured against brute force over the full
 1280-d descriptors of the same rows. --country adds the 10^7 point (an hour or more here).
 
@@ -348,10 +348,8 @@ def inputs(cache: Path, data: Path, space_name: str):
     generator, _ = fitted_generator(rows, cache)
     match = match_distance(rows, cache)
     projection = None
-    if space_name == "compact":  # as `vpr compact` fits it (vpr.training.compact.fit_compact)
-        training = training_cities(cache / "training", COMPACT_SEEDS)
-        fit = rows.many([r.path for r in training.gallery + training.queries])
-        projection = fit_pca(fit.reshape(-1, fit.shape[2]), COMPACT_DIM, COMPACT_WHITEN)
+    if space_name == "compact":
+        projection = fit_pca(compact_fit_rows(rows, cache), COMPACT_DIM, COMPACT_WHITEN)
     database, night = read_images(data / "day_right.csv"), read_images(data / "night_right.csv")
     frames = rows.many([r.path for r in database])
     queries = rows.many([r.path for r in night])
@@ -359,6 +357,14 @@ def inputs(cache: Path, data: Path, space_name: str):
     frame_ids = np.array([int(r.extra["frame"]) for r in database])
     query_ids = np.array([int(r.extra["frame"]) for r in night])
     return Space(space_name, projection), generator, match, frames, frame_ids, queries, query_ids
+
+
+def compact_fit_rows(rows, cache: Path) -> np.ndarray:
+    """What `vpr compact` fits its projection on (vpr.training.compact.fit_compact): every scale's row of the
+    training cities' crops and queries, (N·S, D). `rows` is bench_projection.Unprojected."""
+    training = training_cities(cache / "training", COMPACT_SEEDS)
+    fit = rows.many([r.path for r in training.gallery + training.queries])
+    return fit.reshape(-1, fit.shape[2])
 
 
 def main() -> None:

@@ -736,7 +736,13 @@ def _seeds(text: str, option: str = "--seeds") -> list[int]:
 @cli.command()
 @click.argument("out", type=click.Path(dir_okay=False))
 @click.option("--dim", default=COMPACT_DIM, show_default=True, type=click.IntRange(min=1), help="Descriptor size.")
-@click.option("--whiten/--no-whiten", default=COMPACT_WHITEN, show_default=True, help="PCA-whitening or plain PCA.")
+@click.option(
+    "--whiten",
+    default=COMPACT_WHITEN,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="The fraction of a whitening: 0 plain PCA, 1 PCA-whitening.",
+)
 @click.option("--data", default="var/training-data", show_default=True, type=click.Path(), help="Rendered cities.")
 @click.option("--seeds", default=",".join(map(str, COMPACT_SEEDS)), show_default=True, help="Training cities.")
 @click.option("--panoramas", default=40, show_default=True, type=click.IntRange(min=1), help="Per city.")

@@ -35,7 +35,7 @@ def test_the_projection_is_part_of_the_model_and_its_id(fitted):
     base, model, provenance = fitted
     assert model.descriptor_dim == 16 and base.descriptor_dim == 1280
     assert model.model_id != base.model_id and "-d16-" in model.model_id
-    assert provenance["projection"] == {"dim": 16, "whiten": True, "fitted_on": "synthetic train-1000", "images": 27}
+    assert provenance["projection"] == {"dim": 16, "whiten": 0.25, "fitted_on": "synthetic train-1000", "images": 27}
     assert provenance["base_model_id"] == base.model_id and provenance["seeds"] == [1000]
 
 
@@ -56,10 +56,10 @@ def test_the_served_descriptor_is_the_projection_of_each_scale_combined(fitted, 
 def test_vpr_compact_writes_a_checkpoint_that_serves(tmp_path, capsys):
     out = tmp_path / "compact.pt"
     options = ["--seeds", "1000", "--panoramas", "3", "--queries", "6", "--data", str(tmp_path / "cities")]
-    code, stdout, err = run(capsys, "compact", str(out), "--dim", "24", "--no-whiten", *options)
+    code, stdout, err = run(capsys, "compact", str(out), "--dim", "24", "--whiten", "0", *options)
     assert code == 0, err
     report = json.loads(stdout)
-    assert report["descriptor_dim"] == 24 and report["projection"]["whiten"] is False
+    assert report["descriptor_dim"] == 24 and report["projection"]["whiten"] == 0
     assert report["model_id"].endswith("-ms320+512") and "-d24-" in report["model_id"]
     provenance = read_checkpoint(out).extra["provenance"]
     assert provenance["projection"]["dim"] == 24 and "commit" in provenance
@@ -67,6 +67,8 @@ def test_vpr_compact_writes_a_checkpoint_that_serves(tmp_path, capsys):
     assert served.descriptor_dim == 24 and report["model_id"].startswith(served.model_id)
     code, _, err = run(capsys, "compact", str(out), "--seeds", "12,x")
     assert code == 2 and "--seeds" in err
+    code, _, err = run(capsys, "compact", str(out), "--whiten", "1.5")
+    assert code == 2 and "--whiten" in err
 
 
 def test_training_a_compact_model_refits_its_projection(fitted, tmp_path, tmp_path_factory):
@@ -87,7 +89,7 @@ def test_training_a_compact_model_refits_its_projection(fitted, tmp_path, tmp_pa
     )  # fmt: skip
     result = train(settings, train_set, val_set)
     trained = load_model(checkpoint=result.checkpoint)
-    assert trained.descriptor_dim == 16 and trained.config.whiten
+    assert trained.descriptor_dim == 16 and trained.config.whiten == 0.25
     assert not torch.equal(trained.projection.weight, model.projection.weight)
     refit = read_checkpoint(result.checkpoint).extra["provenance"]["projection_refitted"]
     assert refit == {"on": train_set.name, "images": 40, "long_sides": [160]}

@@ -406,7 +406,7 @@ def test_checkpoint_roundtrip_restores_config_and_id(tmp_path):
         load_model(checkpoint=tmp_path / "tampered.ckpt")
 
 
-@pytest.mark.parametrize("whiten", [False, True])
+@pytest.mark.parametrize("whiten", [False, 0.5, True])
 def test_fit_projection(tmp_path, whiten):
     model = load_model("deepvg-resnet18-gem")
     rng = np.random.default_rng(0)
@@ -427,7 +427,14 @@ def test_fit_projection(tmp_path, whiten):
     y = descs @ a.T + b  # PCA output is centred; whitening gives equal variances
     assert np.abs(y.mean(0)).max() < 1e-2 * np.abs(y).max()
     var = y.var(0)
-    assert (var.max() / var.min() < 1.01) if whiten else (np.all(np.diff(var) <= 1e-3 * var.max()))
+    if whiten == 1:
+        assert var.max() / var.min() < 1.01
+    else:  # in the eigenvalues' order
+        assert np.all(np.diff(var) <= 1e-3 * var.max())
+    if whiten == 0.5:  # each variance goes as its eigenvalue's square root: squared, as plain PCA's
+        plain = (descs @ fit_projection(model, descs, 32, whiten=False).projection.weight.detach().numpy().T).var(0)
+        ratio = var**2 / plain
+        np.testing.assert_allclose(ratio, ratio.mean(), rtol=0.02)
     loaded = load_model(checkpoint=save_checkpoint(proj, tmp_path / "p.ckpt"))
     assert loaded.model_id == proj.model_id and loaded.descriptor_dim == 32
     with pytest.raises(InputError):

@@ -23,7 +23,7 @@ from vpr.errors import CorruptFileError, InputError, NotFoundError
 from vpr.models.backbones import BACKBONES, LITE0_NUM_BLOCKS, build_backbone
 from vpr.models.checkpoints import apply_checkpoint, read_checkpoint
 from vpr.models.pooling import POOLINGS, NetVLAD, build_pooling
-from vpr.models.projection import fit_pca, make_projection
+from vpr.models.projection import check_whiten, fit_pca, make_projection
 
 MODEL_CODE_VERSION = 1  # hashed into every model id: bump when forward() semantics change
 INIT_SEED = 0  # random-init weights are seeded so an untrained model has the same id in every process
@@ -43,7 +43,7 @@ class ModelConfig:
     l2_after: bool = True  # L2-normalise the final descriptor (also re-applied after projection)
     dropout: float = 0.0  # after pooling, training only
     projection_dim: int | None = None  # fitted PCA / whitening output dim (see fit_projection)
-    whiten: bool = False
+    whiten: bool | float = False  # the fraction of a whitening (vpr.models.projection.fit_pca)
     input_long_side: int = 320  # images are resized so their long side is this (see target_size)
     normalization: str | None = None  # "lite": (x-127)/128 on 0-255; "imagenet": mean/std on 0-1
     netvlad_clusters: int = 64
@@ -76,8 +76,11 @@ class ModelConfig:
             set_("normalization", "lite" if self.backbone == "lite0" else "imagenet")
         if self.normalization not in NORMALIZATIONS:
             bad("normalization", f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
-        for k in ("l2_before", "l2_after", "whiten"):
+        for k in ("l2_before", "l2_after"):
             set_(k, bool(getattr(self, k)))
+        whiten = check_whiten(self.whiten)
+        # none and full whitening stay the booleans they were, so that those models keep their ids
+        set_("whiten", bool(whiten) if whiten in (0, 1) else whiten)
         if not 0.0 <= float(self.dropout) < 1.0:
             bad("dropout", f"dropout must be in [0, 1), got {self.dropout}")
         set_("dropout", float(self.dropout))
@@ -324,8 +327,9 @@ def load_model(
     return model.eval()
 
 
-def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: bool = False) -> VPRModel:
-    """New model whose descriptors are projected to `dim` by PCA (whiten=False) or PCA-whitening fitted on
+def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: float = False) -> VPRModel:
+    """New model whose descriptors are projected to `dim` by PCA (whiten=False), PCA-whitening (True) or a
+    fraction of it (fit_pca) fitted on
     `descriptors` = model.forward_unprojected(...) outputs (n > dim rows). Replaces any previous projection;
     the new model has a new config and id; `model` is unchanged."""
     d = np.asarray(descriptors.detach().cpu() if isinstance(descriptors, torch.Tensor) else descriptors)
@@ -342,7 +346,8 @@ def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: b
     with torch.no_grad():
         new.projection.weight.copy_(torch.from_numpy(a))
         new.projection.bias.copy_(torch.from_numpy(b))
-    new.weights_source = f"{model.weights_source} + {'whitened ' if whiten else ''}PCA-{dim}"
+    kind = {0: "", 1: "whitened "}.get(float(whiten), f"{float(whiten):g}-whitened ")
+    new.weights_source = f"{model.weights_source} + {kind}PCA-{dim}"
     new._id_cache = None
     return new
 

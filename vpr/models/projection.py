@@ -27,8 +27,17 @@ def make_projection(d_in: int, d_out: int) -> nn.Linear:
     return layer
 
 
-def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Return (A (dim x d_in), b (dim,)) with y = A x + b. eigen_power -0.5 whitens, 0 is plain PCA."""
+def check_whiten(whiten: float) -> float:
+    if not isinstance(whiten, (int, float, np.number)) or not 0 <= whiten <= 1:
+        raise InputError(
+            f"whiten must be a fraction from 0 (plain PCA) to 1 (whitening), got {whiten!r}", field="whiten"
+        )
+    return float(whiten)
+
+
+def fit_pca(descriptors: np.ndarray, dim: int, whiten: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return (A (dim x d_in), b (dim,)) with y = A x + b. `whiten` is the fraction of a whitening: each
+    component is divided by (eigenvalue + ε)^(whiten / 2), so 0 (False) is plain PCA and 1 (True) whitens."""
     x = np.ascontiguousarray(np.asarray(descriptors, dtype=np.float32))
     if x.ndim != 2:
         raise InputError(f"descriptors must be a 2-D array (n, d), got shape {x.shape}", field="descriptors")
@@ -41,7 +50,8 @@ def fit_pca(descriptors: np.ndarray, dim: int, whiten: bool) -> tuple[np.ndarray
         )
     if not np.isfinite(x).all():
         raise InputError("descriptors contain NaN or infinity", field="descriptors")
-    pca = faiss.PCAMatrix(d_in, dim, -0.5 if whiten else 0.0)
+    whiten = check_whiten(whiten)
+    pca = faiss.PCAMatrix(d_in, dim, -whiten / 2)
     pca.max_points_per_d = max(1000, n // d_in + 1)  # use every sample we were given
     pca.train(x)
     if whiten:

@@ -2,9 +2,12 @@
 the synthetic training cities (vpr.training.synthetic_data: never a benchmark's or a demo's images) and kept
 in a checkpoint, so the projection is part of the model id and a cluster runs one descriptor space.
 
-`bench/bench_projection.py` chose PCA-whitening to COMPACT_DIM against plain PCA and 256 and 512 dimensions:
-the smallest whose mean R@1 over the suite's 15 Gardens Point conditions (real photos the fit never saw)
-stayed within 0.01 of the unprojected descriptor (the README has the table and says why 256 did not).
+`bench/bench_projection.py` chose COMPACT_DIM against 256 and 512 dimensions: the smallest whose mean R@1 over
+the suite's 15 Gardens Point conditions (real photos the fit never saw) stayed within 0.01 of the unprojected
+descriptor (the README has the table and says why 256 did not). Of the fractions of a whitening that keep that
+mean (vpr.models.projection.fit_pca), COMPACT_WHITEN gave an IVF-PQ city the best recall among distractors
+(`bench/bench_quantiser.py`): a full whitening spreads the variance evenly over all dimensions, so the codes'
+error drowns the gaps between neighbours, and plain PCA lost the Gardens Point mean.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from vpr.training.provenance import code_commit
 from vpr.training.synthetic_data import training_cities
 
 COMPACT_DIM = 768
-COMPACT_WHITEN = True
+COMPACT_WHITEN = 0.25
 COMPACT_SEEDS = (1000, 1001, 1002, 1003)
 
 
@@ -41,7 +44,7 @@ def projection_fitted_on(
     model: VPRModel,
     paths: Sequence[str],
     dim: int,
-    whiten: bool,
+    whiten: float,
     long_sides: Sequence[int],
     progress: Callable[[int], None] | None = None,
 ) -> VPRModel:
@@ -59,15 +62,15 @@ def fit_compact(
     data_dir: str | Path,
     *,
     dim: int = COMPACT_DIM,
-    whiten: bool = COMPACT_WHITEN,
+    whiten: float = COMPACT_WHITEN,
     seeds: Sequence[int] = COMPACT_SEEDS,
     long_sides: Sequence[int] = DEFAULT_LONG_SIDES,
     progress: Callable[[int], None] | None = None,
     **city_options,
 ) -> tuple[VPRModel, dict]:
-    """`model` with a PCA (or PCA-whitening) projection to `dim`, fitted on every scale's descriptor of the
-    crops and queries of the training cities `seeds` (rendered under `data_dir` once); and the provenance
-    to record in its checkpoint. `city_options` go to training_city (tests render small cities)."""
+    """`model` with a PCA projection to `dim` and `whiten` of a whitening (vpr.models.projection.fit_pca),
+    fitted on every scale's descriptor of the crops and queries of the training cities `seeds` (rendered under
+    `data_dir` once); and the provenance to record in its checkpoint. `city_options` go to training_city (tests render small cities)."""
     data = training_cities(data_dir, seeds, **city_options)
     paths = [record.path for record in data.gallery + data.queries]
     compact = projection_fitted_on(model, paths, dim, whiten, long_sides, progress)
