@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tests.library.test_store_segments import MODEL, item_columns, unit_rows
-from vpr.gallery.index import exact_distances, index_type_for
+from vpr.gallery import index
+from vpr.gallery.index import MAX_RESCORED, RESCORE_BY_PRECISION, exact_distances, index_type_for, rescored_count
 from vpr.gallery.store import GalleryStore
 from vpr.search import SearchOptions, merge_hits, search_city
 
@@ -67,7 +68,16 @@ def test_ivf_pq_hits_carry_exact_distances_and_merge_with_a_flat_city(tmp_path):
     assert (merged[1][0].gallery.city, merged[1][0].position) == ("milan", 11) and merged[1][0].distance < 1e-5
 
 
-def test_re_scoring_gathers_across_segments_and_pads_missing_candidates_with_infinity(tmp_path):
+def test_re_scoring_grows_with_k_and_precision_up_to_a_cap_and_never_below_k():
+    assert rescored_count(10, 0, 10**6) == 10 * RESCORE_BY_PRECISION[0]
+    assert [rescored_count(10, p, 10**6) for p in range(6)] == sorted(rescored_count(10, p, 10**6) for p in range(6))
+    # a shard asked for the most hits (re-ranking, voting) re-scores at most MAX_RESCORED, not k times the factor
+    assert rescored_count(100, 5, 10**6) == MAX_RESCORED < 100 * RESCORE_BY_PRECISION[5]
+    assert rescored_count(MAX_RESCORED + 5, 5, 10**6) == MAX_RESCORED + 5
+    assert rescored_count(10, 5, 300) == 300  # a filter that leaves few rows
+
+
+def test_re_scoring_gathers_across_segments_and_pads_missing_candidates_with_infinity(tmp_path, monkeypatch):
     rng = np.random.default_rng(4)
     store = GalleryStore(tmp_path, segment_rows=700)  # 3,000 rows in five segments, one with removed rows
     rows = unit_rows(rng, 3_000, DIM)
@@ -84,3 +94,5 @@ def test_re_scoring_gathers_across_segments_and_pads_missing_candidates_with_inf
     np.testing.assert_allclose(distances[positions >= 0], truth[positions >= 0], rtol=1e-4, atol=1e-5)
     assert np.isinf(distances[positions < 0]).all() and distances.dtype == np.float32
     np.testing.assert_array_equal(gallery.descriptors(positions[0][::-1]), live[positions[0][::-1]])
+    monkeypatch.setattr(index, "GATHER_ROWS", 10)  # one query's candidates a gather: the same distances
+    np.testing.assert_array_equal(exact_distances(queries, positions, gallery.descriptors), distances)

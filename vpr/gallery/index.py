@@ -25,11 +25,17 @@ AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
 # search costs over ten times the most accurate preset, whose 10-recall@10 is 0.999 there.
 APPROXIMATE_FROM = 100_000
 # precision 0 (fastest) .. 5 (most accurate). IVF-PQ distances are of the compressed codes: fetch
-# RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were chosen by
-# bench/bench_scale.py's 10-recall@10 against exact search at 10^6 crops (the README has the figures):
-# more re-scored candidates lift it where more lists alone do not.
-NPROBE_BY_PRECISION = (4, 8, 16, 64, 128, 256)
-RESCORE_BY_PRECISION = (8, 8, 16, 32, 32, 64)
+# RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were chosen on the
+# recall/time frontier of bench/bench_quantiser.py's grid at 10^6 crops of the compact space (the README
+# has the figures): past a few hundred lists the codes' ranking, not the lists, loses the neighbours, so
+# each step re-scores more candidates as well as probing more lists.
+NPROBE_BY_PRECISION = (16, 32, 64, 128, 256, 512)
+RESCORE_BY_PRECISION = (32, 64, 128, 256, 256, 512)
+# a search for many hits (re-ranking, voting: k up to 100) re-scores at most this many candidates, which
+# bounds the rows a search gathers (5,120 × 768-d float32 is 15 MB)
+MAX_RESCORED = 5120
+# the re-scoring gathers at most this many candidate rows at once, query block by query block
+GATHER_ROWS = 8192
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
@@ -58,6 +64,15 @@ def exact_distances(queries: np.ndarray, positions: np.ndarray, descriptors) -> 
     found = positions >= 0
     if not found.any():
         return np.full(positions.shape, np.inf, np.float32)
+    block = max(1, GATHER_ROWS // max(1, positions.shape[1]))
+    out = np.empty(positions.shape, np.float32)
+    for start in range(0, len(queries), block):
+        chosen = slice(start, start + block)
+        out[chosen] = _gathered_distances(queries[chosen], positions[chosen], found[chosen], descriptors)
+    return out
+
+
+def _gathered_distances(queries: np.ndarray, positions: np.ndarray, found: np.ndarray, descriptors) -> np.ndarray:
     # the -1 padding reads row 0 and is masked below: one (Q, m, D) gather, with no per-query ragged copy
     rows = np.asarray(descriptors(np.where(found, positions, 0).ravel()), np.float32)
     rows = rows.reshape(*positions.shape, queries.shape[1])
@@ -189,6 +204,12 @@ def _ivf(index: faiss.Index):
         return None
 
 
+def rescored_count(k: int, precision: int, available: int) -> int:
+    """How many of an IVF-PQ index's candidates a search for `k` re-scores: RESCORE_BY_PRECISION[precision]·k,
+    at most MAX_RESCORED unless k itself is more, and never more than the `available` rows."""
+    return min(max(k, min(k * RESCORE_BY_PRECISION[precision], MAX_RESCORED)), available)
+
+
 def search(
     index: faiss.Index,
     queries: np.ndarray,
@@ -223,7 +244,7 @@ def search(
     params = search_params(index, precision, selector)
     if descriptors is None or not isinstance(faiss.downcast_index(_ivf(index)), faiss.IndexIVFPQ):
         return index.search(queries, k, params=params)
-    fetched = min(k * RESCORE_BY_PRECISION[precision], index.ntotal if allowed_ids is None else len(allowed_ids))
+    fetched = rescored_count(k, precision, index.ntotal if allowed_ids is None else len(allowed_ids))
     _, positions = index.search(queries, fetched, params=params)
     distances = exact_distances(queries, positions, descriptors)
     order = np.argsort(distances, axis=1, kind="stable")[:, :k]
