@@ -329,9 +329,8 @@ def load_model(
 
 def fit_projection(model: VPRModel, descriptors: np.ndarray, dim: int, whiten: float = False) -> VPRModel:
     """New model whose descriptors are projected to `dim` by PCA (whiten=False), PCA-whitening (True) or a
-    fraction of it (fit_pca) fitted on
-    `descriptors` = model.forward_unprojected(...) outputs (n > dim rows). Replaces any previous projection;
-    the new model has a new config and id; `model` is unchanged."""
+    fraction of it (fit_pca), fitted on `descriptors` = model.forward_unprojected(...) outputs (n > dim rows).
+    Replaces any previous projection; the new model has a new config and id; `model` is unchanged."""
     d = np.asarray(descriptors.detach().cpu() if isinstance(descriptors, torch.Tensor) else descriptors)
     if d.ndim != 2 or d.shape[1] != model.pre_projection_dim:
         raise InputError(
