@@ -33,8 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_projection import Unprojected  # noqa: E402
-from bench_scale import GENERATED_QUERIES, Space, city_rows, compact_fit_rows, inputs  # noqa: E402
-from distractors import CHUNK_ROWS, near_copies  # noqa: E402
+from bench_scale import Space, city_rows, compact_fit_rows, distractor_copies, inputs  # noqa: E402
 
 from vpr.gallery.index import exact_distances, new_index, training_rows  # noqa: E402
 from vpr.models import load_model  # noqa: E402
@@ -123,9 +122,7 @@ def main() -> None:
     unprojected = Unprojected(load_model(), args.cache / "unprojected.npz")
     chosen = spaces(compact_fit_rows(unprojected, args.cache), args.whitenings.split(","))
     distractors = args.size - len(frames)
-    sources = generator.chunk(0, min(CHUNK_ROWS, distractors))
-    picked = np.random.default_rng(args.size).choice(len(sources), GENERATED_QUERIES, replace=False)
-    copies = near_copies(generator, sources[picked], match).reshape(GENERATED_QUERIES, generator.parts, -1)
+    copies = distractor_copies(generator, match, args.size, distractors)
     stored = {name: [] for name in chosen}
     for rows in city_rows(generator, distractors, frames):
         for name, space in chosen.items():

@@ -228,13 +228,19 @@ def scale_store(
     return store, build_s
 
 
+def distractor_copies(generator: DistractorGenerator, match: float, size: int, distractors: int) -> np.ndarray:
+    """GENERATED_QUERIES copies of the first chunk's distractors (a city of `size` picks the same ones on every
+    run), at `match` from them (distractors.near_copies), (Q, S, D)."""
+    sources = generator.chunk(0, min(CHUNK_ROWS, distractors))
+    picked = np.random.default_rng(size).choice(len(sources), GENERATED_QUERIES, replace=False)
+    return near_copies(generator, sources[picked], match).reshape(GENERATED_QUERIES, generator.parts, -1)
+
+
 def measure(size: int, args, space: Space, generator, match, frames, frame_ids, queries, query_ids) -> dict:
     distractors = size - len(frames)
     # Gardens Point's night queries find Gardens Point frames, unlike the synthetic distractors, which makes
     # the index's job easy; copies of distractors at a real query's distance from its match test it among them
-    sources = generator.chunk(0, min(CHUNK_ROWS, distractors))
-    picked = np.random.default_rng(size).choice(len(sources), GENERATED_QUERIES, replace=False)
-    copies = near_copies(generator, sources[picked], match).reshape(GENERATED_QUERIES, generator.parts, -1)
+    copies = distractor_copies(generator, match, size, distractors)
     exact = Exact(space, np.concatenate([queries, copies]), 10)
     store, build_s = scale_store(size, args.out, args.index, generator, frames, space, exact)
     if build_s is None:  # a reused store: the brute force takes its own pass over the regenerated rows
