@@ -11,9 +11,10 @@ The city is bench_scale.py's: Gardens Point's day_right frames among N − 200 d
 bench/distractors.py's generator, and its 200 queries copied from distractors at a real query's distance
 from its match. Spaces, each 768-d and fitted as `vpr compact` fits it (on the training cities): PCA with
 each component divided by its eigenvalue to the power w / 2, for each fraction w of a whitening (0: plain
-PCA, 1: whitening). Codes: 64 × 8-bit PQ of the residuals, alone or after an OPQ rotation (faiss's
-OPQMatrix), with the lists new_index gives a city of N. Each (nprobe, re-scored × k) cell's time is faiss's
-search at that nprobe plus the exact re-scoring of that many candidates, one query at a time, one thread.
+PCA, 1: whitening). Codes: `pq<B>`, B bytes of 8-bit PQ of the residuals (new_index's sub-quantisers), alone
+or after an OPQ rotation (faiss's OPQMatrix) for `opq<B>`, with the lists new_index gives a city of N. Each
+(nprobe, re-scored × k) cell's time is faiss's search at that nprobe plus the exact re-scoring of that many
+candidates, one query at a time, one thread.
 Prints one table per space and code, and the cheapest cell that reaches 0.90 and 0.95; writes JSON and a
 plot of recall against time under --out.
 """
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -40,7 +42,7 @@ from vpr.models import load_model  # noqa: E402
 from vpr.models.projection import fit_pca  # noqa: E402
 from vpr.training.compact import COMPACT_DIM  # noqa: E402
 
-NPROBES = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
+NPROBES = (4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048)
 RESCORED = (8, 16, 32, 64, 128, 256, 512)  # × k candidates re-scored
 K = 10
 TARGETS = (0.90, 0.95)
@@ -53,13 +55,14 @@ def spaces(fit: np.ndarray, whitenings: list[str]) -> dict[str, Space]:
 
 
 def coded(code: str, count: int, dim: int) -> faiss.Index:
-    """An untrained index of `code` for a city of `count` rows: new_index's IVF-PQ, optionally behind OPQ."""
-    index = new_index("ivf-pq", count, dim)
-    if code == "pq64":
-        return index
-    if code == "opq64":
-        return faiss.IndexPreTransform(faiss.OPQMatrix(dim, 64), index)
-    raise SystemExit(f"unknown code {code!r}; allowed: pq64, opq64")
+    """An untrained index of `code` for a city of `count` rows: new_index's IVF-PQ of `pq<bytes>`, or the
+    same behind an OPQ rotation for `opq<bytes>`."""
+    found = re.fullmatch(r"(o?)pq([1-9][0-9]*)", code)
+    if found is None:
+        raise SystemExit(f"unknown code {code!r}; allowed: pq<bytes> or opq<bytes>, such as pq64 or opq64")
+    rotated, size = found[1] == "o", int(found[2])
+    index = new_index("ivf-pq", count, dim, pq_bytes=size)
+    return faiss.IndexPreTransform(faiss.OPQMatrix(dim, size), index) if rotated else index
 
 
 def ivf_of(index: faiss.Index) -> faiss.IndexIVF:

@@ -49,7 +49,7 @@ from bench_projection import Unprojected, project  # noqa: E402
 from distractors import CHUNK_ROWS, DistractorGenerator, fitted_generator, match_distance, near_copies  # noqa: E402
 
 from vpr.datasets import read_images  # noqa: E402
-from vpr.gallery.index import search_params  # noqa: E402
+from vpr.gallery.index import rescored_count, search_params  # noqa: E402
 from vpr.gallery.store import GalleryStore  # noqa: E402
 from vpr.geo import offset_to_lat_lng  # noqa: E402
 from vpr.models import load_model  # noqa: E402
@@ -64,6 +64,8 @@ HALF_SIDE_M = 10_000.0
 FRAME_SPACING_M = 11.0
 RADIUS_M = 1000.0
 PRESETS = range(6)
+# against_faiss's re-scoring baseline holds the vectors in RAM: 3 GB at 10^6 crops of 768-d float32
+REFINED_UP_TO = 1_000_000
 
 
 def anonymous_rss(pid: int | str = "self") -> int:
@@ -308,9 +310,11 @@ def measure(size: int, args, space: Space, generator, match, frames, frame_ids, 
         )
     result["against_faiss"] = against_faiss(gallery, stored_queries, space.model_id)
     for row in result["against_faiss"]:
+        refined = row.get("faiss_refined_qps")
         print(
             f"{size:>9} preset {row['preset']} batch {row['batch']:>2}: shard {row['shard_qps']:8.0f} q/s, "
-            f"faiss {row['faiss_qps']:8.0f} q/s ({row['shard_qps'] / row['faiss_qps']:.2f}×)",
+            f"faiss {row['faiss_qps']:8.0f} q/s ({row['shard_qps'] / row['faiss_qps']:.2f}×)"
+            + ("" if refined is None else f", faiss re-scoring {refined:8.0f} q/s ({row['shard_qps'] / refined:.2f}×)"),
             flush=True,
         )
     built_in = "reused" if build_s is None else f"built in {build_s:.1f} s"
@@ -325,23 +329,46 @@ def measure(size: int, args, space: Space, generator, match, frames, frame_ids, 
 def against_faiss(gallery, queries: np.ndarray, model_id: str, k: int = 10) -> list[dict]:
     """Queries per second of the shard's search (GalleryVersion.search: the index, then exact re-scoring
     of the approximate types' candidates and the hits' positions) against faiss called directly on the
-    same index with the same nprobe, one thread, for presets 0 and 5 and batches of 1 and 16."""
+    same index with the same nprobe, one thread, for presets 0 and 5 and batches of 1 and 16. faiss runs
+    twice: bare (k hits ranked by the codes), and, up to REFINED_UP_TO rows, doing the shard's work in
+    faiss's own way (IndexRefine over a flat index: the same candidates re-scored from a copy of the vectors in RAM)."""
+    refined = refine_flat(gallery) if gallery.index.ntotal <= REFINED_UP_TO else None
     out = []
     for preset in (0, 5):
         params = search_params(gallery.index, preset, None)
+        factor = rescored_count(k, preset, gallery.index.ntotal) / k
         for batch in (1, 16):
             chunks = [queries[i : i + batch] for i in range(0, len(queries) - batch + 1, batch)]
-            began = time.perf_counter()
-            for chunk in chunks:
-                gallery.search(chunk, k, model_id, precision=preset)
-            shard_s = time.perf_counter() - began
-            began = time.perf_counter()
-            for chunk in chunks:
-                gallery.index.search(chunk, k, params=params)
-            faiss_s = time.perf_counter() - began
-            done = sum(len(chunk) for chunk in chunks)
-            out.append({"preset": preset, "batch": batch, "shard_qps": done / shard_s, "faiss_qps": done / faiss_s})
+            row = {"preset": preset, "batch": batch}
+            row["shard_qps"] = queries_per_second(
+                chunks, lambda chunk: gallery.search(chunk, k, model_id, precision=preset)
+            )
+            row["faiss_qps"] = queries_per_second(chunks, lambda chunk: gallery.index.search(chunk, k, params=params))
+            if refined is not None:
+                refine = faiss.IndexRefineSearchParameters(k_factor=factor, base_index_params=params)
+                row["faiss_refined_qps"] = queries_per_second(
+                    chunks, lambda chunk: refined.search(chunk, k, params=refine)
+                )
+            out.append(row)
     return out
+
+
+def refine_flat(gallery) -> faiss.IndexRefine:
+    """The version's index behind faiss's exact re-scoring, over a copy of its stored vectors in RAM."""
+    flat = faiss.IndexFlatL2(gallery.index.d)
+    for start in range(0, gallery.index.ntotal, CHUNK_ROWS):
+        positions = np.arange(start, min(start + CHUNK_ROWS, gallery.index.ntotal))
+        flat.add(np.ascontiguousarray(gallery.descriptors(positions), np.float32))
+    refined = faiss.IndexRefine(gallery.index, flat)  # which wants both filled
+    refined.referenced_objects = [flat]  # faiss's way of keeping the Python object alive
+    return refined
+
+
+def queries_per_second(chunks: list[np.ndarray], search) -> float:
+    began = time.perf_counter()
+    for chunk in chunks:
+        search(chunk)
+    return sum(len(chunk) for chunk in chunks) / (time.perf_counter() - began)
 
 
 def inputs(cache: Path, data: Path, space_name: str):
@@ -414,11 +441,14 @@ def summary(report: list[dict]) -> None:
                 f" {row['10_recall@10']:.3f} | {row['1_recall@1']:.3f} | {row['10_recall@10_gardens_point']:.3f} |"
                 f" {row['r@1']:.3f} | {row['r@1'] - entry['exact_r@1']:+.3f} |"
             )
-    print("\n| N | build s | disk B/crop | anon. RAM B/crop | shard / faiss q/s (preset, batch) |")
+    print("\n| N | build s | disk B/crop | anon. RAM B/crop | shard / faiss q/s, bare and re-scoring (preset, batch) |")
     print("|---|---|---|---|---|")
     for entry in report:
         ratios = ", ".join(
-            f"{r['shard_qps'] / r['faiss_qps']:.2f}× ({r['preset']}, {r['batch']})" for r in entry["against_faiss"]
+            f"{r['shard_qps'] / r['faiss_qps']:.2f}× / "
+            + ("–" if "faiss_refined_qps" not in r else f"{r['shard_qps'] / r['faiss_refined_qps']:.2f}×")
+            + f" ({r['preset']}, {r['batch']})"
+            for r in entry["against_faiss"]
         )
         build = "reused" if entry["build_s"] is None else f"{entry['build_s']:.0f}"
         print(
