@@ -96,3 +96,12 @@ def test_re_scoring_gathers_across_segments_and_pads_missing_candidates_with_inf
     np.testing.assert_array_equal(gallery.descriptors(positions[0][::-1]), live[positions[0][::-1]])
     monkeypatch.setattr(index, "GATHER_ROWS", 10)  # one query's candidates a gather: the same distances
     np.testing.assert_array_equal(exact_distances(queries, positions, gallery.descriptors), distances)
+
+
+@pytest.mark.parametrize(
+    "dim, code_bytes, subquantisers", [(768, 128, 128), (1280, 128, 128), (96, 128, 96), (40, 16, 10)]
+)
+def test_an_ivf_pq_code_takes_the_most_sub_quantisers_that_divide_the_dimension(dim, code_bytes, subquantisers):
+    built = index.new_index("ivf-pq", 10**6, dim, pq_bytes=code_bytes)
+    assert built.pq.M == subquantisers and built.pq.nbits == 8 and built.code_size == subquantisers
+    assert index.new_index("ivf-pq", 10**6, 768).pq.M == index.PQ_BYTES

@@ -22,21 +22,26 @@ INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
 # From this many crops a city is searched through IVF-PQ, below it exactly (GalleryStore's approximate_from).
 # README "Benchmarks" (bench_scale, bench_gateway) has the measurements that set it: at 10^5 crops exact
-# search costs over ten times the most accurate preset, whose 10-recall@10 is 0.999 there.
+# search costs several times the most accurate preset, which finds every exact neighbour there.
 APPROXIMATE_FROM = 100_000
 # precision 0 (fastest) .. 5 (most accurate). IVF-PQ distances are of the compressed codes: fetch
-# RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were chosen on the
-# recall/time frontier of bench/bench_quantiser.py's grid at 10^6 crops of the compact space (the README
-# has the figures): past a few hundred lists the codes' ranking, not the lists, loses the neighbours, so
-# each step re-scores more candidates as well as probing more lists.
-NPROBE_BY_PRECISION = (16, 32, 64, 128, 256, 512)
-RESCORE_BY_PRECISION = (32, 64, 128, 256, 256, 512)
+# RESCORE_BY_PRECISION[p]·k candidates, re-score them exactly, keep k. Both tuples were read off
+# bench/bench_quantiser.py's grid at 10^6 crops of the compact space (the README has it). With 128-byte
+# codes the lists probed, not the codes' ranking, lose most neighbours, so the presets step the lists and
+# re-score only what the lists they probe need. Recall at a fixed nprobe falls with the city's size (the
+# lists shrink against the neighbourhoods), so preset 0 probes enough lists at 10^6 to keep 10^7's goal.
+NPROBE_BY_PRECISION = (256, 384, 512, 768, 1024, 2048)
+RESCORE_BY_PRECISION = (32, 32, 64, 64, 64, 128)
 # a search for many hits (re-ranking, voting: k up to 100) re-scores at most this many candidates, which
 # bounds the rows a search gathers (5,120 × 768-d float32 is 15 MB)
 MAX_RESCORED = 5120
 # the re-scoring gathers at most this many candidate rows at once, query block by query block
 GATHER_ROWS = 8192
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
+# bytes of an IVF-PQ code (8-bit sub-quantisers, as many as divide the dimension, at most this many):
+# 6 dimensions a sub-quantiser of the compact model's 768, where 64 bytes' 12 lost neighbours that only
+# re-scoring many times k found again (bench/bench_quantiser.py --codes pq64,pq96,pq128 at 10^6)
+PQ_BYTES = 128
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
 SCAN_ROWS = 1 << 16  # rows per faiss.knn call in an exact scan: bounds the gathered copy of a filtered scan
@@ -83,8 +88,9 @@ def _gathered_distances(queries: np.ndarray, positions: np.ndarray, found: np.nd
     return np.where(found, np.maximum(norms - 2 * dot, 0), np.inf).astype(np.float32)
 
 
-def new_index(index_type: str, count: int, dim: int) -> faiss.Index:
-    """An empty faiss index of `index_type` sized for `count` rows (not yet trained)."""
+def new_index(index_type: str, count: int, dim: int, pq_bytes: int = PQ_BYTES) -> faiss.Index:
+    """An empty faiss index of `index_type` sized for `count` rows (not yet trained); an IVF-PQ code has
+    the most sub-quantisers up to `pq_bytes` that divide `dim`."""
     check_index_type(index_type)
     if index_type == "flat":
         return faiss.IndexFlatL2(dim)
@@ -97,7 +103,7 @@ def new_index(index_type: str, count: int, dim: int) -> faiss.Index:
     quantizer = faiss.IndexFlatL2(dim)
     if index_type == "ivf-flat":
         return faiss.IndexIVFFlat(quantizer, dim, nlist)
-    sub = next(m for m in (64, 32, 16, 8, 4, 2, 1) if dim % m == 0 and m <= dim)
+    sub = next(m for m in range(min(pq_bytes, dim), 0, -1) if dim % m == 0)
     # PQ codebooks are k-means with 2^nbits centroids: keep ≥ 39 training points per centroid.
     nbits = max(1, min(8, int(math.log2(max(2, count // 39)))))
     return faiss.IndexIVFPQ(quantizer, dim, nlist, sub, nbits)
