@@ -5,8 +5,9 @@
                                            [--report var/bench/milvus]
 
 The city and the queries are bench/bench_scale.py's, built by its own code: Gardens Point's day_right
-frames among N − 200 of bench/distractors.py's distractors, the night_right frames as queries, its
-descriptor space (`--space`: the compact 768-d model's by default, or the served 1280-d one), and its
+frames among N − 200 of bench/distractors.py's distractors, its 200 copies of distractors as queries (the
+night_right frames find Gardens Point frames, which no distractor resembles, so every setting of either
+system found all their neighbours), its descriptor space (`--space`: the compact 768-d model's by default, or the served 1280-d one), and its
 store (`--out`; a store of the same size and space is reused). The shard side
 is GalleryVersion.search at each precision preset. The Milvus Lite side (`pip install .[bench]`) gets
 the same rows in the same order (id = the shard's position), streamed chunk by chunk from the generator
@@ -40,6 +41,7 @@ from bench_gardens_point import DEFAULT_DATA  # noqa: E402
 from bench_scale import (  # noqa: E402
     PRESETS,
     anonymous_rss,
+    distractor_copies,
     exact_search,
     gallery_chunks,
     inputs,
@@ -283,9 +285,10 @@ def matches(shard_rows: list[dict], milvus_rows: list[dict]) -> list[dict]:
     return out
 
 
-def measure(size: int, args, space, generator, frames, queries) -> dict:
-    """`queries` in the stored space's terms come from `space.stored`; the exact search is in that space."""
+def measure(size: int, args, space, generator, match, frames) -> dict:
+    """The queries are bench_scale's copies of this size's distractors; the exact search is in the stored space."""
     distractors = size - len(frames)
+    queries = distractor_copies(generator, match, size, distractors)
     exact_p = exact_search(generator, distractors, frames, queries, space, K)["stored"]
     queries = space.stored(queries)
     shard = shard_side(size, args, space, generator, frames, queries, exact_p)
@@ -353,8 +356,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     args.report.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
-    space, generator, _, frames, _, queries, _ = inputs(args.cache, args.data, args.space)
-    report = [measure(int(size), args, space, generator, frames, queries) for size in args.sizes.split(",")]
+    space, generator, match, frames, _, _, _ = inputs(args.cache, args.data, args.space)
+    report = [measure(int(size), args, space, generator, match, frames) for size in args.sizes.split(",")]
     table(report)
     (args.report / "milvus.json").write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "sizes": report}, indent=1))
     plot(report, args.report / "milvus.png")
