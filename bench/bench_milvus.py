@@ -7,8 +7,9 @@
 The city and the queries are bench/bench_scale.py's, built by its own code: Gardens Point's day_right
 frames among N − 200 of bench/distractors.py's distractors, its 200 copies of distractors as queries (the
 night_right frames find Gardens Point frames, which no distractor resembles, so every setting of either
-system found all their neighbours), its descriptor space (`--space`: the compact 768-d model's by default, or the served 1280-d one), and its
-store (`--out`; a store of the same size and space is reused). The shard side
+system found all their neighbours), its descriptor space (`--space`: the compact 768-d model's by
+default, or the served 1280-d one), and its store (`--out`; a store of the same size and space is
+reused). The shard side
 is GalleryVersion.search at each precision preset. The Milvus Lite side (`pip install .[bench]`) gets
 the same rows in the same order (id = the shard's position), streamed chunk by chunk from the generator
 into one collection, with each index type in turn and a sweep of its nprobe. Milvus Lite 3.x is pure
