@@ -62,7 +62,8 @@ def coded(code: str, count: int, dim: int) -> faiss.Index:
         raise SystemExit(f"unknown code {code!r}; allowed: pq<bytes> or opq<bytes>, such as pq64 or opq64")
     rotated, size = found[1] == "o", int(found[2])
     index = new_index("ivf-pq", count, dim, pq_bytes=size)
-    return faiss.IndexPreTransform(faiss.OPQMatrix(dim, size), index) if rotated else index
+    # the rotation's blocks are the code's sub-quantisers, which new_index may make fewer than `size`
+    return faiss.IndexPreTransform(faiss.OPQMatrix(dim, index.pq.M), index) if rotated else index
 
 
 def ivf_of(index: faiss.Index) -> faiss.IndexIVF:

@@ -39,8 +39,9 @@ MAX_RESCORED = 5120
 GATHER_ROWS = 8192
 EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
 # bytes of an IVF-PQ code (8-bit sub-quantisers, as many as divide the dimension, at most this many):
-# 6 dimensions a sub-quantiser of the compact model's 768, where 64 bytes' 12 lost neighbours that only
-# re-scoring many times k found again (bench/bench_quantiser.py --codes pq64,pq96,pq128 at 10^6)
+# 6 dimensions a sub-quantiser of the compact model's 768. With 64 bytes (12 dimensions each) the codes'
+# ranking lost neighbours that only re-scoring many times k found again (bench/bench_quantiser.py --codes
+# pq64,pq96,pq128 at 10^6)
 PQ_BYTES = 128
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
