@@ -133,6 +133,8 @@ def _config_defaults(ctx, param, path):
 def cli(ctx, config, store, model, checkpoint, long_sides, engine, embedder, router, quiet):
     """Visual place recognition: build city galleries, search photos, evaluate, run the demo."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not quiet:  # an approximate index's training and filling: no bar, but minutes to an hour of work
+        logging.getLogger("vpr.gallery.index").setLevel(logging.INFO)
     if ctx.invoked_subcommand == "config":
         return  # describes the configuration: nothing to open
     if router and not embedder:

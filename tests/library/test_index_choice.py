@@ -105,3 +105,14 @@ def test_an_ivf_pq_code_takes_the_most_sub_quantisers_that_divide_the_dimension(
     built = index.new_index("ivf-pq", 10**6, dim, pq_bytes=code_bytes)
     assert built.pq.M == subquantisers and built.pq.nbits == 8 and built.code_size == subquantisers
     assert index.new_index("ivf-pq", 10**6, 768).pq.M == index.PQ_BYTES
+
+
+def test_filling_an_index_says_how_far_along_it_is(caplog):
+    rows = unit_rows(np.random.default_rng(0), 3000, 16)
+    with caplog.at_level("INFO", logger="vpr.gallery.index"):
+        built = index.fill_index("ivf-flat", len(rows), 16, lambda n: rows[:n], np.array_split(rows, 30))
+    assert built.ntotal == len(rows)
+    said = [record.getMessage() for record in caplog.records]
+    assert said[0] == "ivf-flat index of 3000 rows: training on 3000 of them"
+    filled = [line for line in said if " rows in, " in line]
+    assert len(filled) == 10 and filled[-1].startswith("ivf-flat index: 3000 of 3000 rows in")

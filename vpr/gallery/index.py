@@ -10,13 +10,17 @@ the coarse quantiser / PQ codebooks of the approximate types.
 
 from __future__ import annotations
 
+import logging
 import math
+import time
 from collections.abc import Callable, Iterable
 
 import faiss
 import numpy as np
 
 from vpr.errors import InputError
+
+log = logging.getLogger(__name__)
 
 INDEX_TYPES = ("flat", "ivf-flat", "ivf-pq", "hnsw")
 AUTO = "auto"  # a builder's choice meaning: by the city's size (index_type_for)
@@ -126,11 +130,18 @@ def fill_index(
     then filled chunk by chunk, so that only one chunk is in memory besides the index itself."""
     index = new_index(index_type, count, dim)
     wanted = training_rows(index, count)
+    began = time.monotonic()
     if wanted:
+        # k-means over the sample and the filling both take most of an hour at 10^7 rows: say how far along
+        log.info("%s index of %d rows: training on %d of them", index_type, count, wanted)
         index.train(np.ascontiguousarray(sample(wanted), dtype=np.float32))
+    tenth = 0
     for chunk in chunks:
         if len(chunk):
             index.add(np.ascontiguousarray(chunk, dtype=np.float32))
+        if 10 * index.ntotal >= (tenth + 1) * count:
+            tenth = 10 * index.ntotal // count
+            log.info("%s index: %d of %d rows in, %.0f s", index_type, index.ntotal, count, time.monotonic() - began)
     return index
 
 
