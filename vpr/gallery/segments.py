@@ -18,6 +18,7 @@ gets a new mtime and is hashed again. `verify_segment(..., full=True)` hashes re
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import threading
 import uuid
@@ -115,8 +116,16 @@ class SegmentSet:
     (an old-format version's descriptors.npy), which a new version copies instead of listing.
     """
 
-    def __init__(self, descriptors: list[np.ndarray], tables: list[pa.Table], entries: list, removed: np.ndarray):
+    def __init__(
+        self,
+        descriptors: list[np.ndarray],
+        tables: list[pa.Table],
+        entries: list,
+        removed: np.ndarray,
+        mappings: list[mmap.mmap | None] | None = None,
+    ):
         self.blocks = descriptors
+        self._mappings = mappings or [None] * len(descriptors)  # each block's mmap, for read-ahead advice
         self.entries = entries
         self.offsets = np.cumsum([0] + [len(block) for block in descriptors])
         self.rows = RowMap(int(self.offsets[-1]), removed)
@@ -131,23 +140,27 @@ class SegmentSet:
         hashing is the cost of reading every descriptor byte once."""
         if not entries:
             raise InputError("a gallery needs at least one item", field="items")
-        blocks, tables = [], []
+        blocks, tables, mappings = [], [], []
         for entry in entries:
             rows = int(entry["rows"])
             path = folder / entry["descriptors"]["file"]
             if entry["descriptors"]["bytes"] != rows * dim * 4:
                 raise CorruptFileError(f"{rows}×{dim} float32 rows cannot take {entry['descriptors']['bytes']} bytes")
             verify_segment(path, entry["descriptors"]["bytes"], checksum=hash_descriptors)
-            blocks.append(np.memmap(path, dtype="<f4", mode="r", shape=(rows, dim)))
+            with open(path, "rb") as handle:
+                mapping = mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
+            mappings.append(mapping)
+            blocks.append(np.frombuffer(mapping, "<f4").reshape(rows, dim))
             tables.append(read_item_segment(folder / entry["items"]["file"], entry["items"]["bytes"], rows))
         if len(removed) and (removed[0] < 0 or removed[-1] >= sum(len(b) for b in blocks)):
             raise CorruptFileError("removed rows lie outside the version's segments", field="removed")
-        return cls(blocks, tables, list(entries), removed)
+        return cls(blocks, tables, list(entries), removed, mappings)
 
     def descriptors(self, positions: np.ndarray) -> np.ndarray:
         """(len(positions), dim) float32, gathered from the blocks."""
         rows = self.rows.physical(positions)
         if len(self.blocks) == 1:
+            self._prefetch(0, rows)
             return np.asarray(self.blocks[0][rows])
         # one sort and one slice per block, instead of a mask over every row per block: a shard re-scores
         # its candidates through here on every search
@@ -155,10 +168,25 @@ class SegmentSet:
         ordered = rows[order]
         bounds = np.searchsorted(ordered, self.offsets)
         out = np.empty((len(rows), self.dim), np.float32)
-        for block in np.flatnonzero(bounds[1:] > bounds[:-1]):
+        blocks = np.flatnonzero(bounds[1:] > bounds[:-1])
+        for block in blocks:
+            self._prefetch(block, ordered[bounds[block] : bounds[block + 1]] - self.offsets[block])
+        for block in blocks:
             start, end = bounds[block], bounds[block + 1]
             out[order[start:end]] = self.blocks[block][ordered[start:end] - self.offsets[block]]
         return out
+
+    def _prefetch(self, block: int, rows: np.ndarray) -> None:
+        """Ask the kernel for the pages of a block's `rows` before gathering them. Rows gathered from pages
+        not in the page cache would fault in one at a time, each fault reading about 128 KB around its
+        3 KB row; asked for all at once, the reads are only those pages and run side by side."""
+        mapping = self._mappings[block]
+        if mapping is None:
+            return
+        row_bytes = self.dim * 4
+        for row in rows.tolist():
+            first = row * row_bytes // mmap.PAGESIZE * mmap.PAGESIZE
+            mapping.madvise(mmap.MADV_WILLNEED, first, (row + 1) * row_bytes - first)
 
     def block_chunks(self, block: int, removed: np.ndarray, chunk_rows: int) -> Iterator[tuple[pa.Table, np.ndarray]]:
         """(items, descriptors) of one block's rows not in `removed` (block-local rows), `chunk_rows` at a time."""
