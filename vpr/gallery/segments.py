@@ -178,8 +178,9 @@ class SegmentSet:
 
     def _prefetch(self, block: int, rows: np.ndarray) -> None:
         """Ask the kernel for the pages of a block's `rows` before gathering them. Rows gathered from pages
-        not in the page cache would fault in one at a time, each fault reading about 128 KB around its
-        3 KB row; asked for all at once, the reads are only those pages and run side by side."""
+        not in the page cache would fault in one at a time, each fault reading the kernel's whole read-around
+        window, many rows wide; asked for all at once, the reads are only those pages and run side by side
+        (README, bench/bench_prefetch.py)."""
         mapping = self._mappings[block]
         if mapping is None:
             return
