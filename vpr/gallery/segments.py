@@ -168,12 +168,14 @@ class SegmentSet:
         ordered = rows[order]
         bounds = np.searchsorted(ordered, self.offsets)
         out = np.empty((len(rows), self.dim), np.float32)
-        blocks = np.flatnonzero(bounds[1:] > bounds[:-1])
-        for block in blocks:
-            self._prefetch(block, ordered[bounds[block] : bounds[block + 1]] - self.offsets[block])
-        for block in blocks:
-            start, end = bounds[block], bounds[block + 1]
-            out[order[start:end]] = self.blocks[block][ordered[start:end] - self.offsets[block]]
+        local = {
+            int(block): ordered[bounds[block] : bounds[block + 1]] - self.offsets[block]
+            for block in np.flatnonzero(bounds[1:] > bounds[:-1])
+        }
+        for block, block_rows in local.items():  # every block's reads asked for before any gather waits
+            self._prefetch(block, block_rows)
+        for block, block_rows in local.items():
+            out[order[bounds[block] : bounds[block + 1]]] = self.blocks[block][block_rows]
         return out
 
     def _prefetch(self, block: int, rows: np.ndarray) -> None:
