@@ -380,9 +380,7 @@ def inputs(cache: Path, data: Path, space_name: str):
     rows = Unprojected(model, cache / "unprojected.npz")
     generator, _ = fitted_generator(rows, cache)
     match = match_distance(rows, cache)
-    projection = None
-    if space_name == "compact":
-        projection = fit_pca(compact_fit_rows(rows, cache), COMPACT_DIM, COMPACT_WHITEN)
+    projection = compact_projection(rows, cache) if space_name == "compact" else None
     database, night = read_images(data / "day_right.csv"), read_images(data / "night_right.csv")
     frames = rows.many([r.path for r in database])
     queries = rows.many([r.path for r in night])
@@ -390,6 +388,21 @@ def inputs(cache: Path, data: Path, space_name: str):
     frame_ids = np.array([int(r.extra["frame"]) for r in database])
     query_ids = np.array([int(r.extra["frame"]) for r in night])
     return Space(space_name, projection), generator, match, frames, frame_ids, queries, query_ids
+
+
+def compact_projection(rows, cache: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The compact model's projection, fitted once and kept in `cache`: a refit on other threads differs in
+    the last bits, so it would name another model id and rebuild a 10^7 store that took hours."""
+    path = cache / f"compact-d{COMPACT_DIM}-w{COMPACT_WHITEN:g}-{'-'.join(map(str, COMPACT_SEEDS))}.npz"
+    if path.exists():
+        with np.load(path) as kept:
+            return kept["weight"], kept["bias"]
+    weight, bias = fit_pca(compact_fit_rows(rows, cache), COMPACT_DIM, COMPACT_WHITEN)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.stem + ".partial.npz")  # renamed whole: a killed run leaves no half file
+    np.savez(partial, weight=weight, bias=bias)
+    partial.replace(path)
+    return weight, bias
 
 
 def compact_fit_rows(rows, cache: Path) -> np.ndarray:
