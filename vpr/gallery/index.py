@@ -33,8 +33,9 @@ APPROXIMATE_FROM = 100_000
 # bench/bench_quantiser.py's grid at 10^6 crops of the compact space (the README has it). With 128-byte
 # codes the lists probed, not the codes' ranking, lose most neighbours, so the presets step the lists and
 # re-score only what the lists they probe need. Recall at a fixed nprobe falls with the city's size (the
-# lists shrink against the neighbourhoods), so preset 0 probes enough lists at 10^6 to keep 10^7's goal.
-NPROBE_BY_PRECISION = (256, 384, 512, 768, 1024, 2048)
+# lists shrink against the neighbourhoods): 256 lists, enough at 10^6, missed 10^7's goal for preset 0 in
+# bench/bench_scale.py --country, where 384 kept it, so preset 0 probes 384 and preset 1 sits between.
+NPROBE_BY_PRECISION = (384, 512, 512, 768, 1024, 2048)
 RESCORE_BY_PRECISION = (32, 32, 64, 64, 64, 128)
 # a search for many hits (re-ranking, voting: k up to 100) re-scores at most this many candidates, which
 # bounds the rows a search gathers (5,120 × 768-d float32 is 15 MB)
