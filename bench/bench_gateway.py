@@ -59,16 +59,14 @@ def big(city: str) -> str:
     return f"{city}-big"
 
 
-def big_city_chunks(version, city: str, crops: int, generator: DistractorGenerator, rng):
-    """(items, descriptors) chunks of `city`'s big copy: the demo city's crops, then distractors."""
-    positions = np.arange(len(version.items))
-    demo = version.items.items_at(positions)
-    yield [{**item, "city": big(city), "thumb": None} for item in demo], version.descriptors(positions)
+def big_city_items(version, city: str, crops: int, rng):
+    """The items of `city`'s big copy chunk by chunk: the demo city's crops, then distractors around them."""
+    demo = version.items.items_at(np.arange(len(version.items)))
+    yield [{**item, "city": big(city), "thumb": None} for item in demo]
     lat0, lng0 = float(np.mean(version.lat)), float(np.mean(version.lng))
-    distractors = crops - len(positions)
-    for number, start in enumerate(range(0, distractors, CHUNK_ROWS)):
-        rows = generator.chunk(number, min(CHUNK_ROWS, distractors - start))
-        east, north = rng.uniform(-SPREAD_M, SPREAD_M, (2, len(rows)))
+    distractors = crops - len(demo)
+    for start in range(0, distractors, CHUNK_ROWS):
+        east, north = rng.uniform(-SPREAD_M, SPREAD_M, (2, min(CHUNK_ROWS, distractors - start)))
         lat, lng = offset_to_lat_lng(lat0, lng0, east, north)
         items = []
         for offset, (a, b) in enumerate(zip(lat, lng)):
@@ -77,7 +75,16 @@ def big_city_chunks(version, city: str, crops: int, generator: DistractorGenerat
                 {"key": f"d{n}", "path": f"distractor/{n}.jpg", "lat": float(a), "lng": float(b), "city": big(city)}
                 | {"pano_id": f"d{n // 7}", "crop_index": n % 7, "heading": (n % 7) * 360.0 / 7}
             )
-        yield items, rows
+        yield items
+
+
+def big_city_descriptors(version, crops: int, generator: DistractorGenerator):
+    """The descriptors of big_city_items' chunks, chunk for chunk."""
+    positions = np.arange(len(version.items))
+    yield version.descriptors(positions)
+    distractors = crops - len(positions)
+    for number, start in enumerate(range(0, distractors, CHUNK_ROWS)):
+        yield generator.chunk(number, min(CHUNK_ROWS, distractors - start))
 
 
 def publish_big_cities(store: GalleryStore, crops: int) -> list[str]:
@@ -101,9 +108,10 @@ def publish_big_cities(store: GalleryStore, crops: int) -> list[str]:
         if built(city):
             continue
         started = time.monotonic()
-        # publish() asks items and descriptors as two iterables in turn: tee holds one chunk between them
-        first, second = itertools.tee(big_city_chunks(version, city, crops, generator, np.random.default_rng(seed)))
-        store.publish(big(city), (i for i, _ in first), (r for _, r in second), version.model_id, AUTO)
+        # two independent streams, which publish() asks in turn: itertools.tee between them would keep up to
+        # 57 chunks alive (CPython frees its buffer 57 values at a time)
+        items = big_city_items(version, city, crops, np.random.default_rng(seed))
+        store.publish(big(city), items, big_city_descriptors(version, crops, generator), version.model_id, AUTO)
         index_type = store.manifest(big(city))["index_type"]
         print(f"published {big(city)}: {crops} crops, {index_type}, in {time.monotonic() - started:.0f}s", flush=True)
         published.append(big(city))

@@ -44,9 +44,9 @@ from bench_scale import (  # noqa: E402
     anonymous_rss,
     distractor_copies,
     exact_search,
-    gallery_chunks,
     inputs,
     scale_store,
+    stored_chunks,
 )
 
 from vpr.gallery.index import NPROBE_BY_PRECISION, RESCORE_BY_PRECISION  # noqa: E402
@@ -169,7 +169,7 @@ def milvus_side(size: int, args, space, generator, frames, queries, exact_p, ind
         schema.add_field("vec", DataType.FLOAT_VECTOR, dim=queries.shape[1])
         client.create_collection(COLLECTION, schema=schema)
         start = 0
-        for _, rows in gallery_chunks(generator, size - len(frames), frames, space, np.random.default_rng(size)):
+        for rows in stored_chunks(generator, size - len(frames), frames, space):
             for i in range(0, len(rows), INSERT_ROWS):
                 part = rows[i : i + INSERT_ROWS]
                 client.insert(COLLECTION, [{"id": start + j, "vec": v} for j, v in enumerate(part)])

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import itertools
 import json
 import os
 import shutil
@@ -170,26 +169,32 @@ def exact_search(generator, distractors: int, frames: np.ndarray, queries: np.nd
     return exact.positions()
 
 
-def gallery_chunks(
-    generator: DistractorGenerator, distractors: int, frames: np.ndarray, space: Space, rng, exact: Exact | None = None
+def stored_chunks(
+    generator: DistractorGenerator, distractors: int, frames: np.ndarray, space: Space, exact: Exact | None = None
 ):
-    """(items, descriptors) chunks in the stored space: the distractors, then the Gardens Point frames, each
-    chunk also handed to `exact` when given."""
-    start = 0
+    """The city's descriptors chunk by chunk in the stored space: the distractors, then the Gardens Point
+    frames, each chunk also handed to `exact` when given."""
     for rows in city_rows(generator, distractors, frames):
         stored = space.stored(rows)
         if exact is not None:
             exact.add(rows, stored)
-        if start < distractors:
-            east, north = rng.uniform(-HALF_SIDE_M, HALF_SIDE_M, (2, len(rows)))
-            lat, lng = offset_to_lat_lng(*CENTRE, east, north)
-            keys = [f"d{start + i}" for i in range(len(rows))]
-        else:
-            lat, lng = frame_positions(len(rows))
-            keys = [f"gp{i}" for i in range(len(rows))]
-        start += len(rows)
-        items = [{"key": k, "path": k, "lat": float(a), "lng": float(b)} for k, a, b in zip(keys, lat, lng)]
-        yield items, stored
+        yield stored
+
+
+def item_chunks(distractors: int, frames: int, rng):
+    """The items of stored_chunks' chunks, chunk for chunk: distractors anywhere in the square, then the
+    frames along their line."""
+    for start in range(0, distractors, CHUNK_ROWS):
+        east, north = rng.uniform(-HALF_SIDE_M, HALF_SIDE_M, (2, min(CHUNK_ROWS, distractors - start)))
+        lat, lng = offset_to_lat_lng(*CENTRE, east, north)
+        yield [
+            {"key": f"d{start + i}", "path": f"d{start + i}", "lat": float(a), "lng": float(b)}
+            for i, (a, b) in enumerate(zip(lat, lng))
+        ]
+    lat, lng = frame_positions(frames)
+    yield [
+        {"key": f"gp{i}", "path": f"gp{i}", "lat": float(a), "lng": float(b)} for i, (a, b) in enumerate(zip(lat, lng))
+    ]
 
 
 def frame_positions(count: int):
@@ -216,14 +221,13 @@ def scale_store(
     if not same:  # else a rerun reuses it
         if built:  # another size, index or fit: its versions would count in the disk per crop
             shutil.rmtree(store.city_dir("scale"))
-        # publish() takes items and descriptors as two iterables of chunks and asks them in turn: tee holds one
-        chunks = gallery_chunks(generator, distractors, frames, space, np.random.default_rng(size), exact)
-        first, second = itertools.tee(chunks)
+        # two independent streams, which publish() asks in turn: itertools.tee between them would keep up to
+        # 57 chunks alive (CPython frees its buffer 57 values at a time), 11 GB at 10^7
+        items = item_chunks(distractors, len(frames), np.random.default_rng(size))
+        descriptors = stored_chunks(generator, distractors, frames, space, exact)
         faiss.omp_set_num_threads(os.cpu_count() or 1)  # a build uses every core, as `vpr gallery build` does
         try:
-            store.publish(
-                "scale", (items for items, _ in first), (rows for _, rows in second), space.model_id, index_type
-            )
+            store.publish("scale", items, descriptors, space.model_id, index_type)
         finally:
             faiss.omp_set_num_threads(1)
         build_s = time.monotonic() - started - (exact.seconds if exact is not None else 0.0)
