@@ -674,9 +674,13 @@ def demo(api: VPR, data, panoramas, queries, serve):
 @click.option("--margin", default=0.1, show_default=True, help="Triplet margin, squared L2.")
 @click.option("--dropout", default=0.0, show_default=True)
 @click.option("--cache-refresh", default=1000, show_default=True, help="Queries between mining-cache refreshes.")
-@click.option("--triplet-weight", default=1.0, show_default=True, help="λm: the untouched triplets.")
-@click.option("--fda-band", default=0.0, show_default=True, help="FDA's L (0 = off): day queries night-styled.")
-@click.option("--fda-weight", default=1.0, show_default=True, help="λs: the FDA-styled queries' triplets.")
+@click.option(
+    "--triplet-weight", default=1.0, show_default=True, help="λm: the untouched triplets (or classified images)."
+)
+@click.option(
+    "--fda-band", default=0.0, show_default=True, help="FDA's L (0 = off): day queries (or images) night-styled."
+)
+@click.option("--fda-weight", default=1.0, show_default=True, help="λs: the FDA-styled copies' loss.")
 @click.option("--revgrad-weight", default=0.0, show_default=True, help="λd: day/night head, gradient reversal.")
 @click.option("--augment-copies", default=0, show_default=True, help="Augmented copies per trained image (0 = off).")
 @click.option("--brightness", default=Augmentation.brightness, show_default=True, help="Augmentation: jitter ±.")

@@ -105,8 +105,7 @@ def test_classification_settings_resolve_their_defaults_and_refuse_what_cannot_w
         TrainSettings(out_dir="x", method="cosface", heading_bin_deg=50.0)  # 7.2 bins
     with pytest.raises(InputError, match="heading_bin_deg"):
         TrainSettings(out_dir="x", method="cosface", heading_bin_deg=120.0)  # 3 bins, L = 2
-    with pytest.raises(InputError, match="triplet"):
-        TrainSettings(out_dir="x", method="cosface", fda_band=0.05)
+    assert TrainSettings(out_dir="x", method="cosface", fda_band=0.05, revgrad_weight=0.1).fda_band == 0.05
 
 
 def test_an_epoch_of_more_images_than_its_group_takes_further_passes_each_in_its_own_order():

@@ -16,7 +16,7 @@ from vpr.errors import InputError
 from vpr.forward import build_forward
 from vpr.models import load_model, read_checkpoint
 from vpr.training import NegativeMiner, TrainingSet, TrainSettings, train, triplet_loss
-from vpr.training.adaptation import GradientReversal, fda
+from vpr.training.adaptation import GradientReversal, fda, is_night
 from vpr.training.augment import Augmentation, augment, perspective_coefficients
 from vpr.training.hardware import Precision, training_device
 from vpr.training.synthetic_data import training_city
@@ -174,6 +174,27 @@ def test_a_run_with_fda_and_gradient_reversal_trains(tmp_path, tiny_sets):
     assert [row["epoch"] for row in result.history] == [0, 1] and result.history[1]["loss"] > 0
     state = torch.load(tmp_path / "adapted" / "state.pt", weights_only=False)
     assert state["domain"] is not None and "classify.weight" in state["domain"]
+
+
+def test_a_cosface_run_with_fda_and_gradient_reversal_trains_the_domain_head(tmp_path, tiny_sets):
+    train_set, val_set = tiny_sets
+    settings = TrainSettings(
+        out_dir=tmp_path / "cosface-adapted", method="cosface", input_long_side=SIDE, epochs=1, batch_size=8,
+        cell_m=30.0, heading_bin_deg=90.0, group_gap=1, heading_gap=1, fda_band=0.05, fda_weight=0.5,
+        revgrad_weight=0.1, max_steps=2, progress=False,
+    )  # fmt: skip
+    result = train(settings, train_set, val_set)
+    assert result.history[1]["loss"] > 0
+    state = torch.load(tmp_path / "cosface-adapted" / "state.pt", weights_only=False)
+    assert "classify.weight" in state["domain"]
+    # the domain head learns at the heads' rate, beside them in SGD's second group
+    heads = sum(1 for _ in state["heads"])
+    assert len(state["optimizer"]["param_groups"][1]["params"]) == heads + 2
+    day = [r for r in train_set.queries if not is_night(r)]
+    assert day and len(day) < len(train_set.queries)  # both domains, so FDA has night styles to take
+    with pytest.raises(InputError, match="day and night"):
+        only_day = dataclasses.replace(train_set, queries=day)
+        train(dataclasses.replace(settings, out_dir=tmp_path / "day-only"), only_day, val_set)
 
 
 def test_a_cosface_run_trains_a_descriptor_model_its_loss_falling_and_resumes(tmp_path, tiny_sets):

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from vpr.datasets import ImageRecord
 from vpr.errors import InputError
 
 
@@ -76,3 +78,54 @@ class DomainHead(nn.Module):
 
     def forward(self, descriptors: torch.Tensor) -> torch.Tensor:
         return self.classify(self.reverse(descriptors)).squeeze(-1)
+
+
+def is_night(record: ImageRecord) -> bool:
+    """A training image marked night by its manifest's `night` column (no column: day)."""
+    return str(record.extra.get("night", "")).lower() in ("1", "true")
+
+
+class DayNight:
+    """The adaptation an objective adds, from its settings: with `fda_band`, each of the `day` images (of
+    `paths`) restyled by a random night one, cached in the trunk under a key of its own (`styled`, by
+    position); with `revgrad_weight`, the day/night head behind gradient reversal (`domain_loss`)."""
+
+    def __init__(self, settings, trainable, paths: list[str], night: np.ndarray, day, rng: np.random.Generator):
+        self.weight = settings.revgrad_weight
+        self.styled: dict[int, str] = {}
+        self.domain = None
+        if not (settings.fda_band or settings.revgrad_weight):
+            return
+        if not (night.any() and (~night).any()):
+            raise InputError("FDA and gradient reversal need day and night training images (a `night` column)")
+        if settings.fda_band:
+            nights, day = np.flatnonzero(night), [int(i) for i in day]
+            trainable.trunk.add(
+                self._styles(trainable.trunk, paths, day, nights, settings.fda_band, rng), len(day), "FDA night styles"
+            )
+        if settings.revgrad_weight:
+            self.domain = DomainHead(trainable.model.descriptor_dim).to(trainable.device)
+
+    def _styles(self, trunk, paths, day, nights, band, rng):
+        for i in day:
+            target = trunk.pixels(paths[int(rng.choice(nights))])
+            self.styled[i] = f"{paths[i]}#fda"
+            yield self.styled[i], fda(trunk.pixels(paths[i]), target, band)
+
+    def parameters(self) -> list:
+        return [] if self.domain is None else list(self.domain.parameters())
+
+    def domain_loss(self, descriptors: torch.Tensor, night: list[float]) -> torch.Tensor:
+        """λd × the head's cross-entropy over `descriptors` (N, D) of images whose domains are `night`
+        (1 night or night-styled, 0 day); zero without the head."""
+        if self.domain is None:
+            return torch.zeros((), device=descriptors.device)
+        labels = torch.tensor(night, device=descriptors.device)
+        return self.weight * F.binary_cross_entropy_with_logits(self.domain(descriptors), labels)
+
+    def state(self) -> dict | None:
+        return None if self.domain is None else self.domain.state_dict()
+
+    def load(self, state: dict | None) -> None:
+        if self.domain is not None and state:
+            self.domain.load_state_dict(state)

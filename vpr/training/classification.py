@@ -27,6 +27,7 @@ from torch import nn
 from vpr.datasets import ImageRecord
 from vpr.errors import InputError
 from vpr.geo import lat_lng_to_offset
+from vpr.training.adaptation import DayNight, is_night
 
 log = logging.getLogger(__name__)
 MARGIN_KINDS = ("cosface", "arcface")
@@ -167,13 +168,24 @@ class ClassificationObjective:
             MarginCosineHead(dim, len(g), kind, settings.class_scale, settings.class_margin) for g in self.groups
         ).to(trainable.device)
         self.skipped = int((self.classes.image_class < 0).sum())  # images of classes too small
+        # as the triplets adapt their queries: every classified day image gets a night-styled copy of its
+        # class, and the head tells the domains apart from every image it sees
+        self.night = np.array([is_night(r) for r in records])
+        styled = np.flatnonzero((self.classes.image_class >= 0) & ~self.night)
+        self.adaptation = DayNight(settings, trainable, self.paths, self.night, styled, rng)
         self.group, self.images, self.rows = 0, np.zeros(0, np.int64), np.zeros(0, np.int64)
 
     def optimizer(self, parameters: list) -> torch.optim.Optimizer:
         # The heads start random, so they learn at their own (higher) rate; a head not trained this epoch
         # has no gradient, and SGD leaves it and its momentum alone.
         return torch.optim.SGD(
-            [{"params": parameters}, {"params": list(self.heads.parameters()), "lr": self.settings.classifier_lr}],
+            [
+                {"params": parameters},
+                {
+                    "params": list(self.heads.parameters()) + self.adaptation.parameters(),
+                    "lr": self.settings.classifier_lr,
+                },
+            ],
             lr=self.settings.lr,
             momentum=self.settings.momentum,
         )
@@ -197,12 +209,24 @@ class ClassificationObjective:
         return np.concatenate([self.rng.permutation(len(self.images)) for _ in range(passes)])[:count]
 
     def loss(self, batch: np.ndarray) -> torch.Tensor:
-        descriptors = self.trainable([self.paths[self.images[i]] for i in batch])
+        """λm × the batch's cross-entropy, + λs × that of its day images' night-styled copies (FDA), + the
+        day/night head's loss over both (gradient reversal)."""
+        images, settings, head = self.images[batch], self.settings, self.heads[self.group]
+        descriptors = self.trainable([self.paths[i] for i in images])
         labels = torch.from_numpy(self.rows[batch]).to(descriptors.device)
-        return F.cross_entropy(self.heads[self.group](descriptors, labels), labels)
+        total = settings.triplet_weight * F.cross_entropy(head(descriptors, labels), labels)
+        views, night = [descriptors], self.night[images].astype(float).tolist()
+        styled = [j for j, i in enumerate(images) if int(i) in self.adaptation.styled]
+        if styled:
+            shifted = self.trainable([self.adaptation.styled[int(images[j])] for j in styled])
+            total = total + settings.fda_weight * F.cross_entropy(head(shifted, labels[styled]), labels[styled])
+            views.append(shifted)
+            night += [1.0] * len(styled)  # night-styled
+        return total + self.adaptation.domain_loss(torch.cat(views), night)
 
     def state(self) -> dict:
-        return {"heads": self.heads.state_dict()}
+        return {"heads": self.heads.state_dict(), "domain": self.adaptation.state()}
 
     def load(self, state: dict) -> None:
         self.heads.load_state_dict(state["heads"])
+        self.adaptation.load(state.get("domain"))

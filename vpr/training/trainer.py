@@ -85,9 +85,11 @@ class TrainSettings:
     negatives_pool: int = 1000
     hard_negatives: int = 10
     cache_refresh: int = 1000  # queries between refreshes of the mining cache
-    triplet_weight: float = 1.0  # λm: the untouched triplets
-    fda_band: float = 0.0  # FDA's L (vpr.training.adaptation.fda): 0 = off; each day query also night-styled
-    fda_weight: float = 1.0  # λs: the triplets of the FDA-styled queries
+    triplet_weight: float = 1.0  # λm: the untouched triplets (classification: the untouched images)
+    # FDA's L (vpr.training.adaptation.fda): 0 = off; each day query (classification: each day image) is
+    # also night-styled
+    fda_band: float = 0.0
+    fda_weight: float = 1.0  # λs: the triplets (classification: the cross-entropy) of the FDA-styled copies
     revgrad_weight: float = 0.0  # λd: the day/night head behind gradient reversal; 0 = off
     # augmented copies of each trained image (the triplets' queries, every image of a classification),
     # cached beside it; each use draws one of them or the original. 0 = off
@@ -132,8 +134,6 @@ class TrainSettings:
             self._check_classification()
 
     def _check_classification(self):
-        if self.fda_band or self.revgrad_weight:
-            raise InputError("FDA and gradient reversal ride on the triplet method alone", field="method")
         if not self.cell_m > 0 or not self.class_scale > 0 or not self.classifier_lr > 0:
             raise InputError("cell_m, class_scale and classifier_lr must be > 0", field="cell_m")
         bins = 360.0 / self.heading_bin_deg if self.heading_bin_deg > 0 else 0.0

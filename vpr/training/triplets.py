@@ -17,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from vpr.errors import InputError
-from vpr.training.adaptation import DomainHead, fda
+from vpr.training.adaptation import DayNight, is_night
 from vpr.training.data import NEGATIVE_M, TrainingSet
 from vpr.training.loss import triplet_loss
 from vpr.training.mining import NegativeMiner
@@ -33,15 +32,10 @@ class TripletObjective:
         self.settings, self.trainable, self.data, self.rng, self.out = settings, trainable, train_set, rng, out
         self.gallery_paths = [r.path for r in train_set.gallery]
         self.query_paths = [r.path for r in train_set.queries]
-        self.night = np.array([str(r.extra.get("night", "")).lower() in ("1", "true") for r in train_set.queries])
-        if (settings.fda_band or settings.revgrad_weight) and not (self.night.any() and (~self.night).any()):
-            raise InputError("FDA and gradient reversal need day and night training queries (a `night` column)")
-        self.styled = {}  # training query -> the key of its night-styled copy (FDA)
-        if settings.fda_band:
-            nights, day = np.flatnonzero(self.night), np.flatnonzero(~self.night)
-            trainable.trunk.add(self._night_styled(day, nights), len(day), "FDA night styles")
+        self.night = np.array([is_night(r) for r in train_set.queries])
+        # the day queries' night-styled copies and the day/night head
+        self.adaptation = DayNight(settings, trainable, self.query_paths, self.night, np.flatnonzero(~self.night), rng)
         self.device = trainable.device
-        self.domain = DomainHead(trainable.model.descriptor_dim).to(self.device) if settings.revgrad_weight else None
         self.miner = NegativeMiner(settings.negatives_pool, settings.hard_negatives, settings.seed)
         self.usable = train_set.trainable
         self.skipped = len(train_set.queries) - len(self.usable)
@@ -54,18 +48,10 @@ class TripletObjective:
             )  # fmt: skip
         self.since_refresh = settings.cache_refresh  # refresh before the first query
 
-    def _night_styled(self, day: np.ndarray, nights: np.ndarray):
-        """Each day query restyled by a random night query (FDA), keyed as its styled copy."""
-        trunk = self.trainable.trunk
-        for q in day:
-            target = trunk.pixels(self.query_paths[int(self.rng.choice(nights))])
-            self.styled[int(q)] = f"{self.query_paths[q]}#fda"
-            yield self.styled[int(q)], fda(trunk.pixels(self.query_paths[q]), target, self.settings.fda_band)
-
     def optimizer(self, parameters: list) -> torch.optim.Optimizer:
         optimizer = torch.optim.Adam(parameters, lr=self.settings.lr)
-        if self.domain is not None:
-            optimizer.add_param_group({"params": list(self.domain.parameters())})
+        if self.adaptation.parameters():
+            optimizer.add_param_group({"params": self.adaptation.parameters()})
         return optimizer
 
     def describe(self) -> dict:
@@ -94,16 +80,12 @@ class TripletObjective:
             targets = trainable([self.gallery_paths[best], *(self.gallery_paths[i] for i in hard)])
             total = total + settings.triplet_weight * triplet_loss(query, targets[0], targets[1:], settings.margin)
             views, domains = [query], [float(self.night[q])]
-            if int(q) in self.styled:
-                shifted = trainable([self.styled[int(q)]])[0]
+            if int(q) in self.adaptation.styled:
+                shifted = trainable([self.adaptation.styled[int(q)]])[0]
                 total = total + settings.fda_weight * triplet_loss(shifted, targets[0], targets[1:], settings.margin)
                 views.append(shifted)
                 domains.append(1.0)  # night-styled
-            if self.domain is not None:
-                logits = self.domain(torch.stack(views))
-                total = total + settings.revgrad_weight * F.binary_cross_entropy_with_logits(
-                    logits, torch.tensor(domains, device=self.device)
-                )
+            total = total + self.adaptation.domain_loss(torch.stack(views), domains)
         self.since_refresh += len(batch)
         return total / len(batch)
 
@@ -111,11 +93,10 @@ class TripletObjective:
         return {
             "miner_rng": self.miner.rng.bit_generator.state,
             "previous": self.miner.previous,
-            "domain": self.domain.state_dict() if self.domain is not None else None,
+            "domain": self.adaptation.state(),
         }
 
     def load(self, state: dict) -> None:
         self.miner.rng.bit_generator.state = state["miner_rng"]
         self.miner.previous = state["previous"]
-        if self.domain is not None and state.get("domain"):
-            self.domain.load_state_dict(state["domain"])
+        self.adaptation.load(state.get("domain"))
