@@ -1,7 +1,7 @@
 """Sequence search on Gardens Point Walking: sequence R@1 beside single-frame R@1, lengths 1, 5, 10, 20.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_sequence.py [--data ../shared/data/gardens_point]
-                                                               [--store var/bench/sequence_store]
+                                                               [--store var/bench/sequence_store] [--rerank]
 
 Each of the three pairs (database → queries) is searched through the product's own path
 (vpr.search.LocalSearcher: search_descriptors for single frames, search_sequence for sequences) with
@@ -24,6 +24,11 @@ crops each) ordered along the streets by `seq`, and dash-cam drives along it at 
 gallery's spacing (120, 60 and 30 frames, vpr.synthetic_drives), each one sequence searched online as
 above. A frame is right when its top-1 crop's panorama lies within ±2 places (27 m) of the panorama
 nearest the frame. The issue's goal: at L = 10, 0.5× and 2× at least the 1× figure minus 0.05.
+
+`--rerank` adds re-ranked sequences beside each row (rerank with sequence: each frame's top RERANK_K
+candidates spatially verified first, their inliers weighing in the line search, vpr.sequence), the
+single frames re-ranked beside them, and at L = 10 the verification weights of WEIGHTS: the suite that
+chose vpr.sequence.DEFAULT_VERIFICATION_WEIGHT (all three pairs and the drives, every speed).
 """
 
 from __future__ import annotations
@@ -39,13 +44,65 @@ import torch
 from drive_walks import GALLERY, drive, drive_descriptors, prepare_drives
 from gp_walks import DEFAULT_DATA, api_for, city_of, prepare, query_descriptors, walk
 
-from vpr.search import SearchOptions
+from vpr.images import decode_image
+from vpr.search import QueryLocalFeatures, SearchOptions
 from vpr.sequence import SequenceOptions
 
 PAIRS = [("day_right", "night_right"), ("day_left", "night_right"), ("day_left", "day_right")]
 LENGTHS = (1, 5, 10, 20)
 TOLERANCE = 2  # frames
 SPEEDS = {"1x": None, "2x": "every second frame", "0.5x": "each frame twice"}
+RERANK_K = 20  # the gateway's rerank_candidates and VPR.search's rerank_k
+WEIGHTS = (0.5, 1.0, 2.0, 4.0)
+
+
+def frame_features(api, paths: list[str]) -> tuple[np.ndarray, QueryLocalFeatures]:
+    """The frames' descriptors and local features from the same passes, as a re-ranked search makes them."""
+    reranker = api.reranker()
+    pixels = [decode_image(Path(path).read_bytes()).pixels for path in paths]
+    descriptors, local = reranker.query_features(pixels)
+    return descriptors, QueryLocalFeatures(local, reranker.extractor.settings_id)
+
+
+def retimed_local(local: QueryLocalFeatures | None, speed: str) -> QueryLocalFeatures | None:
+    if local is None:
+        return None
+    if speed == "2x":
+        return local._replace(features=local.features[::2])
+    if speed == "0.5x":
+        return local._replace(features=[f for f in local.features for _ in range(2)])
+    return local
+
+
+def rerank_columns(row: dict, searcher, d, options, local, truth, gallery, thumbs=None) -> None:
+    """Re-ranked single frames, re-ranked sequences per length, and at L = 10 each weight of WEIGHTS."""
+    reranked = SearchOptions(k=options.k, cities=options.cities, rerank_k=RERANK_K)
+    row["rr_single"] = recall_at_1(searcher.search_descriptors(d, reranked, local), truth, gallery)
+    for length in LENGTHS:
+        sequence = SequenceOptions(length=length)
+        results, row[f"rr_ms{length}"] = run_sequence(searcher, d, reranked, sequence, local, thumbs)
+        row[f"rr_L{length}"] = recall_at_1(results, truth, gallery)
+    for weight in WEIGHTS:
+        sequence = SequenceOptions(length=10, verification_weight=weight)
+        results = run_sequence(searcher, d, reranked, sequence, local, thumbs)[0]
+        row[f"rr_w{weight:g}"] = recall_at_1(results, truth, gallery)
+
+
+def print_rerank(rows: list[dict], label: str, plain: str = "L") -> None:
+    """`plain`: the rows' key prefix of the plain sequences' R@1 (bench_sequence_tiny's "auto_L")."""
+    print(f"\nRe-ranked (top {RERANK_K} per frame verified), R@1: plain / re-ranked")
+    print(f"| {label} | speed | single frame | " + " | ".join(f"L={n}" for n in LENGTHS) + " |")
+    print("|---|---|---|" + "---|" * len(LENGTHS))
+    for r in rows:
+        cells = " | ".join(f"{r[f'{plain}{n}']:.3f} / {r[f'rr_L{n}']:.3f}" for n in LENGTHS)
+        print(f"| {r.get('pair', '')} | {r['speed']} | {r['single']:.3f} / {r['rr_single']:.3f} | {cells} |")
+    print(f"\nL = 10, re-ranked, by verification weight (default {SequenceOptions().verification_weight:g})")
+    print(f"| {label} | speed | " + " | ".join(f"w={w:g}" for w in WEIGHTS) + " |")
+    print("|---|---|" + "---|" * len(WEIGHTS))
+    for r in rows:
+        print(f"| {r.get('pair', '')} | {r['speed']} | " + " | ".join(f"{r[f'rr_w{w:g}']:.3f}" for w in WEIGHTS) + " |")
+    means = "  ".join(f"w={w:g} {np.mean([r[f'rr_w{w:g}'] for r in rows]):.4f}" for w in WEIGHTS)
+    print(f"mean over these {len(rows)} rows: {means}")
 
 
 def retimed(descriptors: np.ndarray, frames: np.ndarray, speed: str) -> tuple[np.ndarray, np.ndarray]:
@@ -64,17 +121,19 @@ def recall_at_1(results, truth: np.ndarray, gallery) -> float:
     return float(np.mean([abs(seq[key] - int(t)) <= TOLERANCE for key, t in zip(top, truth)]))
 
 
-def run_sequence(searcher, descriptors, options, sequence) -> tuple[list, float]:
+def run_sequence(searcher, descriptors, options, sequence, local=None, thumbs=None) -> tuple[list, float]:
     started = time.perf_counter()
-    results = searcher.search_sequence(descriptors, options, sequence)
+    results = searcher.search_sequence(descriptors, options, sequence, thumbs, local)
     return results, 1000 * (time.perf_counter() - started) / len(descriptors)
 
 
-def bench_drives(api, root: Path) -> list[dict]:
+def bench_drives(api, root: Path, rerank: bool) -> list[dict]:
     """Sequence R@1 beside single frames on the synthetic drives, per speed and length."""
     files = prepare_drives(api, root)
     searcher = api.searcher()
     gallery = api.store.open(GALLERY)
+    if rerank:
+        api.prepare_rerank(GALLERY)
     options = SearchOptions(k=1, cities=(GALLERY,))
     rows = []
     for speed, csv_path in files["drives"].items():
@@ -84,6 +143,9 @@ def bench_drives(api, root: Path) -> list[dict]:
         for length in LENGTHS:
             results, row[f"ms{length}"] = run_sequence(searcher, descriptors, options, SequenceOptions(length=length))
             row[f"L{length}"] = recall_at_1(results, truth, gallery)
+        if rerank:
+            d, local = frame_features(api, drive(csv_path)[0])
+            rerank_columns(row, searcher, d, options, local, truth, gallery)
         rows.append(row)
         print(
             f"drives {speed:>4} frames {len(descriptors):>3} single {row['single']:.3f}  "
@@ -101,6 +163,8 @@ def bench_drives(api, root: Path) -> list[dict]:
     print(
         f"goal L=10: min(0.5×, 2×) {worst:.3f} ≥ 1× {at['1x']:.3f} − 0.05: {'met' if worst >= at['1x'] - 0.05 else 'NOT met'}"
     )
+    if rerank:
+        print_rerank(rows, "drive")
     return rows
 
 
@@ -111,11 +175,12 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("var/bench"))
     parser.add_argument("--drives", type=Path, default=Path("var/bench/drives"), help="where drives are rendered")
     parser.add_argument("--parts", default="gp,drives", help="gp (Gardens Point), drives (synthetic), or both")
+    parser.add_argument("--rerank", action="store_true", help="also re-ranked sequences (and the weights)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     parts = set(args.parts.split(","))
     if "drives" in parts:
-        drives = bench_drives(api_for(args.store), args.drives)
+        drives = bench_drives(api_for(args.store), args.drives, args.rerank)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "sequence_drives.json").write_text(json.dumps(drives, indent=2))
     if "gp" not in parts:
@@ -128,8 +193,11 @@ def main() -> None:
         gallery = api.store.open(city)
         options = SearchOptions(k=1, cities=(city,))
         descriptors = query_descriptors(api, args.data, queries)
-        _, frames = walk(args.data, queries)
+        paths, frames = walk(args.data, queries)
         pair = f"{database} → {queries}"
+        if args.rerank:
+            api.prepare_rerank(city)
+            reranked_descriptors, local = frame_features(api, paths)
         for speed in SPEEDS:
             d, truth = retimed(descriptors, frames, speed)
             row = {"pair": pair, "speed": speed, "frames": len(d)}
@@ -138,6 +206,9 @@ def main() -> None:
                 results, ms = run_sequence(searcher, d, options, SequenceOptions(length=length))
                 row[f"L{length}"] = recall_at_1(results, truth, gallery)
                 timings.append(ms)
+            if args.rerank:
+                rd, _ = retimed(reranked_descriptors, frames, speed)
+                rerank_columns(row, searcher, rd, options, retimed_local(local, speed), truth, gallery)
             rows.append(row)
             print(
                 f"{pair:<26} {speed:>4} single {row['single']:.3f}  "
@@ -171,6 +242,10 @@ def main() -> None:
     for v in variants:
         print(f"| {v['pair']} | {v['variant']} | {v['L10']:.3f} | {v['ms']:.1f} |")
     print(f"\nsequence search, default options: median {statistics.median(timings):.1f} ms/frame over all runs")
+    if args.rerank:
+        print_rerank(rows, "database → queries")
+        rerank_ms = [r[f"rr_ms{n}"] for r in rows for n in LENGTHS]
+        print(f"re-ranked sequence search: median {statistics.median(rerank_ms):.1f} ms/frame (verification included)")
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / "sequence.json"
     out.write_text(json.dumps({"rows": rows, "variants": variants, "model_id": api.embedder.model_id}, indent=2))

@@ -8,7 +8,8 @@ a build stores (vpr.pixels); the query walks go through LocalSearcher.search_seq
 descriptors (cached by gp_tiny.py) and the thumbnails VPR.search makes from the same frames
 (vpr.pixels.query_thumbnails), under pixels="off" and the default "auto" (tiny frames: on). Speeds as
 bench_sequence.py: 1×, 2× (every second frame), 0.5× (each frame twice). R@1 within ±2 frames, online.
-JSON goes to var/bench/sequence_tiny.json. The data is read from shared/, never copied.
+JSON goes to var/bench/sequence_tiny.json. The data is read from shared/, never copied. `--rerank` adds
+re-ranked sequences (with pixels) and the verification weights, as bench_sequence.py --rerank.
 """
 
 from __future__ import annotations
@@ -20,7 +21,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bench_sequence import LENGTHS, PAIRS, recall_at_1, retimed
+from bench_sequence import (
+    LENGTHS,
+    PAIRS,
+    frame_features,
+    print_rerank,
+    recall_at_1,
+    rerank_columns,
+    retimed,
+    retimed_local,
+)
 from gp_tiny import SIZES, tiny_descriptors, tiny_paths, tiny_walk
 from gp_walks import DEFAULT_DATA, api_for
 from PIL import Image
@@ -36,6 +46,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("var/bench"))
     parser.add_argument("--store", type=Path, default=Path("var/bench/tiny_store"))
     parser.add_argument("--speeds", default="1x,2x,0.5x")
+    parser.add_argument("--rerank", action="store_true", help="also re-ranked sequences (bench_sequence.py --rerank)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     api = api_for(args.store)
@@ -53,6 +64,9 @@ def main() -> None:
             thumbs_all = query_thumbnails(frames_pixels, "auto")
             descriptors_all = tiny_descriptors(api, walk_csv)
             options = SearchOptions(k=1, cities=(city,))
+            if args.rerank:
+                api.prepare_rerank(city)
+                reranked_all, local_all = frame_features(api, paths)
             for speed in args.speeds.split(","):
                 d, truth = retimed(descriptors_all, frames, speed)
                 thumbs, _ = retimed(thumbs_all, frames, speed)
@@ -66,6 +80,10 @@ def main() -> None:
                         )
                         row[f"{mode}_ms"] = 1000 * (time.perf_counter() - started) / len(d)
                         row[f"{mode}_L{length}"] = recall_at_1(results, truth, gallery)
+                if args.rerank:
+                    rd, _ = retimed(reranked_all, frames, speed)
+                    local = retimed_local(local_all, speed)
+                    rerank_columns(row, searcher, rd, options, local, truth, gallery, thumbs)
                 rows.append(row)
                 print(
                     f"{size} {row['pair']:<26} {speed:>4} single {row['single']:.3f} | "
@@ -90,6 +108,8 @@ def main() -> None:
     for mode in ("off", "auto"):
         means = [np.mean([r[f"{mode}_L{n}"] for r in rows]) for n in LENGTHS]
         print(f"mean pixels={mode}: " + "  ".join(f"L={n} {m:.3f}" for n, m in zip(LENGTHS, means)))
+    if args.rerank:
+        print_rerank([{**r, "pair": f"{r['size']} {r['pair']}"} for r in rows], "size, pair", plain="auto_L")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "sequence_tiny.json").write_text(json.dumps(rows, indent=2))
 

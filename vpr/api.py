@@ -224,7 +224,8 @@ class VPR:
         With `sequence` (True for the defaults, or a vpr.sequence.SequenceOptions: length, speeds), the
         images are the ordered frames of one drive or video, searched as a sequence: each frame's top-k
         places by the score of the best line through the frames up to it (vpr.sequence), each prediction
-        with its `sequence_score`. It does not combine with `rerank`. Tiny frames (long side ≤ 128 px)
+        with its `sequence_score`. With `rerank`, each frame's top `rerank_k` candidates are spatially
+        verified first and their inliers weigh in the line search (vpr.sequence). Tiny frames (long side ≤ 128 px)
         also compare by raw pixels against a gallery of tiny images (vpr.pixels; `pixels` in the options)."""
         sequence = SequenceOptions() if sequence is True else sequence or None
         if sequence is not None and not isinstance(sequence, SequenceOptions):
@@ -242,9 +243,12 @@ class VPR:
         if sequence is not None:
             check_sequence_options(options)
             check_frames(len(pixels))
-            descriptors = self._embed_with_bar(pixels, "embedding frames")
+            if rerank:
+                descriptors, local = self._embed_for_rerank(pixels)
+            else:
+                descriptors, local = self._embed_with_bar(pixels, "embedding frames"), None
             thumbs = query_thumbnails(pixels, sequence.pixels)
-            return self.searcher().search_sequence(descriptors, options, sequence, thumbs)
+            return self.searcher().search_sequence(descriptors, options, sequence, thumbs, local)
         views = None
         if options.ranking == "voting":
             pixels, views = cut_queries(pixels)

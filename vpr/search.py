@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -21,7 +21,7 @@ from vpr.gallery.store import GalleryStore, GalleryVersion
 from vpr.geo import check_lat_lng
 from vpr.rerank import RERANK_CONFIDENCE_TEMPERATURE, rerank
 from vpr.sequence import SequenceOptions
-from vpr.sequence_gallery import sequence_city
+from vpr.sequence_gallery import Verified, sequence_city
 from vpr.views import cut_queries
 from vpr.voting import check_ranking, place_key, split_views, vote
 
@@ -317,14 +317,23 @@ class LocalSearcher:
         return [predictions_for(hits, rerank, calibration) for hits in merged]
 
     def search_sequence(
-        self, descriptors: np.ndarray, options: SearchOptions, sequence: SequenceOptions, thumbs=None
+        self,
+        descriptors: np.ndarray,
+        options: SearchOptions,
+        sequence: SequenceOptions,
+        thumbs=None,
+        local: QueryLocalFeatures | None = None,
     ) -> list[list[Prediction]]:
         """The frames' descriptors, in their order, searched as one sequence (vpr.sequence): per frame, the
         top-k places by sequence score, merged over the cities by that score. `thumbs` (vpr.pixels, one per
-        frame) adds raw-pixel differences where the city holds thumbnails (sequence.pixels says when)."""
+        frame) adds raw-pixel differences where the city holds thumbnails (sequence.pixels says when).
+        Re-ranked (options.rerank_k, `local` one per frame), each frame's candidates are verified first."""
         check_sequence_options(options)
+        reranker = checked_reranker(options, local, len(descriptors), self.reranker)
         per_city = [
-            sequence_search_city(self.gallery(city), descriptors, self.embedder.model_id, options, sequence, thumbs)
+            sequence_search_city(
+                self.gallery(city), descriptors, self.embedder.model_id, options, sequence, thumbs, reranker, local
+            )
             for city in self.cities(options.cities)
         ]
         return [
@@ -391,12 +400,32 @@ def sequence_search_city(
     options: SearchOptions,
     sequence: SequenceOptions,
     thumbs=None,
+    reranker=None,
+    local: QueryLocalFeatures | None = None,
+    extract_missing: bool = True,
 ) -> list[list[Hit]]:
-    """One city's per-frame top-k by sequence score (vpr.sequence_gallery), as Hits with sequence_score."""
+    """One city's per-frame top-k by sequence score (vpr.sequence_gallery), as Hits with sequence_score.
+    With a reranker, each frame's top options.rerank_k candidates are spatially verified first (search_city,
+    so exactly as a single image's; a frame whose candidates' features are not cached and may not be
+    extracted stays unverified), and their inliers tilt the difference matrix (vpr.sequence)."""
+    verified = None
+    if reranker is not None:
+        verifying = replace(options, k=options.rerank_k)
+        verified = [
+            frame_verified(row)
+            for row in search_city(gallery, descriptors, model_id, verifying, reranker, local, extract_missing)
+        ]
     rows = sequence_city(
-        gallery, descriptors, model_id, options.k, sequence, options.geo_filter, options.precision, thumbs
+        gallery, descriptors, model_id, options.k, sequence, options.geo_filter, options.precision, thumbs, verified
     )
     return [[Hit(h.distance, gallery, h.position, sequence_score=h.sequence_score) for h in row] for row in rows]
+
+
+def frame_verified(row: list[Hit]) -> Verified | None:
+    """A frame's re-ranked hits as the sequence search's evidence; None when they came back unverified."""
+    if not row or row[0].score is None:
+        return None
+    return Verified(np.array([hit.position for hit in row], np.int64), np.array([hit.inliers for hit in row]))
 
 
 def merge_sequence_hits(per_city: list[list[Hit]], k: int) -> list[Hit]:
@@ -405,9 +434,7 @@ def merge_sequence_hits(per_city: list[list[Hit]], k: int) -> list[Hit]:
 
 
 def check_sequence_options(options: SearchOptions) -> None:
-    """Sequence search ranks by its own line scores; spatial re-ranking of single frames does not combine."""
-    if options.rerank_k:
-        raise InputError("sequence search does not re-rank; ask for one or the other", field="rerank")
+    """Sequence search ranks by its own line scores (re-ranking only feeds them), not by votes."""
     if options.ranking != "distance":
         raise InputError("sequence search ranks by its own scores; allowed: ranking=distance", field="ranking")
 

@@ -13,6 +13,9 @@ place's distance to a frame is the minimum over its crops). The steps:
    minima, and frames weigh alike in a line. In the full matrix each cell is also standardised along the
    query axis, per place over the frames seen so far, and the two are averaged (`place_contrast`): a hub
    place near every frame loses its pull.
+   Re-ranked (rerank with sequence), the rows are first standardised and each frame's verified
+   candidates lowered by `verification_weight` × how far their inliers stand above the mean of the
+   frame's verified candidates (verification_bonus, verified_rows; past the cap SparseCosts lowers them).
 3. Line search: for each end place p and speed v (gallery places per query frame) the line visits
    places p − v·k at frames t − k, k = 0..L'−1 (L' = min(L, t+1): the first L−1 frames use the frames
    seen so far, the online protocol; a drive slower than the gallery gets ⌈L / v̂⌉ frames, v̂ the speed
@@ -80,6 +83,12 @@ DEFAULT_SPEED_PRIOR = 2.0
 # L = 10 0.957 at 0.25 against 0.885 at 0.5, 0.533 for pixels alone and 0.899 for the descriptor alone.
 DEFAULT_PIXELS = "auto"
 DEFAULT_PIXEL_WEIGHT = 0.25
+# Re-ranked sequences (rerank with sequence): each frame's top candidates are spatially verified as a
+# single image's would be (vpr.rerank), and a verified place's enhanced difference drops by this weight ×
+# its inliers' standard score among the frame's verified candidates (verification_bonus). One frame's
+# verification is often wrong on repetitive structure, so it only tilts the rows; the line search still
+# needs the frames around it to agree. Chosen on the suite of bench/bench_sequence.py --rerank.
+DEFAULT_VERIFICATION_WEIGHT = 1.0
 MAX_LENGTH = 100
 TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
 MAX_SPEED = 10.0
@@ -105,6 +114,7 @@ class SequenceOptions:
     slow_window: bool = True
     pixels: str = DEFAULT_PIXELS  # raw-pixel differences for tiny frames (vpr.pixels): auto, on, off
     pixel_weight: float = DEFAULT_PIXEL_WEIGHT
+    verification_weight: float = DEFAULT_VERIFICATION_WEIGHT  # re-ranked sequences only
 
     def __post_init__(self):
         _check_int(self.length, "sequence_length", 1, MAX_LENGTH)
@@ -132,6 +142,9 @@ class SequenceOptions:
         prior = self.speed_prior
         if not (isinstance(prior, (int, float)) and math.isfinite(prior) and 0 <= prior <= 100):
             raise InputError(f"{prior!r} is not allowed; speed_prior is 0 to 100", field="speed_prior")
+        weight = self.verification_weight
+        if not (isinstance(weight, (int, float)) and math.isfinite(weight) and 0 <= weight <= 100):
+            raise InputError(f"{weight!r} is not allowed; verification_weight is 0 to 100", field="verification_weight")
 
     @property
     def max_window(self) -> int:
@@ -184,6 +197,31 @@ def contrast_enhance(differences: np.ndarray, radius: int | None) -> np.ndarray:
     # A flat window (identical distances) carries no contrast: its cells become the mean, not ±inf.
     std = np.sqrt(var)
     out = np.where(std > 1e-12, (d - mean) / np.where(std > 1e-12, std, 1.0), 0.0)
+    return out.astype(np.float32)
+
+
+def verification_bonus(inliers) -> np.ndarray:
+    """One frame's verified candidates' inliers → how far each stands above their mean, in their standard
+    deviations; 0 at or below the mean, and for every candidate when they are alike. Relative, so a frame
+    whose candidates all share matches (repetitive structure, night) moves nothing."""
+    inliers = np.asarray(inliers, np.float64)
+    std = inliers.std() if len(inliers) > 1 else 0.0
+    if std < 1e-9:
+        return np.zeros(len(inliers))
+    return np.maximum((inliers - inliers.mean()) / std, 0.0)
+
+
+def verified_rows(enhanced: np.ndarray, verified: list, weight: float) -> np.ndarray:
+    """The full matrix's enhanced rows with each frame's verified places lowered by weight ×
+    verification_bonus. `verified[t]`: (places, inliers) of frame t's verified candidates (a place may
+    repeat: its best crop counts), or None for a frame left unverified."""
+    out = np.array(enhanced, np.float64)
+    for frame, evidence in enumerate(verified):
+        if evidence is None or not len(evidence[0]):
+            continue
+        places = np.asarray(evidence[0], np.int64)
+        lowered = out[frame, places] - weight * verification_bonus(evidence[1])
+        np.minimum.at(out[frame], places, lowered)
     return out.astype(np.float32)
 
 
@@ -267,11 +305,20 @@ class SparseCosts:
     deviation, the closest a top-K list comes to SeqSLAM's local normalisation: every candidate is ≤ 0,
     so a place the index did not return (MISSING, 0) never beats one it did."""
 
-    def __init__(self, places: list[np.ndarray], distances: list[np.ndarray], total_places: int):
+    def __init__(
+        self,
+        places: list[np.ndarray],
+        distances: list[np.ndarray],
+        total_places: int,
+        bonuses: list[np.ndarray | None] | None = None,
+        weight: float = 0.0,
+    ):
+        """`bonuses[t]` (re-ranked sequences): per candidate of frame t, its verification_bonus (0 when
+        unverified), or None; a place's enhanced difference drops by `weight` × its crops' largest."""
         self.frames = len(places)
         self.places = total_places
         self._places, self._z = [], []
-        for p, d in zip(places, distances):
+        for frame, (p, d) in enumerate(zip(places, distances)):
             p = np.asarray(p, np.int64)
             d = np.asarray(d, np.float64)
             order = np.lexsort((d, p))  # by place, nearest crop first
@@ -281,6 +328,9 @@ class SparseCosts:
             p, d = p[first], d[first]
             std = d.std() if len(d) > 1 else 0.0
             z = (d - d.max()) / std if std > 1e-12 else np.zeros_like(d)
+            bonus = None if bonuses is None else bonuses[frame]
+            if bonus is not None and len(p):
+                z = z - weight * np.maximum.reduceat(np.asarray(bonus, np.float64)[order], np.flatnonzero(first))
             self._places.append(p)
             self._z.append(z.astype(np.float32))
 

@@ -22,7 +22,16 @@ import pyarrow.compute as pc
 from vpr.errors import InputError
 from vpr.gallery.store import GalleryVersion
 from vpr.pixels import THUMB_BYTES, mix_differences, pixel_differences, thumbs_from_bytes
-from vpr.sequence import SequenceOptions, SparseCosts, check_frames, dense_costs, search_frames
+from vpr.sequence import (
+    SequenceOptions,
+    SparseCosts,
+    check_frames,
+    contrast_enhance,
+    dense_costs,
+    search_frames,
+    verification_bonus,
+    verified_rows,
+)
 
 # Cells (frames × gallery rows) per step of the full matrix: the scratch distances stay near 16 MB.
 DISTANCE_CELLS = 1 << 22
@@ -38,6 +47,22 @@ class SequenceHit(NamedTuple):
     distance: float  # squared L2 of the frame to that crop
     position: int
     sequence_score: float
+
+
+class Verified(NamedTuple):
+    """One frame's spatially verified candidates (vpr.search.rerank_hits): gallery positions and inliers."""
+
+    positions: np.ndarray
+    inliers: np.ndarray
+
+
+def candidate_bonuses(positions: np.ndarray, verified: Verified | None) -> np.ndarray | None:
+    """Per index candidate of one frame, its verification_bonus among the frame's verified candidates (0
+    for one not verified), or None when the frame was not verified."""
+    if verified is None or not len(verified.positions):
+        return None
+    bonus = dict(zip(np.asarray(verified.positions).tolist(), verification_bonus(verified.inliers).tolist()))
+    return np.array([bonus.get(p, 0.0) for p in positions.tolist()])
 
 
 class GalleryOrder:
@@ -163,29 +188,37 @@ def sequence_city(
     geo: tuple[tuple[float, float], float] | None = None,
     precision: int = 5,
     thumbs: np.ndarray | None = None,
+    verified: list[Verified | None] | None = None,
 ) -> list[list[SequenceHit]]:
     """Per frame (in query order), the top `k` places of this city by sequence score, each as its crop
     nearest to that frame. `geo` ((lat, lng), radius m) limits the predictions to the circle; `precision`
     is the index's (past the full-matrix cap only). `thumbs` (frames × 2,048 uint8, vpr.pixels) adds raw
     pixel differences to the difference matrix (query_thumbs says when): over the full matrix below the
-    cap, over each frame's candidates above it."""
+    cap, over each frame's candidates above it. `verified` (re-ranked sequences, one per frame, None for a
+    frame left unverified) lowers each verified candidate's cell by sequence.verification_weight × its
+    vpr.sequence.verification_bonus."""
     gallery.check_model(model_id)
     queries = np.atleast_2d(np.asarray(descriptors, np.float32))
     check_frames(len(queries))
     if queries.shape[1] != gallery.dim:
         raise InputError(f"descriptor dim {queries.shape[1]}, the gallery holds {gallery.dim}", field="descriptors")
+    if verified is not None and len(verified) != len(queries):
+        raise InputError(f"{len(verified)} frames' verified candidates for {len(queries)} frames", field="verified")
     thumbs = query_thumbs(gallery, thumbs, sequence, len(queries))
     order = gallery_order(gallery)
     if order.places <= sequence.full_matrix_max_places:
-        return _dense(gallery, queries, k, sequence, order, geo, thumbs)
-    return _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs)
+        return _dense(gallery, queries, k, sequence, order, geo, thumbs, verified)
+    return _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs, verified)
 
 
-def _dense(gallery, queries, k, sequence, order, geo, thumbs) -> list[list[SequenceHit]]:
+def _dense(gallery, queries, k, sequence, order, geo, thumbs, verified=None) -> list[list[SequenceHit]]:
     distances = place_distances(gallery, queries, order)
     if thumbs is not None:
         pixels = place_pixel_distances(gallery, thumbs, order)
         distances = mix_differences(distances, pixels, sequence.pixel_weight)
+    if verified is not None:
+        evidence = [None if v is None else (order.place_of[v.positions], v.inliers) for v in verified]
+        distances = verified_rows(contrast_enhance(distances, None), evidence, sequence.verification_weight)
     allowed = None
     if geo is not None:
         inside = gallery.cells.within(geo[0][0], geo[0][1], geo[1])
@@ -211,7 +244,7 @@ def _crop_distances(gallery, query, members) -> np.ndarray:
     return ((rows - query[None, :]) ** 2).sum(axis=1)
 
 
-def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs) -> list[list[SequenceHit]]:
+def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thumbs, verified=None):
     found = gallery.search(
         queries,
         max(k, sequence.candidates),
@@ -220,9 +253,10 @@ def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thum
         radius_m=geo[1] if geo else None,
         precision=precision,
     )
-    places, distances, nearest = [], [], []
-    for row in found:
+    places, distances, nearest, bonuses = [], [], [], []
+    for frame, row in enumerate(found):
         positions = np.array([p for _, p in row], np.int64)
+        bonuses.append(None if verified is None else candidate_bonuses(positions, verified[frame]))
         d = np.array([d for d, _ in row], np.float64)
         p = order.place_of[positions].astype(np.int64) if len(positions) else np.zeros(0, np.int64)
         places.append(p)
@@ -239,7 +273,7 @@ def _sparse(gallery, queries, model_id, k, sequence, order, geo, precision, thum
         for place, distance, position in zip(p.tolist(), d.tolist(), positions.tolist()):
             best.setdefault(place, (distance, position))
         nearest.append(best)
-    costs = SparseCosts(places, distances, order.places)
+    costs = SparseCosts(places, distances, order.places, bonuses, sequence.verification_weight)
     rows = []
     for frame, result in enumerate(search_frames(costs, k, sequence)):
         row = []

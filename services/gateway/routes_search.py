@@ -63,7 +63,8 @@ PARAMETERS = {
     "sequence": (
         "boolean",
         "true: the files are the ordered frames of one drive or video, searched as a sequence (each frame by "
-        "the best line through it and the frames before it; predictions carry sequence_score); not with rerank",
+        "the best line through it and the frames before it; predictions carry sequence_score); with rerank, each "
+        "frame's candidates are spatially verified first and their inliers weigh in the lines",
     ),
     "sequence_length": ("integer", f"frames per sequence window, 1 to {MAX_LENGTH} (default {DEFAULT_LENGTH})"),
     "min_speed": ("number", f"slowest gallery places per frame the sequence follows (default {DEFAULT_MIN_SPEED:g})"),

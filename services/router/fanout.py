@@ -122,9 +122,10 @@ RERANK_QUERIES_PER_CALL = 4
 
 def query_slices(request: shard_pb2.ShardSearchRequest) -> list[shard_pb2.ShardSearchRequest]:
     """The request itself, or, re-ranked with more than RERANK_QUERIES_PER_CALL queries, one request per
-    slice of its queries (their descriptor rows and local features)."""
+    slice of its queries (their descriptor rows and local features). A sequence is never cut: each frame's
+    answer rests on the frames before it."""
     count = request.queries.count
-    if not request.HasField("rerank") or count <= RERANK_QUERIES_PER_CALL:
+    if not request.HasField("rerank") or request.HasField("sequence") or count <= RERANK_QUERIES_PER_CALL:
         return [request]
     row = request.queries.dim * 4
     slices = []

@@ -66,6 +66,13 @@ class SequenceFrames:
             raise InputError("a frame's search must carry the sequence options", field="sequence")
         if search.queries.count != 1:
             raise InputError(f"{search.queries.count} queries in a frame; send one frame at a time", field="queries")
+        if search.HasField("rerank"):
+            # Each frame searches every held frame again: verifying them all would cost up to HELD_FRAMES
+            # re-rankings per frame.
+            raise InputError(
+                "online sequence search does not re-rank; send the frames as one sequence search to re-rank them",
+                field="rerank",
+            )
         now = self.clock()
         self._forget_idle(now)
         options = options_of(search)

@@ -77,13 +77,23 @@ def _search_batch(
 
 
 def _sequence_batch(
-    gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, sequence, thumbs=None
+    gallery: GalleryVersion,
+    queries,
+    model_id: str,
+    options: SearchOptions,
+    sequence,
+    thumbs=None,
+    reranker=None,
+    local=None,
+    extract_missing: bool = True,
 ) -> list:
     """A sequence's frames over this city's order (vpr.sequence_gallery), with their thumbnails where the
-    request carried them (vpr.pixels): one HitList per frame."""
+    request carried them (vpr.pixels), each frame verified first when re-ranked: one HitList per frame."""
     return [
         common_pb2.HitList(hits=[hit_to_proto(hit) for hit in row])
-        for row in sequence_search_city(gallery, queries, model_id, options, sequence, thumbs)
+        for row in sequence_search_city(
+            gallery, queries, model_id, options, sequence, thumbs, reranker, local, extract_missing
+        )
     ]
 
 
@@ -395,18 +405,9 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 else:
                     gallery = await self.ensure_loaded()
                 started = time.perf_counter()
-                search = (
-                    functools.partial(
-                        _sequence_batch,
-                        gallery,
-                        queries,
-                        request.queries.model_id,
-                        options,
-                        sequence,
-                        thumbs_from_proto(request.sequence),
-                    )
-                    if sequence is not None
-                    else functools.partial(self._search, gallery, queries, request.queries.model_id, options, local)
+                thumbs = thumbs_from_proto(request.sequence) if sequence is not None else None
+                search = functools.partial(
+                    self._search, gallery, queries, request.queries.model_id, options, local, sequence, thumbs
                 )
                 results = await asyncio.get_running_loop().run_in_executor(self._executor, search)
                 SEARCH_LATENCY.labels(self.city).observe(time.perf_counter() - started)
@@ -419,14 +420,22 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             results=results, city=self.city, gallery_version=gallery.version, model_id=gallery.model_id
         )
 
-    def _search(self, gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, local) -> list:
+    def _search(
+        self, gallery: GalleryVersion, queries, model_id: str, options: SearchOptions, local, sequence=None, thumbs=None
+    ) -> list:
+        """A search (or, with `sequence`, a sequence search) of this city, in the search thread pool."""
         gallery.check_model(model_id)  # before the re-ranking model loads: the descriptors' error comes first
         preparing = self.preparing(gallery.version)
         if preparing and self._reranker is None:
             # the preparation loads the re-ranking model; waiting here for it would outlast the deadline
             needs_local_features(options, local, len(queries))
-            return _search_batch(gallery, queries, model_id, options)
-        reranker = checked_reranker(options, local, len(queries), lambda: self.reranker(gallery))
+            reranker = None
+        else:
+            reranker = checked_reranker(options, local, len(queries), lambda: self.reranker(gallery))
+        if sequence is not None:
+            return _sequence_batch(
+                gallery, queries, model_id, options, sequence, thumbs, reranker, local, not preparing
+            )
         return _search_batch(gallery, queries, model_id, options, reranker, local, not preparing)
 
     async def Info(self, request, context) -> shard_pb2.ShardInfo:

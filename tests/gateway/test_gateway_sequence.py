@@ -52,7 +52,7 @@ def test_a_sequence_comes_back_frame_by_frame_with_sequence_scores(gw):
         ({"sequence": "true", "sequence_length": "x"}, "sequence_length"),
         ({"sequence": "true", "min_speed": "3", "max_speed": "2"}, "min_speed"),
         ({"sequence": "true", "max_speed": "nan"}, "max_speed"),
-        ({"sequence": "true", "rerank": "on"}, "rerank"),
+        ({"sequence": "true", "ranking": "voting"}, "ranking"),
         ({"sequence": "true", "async": "true"}, "async"),
         ({"sequence": "true", "pixels": "maybe"}, "pixels"),
         ({"sequence": "true", "pixel_weight": "0"}, "pixel_weight"),

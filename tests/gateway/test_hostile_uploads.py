@@ -343,7 +343,7 @@ PARAMETER_CASES = [
     ({"sequence": "true", "min_speed": "inf"}, "min_speed", "allowed"),
     ({"sequence": "true", "max_speed": "-1"}, "max_speed", "allowed"),
     ({"sequence": "true", "min_speed": "fast"}, "min_speed", "not a number"),
-    ({"sequence": "true", "rerank": "on"}, "rerank", "sequence search does not re-rank"),
+    ({"sequence": "true", "ranking": "voting"}, "ranking", "allowed: ranking=distance"),
     ({"sequence": "true", "pixels": "x" * 5000}, "pixels", "allowed: auto, on, off"),
     ({"sequence": "true", "pixel_weight": "nan"}, "pixel_weight", "allowed: more than 0 to 1"),
     ({"cities": "../../etc/passwd"}, "cities", "not a valid city name"),

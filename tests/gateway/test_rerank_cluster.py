@@ -101,6 +101,38 @@ def test_many_reranked_queries_go_to_the_shards_in_slices_and_come_back_in_order
     assert [got[0].item_key for got in served] == [gateway_cluster.items[c][i][0]["key"] for c, i in places]
 
 
+def test_a_re_ranked_sequence_is_verified_in_the_shards_as_the_library_does(gateway_cluster, apis):
+    """Six frames, more than a slice of re-ranked queries: a sequence reaches each shard whole, every frame
+    verified there, and the answers and sequence scores are the local path's."""
+    from vpr.sequence import SequenceOptions
+
+    cluster, local = apis
+    frames = [_query(gateway_cluster, "turin", i) for i in range(6)]
+    sequence = SequenceOptions(length=4)
+    served = cluster.search(frames, k=3, cities=["turin"], sequence=sequence, rerank=True, rerank_k=6)
+    reference = local.search(frames, k=3, cities=["turin"], sequence=sequence, rerank=True, rerank_k=6)
+    plain = local.search(frames, k=3, cities=["turin"], sequence=sequence)
+    for got, want in zip(served, reference):
+        assert [p.item_key for p in got] == [p.item_key for p in want]
+        np.testing.assert_allclose([p.sequence_score for p in got], [p.sequence_score for p in want], atol=1e-3)
+    assert [p[0].item_key for p in served] == [gateway_cluster.items["turin"][i][0]["key"] for i in range(6)]
+    moved = [abs(a.sequence_score - b.sequence_score) for p, q in zip(served, plain) for a, b in zip(p, q)]
+    assert max(moved) > 1e-3  # the verification weighed in
+
+
+def test_gateway_sequence_with_rerank_on(gw):
+    user = gw.user()
+    shots = [gw.query_image("turin", i) for i in (2, 3, 4, 5)]
+    response = gw.search(
+        user, [data for data, _ in shots], num_predictions=3, sequence="true", sequence_length=4, rerank="on"
+    )
+    assert response.status_code == 200, response.text
+    for entry, (_, item) in zip(response.json()["results"], shots):
+        assert entry["predictions"][0]["item_key"] == item["key"]
+        scores = [p["sequence_score"] for p in entry["predictions"]]
+        assert None not in scores and scores == sorted(scores, reverse=True)
+
+
 def test_rerank_changes_the_order_only_through_verification(gateway_cluster, apis):
     """Without re-ranking the same search is ordered by distance and carries no scores."""
     cluster, _ = apis

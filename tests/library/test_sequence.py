@@ -24,8 +24,9 @@ from vpr.sequence import (
     dense_costs,
     line_costs,
     search_frames,
+    verification_bonus,
 )
-from vpr.sequence_gallery import gallery_order, place_distances, sequence_city
+from vpr.sequence_gallery import Verified, gallery_order, place_distances, sequence_city
 
 MODEL = "test-model-32"
 DIM = 32
@@ -416,12 +417,70 @@ def test_segments_written_before_the_seq_column_read_as_unordered(tmp_path):
     assert read["seq"].to_pylist() == [None] and read["key"].to_pylist() == ["a"]
 
 
-def test_search_options_reject_rerank_with_sequence(tmp_path):
+def test_search_options_reject_voting_with_sequence(tmp_path):
     from vpr.search import check_sequence_options
 
+    check_sequence_options(SearchOptions(rerank_k=20))  # re-ranking feeds the lines
     with pytest.raises(InputError) as caught:
-        check_sequence_options(SearchOptions(rerank_k=20))
-    assert caught.value.field == "rerank"
+        check_sequence_options(SearchOptions(ranking="voting"))
+    assert caught.value.field == "ranking"
+
+
+# ---- re-ranked sequences -----------------------------------------------------------------------
+
+
+def test_the_verification_bonus_is_relative_to_the_frames_candidates():
+    assert verification_bonus([40, 40, 40]).tolist() == [0.0, 0.0, 0.0]  # all alike: nothing moves
+    assert verification_bonus([7]).tolist() == [0.0]
+    bonus = verification_bonus([90, 30, 20, 30])
+    assert bonus[0] > 1.5 and bonus[1:].tolist() == [0.0, 0.0, 0.0]
+    # Scale-free: the same shape of inliers at a tenth of the counts moves the places alike.
+    assert verification_bonus([9, 3, 2, 3]) == pytest.approx(bonus)
+
+
+def verified_drive(gallery, frames, truth, rng, wrong_share: float) -> list:
+    """Each frame's top 20 crops from the index, as a verification would score them: the true place's
+    crop far above the rest, except in `wrong_share` of the frames, where a random wrong candidate is."""
+    panos = np.array([int(p[4:]) for p in gallery.items.column("pano_id").to_pylist()])
+    evidence = []
+    for frame, row in enumerate(gallery.search(frames, 20, MODEL)):
+        positions = np.array([p for _, p in row], np.int64)
+        inliers = rng.integers(15, 30, len(positions))
+        right = np.flatnonzero(np.abs(panos[positions] - truth[frame]) == 0)
+        if rng.random() < wrong_share or not len(right):
+            wrong = np.flatnonzero(np.abs(panos[positions] - truth[frame]) > 2)
+            inliers[rng.choice(wrong)] = 120
+        else:
+            inliers[right] = 120
+        evidence.append(Verified(positions, inliers))
+    return evidence
+
+
+@pytest.mark.parametrize("cap", [10_000, 0])  # the full matrix, then top-K candidates from the index
+def test_verified_frames_pull_the_lines_to_the_places_they_single_out(tmp_path, cap):
+    vectors = route(150)
+    gallery = publish_route(GalleryStore(tmp_path), "turin", vectors, 1, np.arange(150), with_seq=True)
+    truth = truth_at(1.0, 60)
+    frames = frames_along(vectors, truth, noise=0.7)  # descriptors alone mostly lose the route at L = 5
+    sequence = SequenceOptions(length=5, full_matrix_max_places=cap, candidates=60)
+    evidence = verified_drive(gallery, frames, truth, np.random.default_rng(3), wrong_share=0.2)
+
+    def r1(rows) -> float:
+        top = [int(gallery.items.item(row[0].position)["pano_id"][4:]) for row in rows]
+        return float(np.mean([abs(p - t) <= 1 for p, t in zip(top[4:], truth[4:])]))
+
+    plain = r1(sequence_city(gallery, frames, MODEL, 1, sequence))
+    verified = r1(sequence_city(gallery, frames, MODEL, 1, sequence, verified=evidence))
+    # A fifth of the frames' verifications point elsewhere; the lines still follow the rest.
+    assert verified >= 0.9 and verified >= plain + 0.3, (plain, verified)
+    # Unverified frames (None) and a weight of 0 leave the plain search as it was.
+    unverified = sequence_city(gallery, frames, MODEL, 1, sequence, verified=[None] * len(frames))
+    assert r1(unverified) == plain
+    weightless = SequenceOptions(length=5, full_matrix_max_places=cap, candidates=60, verification_weight=0)
+    assert r1(sequence_city(gallery, frames, MODEL, 1, weightless, verified=evidence)) == plain
+    with pytest.raises(InputError) as caught:
+        sequence_city(gallery, frames, MODEL, 1, sequence, verified=evidence[:3])
+    assert caught.value.field == "verified"
 
 
 # ---- the manifest's order ----------------------------------------------------------------------

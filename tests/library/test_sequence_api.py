@@ -91,14 +91,30 @@ def test_sequence_options_and_combinations_are_checked(drive):
     api, city, frames, _ = drive
     pixels, _ = frames(1.0, 4)
     with pytest.raises(InputError) as caught:
-        api.search(pixels, cities=[city], sequence=True, rerank=True)
-    assert caught.value.field == "rerank"
+        api.search(pixels, cities=[city], sequence=True, ranking="voting")
+    assert caught.value.field == "ranking"
     with pytest.raises(InputError) as caught:
         api.search(pixels, cities=[city], sequence="yes")
     assert caught.value.field == "sequence"
     with pytest.raises(InputError) as caught:
         api.search([], cities=[city], sequence=True)
     assert caught.value.field == "frames"
+
+
+def test_a_re_ranked_sequence_verifies_each_frame_and_still_follows_the_drive(drive):
+    api, city, frames, _ = drive
+    pixels, truth = frames(1.0, 20)
+    sequence = SequenceOptions(length=8)
+    plain = api.search(pixels, k=3, cities=[city], sequence=sequence)
+    reranked = api.search(pixels, k=3, cities=[city], sequence=sequence, rerank=True, rerank_k=10)
+    full = slice(7, None)
+    assert np.mean([right(places_of(p)[0], t) for p, t in zip(reranked[full], truth[full])]) >= 0.9
+    for predictions in reranked:
+        scores = [p.sequence_score for p in predictions]
+        assert None not in scores and scores == sorted(scores, reverse=True)
+    # The verification entered the lines: the scores moved, and the candidates' features were extracted.
+    assert any(abs(a.sequence_score - b.sequence_score) > 1e-3 for p, q in zip(plain, reranked) for a, b in zip(p, q))
+    assert list((api.store.root / city / "local-features").rglob("*.npz"))
 
 
 def test_cli_search_sequence_json_and_table(drive, tmp_path, capsys):

@@ -211,17 +211,22 @@ def test_sequences_are_kept_apart_and_a_resent_frame_is_idempotent(loop, routes)
         ("same-id", "length", "sequence_id"),  # options changed mid-sequence
         ("no-sequence", "drop", "sequence"),
         ("two-rows", "rows", "queries"),
+        ("re-ranked", "rerank", "rerank"),  # online frames are not verified
     ],
 )
 def test_bad_frames_are_refused_naming_the_field(loop, routes, sequence_id, change, field):
     frames, _ = drive(routes["vectors"]["turin"], 1.0, 2, seed=12)
     if change == "length":
         loop.run(routes["client"].search_frame(frame_request(sequence_id, 0, frames[0])))
-    request = frame_request(sequence_id, 1, frames[1], sequence=SequenceOptions(length=5) if change else None)
+    request = frame_request(
+        sequence_id, 1, frames[1], sequence=SequenceOptions(length=5) if change == "length" else None
+    )
     if change == "drop":
         request.search.ClearField("sequence")
     if change == "rows":
         request.search.CopyFrom(search_request(frames, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions()))
+    if change == "rerank":
+        request.search.rerank.CopyFrom(common_pb2.RerankRequest(k=20))
     with pytest.raises(grpc.aio.AioRpcError) as caught:
         loop.run(routes["client"].search_frame(request))
     assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT

@@ -148,12 +148,17 @@ class ClusterSearcher:
         self.incomplete_queries = 0
 
     def search_sequence(
-        self, descriptors: np.ndarray, options: SearchOptions, sequence, thumbs=None
+        self,
+        descriptors: np.ndarray,
+        options: SearchOptions,
+        sequence,
+        thumbs=None,
+        local: QueryLocalFeatures | None = None,
     ) -> list[list[Prediction]]:
         """The frames as one router request (a sequence is not cut into ROUTER_BATCH slices: each frame's
         answer depends on the frames before it); each shard searches its city's order, with the frames'
-        thumbnails (vpr.pixels) where they were sent."""
-        request = search_request(descriptors, self.embedder.model_id, options, sequence=sequence, thumbs=thumbs)
+        thumbnails (vpr.pixels) where they were sent, and verifies each frame's candidates when re-ranked."""
+        request = search_request(descriptors, self.embedder.model_id, options, local, sequence, thumbs)
         response, complete = until_complete(
             lambda: asyncio.run(self._search(request)), lambda answer: not answer.coverage.failed, self.retry_delays_s
         )

@@ -35,7 +35,7 @@ def search_request(
 ) -> router_pb2.RouterSearchRequest:
     """The router request for `descriptors` (of `model_id`) under `options`; re-ranked requests carry each
     query's local features (`local`, one set per query, checked here); with `sequence`, the descriptors
-    are one sequence's frames in order (vpr.sequence), which does not combine with re-ranking, and
+    are one sequence's frames in order (vpr.sequence; re-ranked, each shard verifies every frame), and
     `thumbs` their thumbnails (vpr.pixels) when the search may use raw pixels. With options.ranking ==
     "voting", the descriptors are the views of `vote_groups` images, equal in count (vpr.voting.equal_runs
     cuts a batch so), and the router votes each image's."""
