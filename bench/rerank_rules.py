@@ -54,6 +54,19 @@ def top1_norm(d, geometry="F", weight=1.0, by="matches", floor=16.0):
     return np.argmax(score, 1)
 
 
+def top1_standout(d, geometry="F", z_min=2.0, fallback=None):
+    """The plain fused winner where its inliers stand out among the query's candidates (standard score
+    ≥ z_min, as vpr.sequence.verification_bonus measures it), else `fallback` (overtake settings
+    (ratio, margin)) or the global first."""
+    inl = d[f"inl_{geometry}"].sum(1).astype(np.float64)
+    fused = np.argmax(inl + (1 - d["dist"] / 2), 1)
+    std = inl.std(1, keepdims=True)
+    z = np.where(std > 1e-9, (inl - inl.mean(1, keepdims=True)) / np.where(std > 1e-9, std, 1.0), 0.0)
+    q = np.arange(len(fused))
+    base = np.zeros(len(fused), int) if fallback is None else top1_overtake(d, geometry, *fallback)
+    return np.where(z[q, fused] >= z_min, fused, base)
+
+
 def evaluate(d, top1) -> dict:
     q = np.arange(len(top1))
     return {
@@ -62,14 +75,17 @@ def evaluate(d, top1) -> dict:
     }
 
 
-def rules() -> dict:
+def rules(geometries=("F", "H")) -> dict:
     out = {"global": lambda d: np.zeros(len(d["dist"]), int)}
-    for g in ("F", "H"):
+    for g in geometries:
         for ratio in (1.0, 1.25, 1.5, 2.0):
             for plus in (0, 3, 6, 10):
                 out[f"overtake {g} x{ratio} +{plus}"] = lambda d, g=g, r=ratio, p=plus: top1_overtake(d, g, r, p)
         for delta in (2, 5, 10):
             out[f"distinct {g} d{delta}"] = lambda d, g=g, x=delta: top1_distinct(d, g, delta=x)
+        for z_min in (1.5, 2.0, 2.5, 3.0, 3.5):
+            out[f"standout {g} z{z_min}"] = lambda d, g=g, z=z_min: top1_standout(d, g, z)
+            out[f"standout {g} z{z_min} else x1.1+6"] = lambda d, g=g, z=z_min: top1_standout(d, g, z, (1.1, 6.0))
         for by in ("matches", "cells"):
             for w in (0.5, 1.0, 2.0):
                 out[f"norm {g} {by} w{w}"] = lambda d, g=g, b=by, w=w: top1_norm(d, g, w, b)
@@ -78,7 +94,8 @@ def rules() -> dict:
 
 def sweep(paths: list[Path]) -> None:
     data = [load(p) for p in paths]
-    table = {name: [evaluate(d, rule(d)) for d in data] for name, rule in rules().items()}
+    dumped = [g for g in ("F", "H") if all(f"inl_{g}" in d for d in data)]
+    table = {name: [evaluate(d, rule(d)) for d in data] for name, rule in rules(dumped).items()}
     glob = np.array([r["r1"] for r in table["global"]])
     print(f"{'rule':<28} {'mean':>6} {'min Δ':>6} {'#<glob':>6} " + " ".join(f"{d['name'][-14:]:>14}" for d in data))
     ranked = sorted(table.items(), key=lambda kv: -np.mean([r["r1"] for r in kv[1]]))
