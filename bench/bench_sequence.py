@@ -16,7 +16,8 @@ spacing (the default speed range, 0.5-2 gallery places per frame). A second tabl
 and 1×: the full matrix (the default up to 5,000 places), the top-100 candidates per frame from the
 index (what a city past the cap gets, without the place contrast), no place contrast, no speed memory
 (vpr.sequence), SeqSLAM's local contrast window
-(radius 10) instead of the whole row, and a narrow speed range (0.8-1.25). ms/frame: the sequence search per frame (embedding excluded),
+(radius 10) instead of the whole row, a narrow speed range (0.8-1.25), and the walk cut into requests of 32
+frames (what a drive sent under the batch limit would get). ms/frame: the sequence search per frame (embedding excluded),
 median of the lengths' runs. JSON goes to var/bench/sequence.json. The data is read from shared/.
 
 Synthetic drives (`--parts drives`, bench/drive_walks.py): city seed 31's route, its 61 panoramas (7
@@ -53,6 +54,7 @@ LENGTHS = (1, 5, 10, 20)
 TOLERANCE = 2  # frames
 SPEEDS = {"1x": None, "2x": "every second frame", "0.5x": "each frame twice"}
 RERANK_K = 20  # the gateway's rerank_candidates and VPR.search's rerank_k
+REQUEST_FILES = 32  # the gateway's max_files_per_request: a batch of images, not a sequence
 WEIGHTS = (0.5, 1.0, 2.0, 4.0)
 
 
@@ -225,6 +227,14 @@ def main() -> None:
         ):
             results, ms = run_sequence(searcher, descriptors, options, sequence)
             variants.append({"pair": pair, "variant": label, "L10": recall_at_1(results, frames, gallery), "ms": ms})
+        # The walk cut into requests of REQUEST_FILES frames, as a client held to a batch's file limit would
+        # send it: each request's lines start afresh.
+        started, results = time.perf_counter(), []
+        for first in range(0, len(descriptors), REQUEST_FILES):
+            results += searcher.search_sequence(descriptors[first : first + REQUEST_FILES], options, SequenceOptions())
+        ms = 1000 * (time.perf_counter() - started) / len(descriptors)
+        label = f"requests of {REQUEST_FILES} frames"
+        variants.append({"pair": pair, "variant": label, "L10": recall_at_1(results, frames, gallery), "ms": ms})
     print()
     print(
         f"R@1 within ±{TOLERANCE} frames, online (frame t scored by frames ≤ t), speeds 0.5-2, whole-row contrast, "

@@ -18,6 +18,7 @@ from services.gateway.forwarded import parse_networks
 from services.settings import MutualTlsSettings
 from vpr.images import DEFAULT_MAX_PIXELS
 from vpr.search import MAX_K
+from vpr.sequence import MAX_FRAMES
 
 ENV_PREFIX = "VPR_GATEWAY_"
 MIB = 1024 * 1024
@@ -77,6 +78,10 @@ class GatewaySettings(MutualTlsSettings):
 
     # Limits.
     max_files_per_request: int = Field(32, ge=1, le=1000)
+    # A sequence's frames go in one request: a drive cut into requests restarts its lines at every cut.
+    max_sequence_files: int = Field(
+        MAX_FRAMES, ge=1, le=MAX_FRAMES, description="frames per request with sequence=true (max_request_bytes holds)"
+    )
     max_file_bytes: int = Field(20 * MIB, ge=1)
     max_request_bytes: int = Field(100 * MIB, ge=1)
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="largest decoded upload (width × height)")

@@ -31,7 +31,9 @@ async def read_form(request: Request, settings: GatewaySettings):
     with the field it concerns, in the same words as our own limits."""
     try:
         return await request.form(
-            max_files=settings.max_files_per_request, max_fields=MAX_FORM_FIELDS, max_part_size=MAX_PART_BYTES
+            max_files=max(settings.max_files_per_request, settings.max_sequence_files),
+            max_fields=MAX_FORM_FIELDS,
+            max_part_size=MAX_PART_BYTES,
         )
     except HTTPException as error:
         if error.status_code != 400:  # 413 from the size limit passes through as it is
@@ -54,8 +56,9 @@ async def read_form(request: Request, settings: GatewaySettings):
 
 
 def too_many_files(settings: GatewaySettings) -> ApiError:
-    limit = settings.max_files_per_request
-    return ApiError(400, f"too many files: at most {limit} per request", field="files")
+    """Both limits, since the form is read before its parameters say whether it is a sequence."""
+    limit, frames = settings.max_files_per_request, settings.max_sequence_files
+    return ApiError(400, f"too many files: at most {limit} per request ({frames} with sequence=true)", field="files")
 
 
 async def values_and_files(

@@ -98,8 +98,11 @@ def _error(status: int) -> dict:
     }
 
 
+# The searches that take sequence=true, whose frames may number up to max_sequence_files.
+SEQUENCE_PATHS = {"/api/v1/search", "/api/v1/searchengine/search/uploadAndProcessSet"}
+
+
 def describe_truthfully(schema: dict, public_routes: set[tuple[str, str]], settings: GatewaySettings) -> dict:
-    max_files = settings.max_files_per_request
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     components.pop("HTTPValidationError", None)
     components.pop("ValidationError", None)
@@ -128,9 +131,12 @@ def describe_truthfully(schema: dict, public_routes: set[tuple[str, str]], setti
                 success = next(code for code in responses if code.startswith("2"))
                 responses[success]["content"] = CONTENT[(method, path)]
             form = operation.get("requestBody", {}).get("content", {}).get("multipart/form-data", {})
+            max_files = settings.max_files_per_request
+            if path in SEQUENCE_PATHS:  # searching.read_uploads: a sequence's own limit
+                max_files = max(max_files, settings.max_sequence_files)
             for field in form.get("schema", {}).get("properties", {}).values():
                 if field.get("type") == "array" and field.get("items", {}).get("format") == "binary":
-                    field.update(minItems=1, maxItems=max_files)  # forms.read_uploads: 1..max files
+                    field.update(minItems=1, maxItems=max_files)  # searching.read_uploads: 1..max files
                 elif "type" in field:  # searching.parse_search_params: empty counts as absent, the last one wins
                     value = {"anyOf": [{"type": field.pop("type")}, EMPTY]}
                     field["anyOf"] = [*value["anyOf"], {"type": "array", "items": value}]

@@ -62,7 +62,8 @@ PARAMETERS = {
     ),
     "sequence": (
         "boolean",
-        "true: the files are the ordered frames of one drive or video, searched as a sequence (each frame by "
+        "true: the files are the ordered frames of one drive or video (up to the gateway's max_sequence_files, "
+        "1000 by default), searched as a sequence (each frame by "
         "the best line through it and the frames before it; predictions carry sequence_score); with rerank, each "
         "frame's candidates are spatially verified first and their inliers weigh in the lines",
     ),
@@ -123,7 +124,7 @@ async def search(request: Request, principal: CallerDep, gateway: GatewayDep):
     asynchronous = (values.get("async", [""])[-1] or "").strip().lower()
     if asynchronous not in ("", "0", "1", "true", "false", "on", "off", "yes", "no"):
         raise ApiError(400, f"{asynchronous!r} is not allowed; allowed: true, false", field="async")
-    uploads = await read_uploads(files, gateway.settings)
+    uploads = await read_uploads(files, gateway.settings, params.sequence is not None)
     if asynchronous in ("1", "true", "on", "yes"):
         if params.sequence is not None:  # a job answers image by image; a sequence's frames go together
             raise ApiError(400, "a sequence search runs synchronously; allowed: async=false", field="async")
@@ -167,7 +168,7 @@ async def upload_and_process_set(request: Request, principal: CallerDep, gateway
         if int(uid) != principal.user_id:
             raise ApiError(403, f"uid {uid} is not the owner of this API key", field="uid")
     params = parse_search_params(values, gateway.settings)
-    uploads = await read_uploads(files, gateway.settings)
+    uploads = await read_uploads(files, gateway.settings, params.sequence is not None)
     params = with_tot_q(params, values.get("tot_q", [""])[-1], len(uploads))
     entries, latency, _ = await run_search(gateway, principal, uploads, params, "thesis")
     return JSONResponse([thesis_entry(entry) for entry in entries], headers={"Server-Timing": _server_timing(latency)})

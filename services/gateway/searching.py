@@ -304,16 +304,18 @@ class Upload:
     field: str  # "files[2]": where the client put it, for error messages
 
 
-async def read_uploads(files: list[tuple[str, object]], settings) -> list[Upload]:
-    """(form field, UploadFile) pairs -> checked uploads. Sizes first, then the library's decoder
-    (pixel limit, allowed formats), so a bad file is refused before it costs the cluster anything."""
+async def read_uploads(files: list[tuple[str, object]], settings, sequence: bool = False) -> list[Upload]:
+    """(form field, UploadFile) pairs -> checked uploads: at most max_files_per_request, or a `sequence`'s
+    max_sequence_files. Sizes first, then the library's decoder (pixel limit, allowed formats), so a bad
+    file is refused before it costs the cluster anything."""
     if not files:
         raise ApiError(
             400,
             f"no image uploaded; send 1 to {settings.max_files_per_request} files as multipart form fields",
             field="files",
         )
-    if len(files) > settings.max_files_per_request:  # several file fields together (the form counts each)
+    limit = settings.max_sequence_files if sequence else settings.max_files_per_request
+    if len(files) > limit:  # several file fields together (the form counts each)
         raise too_many_files(settings)
     uploads = []
     for index, (name, upload) in enumerate(files):

@@ -70,6 +70,29 @@ def test_bad_sequence_parameters_name_the_field(gw, params, field):
     assert response.json()["error"]["field"] == field
 
 
+@pytest.mark.parametrize("endpoint", ["/api/v1/search", "/api/v1/searchengine/search/uploadAndProcessSet"])
+def test_a_sequence_may_hold_more_files_than_a_batch_of_images(gw, endpoint):
+    """max_sequence_files (8 here) over max_files_per_request (4): a drive is not cut into requests."""
+    user = gw.user()
+    limit, frames_limit = gw.settings.max_files_per_request, gw.settings.max_sequence_files
+    assert frames_limit > limit
+    shots = frames(gw, range(frames_limit))
+    files = [("files", (f"f{i}.jpg", data, "image/jpeg")) for i, (data, _) in enumerate(shots)]
+    headers = user.headers
+    answered = gw.client.post(endpoint, data={"sequence": "true"}, files=files, headers=headers)
+    assert answered.status_code == 200, answered.text
+    body = answered.json()
+    entries = body["results"] if endpoint == "/api/v1/search" else body
+    assert len(entries) == frames_limit
+    for many, sequence in ((files[: limit + 1], "false"), (files + files[:1], "true")):
+        refused = gw.client.post(endpoint, data={"sequence": sequence}, files=many, headers=headers)
+        assert refused.status_code == 400 and refused.json()["error"]["field"] == "files", refused.text
+        assert f"at most {limit} per request ({frames_limit} with sequence=true)" in refused.json()["error"]["message"]
+    schema = gw.client.get("/openapi.json").json()["paths"][endpoint]["post"]["requestBody"]["content"]
+    fields = schema["multipart/form-data"]["schema"]["properties"]
+    assert max(f.get("maxItems", 0) for f in fields.values()) == frames_limit
+
+
 def test_the_openapi_schema_documents_the_sequence_parameters(gw):
     schema = gw.client.get("/openapi.json").json()
     body = schema["paths"]["/api/v1/search"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]

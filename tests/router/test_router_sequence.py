@@ -147,6 +147,36 @@ def test_bad_sequences_are_refused_naming_the_field(loop, routes, sequence, fiel
     assert error_field(caught.value) == field
 
 
+def test_a_sequences_deadlines_grow_with_its_frames():
+    from vpr.cluster.requests import RERANK_SECONDS_PER_QUERY, SEQUENCE_SECONDS_PER_FRAME, deadline_s
+
+    rows = unit_rows(np.random.default_rng(0), 50)
+    single = search_request(rows, MODEL_ID, SearchOptions(k=3))
+    sequence = search_request(rows, MODEL_ID, SearchOptions(k=3), sequence=SequenceOptions())
+    assert deadline_s(2.0, single) == 2.0
+    assert deadline_s(2.0, sequence) == pytest.approx(2.0 + 50 * SEQUENCE_SECONDS_PER_FRAME)
+    sequence.rerank.k = 20  # a re-ranked sequence gets both allowances
+    assert deadline_s(2.0, sequence) == pytest.approx(
+        2.0 + 50 * (SEQUENCE_SECONDS_PER_FRAME + RERANK_SECONDS_PER_QUERY)
+    )
+
+
+def test_a_request_past_the_message_limit_is_refused_before_it_is_sent():
+    from vpr.cluster.requests import check_request_size
+    from vpr.errors import InputError
+
+    request = search_request(unit_rows(np.random.default_rng(0), 50), MODEL_ID, SearchOptions(k=3))
+    check_request_size(request, limit=request.ByteSize())
+    with pytest.raises(InputError) as caught:
+        check_request_size(request, limit=request.ByteSize() - 1)
+    assert caught.value.field == "files" and "50 images" in caught.value.message
+    assert "rerank=off" not in caught.value.message
+    request.rerank.k = 20
+    with pytest.raises(InputError) as caught:
+        check_request_size(request, limit=100)
+    assert "local features" in caught.value.message and "rerank=off" in caught.value.message
+
+
 def test_the_cache_keeps_sequences_apart_from_single_frames_and_each_other():
     from services.router.cache import cache_key
 

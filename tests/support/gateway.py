@@ -247,6 +247,7 @@ def gateway_settings(cluster: Cluster, database_url: str, storage: Path, **overr
         login_rate_window_s=60,
         key_rate_limit=100_000,
         max_files_per_request=4,
+        max_sequence_files=8,
         max_file_bytes=1_000_000,
         max_request_bytes=2_000_000,
         max_pixels=1_000_000,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vpr.cluster.channels import DEFAULT_MAX_MESSAGE_BYTES
 from vpr.errors import InputError
 from vpr.search import QueryLocalFeatures, SearchOptions, check_sequence_options, needs_local_features
 from vpr.sequence import SequenceOptions, check_frames
@@ -22,6 +23,10 @@ from vpr.wire import descriptors_to_proto, rerank_to_proto, sequence_to_proto
 # share its cores; so each deadline on a re-ranked request's path grows by this much per query
 # (bench/bench_router.py and the gateway's batch tests show what a fixed deadline did to such batches).
 RERANK_SECONDS_PER_QUERY = 0.5
+# A sequence's frames are searched together, each against the city's whole order (the full matrix, with
+# pixels every thumbnail), so its deadlines grow by about the most one frame costs at the full-matrix cap
+# (bench/bench_sequence_scale.py --thumbs) per frame.
+SEQUENCE_SECONDS_PER_FRAME = 0.1
 
 
 def search_request(
@@ -57,9 +62,26 @@ def search_request(
     if options.geo_filter:
         (lat, lng), radius_m = options.geo_filter
         request.circle.CopyFrom(common_pb2.GeoCircle(lat=lat, lng=lng, radius_m=radius_m))
+    check_request_size(request)
     return request
 
 
+def check_request_size(request: router_pb2.RouterSearchRequest, limit: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+    """InputError (field files) for a request no tier would accept: over the cluster's gRPC message limit
+    (a long re-ranked sequence: each frame's local features travel with it), said before it is sent."""
+    size = request.ByteSize()
+    if size > limit:
+        features = " and local features" if request.HasField("rerank") else ""
+        raise InputError(
+            f"the descriptors{features} of these {request.queries.count} images come to {size / 2**20:.1f} MiB, "
+            f"over the cluster's {limit / 2**20:.0f} MiB message limit; send fewer files"
+            + (" or rerank=off" if features else ""),
+            field="files",
+        )
+
+
 def deadline_s(base_s: float, request: router_pb2.RouterSearchRequest) -> float:
-    """`base_s` plus the re-rank allowance of `request` (none when it is not re-ranked)."""
-    return base_s + (RERANK_SECONDS_PER_QUERY * request.queries.count if request.HasField("rerank") else 0.0)
+    """`base_s` plus the allowances of `request`: per re-ranked query, and per frame of a sequence."""
+    count = request.queries.count
+    rerank = RERANK_SECONDS_PER_QUERY * count if request.HasField("rerank") else 0.0
+    return base_s + rerank + (SEQUENCE_SECONDS_PER_FRAME * count if request.HasField("sequence") else 0.0)
