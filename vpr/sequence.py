@@ -87,7 +87,8 @@ DEFAULT_PIXEL_WEIGHT = 0.25
 # single image's would be (vpr.rerank), and a verified place's enhanced difference drops by this weight ×
 # its inliers' standard score among the frame's verified candidates (verification_bonus). One frame's
 # verification is often wrong on repetitive structure, so it only tilts the rows; the line search still
-# needs the frames around it to agree. Chosen on the suite of bench/bench_sequence.py --rerank.
+# needs the frames around it to agree. Chosen on the rows of bench/bench_sequence.py --rerank and
+# bench/bench_sequence_tiny.py --rerank (Gardens Point walks, tiny frames and synthetic drives).
 DEFAULT_VERIFICATION_WEIGHT = 1.0
 MAX_LENGTH = 100
 TRACKED_LINES = 10  # past the cap, each frame's best lines carried on to the next frame's end places
