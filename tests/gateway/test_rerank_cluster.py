@@ -271,6 +271,17 @@ def test_a_shard_still_preparing_answers_at_once_unverified_and_those_follow_the
         assert all(p.verified is False and p.inliers is None for p in predictions if p.city == "turin")
         assert all(p.verified and p.inliers is not None for p in predictions if p.city == "milan")
         assert predictions[0].item_key == gateway_cluster.items["turin"][5][0]["key"]
+        # A re-ranked sequence meanwhile is the plain one: its frames stay unverified, nothing is extracted.
+        from vpr.sequence import SequenceOptions
+
+        frames = [_query(gateway_cluster, "turin", i) for i in range(4)]
+        sequence = SequenceOptions(length=4)
+        waiting = mixed.search(frames, k=3, cities=["turin"], sequence=sequence, rerank=True, rerank_k=6)
+        unverified = mixed.search(frames, k=3, cities=["turin"], sequence=sequence)
+        assert [[(p.item_key, p.sequence_score) for p in row] for row in waiting] == [
+            [(p.item_key, p.sequence_score) for p in row] for row in unverified
+        ]
+        assert not list((fresh / "turin" / "local-features").rglob("*.npz"))
 
         gate.set()
         turin.servicer.wait_local_features(timeout_s=120)
