@@ -584,16 +584,19 @@ def prediction_dict(
 def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], saved_queries: dict[int, str]) -> list:
     """One entry per query: {"query", "no_match", "predictions", "coverage", "gallery_versions", "verification",
     "views"} (no_match: None for an uncalibrated model; verification: counts of verified and unverified
-    predictions when re-ranking was asked, else None; views: how many views voted, with ranking=voting)."""
+    predictions when re-ranking was asked, else None; views: how many views voted, with ranking=voting). A
+    re-ranked sequence's predictions are ranked by their lines, which verification only fed: they carry no
+    verification of their own (None), as in the library."""
     entries = []
     for index, hits in enumerate(outcome.results):
+        rerank = outcome.rerank and not any(hit.sequenced for hit in hits)
         scores = hit_confidences(hits, outcome.calibration)
         query = {"id": index, "name": outcome.queries[index].name, "url": saved_queries.get(index)}
         gps = outcome.exif_gps[index] if index < len(outcome.exif_gps) else None
         if gps:
             query["exif_gps"] = {"lat": gps[0], "lng": gps[1]}
         predictions = [
-            prediction_dict(rank, hit, score, saved.get((index, rank)), outcome.rerank)
+            prediction_dict(rank, hit, score, saved.get((index, rank)), rerank)
             for rank, (hit, score) in enumerate(zip(hits, scores), start=1)
         ]
         verified = sum(1 for p in predictions if p["verified"])
@@ -604,9 +607,7 @@ def shape_results(outcome: SearchOutcome, saved: dict[tuple[int, int], str], sav
                 "predictions": predictions,
                 "coverage": outcome.coverage,
                 "gallery_versions": outcome.gallery_versions,
-                "verification": (
-                    {"verified": verified, "unverified": len(predictions) - verified} if outcome.rerank else None
-                ),
+                "verification": ({"verified": verified, "unverified": len(predictions) - verified} if rerank else None),
                 # ranking=voting: the views that voted (predictions then in vote order); None: distance order
                 "views": outcome.views[index] if outcome.views else None,
             }

@@ -131,6 +131,9 @@ def test_gateway_sequence_with_rerank_on(gw):
         assert entry["predictions"][0]["item_key"] == item["key"]
         scores = [p["sequence_score"] for p in entry["predictions"]]
         assert None not in scores and scores == sorted(scores, reverse=True)
+        # Ranked by their lines, not by verification: no per-prediction verification to claim either way.
+        assert entry["verification"] is None
+        assert all(p["verified"] is None and p["rerank_score"] is None for p in entry["predictions"])
 
 
 def test_rerank_changes_the_order_only_through_verification(gateway_cluster, apis):
