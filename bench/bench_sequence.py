@@ -66,14 +66,10 @@ def frame_features(api, paths: list[str]) -> tuple[np.ndarray, QueryLocalFeature
     return descriptors, QueryLocalFeatures(local, reranker.extractor.settings_id)
 
 
-def retimed_local(local: QueryLocalFeatures | None, speed: str) -> QueryLocalFeatures | None:
-    if local is None:
-        return None
-    if speed == "2x":
-        return local._replace(features=local.features[::2])
-    if speed == "0.5x":
-        return local._replace(features=[f for f in local.features for _ in range(2)])
-    return local
+def retimed_local(local: QueryLocalFeatures, frames: np.ndarray, speed: str) -> QueryLocalFeatures:
+    """The frames' local features at another pace, frame for frame as `retimed` gives their descriptors."""
+    order, _ = retimed(np.arange(len(local.features)), frames, speed)
+    return local._replace(features=[local.features[i] for i in order])
 
 
 def rerank_columns(row: dict, searcher, d, options, local, truth, gallery, thumbs=None) -> None:
@@ -210,7 +206,7 @@ def main() -> None:
                 timings.append(ms)
             if args.rerank:
                 rd, _ = retimed(reranked_descriptors, frames, speed)
-                rerank_columns(row, searcher, rd, options, retimed_local(local, speed), truth, gallery)
+                rerank_columns(row, searcher, rd, options, retimed_local(local, frames, speed), truth, gallery)
             rows.append(row)
             print(
                 f"{pair:<26} {speed:>4} single {row['single']:.3f}  "

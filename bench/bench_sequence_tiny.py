@@ -82,7 +82,7 @@ def main() -> None:
                         row[f"{mode}_L{length}"] = recall_at_1(results, truth, gallery)
                 if args.rerank:
                     rd, _ = retimed(reranked_all, frames, speed)
-                    local = retimed_local(local_all, speed)
+                    local = retimed_local(local_all, frames, speed)
                     rerank_columns(row, searcher, rd, options, local, truth, gallery, thumbs)
                 rows.append(row)
                 print(
