@@ -34,8 +34,9 @@ from bench_suite import RADIUS_M, query_pixels, read_queries, suite_conditions  
 
 from vpr.api import VPR  # noqa: E402
 from vpr.datasets import read_images  # noqa: E402
+from vpr.forward import build_forward  # noqa: E402
 from vpr.geo import haversine_m  # noqa: E402
-from vpr.images import decode_image  # noqa: E402
+from vpr.images import decode_image, resize_long_side  # noqa: E402
 from vpr.models import fit_projection, load_model  # noqa: E402
 from vpr.multiscale import DEFAULT_LONG_SIDES, combine_scales  # noqa: E402
 from vpr.training.compact import unprojected  # noqa: E402
@@ -45,22 +46,42 @@ from vpr.training.synthetic_data import training_cities  # noqa: E402
 class Unprojected:
     """Pre-projection descriptors at every long side, (S, D) per image, cached on disk by image and degradation."""
 
+    SAVE_EVERY = 200  # new rows between saves: a run stopped by its time budget keeps what it embedded
+
     def __init__(self, model, cache: Path):
         self.model, self.path = model, cache
         self.rows: dict[str, np.ndarray] = dict(np.load(cache)) if cache.exists() else {}
+        self.unsaved = 0
+        self.forward = None  # a model without a projection serves its unprojected rows: ONNX Runtime's are 3× faster
 
     def __call__(self, path: str, degrade: str | None = None) -> np.ndarray:
         key = f"{path}|{degrade or ''}"
         if key not in self.rows:
             pixels = query_pixels(path, degrade) if degrade else decode_image(path).pixels
-            self.rows[key] = unprojected(self.model, pixels)
+            self.rows[key] = self.embed(pixels)
+            self.unsaved += 1
+            if self.unsaved >= self.SAVE_EVERY:
+                self.save()
         return self.rows[key]
+
+    def embed(self, pixels: np.ndarray) -> np.ndarray:
+        """(S, D): each long side's descriptor before any projection, as vpr.training.compact.unprojected."""
+        if self.model.projection is not None:
+            return unprojected(self.model, pixels)
+        if self.forward is None:
+            cache = self.path.parent / "onnx-cache"
+            self.forward = build_forward("onnxruntime", self.model, threads=torch.get_num_threads(), cache_dir=cache)
+        return np.concatenate([self.forward.run(resize_long_side(pixels, side)[None]) for side in DEFAULT_LONG_SIDES])
 
     def many(self, paths, degrade=None) -> np.ndarray:
         return np.stack([self(path, degrade) for path in paths])
 
     def save(self) -> None:
-        np.savez(self.path, **self.rows)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.with_name(self.path.stem + ".partial.npz")  # replaced whole: never half-written
+        np.savez(partial, **self.rows)
+        partial.replace(self.path)
+        self.unsaved = 0
 
 
 def project(rows: np.ndarray, projection) -> np.ndarray:

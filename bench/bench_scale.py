@@ -426,10 +426,19 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("var/bench/projection"))
     parser.add_argument("--out", type=Path, default=Path("var/bench/scale"))
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument(
+        "--inputs-only",
+        action="store_true",
+        help="Render and embed what the scale benchmarks share into --cache, and stop (bench/run_all.py's first step).",
+    )
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     faiss.omp_set_num_threads(1)
+    began = time.monotonic()
     space, *rest = inputs(args.cache, args.data, args.space)
+    if args.inputs_only:
+        print(f"inputs ready in {args.cache} ({time.monotonic() - began:.0f} s)")
+        return
     sizes = [int(size) for size in args.sizes.split(",")] + ([COUNTRY_SIZE] if args.country else [])
     report = []
     for size in sizes:  # the JSON after every size: the 10^7 point comes last and takes the longest

@@ -33,14 +33,18 @@ class Bench:
     country_budget_s: float = 0.0
 
 
-# Budgets are a little over what each took on the 2-core machine of the README's figures.
+# Budgets are a little over what each took on the 2-core machine of the README's figures. The first
+# step renders and embeds the training cities and Gardens Point that the scale benchmarks share (from
+# nothing, most of the run), so each later budget times its own benchmark; the distractors' includes
+# rendering and embedding the suite's synthetic galleries the first time, the gateway's the demo gallery.
 BENCHES = (
+    Bench("inputs", ("bench/bench_scale.py", "--inputs-only"), 2400),
     Bench("store", ("bench/bench_store.py",), 600),
-    Bench("distractors", ("bench/bench_distractors.py",), 600),
+    Bench("distractors", ("bench/bench_distractors.py",), 1200),
     Bench("scale", ("bench/bench_scale.py",), 1200, ("--country",), 3 * 3600),
     Bench("milvus", ("bench/bench_milvus.py", "--sizes", "10000", "--milvus-index", "IVF_SQ8,FLAT"), 600),
     Bench("embedder", ("bench/bench_embedder.py", "--rounds", "1", "--skip-r1"), 600),
-    Bench("gateway", ("bench/bench_gateway.py",), 900),
+    Bench("gateway", ("bench/bench_gateway.py",), 1500),
 )
 
 
