@@ -12,7 +12,9 @@ bench/distractors.py's generator, and its 200 queries copied from distractors at
 from its match. Spaces, each 768-d and fitted as `vpr compact` fits it (on the training cities): PCA with
 each component divided by its eigenvalue to the power w / 2, for each fraction w of a whitening (0: plain
 PCA, 1: whitening). Codes: `pq<B>`, B bytes of 8-bit PQ of the residuals (new_index's sub-quantisers), alone
-or after an OPQ rotation (faiss's OPQMatrix) for `opq<B>`, with the lists new_index gives a city of N. Each
+or after an OPQ rotation (faiss's OPQMatrix) for `opq<B>`, or `pqx<B>`, the same PQ of the rows themselves
+(no residuals, so no per-list table: faiss's IVF-PQ of residuals holds lists × 2^8 × sub-quantisers floats
+precomputed), with the lists new_index gives a city of N. Each
 (nprobe, re-scored × k) cell's time is faiss's search at that nprobe plus the exact re-scoring of that many
 candidates, one query at a time, one thread.
 Prints one table per space and code, and the cheapest cell that reaches 0.90 and 0.95; writes JSON and a
@@ -57,11 +59,13 @@ def spaces(fit: np.ndarray, whitenings: list[str]) -> dict[str, Space]:
 def coded(code: str, count: int, dim: int) -> faiss.Index:
     """An untrained index of `code` for a city of `count` rows: new_index's IVF-PQ of `pq<bytes>`, or the
     same behind an OPQ rotation for `opq<bytes>`."""
-    found = re.fullmatch(r"(o?)pq([1-9][0-9]*)", code)
+    found = re.fullmatch(r"(o?)pq(x?)([1-9][0-9]*)", code)
     if found is None:
-        raise SystemExit(f"unknown code {code!r}; allowed: pq<bytes> or opq<bytes>, such as pq64 or opq64")
-    rotated, size = found[1] == "o", int(found[2])
-    index = new_index("ivf-pq", count, dim, pq_bytes=size)
+        raise SystemExit(
+            f"unknown code {code!r}; allowed: pq<bytes>, pqx<bytes> or opq<bytes>, such as pq64, pqx64 or opq64"
+        )
+    rotated, raw, size = found[1] == "o", found[2] == "x", int(found[3])
+    index = new_index("ivf-pq", count, dim, pq_bytes=size, pq_residual=not raw)
     # the rotation's blocks are the code's sub-quantisers, which new_index may make fewer than `size`
     return faiss.IndexPreTransform(faiss.OPQMatrix(dim, index.pq.M), index) if rotated else index
 

@@ -3,6 +3,7 @@ exact, IVF-PQ included (re-scored from the stored vectors), so cities of any ind
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import pytest
 
@@ -116,3 +117,21 @@ def test_filling_an_index_says_how_far_along_it_is(caplog):
     assert said[0] == "ivf-flat index of 3000 rows: training on 3000 of them"
     filled = [line for line in said if " rows in, " in line]
     assert len(filled) == 10 and filled[-1].startswith("ivf-flat index: 3000 of 3000 rows in")
+
+
+def test_ivf_pq_codes_of_the_rows_themselves_hold_no_per_list_table():
+    """Residual codes make faiss precompute lists × 2^8 × sub-quantisers floats (1.66 GB at 10^7 crops,
+    held twice while a hot swap has both versions open); codes of the rows themselves need none."""
+    rows = unit_rows(np.random.default_rng(1), 4000, 32)
+    built = {}
+    for residual in (True, False):
+        made = index.new_index("ivf-pq", len(rows), 32, pq_bytes=8, pq_residual=residual)
+        made.train(rows)
+        made.add(rows)
+        made.nprobe = made.nlist
+        built[residual] = made
+    assert built[True].by_residual and not built[False].by_residual
+    assert built[True].precomputed_table.size() > 0 and built[False].precomputed_table.size() == 0
+    exact = faiss.knn(rows[:50], rows, 1)[1][:, 0]
+    candidates = built[False].search(rows[:50], 20)[1]  # the codes' order, before any exact re-scoring
+    assert np.mean([e in c for e, c in zip(exact, candidates)]) >= 0.9

@@ -48,6 +48,7 @@ EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
 # ranking lost neighbours that only re-scoring many times k found again (bench/bench_quantiser.py --codes
 # pq64,pq96,pq128 at 10^6)
 PQ_BYTES = 128
+PQ_RESIDUAL = True
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
 SCAN_ROWS = 1 << 16  # rows per faiss.knn call in an exact scan: bounds the gathered copy of a filtered scan
@@ -94,9 +95,12 @@ def _gathered_distances(queries: np.ndarray, positions: np.ndarray, found: np.nd
     return np.where(found, np.maximum(norms - 2 * dot, 0), np.inf).astype(np.float32)
 
 
-def new_index(index_type: str, count: int, dim: int, pq_bytes: int = PQ_BYTES) -> faiss.Index:
+def new_index(
+    index_type: str, count: int, dim: int, pq_bytes: int = PQ_BYTES, pq_residual: bool = PQ_RESIDUAL
+) -> faiss.Index:
     """An empty faiss index of `index_type` sized for `count` rows (not yet trained); an IVF-PQ code has
-    the most sub-quantisers up to `pq_bytes` that divide `dim`."""
+    the most sub-quantisers up to `pq_bytes` that divide `dim`, and codes each row's residual from its
+    list's centroid when `pq_residual`, else the row itself."""
     check_index_type(index_type)
     if index_type == "flat":
         return faiss.IndexFlatL2(dim)
@@ -112,7 +116,9 @@ def new_index(index_type: str, count: int, dim: int, pq_bytes: int = PQ_BYTES) -
     sub = next(m for m in range(min(pq_bytes, dim), 0, -1) if dim % m == 0)
     # PQ codebooks are k-means with 2^nbits centroids: keep ≥ 39 training points per centroid.
     nbits = max(1, min(8, int(math.log2(max(2, count // 39)))))
-    return faiss.IndexIVFPQ(quantizer, dim, nlist, sub, nbits)
+    index = faiss.IndexIVFPQ(quantizer, dim, nlist, sub, nbits)
+    index.by_residual = pq_residual
+    return index
 
 
 def training_rows(index: faiss.Index, count: int) -> int:
