@@ -48,6 +48,8 @@ EF_SEARCH_BY_PRECISION = (16, 32, 64, 128, 256, 512)
 # ranking lost neighbours that only re-scoring many times k found again (bench/bench_quantiser.py --codes
 # pq64,pq96,pq128 at 10^6)
 PQ_BYTES = 128
+# codes of each row's residual from its list's centroid: the presets were chosen, and the 10^7 point
+# measured, with them. Codes of the rows themselves need no per-list table (bench/bench_quantiser.py pqx<B>).
 PQ_RESIDUAL = True
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
