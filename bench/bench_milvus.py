@@ -1,6 +1,7 @@
 """The shard beside Milvus Lite (issue 12): the same vectors, the same queries, at equal 10-recall@10.
 
     .venv/bin/python bench/bench_milvus.py [--sizes 10000,100000[,1000000]] [--milvus-index IVF_FLAT,IVF_SQ8,FLAT]
+                                           [--nprobes 1,2,...,256] [--repeats 2]
                                            [--cache var/bench/projection] [--out var/bench/scale]
                                            [--report var/bench/milvus]
 
@@ -21,7 +22,11 @@ queries one at a time (batch 1) and 16 at a time (queries/s: the best of two pas
 and for Milvus Lite what opening the collection, loading its index and one search add to a fresh process,
 plus any child process's (it starts none); what the insert left in this process is reported beside it.
 At each shard preset, the Milvus setting within ±0.01 of its recall that answers fastest (batch 1 and 16
-each), and the shard / Milvus ratio of queries per second.
+each), and the shard / Milvus ratio of queries per second. A preset can overshoot every Milvus setting
+near its recall (a small city's lists probed almost all), so a second table asks it the other way, as
+ANN benchmarks do: at each recall target, each system's fastest setting that reaches it, and the ratio.
+Milvus Lite answers about 1 query/s one at a time at 10^6 crops: `--nprobes` and `--repeats` trim its sweep,
+and `--batch1-queries` times its batch 1 on the first queries only (its recall is always over them all).
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ BATCH = 16
 INSERT_ROWS = 4096  # rows per insert call: 21 MB of 1280-d float32
 COLLECTION = "scale"
 RECALL_TOLERANCE = 0.01
+RECALL_TARGETS = (0.90, 0.95, 0.98, 0.99)
 REPEATS = 2
 NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
@@ -192,7 +198,7 @@ def milvus_side(size: int, args, space, generator, frames, queries, exact_p, ind
     segments = segment_rows(path)
     built = anonymous_rss() - before  # with what the insert left behind: see loaded_memory
     rows = []
-    for nprobe in (None,) if index_type == "FLAT" else [n for n in NPROBES if n <= nlist]:
+    for nprobe in (None,) if index_type == "FLAT" else [n for n in args.nprobes if n <= nlist]:
         search_params = {"metric_type": "L2", "params": {} if nprobe is None else {"nprobe": nprobe}}
 
         def search(chunk, search_params=search_params):
@@ -202,9 +208,10 @@ def milvus_side(size: int, args, space, generator, frames, queries, exact_p, ind
             return [[int(hit["id"]) for hit in hits] for hits in answer]
 
         timed(search, queries[:BATCH], 1, 1)  # warm
-        repeats = 1 if nprobe is None else REPEATS  # FLAT's pass takes minutes at 10^5
-        qps1, found = timed(search, queries, 1, repeats)
+        repeats = 1 if nprobe is None else args.repeats  # FLAT's pass takes minutes at 10^5
         qps16, _ = timed(search, queries, BATCH, repeats)
+        found = [ids for start in range(0, len(queries), BATCH) for ids in search(queries[start : start + BATCH])]
+        qps1, _ = timed(search, queries[: args.batch1_queries], 1, repeats)
         settings = index_type if nprobe is None else f"{index_type} nlist {nlist} nprobe {nprobe}"
         rows.append(
             {
@@ -286,6 +293,22 @@ def matches(shard_rows: list[dict], milvus_rows: list[dict]) -> list[dict]:
     return out
 
 
+def at_targets(shard_rows: list[dict], milvus_rows: list[dict]) -> list[dict]:
+    """Per recall target and batch size, each system's fastest setting reaching the target, and the ratio."""
+    out = []
+    for target in RECALL_TARGETS:
+        for key in ("batch1", f"batch{BATCH}"):
+            row = {"target": target, "batch": key}
+            for name, rows in (("shard", shard_rows), ("milvus", milvus_rows)):
+                reaching = [r for r in rows if r["10_recall@10"] >= target]
+                best = max(reaching, key=lambda r: r[f"qps_{key}"]) if reaching else None
+                row[name] = None if best is None else {k: best[k] for k in ("settings", "10_recall@10", f"qps_{key}")}
+            if row["shard"] and row["milvus"]:
+                row["ratio"] = row["shard"][f"qps_{key}"] / row["milvus"][f"qps_{key}"]
+            out.append(row)
+    return out
+
+
 def measure(size: int, args, space, generator, match, frames) -> dict:
     """The queries are bench_scale's copies of this size's distractors; the exact search is in the stored space."""
     distractors = size - len(frames)
@@ -307,7 +330,13 @@ def measure(size: int, args, space, generator, match, frames) -> dict:
             f"({row[f'milvus_recall_batch{BATCH}']:.3f})",
             flush=True,
         )
-    return {"size": size, "shard": shard, "milvus": milvus, "equal_recall": equal}
+    return {
+        "size": size,
+        "shard": shard,
+        "milvus": milvus,
+        "equal_recall": equal,
+        "targets": at_targets(shard["rows"], milvus_rows),
+    }
 
 
 def plot(report: list[dict], path: Path) -> None:
@@ -346,12 +375,16 @@ def main() -> None:
     parser.add_argument("--index", default="ivf-pq", help="the shard's index type")
     parser.add_argument("--space", choices=("served", "compact"), default="compact")
     parser.add_argument("--milvus-index", default="IVF_FLAT,IVF_SQ8,FLAT", help="Milvus Lite's, comma-separated")
+    parser.add_argument("--nprobes", default=",".join(map(str, NPROBES)), help="Milvus Lite's nprobe sweep")
+    parser.add_argument("--repeats", type=int, default=REPEATS, help="timed passes per Milvus Lite setting")
+    parser.add_argument("--batch1-queries", type=int, default=None, help="Milvus Lite's batch 1 timed on these first")
     parser.add_argument("--cache", type=Path, default=Path("var/bench/projection"))
     parser.add_argument("--out", type=Path, default=Path("var/bench/scale"), help="bench_scale.py's store folder")
     parser.add_argument("--report", type=Path, default=Path("var/bench/milvus"))
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--probe", type=Path, help=argparse.SUPPRESS)  # loaded_memory's fresh process
     args = parser.parse_args()
+    args.nprobes = [int(n) for n in args.nprobes.split(",")]
     if args.probe:
         return probe(args.probe)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -399,6 +432,21 @@ def table(report: list[dict]) -> None:
                 print(
                     f"| {entry['size']:,} | {row['preset']} ({row['10_recall@10']:.3f}) | none within ±{RECALL_TOLERANCE} | | | |"
                 )
+    print("\n| size | 10-R@10 at least | batch | shard's fastest | Milvus Lite's fastest | shard/Milvus q/s |")
+    print("|---|---|---|---|---|---|")
+    for entry in report:
+        for row in entry["targets"]:
+            key = f"qps_{row['batch']}"
+            sides = [
+                "none reaches it"
+                if side is None
+                else f"{side['settings']} ({side['10_recall@10']:.3f}): {side[key]:.0f} q/s"
+                for side in (row["shard"], row["milvus"])
+            ]
+            ratio = f"{row['ratio']:.2f}×" if "ratio" in row else "–"
+            print(
+                f"| {entry['size']:,} | {row['target']:.2f} | {row['batch'][5:]} | {sides[0]} | {sides[1]} | {ratio} |"
+            )
 
 
 if __name__ == "__main__":
