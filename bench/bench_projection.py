@@ -52,7 +52,7 @@ class Unprojected:
         self.model, self.path = model, cache
         self.rows: dict[str, np.ndarray] = dict(np.load(cache)) if cache.exists() else {}
         self.unsaved = 0
-        self.forward = None  # a model without a projection serves its unprojected rows: ONNX Runtime's are 3× faster
+        self.forward = None  # a model without a projection serves its unprojected rows, faster through ONNX Runtime
 
     def __call__(self, path: str, degrade: str | None = None) -> np.ndarray:
         key = f"{path}|{degrade or ''}"
