@@ -1,7 +1,7 @@
 """The shard beside Milvus Lite (issue 12): the same vectors, the same queries, at equal 10-recall@10.
 
     .venv/bin/python bench/bench_milvus.py [--sizes 10000,100000[,1000000]] [--milvus-index IVF_FLAT,IVF_SQ8,FLAT]
-                                           [--nprobes 1,2,...,256] [--repeats 2]
+                                           [--nprobes 1,2,...,256] [--repeats 2] [--batch1-queries N]
                                            [--cache var/bench/projection] [--out var/bench/scale]
                                            [--report var/bench/milvus]
 
