@@ -9,7 +9,10 @@ generator of chunks, then two versions that each remove and add --change of the 
 page cache) after opening one version and searching it, and its peak while a second version is
 opened beside the first, as the shard swaps. The baseline, measured in the same run on
 --baseline-items rows, is the store's former all-in-RAM path: a faiss IndexFlatL2 holding every
-descriptor plus the items as a list of dicts, twice during a swap. Prints a table and writes
+descriptor plus the items as a list of dicts, twice during a swap. With an IVF --index-type the
+revisions carry their parent's index over (vpr.gallery.index.carried_index); a third revision,
+trained afresh as every revision was before, is their baseline, and the 10-recall@10 of both
+indexes against brute force over the same rows is printed beside them. Prints a table and writes
 var/bench/bench_store.json. Goal: 3 versions ≤ 1.2 × one version on disk.
 """
 
@@ -161,6 +164,38 @@ def measure_baseline(count: int, dim: int) -> dict:
     }
 
 
+def ten_recall_at_ten(store: GalleryStore, version: str, dim: int) -> float:
+    """10-recall@10 of a version's index (preset 5) against brute force over its rows, 100 queries."""
+    import faiss
+
+    opened = store.open(CITY, version)
+    queries = unit_rows(np.random.default_rng(9), 100, dim)
+    exact = faiss.IndexFlatL2(dim)
+    for chunk in opened.segments.live_chunks(CHUNK):
+        exact.add(chunk)
+    _, truth = exact.search(queries, 10)
+    found = [[p for _, p in hits] for hits in opened.search(queries, 10, MODEL_ID, precision=5)]
+    return float(np.mean([len(set(f) & set(t)) / 10 for f, t in zip(found, truth.tolist())]))
+
+
+def revise_retrained(store: GalleryStore, args, changed: int, rng) -> dict:
+    """One more revision of the same size with the index trained afresh (retrain_after=0), and the
+    recall of the last carried index against it."""
+    carried = store.current_version(CITY)
+    doomed = [f"p{i}" for i in rng.choice(args.items, changed, replace=False)]
+    items, descriptors = chunks(args.items + 3 * changed, changed, args.dim, seed=13)
+    afresh = GalleryStore(store.root, keep=store.keep, retrain_after=0.0)
+    started = time.perf_counter()
+    afresh.revise(CITY, items, descriptors, remove=doomed)
+    seconds = time.perf_counter() - started
+    return {
+        "revise_s": seconds,
+        "recall_carried": ten_recall_at_ten(store, carried, args.dim),
+        "recall_retrained": ten_recall_at_ten(store, store.current_version(CITY), args.dim),
+        "carried_training": store.manifest(CITY, carried)["index_training"],
+    }
+
+
 def in_child(function: str, *arguments) -> dict:
     code = f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); from bench.bench_store import {function}; "
     code += f"print(json.dumps({function}(*json.loads(sys.argv[1]))))"
@@ -199,6 +234,9 @@ def main() -> None:
             store.revise(CITY, items, descriptors, remove=doomed)
             revise_s.append(time.perf_counter() - started)
         three_versions = disk_bytes(store.city_dir(CITY))
+        retrained = None
+        if args.index_type.startswith("ivf"):
+            retrained = revise_retrained(store, args, changed, rng)
         versions = store.versions(CITY)
         opened = in_child("measure_open", str(store.root), versions[-2:], args.dim)
         baseline = in_child("measure_baseline", min(args.baseline_items, args.items), args.dim)
@@ -235,6 +273,13 @@ def main() -> None:
         f"3 versions = {disk_ratio:.3f} × one version on disk (goal ≤ 1.2: {'met' if disk_ratio <= 1.2 else 'NOT met'}); "
         f"file-backed RSS after the swap {opened['rss_file_after_swap'] / 2**20:,.0f} MiB (shared page cache)"
     )
+    if retrained:
+        print(
+            f"revision trained afresh (the baseline) {retrained['revise_s']:.1f} s: carried revisions "
+            f"{retrained['revise_s'] / max(revise_s):.1f}× faster; 10-recall@10 at preset 5 "
+            f"{retrained['recall_carried']:.3f} carried ({retrained['carried_training']}) vs "
+            f"{retrained['recall_retrained']:.3f} retrained"
+        )
     out = ROOT / "var" / "bench"
     out.mkdir(parents=True, exist_ok=True)
     report = {
@@ -244,6 +289,7 @@ def main() -> None:
         "build_s": build_s,
         "build_peak_anon_growth_bytes": build.peak - build.start,
         "revise_s": revise_s,
+        "retrained_revision": retrained,
         "disk_bytes": {"one_version": one_version, "three_versions": three_versions},
         "three_versions_over_one": disk_ratio,
         "goal_three_versions_over_one": 1.2,

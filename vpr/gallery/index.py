@@ -51,6 +51,11 @@ PQ_BYTES = 128
 # codes of each row's residual from its list's centroid: the presets were chosen, and the 10^7 point
 # measured, with them. Codes of the rows themselves need no per-list table (bench/bench_quantiser.py pqx<B>).
 PQ_RESIDUAL = True
+# A revision keeps its parent's IVF index, trained lists and codebooks and the codes of the rows it carries
+# over, while the rows added and removed since the index was trained are at most this share of the rows it
+# was trained on; past that the index is trained afresh. Training and coding every row again take most of
+# an hour at 10^7 rows (bench/bench_store.py --index-type ivf-pq has both ways of a 1 % revision).
+RETRAIN_AFTER = 0.25
 TRAINING_POINTS_PER_LIST = 64
 MIN_TRAINING_ROWS = 10_000  # PQ codebooks of 256 centroids want ≥ 39 points each
 SCAN_ROWS = 1 << 16  # rows per faiss.knn call in an exact scan: bounds the gathered copy of a filtered scan
@@ -151,6 +156,37 @@ def fill_index(
         if 10 * index.ntotal >= (tenth + 1) * count:
             tenth = 10 * index.ntotal // count
             log.info("%s index: %d of %d rows in, %.0f s", index_type, index.ntotal, count, time.monotonic() - began)
+    return index
+
+
+def carried_index(
+    index: faiss.Index, new_ids: np.ndarray, count: int, rows: Callable[[np.ndarray], np.ndarray]
+) -> faiss.Index:
+    """`index` (an IVF index read into memory) renumbered in place for a new version of `count` rows: row i
+    becomes row new_ids[i], or is dropped where that is -1, and the rows no old one became are coded into it
+    from `rows(positions)`. faiss removes ids but cannot renumber them, and a version's positions shift
+    whenever rows before them go, so each inverted list is rewritten here with its codes as they are."""
+    ivf = faiss.extract_index_ivf(index)
+    if ivf.direct_map.type != faiss.DirectMap.NoMap:
+        raise ValueError("an IVF index with a direct map cannot be renumbered")
+    lists, kept = ivf.invlists, 0
+    for number in range(ivf.nlist):
+        size = lists.list_size(number)
+        if not size:
+            continue
+        ids = new_ids[faiss.rev_swig_ptr(lists.get_ids(number), size)]
+        codes = faiss.rev_swig_ptr(lists.get_codes(number), size * lists.code_size).reshape(size, lists.code_size)
+        alive = ids >= 0
+        ids, codes = np.ascontiguousarray(ids[alive]), np.ascontiguousarray(codes[alive])
+        lists.resize(number, len(ids))
+        if len(ids):
+            lists.update_entries(number, 0, len(ids), faiss.swig_ptr(ids), faiss.swig_ptr(codes))
+        kept += len(ids)
+    ivf.ntotal = index.ntotal = kept
+    added = np.setdiff1d(np.arange(count), new_ids[new_ids >= 0])
+    for start in range(0, len(added), GATHER_ROWS):
+        chosen = added[start : start + GATHER_ROWS]
+        index.add_with_ids(np.ascontiguousarray(rows(chosen), dtype=np.float32), chosen)
     return index
 
 

@@ -109,6 +109,34 @@ class RowMap:
         return self.removed[np.searchsorted(self.removed, start) : np.searchsorted(self.removed, end)]
 
 
+def carried_positions(
+    old_entries: list, old_removed: np.ndarray, new_entries: list, new_removed: np.ndarray
+) -> np.ndarray:
+    """Each old position's position among the new rows, or -1 where its row is gone: an old segment the new
+    rows list again (the same files, in the same order) carries its rows over, unless the new rows remove them."""
+    old_starts = np.cumsum([0] + [int(entry["rows"]) if entry else 0 for entry in old_entries])
+    new_starts = np.cumsum([0] + [int(entry["rows"]) for entry in new_entries])
+    old_rows, new_rows = RowMap(int(old_starts[-1]), old_removed), RowMap(int(new_starts[-1]), new_removed)
+    out = np.full(old_rows.count, -1, np.int64)
+    following = 0  # old segments before this one are matched or passed over
+    for at, entry in enumerate(new_entries):
+        files = _files(entry)
+        match = next((k for k in range(following, len(old_entries)) if _files(old_entries[k]) == files), None)
+        if match is None:
+            continue
+        following = match + 1
+        start, end = int(old_starts[match]), int(old_starts[match + 1])
+        live = np.setdiff1d(np.arange(start, end), old_rows.removed_between(start, end))
+        moved = live - start + int(new_starts[at])
+        kept = ~np.isin(moved, new_rows.removed_between(int(new_starts[at]), int(new_starts[at + 1])))
+        out[old_rows.positions(live[kept])] = new_rows.positions(moved[kept])
+    return out
+
+
+def _files(entry: dict | None) -> tuple | None:
+    return None if entry is None else (entry["descriptors"]["file"], entry["items"]["file"])
+
+
 class SegmentSet:
     """One version's rows: descriptor blocks (memory-mapped) and item tables of its segments, minus removed rows.
 

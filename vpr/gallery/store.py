@@ -8,10 +8,13 @@ A version is a list of segments plus the rows of them it removed. What is shared
 lists its parent's segments again and writes only its new rows, so the 3 kept versions cost one
 gallery plus their changes; a segment most of whose rows a version removed is copied (its live
 rows rewritten) instead, which bounds the dead rows any version keeps alive. What is not shared:
-removed.npy, pois.csv and, for the approximate index types, index.faiss, which is built per version
-(trained on a sample, filled chunk by chunk) since faiss renumbers its inverted lists on every
-change; an IVF-PQ index is a few dozen bytes per row, IVF-Flat and HNSW copy the vectors and cost a
-full gallery per version. Exact (flat) search needs no index file: it scans the memory-mapped
+removed.npy, pois.csv and, for the approximate index types, index.faiss, which each version writes
+whole (positions shift whenever rows before them go); an IVF-PQ index is a few dozen bytes per row,
+IVF-Flat and HNSW copy the vectors and cost a full gallery per version. An IVF index is trained on a
+sample and filled chunk by chunk; a revision instead carries its parent's over (the trained lists and
+codebooks, the codes of the rows it keeps, renumbered) and codes only its new rows, until the rows
+added and removed since the training pass `retrain_after` of those it was trained on (the manifest's
+index_training). Exact (flat) search needs no index file: it scans the memory-mapped
 segments (vpr.gallery.index.ExactSegments), so versions share the vectors in RAM too, and a hot
 swap maps the new version beside the old at the cost of its new rows only. IVF indexes are read
 with faiss.IO_FLAG_MMAP (inverted lists stay on disk), HNSW with IO_FLAG_MMAP_IFC.
@@ -58,7 +61,9 @@ from vpr.errors import CorruptFileError, InputError, ModelMismatchError, NotFoun
 from vpr.gallery.cells import GeoCells
 from vpr.gallery.index import (
     APPROXIMATE_FROM,
+    RETRAIN_AFTER,
     ExactSegments,
+    carried_index,
     check_index_type,
     fill_index,
     index_type_for,
@@ -72,7 +77,7 @@ from vpr.gallery.partitions import (
     partition_rows,
     partitions_of,
 )
-from vpr.gallery.segments import SegmentSet, default_segment_rows, sha256_file
+from vpr.gallery.segments import SegmentSet, carried_positions, default_segment_rows, sha256_file
 from vpr.pixels import file_thumbnails
 from vpr.poi import PoiTable, read_pois, write_pois
 
@@ -319,16 +324,24 @@ def _bbox(items) -> dict:
     }
 
 
-def _write_index(path: Path, index_type: str, rows: SegmentSet) -> None:
-    """An approximate index over `rows`, trained on a seeded sample and filled chunk by chunk."""
+def _write_index(path: Path, index_type: str, rows: SegmentSet, carried: tuple[Path, np.ndarray] | None) -> None:
+    """An approximate index over `rows`: the `carried` (parent index file, each parent row's new position)
+    renumbered with the new rows added, or one trained on a seeded sample and filled chunk by chunk."""
     count, rng = len(rows.items), np.random.default_rng(0)
-    index = fill_index(
-        index_type,
-        count,
-        rows.dim,
-        lambda n: rows.descriptors(np.sort(rng.choice(count, n, replace=False))),
-        rows.live_chunks(COPY_CHUNK),
-    )
+    if carried is not None:
+        parent, new_ids = carried
+        index = faiss.read_index(str(parent))
+        if index.ntotal != len(new_ids):
+            raise CorruptFileError(f"index holds {index.ntotal} rows, its version {len(new_ids)}", source=str(parent))
+        index = carried_index(index, new_ids, count, rows.descriptors)
+    else:
+        index = fill_index(
+            index_type,
+            count,
+            rows.dim,
+            lambda n: rows.descriptors(np.sort(rng.choice(count, n, replace=False))),
+            rows.live_chunks(COPY_CHUNK),
+        )
     faiss.write_index(index, str(path))
     with open(path, "rb") as handle:
         os.fsync(handle.fileno())
@@ -366,12 +379,16 @@ class GalleryStore:
         keep: int = DEFAULT_KEEP,
         segment_rows: int | None = None,
         approximate_from: int = APPROXIMATE_FROM,
+        retrain_after: float = RETRAIN_AFTER,
     ):
-        """`approximate_from`: the size from which a build whose index type is "auto" uses IVF-PQ."""
+        """`approximate_from`: the size from which a build whose index type is "auto" uses IVF-PQ.
+        `retrain_after`: the share of an IVF index's training rows that a version's additions and removals
+        since that training may reach before its index is trained afresh (0: every version retrains)."""
         self.root = Path(root)
         self.keep = keep
         self.segment_rows = segment_rows
         self.approximate_from = approximate_from
+        self.retrain_after = retrain_after
 
     def city_dir(self, city: str) -> Path:
         return self.root / check_city(city)
@@ -687,21 +704,24 @@ class GalleryStore:
             self.segments_dir(city), dim, self.segment_rows or default_segment_rows(dim), partitions
         )
         try:
-            dropped = [np.asarray(drop, np.int64)]
+            dropped, added = [np.asarray(drop, np.int64)], 0
             for chunk_items, chunk in fresh:
                 table = item_table(chunk_items)
                 if base is not None and replace_keys:
                     dropped.append(base.items.positions_where("key", table["key"]))
                 writer.add(table, chunk)
+                added += len(table)
+            dropped = np.unique(np.concatenate(dropped))
             entries, removed = [], []
             if base is not None:
-                entries, removed = self._keep_from(base, np.unique(np.concatenate(dropped)), writer)
+                entries, removed = self._keep_from(base, dropped, writer)
             entries += writer.close()
             removed = np.concatenate(removed) if removed else np.zeros(0, np.int64)
             rows = SegmentSet.open(self.segments_dir(city), entries, removed, dim)
             choice, index_type = index_type, index_type_for(index_type, len(rows.items), self.approximate_from)
             parts = self._partition_sets(city, entries, removed, dim, partitions)
-            manifest = self._write_version_files(staging, rows, parts, index_type, pois)
+            carried, training = self._carried_indexes(base, parts or [rows], index_type, len(dropped) + added)
+            manifest = self._write_version_files(staging, rows, parts, index_type, pois, carried)
         except BaseException:
             writer.abort()
             shutil.rmtree(staging, ignore_errors=True)
@@ -717,6 +737,7 @@ class GalleryStore:
             "index_type": index_type,
             "index_choice": choice,  # what the builder asked for: "auto" follows the size at each revision
             "count": len(rows.items),
+            **({"index_training": training} if training else {}),
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "bbox": _bbox(rows.items),
             "segments": entries,
@@ -779,9 +800,60 @@ class GalleryStore:
             first_row += end - start
         return entries, removed
 
+    def _carried_indexes(
+        self, base: GalleryVersion | None, sets: list[SegmentSet], index_type: str, changed: int
+    ) -> tuple[list | None, dict | None]:
+        """For an IVF index type: each partition's (parent index file, each parent row's new position) when
+        the parent's index carries over, else None; and the training record of the version's index (the rows
+        it was trained on, the rows added and removed since). `changed`: the rows this version removed or
+        added (rows of `base` copied into new segments are neither: they are coded with the same training)."""
+        if index_type not in ("ivf-pq", "ivf-flat"):
+            return None, None
+        fresh = {"rows": sum(len(rows.items) for rows in sets), "changed": 0}
+        partitions = len(sets)
+        if (
+            base is None
+            or base.index_type != index_type
+            or base.partitions != partitions
+            or None in base.segments.entries
+        ):
+            return None, fresh
+        # versions before this record was kept trained their index on themselves
+        trained = base.manifest.get("index_training", {"rows": len(base.items), "changed": 0})
+        changed += trained["changed"]
+        if changed > self.retrain_after * trained["rows"]:
+            log.info(
+                "%s: %d rows changed since its index was trained on %d: training afresh",
+                base.city,
+                changed,
+                trained["rows"],
+            )
+            return None, fresh
+        log.info(
+            "%s: carrying %s's %s index over (%d rows changed since it was trained on %d)",
+            base.city,
+            base.version,
+            index_type,
+            changed,
+            trained["rows"],
+        )
+        carried = []
+        for partition, rows in enumerate(sets):
+            old = (base.segments.entries, base.segments.rows.removed)
+            if partitions > 1:
+                old = partition_rows(*old, partition)
+            parent = base._checked(index_file(partition if partitions > 1 else None))
+            carried.append((parent, carried_positions(*old, rows.entries, rows.rows.removed)))
+        return carried, {"rows": trained["rows"], "changed": changed}
+
     @staticmethod
     def _write_version_files(
-        staging: Path, rows: SegmentSet, parts: list[SegmentSet], index_type: str, pois: PoiTable | None
+        staging: Path,
+        rows: SegmentSet,
+        parts: list[SegmentSet],
+        index_type: str,
+        pois: PoiTable | None,
+        carried: list | None,
     ) -> dict:
         """removed.npy, the approximate types' index (index.faiss, or one per partition of a split city)
         and pois.csv into `staging`; their checksums."""
@@ -793,8 +865,8 @@ class GalleryStore:
                 handle.flush()
                 os.fsync(handle.fileno())
         if index_type != "flat":
-            for partition, part in enumerate(parts) if parts else [(None, rows)]:
-                _write_index(staging / index_file(partition), index_type, part)
+            for at, (partition, part) in enumerate(enumerate(parts) if parts else [(None, rows)]):
+                _write_index(staging / index_file(partition), index_type, part, carried[at] if carried else None)
         if pois is not None and len(pois):
             write_pois(pois, staging / "pois.csv")
         return {path.name: sha256_file(path) for path in sorted(staging.iterdir())}
