@@ -139,6 +139,7 @@ class VPR:
         retire: Sequence[str] = (),
         partitions: int | None = None,
         config: PanoramaConfig = PanoramaConfig(),
+        rebuild: bool = False,
     ) -> BuildReport:
         """Publish a new version of `city` from gallery images, or from panoramas (cropped first).
 
@@ -146,6 +147,8 @@ class VPR:
         only items without a stored descriptor for this model are embedded. `retire`: panorama ids of
         the current version to leave out (a record under a retired id is a new capture, embedded afresh).
         `partitions`: split the city for that many shards (vpr.gallery.partitions; default: as it is).
+        `rebuild`: embed every item again; an update (`add`) under a model id other than the gallery's is
+        refused without it, naming both ids.
         """
         check_city(city)
         if (images is None) == (panoramas is None):
@@ -167,6 +170,7 @@ class VPR:
                 add_to_current=add,
                 retire=retire,
                 partitions=partitions,
+                rebuild=rebuild,
                 progress=bar,
             )
         if self.router:

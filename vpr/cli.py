@@ -229,33 +229,40 @@ def _build_options(command):
                 default=None,
                 help="Split CITY into this many partitions, one shard each (default: as it is, else 1).",
             ),
+            click.option(
+                "--rebuild",
+                is_flag=True,
+                help="Embed every item again (an update under another model id needs it).",
+            ),
         ]
     ):
         command = option(command)
     return command
 
 
-def _build(api: VPR, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add):
+def _build(api: VPR, city, source, as_panoramas, pois, index_type, approximate_from, partitions, rebuild, add):
     kwargs = {"panoramas": source} if as_panoramas else {"images": source}
     api.store.approximate_from = approximate_from
-    report = api.build(city, pois=pois, index_type=index_type, add=add, partitions=partitions, **kwargs)
+    report = api.build(
+        city, pois=pois, index_type=index_type, add=add, partitions=partitions, rebuild=rebuild, **kwargs
+    )
     click.echo(dump_json(dataclasses.asdict(report)))
 
 
 @gallery.command("build")
 @_build_options
 @click.pass_obj
-def gallery_build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions):
+def gallery_build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, rebuild):
     """Publish a version of CITY holding exactly SOURCE's items (unchanged ones are not re-embedded)."""
-    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add=False)
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, rebuild, add=False)
 
 
 @gallery.command("update")
 @_build_options
 @click.pass_obj
-def gallery_update(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions):
-    """Publish a version of CITY with SOURCE's items added to the current ones."""
-    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, add=True)
+def gallery_update(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, rebuild):
+    """Publish a version of CITY with SOURCE's items added to the current ones (of the same model id)."""
+    _build(api, city, source, as_panoramas, pois, index_type, approximate_from, partitions, rebuild, add=True)
 
 
 @gallery.command("split")

@@ -26,9 +26,10 @@ from prometheus_client import REGISTRY
 from services.embedder.backends import BackendProbeError
 from services.embedder.batcher import MicroBatcher, QueueFullError
 from services.embedder.config import EmbedderSettings
-from services.embedder.server import SERVICE_NAME, create_server
+from services.embedder.server import SERVICE_NAME
 from services.settings import SettingsError, load_settings
 from services.shard.config import ShardSettings
+from tests.embedder.conftest import LONG_SIDE
 from tests.support.cluster import ROOT, health_status, wait_until
 from tests.support.factories import textured_image
 from vpr.cluster.channels import channel_target
@@ -39,7 +40,6 @@ from vpr.images import decode_image
 from vpr.v1 import embedder_pb2, embedder_pb2_grpc
 
 SERVING, NOT_SERVING = 1, 2
-LONG_SIDE = 128
 
 
 def jpeg(pixels: np.ndarray, exif=None) -> bytes:
@@ -56,46 +56,6 @@ def gps_exif():
 
 def cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-
-
-@pytest.fixture
-def settings_for(tmp_path):
-    def make(**overrides):
-        fields = {
-            "engine": "torch",
-            "input_long_side": LONG_SIDE,
-            "long_sides": (),
-            "threads": 1,
-            "decode_workers": 1,
-            "grace_s": 0,
-            "onnx_cache_dir": tmp_path / "onnx-cache",
-            **overrides,
-        }
-        return load_settings(EmbedderSettings, **fields)
-
-    return make
-
-
-@pytest.fixture
-def start_embedder(loop, settings_for):
-    """start(**settings) -> started EmbedderServer; load=False leaves it listening but NOT_SERVING."""
-    started = []
-
-    def start(load: bool = True, **overrides):
-        settings = settings_for(**overrides)
-
-        async def make():
-            embedder = create_server(settings)
-            await (embedder.start() if load else embedder.listen())
-            return embedder
-
-        embedder = loop.run(make(), timeout=120)
-        started.append(embedder)
-        return embedder
-
-    yield start
-    for embedder in started:
-        loop.run(embedder.stop(0))
 
 
 @pytest.fixture

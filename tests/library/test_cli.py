@@ -125,6 +125,25 @@ def test_error_model_mismatch(built, tmp_path, capsys):
     assert code == 2 and "field 'model_id'" in err and "was built with lite0-gem" in err
 
 
+def test_an_update_under_another_model_is_refused_naming_both_ids_until_rebuild(built, tmp_path, capsys):
+    extra = tmp_path / "extra.csv"
+    Image.fromarray(textured_image(998)).save(tmp_path / "imgs" / "other.jpg")
+    extra.write_text("path,lat,lng\nimgs/other.jpg,45.1,7.7\n")
+    old_model = json.loads(run(capsys, "--store", str(built), "gallery", "info", "turin")[1])[0]["model_id"]
+    other = ("--store", str(built), "--model", "lite0-cmap", "gallery", "update", "turin", str(extra))
+    code, _, err = run(capsys, *other)
+    assert code == 2 and "field 'model_id'" in err and old_model in err and "lite0-cmap" in err and "--rebuild" in err
+    assert json.loads(run(capsys, "--store", str(built), "gallery", "info", "turin")[1])[0]["version"] == "v000001"
+    code, out, err = run(capsys, *other, "--rebuild")
+    assert code == 0, err
+    assert json.loads(out)["embedded"] == json.loads(out)["count"] == 7  # the 6 items and the new one
+    [info] = json.loads(run(capsys, "--store", str(built), "gallery", "info", "turin")[1])
+    assert info["model_id"].startswith("lite0-cmap") and info["version"] == "v000002"
+    code, out, err = run(capsys, "--store", str(built), "--model", "lite0-cmap", "gallery", "update", "turin",
+                         str(extra), "--rebuild")  # fmt: skip
+    assert code == 0 and json.loads(out)["embedded"] == 7  # the same model: every item embedded again
+
+
 def test_error_corrupt_index(built, tmp_path, capsys):
     """A flat gallery searches its descriptor segments: a damaged one is named, and the CLI exits 2."""
     manifest = json.loads((built / "turin" / "versions" / "v000001" / "manifest.json").read_text())

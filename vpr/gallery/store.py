@@ -449,14 +449,17 @@ class GalleryStore:
         add_to_current: bool = False,
         retire: Sequence[str] = (),
         partitions: int | None = None,
+        rebuild: bool = False,
         progress=None,
     ) -> BuildReport:
         """Publish a version holding `records` (plus the current items when `add_to_current`), without the
         current version's panoramas whose ids are in `retire`, split into `partitions` (default: as the
         current version is, else 1; a new count moves every row, vpr.gallery.partitions).
 
-        Only items not in the current version with the same model id go through `embedder`;
-        a new model id means a full re-embed, never a mix. A record of a retired panorama is a new capture
+        Only items not in the current version with the same model id go through `embedder`, unless
+        `rebuild`, which embeds every item again. Descriptors of two models are never mixed: a build of
+        `records` alone under a new model id embeds them all, and an update (`add_to_current`) under a new
+        one is refused, naming both ids, unless `rebuild`. A record of a retired panorama is a new capture
         under the old id: it is embedded afresh, never given the old capture's descriptor.
         """
         started = time.monotonic()
@@ -471,9 +474,18 @@ class GalleryStore:
         if previous is not None and retire:
             retired = previous.items.positions_where("pano_id", list(retire))
         absent = np.union1d(absent, retired)
-        base = previous if previous is not None and previous.model_id == embedder.model_id else None
+        if previous is not None and previous.model_id != embedder.model_id and add_to_current and not rebuild:
+            raise ModelMismatchError(
+                f"{city} {previous.version} was built with model {previous.model_id}, the embedder is "
+                f"{embedder.model_id}: an update would mix their descriptors. Rebuild it to embed every item "
+                "with the new model (vpr gallery update --rebuild)",
+                field="model_id",
+            )
+        same_model = previous is not None and previous.model_id == embedder.model_id
+        base = previous if same_model and not rebuild else None
         if previous is not None and base is None:
-            log.info("model changed from %s to %s: re-embedding all of %s", previous.model_id, embedder.model_id, city)
+            why = "rebuilding" if same_model else f"model changed from {previous.model_id} to {embedder.model_id}"
+            log.info("%s: re-embedding all of %s", why, city)
             if add_to_current:
                 kept = np.setdiff1d(
                     np.arange(len(previous.items)),
