@@ -82,6 +82,7 @@ class Unprojected:
         np.savez(partial, **self.rows)
         partial.replace(self.path)
         self.unsaved = 0
+        print(f"{self.path.name}: {len(self.rows)} images embedded and saved", flush=True)  # a long step's progress
 
 
 def project(rows: np.ndarray, projection) -> np.ndarray:

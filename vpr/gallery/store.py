@@ -330,7 +330,7 @@ def _write_index(path: Path, index_type: str, rows: SegmentSet, carried: tuple[P
     count, rng = len(rows.items), np.random.default_rng(0)
     if carried is not None:
         parent, new_ids = carried
-        index = faiss.read_index(str(parent))
+        index = faiss.read_index(str(parent), faiss.IO_FLAG_SKIP_PRECOMPUTE_TABLE)  # coding needs no search table
         if index.ntotal != len(new_ids):
             raise CorruptFileError(f"index holds {index.ntotal} rows, its version {len(new_ids)}", source=str(parent))
         index = carried_index(index, new_ids, count, rows.descriptors)
