@@ -113,8 +113,9 @@ def carried_positions(
     old_entries: list, old_removed: np.ndarray, new_entries: list, new_removed: np.ndarray
 ) -> np.ndarray:
     """Each old position's position among the new rows, or -1 where its row is gone: an old segment the new
-    rows list again (the same files, in the same order) carries its rows over, unless the new rows remove them."""
-    old_starts = np.cumsum([0] + [int(entry["rows"]) if entry else 0 for entry in old_entries])
+    rows list again (the same files, in the same order) carries its rows over, unless the new rows remove them.
+    Both are versions in segments (no old-format None entry)."""
+    old_starts = np.cumsum([0] + [int(entry["rows"]) for entry in old_entries])
     new_starts = np.cumsum([0] + [int(entry["rows"]) for entry in new_entries])
     old_rows, new_rows = RowMap(int(old_starts[-1]), old_removed), RowMap(int(new_starts[-1]), new_removed)
     out = np.full(old_rows.count, -1, np.int64)
@@ -133,8 +134,8 @@ def carried_positions(
     return out
 
 
-def _files(entry: dict | None) -> tuple | None:
-    return None if entry is None else (entry["descriptors"]["file"], entry["items"]["file"])
+def _files(entry: dict) -> tuple[str, str]:
+    return entry["descriptors"]["file"], entry["items"]["file"]
 
 
 class SegmentSet:
