@@ -77,6 +77,8 @@ class Unprojected:
         return np.stack([self(path, degrade) for path in paths])
 
     def save(self) -> None:
+        if not self.unsaved:
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_name(self.path.stem + ".partial.npz")  # replaced whole: never half-written
         np.savez(partial, **self.rows)
