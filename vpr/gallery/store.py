@@ -877,7 +877,8 @@ class GalleryStore:
                 handle.flush()
                 os.fsync(handle.fileno())
         if index_type != "flat":
-            for at, (partition, part) in enumerate(enumerate(parts) if parts else [(None, rows)]):
+            for at, part in enumerate(parts or [rows]):
+                partition = at if parts else None
                 _write_index(staging / index_file(partition), index_type, part, carried[at] if carried else None)
         if pois is not None and len(pois):
             write_pois(pois, staging / "pois.csv")
