@@ -7,9 +7,10 @@ generator of chunks, then two versions that each remove and add --change of the 
 `GalleryStore.revise`, as builds do). Memory is measured in fresh processes: anonymous RSS
 (/proc/self/status RssAnon, what a second copy would cost; file-backed pages of shared segments are
 page cache) after opening one version and searching it, and its peak while a second version is
-opened beside the first, as the shard swaps. The baseline, measured in the same run on
---baseline-items rows, is the store's former all-in-RAM path: a faiss IndexFlatL2 holding every
-descriptor plus the items as a list of dicts, twice during a swap. With an IVF --index-type the
+opened beside the first, as the shard swaps (an IVF-PQ index's search table moving from the old to
+the new, vpr.gallery.store.move_search_table; a search meanwhile runs without it, timed too). The
+baseline, measured in the same run on --baseline-items rows, is the store's former all-in-RAM path:
+a faiss IndexFlatL2 holding every descriptor plus the items as a list of dicts, twice during a swap. With an IVF --index-type the
 revisions carry their parent's index over (vpr.gallery.index.carried_index); a third revision,
 trained afresh as every revision was before, is their baseline, and the 10-recall@10 of both
 indexes against brute force over the same rows is printed beside them. Prints a table and writes
@@ -36,7 +37,8 @@ import pyarrow as pa
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vpr.gallery.store import GalleryStore  # noqa: E402
+from vpr.gallery.index import search_table_bytes  # noqa: E402
+from vpr.gallery.store import GalleryStore, move_search_table  # noqa: E402
 
 MODEL_ID = "bench-model"
 CITY = "bench"
@@ -109,26 +111,37 @@ def disk_bytes(folder: Path) -> int:
 
 def measure_open(root: str, versions: list[str], dim: int) -> dict:
     """In a fresh process: anonymous RSS after opening (and searching) one version, and its peak while
-    the next is opened and searched beside it."""
+    the next is opened and searched beside it as the shard swaps: opened without its search table,
+    which then moves over from the old (vpr.gallery.store.move_search_table)."""
     store = GalleryStore(root)
     queries = unit_rows(np.random.default_rng(9), 5, dim)
+
+    def search_ms(version) -> float:
+        started = time.perf_counter()
+        for query in queries:
+            version.search(query, 10, MODEL_ID)
+        return (time.perf_counter() - started) / len(queries) * 1000
+
     start = status_kb("RssAnon") * 1024
     old = store.open(CITY, versions[0])
     old.search(queries, 10, MODEL_ID)
     opened = status_kb("RssAnon") * 1024
-    started = time.perf_counter()
-    for query in queries:
-        old.search(query, 10, MODEL_ID)
-    search_s = (time.perf_counter() - started) / len(queries)
+    table_bytes = search_table_bytes(old.index) or 0
+    searched_ms = search_ms(old)
     with PeakAnon() as swap:
-        new = store.open(CITY, versions[1])
+        new = store.open(CITY, versions[1], search_table=False)
+        new.search(queries, 10, MODEL_ID)
+        without_table_ms = search_ms(new)
+        move_search_table(old, new)
         new.search(queries, 10, MODEL_ID)
     return {
         "count": len(old.items),
         "anon_after_open": opened - start,
         "anon_peak_swap": swap.peak - start,
         "rss_file_after_swap": status_kb("RssFile") * 1024,
-        "search_ms": search_s * 1000,
+        "search_table_bytes": table_bytes,
+        "search_ms": searched_ms,
+        "search_ms_without_table": without_table_ms,
         "held": [old.version, new.version],
     }
 
@@ -273,6 +286,12 @@ def main() -> None:
         f"3 versions = {disk_ratio:.3f} × one version on disk (goal ≤ 1.2: {'met' if disk_ratio <= 1.2 else 'NOT met'}); "
         f"file-backed RSS after the swap {opened['rss_file_after_swap'] / 2**20:,.0f} MiB (shared page cache)"
     )
+    if opened["search_table_bytes"]:
+        print(
+            f"IVF-PQ search table {opened['search_table_bytes'] / n:.1f} bytes/crop, held once in the swap; "
+            f"a search while it moves {opened['search_ms_without_table']:.2f} ms/query against "
+            f"{opened['search_ms']:.2f} ms with it ({opened['search_ms_without_table'] / opened['search_ms']:.2f}×)"
+        )
     if retrained:
         print(
             f"revision trained afresh (the baseline) {retrained['revise_s']:.1f} s: carried revisions "

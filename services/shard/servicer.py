@@ -4,7 +4,10 @@ The servicer holds a reference to an immutable GalleryVersion. A reload opens th
 completely (items, checksums, faiss index) and only then replaces the reference; a search in
 flight keeps the object it started with, so nothing is ever mutated under a reader. Holding both
 during the swap does not double the index memory: descriptors and items are memory-mapped from
-segment files the versions share (vpr.gallery.store), so the new version costs only its new rows.
+segment files the versions share (vpr.gallery.store), so the new version costs only its new rows,
+and an IVF-PQ index's search table, which cannot be mapped, moves from the old version to the new
+once searches go to the new (vpr.gallery.store.move_search_table: each version then swaps its
+index object, again by reference, and a search in flight keeps the one it began with).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from services.runtime import abort_for
 from services.shard.config import ShardSettings
 from vpr.errors import InputError, ModelMismatchError, NotFoundError, VPRError
 from vpr.gallery.partitions import check_partition, partitions_of
-from vpr.gallery.store import GalleryStore, GalleryVersion, partition_view
+from vpr.gallery.store import GalleryStore, GalleryVersion, move_search_table, partition_view
 from vpr.multiscale import descriptor_model_id
 from vpr.rerank import GalleryReranker, settings_for
 from vpr.search import (
@@ -208,13 +211,20 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
             started = time.perf_counter()
             manifest = await asyncio.to_thread(self.store.manifest, self.city, version)
             self.check_partition(manifest)
-            # the version whose split was checked, even if CURRENT moves meanwhile
-            opened = await asyncio.to_thread(self.store.open, self.city, manifest["version"], self.settings.partition)
+            # the version whose split was checked, even if CURRENT moves meanwhile; a swap opens it without
+            # its search table and moves the table over below
+            old = self.gallery
+            opened = await asyncio.to_thread(
+                functools.partial(self.store.open, search_table=old is None),
+                self.city,
+                manifest["version"],
+                self.settings.partition,
+            )
             await asyncio.to_thread(self.check_model, opened.manifest)
             memory = await asyncio.to_thread(lambda: opened.memory_bytes)
-            previous = self.gallery.version if self.gallery else None
-            if self.settings.partition is not None and self.gallery is not None:
-                self.previous, self.newest_asked_at, self.swapped_at = self.gallery, None, self.clock()
+            previous = old.version if old else None
+            if self.settings.partition is not None and old is not None:
+                self.previous, self.newest_asked_at, self.swapped_at = old, None, self.clock()
             self.gallery, self.memory_bytes = opened, max(0, memory)
             self._point_at(opened.manifest)
             INDEX_LOADED.labels(self.city).set(1)
@@ -229,6 +239,8 @@ class ShardServicer(shard_pb2_grpc.ShardServicer):
                 previous or "nothing",
                 time.perf_counter() - started,
             )
+            if old is not None:
+                await asyncio.to_thread(move_search_table, old, opened)
             if self.settings.rerank_prepare:
                 self._prepare_pool.submit(self._prepare_local_features, opened)
             return opened

@@ -17,6 +17,7 @@ from services.shard.server import create_server
 from tests.support.cluster import MODEL_ID, health_status, publish, random_city, wait_until
 from vpr.cluster.clients import ShardClient
 from vpr.errors import ModelMismatchError
+from vpr.gallery.index import search_table_bytes
 from vpr.gallery.store import GalleryStore
 from vpr.v1 import shard_pb2, shard_pb2_grpc
 from vpr.wire import descriptors_to_proto
@@ -190,6 +191,20 @@ def test_reload_swaps_versions_without_failing_a_search_in_flight(loop, store, t
             await shard.stop(0)
 
     loop.run(scenario())
+
+
+def test_a_swap_moves_the_ivf_pq_search_table_to_the_new_version(loop, store, start_shard):
+    descriptors, lat, lng = random_city(np.random.default_rng(8), "turin", 2000)
+    publish(store, "turin", descriptors, lat, lng, index_type="ivf-pq")
+    shard, client = start_shard()
+    old = shard.servicer.gallery
+    assert search_table_bytes(old.index) > 0
+    second = publish(store, "turin", descriptors[::-1].copy(), lat[::-1], lng[::-1], tag="b", index_type="ivf-pq")
+    assert loop.run(client.reload()).gallery_version == second
+    new = shard.servicer.gallery
+    assert new.version == second and search_table_bytes(new.index) > 0 and search_table_bytes(old.index) == 0
+    found = loop.run(client.search(search_request(descriptors[:3], k=1)))
+    assert [result.hits[0].item.key for result in found.results] == ["b1999_0", "b1998_0", "b1997_0"]
 
 
 def test_watcher_follows_the_current_pointer(loop, store, turin, start_shard):

@@ -53,6 +53,7 @@ def publish(
     model_id: str = MODEL_ID,
     tag: str = "a",
     partitions: int = 1,
+    index_type: str = "flat",
 ) -> str:
     """Publish a version of `city` holding exactly these items, split into `partitions`; `tag` makes the item
     keys distinct per version."""
@@ -77,7 +78,7 @@ def publish(
         items,
         np.asarray(descriptors, np.float32),
         model_id,
-        "flat",
+        index_type,
         parent=store.current_version(city),
         partitions=partitions,
     )

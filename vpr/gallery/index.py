@@ -260,6 +260,17 @@ def search_params(index: faiss.Index, precision: int, selector: faiss.IDSelector
     return faiss.SearchParameters(sel=selector)
 
 
+def search_table_bytes(index) -> int | None:
+    """Bytes of an IVF-PQ index's precomputed distance table (nlist × sub-quantisers × centroids floats),
+    which faiss builds on read and which outweighs the rest of the index in RAM; 0 when it was read
+    without, None for an index that never has one (flat, HNSW, IVF-Flat, codes of the rows themselves)."""
+    ivf = None if isinstance(index, ExactSegments) or index is None else _ivf(index)
+    ivf = None if ivf is None else faiss.downcast_index(ivf)
+    if not isinstance(ivf, faiss.IndexIVFPQ) or not ivf.by_residual or ivf.metric_type != faiss.METRIC_L2:
+        return None
+    return int(ivf.precomputed_table.size()) * 4
+
+
 def _ivf(index: faiss.Index):
     try:
         return faiss.extract_index_ivf(index)

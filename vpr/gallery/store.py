@@ -17,7 +17,9 @@ added and removed since the training pass `retrain_after` of those it was traine
 index_training). Exact (flat) search needs no index file: it scans the memory-mapped
 segments (vpr.gallery.index.ExactSegments), so versions share the vectors in RAM too, and a hot
 swap maps the new version beside the old at the cost of its new rows only. IVF indexes are read
-with faiss.IO_FLAG_MMAP (inverted lists stay on disk), HNSW with IO_FLAG_MMAP_IFC.
+with faiss.IO_FLAG_MMAP (inverted lists stay on disk), HNSW with IO_FLAG_MMAP_IFC. What an IVF-PQ
+index holds in RAM is mostly its precomputed distance table, which faiss builds on read and cannot
+share; a swap opens the new version without one and moves the table over (`move_search_table`).
 
 Publishing writes new segments first, then the version's files into a staging folder, renames the
 folder into place, and swaps CURRENT: a build killed at any point leaves the last good version
@@ -47,6 +49,7 @@ import os
 import re
 import shutil
 import time
+import weakref
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +71,7 @@ from vpr.gallery.index import (
     fill_index,
     index_type_for,
     search,
+    search_table_bytes,
 )
 from vpr.gallery.items import item_from_record, item_table, null_safe_equal
 from vpr.gallery.partitions import (
@@ -164,7 +168,9 @@ class GalleryVersion:
     items are all there, but with an approximate index type it searches only partition by partition.
     """
 
-    def __init__(self, folder: Path, partition: int | None = None, *, items_only: bool = False):
+    def __init__(
+        self, folder: Path, partition: int | None = None, *, items_only: bool = False, search_table: bool = True
+    ):
         self.folder = folder
         self.manifest = read_manifest(folder)
         self.city: str = self.manifest["city"]
@@ -186,7 +192,7 @@ class GalleryVersion:
         self.lat, self.lng = self.items.lat, self.items.lng
         self.cells = GeoCells(self.lat, self.lng)
         self.items_only = items_only
-        self.index = None if items_only else self._read_index()
+        self.index = None if items_only else self._read_index(search_table)
         pois = folder / "pois.csv"
         self.pois = (
             read_pois(self._checked("pois.csv")) if pois.exists() else PoiTable([], [], np.zeros(0), np.zeros(0))
@@ -235,16 +241,19 @@ class GalleryVersion:
             raise CorruptFileError(f"descriptors of shape {descriptors.shape} for {len(table)} items", source=str(path))
         return SegmentSet([descriptors], [table], [None], np.zeros(0, np.int64))
 
-    def _read_index(self):
+    def _read_index(self, search_table: bool = True, checked: bool = True):
         if self.index_type == "flat":
             return ExactSegments(self.segments.blocks, self.segments.offsets, self.segments.rows)
         if self.partitions > 1 and self.partition is None:
             return None  # each partition has its own index; whole, the city is read for its items
-        path = self._checked(index_file(self.partition))
+        name = index_file(self.partition)
+        path = self._checked(name) if checked else self.folder / name
         # Approximate indexes stay on disk where faiss allows it: a swap maps the new one beside the old.
         flags = 0 if "segments" not in self.manifest else faiss.IO_FLAG_MMAP
         if self.index_type == "hnsw" and flags:
             flags = faiss.IO_FLAG_MMAP_IFC
+        if not search_table:
+            flags |= faiss.IO_FLAG_SKIP_PRECOMPUTE_TABLE
         try:
             index = faiss.read_index(str(path), flags)
         except RuntimeError as error:
@@ -256,6 +265,17 @@ class GalleryVersion:
                 f"index holds {index.ntotal}×{index.d}, manifest says {len(self.items)}×{self.dim}", source=str(path)
             )
         return index
+
+    def set_search_table(self, wanted: bool) -> weakref.ref | None:
+        """Re-read the index with (or without) IVF-PQ's precomputed distance table; without it a search
+        computes its tables list by list, which is slower. Searches in flight keep the index they began
+        with: the weak reference returned says when they have let it go. None when nothing changed."""
+        held = search_table_bytes(self.index)
+        if held is None or (held > 0) == wanted:
+            return None
+        replaced = weakref.ref(self.index)
+        self.index = self._read_index(wanted, checked=False)  # checked on open; a version never changes
+        return replaced
 
     def descriptors(self, positions) -> np.ndarray:
         """Stored descriptors of these positions (len, D); a rebuild reuses them."""
@@ -313,6 +333,30 @@ class GalleryVersion:
         return [
             [(float(d), int(p)) for d, p in zip(row_d, row_p) if p >= 0] for row_d, row_p in zip(distances, positions)
         ]
+
+
+def move_search_table(old: GalleryVersion, new: GalleryVersion, wait_s: float = 30.0) -> None:
+    """A swap's last step, once searches go to `new` (opened with search_table=False): drop `old`'s
+    table, wait up to `wait_s` until the searches in flight on it have let it go, then build `new`'s,
+    so that RAM holds one table at a time. `old` serves on without one (a split city's previous version
+    stays while routers move on). Blocking."""
+    try:
+        released = old.set_search_table(False)
+    except CorruptFileError as error:  # gc removed the old version's folder: it keeps its table
+        log.warning("%s %s: cannot drop its search table: %s", old.city, old.version, error)
+        released = None
+    deadline = time.monotonic() + wait_s
+    while released is not None and released() is not None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    if released is not None and released() is not None:
+        log.warning(
+            "%s %s: its search table is still held after %.0f s; building %s's beside it",
+            old.city,
+            old.version,
+            wait_s,
+            new.version,
+        )
+    new.set_search_table(True)
 
 
 def _bbox(items) -> dict:
@@ -428,11 +472,20 @@ class GalleryStore:
         return folder
 
     def open(
-        self, city: str, version: str | None = None, partition: int | None = None, *, items_only: bool = False
+        self,
+        city: str,
+        version: str | None = None,
+        partition: int | None = None,
+        *,
+        items_only: bool = False,
+        search_table: bool = True,
     ) -> GalleryVersion:
         """The (current) version, checked. `items_only`: for a reader of its items, POIs and manifest (the
-        gateway's catalog), which skips hashing the descriptors and reading the index; it cannot search."""
-        return GalleryVersion(self._version_folder(city, version), partition, items_only=items_only)
+        gateway's catalog), which skips hashing the descriptors and reading the index; it cannot search.
+        `search_table=False`: for a swap, see `move_search_table`."""
+        return GalleryVersion(
+            self._version_folder(city, version), partition, items_only=items_only, search_table=search_table
+        )
 
     def manifest(self, city: str, version: str | None = None) -> dict:
         """The (current) version's checked manifest, without loading its items or index."""
