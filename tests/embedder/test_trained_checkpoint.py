@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.support.factories import tiny_training_sets
 from vpr.cluster.remote import RemoteEmbedder
 from vpr.embedding import Embedder
 from vpr.errors import ModelMismatchError
@@ -14,7 +15,6 @@ from vpr.forward import OnnxForward
 from vpr.gallery.store import GalleryStore
 from vpr.models import load_model
 from vpr.training import TrainSettings, train
-from vpr.training.synthetic_data import training_city
 from vpr.training.trainer import CachedTrunk, Trainable
 
 SIDE = 64
@@ -23,11 +23,7 @@ SIDE = 64
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     folder = tmp_path_factory.mktemp("trained")
-    small = dict(panoramas=12, pano_height=256, query_size=(160, 120))
-    train_set, val_set = (
-        training_city(folder, 1000, queries=24, **small),
-        training_city(folder, 1001, queries=12, **small),
-    )
+    train_set, val_set = tiny_training_sets(folder)
     settings = TrainSettings(
         out_dir=folder / "run",
         input_long_side=SIDE,

@@ -11,7 +11,7 @@ import torch
 from PIL import Image
 
 from tests.library.test_cli import run
-from tests.support.factories import textured_image
+from tests.support.factories import textured_image, tiny_training_sets
 from vpr.embedding import Embedder
 from vpr.images import decode_image
 from vpr.models import load_model
@@ -19,7 +19,6 @@ from vpr.models.checkpoints import read_checkpoint, save_checkpoint
 from vpr.multiscale import DEFAULT_LONG_SIDES, combine_scales
 from vpr.training import TrainSettings, train
 from vpr.training.compact import fit_compact, unprojected
-from vpr.training.synthetic_data import training_city
 
 TINY = {"seeds": (1000,), "panoramas": 3, "queries": 6}  # 21 crops + 6 queries, two scales: 54 rows
 
@@ -78,11 +77,7 @@ def test_training_a_compact_model_refits_its_projection(fitted, tmp_path, tmp_pa
     start = tmp_path / "compact.pt"
     save_checkpoint(model, start)
     folder = tmp_path_factory.mktemp("training-cities")
-    small = dict(panoramas=4, pano_height=256, query_size=(160, 120))
-    train_set, val_set = (
-        training_city(folder, 1000, queries=12, **small),
-        training_city(folder, 1001, queries=6, **small),
-    )
+    train_set, val_set = tiny_training_sets(folder, panoramas=4, queries=12)
     settings = TrainSettings(
         out_dir=tmp_path / "run", checkpoint=start, input_long_side=160, epochs=1, queries_per_epoch=4,
         batch_size=2, negatives_pool=20, max_steps=2, progress=False, projection_long_sides=(160,),

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.support.factories import tiny_training_sets
 from vpr.api import VPR
 from vpr.embedding import Embedder
 from vpr.errors import InputError
@@ -70,8 +71,7 @@ def test_the_backbone_stages_fold_into_its_forward_pass(name):
 @pytest.fixture(scope="module")
 def tiny_sets(tmp_path_factory):
     folder = tmp_path_factory.mktemp("training-data")
-    small = dict(panoramas=12, pano_height=256, query_size=(160, 120))
-    return training_city(folder, 1000, queries=24, **small), training_city(folder, 1001, queries=12, **small)
+    return tiny_training_sets(folder)
 
 
 def test_a_bounded_run_writes_a_checkpoint_the_library_serves_and_resumes(tmp_path, tiny_sets):
