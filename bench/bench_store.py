@@ -132,7 +132,9 @@ def measure_open(root: str, versions: list[str], dim: int) -> dict:
         new = store.open(CITY, versions[1], search_table=False)
         new.search(queries, 10, MODEL_ID)
         without_table_ms = search_ms(new)
+        started = time.perf_counter()
         move_search_table(old, new)
+        move_s = time.perf_counter() - started
         new.search(queries, 10, MODEL_ID)
     return {
         "count": len(old.items),
@@ -142,6 +144,7 @@ def measure_open(root: str, versions: list[str], dim: int) -> dict:
         "search_table_bytes": table_bytes,
         "search_ms": searched_ms,
         "search_ms_without_table": without_table_ms,
+        "move_search_table_s": move_s,
         "held": [old.version, new.version],
     }
 
@@ -288,9 +291,10 @@ def main() -> None:
     )
     if opened["search_table_bytes"]:
         print(
-            f"IVF-PQ search table {opened['search_table_bytes'] / n:.1f} bytes/crop, held once in the swap; "
-            f"a search while it moves {opened['search_ms_without_table']:.2f} ms/query against "
-            f"{opened['search_ms']:.2f} ms with it ({opened['search_ms_without_table'] / opened['search_ms']:.2f}×)"
+            f"IVF-PQ search table {opened['search_table_bytes'] / n:.1f} bytes/crop, held once in the swap, moved "
+            f"in {opened['move_search_table_s']:.2f} s; a search meanwhile {opened['search_ms_without_table']:.2f} "
+            f"ms/query against {opened['search_ms']:.2f} with it "
+            f"({opened['search_ms_without_table'] / opened['search_ms']:.2f}×)"
         )
     if retrained:
         print(
