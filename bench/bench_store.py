@@ -10,11 +10,11 @@ page cache) after opening one version and searching it, and its peak while a sec
 opened beside the first, as the shard swaps (an IVF-PQ index's search table moving from the old to
 the new, vpr.gallery.store.move_search_table; a search meanwhile runs without it, timed too). The
 baseline, measured in the same run on --baseline-items rows, is the store's former all-in-RAM path:
-a faiss IndexFlatL2 holding every descriptor plus the items as a list of dicts, twice during a swap. With an IVF --index-type the
-revisions carry their parent's index over (vpr.gallery.index.carried_index); a third revision,
-trained afresh as every revision was before, is their baseline, and the 10-recall@10 of both
-indexes against brute force over the same rows is printed beside them. Prints a table and writes
-var/bench/bench_store.json. Goal: 3 versions ≤ 1.2 × one version on disk.
+a faiss IndexFlatL2 holding every descriptor plus the items as a list of dicts, twice during a swap.
+With an IVF --index-type the revisions carry their parent's index over
+(vpr.gallery.index.carried_index); a third revision, trained afresh as every revision was before, is
+their baseline, and the 10-recall@10 of both indexes against brute force over the same rows is
+printed beside them. Prints a table and writes var/bench/bench_store.json. Goal: 3 versions ≤ 1.2 × one version on disk.
 """
 
 from __future__ import annotations
