@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 import threading
 
+import faiss
 import numpy as np
 import pytest
 
@@ -88,3 +89,16 @@ def test_indexes_without_a_table_are_left_as_they_are(tmp_path):
         index = version.index
         assert search_table_bytes(index) is None
         assert version.set_search_table(True) is None and version.index is index
+
+
+def test_a_table_faiss_would_not_build_is_not_read_for_again(store, monkeypatch):
+    """Past faiss's precomputed_table_max_bytes, faiss reads an IVF-PQ index without its table whatever it
+    is asked: moving the table then re-reads nothing, and the hits stay those of a search with a table."""
+    queries = unit_rows(np.random.default_rng(7), 20)
+    expected = hits(store.open("turin"), queries)
+    monkeypatch.setattr(faiss.cvar, "precomputed_table_max_bytes", 1024)
+    version = store.open("turin")
+    index = version.index
+    assert search_table_bytes(index) is None and int(faiss.downcast_index(index).precomputed_table.size()) == 0
+    assert version.set_search_table(True) is None and version.index is index
+    assert hits(version, queries) == expected

@@ -263,10 +263,12 @@ def search_params(index: faiss.Index, precision: int, selector: faiss.IDSelector
 def search_table_bytes(index) -> int | None:
     """Bytes of an IVF-PQ index's precomputed distance table (nlist × sub-quantisers × centroids floats),
     which faiss builds on read and which outweighs the rest of the index in RAM; 0 when it was read
-    without, None for an index that never has one (flat, HNSW, IVF-Flat, codes of the rows themselves)."""
-    ivf = None if isinstance(index, ExactSegments) or index is None else _ivf(index)
-    ivf = None if ivf is None else faiss.downcast_index(ivf)
-    if not isinstance(ivf, faiss.IndexIVFPQ) or not ivf.by_residual or ivf.metric_type != faiss.METRIC_L2:
+    without, None for an index that never has one (flat, HNSW, IVF-Flat, codes of the rows themselves, or
+    a table past faiss's precomputed_table_max_bytes, which faiss then never builds)."""
+    ivf = _ivf_pq(index)
+    if ivf is None or not ivf.by_residual or ivf.metric_type != faiss.METRIC_L2:
+        return None
+    if ivf.nlist * ivf.pq.M * ivf.pq.ksub * 4 > faiss.cvar.precomputed_table_max_bytes:
         return None
     return int(ivf.precomputed_table.size()) * 4
 
@@ -276,6 +278,13 @@ def _ivf(index: faiss.Index):
         return faiss.extract_index_ivf(index)
     except RuntimeError:
         return None
+
+
+def _ivf_pq(index) -> faiss.IndexIVFPQ | None:
+    """The IVF-PQ index inside `index` (a refined or pre-transformed one's too), or None."""
+    ivf = None if isinstance(index, ExactSegments) or index is None else _ivf(index)
+    ivf = None if ivf is None else faiss.downcast_index(ivf)
+    return ivf if isinstance(ivf, faiss.IndexIVFPQ) else None
 
 
 def rescored_count(k: int, precision: int, available: int) -> int:
@@ -316,7 +325,7 @@ def search(
     if k <= 0:
         return empty
     params = search_params(index, precision, selector)
-    if descriptors is None or not isinstance(faiss.downcast_index(_ivf(index)), faiss.IndexIVFPQ):
+    if descriptors is None or _ivf_pq(index) is None:
         return index.search(queries, k, params=params)
     fetched = rescored_count(k, precision, index.ntotal if allowed_ids is None else len(allowed_ids))
     _, positions = index.search(queries, fetched, params=params)
