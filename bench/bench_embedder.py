@@ -139,6 +139,7 @@ def service_env(settings, engine: str) -> dict:
         "VPR_EMBEDDER_MAX_WAIT_MS": str(settings.max_wait_ms),
         "VPR_LONG_SIDES": ",".join(map(str, settings.long_sides)),  # "" = the model's input size alone
         "VPR_EMBEDDER_ONNX_CACHE_DIR": str(settings.onnx_cache_dir),
+        "VPR_EMBEDDER_CACHE_MEMORY_ENTRIES": "0",  # every round sends the same photos: embed them, not look them up
         **({"VPR_INPUT_LONG_SIDE": str(settings.input_long_side)} if settings.input_long_side else {}),
     }
 

@@ -22,6 +22,7 @@ services:
       VPR_EMBEDDER_HOST: 127.0.0.1
       VPR_EMBEDDER_PORT: "26051"
       VPR_EMBEDDER_METRICS_PORT: "26101"
+      VPR_EMBEDDER_CACHE_REDIS_URL: redis://127.0.0.1:26379/3
     healthcheck:
       test: ["CMD", "python", "-m", "services.probe", "127.0.0.1:26051"]
 

@@ -30,6 +30,7 @@ services:
       VPR_EMBEDDER_HOST: 0.0.0.0
       VPR_EMBEDDER_PORT: "50051"
       VPR_EMBEDDER_METRICS_PORT: "9100"
+      VPR_EMBEDDER_CACHE_REDIS_URL: redis://redis:6379/3
       VPR_EMBEDDER_ONNX_CACHE_DIR: /data/gallery/.onnx-cache
     healthcheck:
       test: ["CMD", "python", "-m", "services.probe", "127.0.0.1:50051"]

@@ -202,6 +202,11 @@ def start(args, cluster: Cluster) -> Started:
     """Every tier of `cluster` up and ready, the demo gallery built first if `args.store` lacks it."""
     store, data = Path(args.store), Path(args.data)
     started = time.monotonic()
+    # With Redis, shards also register there and the router reads the registrations, so a city built
+    # into the store later (e.g. by `vpr eval --database`) gets a shard while the cluster runs; the
+    # embedders share their descriptors there and the router its answers.
+    registry = args.redis_url if redis_reachable(args.redis_url) else None
+    registry_prefix = f"vpr:demo:{secrets.token_hex(4)}:shard:"  # this launch's own: no stale entries
     embedders = []
     for index in range(args.embedders):
         port = free_port()
@@ -210,6 +215,8 @@ def start(args, cluster: Cluster) -> Started:
             "VPR_EMBEDDER_ONNX_CACHE_DIR": str(Path(args.state) / "onnx-cache"),
             "VPR_EMBEDDER_THREADS": str(max(1, (os.cpu_count() or 2) // args.embedders)),
         }
+        if registry:
+            env["VPR_EMBEDDER_CACHE_REDIS_URL"] = registry
         embedders.append(
             (f"embedder-{index}", f"127.0.0.1:{port}", cluster.start(f"embedder-{index}", "services.embedder", env))
         )
@@ -222,11 +229,6 @@ def start(args, cluster: Cluster) -> Started:
         api = VPR(store, embedder=remote, progress=True)
         built = build_demo(api, data, panoramas=args.panoramas, queries=args.queries)
     print(f"gallery: {'built ' + ', '.join(built) if built else 'reused'} in {store}", flush=True)
-
-    # With Redis, shards also register there and the router reads the registrations, so a city built
-    # into the store later (e.g. by `vpr eval --database`) gets a shard while the cluster runs.
-    registry = args.redis_url if redis_reachable(args.redis_url) else None
-    registry_prefix = f"vpr:demo:{secrets.token_hex(4)}:shard:"  # this launch's own: no stale entries
 
     def start_shard(city: str) -> tuple[str, subprocess.Popen]:
         port = free_port()

@@ -24,6 +24,7 @@ spec:
             - {name: VPR_EMBEDDER_HOST, value: "0.0.0.0"}
             - {name: VPR_EMBEDDER_PORT, value: "50051"}
             - {name: VPR_EMBEDDER_METRICS_PORT, value: "9100"}
+            - {name: VPR_EMBEDDER_CACHE_REDIS_URL, value: "redis://redis:6379/3"}
             - {name: VPR_EMBEDDER_HEALTH_PORT, value: "8086"}
             - {name: VPR_EMBEDDER_THREADS, value: "2"}
             - {name: VPR_EMBEDDER_ONNX_CACHE_DIR, value: /data/gallery/.onnx-cache}

@@ -78,6 +78,7 @@ spec:
   policyTypes: [Ingress]
   ingress:
     - from:
+        - podSelector: {matchLabels: {app.kubernetes.io/name: embedder}}
         - podSelector: {matchLabels: {app.kubernetes.io/name: gateway}}
         - podSelector: {matchLabels: {app.kubernetes.io/name: router}}
         - podSelector: {matchLabels: {app.kubernetes.io/name: shard}}

@@ -41,6 +41,14 @@ class EmbedderSettings(ServiceSettings, DescriptorSettings):
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="largest decoded image (width × height)")
     probe_min_cosine: float = Field(0.999, gt=0, le=1, description="backend vs eager torch agreement required at start")
     max_images_per_request: int = Field(32, ge=1)
+    # Recent descriptors by image (services.embedder.cache): Redis, shared by the replicas, when a URL is
+    # set, else an in-process LRU (0 entries: no cache). An entry is a descriptor, 3-5 KB.
+    cache_redis_url: str | None = None
+    cache_prefix: str = "vpr:embedder:cache:v1:"
+    cache_ttl_s: float = Field(300.0, gt=0)
+    cache_memory_entries: int = Field(1000, ge=0)
+    cache_timeout_s: float = Field(0.1, gt=0, description="a slower Redis counts as down for that request")
+    cache_retry_s: float = Field(1.0, ge=0, description="after a Redis error, skip Redis this long, then retry")
 
     @model_validator(mode="after")
     def _request_fits_queue(self) -> EmbedderSettings:

@@ -18,6 +18,7 @@ import grpc
 
 from services.embedder.backends import InferenceBackend, ProbeReport, build_backend, probe_backend
 from services.embedder.batcher import MicroBatcher
+from services.embedder.cache import descriptor_cache
 from services.embedder.config import EmbedderSettings
 from services.embedder.servicer import EmbedderServicer
 from services.runtime import GrpcService
@@ -55,7 +56,9 @@ class EmbedderServer(GrpcService):
 
     def __init__(self, settings: EmbedderSettings):
         self.servicer = EmbedderServicer(
-            max_images_per_request=settings.max_images_per_request, max_pixels=settings.max_pixels
+            max_images_per_request=settings.max_images_per_request,
+            max_pixels=settings.max_pixels,
+            cache=descriptor_cache(settings),
         )
         super().__init__(settings)
 
@@ -95,6 +98,7 @@ class EmbedderServer(GrpcService):
         if self.servicer.batcher is not None:
             self.servicer.batcher.close()
         self.servicer.close()
+        await self.servicer.cache.close()
 
 
 def create_server(settings: EmbedderSettings) -> EmbedderServer:

@@ -19,7 +19,9 @@ import torch
 
 from services.embedder.backends import InferenceBackend
 from services.embedder.batcher import MicroBatcher, QueueFullError
+from services.embedder.cache import CACHE_HITS, CACHE_MISSES, image_key, pack, unpack
 from services.runtime import abort
+from vpr.cluster.cache import Cache, NoCache
 from vpr.cluster.channels import RETRY_AFTER_KEY
 from vpr.embedding import Embedder
 from vpr.errors import InputError
@@ -91,9 +93,10 @@ def prepare_input(
 class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
     """Serves once `attach` has given it a probed backend; until then every rpc is UNAVAILABLE."""
 
-    def __init__(self, *, max_images_per_request: int, max_pixels: int):
+    def __init__(self, *, max_images_per_request: int, max_pixels: int, cache: Cache | None = None):
         self.max_images_per_request = max_images_per_request
         self.max_pixels = max_pixels
+        self.cache = cache or NoCache()  # recent descriptors by image (services.embedder.cache)
         self.backend: InferenceBackend | None = None
         self.batcher: MicroBatcher | None = None
         self.embedder = None  # vpr.embedding.Embedder: the model, its long sides, the backend as its engine
@@ -105,6 +108,7 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
         self.threads = 1
         self.requests_served = 0  # successful Embed rpcs; tests and operators see the balancing
         self.images_served = 0
+        self.images_cached = 0  # of those, answered from the cache
 
     def attach(
         self,
@@ -166,19 +170,21 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                 f"local_features: this replica ({self.backend.name}) cannot extract local features",
                 field="local_features",
             )
-        local = None
+        keys, hits = await self._cached(request)
+        misses = [i for i, hit in enumerate(hits) if hit is None]
+        embedded, local = None, None
         try:
-            with self.batcher.admit(count):
+            with self.batcher.admit(len(misses)):
                 jobs = [
                     partial(
                         prepare_input,
-                        image,
+                        request.images[index],
                         index,
                         max_pixels=self.max_pixels,
                         long_sides=() if request.local_features else self.embedder.long_sides,
                         keep_original=request.local_features,
                     )
-                    for index, image in enumerate(request.images)
+                    for index in misses
                 ]
                 prepared = await self.batcher.decode(jobs)
                 errors = [result for result in prepared if isinstance(result, BaseException)]
@@ -190,11 +196,11 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                     more = f" (and {len(errors) - MAX_NAMED_ERRORS} more)" if len(errors) > MAX_NAMED_ERRORS else ""
                     await abort(context, grpc.StatusCode.INVALID_ARGUMENT, shown + more, field="images")
                 if request.local_features:  # resized per scale inside the passes, as the library does
-                    descriptors, local = await asyncio.get_running_loop().run_in_executor(
+                    embedded, local = await asyncio.get_running_loop().run_in_executor(
                         self._local_pool, self._with_local_features, [item.original for item in prepared]
                     )
-                else:
-                    descriptors = await self._descriptors(prepared)
+                elif prepared:
+                    embedded = await self._descriptors(prepared)
         except QueueFullError as error:
             await abort(
                 context,
@@ -202,18 +208,44 @@ class EmbedderServicer(embedder_pb2_grpc.EmbedderServicer):
                 str(error),
                 trailing_metadata=((RETRY_AFTER_KEY, str(error.retry_after_ms)),),
             )
+        for index, item in zip(misses, prepared):
+            hits[index] = (None, item.exif_gps)
+        descriptors = np.empty((count, self.backend.descriptor_dim), np.float32)
+        for index, (row, _) in enumerate(hits):
+            if row is not None:
+                descriptors[index] = row
+        if misses:
+            descriptors[misses] = embedded
+            await self.cache.set_many(
+                {keys[i]: pack(descriptors[i], hits[i][1]) for i in misses if keys[i] is not None}
+            )
         self.requests_served += 1
         self.images_served += count
+        self.images_cached += count - len(misses)
         exif = [
-            embedder_pb2.ExifGps(present=True, lat=item.exif_gps[0], lng=item.exif_gps[1])
-            if item.exif_gps
-            else embedder_pb2.ExifGps(present=False)
-            for item in prepared
+            embedder_pb2.ExifGps(present=True, lat=gps[0], lng=gps[1]) if gps else embedder_pb2.ExifGps(present=False)
+            for _, gps in hits
         ]
         response = embedder_pb2.EmbedResponse(descriptors=descriptors_to_proto(descriptors, model_id), exif_gps=exif)
         if local is not None:
             response.local_features.CopyFrom(local_features_to_proto(local))
         return response
+
+    async def _cached(self, request: embedder_pb2.EmbedRequest) -> tuple[list[str | None], list[tuple | None]]:
+        """Each image's cache key and, where the cache holds it, its (descriptor, EXIF position); nothing
+        is looked up for local features, which are not cached."""
+        count = len(request.images)
+        if request.local_features or not self.cache.enabled:
+            return [None] * count, [None] * count
+        # hashing megabytes of uploads off the event loop
+        keys = await asyncio.to_thread(lambda: [image_key(self.model_id, image) for image in request.images])
+        values = iter(await self.cache.get_many([key for key in keys if key is not None]))
+        dim = self.backend.descriptor_dim
+        hits = [None if key is None else unpack(next(values) or b"", dim) for key in keys]
+        found = sum(hit is not None for hit in hits)
+        CACHE_HITS.inc(found)
+        CACHE_MISSES.inc(sum(key is not None for key in keys) - found)
+        return keys, hits
 
     def close(self) -> None:
         self._local_pool.shutdown(wait=False, cancel_futures=True)

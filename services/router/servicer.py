@@ -8,7 +8,7 @@ import logging
 import grpc
 from prometheus_client import Counter, Histogram
 
-from services.router.cache import CACHE_HITS, CACHE_MISSES, QueryCache, cache_key
+from services.router.cache import CACHE_HITS, CACHE_MISSES, cache_key
 from services.router.config import RouterSettings
 from services.router.fanout import ask_city_in_slices
 from services.router.hedging import LatencyTracker
@@ -18,6 +18,7 @@ from services.router.selection import touches
 from services.router.sequences import SequenceFrames
 from services.router.voting import group_crops, vote
 from services.runtime import abort, abort_for
+from vpr.cluster.cache import Cache, get_one
 from vpr.cluster.requests import deadline_s
 from vpr.errors import InputError, ModelMismatchError, VPRError
 from vpr.gallery.merge import merge_top_k
@@ -51,7 +52,7 @@ def _for_part(request: shard_pb2.ShardSearchRequest, part: Part) -> shard_pb2.Sh
 
 
 class RouterServicer(router_pb2_grpc.RouterServicer):
-    def __init__(self, settings: RouterSettings, registry: ShardRegistry, cache: QueryCache, tracker: LatencyTracker):
+    def __init__(self, settings: RouterSettings, registry: ShardRegistry, cache: Cache, tracker: LatencyTracker):
         self.settings = settings
         self.registry = registry
         self.cache = cache
@@ -246,7 +247,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
             log.info("partial answer: %s", "; ".join(f"{f.city}@{f.address} {f.reason}" for f in coverage.failed))
         elif selected and self.cache.enabled:
             # Keyed by the versions that actually answered, so an entry's key always matches its content.
-            await self.cache.set(cache_key(request), response.SerializeToString())
+            await self.cache.set_many({cache_key(request): response.SerializeToString()})
         return response
 
     def _count_cities(self, cities: list[str]) -> None:
@@ -265,7 +266,7 @@ class RouterServicer(router_pb2_grpc.RouterServicer):
         router's view of the versions, which lags.
         """
         stored, *infos = await asyncio.gather(
-            self.cache.get(cache_key(request)),
+            get_one(self.cache, cache_key(request)),
             *(self.registry.confirm_info(part.replicas[0]) for plan in plans for part in plan.parts),
         )
         versions, at = {}, 0

@@ -216,6 +216,7 @@ def test_network_policies_let_only_the_gateway_reach_routers_and_embedders():
     assert _admitted(policies, "embedder", 50051) == {"gateway", "gallery-build"}
     assert _admitted(policies, "shard", 50052) == {"router"}
     assert _admitted(policies, "gateway", 8080) == {"*"}
+    assert _admitted(policies, "redis", 6379) == {"embedder", "gateway", "router", "shard"}  # caches, registry
     # every pod the policies name exists, under that name, in some manifest's pod template
     named = {
         doc["spec"]["template"]["metadata"]["labels"]["app.kubernetes.io/name"]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 from PIL import Image
+from prometheus_client import REGISTRY
 
 from services.gateway.config import GatewaySettings
 from services.gateway.errors import ApiError
@@ -72,6 +73,26 @@ def test_search_returns_typed_predictions_with_the_documented_confidence(gw):
     assert [p["knn_d"] for p in predictions] == sorted(p["knn_d"] for p in predictions)
     assert set(body["latency_ms"]) >= {"embed_ms", "route_ms", "total_ms"}
     assert "embed;dur=" in response.headers["server-timing"]
+
+
+def embedder_cache_hits() -> float:
+    return REGISTRY.get_sample_value("vpr_embedder_cache_hits_total") or 0  # the cluster's embedder runs in process
+
+
+def test_a_photo_searched_again_is_not_embedded_again(gw):
+    """The embedder answers a photo it has just embedded from its descriptor cache; the answer is the same,
+    with another radius too (the router's cache, keyed by the request, misses there)."""
+    user = gw.user()
+    data = io.BytesIO()
+    Image.fromarray(np.full((96, 128, 3), (30, 120, 200), np.uint8)).save(data, "JPEG")  # seen by no other test
+    first = gw.search(user, [data.getvalue()], num_preds_per_query=3)
+    before = embedder_cache_hits()
+    again = gw.search(user, [data.getvalue()], num_preds_per_query=3)
+    lat, lng = CITY_CENTRES["turin"]
+    wider = gw.search(user, [data.getvalue()], num_preds_per_query=3, center_lat=lat, center_lng=lng, radius=5000)
+    assert embedder_cache_hits() - before == 2
+    keys = [[p["item_key"] for p in r.json()["results"][0]["predictions"]] for r in (first, again)]
+    assert keys[0] == keys[1] and wider.status_code == 200, wider.text
 
 
 def test_a_circle_and_cities_restrict_the_search(gw):

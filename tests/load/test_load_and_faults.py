@@ -108,8 +108,14 @@ def cluster(tmp_path_factory):
         return process.start()
 
     try:
+        # no descriptor cache: the load cycles over 12 photos, which would all be answered from it, and it is
+        # the forward passes that the load is to reach
         embedders = [
-            start(TierProcess("embedder", logs / f"embedder-{i}.log", engine="torch", threads=1, **MODEL))
+            start(
+                TierProcess(
+                    "embedder", logs / f"embedder-{i}.log", engine="torch", threads=1, cache_memory_entries=0, **MODEL
+                )
+            )
             for i in range(2)
         ]
         store = GalleryStore(root / "gallery")

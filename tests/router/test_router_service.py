@@ -15,13 +15,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import REGISTRY
 
-from services.router.cache import MemoryCache
 from services.router.config import RouterSettings
 from services.router.selection import distance_to_bbox_m
 from services.router.server import create_server as create_router
 from services.router.voting import vote
 from services.shard.config import ShardSettings
 from tests.support.cluster import CENTRES, DIM, MODEL_ID, publish, random_city, router_request, unit_rows, wait_until
+from vpr.cluster.cache import MemoryCache
 from vpr.cluster.clients import RouterClient
 from vpr.gallery.store import GalleryStore
 from vpr.geo import haversine_m
@@ -226,13 +226,12 @@ def test_memory_cache_expires_and_evicts():
     cache = MemoryCache(max_entries=2, ttl_s=10, clock=lambda: now[0])
 
     async def scenario():
-        await cache.set("a", b"1")
-        await cache.set("b", b"2")
-        assert await cache.get("a") == b"1"
-        await cache.set("c", b"3")  # evicts b, the least recently used
-        assert await cache.get("b") is None and await cache.get("a") == b"1"
+        await cache.set_many({"a": b"1", "b": b"2"})
+        assert await cache.get_many(["a"]) == [b"1"]
+        await cache.set_many({"c": b"3"})  # evicts b, the least recently used
+        assert await cache.get_many(["b", "a", "c"]) == [None, b"1", b"3"]
         now[0] = 11
-        assert await cache.get("a") is None
+        assert await cache.get_many(["a", "c"]) == [None, None]
 
     asyncio.run(scenario())
 
