@@ -222,6 +222,19 @@ class ServiceSettings(MutualTlsSettings):
     grace_s: float = Field(5.0, ge=0, description="drain time for in-flight rpcs on SIGTERM")
 
 
+class CacheSettings(FileSettings):
+    """A tier's cache of recent results (vpr.cluster.cache.make_cache), in the tier's own section and env
+    prefix: Redis, shared by the replicas, when a URL is set, else an in-process LRU (0 entries: no cache).
+    Each tier sets its own `cache_prefix` and `cache_memory_entries`."""
+
+    cache_redis_url: str | None = None
+    cache_prefix: str
+    cache_ttl_s: float = Field(300.0, gt=0)
+    cache_memory_entries: int = Field(ge=0)
+    cache_timeout_s: float = Field(0.1, gt=0, description="a slower Redis counts as down for that request")
+    cache_retry_s: float = Field(1.0, ge=0, description="after a Redis error, skip Redis this long, then retry")
+
+
 def _names(new: str, *old: str) -> AliasChoices:
     """Environment names of a shared field: the new one first (it wins when several are set)."""
     return AliasChoices(new, *old)

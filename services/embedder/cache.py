@@ -16,7 +16,8 @@ import struct
 import numpy as np
 from prometheus_client import Counter
 
-from vpr.cluster.cache import Cache, make_cache
+from vpr.cluster.cache import Cache
+from vpr.cluster.cache import make_cache as make_shared_cache
 from vpr.v1 import embedder_pb2
 
 CACHE_HITS = Counter("vpr_embedder_cache_hits_total", "images whose descriptor came from the cache")
@@ -54,13 +55,4 @@ def unpack(value: bytes, dim: int) -> tuple[np.ndarray, tuple[float, float] | No
 
 
 def descriptor_cache(settings) -> Cache:
-    return make_cache(
-        redis_url=settings.cache_redis_url,
-        prefix=settings.cache_prefix,
-        ttl_s=settings.cache_ttl_s,
-        memory_entries=settings.cache_memory_entries,
-        timeout_s=settings.cache_timeout_s,
-        retry_s=settings.cache_retry_s,
-        name="embedder cache",
-        errors=CACHE_ERRORS,
-    )
+    return make_shared_cache(settings, name="embedder cache", errors=CACHE_ERRORS)

@@ -13,13 +13,13 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.settings import DescriptorSettings, ServiceSettings
+from services.settings import CacheSettings, DescriptorSettings, ServiceSettings
 from vpr.images import DEFAULT_MAX_PIXELS
 
 ENV_PREFIX = "VPR_EMBEDDER_"
 
 
-class EmbedderSettings(ServiceSettings, DescriptorSettings):
+class EmbedderSettings(ServiceSettings, DescriptorSettings, CacheSettings):
     # threads / max_batch / max_wait_ms defaults: services/embedder/batcher.py says why, and
     # bench/bench_embedder.py --service-sweep measures them.
     section: ClassVar[str] = "embedder"  # of the configuration file (services/settings.py)
@@ -41,14 +41,9 @@ class EmbedderSettings(ServiceSettings, DescriptorSettings):
     max_pixels: int = Field(DEFAULT_MAX_PIXELS, ge=1, description="largest decoded image (width × height)")
     probe_min_cosine: float = Field(0.999, gt=0, le=1, description="backend vs eager torch agreement required at start")
     max_images_per_request: int = Field(32, ge=1)
-    # Recent descriptors by image (services.embedder.cache): Redis, shared by the replicas, when a URL is
-    # set, else an in-process LRU (0 entries: no cache). An entry is a descriptor, 3-5 KB.
-    cache_redis_url: str | None = None
+    # Recent descriptors by image (services.embedder.cache); an entry is a descriptor, 3-5 KB.
     cache_prefix: str = "vpr:embedder:cache:v1:"
-    cache_ttl_s: float = Field(300.0, gt=0)
     cache_memory_entries: int = Field(1000, ge=0)
-    cache_timeout_s: float = Field(0.1, gt=0, description="a slower Redis counts as down for that request")
-    cache_retry_s: float = Field(1.0, ge=0, description="after a Redis error, skip Redis this long, then retry")
 
     @model_validator(mode="after")
     def _request_fits_queue(self) -> EmbedderSettings:

@@ -52,13 +52,4 @@ def cache_key(request: router_pb2.RouterSearchRequest) -> str:
 
 
 def make_cache(settings) -> Cache:
-    return make_shared_cache(
-        redis_url=settings.cache_redis_url,
-        prefix=settings.cache_prefix,
-        ttl_s=settings.cache_ttl_s,
-        memory_entries=settings.cache_memory_entries,
-        timeout_s=settings.cache_timeout_s,
-        retry_s=settings.cache_retry_s,
-        name="router cache",
-        errors=CACHE_ERRORS,
-    )
+    return make_shared_cache(settings, name="router cache", errors=CACHE_ERRORS)

@@ -8,10 +8,10 @@ from typing import ClassVar
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
-from services.settings import ServiceSettings
+from services.settings import CacheSettings, ServiceSettings
 
 
-class RouterSettings(ServiceSettings):
+class RouterSettings(ServiceSettings, CacheSettings):
     section: ClassVar[str] = "router"  # of the configuration file (services/settings.py)
     model_config = SettingsConfigDict(env_prefix="VPR_ROUTER_")
 
@@ -25,13 +25,9 @@ class RouterSettings(ServiceSettings):
     request_deadline_s: float = Field(2.0, gt=0, description="upper bound; a shorter client deadline wins")
     shard_deadline_s: float = Field(1.0, gt=0)
     reconnect_backoff_max_s: float = Field(1.0, gt=0, description="longest wait before redialling a dead shard")
-    # Cache of recent answers: Redis when a URL is set, else an in-process LRU (0 entries: no cache).
-    cache_redis_url: str | None = None
+    # Cache of recent answers (services.router.cache).
     cache_prefix: str = "vpr:router:cache:v1:"
-    cache_ttl_s: float = Field(300.0, gt=0)
     cache_memory_entries: int = Field(10_000, ge=0)
-    cache_timeout_s: float = Field(0.1, gt=0, description="a slower Redis counts as down for that request")
-    cache_retry_s: float = Field(1.0, ge=0, description="after a Redis error, skip Redis this long, then retry")
     # Hedging: a replica slower than the city's recent p95 gets a second request to another replica.
     hedge_enabled: bool = True
     hedge_window: int = Field(64, ge=4, description="recent latencies kept per city")

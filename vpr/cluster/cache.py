@@ -148,22 +148,21 @@ class RedisCache:
         await self.redis.aclose()
 
 
-def make_cache(
-    *,
-    redis_url: str | None,
-    prefix: str,
-    ttl_s: float,
-    memory_entries: int,
-    timeout_s: float,
-    retry_s: float,
-    name: str,
-    errors: Counter,
-) -> Cache:
-    """Redis when a URL is given, else an in-process LRU of `memory_entries` (0: no cache)."""
-    if redis_url:
+def make_cache(settings, *, name: str, errors: Counter) -> Cache:
+    """Redis when `settings.cache_redis_url` is set, else an in-process LRU of `cache_memory_entries` (0: no cache).
+
+    `settings` is any tier's settings with the `cache_*` fields (the embedder's and the router's share them).
+    """
+    if settings.cache_redis_url:
         return RedisCache(
-            redis_url, prefix=prefix, ttl_s=ttl_s, timeout_s=timeout_s, retry_s=retry_s, name=name, errors=errors
+            settings.cache_redis_url,
+            prefix=settings.cache_prefix,
+            ttl_s=settings.cache_ttl_s,
+            timeout_s=settings.cache_timeout_s,
+            retry_s=settings.cache_retry_s,
+            name=name,
+            errors=errors,
         )
-    if memory_entries > 0:
-        return MemoryCache(memory_entries, ttl_s)
+    if settings.cache_memory_entries > 0:
+        return MemoryCache(settings.cache_memory_entries, settings.cache_ttl_s)
     return NoCache()
