@@ -1,5 +1,5 @@
 """End to end through the gateway (issue 12, item 5): /api/v1/search over three cities of N crops each, at
-1 and 8 concurrent clients, a router-cache miss beside a hit, and where the time goes, read from every
+1 and 8 concurrent clients, a cache miss beside a hit, and where the time goes, read from every
 tier's own Prometheus metrics.
 
     .venv/bin/python bench/bench_gateway.py [--crops 100000] [--requests 40] [--state var/bench/gateway]
@@ -12,9 +12,9 @@ follows the store's threshold, as a builder's would). Searches ask the three big
 
 Queries are the demo's query photos. A miss sends a photo the cluster has not seen (each request cuts a
 strip of its own width off the right edge and colours a corner pixel by the run, so its descriptor is
-new); a hit sends again the bytes that the
-miss at the same concurrency sent, which the router answers from its cache (Redis when it answers, as
-the launcher sets up). The embedder runs for both: its answer is what the router's cache is keyed on.
+new); a hit sends again the bytes that the miss at the same concurrency sent, which the embedders answer
+from their descriptor cache and the router from its answer cache (both Redis when it answers, as the
+launcher sets up); the table counts each cache's hits.
 Re-ranking is off: distractors have no images to verify. The baseline is the miss at one client.
 
 Prints a table, writes <state>/bench_gateway.json and a PNG of the time per tier.
@@ -282,8 +282,12 @@ def main() -> None:
             measured = asyncio.run(run_phase(up.gateway, up.key, batch, cities, concurrency))
             after = scrape(cluster.metrics_urls)
             delta = {k: v - before.get(k, 0.0) for k, v in after.items()}
-            hits = summed(delta, "vpr_router_cache_hits_total")
-            measured |= {"cache": cache, "concurrency": concurrency, "router_cache_hits": hits}
+            measured |= {
+                "cache": cache,
+                "concurrency": concurrency,
+                "router_cache_hits": summed(delta, "vpr_router_cache_hits_total"),
+                "embedder_cache_hits": summed(delta, "vpr_embedder_cache_hits_total"),
+            }
             measured["tiers_ms"] = tier_times_ms(delta, args.requests, len(DEMO_CITIES))
             phases.append(measured)
             print(f"{cache} ×{concurrency}: p50 {measured['p50_ms']:.0f} ms, {measured['per_s']:.2f}/s", flush=True)
@@ -295,11 +299,12 @@ def main() -> None:
     base = phases[0]
     print(f"\n3 cities × {args.crops} crops, {args.requests} searches per phase; baseline: miss ×1")
     print(
-        f"{'cache':6} {'clients':>7} {'failed':>6} {'hits':>5} {'p50_ms':>8} {'p99_ms':>8} {'per_s':>6} {'p50/base':>8}"
+        f"{'cache':6} {'clients':>7} {'failed':>6} {'router hits':>11} {'embedder hits':>13} {'p50_ms':>8} {'p99_ms':>8} {'per_s':>6} {'p50/base':>8}"
     )
     for p in phases:
         print(
-            f"{p['cache']:6} {p['concurrency']:7d} {p['failed']:6d} {p['router_cache_hits']:5.0f} {p['p50_ms']:8.1f} "
+            f"{p['cache']:6} {p['concurrency']:7d} {p['failed']:6d} {p['router_cache_hits']:11.0f} "
+            f"{p['embedder_cache_hits']:13.0f} {p['p50_ms']:8.1f} "
             f"{p['p99_ms']:8.1f} {p['per_s']:6.2f} {p['p50_ms'] / base['p50_ms']:8.2f}"
         )
     print("\nms per search in each tier (share of the gateway's total)")
