@@ -152,11 +152,42 @@ def fill_index(
     tenth = 0
     for chunk in chunks:
         if len(chunk):
-            index.add(np.ascontiguousarray(chunk, dtype=np.float32))
+            add_rows(index, chunk)
         if 10 * index.ntotal >= (tenth + 1) * count:
             tenth = 10 * index.ntotal // count
             log.info("%s index: %d of %d rows in, %.0f s", index_type, index.ntotal, count, time.monotonic() - began)
     return index
+
+
+def add_rows(index: faiss.Index, rows: np.ndarray, ids: np.ndarray | None = None) -> None:
+    """`rows` into `index`, numbered `ids` (default: after the last row). IVF-PQ codes of 3 to 15 dimensions
+    a sub-quantiser are computed here: faiss codes those one row at a time (ProductQuantizer::compute_codes),
+    and its nearest-centroid search by sub-quantiser through BLAS gives the same codes but for exact ties
+    (tests/library/test_index_add.py), faster at 6 and 10 dimensions and slower at 2 (bench/bench_index_add.py).
+    From 16 faiss itself goes through BLAS."""
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    ivf = index if isinstance(index, faiss.IndexIVFPQ) else None  # what new_index and read_index give
+    if ivf is None or not 3 <= ivf.pq.dsub < 16:
+        index.add(rows) if ids is None else index.add_with_ids(rows, np.ascontiguousarray(ids, dtype=np.int64))
+        return
+    _, lists = ivf.quantizer.search(rows, 1)
+    lists = np.ascontiguousarray(lists[:, 0])
+    coded = rows
+    if ivf.by_residual:
+        coded = np.empty_like(rows)
+        ivf.quantizer.compute_residual_n(len(rows), faiss.swig_ptr(rows), faiss.swig_ptr(coded), faiss.swig_ptr(lists))
+    pq, list_bytes = ivf.pq, ivf.coarse_code_size()
+    codes = np.empty((len(rows), list_bytes + pq.code_size), np.uint8)
+    # an IVF code is the list number's low bytes (little-endian), then the row's PQ code
+    codes[:, :list_bytes] = lists.astype("<i8").view(np.uint8).reshape(-1, 8)[:, :list_bytes]
+    pq_codes = np.empty((len(rows), pq.code_size), np.uint8)
+    pq.assign_index = faiss.IndexFlatL2(pq.dsub)
+    try:
+        pq.compute_codes_with_assign_index(faiss.swig_ptr(coded), faiss.swig_ptr(pq_codes), len(rows))
+    finally:
+        pq.assign_index = None
+    codes[:, list_bytes:] = pq_codes
+    ivf.add_sa_codes(codes, None if ids is None else np.ascontiguousarray(ids, dtype=np.int64))
 
 
 def carried_index(
@@ -186,7 +217,7 @@ def carried_index(
     added = np.setdiff1d(np.arange(count), new_ids[new_ids >= 0])
     for start in range(0, len(added), GATHER_ROWS):
         chosen = added[start : start + GATHER_ROWS]
-        index.add_with_ids(np.ascontiguousarray(rows(chosen), dtype=np.float32), chosen)
+        add_rows(index, rows(chosen), chosen)
     return index
 
 
