@@ -166,17 +166,20 @@ def add_rows(index: faiss.Index, rows: np.ndarray, ids: np.ndarray | None = None
     (tests/library/test_index_add.py), faster at 6 and 10 dimensions and slower at 2 (bench/bench_index_add.py).
     From 16 faiss itself goes through BLAS."""
     rows = np.ascontiguousarray(rows, dtype=np.float32)
-    ivf = index if isinstance(index, faiss.IndexIVFPQ) else None  # what new_index and read_index give
-    if ivf is None or not 3 <= ivf.pq.dsub < 16:
-        index.add(rows) if ids is None else index.add_with_ids(rows, np.ascontiguousarray(ids, dtype=np.int64))
+    ids = None if ids is None else np.ascontiguousarray(ids, dtype=np.int64)
+    # an IndexIVFPQ itself is what new_index and read_index give
+    if not isinstance(index, faiss.IndexIVFPQ) or not 3 <= index.pq.dsub < 16:
+        index.add(rows) if ids is None else index.add_with_ids(rows, ids)
         return
-    _, lists = ivf.quantizer.search(rows, 1)
+    _, lists = index.quantizer.search(rows, 1)
     lists = np.ascontiguousarray(lists[:, 0])
     coded = rows
-    if ivf.by_residual:
+    if index.by_residual:
         coded = np.empty_like(rows)
-        ivf.quantizer.compute_residual_n(len(rows), faiss.swig_ptr(rows), faiss.swig_ptr(coded), faiss.swig_ptr(lists))
-    pq, list_bytes = ivf.pq, ivf.coarse_code_size()
+        index.quantizer.compute_residual_n(
+            len(rows), faiss.swig_ptr(rows), faiss.swig_ptr(coded), faiss.swig_ptr(lists)
+        )
+    pq, list_bytes = index.pq, index.coarse_code_size()
     codes = np.empty((len(rows), list_bytes + pq.code_size), np.uint8)
     # an IVF code is the list number's low bytes (little-endian), then the row's PQ code
     codes[:, :list_bytes] = lists.astype("<i8").view(np.uint8).reshape(-1, 8)[:, :list_bytes]
@@ -187,7 +190,7 @@ def add_rows(index: faiss.Index, rows: np.ndarray, ids: np.ndarray | None = None
     finally:
         pq.assign_index = None
     codes[:, list_bytes:] = pq_codes
-    ivf.add_sa_codes(codes, None if ids is None else np.ascontiguousarray(ids, dtype=np.int64))
+    index.add_sa_codes(codes, ids)
 
 
 def carried_index(
